@@ -1,0 +1,306 @@
+"""Scene model: arms, rectangular obstacles, and the pairs a shield must guard.
+
+Everything here is a frozen dataclass validated on construction, so a scene that
+exists is a scene the simulator can run. Bodies are numbered globally: the links
+of every arm in arm order (arm 0 link 0, arm 0 link 1, ...), then the obstacles.
+Links and joints are counted from 0 in code; the paper counts from 1.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["Arm", "Obstacle", "Scene", "paper_scene", "PAPER_SPHERE_RADII"]
+
+
+def _floats(name: str, values, *, length: int | None = None, positive: bool = False) -> tuple:
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a sequence of numbers, got {values!r}") from None
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be a flat sequence of numbers, got shape {arr.shape}")
+    if length is not None and arr.shape[0] != length:
+        raise ValueError(f"{name} must have {length} entries, got {arr.shape[0]}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    if positive and np.any(arr <= 0):
+        raise ValueError(f"{name} must be > 0 everywhere, got {arr.tolist()}")
+    return tuple(float(v) for v in arr)
+
+
+def _positive(name: str, value) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class Arm:
+    """A planar revolute arm of uniform rectangular links.
+
+    base: (2,) position of joint 0 [m]; lengths, widths: (n,) [m]; masses: (n,) [kg].
+    Link j's centre is at mid-link, its inertia about the centre is m (l^2 + w^2) / 12.
+    mount: index into ``Scene.obstacles`` of the obstacle link 0 stands on (that one
+    pair is not guarded), or None.
+    spheres: (n,) number of covering spheres per link for the traditional sphere shield;
+    None picks ``ceil(l / (2 w))`` per link.
+    """
+
+    base: tuple[float, float]
+    lengths: tuple[float, ...]
+    widths: tuple[float, ...]
+    masses: tuple[float, ...]
+    mount: int | None = None
+    spheres: tuple[int, ...] | None = None
+
+    def __post_init__(self):
+        lengths = _floats("Arm.lengths", self.lengths, positive=True)
+        n = len(lengths)
+        if n == 0:
+            raise ValueError("Arm.lengths must have at least one link, got 0")
+        object.__setattr__(self, "lengths", lengths)
+        object.__setattr__(self, "base", _floats("Arm.base", self.base, length=2))
+        object.__setattr__(self, "widths", _floats("Arm.widths", self.widths, length=n, positive=True))
+        object.__setattr__(self, "masses", _floats("Arm.masses", self.masses, length=n, positive=True))
+        if self.mount is not None and (not isinstance(self.mount, int) or self.mount < 0):
+            raise ValueError(f"Arm.mount must be None or an obstacle index >= 0, got {self.mount!r}")
+        if self.spheres is None:
+            counts = tuple(max(1, math.ceil(l / (2 * w))) for l, w in zip(lengths, self.widths))
+        else:
+            counts = tuple(self.spheres)
+            if len(counts) != n or not all(isinstance(c, (int, np.integer)) and c >= 1 for c in counts):
+                raise ValueError(
+                    f"Arm.spheres must be {n} integers >= 1 (one per link), got {self.spheres!r}"
+                )
+            counts = tuple(int(c) for c in counts)
+        object.__setattr__(self, "spheres", counts)
+
+    @property
+    def dof(self) -> int:
+        return len(self.lengths)
+
+    @property
+    def inertias(self) -> tuple[float, ...]:
+        """Rotational inertia of each link about its centre [kg m^2]."""
+        return tuple(m * (l * l + w * w) / 12.0 for m, l, w in zip(self.masses, self.lengths, self.widths))
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A static rectangle: centre (2,) [m], angle [rad] of its length axis, length and width [m]."""
+
+    center: tuple[float, float]
+    angle: float
+    length: float
+    width: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", _floats("Obstacle.center", self.center, length=2))
+        angle = _floats("Obstacle.angle", [self.angle])[0]
+        object.__setattr__(self, "angle", angle)
+        object.__setattr__(self, "length", _positive("Obstacle.length", self.length))
+        object.__setattr__(self, "width", _positive("Obstacle.width", self.width))
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Arms and obstacles, the shield parameters, and (optionally) a task.
+
+    rho: avoidance range of eq. (7) [m]; eps, delta: envelope parameters of eqs. (8)-(10).
+    gravity: g0 [m/s^2] along -y. goals, initial: per-arm joint configurations [rad];
+    stiffness, damping: per-arm diagonals of A and B in eq. (6a).
+    """
+
+    arms: tuple[Arm, ...]
+    obstacles: tuple[Obstacle, ...] = ()
+    rho: float = 0.25
+    eps: float = 0.02
+    delta: float = 8.0
+    gravity: float = 9.81
+    goals: tuple[tuple[float, ...], ...] | None = None
+    initial: tuple[tuple[float, ...], ...] | None = None
+    stiffness: tuple[tuple[float, ...], ...] | None = None
+    damping: tuple[tuple[float, ...], ...] | None = None
+    name: str = "custom"
+    # Bodies drawn but never collided with (e.g. the paper preset's pedestals): (center, angle, l, w).
+    decorations: tuple[Obstacle, ...] = field(default=())
+
+    def __post_init__(self):
+        arms = tuple(self.arms)
+        if not arms or not all(isinstance(a, Arm) for a in arms):
+            raise ValueError("Scene.arms must be a non-empty sequence of Arm")
+        obstacles = tuple(self.obstacles)
+        if not all(isinstance(o, Obstacle) for o in obstacles):
+            raise ValueError("Scene.obstacles must be a sequence of Obstacle")
+        for i, arm in enumerate(arms):
+            if arm.mount is not None and arm.mount >= len(obstacles):
+                raise ValueError(
+                    f"arms[{i}].mount = {arm.mount} but the scene has {len(obstacles)} obstacles"
+                )
+        object.__setattr__(self, "arms", arms)
+        object.__setattr__(self, "obstacles", obstacles)
+        object.__setattr__(self, "decorations", tuple(self.decorations))
+        for key in ("rho", "eps", "delta"):
+            object.__setattr__(self, key, _positive(f"Scene.{key}", getattr(self, key)))
+        object.__setattr__(self, "gravity", _floats("Scene.gravity", [self.gravity])[0])
+        for key, positive in (("goals", False), ("initial", False), ("stiffness", True), ("damping", True)):
+            value = getattr(self, key)
+            if value is None:
+                continue
+            if len(value) != len(arms):
+                raise ValueError(f"Scene.{key} must have one entry per arm ({len(arms)}), got {len(value)}")
+            object.__setattr__(
+                self,
+                key,
+                tuple(
+                    _floats(f"Scene.{key}[{i}]", v, length=arm.dof, positive=positive)
+                    for i, (v, arm) in enumerate(zip(value, arms))
+                ),
+            )
+
+    # -- sizes and indexing -------------------------------------------------
+    @property
+    def dofs(self) -> tuple[int, ...]:
+        return tuple(a.dof for a in self.arms)
+
+    @property
+    def nq(self) -> int:
+        return sum(self.dofs)
+
+    @property
+    def arm_slices(self) -> tuple[slice, ...]:
+        """Slices of the flat joint vector (all arms concatenated) belonging to each arm."""
+        starts = np.cumsum((0,) + self.dofs)
+        return tuple(slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:]))
+
+    @property
+    def n_links(self) -> int:
+        return self.nq
+
+    @property
+    def n_bodies(self) -> int:
+        return self.n_links + len(self.obstacles)
+
+    def body_names(self) -> tuple[str, ...]:
+        names = [f"arm_{i}.link_{j}" for i, arm in enumerate(self.arms) for j in range(arm.dof)]
+        names += [f"obstacle_{k}" for k in range(len(self.obstacles))]
+        return tuple(names)
+
+    def body_sizes(self) -> np.ndarray:
+        """(n_bodies, 2) (length, width) of every body [m]."""
+        sizes = [(l, w) for arm in self.arms for l, w in zip(arm.lengths, arm.widths)]
+        sizes += [(o.length, o.width) for o in self.obstacles]
+        return np.asarray(sizes, dtype=float).reshape(-1, 2)
+
+    def link_owner(self) -> np.ndarray:
+        """(n_links,) arm index of every link."""
+        return np.repeat(np.arange(len(self.arms)), self.dofs)
+
+    def pairs(self) -> np.ndarray:
+        """(P, 2) global body indices of every guarded pair, a < b.
+
+        Pair rules (eq. (5) plus obstacles): all link pairs between different arms;
+        non-adjacent links of one arm (|j - l| >= 2); every link with every obstacle
+        except an arm's first link with the obstacle it is mounted on.
+        """
+        out = []
+        offsets = np.cumsum((0,) + self.dofs)
+        for i, arm_i in enumerate(self.arms):
+            for j in range(arm_i.dof):
+                a = offsets[i] + j
+                for l in range(j + 2, arm_i.dof):
+                    out.append((a, offsets[i] + l))
+                for k in range(i + 1, len(self.arms)):
+                    for l in range(self.arms[k].dof):
+                        out.append((a, offsets[k] + l))
+                for o in range(len(self.obstacles)):
+                    if j == 0 and arm_i.mount == o:
+                        continue
+                    out.append((a, self.n_links + o))
+        return np.asarray(out, dtype=np.intp).reshape(-1, 2)
+
+    def pair_name(self, pair: int | Sequence[int]) -> str:
+        a, b = self.pairs()[pair] if np.ndim(pair) == 0 else pair
+        names = self.body_names()
+        return f"{names[a]} / {names[b]}"
+
+    # -- flat vectors -------------------------------------------------------
+    def flat(self, per_arm, name: str = "q") -> np.ndarray:
+        """Concatenate per-arm vectors into the flat (nq,) vector, checking lengths."""
+        if len(per_arm) != len(self.arms):
+            raise ValueError(f"{name} must have one entry per arm ({len(self.arms)}), got {len(per_arm)}")
+        parts = [
+            np.asarray(_floats(f"{name}[{i}]", v, length=arm.dof))
+            for i, (v, arm) in enumerate(zip(per_arm, self.arms))
+        ]
+        return np.concatenate(parts)
+
+    def split(self, flat) -> list[np.ndarray]:
+        """Split a (..., nq) array into per-arm (..., n_i) views."""
+        flat = np.asarray(flat)
+        if flat.shape[-1] != self.nq:
+            raise ValueError(f"expected a last axis of length nq = {self.nq}, got shape {flat.shape}")
+        return [flat[..., s] for s in self.arm_slices]
+
+    def gain_vectors(self) -> tuple[np.ndarray, np.ndarray]:
+        """Flat diagonals of A and B; a scene without gains is refused here."""
+        if self.stiffness is None or self.damping is None:
+            raise ValueError("this scene has no stiffness/damping gains; pass Scene(stiffness=..., damping=...)")
+        return self.flat(self.stiffness, "stiffness"), self.flat(self.damping, "damping")
+
+
+# Table I, "radius (m)" row: the paper's sphere radii, kept to report against the
+# covering radii we use (DESIGN.md 2b: 0.112 and 0.097 fall short of covering).
+PAPER_SPHERE_RADII = ((0.146, 0.112, 0.135, 0.097), (0.146, 0.146, 0.097, 0.097))
+
+
+def paper_scene(base_separation: float = 3.0) -> Scene:
+    """The paper's Section IV-B scene (Table I), completed with our choices.
+
+    The paper gives neither base positions nor initial configurations; these are
+    ours (DESIGN.md 2b): bases at (-1.5, 0.5) and (+1.5, 0.5) on 0.5 m pedestals
+    above the wall (the pedestals are drawn, not collided with); each arm starts as
+    the mirror image of its goal, q1(0) = [pi/2, pi/2, pi/2, -pi/2] and
+    q2(0) = [pi/2, -pi/2, -pi/6, -pi/2]. The wall (6 m x 0.05 m, centred at the
+    origin, angle 0) is paired with links 2..4 of each arm; link 1 stands on it.
+    Paper values: A = diag(9, 6, 4, 4), B = diag(8, 8, 8, 8), rho = 0.25 m,
+    eps = 0.02, delta = 8, q1d = [pi/2, -pi/2, -pi/2, pi/2], q2d = [pi/2, pi/2, pi/6, pi/2].
+
+    base_separation: distance between the bases [m] (3.0 is the preset; 2.5 gives the
+    APF deadlock of DESIGN.md 2b).
+    """
+    half = _positive("base_separation", base_separation) / 2
+    pi = math.pi
+    arm1 = Arm(base=(-half, 0.5), lengths=(1.0, 0.5, 1.0, 0.5), widths=(0.15, 0.15, 0.1, 0.1),
+               masses=(2.0, 1.0, 2.0, 1.0), mount=0, spheres=(4, 3, 4, 3))
+    arm2 = Arm(base=(half, 0.5), lengths=(1.0, 1.0, 0.5, 0.5), widths=(0.15, 0.15, 0.1, 0.1),
+               masses=(2.0, 2.0, 1.0, 1.0), mount=0, spheres=(4, 4, 3, 3))
+    wall = Obstacle(center=(0.0, 0.0), angle=0.0, length=6.0, width=0.05)
+    pedestal_h = 0.5 - 0.025
+    pedestals = tuple(
+        Obstacle(center=(x, 0.025 + pedestal_h / 2), angle=pi / 2, length=pedestal_h, width=0.2)
+        for x in (-half, half)
+    )
+    return Scene(
+        arms=(arm1, arm2),
+        obstacles=(wall,),
+        rho=0.25,
+        eps=0.02,
+        delta=8.0,
+        gravity=9.81,
+        goals=((pi / 2, -pi / 2, -pi / 2, pi / 2), (pi / 2, pi / 2, pi / 6, pi / 2)),
+        initial=((pi / 2, pi / 2, pi / 2, -pi / 2), (pi / 2, -pi / 2, -pi / 6, -pi / 2)),
+        stiffness=((9, 6, 4, 4), (9, 6, 4, 4)),
+        damping=((8, 8, 8, 8), (8, 8, 8, 8)),
+        name="paper",
+        decorations=pedestals,
+    )
