@@ -1,0 +1,288 @@
+"""The APF shields: avoidance torques tau_avoid = -dW/dq, W = sum of eq. (7) over guarded pairs.
+
+``APFShield`` is the paper's method: one avoidance function per pair of bodies, with
+the shape- and orientation-aware safe distance r of eq. (10). ``SphereShield`` is the
+traditional comparison: every link covered by spheres (Table I counts, covering
+radii), one avoidance function per pair of spheres with r = r_a + r_b, and the exact
+distance from a sphere centre to an obstacle rectangle.
+
+Both take per-arm ``Kinematics`` with any leading batch axes and return a
+``ShieldOutput``; both map body forces to joint torques with the same
+``wrench_to_torque`` (J^T F + G^T T of eq. (6b)).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from .dynamics import Kinematics, forward_kinematics, wrench_to_torque
+from .safe_distance import safe_distance_and_grad
+from .safety import point_rectangle_distance
+from .scene import Scene
+
+__all__ = ["avoidance_potential", "ShieldOutput", "APFShield", "SphereShield", "make_shield", "sphere_cover"]
+
+
+def avoidance_potential(D, r, rho):
+    """Eq. (7): V = (min{0, (D^2 - (r + rho)^2) / (D^2 - r^2)})^2 and its partials.
+
+    D: (...) centre distance [m]; r: (...) safe distance [m]; rho: avoidance range [m].
+    Returns (V, dV/dD, dV/dr). V = 0 for D >= r + rho and grows without bound as D -> r+.
+    Only meaningful for D > r: for D <= r the min{0, .} is zero again (DESIGN.md 2c), which
+    is why the integrators never accept such a state.
+    """
+    D = np.asarray(D, dtype=float)
+    x = D * D
+    R = r + rho
+    den = x - r * r
+    f = np.minimum(0.0, (x - R * R) / den)
+    V = f * f
+    two_f_over_den = 2.0 * f / den
+    # f = (x - R^2) / (x - r^2): df/dx = (R^2 - r^2) / den^2, df/dR = -2R / den, df/dr = 2 r f / den
+    dV_dD = two_f_over_den * (R * R - r * r) / den * 2.0 * D
+    dV_dr = two_f_over_den * (-2.0 * R + 2.0 * r * f)
+    return V, dV_dD, dV_dr
+
+
+class ShieldOutput(NamedTuple):
+    """potential: (...) W [J]; torque: (..., nq) tau_avoid [N m], all arms concatenated;
+    gap: (..., P) D - r of every guarded pair [m] (> 0 is safe); active: (...) number of
+    pairs inside their avoidance range r + rho (APF terms that contribute)."""
+
+    potential: np.ndarray
+    torque: np.ndarray
+    gap: np.ndarray
+    active: np.ndarray
+
+
+class _Shield:
+    """Shared bookkeeping: body poses, incidence of pair sides on links, torque mapping."""
+
+    name = "base"
+
+    def __init__(self, scene: Scene):
+        if not isinstance(scene, Scene):
+            raise ValueError(f"a shield needs a Scene, got {type(scene).__name__}")
+        self.scene = scene
+        self.rho = scene.rho
+        self.body_pairs = scene.pairs()
+        n_obs = len(scene.obstacles)
+        self._obs_centers = np.asarray([o.center for o in scene.obstacles], dtype=float).reshape(n_obs, 2)
+        self._obs_angles = np.asarray([o.angle for o in scene.obstacles], dtype=float)
+        self._link_slices = []
+        start = 0
+        for arm in scene.arms:
+            self._link_slices.append(slice(start, start + arm.dof))
+            start += arm.dof
+
+    def kinematics(self, q) -> list[Kinematics]:
+        return [forward_kinematics(arm, qi) for arm, qi in zip(self.scene.arms, self.scene.split(q))]
+
+    def body_poses(self, kins: Sequence[Kinematics]) -> tuple[np.ndarray, np.ndarray]:
+        """centers (..., n_bodies, 2) and angles (..., n_bodies): links in arm order, then obstacles."""
+        batch = kins[0].angles.shape[:-1]
+        n_obs = len(self.scene.obstacles)
+        centers = [k.centers for k in kins] + [np.broadcast_to(self._obs_centers, batch + (n_obs, 2))]
+        angles = [k.angles for k in kins] + [np.broadcast_to(self._obs_angles, batch + (n_obs,))]
+        return np.concatenate(centers, axis=-2), np.concatenate(angles, axis=-1)
+
+    def _torques(self, kins, forces, moments) -> np.ndarray:
+        """Map link-centre forces (..., n_links, 2) and moments (..., n_links) to tau (..., nq)."""
+        return np.concatenate(
+            [
+                wrench_to_torque(arm, kin, forces[..., s, :], moments[..., s])
+                for arm, kin, s in zip(self.scene.arms, kins, self._link_slices)
+            ],
+            axis=-1,
+        )
+
+    def __call__(self, q) -> ShieldOutput:
+        return self.evaluate(self.kinematics(np.asarray(q, dtype=float)))
+
+    def evaluate(self, kins: Sequence[Kinematics]) -> ShieldOutput:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    @property
+    def n_pairs(self) -> int:
+        """Number of guarded pairs (avoidance functions) this shield evaluates."""
+        raise NotImplementedError  # pragma: no cover
+
+    def pair_name(self, index: int) -> str:
+        raise NotImplementedError  # pragma: no cover
+
+
+def _incidence(index: np.ndarray, n_rows: int) -> np.ndarray:
+    """(n_rows, len(index)) 0/1 matrix that sums per-pair values onto rows."""
+    S = np.zeros((n_rows, len(index)))
+    S[index, np.arange(len(index))] = 1.0
+    return S
+
+
+class APFShield(_Shield):
+    """The paper's shield: eq. (6b) summed as in (6a), with r of eq. (10), over every guarded
+    body pair of the scene (``Scene.pairs``)."""
+
+    name = "apf"
+
+    def __init__(self, scene: Scene):
+        super().__init__(scene)
+        sizes = scene.body_sizes()
+        a, b = self.body_pairs.T
+        self._a, self._b = a, b
+        self._size_a, self._size_b = sizes[a], sizes[b]
+        n_links = scene.n_links
+        # Obstacle sides of a pair get forces too; they are dropped by slicing [:n_links].
+        self._Sa = _incidence(a, scene.n_bodies)[:n_links]
+        self._Sb = _incidence(b, scene.n_bodies)[:n_links]
+
+    @property
+    def n_pairs(self) -> int:
+        return len(self._a)
+
+    def pair_name(self, index: int) -> str:
+        return self.scene.pair_name(self.body_pairs[index])
+
+    def evaluate(self, kins: Sequence[Kinematics]) -> ShieldOutput:
+        centers, angles = self.body_poses(kins)
+        pa, pb = centers[..., self._a, :], centers[..., self._b, :]
+        phia, phib = angles[..., self._a], angles[..., self._b]
+        r, dr_dpa, dr_dphia, dr_dpb, dr_dphib = safe_distance_and_grad(
+            pa, phia, self._size_a, pb, phib, self._size_b, eps=self.scene.eps, delta=self.scene.delta
+        )
+        d = pb - pa
+        D = np.sqrt(np.einsum("...c,...c->...", d, d))
+        V, dV_dD, dV_dr = avoidance_potential(D, r, self.rho)
+        unit = d / np.maximum(D, 1e-300)[..., None]
+        # dV/dp_a = dV/dD dD/dp_a + dV/dr dr/dp_a (and the same for b); force = -dV/dp.
+        Fa = -(-dV_dD[..., None] * unit + dV_dr[..., None] * dr_dpa)
+        Fb = -(dV_dD[..., None] * unit + dV_dr[..., None] * dr_dpb)
+        forces = self._Sa @ Fa + self._Sb @ Fb
+        moments = -(np.einsum("lp,...p->...l", self._Sa, dV_dr * dr_dphia)
+                    + np.einsum("lp,...p->...l", self._Sb, dV_dr * dr_dphib))
+        tau = self._torques(kins, forces, moments)
+        active = np.count_nonzero(D < r + self.rho, axis=-1)
+        return ShieldOutput(V.sum(axis=-1), tau, D - r, active)
+
+
+def sphere_cover(length: float, width: float, count: int) -> tuple[np.ndarray, float]:
+    """Sphere centres along the link axis (offsets from the link centre [m]) and the covering
+    radius: centres at -l/2 + (2i - 1) l / (2n), i = 1..n, radius sqrt((l / 2n)^2 + (w / 2)^2)
+    (DESIGN.md 2b), the smallest radius at which n such spheres cover the rectangle."""
+    i = np.arange(1, count + 1)
+    offsets = -length / 2 + (2 * i - 1) * length / (2 * count)
+    return offsets, float(np.hypot(length / (2 * count), width / 2))
+
+
+class SphereShield(_Shield):
+    """The traditional shield: links covered by spheres (``Arm.spheres`` per link, covering
+    radii), eq. (7) for every pair of spheres of a guarded link pair with r = r_a + r_b, and
+    for every sphere of a link guarded against an obstacle, D = the exact distance from the
+    sphere centre to the obstacle rectangle and r = the sphere radius."""
+
+    name = "spheres"
+
+    def __init__(self, scene: Scene):
+        super().__init__(scene)
+        link_of, offsets, radii = [], [], []
+        first_sphere = []
+        link = 0
+        for arm in scene.arms:
+            for l, w, count in zip(arm.lengths, arm.widths, arm.spheres):
+                off, rad = sphere_cover(l, w, count)
+                first_sphere.append(len(link_of))
+                link_of += [link] * count
+                offsets += list(off)
+                radii += [rad] * count
+                link += 1
+        first_sphere.append(len(link_of))
+        self.sphere_link = np.asarray(link_of, dtype=np.intp)
+        self.sphere_offset = np.asarray(offsets)
+        self.sphere_radius = np.asarray(radii)
+        n_links = scene.n_links
+        ss_a, ss_b, so_s, so_o = [], [], [], []
+        for a, b in self.body_pairs:
+            sa = range(first_sphere[a], first_sphere[a + 1])
+            if b < n_links:
+                sb = range(first_sphere[b], first_sphere[b + 1])
+                ss_a += [i for i in sa for _ in sb]
+                ss_b += [k for _ in sa for k in sb]
+            else:
+                so_s += list(sa)
+                so_o += [b - n_links] * len(sa)
+        self._ssa, self._ssb = np.asarray(ss_a, dtype=np.intp), np.asarray(ss_b, dtype=np.intp)
+        self._sos, self._soo = np.asarray(so_s, dtype=np.intp), np.asarray(so_o, dtype=np.intp)
+        self._r_ss = self.sphere_radius[self._ssa] + self.sphere_radius[self._ssb]
+        self._r_so = self.sphere_radius[self._sos]
+        obs = scene.obstacles
+        self._obs_size = np.asarray([(o.length, o.width) for o in obs], dtype=float).reshape(-1, 2)
+        n_s = len(link_of)
+        self._Sssa = _incidence(self._ssa, n_s)
+        self._Sssb = _incidence(self._ssb, n_s)
+        self._Ssos = _incidence(self._sos, n_s)
+        self._L = _incidence(self.sphere_link, n_links)  # sphere -> link
+
+    @property
+    def n_pairs(self) -> int:
+        return len(self._ssa) + len(self._sos)
+
+    def pair_name(self, index: int) -> str:
+        names = self.scene.body_names()
+
+        def sphere(s):
+            first = np.flatnonzero(self.sphere_link == self.sphere_link[s])[0]
+            return f"{names[self.sphere_link[s]]}.sphere_{s - first}"
+
+        if index < len(self._ssa):
+            return f"{sphere(self._ssa[index])} / {sphere(self._ssb[index])}"
+        k = index - len(self._ssa)
+        return f"{sphere(self._sos[k])} / obstacle_{self._soo[k]}"
+
+    def sphere_centers(self, kins: Sequence[Kinematics]) -> np.ndarray:
+        """(..., n_spheres, 2) sphere centres [m]."""
+        centers = np.concatenate([k.centers for k in kins], axis=-2)
+        axes = np.concatenate([k.axes for k in kins], axis=-2)
+        link = self.sphere_link
+        return centers[..., link, :] + self.sphere_offset[:, None] * axes[..., link, :]
+
+    def evaluate(self, kins: Sequence[Kinematics]) -> ShieldOutput:
+        c = self.sphere_centers(kins)
+        d = c[..., self._ssb, :] - c[..., self._ssa, :]
+        D_ss = np.sqrt(np.einsum("...c,...c->...", d, d))
+        V_ss, dV_dD, _ = avoidance_potential(D_ss, self._r_ss, self.rho)
+        g = dV_dD[..., None] * d / np.maximum(D_ss, 1e-300)[..., None]  # dV/dc_b; dV/dc_a = -g
+        F = self._Sssa @ g - self._Sssb @ g
+        gaps = [D_ss - self._r_ss]
+        V_total = V_ss.sum(axis=-1)
+        active = np.count_nonzero(D_ss < self._r_ss + self.rho, axis=-1)
+        if len(self._sos):
+            o = self._soo
+            D_so, grad = point_rectangle_distance(
+                c[..., self._sos, :], self._obs_centers[o], self._obs_angles[o], self._obs_size[o], return_grad=True
+            )
+            V_so, dV_dD_so, _ = avoidance_potential(D_so, self._r_so, self.rho)
+            F = F - self._Ssos @ (dV_dD_so[..., None] * grad)
+            gaps.append(D_so - self._r_so)
+            V_total = V_total + V_so.sum(axis=-1)
+            active = active + np.count_nonzero(D_so < self._r_so + self.rho, axis=-1)
+        # A force F at offset s along link axis u is F at the centre plus the moment s (u x F).
+        axes = np.concatenate([k.axes for k in kins], axis=-2)[..., self.sphere_link, :]
+        moment = self.sphere_offset * (axes[..., 0] * F[..., 1] - axes[..., 1] * F[..., 0])
+        forces = self._L @ F
+        moments = np.einsum("ls,...s->...l", self._L, moment)
+        tau = self._torques(kins, forces, moments)
+        return ShieldOutput(V_total, tau, np.concatenate(gaps, axis=-1), active)
+
+
+def make_shield(scene: Scene, shield) -> _Shield | None:
+    """``"apf"`` -> APFShield, ``"spheres"`` -> SphereShield, None/"none" -> None; a shield passes through."""
+    if shield is None or shield == "none":
+        return None
+    if isinstance(shield, _Shield):
+        return shield
+    if shield == "apf":
+        return APFShield(scene)
+    if shield == "spheres":
+        return SphereShield(scene)
+    raise ValueError(f"shield must be 'apf', 'spheres', None or 'none', got {shield!r}")

@@ -1,0 +1,91 @@
+"""The integrators: safe-step rejection, errors on bad input, fast vs reference."""
+
+import numpy as np
+import pytest
+
+from apf_envs.integrate import Simulator, UnsafeStepError
+from apf_envs.paper import compare, run_method
+from apf_envs.scene import paper_scene
+
+
+def test_unsafe_initial_configuration_is_refused_with_the_pair():
+    scene = paper_scene()
+    q = scene.flat(scene.initial)
+    q[4:8] = [np.pi / 2 + 0.0, 0, 0, 0]  # arm 1 straight up: fine
+    sim = Simulator(scene)
+    sim.reset(q)
+    q[0] = 0.0  # arm 0's first link lies flat along the pedestal height, through nothing...
+    q[1:4] = [0.0, 0.0, 0.0]  # ...and straight out to x = 1.5: into arm 1's base link
+    with pytest.raises(ValueError, match=r"initial configuration is unsafe: pair arm_0\.link_\d / arm_1\.link_0 has clearance"):
+        sim.reset(q)
+
+
+def test_bad_actions_and_states():
+    scene = paper_scene()
+    sim = Simulator(scene)
+    with pytest.raises(RuntimeError, match="reset"):
+        sim.step(np.zeros(8))
+    sim.reset()
+    with pytest.raises(ValueError, match=r"must have shape \(8,\)"):
+        sim.step(np.zeros(7))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        sim.step(np.full(8, np.nan))
+    with pytest.raises(ValueError, match="dq must be finite"):
+        sim.reset(dq=[np.inf] + [0.0] * 7)
+    with pytest.raises(ValueError, match="whole multiple"):
+        Simulator(scene, ctrl_dt=0.01, sim_dt=0.003)
+    with pytest.raises(ValueError, match="shield must be"):
+        Simulator(scene, shield="walls")
+    with pytest.raises(ValueError, match="control must be one of"):
+        Simulator(scene, control="velocity")
+    assert np.all(np.isfinite(sim.q))
+
+
+def ramming_torque(scene):
+    """Arm 0 swings its arm hard toward arm 1 (and arm 1 toward arm 0)."""
+    tau = np.zeros(scene.nq)
+    tau[0], tau[4] = -100.0, 100.0
+    return tau
+
+
+def test_large_steps_are_rejected_and_retried_never_unsafe():
+    scene = paper_scene()
+    sim = Simulator(scene, shield="apf", control="torque", ctrl_dt=0.02, sim_dt=0.02)
+    sim.reset()
+    rejected, gaps = 0, []
+    for _ in range(60):
+        info = sim.step(ramming_torque(scene))
+        rejected += info.rejected
+        gaps.append(info.min_gap)
+    assert rejected > 0, "the test must force rejections"
+    assert min(gaps) > 0
+    assert sim.current_terms.shield.gap.min() > 0
+
+
+def test_step_that_cannot_be_made_safe_raises_and_keeps_state():
+    scene = paper_scene()
+    sim = Simulator(scene, shield="apf", control="torque", ctrl_dt=0.02, sim_dt=0.02, max_halvings=0)
+    sim.reset()
+    before = None
+    with pytest.raises(UnsafeStepError, match="no step down to"):
+        for _ in range(200):
+            before = (sim.q, sim.dq, sim.t)
+            sim.step(ramming_torque(scene))
+    np.testing.assert_array_equal(sim.q, before[0])
+    np.testing.assert_array_equal(sim.dq, before[1])
+    assert sim.current_terms.shield.gap.min() > 0
+
+
+def test_without_shield_links_pass_through_each_other():
+    scene = paper_scene()
+    run = run_method(scene, None, duration=5.0)
+    assert run["exact"].min() < -0.05
+
+
+def test_fast_scheme_matches_reference_on_the_paper_scene():
+    scene = paper_scene()
+    fast = run_method(scene, "apf", duration=2.0)
+    ref = run_method(scene, "apf", duration=2.0, integrator="reference")
+    diff = compare(fast, ref)
+    assert diff["q_max_abs_diff_rad"] < 1e-4
+    assert diff["min_exact_clearance_diff_m"] < 1e-4
