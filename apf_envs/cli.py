@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .integrate import DEFAULT_CTRL_DT, DEFAULT_SIM_DT
+
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="apf-envs", description=__doc__)
@@ -14,8 +16,9 @@ def main(argv=None) -> int:
     p.add_argument("--integrator", choices=("fast", "reference"), default="fast",
                    help="fast: RK4 at --sim-dt with safe step rejection (default); reference: scipy Radau")
     p.add_argument("--duration", type=float, default=15.0, help="simulated seconds (default 15)")
-    p.add_argument("--sim-dt", type=float, default=0.002, help="integrator step of the fast scheme [s]")
-    p.add_argument("--ctrl-dt", type=float, default=0.01, help="control period [s]")
+    p.add_argument("--sim-dt", type=float, default=DEFAULT_SIM_DT,
+                   help=f"integrator step of the fast scheme [s] (default {DEFAULT_SIM_DT})")
+    p.add_argument("--ctrl-dt", type=float, default=DEFAULT_CTRL_DT, help=f"control period [s] (default {DEFAULT_CTRL_DT})")
     p.add_argument("--no-reference-check", action="store_true",
                    help="skip the reference run of the proposed method that measures the fast scheme's error")
     args = parser.parse_args(argv)

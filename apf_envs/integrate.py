@@ -8,7 +8,7 @@ held over ``ctrl_dt``.
 
 Integrators:
 
-- ``"fast"``: classical RK4 at ``sim_dt`` (default 2 ms, chosen by measurement: see
+- ``"fast"``: classical RK4 at ``sim_dt`` (default 5 ms, chosen by measurement: see
   the README). With a shield, a step any of whose stages puts a guarded pair at
   ``D <= r`` (or yields a non-finite state) is rejected and retried as two half
   steps, down to ``sim_dt / 2**max_halvings``; a step that cannot be made safe
@@ -36,9 +36,13 @@ from .dynamics import bias_forces, forward_kinematics, gravity, mass_matrix
 from .scene import Scene
 from .shield import ShieldOutput, make_shield
 
-__all__ = ["Simulator", "UnsafeStepError", "StepInfo", "Terms", "CONTROL_MODES", "INTEGRATORS"]
+__all__ = ["DEFAULT_CTRL_DT", "DEFAULT_SIM_DT", "Simulator", "UnsafeStepError", "StepInfo", "Terms", "CONTROL_MODES", "INTEGRATORS"]
 
 CONTROL_MODES = ("impedance", "torque")
+# Defaults chosen by measurement against the reference on the paper scene (README,
+# "Choosing the integrator"; benchmarks/integrator_sweep.py).
+DEFAULT_CTRL_DT = 0.01
+DEFAULT_SIM_DT = 0.005
 INTEGRATORS = ("fast", "reference")
 
 
@@ -79,8 +83,8 @@ class Simulator:
         scene: Scene,
         shield="apf",
         control: str = "impedance",
-        ctrl_dt: float = 0.01,
-        sim_dt: float = 0.002,
+        ctrl_dt: float = DEFAULT_CTRL_DT,
+        sim_dt: float = DEFAULT_SIM_DT,
         integrator: str = "fast",
         rtol: float = 1e-10,
         atol: float = 1e-10,

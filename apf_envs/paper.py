@@ -16,7 +16,7 @@ import numpy as np
 
 from agents.pd import PDAgent
 
-from .integrate import Simulator
+from .integrate import DEFAULT_CTRL_DT, DEFAULT_SIM_DT, Simulator
 from .safety import rectangle_distance
 from .scene import Scene, paper_scene
 from .shield import APFShield
@@ -31,8 +31,8 @@ def run_method(
     shield: str | None,
     duration: float = 15.0,
     integrator: str = "fast",
-    ctrl_dt: float = 0.01,
-    sim_dt: float = 0.002,
+    ctrl_dt: float = DEFAULT_CTRL_DT,
+    sim_dt: float = DEFAULT_SIM_DT,
     progress=None,
 ) -> dict:
     """Simulate ``scene`` under the PD agent (impedance mode) with ``shield`` for ``duration`` s.
@@ -336,8 +336,8 @@ def save_trajectory(scene: Scene, runs: dict, path):
     np.savez_compressed(path, **arrays)
 
 
-def reproduce(out_dir, integrator: str = "fast", duration: float = 15.0, sim_dt: float = 0.002,
-              ctrl_dt: float = 0.01, check_reference: bool = True, methods=METHODS, echo=print) -> dict:
+def reproduce(out_dir, integrator: str = "fast", duration: float = 15.0, sim_dt: float = DEFAULT_SIM_DT,
+              ctrl_dt: float = DEFAULT_CTRL_DT, check_reference: bool = True, methods=METHODS, echo=print) -> dict:
     """Run every method, write fig3.png, fig4.png, metrics.json and trajectory.npz into ``out_dir``.
 
     With the fast integrator and ``check_reference``, the proposed method is also run with the

@@ -1,0 +1,46 @@
+"""The paper reproduction: `apf-envs paper` end to end (short), and the paper's claims (15 s)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from apf_envs.cli import main
+from apf_envs.paper import metrics, run_method
+from apf_envs.scene import paper_scene
+
+
+def test_cli_writes_every_output(tmp_path, capsys):
+    out = tmp_path / "paper"
+    assert main(["paper", "--out", str(out), "--duration", "0.3"]) == 0
+    for name in ("fig3.png", "fig4.png", "metrics.json", "trajectory.npz"):
+        assert (out / name).stat().st_size > 0
+    report = json.loads((out / "metrics.json").read_text())
+    assert [m["method"] for m in report["methods"]] == ["apf", "spheres", "none"]
+    assert report["reference_check"]["apf"]["final_q_max_abs_diff_rad"] < 1e-6
+    traj = np.load(out / "trajectory.npz")
+    assert traj["t"].shape == (31,)
+    assert traj["apf/arm_1/tau"].shape == (31, 4)
+    printed = capsys.readouterr().out
+    assert "| proposed (eq. 10) | arm_0 |" in printed and "fast vs reference" in printed
+
+
+def test_cli_rejects_bad_arguments(capsys):
+    with pytest.raises(SystemExit):
+        main(["paper", "--duration", "-1"])
+    assert "--duration must be > 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["paper", "--sim-dt", "0.003", "--duration", "0.1", "--out", "/tmp/apf_bad"])
+    assert "whole multiple" in capsys.readouterr().err
+
+
+def test_paper_claims_full_run():
+    """15 s of Section IV-B: the proposed shield converges with no overlap; no shield overlaps."""
+    scene = paper_scene()
+    proposed = metrics(scene, run_method(scene, "apf", duration=15.0))
+    assert not proposed["overlap"]
+    assert all(a["final_err"] < 0.01 for a in proposed["arms"])
+    assert all(a["min_exact"] > 0 and a["min_gap"] > 0 for a in proposed["arms"])
+    assert proposed["lyapunov_balance_error"] < 1e-5
+    none = metrics(scene, run_method(scene, None, duration=6.0))
+    assert none["overlap"]
