@@ -8,4 +8,4 @@ reproduces the paper's Section IV-B experiment.
 from .scene import Arm, Obstacle, Scene, paper_scene
 
 __version__ = "0.1.0"
-__all__ = ["Arm", "Obstacle", "Scene", "paper_scene", "__version__"]
+__all__ = ["Arm", "Obstacle", "Scene", "__version__", "paper_scene"]

@@ -17,14 +17,14 @@ from .scene import Arm
 
 __all__ = [
     "Kinematics",
+    "bias_forces",
+    "coriolis",
+    "forward_dynamics",
     "forward_kinematics",
+    "gravity",
+    "kinetic_energy",
     "link_jacobians",
     "mass_matrix",
-    "coriolis",
-    "gravity",
-    "bias_forces",
-    "forward_dynamics",
-    "kinetic_energy",
     "potential_energy",
     "wrench_to_torque",
 ]

@@ -36,7 +36,7 @@ from .dynamics import bias_forces, forward_kinematics, gravity, mass_matrix
 from .scene import Scene
 from .shield import ShieldOutput, make_shield
 
-__all__ = ["DEFAULT_CTRL_DT", "DEFAULT_SIM_DT", "Simulator", "UnsafeStepError", "StepInfo", "Terms", "CONTROL_MODES", "INTEGRATORS"]
+__all__ = ["CONTROL_MODES", "DEFAULT_CTRL_DT", "DEFAULT_SIM_DT", "INTEGRATORS", "Simulator", "StepInfo", "Terms", "UnsafeStepError"]
 
 CONTROL_MODES = ("impedance", "torque")
 # Defaults chosen by measurement against the reference on the paper scene (README,
@@ -125,6 +125,7 @@ class Simulator:
         self.t = 0.0
         self._y = None
         self._terms = None
+        self.shield_evaluations = 0  # every evaluation, in accepted and rejected steps alike
 
     # -- state --------------------------------------------------------------
     @property
@@ -150,6 +151,7 @@ class Simulator:
             q = scene.initial
         q = self._vector(q, "q")
         dq = np.zeros(scene.nq) if dq is None else self._vector(dq, "dq")
+        self.shield_evaluations = 0
         terms = self.terms(q, dq)
         if terms.shield is not None and terms.shield.gap.size:
             k = int(np.argmin(terms.shield.gap))
@@ -195,7 +197,10 @@ class Simulator:
             Ms.append(mass_matrix(arm, q[s], kin))
             bias.append(bias_forces(arm, q[s], dq[s], scene.gravity, kin))
             g.append(gravity(arm, q[s], scene.gravity, kin))
-        shield = self.shield.evaluate(kins) if self.shield is not None else None
+        shield = None
+        if self.shield is not None:
+            shield = self.shield.evaluate(kins)
+            self.shield_evaluations += 1
         return Terms(Ms, np.concatenate(bias), np.concatenate(g), shield)
 
     def _terms_at(self, q, dq):

@@ -102,6 +102,7 @@ def run_method(
         rejected_steps=rejected,
         min_guarded_gap=min_guarded_gap,
         n_guarded_pairs=sim.shield.n_pairs if sim.shield is not None else 0,
+        shield_evaluations=sim.shield_evaluations,
     )
     return out
 
@@ -158,7 +159,8 @@ def metrics(scene: Scene, run: dict) -> dict:
         "label": METHOD_LABELS.get(run["shield"], run["shield"]),
         "arms": per_arm,
         "guarded_pairs": int(run["n_guarded_pairs"]),
-        "shield_terms_evaluated": int(run["n_guarded_pairs"] * (4 * run["integrator_steps"])),
+        "shield_evaluations": int(run["shield_evaluations"]),
+        "shield_terms_evaluated": int(run["n_guarded_pairs"] * run["shield_evaluations"]),
         "mean_active_terms": float(np.mean(run["active"])),
         "overlap": bool(np.min(run["exact"]) < 0),
         "min_guarded_gap_any_step": float(run["min_guarded_gap"]),

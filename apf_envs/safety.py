@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "rectangle_corners",
-    "rectangle_distance",
     "contact_distance",
     "point_rectangle_distance",
+    "rectangle_corners",
+    "rectangle_distance",
 ]
 
 # Corner signs in the rectangle frame, counter-clockwise.

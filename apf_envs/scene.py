@@ -9,12 +9,12 @@ Links and joints are counted from 0 in code; the paper counts from 1.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 
-__all__ = ["Arm", "Obstacle", "Scene", "paper_scene", "PAPER_SPHERE_RADII"]
+__all__ = ["PAPER_SPHERE_RADII", "Arm", "Obstacle", "Scene", "paper_scene"]
 
 
 def _floats(name: str, values, *, length: int | None = None, positive: bool = False) -> tuple:

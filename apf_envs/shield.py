@@ -13,7 +13,8 @@ Both take per-arm ``Kinematics`` with any leading batch axes and return a
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -22,7 +23,7 @@ from .safe_distance import safe_distance_and_grad
 from .safety import point_rectangle_distance
 from .scene import Scene
 
-__all__ = ["avoidance_potential", "ShieldOutput", "APFShield", "SphereShield", "make_shield", "sphere_cover"]
+__all__ = ["APFShield", "ShieldOutput", "SphereShield", "avoidance_potential", "make_shield", "sphere_cover"]
 
 
 def avoidance_potential(D, r, rho):

@@ -69,10 +69,10 @@ def main(argv=None):
     for cls in (APFShield, SphereShield):
         shield = cls(scene)
         kins = shield.kinematics(q)
-        per = best_of(lambda: shield.evaluate(kins))
+        per = best_of(lambda shield=shield, kins=kins: shield.evaluate(kins))
         print(f"{cls.__name__:12s} {shield.n_pairs:4d} pairs: {1 / per:9.0f} evaluations/s ({per * 1e6:.0f} us each)")
     for shield in ("apf", "spheres", None):
-        print(f"fast scheme (RK4, sim_dt {DEFAULT_SIM_DT * 1e3:g} ms), shield {str(shield):8s}: "
+        print(f"fast scheme (RK4, sim_dt {DEFAULT_SIM_DT * 1e3:g} ms), shield {shield!s:8s}: "
               f"{sim_speed(shield, args.duration):6.2f} simulated s per wall s")
     speed, note = reacher_speed(5000)
     if speed is None:

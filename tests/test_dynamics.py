@@ -1,6 +1,7 @@
 """Dynamics against Pinocchio (an independent rigid-body library) and energy conservation."""
 
 import numpy as np
+import pinocchio as pin  # the dev extra installs pin; a missing one fails, never skips
 import pytest
 from scipy.integrate import solve_ivp
 
@@ -17,7 +18,6 @@ from apf_envs.dynamics import (
 )
 from apf_envs.scene import Arm
 
-pin = pytest.importorskip("pinocchio", reason="the dev extra installs pin (Pinocchio)")
 
 G0 = 9.81
 

@@ -2,10 +2,9 @@
 
 import numpy as np
 import pytest
+import shapely  # the dev extra installs it; a missing shapely fails, never skips
 
-shapely = pytest.importorskip("shapely")
-
-from apf_envs.safety import (  # noqa: E402
+from apf_envs.safety import (
     contact_distance,
     point_rectangle_distance,
     rectangle_corners,

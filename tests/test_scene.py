@@ -81,7 +81,9 @@ def test_scene_task_validation():
 
 def test_scene_is_frozen_and_flat_split_roundtrip():
     scene = paper_scene()
-    with pytest.raises(Exception):
+    from dataclasses import FrozenInstanceError
+
+    with pytest.raises(FrozenInstanceError):
         scene.rho = 1.0
     q = scene.flat(scene.goals)
     parts = scene.split(q)

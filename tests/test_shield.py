@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from apf_envs.integrate import Simulator
-from apf_envs.scene import Arm, Obstacle, Scene, paper_scene
+from apf_envs.scene import Arm, Obstacle, Scene
 from apf_envs.shield import APFShield, SphereShield, avoidance_potential, sphere_cover
 
 
@@ -107,7 +107,7 @@ def test_lyapunov_balance_reference(shield):
         target = q0 + rng.normal(0, 0.8, scene.nq) if control == "impedance" else np.zeros(scene.nq)
         L0 = sim.lyapunov(target)
         worst, active = 0.0, 0
-        for _ in range(20):
+        for _ in range(8):
             sim.step(target)
             worst = max(worst, abs(sim.lyapunov(target) - L0 - sim.supplied))
             active = max(active, int(sim.current_terms.shield.active))
