@@ -19,6 +19,7 @@ from agents.pd import PDAgent
 from .integrate import DEFAULT_CTRL_DT, DEFAULT_SIM_DT, Simulator
 from .safety import rectangle_distance
 from .scene import Scene, paper_scene
+from .safety import certified_floor
 from .shield import APFShield
 
 METHODS = ("apf", "spheres", "none")
@@ -53,7 +54,7 @@ def run_method(
     n_steps = int(round(duration / ctrl_dt))
     sim.reset()
     rec = {k: [] for k in ("t", "q", "dq", "tau", "g", "tau_shield", "gap", "exact", "lyapunov", "supplied",
-                            "active")}
+                            "active", "guarded_gap", "guarded_r")}
     steps = rejected = 0
     min_guarded_gap = math.inf
 
@@ -77,6 +78,8 @@ def run_method(
         rec["supplied"].append(sim.supplied)
         sh = sim.current_terms.shield
         rec["active"].append(sh.active if sh is not None else 0)
+        rec["guarded_gap"].append(sh.gap if sh is not None else np.zeros(0))
+        rec["guarded_r"].append(sh.r if sh is not None else np.zeros(0))
 
     start = time.perf_counter()
     action = agent.act(sim.q, sim.dq)
@@ -130,6 +133,13 @@ def metrics(scene: Scene, run: dict) -> dict:
     owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
     L0 = run["lyapunov"][0]
     balance = run["lyapunov"] - L0 - run["supplied"]
+    certificate = None
+    if run["guarded_gap"].size:
+        # PD with a fixed target: L(t) <= L(0), so every V <= L(0) (DESIGN.md 3).
+        floor = certified_floor(run["guarded_r"], scene.rho, L0)
+        certificate = {"V_bar": float(L0), "min_floor_m": float(floor.min()),
+                       "min_margin_m": float(np.min(run["guarded_gap"] - floor)),
+                       "holds": bool(np.all(run["guarded_gap"] >= floor))}
     per_arm = []
     for i, s in enumerate(scene.arm_slices):
         err = np.linalg.norm(run["q"][:, s] - goal[s], axis=1)
@@ -164,6 +174,7 @@ def metrics(scene: Scene, run: dict) -> dict:
         "mean_active_terms": float(np.mean(run["active"])),
         "overlap": bool(np.min(run["exact"]) < 0),
         "min_guarded_gap_any_step": float(run["min_guarded_gap"]),
+        "certificate": certificate,
         "lyapunov_balance_error": float(np.max(np.abs(balance)) / max(abs(L0), 1e-12)),
         "integrator": run["integrator"],
         "sim_dt": run["sim_dt"],
@@ -210,12 +221,16 @@ def table(all_metrics: list[dict]) -> str:
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     lines.append("")
     head2 = ("method", "guarded pairs", "shield terms evaluated", "mean active terms", "overlap",
-             "Lyapunov balance error", "integrator", "steps (rejected)", "wall s")
+             "certified floor m (min margin)", "Lyapunov balance error", "integrator", "steps (rejected)",
+             "wall s")
     lines += ["| " + " | ".join(head2) + " |", "|" + "---|" * len(head2)]
     for m in all_metrics:
         lines.append("| " + " | ".join((
             m["label"], str(m["guarded_pairs"]), str(m["shield_terms_evaluated"]), f"{m['mean_active_terms']:.2f}",
-            "yes" if m["overlap"] else "no", f"{m['lyapunov_balance_error']:.2e}",
+            "yes" if m["overlap"] else "no",
+            "-" if m["certificate"] is None
+            else f"{m['certificate']['min_floor_m']:.2e} ({m['certificate']['min_margin_m']:.3f})",
+            f"{m['lyapunov_balance_error']:.2e}",
             f"{m['integrator']} (sim_dt {m['sim_dt']:g} s)" if m["integrator"] == "fast" else "reference (Radau)",
             f"{m['integrator_steps']} ({m['rejected_steps']})", f"{m['wall_s']:.1f}",
         )) + " |")
@@ -258,13 +273,15 @@ def figure3(scene: Scene, runs: dict, path, panels: int = 5, every: float = 0.5)
     ``every`` seconds (later snapshots more opaque), desired configurations outlined in red."""
     plt = _pyplot()
     methods = list(runs)
-    fig, axes = plt.subplots(len(methods), panels, figsize=(3.2 * panels, 2.3 * len(methods) + 0.4),
-                             squeeze=False)
     goal = scene.flat(scene.goals, "goals")
     reach = max(sum(a.lengths) for a in scene.arms)
     xs = [a.base[0] for a in scene.arms]
     xlim = (min(xs) - reach, max(xs) + reach)
     ylim = (-0.2, max(a.base[1] for a in scene.arms) + reach)
+    width = 3.2
+    height = width * (ylim[1] - ylim[0]) / (xlim[1] - xlim[0]) + 0.35
+    fig, axes = plt.subplots(len(methods), panels, figsize=(width * panels, height * len(methods) + 0.5),
+                             squeeze=False)
     for row, m in enumerate(methods):
         run = runs[m]
         t = run["t"]

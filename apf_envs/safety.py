@@ -1,4 +1,5 @@
-"""Exact rectangle geometry for auditing the shield (independent of Eq. (10)).
+"""Exact rectangle geometry for auditing the shield (independent of Eq. (10)), and the
+clearance floor the shield's Lyapunov bound certifies (DESIGN.md section 3).
 
 Rectangles are given by a centre ``(..., 2)`` [m], an angle ``(...)`` [rad] of the length
 axis, and a size ``(..., 2) = (length, width)`` [m]. All functions are vectorised numpy
@@ -10,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "certified_floor",
     "contact_distance",
     "point_rectangle_distance",
     "rectangle_corners",
@@ -147,3 +149,15 @@ def point_rectangle_distance(point, center, angle, size, return_grad=False):
     g2 = np.where(out, o2 / safe, np.where(axis1, 0.0, 1.0)) * s2
     grad = g1[..., None] * e1 + g2[..., None] * e2
     return dist, grad
+
+
+def certified_floor(r, rho, V_bar):
+    """The clearance a bound ``V <= V_bar`` certifies (DESIGN.md section 3), [m]:
+    ``D - r >= sqrt(r^2 + X) - r`` with ``X = ((r + rho)^2 - r^2) / (1 + sqrt(V_bar))``.
+
+    From eq. (7): ``V <= V_bar`` means ``(R^2 - D^2) / (D^2 - r^2) <= sqrt(V_bar)`` inside the
+    range (R = r + rho), i.e. ``D^2 >= r^2 + X``. A measured ``D - r`` below this floor is a bug.
+    """
+    r = np.asarray(r, dtype=float)
+    X = ((r + rho) ** 2 - r * r) / (1.0 + np.sqrt(V_bar))
+    return np.sqrt(r * r + X) - r

@@ -49,12 +49,14 @@ def avoidance_potential(D, r, rho):
 
 class ShieldOutput(NamedTuple):
     """potential: (...) W [J]; torque: (..., nq) tau_avoid [N m], all arms concatenated;
-    gap: (..., P) D - r of every guarded pair [m] (> 0 is safe); active: (...) number of
-    pairs inside their avoidance range r + rho (APF terms that contribute)."""
+    gap: (..., P) D - r of every guarded pair [m] (> 0 is safe); r: (..., P) the safe
+    distance r of every guarded pair [m]; active: (...) number of pairs inside their
+    avoidance range r + rho (APF terms that contribute)."""
 
     potential: np.ndarray
     torque: np.ndarray
     gap: np.ndarray
+    r: np.ndarray
     active: np.ndarray
 
 
@@ -164,7 +166,7 @@ class APFShield(_Shield):
                     + np.einsum("lp,...p->...l", self._Sb, dV_dr * dr_dphib))
         tau = self._torques(kins, forces, moments)
         active = np.count_nonzero(D < r + self.rho, axis=-1)
-        return ShieldOutput(V.sum(axis=-1), tau, D - r, active)
+        return ShieldOutput(V.sum(axis=-1), tau, D - r, r, active)
 
 
 def sphere_cover(length: float, width: float, count: int) -> tuple[np.ndarray, float]:
@@ -254,7 +256,7 @@ class SphereShield(_Shield):
         V_ss, dV_dD, _ = avoidance_potential(D_ss, self._r_ss, self.rho)
         g = dV_dD[..., None] * d / np.maximum(D_ss, 1e-300)[..., None]  # dV/dc_b; dV/dc_a = -g
         F = self._Sssa @ g - self._Sssb @ g
-        gaps = [D_ss - self._r_ss]
+        gaps, radii = [D_ss - self._r_ss], [np.broadcast_to(self._r_ss, D_ss.shape)]
         V_total = V_ss.sum(axis=-1)
         active = np.count_nonzero(D_ss < self._r_ss + self.rho, axis=-1)
         if len(self._sos):
@@ -265,6 +267,7 @@ class SphereShield(_Shield):
             V_so, dV_dD_so, _ = avoidance_potential(D_so, self._r_so, self.rho)
             F = F - self._Ssos @ (dV_dD_so[..., None] * grad)
             gaps.append(D_so - self._r_so)
+            radii.append(np.broadcast_to(self._r_so, D_so.shape))
             V_total = V_total + V_so.sum(axis=-1)
             active = active + np.count_nonzero(D_so < self._r_so + self.rho, axis=-1)
         # A force F at offset s along link axis u is F at the centre plus the moment s (u x F).
@@ -273,7 +276,7 @@ class SphereShield(_Shield):
         forces = self._L @ F
         moments = np.einsum("ls,...s->...l", self._L, moment)
         tau = self._torques(kins, forces, moments)
-        return ShieldOutput(V_total, tau, np.concatenate(gaps, axis=-1), active)
+        return ShieldOutput(V_total, tau, np.concatenate(gaps, axis=-1), np.concatenate(radii, axis=-1), active)
 
 
 def make_shield(scene: Scene, shield) -> _Shield | None:

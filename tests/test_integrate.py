@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from apf_envs.integrate import Simulator, UnsafeStepError
-from apf_envs.paper import compare, run_method
+from apf_envs.paper import run_method
 from apf_envs.scene import paper_scene
 
 
@@ -80,12 +80,3 @@ def test_without_shield_links_pass_through_each_other():
     scene = paper_scene()
     run = run_method(scene, None, duration=5.0)
     assert run["exact"].min() < -0.05
-
-
-def test_fast_scheme_matches_reference_on_the_paper_scene():
-    scene = paper_scene()
-    fast = run_method(scene, "apf", duration=2.0)
-    ref = run_method(scene, "apf", duration=2.0, integrator="reference")
-    diff = compare(fast, ref)
-    assert diff["q_max_abs_diff_rad"] < 1e-4
-    assert diff["min_exact_clearance_diff_m"] < 1e-4

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from apf_envs.cli import main
-from apf_envs.paper import metrics, run_method
+from apf_envs.paper import compare, metrics, run_method
 from apf_envs.scene import paper_scene
 
 
@@ -25,12 +25,12 @@ def test_cli_writes_every_output(tmp_path, capsys):
     assert "| proposed (eq. 10) | arm_0 |" in printed and "fast vs reference" in printed
 
 
-def test_cli_rejects_bad_arguments(capsys):
+def test_cli_rejects_bad_arguments(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["paper", "--duration", "-1"])
     assert "--duration must be > 0" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        main(["paper", "--sim-dt", "0.003", "--duration", "0.1", "--out", "/tmp/apf_bad"])
+        main(["paper", "--sim-dt", "0.003", "--duration", "0.1", "--out", str(tmp_path)])
     assert "whole multiple" in capsys.readouterr().err
 
 
@@ -41,6 +41,19 @@ def test_paper_claims_full_run():
     assert not proposed["overlap"]
     assert all(a["final_err"] < 0.01 for a in proposed["arms"])
     assert all(a["min_exact"] > 0 and a["min_gap"] > 0 for a in proposed["arms"])
+    assert proposed["certificate"]["holds"] and proposed["certificate"]["min_margin_m"] >= 0
     assert proposed["lyapunov_balance_error"] < 5e-5  # measured 9.7e-6 at sim_dt = 5 ms
     none = metrics(scene, run_method(scene, None, duration=6.0))
     assert none["overlap"]
+
+
+def test_fast_scheme_matches_reference_full_run():
+    """The default fast scheme reaches the reference outcome over the paper's 15 s
+    (issue target: final configuration within 1e-3 rad, minimum clearance within 5 mm)."""
+    scene = paper_scene()
+    fast = run_method(scene, "apf", duration=15.0)
+    ref = run_method(scene, "apf", duration=15.0, integrator="reference")
+    diff = compare(fast, ref)
+    assert diff["final_q_max_abs_diff_rad"] < 1e-3
+    assert diff["min_exact_clearance_diff_m"] < 5e-3
+    assert np.min(ref["exact"]) > 0

@@ -5,6 +5,7 @@ import pytest
 
 from apf_envs.integrate import Simulator
 from apf_envs.scene import Arm, Obstacle, Scene
+from apf_envs.safety import certified_floor
 from apf_envs.shield import APFShield, SphereShield, avoidance_potential, sphere_cover
 
 
@@ -113,3 +114,15 @@ def test_lyapunov_balance_reference(shield):
             active = max(active, int(sim.current_terms.shield.active))
         assert active >= 2, "the test must exercise the shield"
         assert worst / L0 < 1e-7, (control, worst, L0)
+
+
+def test_certified_floor_inverts_the_potential():
+    """At the distance where V = V_bar exactly, the floor equals D - r; closer means V > V_bar."""
+    rng = np.random.default_rng(2)
+    r = rng.uniform(0.05, 3.0, 1000)
+    rho = 0.25
+    D = r + rng.uniform(1e-4, rho * 0.999, 1000)
+    V_bar = avoidance_potential(D, r, rho)[0]
+    np.testing.assert_allclose(certified_floor(r, rho, V_bar), D - r, rtol=1e-9, atol=1e-12)
+    closer = r + 0.5 * (D - r)
+    assert np.all(avoidance_potential(closer, r, rho)[0] > V_bar)
