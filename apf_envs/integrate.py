@@ -163,7 +163,7 @@ class Simulator:
                 )
         self._y = np.concatenate((q, dq, [0.0]))
         self._terms = terms
-        self.t = 0.0
+        self.t, self._k = 0.0, 0
 
     def _vector(self, v, name) -> np.ndarray:
         nq = self.scene.nq
@@ -334,7 +334,8 @@ class Simulator:
         for _ in range(self.substeps):
             y, terms = self._advance(y, terms, self.sim_dt, action, 0, stats)
         self._y, self._terms = y, terms
-        self.t += self.ctrl_dt
+        self._k += 1
+        self.t = self._k * self.ctrl_dt  # no drift from summing ctrl_dt
         return StepInfo(stats[0], stats[1], stats[2])
 
     def _step_reference(self, action) -> StepInfo:
@@ -364,6 +365,7 @@ class Simulator:
         if not self._safe(terms, y):
             raise UnsafeStepError(f"t = {self.t:.6f} s: the reference step ended inside a barrier")
         self._y, self._terms = y, terms
-        self.t += self.ctrl_dt
+        self._k += 1
+        self.t = self._k * self.ctrl_dt  # no drift from summing ctrl_dt
         gap = float(np.min(terms.shield.gap)) if terms.shield is not None and terms.shield.gap.size else math.inf
         return StepInfo(len(sol.t) - 1, 0, gap)
