@@ -43,7 +43,9 @@ def run_method(
     (T, nq); ``gap`` (T, P): D - r of eq. (10) for every body pair of the scene (an audit for
     every method, whatever shield acts); ``exact`` (T, P): the exact signed rectangle
     distance of the same pairs; ``lyapunov``, ``supplied`` (T,); ``active`` (T,) shield
-    terms inside their range; and the run's scalars (wall time, integrator steps).
+    terms inside their range; ``guarded_gap``, ``guarded_r`` (T, P_shield): D - r and r of
+    the acting shield's own pairs; and the run's scalars (wall time, integrator steps,
+    shield evaluations).
     """
     sim = Simulator(scene, shield=shield, control="impedance", ctrl_dt=ctrl_dt, sim_dt=sim_dt,
                     integrator=integrator)

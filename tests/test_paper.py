@@ -57,3 +57,14 @@ def test_fast_scheme_matches_reference_full_run():
     assert diff["final_q_max_abs_diff_rad"] < 1e-3
     assert diff["min_exact_clearance_diff_m"] < 5e-3
     assert np.min(ref["exact"]) > 0
+
+
+def test_missing_extra_names_the_extra(monkeypatch, tmp_path):
+    import sys
+
+    from apf_envs._optional import MissingExtraError
+    from apf_envs.paper import reproduce
+
+    monkeypatch.setitem(sys.modules, "tqdm", None)  # makes `import tqdm` raise ImportError
+    with pytest.raises(MissingExtraError, match=r"pip install 'apf-envs\[plot\]'"):
+        reproduce(tmp_path, duration=0.01)
