@@ -74,11 +74,7 @@ class _Shield:
         n_obs = len(scene.obstacles)
         self._obs_centers = np.asarray([o.center for o in scene.obstacles], dtype=float).reshape(n_obs, 2)
         self._obs_angles = np.asarray([o.angle for o in scene.obstacles], dtype=float)
-        self._link_slices = []
-        start = 0
-        for arm in scene.arms:
-            self._link_slices.append(slice(start, start + arm.dof))
-            start += arm.dof
+        self._link_slices = scene.arm_slices  # link j of arm i is joint j of arm i
 
     def kinematics(self, q) -> list[Kinematics]:
         return [forward_kinematics(arm, qi) for arm, qi in zip(self.scene.arms, self.scene.split(q))]
