@@ -32,7 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .dynamics import bias_forces, forward_kinematics, gravity, mass_matrix
+from .dynamics import coriolis, forward_kinematics, gravity, mass_matrix
 from .scene import Scene
 from .shield import ShieldOutput, make_shield
 
@@ -54,8 +54,8 @@ class Terms(NamedTuple):
     """Everything at one state that does not depend on the action."""
 
     M: list  # per arm (n_i, n_i)
-    bias: np.ndarray  # (nq,) C dq + g
-    g: np.ndarray  # (nq,) gravity torques
+    coriolis: np.ndarray  # (nq,) C(q, dq) dq
+    kins: list  # per arm Kinematics
     shield: ShieldOutput | None
 
 
@@ -188,20 +188,23 @@ class Simulator:
 
     # -- the closed loop ----------------------------------------------------
     def terms(self, q, dq) -> Terms:
-        """M, C dq + g, g and the shield at (q, dq)."""
-        scene = self.scene
-        kins, Ms, bias, g = [], [], [], []
-        for arm, s in zip(scene.arms, self._slices):
+        """M, C dq, the kinematics and the shield at (q, dq)."""
+        kins, Ms, cor = [], [], []
+        for arm, s in zip(self.scene.arms, self._slices):
             kin = forward_kinematics(arm, q[s])
             kins.append(kin)
             Ms.append(mass_matrix(arm, q[s], kin))
-            bias.append(bias_forces(arm, q[s], dq[s], scene.gravity, kin))
-            g.append(gravity(arm, q[s], scene.gravity, kin))
+            cor.append(coriolis(arm, q[s], dq[s], kin))
         shield = None
         if self.shield is not None:
             shield = self.shield.evaluate(kins)
             self.shield_evaluations += 1
-        return Terms(Ms, np.concatenate(bias), np.concatenate(g), shield)
+        return Terms(Ms, np.concatenate(cor), kins, shield)
+
+    def gravity_torque(self, terms: Terms) -> np.ndarray:
+        """g(q) of every arm, (nq,) [N m], at the state of ``terms``."""
+        return np.concatenate([gravity(arm, None, self.scene.gravity, kin)
+                               for arm, kin in zip(self.scene.arms, terms.kins)])
 
     def _terms_at(self, q, dq):
         """Terms at (q, dq); at the current state (both None) the cached ones."""
@@ -214,7 +217,7 @@ class Simulator:
 
     @property
     def current_terms(self) -> Terms:
-        """M, C dq + g, g and the shield output at the current state (no re-evaluation)."""
+        """M, C dq, kinematics and the shield output at the current state (no re-evaluation)."""
         return self._terms
 
     def policy_torque(self, q, dq, action) -> np.ndarray:
@@ -228,7 +231,8 @@ class Simulator:
         terms, q, dq = self._terms_at(q, dq)
         pol = self.policy_torque(q, dq, action)
         sh = terms.shield.torque if terms.shield is not None else np.zeros_like(pol)
-        return {"total": terms.g + sh + pol, "gravity": terms.g, "shield": sh, "policy": pol}
+        g = self.gravity_torque(terms)
+        return {"total": g + sh + pol, "gravity": g, "shield": sh, "policy": pol}
 
     def lyapunov(self, action, q=None, dq=None) -> float:
         """L = 1/2 dq^T M dq + W (+ 1/2 e^T A e in impedance mode, e = q - q_target) [J]."""
@@ -247,10 +251,11 @@ class Simulator:
         nq = self.scene.nq
         q, dq = y[:nq], y[nq: 2 * nq]
         pol = self.policy_torque(q, dq, action)
-        tau = terms.g + pol
+        # tau = g + tau_avoid + tau_policy and eq. (3) has -g: gravity compensation is exact,
+        # so M ddq = tau_avoid + tau_policy - C dq (g is computed only to report torques).
+        rhs = pol - terms.coriolis
         if terms.shield is not None:
-            tau = tau + terms.shield.torque
-        rhs = tau - terms.bias
+            rhs = rhs + terms.shield.torque
         ddq = np.concatenate([np.linalg.solve(M, rhs[s]) for M, s in zip(terms.M, self._slices)])
         power = dq @ (pol + self.A * (q - action)) if self.control == "impedance" else dq @ pol
         return np.concatenate((dq, ddq, [power]))
