@@ -173,18 +173,13 @@ class Simulator:
         if arr.shape != (nq,):
             raise ValueError(f"{name} must have shape ({nq},) (all arms' joints concatenated), got {arr.shape}")
         if not np.all(np.isfinite(arr)):
-            raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+            raise ValueError(f"{name} must be finite (no NaN or inf), got {arr.tolist()}")
         return arr
 
     def check_action(self, action) -> np.ndarray:
         """Validate an action: shape (nq,), finite. Raises ValueError, never clips."""
         what = "joint target q_target" if self.control == "impedance" else "policy torque"
-        arr = np.asarray(action, dtype=float)
-        if arr.shape != (self.scene.nq,):
-            raise ValueError(f"action ({what}) must have shape ({self.scene.nq},), got {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"action ({what}) must be finite, got {arr.tolist()}: a policy produced NaN or inf")
-        return arr
+        return self._vector(action, f"action ({what})")
 
     # -- the closed loop ----------------------------------------------------
     def terms(self, q, dq) -> Terms:
@@ -288,20 +283,14 @@ class Simulator:
             return self._rk4(y, h, action, terms1)
 
     def _rk4(self, y, h, action, terms1):
-        k1 = self._deriv(y, action, terms1)
-        y2 = y + 0.5 * h * k1
-        k2, t2 = self.rhs(y2, action)
-        if not self._safe(t2, y2):
-            return None
-        y3 = y + 0.5 * h * k2
-        k3, t3 = self.rhs(y3, action)
-        if not self._safe(t3, y3):
-            return None
-        y4 = y + h * k3
-        k4, t4 = self.rhs(y4, action)
-        if not self._safe(t4, y4):
-            return None
-        y_new = y + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        k = [self._deriv(y, action, terms1)]
+        for c in (0.5, 0.5, 1.0):
+            y_stage = y + c * h * k[-1]
+            k_stage, t_stage = self.rhs(y_stage, action)
+            if not self._safe(t_stage, y_stage):
+                return None
+            k.append(k_stage)
+        y_new = y + (h / 6.0) * (k[0] + 2 * k[1] + 2 * k[2] + k[3])
         nq = self.scene.nq
         t_new = self.terms(y_new[:nq], y_new[nq: 2 * nq]) if np.all(np.isfinite(y_new)) else None
         if t_new is None or not self._safe(t_new, y_new):

@@ -63,7 +63,7 @@ def run_method(
     def record(action):
         q, dq = sim.q, sim.dq
         tq = sim.torques(action)
-        kins = audit.kinematics(q)
+        kins = sim.current_terms.kins
         centers, angles = audit.body_poses(kins)
         out = audit.evaluate(kins)
         a, b = pairs.T

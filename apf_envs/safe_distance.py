@@ -52,13 +52,15 @@ def _check_positive_scalar(name, value):
     return x
 
 
+def _check_last2(name, a, what):
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 0 or a.shape[-1] != 2:
+        raise ValueError(f"{name} must have a last axis of length 2 {what}, got shape {a.shape}")
+    return a
+
+
 def _check_size(name, size):
-    size = np.asarray(size, dtype=float)
-    if size.ndim == 0 or size.shape[-1] != 2:
-        raise ValueError(
-            f"{name} must have a last axis of length 2 (length, width) [m], got shape "
-            f"{size.shape}"
-        )
+    size = _check_last2(name, size, "(length, width) [m]")
     # nan fails `> 0`; inf fails `< inf`.
     if size.size and not (size.min() > 0.0 and size.max() < np.inf):
         bad = size[~(np.isfinite(size) & (size > 0.0))].ravel()[0]
@@ -69,12 +71,7 @@ def _check_size(name, size):
 
 
 def _check_point(name, p):
-    p = np.asarray(p, dtype=float)
-    if p.ndim == 0 or p.shape[-1] != 2:
-        raise ValueError(
-            f"{name} must have a last axis of length 2 (x, y) [m], got shape {p.shape}"
-        )
-    return p
+    return _check_last2(name, p, "(x, y) [m]")
 
 
 def _varrho(beta, gamma, ca, sa, eps, e2, grad):
