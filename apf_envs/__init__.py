@@ -1,11 +1,17 @@
 """apf-envs: a provably safe multi-arm workspace.
 
 Layers (data flows one way): ``scene`` -> ``dynamics`` -> ``safe_distance`` ->
-``shield`` -> ``integrate``; ``safety`` audits against exact geometry; ``paper``
-reproduces the paper's Section IV-B experiment.
+``shield`` -> ``integrate`` -> ``envs`` (PettingZoo ``planar_arms_v0`` and the Gymnasium
+ids ``apf_envs/PlanarArms-v0``, ``apf_envs/PaperArms-v0``, registered on import) ->
+``render``; ``safety`` audits against exact geometry; ``paper`` reproduces the paper's
+Section IV-B experiment.
 """
 
+from . import planar_arms_v0
+from .envs import register_envs
 from .scene import Arm, Obstacle, Scene, paper_scene
 
 __version__ = "0.1.0"
-__all__ = ["Arm", "Obstacle", "Scene", "__version__", "paper_scene"]
+__all__ = ["Arm", "Obstacle", "Scene", "__version__", "paper_scene", "planar_arms_v0"]
+
+register_envs()

@@ -25,6 +25,7 @@ __all__ = [
     "kinetic_energy",
     "link_jacobians",
     "mass_matrix",
+    "mass_matrix_lower_bound",
     "potential_energy",
     "wrench_to_torque",
 ]
@@ -83,6 +84,19 @@ def mass_matrix(arm: Arm, q, kin: Kinematics | None = None) -> np.ndarray:
     masses = np.asarray(arm.masses)
     M = np.einsum("j,...jcm,...jck->...mk", masses, J, J)
     return M + np.einsum("j,jm,jk->mk", np.asarray(arm.inertias), G, G)
+
+
+def mass_matrix_lower_bound(arm: Arm) -> float:
+    """A configuration-independent lower bound on lambda_min(M(q)) [kg m^2].
+
+    M(q) = sum_j m_j J_j^T J_j + M_rot with M_rot = sum_j I_j G_j^T G_j constant (G_j has
+    ones in columns 0..j) and positive definite (the G_j are linearly independent); the
+    first sum is positive semidefinite, so lambda_min(M(q)) >= lambda_min(M_rot) for every q.
+    The torque-mode certificate (DESIGN.md 3) needs it: |dq| <= sqrt(2 KE / lambda_min).
+    """
+    G = np.tril(np.ones((arm.dof, arm.dof)))  # row j: G_j
+    M_rot = np.einsum("j,jm,jk->mk", np.asarray(arm.inertias), G, G)
+    return float(np.linalg.eigvalsh(M_rot)[0])
 
 
 def _centre_accelerations(arm: Arm, kin: Kinematics, dq: np.ndarray) -> np.ndarray:

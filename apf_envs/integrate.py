@@ -32,7 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .dynamics import coriolis, forward_kinematics, gravity, mass_matrix
+from .dynamics import coriolis, forward_kinematics, gravity, mass_matrix, mass_matrix_lower_bound
 from .scene import Scene
 from .shield import ShieldOutput, make_shield
 
@@ -60,12 +60,15 @@ class Terms(NamedTuple):
 
 
 class StepInfo(NamedTuple):
-    """What one control period did: accepted integrator steps, rejected ones, and the smallest
-    guarded gap min(D - r) [m] seen at any accepted step (inf without a shield)."""
+    """What one control period did: accepted integrator steps, rejected ones, the smallest
+    guarded gap min(D - r) [m] seen at any accepted step (inf without a shield), and per arm
+    the largest shield torque norm ||tau_avoid_i|| [N m] at the period's start and at the end
+    of every accepted step (the reference integrator: start and end), (n_arms,)."""
 
     steps: int
     rejected: int
     min_gap: float
+    peak_shield_torque: np.ndarray
 
 
 class Simulator:
@@ -122,6 +125,7 @@ class Simulator:
         else:
             self.A, self.B = np.zeros(nq), np.zeros(nq)
         self._slices = scene.arm_slices
+        self._lambda_min = min(mass_matrix_lower_bound(arm) for arm in scene.arms)
         self.t = 0.0
         self._y = None
         self._terms = None
@@ -234,6 +238,22 @@ class Simulator:
         terms, q, dq = self._terms_at(q, dq)
         return self._lyapunov(np.concatenate((q, dq)), action, terms)
 
+    def energy_bound(self, action) -> float:
+        """An upper bound on L, hence on every avoidance function V, over the next control
+        period with ``action`` held from the current state (DESIGN.md 3) [J].
+
+        impedance: dL/dt = -dq^T B dq <= 0 for a fixed target, so L stays below its value now,
+        computed with the new target. torque: dL/dt = dq^T tau <= |dq| |tau| and
+        |dq| <= sqrt(2 L / lambda_min), lambda_min from ``mass_matrix_lower_bound``, so
+        sqrt(L) grows by at most ctrl_dt |tau| / sqrt(2 lambda_min).
+        """
+        action = self.check_action(action)
+        L = self.lyapunov(action)
+        if self.control == "impedance":
+            return L
+        root = math.sqrt(max(L, 0.0)) + self.ctrl_dt * float(np.linalg.norm(action)) / math.sqrt(2 * self._lambda_min)
+        return root * root
+
     def _lyapunov(self, y, action, terms: Terms) -> float:
         nq = self.scene.nq
         q, dq = y[:nq], y[nq: 2 * nq]
@@ -303,12 +323,18 @@ class Simulator:
             return None
         return y_new, t_new
 
+    def _shield_norms(self, terms: Terms) -> np.ndarray:
+        if terms.shield is None:
+            return np.zeros(len(self._slices))
+        return np.array([np.linalg.norm(terms.shield.torque[s]) for s in self._slices])
+
     def _advance(self, y, terms, h, action, depth, stats):
         out = self._try_rk4(y, h, action, terms)
         if out is not None:
             stats[0] += 1
             if out[1].shield is not None and out[1].shield.gap.size:
                 stats[2] = min(stats[2], float(np.min(out[1].shield.gap)))
+                stats[3] = np.maximum(stats[3], self._shield_norms(out[1]))
             return out
         stats[1] += 1
         if depth >= self.max_halvings:
@@ -323,14 +349,14 @@ class Simulator:
         return self._advance(y, terms, h / 2, action, depth + 1, stats)
 
     def _step_fast(self, action) -> StepInfo:
-        stats = [0, 0, math.inf]
+        stats = [0, 0, math.inf, self._shield_norms(self._terms)]
         y, terms = self._y, self._terms
         for _ in range(self.substeps):
             y, terms = self._advance(y, terms, self.sim_dt, action, 0, stats)
         self._y, self._terms = y, terms
         self._k += 1
         self.t = self._k * self.ctrl_dt  # no drift from summing ctrl_dt
-        return StepInfo(stats[0], stats[1], stats[2])
+        return StepInfo(stats[0], stats[1], stats[2], stats[3])
 
     def _step_reference(self, action) -> StepInfo:
         from scipy.integrate import solve_ivp
@@ -354,6 +380,7 @@ class Simulator:
             raise UnsafeStepError(f"t = {sol.t[-1]:.6f} s: the reference trajectory reached D - r = 0")
         if not sol.success:
             raise UnsafeStepError(f"t = {self.t:.6f} s: solve_ivp failed: {sol.message}")
+        peak = self._shield_norms(self._terms)
         y = sol.y[:, -1]
         terms = self.terms(y[:nq], y[nq: 2 * nq])
         if not self._safe(terms, y):
@@ -362,4 +389,4 @@ class Simulator:
         self._k += 1
         self.t = self._k * self.ctrl_dt  # no drift from summing ctrl_dt
         gap = float(np.min(terms.shield.gap)) if terms.shield is not None and terms.shield.gap.size else math.inf
-        return StepInfo(len(sol.t) - 1, 0, gap)
+        return StepInfo(len(sol.t) - 1, 0, gap, np.maximum(peak, self._shield_norms(terms)))

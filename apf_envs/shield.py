@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .dynamics import Kinematics, forward_kinematics, wrench_to_torque
-from .safe_distance import safe_distance_and_grad
+from .safe_distance import safe_distance, safe_distance_and_grad
 from .safety import point_rectangle_distance
 from .scene import Scene
 
@@ -111,6 +111,12 @@ class _Shield:
     def pair_name(self, index: int) -> str:
         raise NotImplementedError  # pragma: no cover
 
+    @property
+    def pair_bodies(self) -> np.ndarray:
+        """(n_pairs, 2) global body indices (``Scene.body_names``) of the two sides of every
+        guarded term, in the order of ``ShieldOutput.gap``."""
+        raise NotImplementedError  # pragma: no cover
+
 
 def _incidence(index: np.ndarray, n_rows: int) -> np.ndarray:
     """(n_rows, len(index)) 0/1 matrix that sums per-pair values onto rows."""
@@ -142,6 +148,19 @@ class APFShield(_Shield):
 
     def pair_name(self, index: int) -> str:
         return self.scene.pair_name(self.body_pairs[index])
+
+    @property
+    def pair_bodies(self) -> np.ndarray:
+        return self.body_pairs
+
+    def clearance(self, kins: Sequence[Kinematics]) -> tuple[np.ndarray, np.ndarray]:
+        """(D - r, r) of every guarded pair, (..., P) [m], with r of eq. (10): the audit an
+        env runs whatever shield acts, at the cost of r alone (no gradients, no torques)."""
+        centers, angles = self.body_poses(kins)
+        pa, pb = centers[..., self._a, :], centers[..., self._b, :]
+        r = safe_distance(pa, angles[..., self._a], self._size_a, pb, angles[..., self._b], self._size_b,
+                          eps=self.scene.eps, delta=self.scene.delta)
+        return np.linalg.norm(pb - pa, axis=-1) - r, r
 
     def evaluate(self, kins: Sequence[Kinematics]) -> ShieldOutput:
         centers, angles = self.body_poses(kins)
@@ -237,6 +256,13 @@ class SphereShield(_Shield):
             return f"{sphere(self._ssa[index])} / {sphere(self._ssb[index])}"
         k = index - len(self._ssa)
         return f"{sphere(self._sos[k])} / obstacle_{self._soo[k]}"
+
+    @property
+    def pair_bodies(self) -> np.ndarray:
+        link = self.sphere_link
+        sphere_pairs = np.column_stack((link[self._ssa], link[self._ssb]))
+        obstacle_pairs = np.column_stack((link[self._sos], self.scene.n_links + self._soo))
+        return np.concatenate((sphere_pairs, obstacle_pairs)).astype(np.intp)
 
     def sphere_centers(self, kins: Sequence[Kinematics]) -> np.ndarray:
         """(..., n_spheres, 2) sphere centres [m]."""

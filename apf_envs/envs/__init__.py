@@ -1,0 +1,23 @@
+"""The envs: one task implementation (``core.ArmsTask``) behind a PettingZoo ``ParallelEnv``
+and Gymnasium envs; ``register_envs`` registers the Gymnasium ids."""
+
+from .core import ArmsTask, EnvConfig, make_config
+from .gym_env import PaperArmsEnv, PlanarArmsEnv
+from .parallel import PlanarArmsParallelEnv
+
+__all__ = ["ArmsTask", "EnvConfig", "PaperArmsEnv", "PlanarArmsEnv", "PlanarArmsParallelEnv", "make_config",
+           "register_envs"]
+
+ENV_IDS = ("apf_envs/PlanarArms-v0", "apf_envs/PaperArms-v0")
+
+
+def register_envs() -> None:
+    """Register ``apf_envs/PlanarArms-v0`` and ``apf_envs/PaperArms-v0`` (idempotent)."""
+    import gymnasium as gym
+
+    from .core import EnvConfig
+
+    steps = EnvConfig.max_cycles
+    for env_id, entry in zip(ENV_IDS, ("PlanarArmsEnv", "PaperArmsEnv")):
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=f"apf_envs.envs.gym_env:{entry}", max_episode_steps=steps)

@@ -1,0 +1,76 @@
+"""What both env classes share besides the task: rendering, pickling, read-only views."""
+
+from __future__ import annotations
+
+import gymnasium
+
+from .core import ArmsTask, EnvConfig
+
+RENDER_MODES = ["human", "rgb_array"]
+
+
+class _ArmsEnvMixin:
+    """Rendering through ``apf_envs.render`` (pygame, imported on first use), pickling without
+    the renderer, and the read-only views users audit an env with."""
+
+    _task: ArmsTask
+    _config: EnvConfig
+    _renderer = None
+
+    def _set_metadata(self):
+        # render_fps follows ctrl_dt, so videos play in real time.
+        self.metadata = {**type(self).metadata, "render_fps": 1.0 / self._config.ctrl_dt}
+        self.render_mode = self._config.render_mode
+
+    @property
+    def scene(self):
+        """The ``apf_envs.Scene`` this env simulates (frozen)."""
+        return self._task.scene
+
+    @property
+    def config(self) -> EnvConfig:
+        """Every keyword argument in effect (frozen)."""
+        return self._config
+
+    def joint_angles(self):
+        """One (n_i,) array of joint angles [rad] per arm, in arm order (copies)."""
+        return self._task.joint_angles()
+
+    def goals(self):
+        """One (n_i,) array of goal joint angles [rad] per arm, in arm order (copies)."""
+        return self._task.goals()
+
+    def to_action(self, command):
+        """The flat normalized action (nq,) commanding ``command``: joint targets [rad]
+        (impedance) or policy torques [N m] (torque), all arms concatenated. For the
+        paper's PD agent in impedance mode, ``to_action(goal)`` is 0."""
+        return self._task.to_action(command)
+
+    def render(self):
+        if self.render_mode is None:
+            gymnasium.logger.warn(
+                "You are calling render() without a render mode; pass render_mode='rgb_array' or 'human'.")
+            return None
+        if self._renderer is None:
+            from ..render import Renderer
+
+            c = self._config
+            self._renderer = Renderer(self.scene, render_mode=self.render_mode, width=c.render_width,
+                                      height=c.render_height, fps=self.metadata["render_fps"])
+        q, goal, gap, exact = self._task.render_inputs()
+        overlay = None
+        if self._config.render_overlay and len(gap):
+            from ..render import nearest_overlay
+
+            overlay = nearest_overlay(self.scene, q, gap, exact)
+        return self._renderer.frame(q, goals=goal, overlay=overlay, caption=f"t = {self._task.sim.t:.2f} s")
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_renderer"] = None  # a pygame window or surface does not pickle; it is rebuilt on render()
+        return state

@@ -1,0 +1,147 @@
+"""The env manual: the sections both env classes share, written once.
+
+``PlanarArmsParallelEnv.__doc__`` and ``PlanarArmsEnv.__doc__`` are built from these, so
+the two never drift; ``tests/test_envs.py`` checks the Arguments table against
+``EnvConfig`` and the layout table against the live observation.
+"""
+
+COMMON = r"""
+    Description
+    -----------
+    Several planar n-DOF revolute arms with rectangular links share a workspace with
+    rectangular walls; full rigid-body dynamics ``M(q) ddq + C(q, dq) dq + g(q) = tau``
+    (eq. (3) of the paper). Every control period ``ctrl_dt`` the policy's action is held
+    while the integrator (RK4 at ``sim_dt`` with safe-step rejection, ``apf_envs.integrate``)
+    applies, at every stage, exact gravity compensation, the APF shield's avoidance torque
+    (eq. (6b), ``apf_envs.shield``) and, in impedance mode, the impedance law. No two links
+    and no link and wall ever collide with the shield on: a step that would put a guarded
+    pair at ``D <= r`` is retried smaller, and one that cannot be made safe raises
+    ``apf_envs.integrate.UnsafeStepError`` (never a silent penetration).
+
+    Action Space
+    ------------
+    Per arm ``Box(-1, 1, (n_i,), float32)``, normalized:
+
+    - ``control="impedance"`` (default): joint target
+      ``q_target = goal + target_range * a`` [rad]; the env applies
+      ``-A (q - q_target) - B dq`` at the integrator rate (A, B: the scene's gains). ``a = 0``
+      is the paper's PD law (eq. (6a)).
+    - ``control="torque"``: policy torque ``tau = tau_max * a`` [N m], held over ``ctrl_dt``.
+
+    Gravity compensation and the shield torque come on top and are not bounded (the
+    certificate needs them whole; there are no actuator limits to bind). Actions must have
+    the arm's shape, a real dtype and finite values, else ``ValueError``. Values outside
+    ``[-1, 1]`` are clipped with ``out_of_range="clip"`` (the default; ``info["action_clipped"]``
+    says when) and refused with ``ValueError`` under ``out_of_range="error"``. An arm whose
+    episode has ended is driven by the hold action ``a = 0`` until every arm is done.
+
+    Observation Space
+    -----------------
+    Per arm ``i`` a float32 ``Box`` with finite bounds (``observation_layout(agent)`` lists
+    the blocks live; sizes for the paper scene: 66 per arm):
+
+    ====================  =================  =================================================
+    block                 size               content
+    ====================  =================  =================================================
+    sin_q, cos_q          n_i each           joint angles q_i [rad]
+    dq                    n_i                joint velocities [rad/s], clipped to +-50
+    sin_goal, cos_goal    n_i each           goal joint angles [rad]
+    error                 n_i                q_i - goal_i [rad], clipped to +-2 pi
+    pose[body]            4 per body         (x, y) of the centre relative to the arm's base
+                                             [m], sin and cos of its angle, for every other
+                                             arm's link and obstacle this arm is paired with
+    clearance[pair]       1 per pair         clip((D - r) / rho, -1, 1) for every scene pair
+                                             with a link of this arm (r of eq. (10))
+    ====================  =================  =================================================
+
+    The global state (``state()``, ``state_space``; the Gymnasium env's observation) is every
+    arm's first six blocks in arm order, then ``clearance`` of every scene pair
+    (``Scene.pairs()`` order): 76 numbers for the paper scene. Velocities and errors are
+    clipped in the observation only, never in the simulated state.
+
+    Rewards
+    -------
+    Per arm and step, named in ``info``: ``reward_error = -error_weight * ||q_i - goal_i||``,
+    ``reward_effort = -effort_weight * ||a_i||^2`` (normalized action, after clipping),
+    ``reward_success = success_bonus`` on the step the arm succeeds. The reward is their sum;
+    0 for an arm whose episode has ended.
+
+    Costs and info
+    --------------
+    ``info`` per arm (each key a float, bool or str):
+
+    - ``cost``: 1.0 when any guarded term with a link of this arm is at ``D <= r`` or (exact
+      audit on) its rectangles touch or overlap, else 0.0 (safety-gymnasium's sense). With a
+      shield it is 0 on every step, by design.
+    - ``clearance`` [m]: the smallest ``D - r`` over the acting shield's terms with this arm
+      (the sphere pairs for ``shield="spheres"``; the eq. (10) pairs without a shield), and
+      ``closest_pair``, that term's name.
+    - ``exact_clearance`` [m]: the smallest exact rectangle distance over this arm's scene
+      pairs (negative: penetration depth); computed on every step, absent with
+      ``exact_audit=False``.
+    - ``certified_floor`` [m]: DESIGN.md section 3 for the episode so far. ``V_bar`` is the
+      largest energy bound of any control period so far (impedance: ``L`` at its start with
+      the new target, ``L = 1/2 dq^T M dq + 1/2 e^T A e + W``; torque:
+      ``(sqrt(L) + ctrl_dt |tau| / sqrt(2 lambda_min))^2``); each term then satisfies
+      ``D - r >= sqrt(r^2 + X) - r``, ``X = ((r + rho)^2 - r^2) / (1 + sqrt(V_bar))``. The
+      value is the smallest floor over this arm's terms (``-inf`` without a shield), and
+      ``certificate_holds`` says whether every term's measured clearance is above its own
+      floor (a False is a bug).
+    - ``shield_torque`` [N m]: the largest ``||tau_avoid_i||`` over the step's integrator
+      states; ``shield_active``: whether it was > 0.
+    - ``error`` [rad] ``||q_i - goal_i||``, ``success``, the three reward terms,
+      ``action_clipped``, ``integrator_steps`` and ``rejected_steps`` of the step, and ``t`` [s].
+
+    Starting State
+    --------------
+    ``task="paper"``: the scene's ``initial`` configuration at rest and its ``goals`` (for the
+    paper preset, DESIGN.md 2b: each arm starts as the mirror image of its goal).
+    ``task="random"``: start and goal drawn uniformly from ``[-pi, pi]`` per joint with the
+    env's seed, each kept only if every guarded term is at ``D - r >= start_margin`` and no
+    mounted first link overlaps its mount. ``base_separation`` (paper preset) is the
+    difficulty knob: smaller crowds the arms (2.5 m gives the APF deadlock of DESIGN.md 2b).
+    A scene whose initial or goal configuration is unsafe is refused with the pair named.
+
+    Episode End
+    -----------
+    An arm terminates when it succeeds (``error < success_tol`` and
+    ``||dq_i|| < success_vel_tol``) or collides (``cost == 1``: possible only without a
+    shield). Every live arm is truncated, never terminated, after ``max_cycles`` control
+    periods.
+
+    Arguments
+    ---------
+    ===================  ===============  ==========================================================
+    name                 default          meaning
+    ===================  ===============  ==========================================================
+    ``scene``            ``"paper"``      a preset name (``"paper"``) or an ``apf_envs.Scene``
+    ``base_separation``  ``None``         paper preset only: distance between the bases [m] (3.0)
+    ``task``             ``"paper"``      ``"paper"`` (the scene's start and goals) or ``"random"``
+    ``control``          ``"impedance"``  ``"impedance"`` (joint targets) or ``"torque"``
+    ``shield``           ``"apf"``        ``"apf"`` (eq. (10)), ``"spheres"`` (Table I), ``None``
+    ``ctrl_dt``          ``0.01``         control period [s]; ``render_fps = 1 / ctrl_dt``
+    ``sim_dt``           ``0.005``        integrator step [s]; ``ctrl_dt`` must be a multiple
+    ``max_cycles``       ``1500``         control periods before truncation (15 s at 0.01 s)
+    ``render_mode``      ``None``         ``None``, ``"human"`` or ``"rgb_array"``
+    ``target_range``     ``pi``           impedance: target offset of a full action [rad]
+    ``tau_max``          ``10.0``         torque: policy torque of a full action [N m]
+    ``out_of_range``     ``"clip"``       ``"clip"`` or ``"error"`` for actions outside [-1, 1]
+    ``error_weight``     ``1.0``          weight of ``reward_error`` [1/rad]
+    ``effort_weight``    ``0.01``         weight of ``reward_effort``
+    ``success_bonus``    ``10.0``         ``reward_success`` on success
+    ``success_tol``      ``0.1``          success: ``||q_i - goal_i||`` below this [rad]
+    ``success_vel_tol``  ``0.1``          success: ``||dq_i||`` below this [rad/s]
+    ``start_margin``     ``0.05``         random task: least ``D - r`` of a sampled start/goal [m]
+    ``exact_audit``      ``True``         compute ``exact_clearance`` on every step
+    ``render_overlay``   ``True``         draw the nearest pair's envelope and the clearance
+    ``render_width``     ``720``          frame width [px]
+    ``render_height``    ``480``          frame height [px]
+    ===================  ===============  ==========================================================
+
+    Unknown keyword arguments raise ``TypeError`` listing the accepted ones; invalid values
+    raise ``ValueError`` saying what is accepted.
+
+    Version History
+    ---------------
+    - v0: initial release (apf-envs 0.1).
+"""

@@ -1,0 +1,103 @@
+"""PettingZoo ``ParallelEnv``: one agent per arm, ``"arm_0"``, ``"arm_1"``, ..."""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium.utils import seeding
+from pettingzoo import ParallelEnv
+
+from . import manual
+from .base import RENDER_MODES, _ArmsEnvMixin
+from .core import ArmsTask, make_config
+
+
+class PlanarArmsParallelEnv(_ArmsEnvMixin, ParallelEnv):
+    metadata = {"render_modes": RENDER_MODES, "name": "planar_arms_v0", "is_parallelizable": True,
+                "render_fps": 100.0}
+
+    def __init__(self, **kwargs):
+        self._config = make_config(**kwargs)
+        self._task = ArmsTask(self._config)
+        self._set_metadata()
+        self.possible_agents = list(self._task.agents)
+        self.agents = []
+        self._rng = None
+
+    # -- spaces ---------------------------------------------------------------
+    def _index(self, agent) -> int:
+        try:
+            return self.possible_agents.index(agent)
+        except ValueError:
+            raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents}") from None
+
+    def observation_space(self, agent):
+        return self._task.observation_spaces[self.possible_agents[self._index(agent)]]
+
+    def action_space(self, agent):
+        return self._task.action_spaces[self.possible_agents[self._index(agent)]]
+
+    @property
+    def state_space(self):
+        return self._task.state_space
+
+    def observation_layout(self, agent) -> list[tuple[str, int]]:
+        """(name, length) blocks of ``agent``'s observation, in order."""
+        return self._task.observation_layout(self._index(agent))
+
+    @property
+    def max_cycles(self) -> int:
+        return self._task.max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value):
+        if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1):
+            raise ValueError(f"max_cycles must be an integer >= 1, got {value!r}")
+        self._task.max_cycles = int(value)
+
+    # -- API --------------------------------------------------------------------
+    def reset(self, seed=None, options=None):
+        """Start an episode. ``seed`` seeds the random task (and re-seeds on every call where it
+        is given); ``options`` is accepted for API compatibility and not used."""
+        if seed is not None or self._rng is None:
+            self._rng, _ = seeding.np_random(seed)
+        infos = self._task.reset(self._rng)
+        self.agents = list(self.possible_agents)
+        obs = {a: self._task.observe(i) for i, a in enumerate(self.possible_agents)}
+        if self.render_mode == "human":
+            self.render()
+        return obs, dict(zip(self.possible_agents, infos))
+
+    def step(self, actions):
+        """Step every live arm. ``actions``: {agent: (n_i,) array}; every live agent needs one,
+        actions for agents already done are ignored, unknown agents raise ``ValueError``."""
+        if not self.agents:
+            raise RuntimeError("every agent is done; call reset() to start a new episode")
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict {{agent: action}}, got {type(actions).__name__}")
+        for agent in actions:
+            self._index(agent)
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"missing actions for live agents {missing}")
+        live = list(self.agents)
+        rewards, terminated, truncated, infos = self._task.step(
+            [actions[a] if a in live else None for a in self.possible_agents])
+        out = ({a: self._task.observe(self._index(a)) for a in live},
+               {a: float(rewards[self._index(a)]) for a in live},
+               {a: bool(terminated[self._index(a)]) for a in live},
+               {a: bool(truncated[self._index(a)]) for a in live},
+               {a: infos[self._index(a)] for a in live})
+        self.agents = [a for a in live if not self._task.done[self._index(a)]]
+        if self.render_mode == "human":
+            self.render()
+        return out
+
+    def state(self) -> np.ndarray:
+        return self._task.state()
+
+
+PlanarArmsParallelEnv.__doc__ = """Planar multi-arm workspace with an APF shield, one PettingZoo agent per arm.
+
+    ``apf_envs.planar_arms_v0.parallel_env(**kwargs)`` makes one; ``env(**kwargs)`` is its AEC
+    form (PettingZoo's ``parallel_to_aec``). Agents ``"arm_0"``, ``"arm_1"``, ... in arm order.
+""" + manual.COMMON
