@@ -1,4 +1,5 @@
-"""The ``apf-envs`` command line: ``apf-envs paper --out DIR`` reproduces Section IV-B."""
+"""The ``apf-envs`` command line: ``apf-envs paper --out DIR`` reproduces Section IV-B;
+``apf-envs video --out FILE.mp4`` records one episode of an agent in the env."""
 
 from __future__ import annotations
 
@@ -21,7 +22,31 @@ def main(argv=None) -> int:
     p.add_argument("--ctrl-dt", type=float, default=DEFAULT_CTRL_DT, help=f"control period [s] (default {DEFAULT_CTRL_DT})")
     p.add_argument("--no-reference-check", action="store_true",
                    help="skip the reference run of the proposed method that measures the fast scheme's error")
+    p.add_argument("--no-video", action="store_true", help="skip paper_apf.mp4, the video of the proposed run")
+    v = sub.add_parser("video", help="record one episode of an agent in apf_envs/PlanarArms-v0 as an mp4")
+    v.add_argument("--out", default="episode.mp4", help="output mp4 (default: episode.mp4)")
+    v.add_argument("--scene", default="paper", help="scene preset (default: paper)")
+    v.add_argument("--task", choices=("paper", "random"), default="paper", help="paper or random (seeded) starts/goals")
+    v.add_argument("--agent", choices=("pd", "random"), default="pd", help="pd: the paper's law; random: uniform actions")
+    v.add_argument("--shield", choices=("apf", "spheres", "none"), default="apf", help="shield (default: apf)")
+    v.add_argument("--control", choices=("impedance", "torque"), default="impedance", help="action mode")
+    v.add_argument("--seed", type=int, default=0, help="seed of the random task and the random agent (default 0)")
+    v.add_argument("--max-cycles", type=int, default=None, help="control periods before truncation (default 1500)")
     args = parser.parse_args(argv)
+    if args.command == "video":
+        from .video import record_episode
+
+        kwargs = {"scene": args.scene, "task": args.task, "control": args.control,
+                  "shield": None if args.shield == "none" else args.shield}
+        if args.max_cycles is not None:
+            kwargs["max_cycles"] = args.max_cycles
+        try:
+            s = record_episode(args.out, agent=args.agent, seed=args.seed, **kwargs)
+        except ValueError as err:
+            parser.error(str(err))
+        print(f"wrote {s['path']}: {s['frames']} frames, {s['t']:.2f} s simulated, episode {s['end']}; "
+              f"reward {s['reward']:.1f}, max cost {s['max_cost']:g}, min clearance {s['min_clearance']:.4f} m, "
+              f"min exact clearance {s['min_exact_clearance']:.4f} m, min certified floor {s['min_certified_floor']:.4g} m")
     if args.command == "paper":
         from .paper import reproduce
 
@@ -29,7 +54,7 @@ def main(argv=None) -> int:
             parser.error(f"--duration must be > 0, got {args.duration}")
         try:
             reproduce(args.out, integrator=args.integrator, duration=args.duration, sim_dt=args.sim_dt,
-                      ctrl_dt=args.ctrl_dt, check_reference=not args.no_reference_check)
+                      ctrl_dt=args.ctrl_dt, check_reference=not args.no_reference_check, video=not args.no_video)
         except ValueError as err:
             parser.error(str(err))
     return 0

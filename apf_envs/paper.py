@@ -358,8 +358,10 @@ def save_trajectory(scene: Scene, runs: dict, path):
 
 
 def reproduce(out_dir, integrator: str = "fast", duration: float = 15.0, sim_dt: float = DEFAULT_SIM_DT,
-              ctrl_dt: float = DEFAULT_CTRL_DT, check_reference: bool = True, methods=METHODS, echo=print) -> dict:
-    """Run every method, write fig3.png, fig4.png, metrics.json and trajectory.npz into ``out_dir``.
+              ctrl_dt: float = DEFAULT_CTRL_DT, check_reference: bool = True, methods=METHODS, echo=print,
+              video: bool = True) -> dict:
+    """Run every method, write fig3.png, fig4.png, metrics.json and trajectory.npz into ``out_dir``,
+    and (``video``, with the proposed method) paper_apf.mp4, the proposed run at 1 / ctrl_dt fps.
 
     With the fast integrator and ``check_reference``, the proposed method is also run with the
     reference integrator and their disagreement is reported (``metrics.json["reference_check"]``).
@@ -367,6 +369,9 @@ def reproduce(out_dir, integrator: str = "fast", duration: float = 15.0, sim_dt:
     from ._optional import require
 
     tqdm = require("tqdm", "plot", "the progress bar of `apf-envs paper`").tqdm
+    if video:  # fail now, not after the runs
+        require("pygame", "render", "the video of `apf-envs paper`")
+        require("imageio_ffmpeg", "render", "the video of `apf-envs paper`")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scene = paper_scene()
@@ -390,13 +395,30 @@ def reproduce(out_dir, integrator: str = "fast", duration: float = 15.0, sim_dt:
     save_trajectory(scene, runs, out / "trajectory.npz")
     figure3(scene, runs, out / "fig3.png")
     figure4(scene, runs, out / "fig4.png")
+    written = [out / "fig3.png", out / "fig4.png", out / "metrics.json", out / "trajectory.npz"]
+    if video and "apf" in runs:
+        written.append(write_run_video(scene, runs["apf"], out / "paper_apf.mp4"))
     echo(table(all_metrics))
     for m, c in report.get("reference_check", {}).items():
         echo(f"\nfast vs reference ({METHOD_LABELS[m]}): final q differs by {c['final_q_max_abs_diff_rad']:.2e} rad "
              f"(max over the run {c['q_max_abs_diff_rad']:.2e}), minimum exact clearance by "
              f"{c['min_exact_clearance_diff_m']:.2e} m; the reference took {c['reference_wall_s']:.1f} s")
-    echo(f"\nwrote {out / 'fig3.png'}, {out / 'fig4.png'}, {out / 'metrics.json'}, {out / 'trajectory.npz'}")
+    echo("\nwrote " + ", ".join(str(p) for p in written))
     return report
+
+
+def write_run_video(scene: Scene, run: dict, path) -> Path:
+    """An mp4 of one ``run_method`` record: every control instant, the goals outlined in red,
+    the nearest pair's eq. (10) envelope and its clearance (D - r and exact) overlaid."""
+    from .render import nearest_overlay, render_trajectory
+
+    goal = scene.flat(scene.goals, "goals")
+    overlays = [nearest_overlay(scene, q, gap, exact) for q, gap, exact in zip(run["q"], run["gap"], run["exact"])]
+    label = METHOD_LABELS.get(run["shield"], run["shield"])
+    captions = [f"{label}   t = {t:.2f} s" for t in run["t"]]
+    render_trajectory(scene, run["q"], path, fps=1.0 / run["ctrl_dt"], goals=goal, captions=captions,
+                      overlays=overlays)
+    return Path(path)
 
 
 def _sphere_radii_report(scene: Scene) -> list:

@@ -13,8 +13,13 @@ from apf_envs.scene import paper_scene
 def test_cli_writes_every_output(tmp_path, capsys):
     out = tmp_path / "paper"
     assert main(["paper", "--out", str(out), "--duration", "0.3"]) == 0
-    for name in ("fig3.png", "fig4.png", "metrics.json", "trajectory.npz"):
+    for name in ("fig3.png", "fig4.png", "metrics.json", "trajectory.npz", "paper_apf.mp4"):
         assert (out / name).stat().st_size > 0
+    import imageio.v2 as iio
+
+    with iio.get_reader(out / "paper_apf.mp4") as reader:
+        assert reader.get_meta_data()["fps"] == pytest.approx(100.0)
+        assert sum(1 for _ in reader) == 31  # one frame per control instant
     report = json.loads((out / "metrics.json").read_text())
     assert [m["method"] for m in report["methods"]] == ["apf", "spheres", "none"]
     assert report["reference_check"]["apf"]["final_q_max_abs_diff_rad"] < 1e-6

@@ -36,6 +36,10 @@ class _ArmsEnvMixin:
         """One (n_i,) array of joint angles [rad] per arm, in arm order (copies)."""
         return self._task.joint_angles()
 
+    def joint_velocities(self):
+        """One (n_i,) array of joint velocities [rad/s] per arm, in arm order (copies)."""
+        return self._task.joint_velocities()
+
     def goals(self):
         """One (n_i,) array of goal joint angles [rad] per arm, in arm order (copies)."""
         return self._task.goals()

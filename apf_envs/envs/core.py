@@ -436,6 +436,10 @@ class ArmsTask:
         """One (n_i,) array of joint angles [rad] per arm, in arm order (copies)."""
         return [self.sim.q[s] for s in self._slices]
 
+    def joint_velocities(self) -> list[np.ndarray]:
+        """One (n_i,) array of joint velocities [rad/s] per arm, in arm order (copies)."""
+        return [self.sim.dq[s] for s in self._slices]
+
     def goals(self) -> list[np.ndarray]:
         """One (n_i,) array of goal joint angles [rad] per arm, in arm order (copies)."""
         return [self.goal[s].copy() for s in self._slices]
