@@ -230,6 +230,27 @@ def test_human_render_mode_headless():
     env.close()
 
 
+def test_supersuit_parameter_sharing_vec_env_runs_whole_episodes():
+    """SuperSuit's PettingZoo -> SB3 VecEnv (parameter sharing) needs agents to leave together:
+    ``arm_termination="together"``; PD actions run to team success and the vec env auto-resets."""
+    import supersuit as ss
+
+    env = planar_arms_v0.parallel_env(arm_termination="together")
+    venv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(env), 1, num_cpus=0,
+                                 base_class="stable_baselines3")
+    obs = venv.reset()
+    assert obs.shape == (2, 66)
+    for k in range(1500):  # noqa: B007 - k is read after the loop
+        obs, rewards, dones, infos = venv.step(np.zeros((2, 4)))
+        if dones.any():
+            break
+    # SuperSuit merges the auto-reset's info into the step's, so t and success read the new episode
+    assert dones.all() and 600 < k < 1000 and np.all(rewards > EnvConfig.success_bonus - 1)
+    assert all(i["reward_success"] == EnvConfig.success_bonus for i in infos)
+    assert obs.shape == (2, 66) and all("terminal_observation" in i for i in infos)
+    venv.close()
+
+
 # -- rewards, termination, truncation ------------------------------------------------
 def test_truncation_never_terminates():
     par = planar_arms_v0.parallel_env(max_cycles=5)
@@ -245,6 +266,18 @@ def test_truncation_never_terminates():
     env.reset(seed=0)
     results = [env.step(np.zeros(8, dtype=np.float32))[2:4] for _ in range(3)]
     assert results == [(False, False), (False, False), (False, True)]
+
+
+def test_arms_terminate_together_when_asked():
+    par = planar_arms_v0.parallel_env(arm_termination="together")
+    par.reset(seed=0)
+    bonus = 0.0
+    while par.agents:
+        _, rew, term, trunc, info = par.step({a: np.zeros(4) for a in par.agents})
+        bonus += sum(i["reward_success"] for i in info.values())
+        assert len(set(term.values())) == 1 and not any(trunc.values())
+        assert len(par.agents) in (0, 2)
+    assert all(i["success"] for i in info.values()) and bonus == 2 * EnvConfig.success_bonus
 
 
 def test_paper_pd_succeeds_and_terminates_with_named_rewards():

@@ -27,6 +27,7 @@ SCENES = {"paper": paper_scene}
 TASKS = ("paper", "random")
 SHIELDS = ("apf", "spheres", None)
 OUT_OF_RANGE = ("clip", "error")
+ARM_TERMINATION = ("each", "together")
 RENDER_MODES = ("human", "rgb_array")
 # Observation bounds: joint velocities and joint errors are clipped to these in the
 # observation (never in the state the simulator integrates).
@@ -60,6 +61,7 @@ class EnvConfig:
     success_bonus: float = 10.0
     success_tol: float = 0.1
     success_vel_tol: float = 0.1
+    arm_termination: str = "each"
     start_margin: float = 0.05
     exact_audit: bool = True
     render_overlay: bool = True
@@ -91,6 +93,7 @@ class EnvConfig:
         choice("control", CONTROL_MODES)
         choice("shield", SHIELDS)
         choice("out_of_range", OUT_OF_RANGE)
+        choice("arm_termination", ARM_TERMINATION)
         choice("render_mode", RENDER_MODES + (None,))
         for name in ("ctrl_dt", "sim_dt", "target_range", "tau_max", "success_tol", "success_vel_tol"):
             number(name)
@@ -335,17 +338,22 @@ class ArmsTask:
         self.cycles += 1
         infos = self._infos(clipped, step)
         c = self.config
-        rewards = np.zeros(self.n_arms)
-        terminated = np.zeros(self.n_arms, dtype=bool)
-        for i, (info, s) in enumerate(zip(infos, self._slices)):
-            info["reward_error"] = -c.error_weight * info["error"]
-            info["reward_effort"] = -c.effort_weight * float(a[s] @ a[s])
-            info["reward_success"] = c.success_bonus if info["success"] else 0.0
-            rewards[i] = info["reward_error"] + info["reward_effort"] + info["reward_success"]
-            terminated[i] = info["success"] or info["cost"] > 0
+        success = np.array([info["success"] for info in infos])
+        collided = np.array([info["cost"] > 0 for info in infos])
+        if c.arm_termination == "together":  # one team episode: all succeed, or any collision ends it
+            terminated = np.full(self.n_arms, success.all() or collided.any())
+        else:
+            terminated = success | collided
         terminated &= live
         truncated = live & ~terminated & (self.cycles >= self.max_cycles)
         self.done |= terminated | truncated
+        rewards = np.zeros(self.n_arms)
+        for i, (info, s) in enumerate(zip(infos, self._slices)):
+            info["reward_error"] = -c.error_weight * info["error"]
+            info["reward_effort"] = -c.effort_weight * float(a[s] @ a[s])
+            # paid once, on the step the success ends the arm's episode
+            info["reward_success"] = c.success_bonus if terminated[i] and success[i] else 0.0
+            rewards[i] = info["reward_error"] + info["reward_effort"] + info["reward_success"]
         return np.where(live, rewards, 0.0), terminated, truncated, infos
 
     # -- observation, state, info -----------------------------------------------

@@ -63,8 +63,8 @@ COMMON = r"""
     -------
     Per arm and step, named in ``info``: ``reward_error = -error_weight * ||q_i - goal_i||``,
     ``reward_effort = -effort_weight * ||a_i||^2`` (normalized action, after clipping),
-    ``reward_success = success_bonus`` on the step the arm succeeds. The reward is their sum;
-    0 for an arm whose episode has ended.
+    ``reward_success = success_bonus`` on the step its success ends the arm's episode. The
+    reward is their sum; 0 for an arm whose episode has ended.
 
     Costs and info
     --------------
@@ -106,8 +106,10 @@ COMMON = r"""
     -----------
     An arm terminates when it succeeds (``error < success_tol`` and
     ``||dq_i|| < success_vel_tol``) or collides (``cost == 1``: possible only without a
-    shield). Every live arm is truncated, never terminated, after ``max_cycles`` control
-    periods.
+    shield). With ``arm_termination="together"`` the arms terminate together instead: when
+    every arm succeeds at the same step, or when any arm collides (no agent leaves early,
+    which vectorizing wrappers such as SuperSuit's ``pettingzoo_env_to_vec_env_v1`` need).
+    Every live arm is truncated, never terminated, after ``max_cycles`` control periods.
 
     Arguments
     ---------
@@ -131,6 +133,7 @@ COMMON = r"""
     ``success_bonus``    ``10.0``         ``reward_success`` on success
     ``success_tol``      ``0.1``          success: ``||q_i - goal_i||`` below this [rad]
     ``success_vel_tol``  ``0.1``          success: ``||dq_i||`` below this [rad/s]
+    ``arm_termination``  ``"each"``       ``"each"`` arm on its own, or all ``"together"``
     ``start_margin``     ``0.05``         random task: least ``D - r`` of a sampled start/goal [m]
     ``exact_audit``      ``True``         compute ``exact_clearance`` on every step
     ``render_overlay``   ``True``         draw the nearest pair's envelope and the clearance

@@ -21,6 +21,9 @@ class PlanarArmsParallelEnv(_ArmsEnvMixin, ParallelEnv):
         self._set_metadata()
         self.possible_agents = list(self._task.agents)
         self.agents = []
+        # The dicts some wrappers (SuperSuit) read; the same objects observation_space(agent) returns.
+        self.observation_spaces = self._task.observation_spaces
+        self.action_spaces = self._task.action_spaces
         self._rng = None
 
     # -- spaces ---------------------------------------------------------------
@@ -31,10 +34,12 @@ class PlanarArmsParallelEnv(_ArmsEnvMixin, ParallelEnv):
             raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents}") from None
 
     def observation_space(self, agent):
-        return self._task.observation_spaces[self.possible_agents[self._index(agent)]]
+        self._index(agent)
+        return self.observation_spaces[agent]
 
     def action_space(self, agent):
-        return self._task.action_spaces[self.possible_agents[self._index(agent)]]
+        self._index(agent)
+        return self.action_spaces[agent]
 
     @property
     def state_space(self):
