@@ -14,6 +14,7 @@ from apf_envs.dynamics import (
     kinetic_energy,
     link_jacobians,
     mass_matrix,
+    mass_matrix_lower_bound,
     potential_energy,
 )
 from apf_envs.scene import Arm
@@ -124,3 +125,18 @@ def test_batch_axes_and_bad_shapes():
         mass_matrix(arm, np.zeros(4))
     with pytest.raises(ValueError, match="dq"):
         coriolis(arm, np.zeros(3), np.zeros(2))
+
+
+@pytest.mark.parametrize("n", [1, 2, 4, 6])
+def test_mass_matrix_lower_bound_holds_everywhere(n):
+    """lambda_min(M(q)) >= mass_matrix_lower_bound over 2000 random configurations, and the
+    bound is the smallest eigenvalue of M_rot = sum_j I_j G_j^T G_j, recomputed here."""
+    rng = np.random.default_rng(n)
+    arm = random_arm(rng, n)
+    bound = mass_matrix_lower_bound(arm)
+    q = rng.uniform(-np.pi, np.pi, (2000, n))
+    lam = np.linalg.eigvalsh(mass_matrix(arm, q))[:, 0]
+    assert bound > 0 and np.all(lam >= bound * (1 - 1e-12))
+    G = np.tril(np.ones((n, n)))
+    M_rot = sum(I * np.outer(G[j], G[j]) for j, I in enumerate(arm.inertias))
+    assert bound == pytest.approx(np.linalg.eigvalsh(M_rot)[0], rel=1e-12)

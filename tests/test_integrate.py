@@ -80,3 +80,23 @@ def test_without_shield_links_pass_through_each_other():
     scene = paper_scene()
     run = run_method(scene, None, duration=5.0)
     assert run["exact"].min() < -0.05
+
+
+@pytest.mark.parametrize("control", ["impedance", "torque"])
+def test_energy_bound_bounds_the_lyapunov_function_over_the_period(control):
+    """DESIGN.md 3: L at the end of a control period never exceeds ``energy_bound`` taken at its
+    start with the same action (random actions, states near the other arm and the wall)."""
+    scene = paper_scene()
+    sim = Simulator(scene, shield="apf", control=control)
+    sim.reset()
+    rng = np.random.default_rng(7)
+    goal = scene.flat(scene.goals)
+    for _ in range(150):
+        action = goal + rng.uniform(-3, 3, scene.nq) if control == "impedance" else rng.uniform(-10, 10, scene.nq)
+        bound = sim.energy_bound(action)
+        L0 = sim.lyapunov(action)
+        sim.step(action)
+        L1 = sim.lyapunov(action)
+        assert L1 <= bound * (1 + 1e-6) + 1e-9
+        if control == "torque":
+            assert L0 <= bound
