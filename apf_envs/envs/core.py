@@ -234,13 +234,16 @@ class ArmsTask:
         return rectangle_distance(centers[..., a, :], angles[..., a], self._sizes[a],
                                   centers[..., b, :], angles[..., b], self._sizes[b])
 
+    def _kinematics(self, q):
+        return [forward_kinematics(arm, qi) for arm, qi in zip(self.scene.arms, self.scene.split(q))]
+
     def _admissible(self, q) -> np.ndarray:
         """(...,) whether configurations q (..., nq) keep every guarded term at D - r >=
         start_margin and every mounted first link off its mount."""
-        kins = [forward_kinematics(arm, qi) for arm, qi in zip(self.scene.arms, self.scene.split(q))]
+        kins = self._kinematics(q)
         margin = self.config.start_margin
         ok = np.all(self._audit.clearance(kins)[0] >= margin, axis=-1)
-        if self.sim.shield is not None and self.sim.shield is not self._audit:
+        if self.sim.shield is not None and not isinstance(self.sim.shield, APFShield):
             ok &= np.all(self.sim.shield.evaluate(kins).gap >= margin, axis=-1)
         if len(self._mount_pairs):
             ok &= np.all(self._exact(kins, self._mount_pairs) > 0, axis=-1)
@@ -250,8 +253,7 @@ class ArmsTask:
         """Refuse a task whose start (or goal) is unsafe, naming the pair."""
         self.sim.reset(q0)  # raises ValueError naming the pair if any guarded D - r <= 0
         for what, q in (("initial", q0), ("goal", goal)):
-            kins = [forward_kinematics(arm, qi) for arm, qi in zip(self.scene.arms, self.scene.split(q))]
-            gap = self._audit.clearance(kins)[0]
+            gap = self._audit.clearance(self._kinematics(q))[0]
             if gap.size and not np.min(gap) > 0:
                 k = int(np.argmin(gap))
                 raise ValueError(f"the {what} configuration is unsafe: pair {self.scene.pair_name(k)} has "
@@ -288,8 +290,7 @@ class ArmsTask:
         to [-1, 1] (``out_of_range="clip"``, reported in info) or refuse it (``"error"``)."""
         n, agent = self.scene.arms[i].dof, self.agents[i]
         arr = np.asarray(action)
-        if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)) \
-                or arr.dtype == bool:
+        if arr.dtype.kind not in "iuf":  # not bool, complex, str or object
             raise ValueError(f"action of {agent} must be real numbers (a float array of shape ({n},)), "
                              f"got dtype {arr.dtype}")
         if arr.shape != (n,):
