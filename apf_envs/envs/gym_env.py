@@ -32,11 +32,9 @@ class PlanarArmsEnv(_ArmsEnvMixin, gym.Env):
 
     def observation_layout(self) -> list[tuple[str, int]]:
         """(name, length) blocks of the flat observation (the global state), in order."""
-        names = [f"arm_{i}.{name}" for i in range(self._task.n_arms)
-                 for name, _ in self._task.observation_layout(i)[:6]]
-        sizes = [n for i in range(self._task.n_arms) for _, n in self._task.observation_layout(i)[:6]]
-        pairs = [(f"clearance[{self.scene.pair_name(p)}]", 1) for p in self.scene.pairs()]
-        return list(zip(names, sizes)) + pairs
+        own = [(f"arm_{i}.{name}", n) for i in range(self._task.n_arms)
+               for name, n in self._task.observation_layout(i)[:6]]  # the six per-arm blocks
+        return own + [(f"clearance[{self.scene.pair_name(p)}]", 1) for p in self.scene.pairs()]
 
     def _combine(self, infos: list[dict]) -> dict:
         out = {key: fold(info[key] for info in infos) for key, fold in _COMBINE.items() if key in infos[0]}
