@@ -17,9 +17,8 @@ import numpy as np
 from agents.pd import PDAgent
 
 from .integrate import DEFAULT_CTRL_DT, DEFAULT_SIM_DT, Simulator
-from .safety import rectangle_distance
 from .scene import Scene, paper_scene
-from .safety import certified_floor
+from .safety import certified_floor, pair_distance
 from .shield import APFShield
 
 METHODS = ("apf", "spheres", "none")
@@ -64,17 +63,14 @@ def run_method(
         q, dq = sim.q, sim.dq
         tq = sim.torques(action)
         kins = sim.current_terms.kins
-        centers, angles = audit.body_poses(kins)
-        out = audit.evaluate(kins)
-        a, b = pairs.T
-        exact = rectangle_distance(centers[a], angles[a], sizes[a], centers[b], angles[b], sizes[b])
+        exact = pair_distance(*audit.body_poses(kins), sizes, pairs)
         rec["t"].append(sim.t)
         rec["q"].append(q)
         rec["dq"].append(dq)
         rec["tau"].append(tq["total"])
         rec["g"].append(tq["gravity"])
         rec["tau_shield"].append(tq["shield"])
-        rec["gap"].append(out.gap)
+        rec["gap"].append(audit.clearance(kins)[0])
         rec["exact"].append(exact)
         rec["lyapunov"].append(sim.lyapunov(action))
         rec["supplied"].append(sim.supplied)

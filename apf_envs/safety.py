@@ -13,6 +13,7 @@ import numpy as np
 __all__ = [
     "certified_floor",
     "contact_distance",
+    "pair_distance",
     "point_rectangle_distance",
     "rectangle_corners",
     "rectangle_distance",
@@ -97,6 +98,13 @@ def rectangle_distance(center_a, angle_a, size_a, center_b, angle_b, size_b):
                axis=(-2, -1)),
     )
     return np.where(depth > 0.0, -depth, np.sqrt(d2))
+
+
+def pair_distance(centers, angles, sizes, pairs):
+    """``rectangle_distance`` of body pairs: centers (..., B, 2) [m], angles (..., B) [rad],
+    sizes (B, 2) (length, width) [m], pairs (P, 2) body indices; returns (..., P) [m]."""
+    a, b = np.asarray(pairs, dtype=np.intp).reshape(-1, 2).T
+    return rectangle_distance(centers[..., a, :], angles[..., a], sizes[a], centers[..., b, :], angles[..., b], sizes[b])
 
 
 def contact_distance(angle_a, size_a, angle_b, size_b, direction):

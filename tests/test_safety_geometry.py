@@ -6,6 +6,7 @@ import shapely  # the dev extra installs it; a missing shapely fails, never skip
 
 from apf_envs.safety import (
     contact_distance,
+    pair_distance,
     point_rectangle_distance,
     rectangle_corners,
     rectangle_distance,
@@ -224,3 +225,16 @@ def test_point_rectangle_gradient_finite_differences():
     assert d_t == pytest.approx(-0.5) and np.linalg.norm(g_t) == pytest.approx(1.0)
     d_c, g_c = point_rectangle_distance([0.5, 0.5], [0.0, 0.0], 0.0, [1.0, 1.0], return_grad=True)
     assert d_c == 0.0 and np.linalg.norm(g_c) == pytest.approx(1.0)
+
+
+def test_pair_distance_is_rectangle_distance_per_pair_with_batch_axes():
+    rng = np.random.default_rng(5)
+    centers, angles = rng.uniform(-1, 1, (3, 6, 2)), rng.uniform(-np.pi, np.pi, (3, 6))
+    sizes = rng.uniform(0.1, 1.0, (6, 2))
+    pairs = np.array([[0, 1], [2, 5], [3, 4], [1, 5]])
+    got = pair_distance(centers, angles, sizes, pairs)
+    assert got.shape == (3, 4)
+    for t in range(3):
+        for k, (a, b) in enumerate(pairs):
+            want = rectangle_distance(centers[t, a], angles[t, a], sizes[a], centers[t, b], angles[t, b], sizes[b])
+            assert got[t, k] == want

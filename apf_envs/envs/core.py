@@ -15,9 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces
 
-from ..dynamics import forward_kinematics
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_SIM_DT, Simulator
-from ..safety import certified_floor, rectangle_distance
+from ..safety import certified_floor, pair_distance
 from ..scene import Scene, paper_scene
 from ..shield import APFShield
 
@@ -229,18 +228,12 @@ class ArmsTask:
         return np.asarray(out, dtype=np.intp).reshape(-1, 2)
 
     def _exact(self, kins, pairs) -> np.ndarray:
-        centers, angles = self._audit.body_poses(kins)
-        a, b = pairs.T
-        return rectangle_distance(centers[..., a, :], angles[..., a], self._sizes[a],
-                                  centers[..., b, :], angles[..., b], self._sizes[b])
-
-    def _kinematics(self, q):
-        return [forward_kinematics(arm, qi) for arm, qi in zip(self.scene.arms, self.scene.split(q))]
+        return pair_distance(*self._audit.body_poses(kins), self._sizes, pairs)
 
     def _admissible(self, q) -> np.ndarray:
         """(...,) whether configurations q (..., nq) keep every guarded term at D - r >=
         start_margin and every mounted first link off its mount."""
-        kins = self._kinematics(q)
+        kins = self._audit.kinematics(q)
         margin = self.config.start_margin
         ok = np.all(self._audit.clearance(kins)[0] >= margin, axis=-1)
         if self.sim.shield is not None and not isinstance(self.sim.shield, APFShield):
@@ -253,7 +246,7 @@ class ArmsTask:
         """Refuse a task whose start (or goal) is unsafe, naming the pair."""
         self.sim.reset(q0)  # raises ValueError naming the pair if any guarded D - r <= 0
         for what, q in (("initial", q0), ("goal", goal)):
-            gap = self._audit.clearance(self._kinematics(q))[0]
+            gap = self._audit.clearance(self._audit.kinematics(q))[0]
             if gap.size and not np.min(gap) > 0:
                 k = int(np.argmin(gap))
                 raise ValueError(f"the {what} configuration is unsafe: pair {self.scene.pair_name(k)} has "

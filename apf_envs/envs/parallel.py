@@ -84,15 +84,15 @@ class PlanarArmsParallelEnv(_ArmsEnvMixin, ParallelEnv):
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"missing actions for live agents {missing}")
-        live = list(self.agents)
+        live = [(i, a) for i, a in enumerate(self.possible_agents) if a in self.agents]
         rewards, terminated, truncated, infos = self._task.step(
-            [actions[a] if a in live else None for a in self.possible_agents])
-        out = ({a: self._task.observe(self._index(a)) for a in live},
-               {a: float(rewards[self._index(a)]) for a in live},
-               {a: bool(terminated[self._index(a)]) for a in live},
-               {a: bool(truncated[self._index(a)]) for a in live},
-               {a: infos[self._index(a)] for a in live})
-        self.agents = [a for a in live if not self._task.done[self._index(a)]]
+            [actions[a] if a in self.agents else None for a in self.possible_agents])
+        out = ({a: self._task.observe(i) for i, a in live},
+               {a: float(rewards[i]) for i, a in live},
+               {a: bool(terminated[i]) for i, a in live},
+               {a: bool(truncated[i]) for i, a in live},
+               {a: infos[i] for i, a in live})
+        self.agents = [a for i, a in live if not self._task.done[i]]
         if self.render_mode == "human":
             self.render()
         return out
