@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .integrate import DEFAULT_CTRL_DT, DEFAULT_SIM_DT
+from .integrate import DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, DEFAULT_SIM_DT, INTEGRATORS, RK4_SIM_DT
 
 
 def main(argv=None) -> int:
@@ -14,14 +14,15 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("paper", help="reproduce the paper's two-arm experiment (figures, metrics, trajectory)")
     p.add_argument("--out", default="paper_out", help="output folder (default: paper_out)")
-    p.add_argument("--integrator", choices=("fast", "reference"), default="fast",
-                   help="fast: RK4 at --sim-dt with safe step rejection (default); reference: scipy Radau")
+    p.add_argument("--integrator", choices=INTEGRATORS, default=DEFAULT_INTEGRATOR,
+                   help="implicit (default): semi-implicit Euler with implicit damping; rk4: classical RK4; "
+                        "both with safe step rejection; reference: scipy Radau")
     p.add_argument("--duration", type=float, default=15.0, help="simulated seconds (default 15)")
-    p.add_argument("--sim-dt", type=float, default=DEFAULT_SIM_DT,
-                   help=f"integrator step of the fast scheme [s] (default {DEFAULT_SIM_DT})")
+    p.add_argument("--sim-dt", type=float, default=None,
+                   help=f"integrator step [s] (default {DEFAULT_SIM_DT} implicit, {RK4_SIM_DT} rk4)")
     p.add_argument("--ctrl-dt", type=float, default=DEFAULT_CTRL_DT, help=f"control period [s] (default {DEFAULT_CTRL_DT})")
     p.add_argument("--no-reference-check", action="store_true",
-                   help="skip the reference run of the proposed method that measures the fast scheme's error")
+                   help="skip the reference run of the proposed method that measures the scheme's error")
     p.add_argument("--no-video", action="store_true", help="skip paper_apf.mp4, the video of the proposed run")
     v = sub.add_parser("video", help="record one episode of an agent in apf_envs/PlanarArms-v0 as an mp4")
     v.add_argument("--out", default="episode.mp4", help="output mp4 (default: episode.mp4)")

@@ -8,16 +8,28 @@ held over ``ctrl_dt``.
 
 Integrators:
 
-- ``"fast"``: classical RK4 at ``sim_dt`` (default 5 ms, chosen by measurement: see
-  the README). With a shield, a step any of whose stages puts a guarded pair at
-  ``D <= r`` (or yields a non-finite state) is rejected and retried as two half
-  steps, down to ``sim_dt / 2**max_halvings``; a step that cannot be made safe
-  raises ``UnsafeStepError``, never returns an unsafe state. A step is also
-  rejected when it breaks the Lyapunov balance ``L - supplied`` by more than
-  ``energy_tol`` (relative, per step): near a stiff barrier that is what makes the
-  scheme take smaller steps only where it must.
+- ``"implicit"`` (default): semi-implicit Euler with the linear damping ``-B dq`` treated
+  implicitly, ``dq+ = dq + h (M + h B)^-1 (tau_avoid + tau_policy - C dq)``,
+  ``q+ = q + h dq+``, at ``sim_dt`` = 10 ms (one evaluation per step). Its stability does
+  not hinge on ``B / inertia``; it was chosen by measurement against the reference (README,
+  "Choosing the integrator"). A step is rejected when its end state breaks the
+  certificate's own premise, ``L <= L_cap`` (``L`` at the period's start with the new
+  action, grown in torque mode by ``|tau| / sqrt(2 lambda_min)``; see ``kernel._period``),
+  so the certified floor holds for the discrete trajectory, not only the continuous one.
+- ``"rk4"``: classical RK4 at ``sim_dt`` (default 5 ms); a step is also rejected when it
+  breaks the Lyapunov balance ``L - supplied`` by more than ``energy_tol`` (relative, per
+  step).
+
+Both are compiled (``apf_envs.kernel``) and batched: ``VecSimulator`` steps N states in
+one call, ``Simulator`` is its one-state view. With a shield, a step that puts a guarded
+pair at ``D <= r`` (at any stage) or yields a non-finite state is rejected and retried as
+two half steps, down to ``sim_dt / 2**max_halvings``; a step that cannot be made safe
+raises ``UnsafeStepError``, never returns an unsafe state. Near a stiff barrier that is
+what makes either scheme take smaller steps only where it must. Pairs farther apart than
+a proven bound on their ``r + rho`` are culled (exactly: they contribute nothing).
 - ``"reference"``: scipy ``solve_ivp`` (Radau, rtol = atol = 1e-10 by default) over
-  each control period, with a terminal event at ``min(D - r) = 0``.
+  each control period, with a terminal event at ``min(D - r) = 0``, on the plain numpy
+  implementation (``dynamics``, ``shield``): independent of the compiled kernel.
 
 The state carries one more number than (q, dq): the energy the policy and damping
 have supplied, ``int dq^T (tau_policy + A e) dt`` in impedance mode (= -int dq^T B dq
@@ -32,18 +44,29 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import kernel
 from .dynamics import coriolis, forward_kinematics, gravity, mass_matrix, mass_matrix_lower_bound
 from .scene import Scene
 from .shield import ShieldOutput, make_shield
 
-__all__ = ["CONTROL_MODES", "DEFAULT_CTRL_DT", "DEFAULT_SIM_DT", "INTEGRATORS", "Simulator", "StepInfo", "Terms", "UnsafeStepError"]
+__all__ = ["CONTROL_MODES", "DEFAULT_CTRL_DT", "DEFAULT_INTEGRATOR", "DEFAULT_SIM_DT", "INTEGRATORS", "RK4_SIM_DT",
+           "SCHEMES", "Simulator", "StepInfo", "Terms", "UnsafeStepError", "VecSimulator", "VecStepInfo",
+           "default_sim_dt"]
 
 CONTROL_MODES = ("impedance", "torque")
 # Defaults chosen by measurement against the reference on the paper scene (README,
 # "Choosing the integrator"; benchmarks/integrator_sweep.py).
 DEFAULT_CTRL_DT = 0.01
-DEFAULT_SIM_DT = 0.005
-INTEGRATORS = ("fast", "reference")
+DEFAULT_SIM_DT = 0.01  # the implicit scheme's step
+RK4_SIM_DT = 0.005  # the rk4 scheme's step
+SCHEMES = ("implicit", "rk4")  # compiled, batched
+INTEGRATORS = SCHEMES + ("reference",)
+DEFAULT_INTEGRATOR = "implicit"
+
+
+def default_sim_dt(integrator: str) -> float:
+    """The integrator step a scheme runs at unless told otherwise [s]."""
+    return RK4_SIM_DT if integrator == "rk4" else DEFAULT_SIM_DT
 
 
 class UnsafeStepError(RuntimeError):
@@ -51,7 +74,7 @@ class UnsafeStepError(RuntimeError):
 
 
 class Terms(NamedTuple):
-    """Everything at one state that does not depend on the action."""
+    """Everything at one state that does not depend on the action (numpy reference)."""
 
     M: list  # per arm (n_i, n_i)
     coriolis: np.ndarray  # (nq,) C(q, dq) dq
@@ -61,9 +84,10 @@ class Terms(NamedTuple):
 
 class StepInfo(NamedTuple):
     """What one control period did: accepted integrator steps, rejected ones, the smallest
-    guarded gap min(D - r) [m] seen at any accepted step (inf without a shield), and per arm
-    the largest shield torque norm ||tau_avoid_i|| [N m] at the period's start and at the end
-    of every accepted step (the reference integrator: start and end), (n_arms,)."""
+    guarded gap min(D - r) [m] seen at any accepted step (inf without a shield; pairs culled
+    at a step have D - r >= rho there, so the figure is exact whenever it is below rho), and
+    per arm the largest shield torque norm ||tau_avoid_i|| [N m] at the period's start and at
+    the end of every accepted step (the reference integrator: start and end), (n_arms,)."""
 
     steps: int
     rejected: int
@@ -71,14 +95,261 @@ class StepInfo(NamedTuple):
     peak_shield_torque: np.ndarray
 
 
+class VecStepInfo(NamedTuple):
+    """``StepInfo`` for a batch: steps, rejected (N,) int; min_gap (N,) [m];
+    peak_shield_torque (N, n_arms) [N m]. Rows outside the step's mask are 0 / inf / 0."""
+
+    steps: np.ndarray
+    rejected: np.ndarray
+    min_gap: np.ndarray
+    peak_shield_torque: np.ndarray
+
+
+def _check_rates(control, ctrl_dt, sim_dt, max_halvings, energy_tol) -> int:
+    """Validate the shared settings; return the number of substeps per control period."""
+    if control not in CONTROL_MODES:
+        raise ValueError(f"control must be one of {CONTROL_MODES}, got {control!r}")
+    for name, v in (("ctrl_dt", ctrl_dt), ("sim_dt", sim_dt), ("energy_tol", energy_tol)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+    substeps = ctrl_dt / sim_dt
+    if abs(substeps - round(substeps)) > 1e-9 * substeps or round(substeps) < 1:
+        raise ValueError(f"ctrl_dt ({ctrl_dt}) must be a whole multiple of sim_dt ({sim_dt})")
+    if not (isinstance(max_halvings, int) and 0 <= max_halvings <= 40):
+        raise ValueError(f"max_halvings must be an integer in [0, 40], got {max_halvings!r}")
+    return int(round(substeps))
+
+
+class VecSimulator:
+    """N states of one scene, one shield, one control mode, stepped together by the compiled
+    fast integrator (``kernel.step_batch``): the core every env runs on.
+
+    scene, shield, control, ctrl_dt, sim_dt, max_halvings, energy_tol: as ``Simulator``;
+    num_envs: N; culling: skip pairs beyond their proven ``r + rho`` bound (exact; off only
+    to check that it changes nothing); scheme: ``"implicit"`` or ``"rk4"``.
+
+    After every ``reset`` and ``step`` these hold the current states (N leading): ``gap``,
+    ``r`` (N, n_terms): D - r and r of the acting shield's terms; ``scene_gap``,
+    ``scene_r`` (N, P): the same with r of eq. (10) for every scene pair (``Scene.pairs``),
+    whatever shield acts; ``shield_torque`` (N, nq) tau_avoid [N m]; ``kinetic``,
+    ``potential`` (N,) 1/2 dq^T M dq and W [J]; ``active`` (N,) terms inside their range.
+    """
+
+    def __init__(self, scene: Scene, shield="apf", control: str = "impedance", ctrl_dt: float = DEFAULT_CTRL_DT,
+                 sim_dt: float | None = None, num_envs: int = 1, max_halvings: int = 16,
+                 energy_tol: float = 1e-6, culling: bool = True, scheme: str = DEFAULT_INTEGRATOR):
+        if not isinstance(scene, Scene):
+            raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
+        if scheme not in SCHEMES:
+            raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
+        sim_dt = default_sim_dt(scheme) if sim_dt is None else sim_dt
+        self.substeps = _check_rates(control, ctrl_dt, sim_dt, max_halvings, energy_tol)
+        if not (isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool) and num_envs >= 1):
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        self.scene = scene
+        self.shield = make_shield(scene, shield)
+        self.control = control
+        self.ctrl_dt, self.sim_dt = float(ctrl_dt), float(sim_dt)
+        self.max_halvings, self.energy_tol = max_halvings, float(energy_tol)
+        self.culling = bool(culling)
+        self.num_envs = N = int(num_envs)
+        nq = scene.nq
+        if control == "impedance":
+            self.A, self.B = scene.gain_vectors()
+        else:
+            self.A, self.B = np.zeros(nq), np.zeros(nq)
+        self._mode = kernel.IMPEDANCE if control == "impedance" else kernel.TORQUE
+        self.scheme = scheme
+        self._scheme = kernel.RK4 if scheme == "rk4" else kernel.IMPLICIT
+        self._model, self._kind, self.n_terms, self.n_pairs = kernel.pack(scene, self.shield, self.A, self.B)
+        self._lambda_min = min(mass_matrix_lower_bound(arm) for arm in scene.arms)
+        self._max_dof = max(scene.dofs)
+        self._buf = np.zeros((N, kernel.scratch_size(nq, self._max_dof, self.n_terms)))
+        self._stack = np.zeros((N, self.substeps + max_halvings + 2), dtype=np.int64)
+        self._y = np.zeros((N, 2 * nq + 1))
+        self._k = np.zeros(N, dtype=np.int64)
+        self._ready = np.zeros(N, dtype=bool)
+        self.evaluations = np.zeros(N, dtype=np.int64)  # integrator evaluations since reset
+        self.gap, self.r = np.zeros((N, self.n_terms)), np.zeros((N, self.n_terms))
+        self.scene_gap, self.scene_r = np.zeros((N, self.n_pairs)), np.zeros((N, self.n_pairs))
+        self.shield_torque = np.zeros((N, nq))
+        self._out = np.zeros((N, 3))  # [KE, W, active]
+        self._stats, self._peak = np.zeros((N, 4)), np.zeros((N, len(scene.arms)))
+        self._status = np.zeros(N, dtype=np.int64)
+        # the damping factor h B the cached terms are built with (the implicit scheme's first step)
+        self._hdamp = self.sim_dt if scheme == "implicit" else 0.0
+
+    @property
+    def kinetic(self) -> np.ndarray:
+        """(N,) 1/2 dq^T M dq [J] at the current states."""
+        return self._out[:, 0]
+
+    @property
+    def potential(self) -> np.ndarray:
+        """(N,) W, the sum of the shield's avoidance functions [J], at the current states."""
+        return self._out[:, 1]
+
+    @property
+    def active(self) -> np.ndarray:
+        """(N,) shield terms inside their avoidance range at the current states."""
+        return self._out[:, 2].astype(np.int64)
+
+    # -- state --------------------------------------------------------------
+    @property
+    def q(self) -> np.ndarray:
+        """(N, nq) joint angles [rad] (a copy)."""
+        return self._y[:, : self.scene.nq].copy()
+
+    @property
+    def dq(self) -> np.ndarray:
+        """(N, nq) joint velocities [rad/s] (a copy)."""
+        nq = self.scene.nq
+        return self._y[:, nq: 2 * nq].copy()
+
+    @property
+    def supplied(self) -> np.ndarray:
+        """(N,) energy supplied by the policy and damping since reset [J]."""
+        return self._y[:, -1].copy()
+
+    @property
+    def t(self) -> np.ndarray:
+        """(N,) simulated time since reset [s]."""
+        return self._k * self.ctrl_dt  # no drift from summing ctrl_dt
+
+    def _mask(self, mask) -> np.ndarray:
+        if mask is None:
+            return np.ones(self.num_envs, dtype=bool)
+        mask = np.asarray(mask)
+        if mask.shape != (self.num_envs,) or mask.dtype != bool:
+            raise ValueError(f"mask must be a bool array of shape ({self.num_envs},), got {mask.dtype} {mask.shape}")
+        return mask
+
+    def _batch(self, v, name, mask) -> np.ndarray:
+        N, nq = self.num_envs, self.scene.nq
+        arr = np.asarray(v, dtype=float)
+        if arr.shape == (nq,):
+            arr = np.broadcast_to(arr, (N, nq))
+        if arr.shape != (N, nq):
+            raise ValueError(f"{name} must have shape ({N}, {nq}) (num_envs, all arms' joints) or ({nq},), "
+                             f"got {arr.shape}")
+        bad = mask & ~np.all(np.isfinite(arr), axis=1)
+        if bad.any():
+            b = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"{name} must be finite (no NaN or inf), got {arr[b].tolist()} for env {b}")
+        return arr
+
+    def _where(self, b) -> str:
+        return f"env {b}: " if self.num_envs > 1 else ""
+
+    def _report(self, mask):
+        """Evaluate the masked envs' current states afresh: the kernel's cache and the report."""
+        kernel.report_batch(self._y, mask, self._model, self._kind, self._hdamp, self._max_dof, self.n_terms,
+                            self.n_pairs, self._buf, self._out, self.gap, self.r, self.scene_gap, self.scene_r,
+                            self.shield_torque)
+
+    def reset(self, q, dq=None, mask=None) -> None:
+        """Set the masked envs' states to (q, dq) ((N, nq) or (nq,); dq default 0), at t = 0;
+        refuse (ValueError naming the env and pair, no state changed) any with a guarded pair
+        at D - r <= 0."""
+        mask = self._mask(mask)
+        q = self._batch(q, "q", mask)
+        dq = np.zeros_like(q) if dq is None else self._batch(dq, "dq", mask)
+        nq = self.scene.nq
+        old = self._y.copy(), self._ready.copy()
+        self._y[mask, :nq], self._y[mask, nq: 2 * nq], self._y[mask, -1] = q[mask], dq[mask], 0.0
+        self._report(mask)
+        if self.n_terms:
+            gmin = np.where(mask, self.gap.min(axis=1), np.inf)
+            if not np.all(gmin > 0):
+                b = int(np.argmin(np.nan_to_num(gmin, nan=-np.inf)))
+                k = int(np.nanargmin(self.gap[b]))
+                self._y, self._ready = old
+                self._report(mask & self._ready)
+                raise ValueError(
+                    f"{self._where(b)}initial configuration is unsafe: pair {self.shield.pair_name(k)} has "
+                    f"clearance D - r = {self.gap[b, k]:.6g} m (must be > 0 for every guarded pair)")
+        self._k[mask] = 0
+        self.evaluations[mask] = 0
+        self._ready |= mask
+
+    def check_actions(self, actions, mask=None) -> np.ndarray:
+        """Validate actions: shape (N, nq) (or (nq,) for all), finite. Raises ValueError, never clips."""
+        what = "joint target q_target" if self.control == "impedance" else "policy torque"
+        return self._batch(actions, f"action ({what})", self._mask(mask))
+
+    def step(self, actions, mask=None) -> VecStepInfo:
+        """Advance the masked envs one control period each, actions (N, nq) held. If any masked
+        env cannot be stepped safely, UnsafeStepError names it and no env is advanced."""
+        mask = self._mask(mask)
+        if not self._ready[mask].all():
+            raise RuntimeError("call reset() before step() (for every env that is stepped)")
+        actions = np.ascontiguousarray(self.check_actions(actions, mask))
+        Y = self._y.copy()
+        stats, peak, status = self._stats, self._peak, self._status
+        kernel.step_batch(Y, actions, self._growth(actions), mask, self._model, self._kind, self._mode, self.culling,
+                          self._scheme, self.substeps, self.sim_dt, self.max_halvings, self.energy_tol, self._max_dof,
+                          self.n_terms, self.n_pairs, self._buf, self._stack, stats, peak, status, self._out,
+                          self.gap, self.r, self.scene_gap, self.scene_r, self.shield_torque)
+        failed = np.flatnonzero(mask & (status != kernel.OK))
+        if len(failed):
+            self._report(mask)  # the envs that did step wrote reports of states now discarded
+            b = int(failed[0])
+            k = int(np.argmin(self.gap[b])) if self.n_terms else 0
+            h = self.sim_dt / 2 ** self.max_halvings
+            raise UnsafeStepError(
+                f"{self._where(b)}t = {self.t[b]:.6f} s: no step down to {h:.3g} s keeps every guarded pair outside "
+                f"its barrier with the {self.scheme} scheme's energy check (energy_tol = {self.energy_tol:g}; closest pair "
+                f"{self.shield.pair_name(k) if self.shield else '-'} at D - r = "
+                f"{self.gap[b, k] if self.n_terms else math.nan:.3g} m); the state was not advanced")
+        self._y = Y
+        self._k[mask] += 1
+        self.evaluations[mask] += stats[mask, 3].astype(np.int64)
+        steps = np.where(mask, stats[:, 0], 0).astype(np.int64)
+        rejected = np.where(mask, stats[:, 1], 0).astype(np.int64)
+        return VecStepInfo(steps, rejected, np.where(mask, stats[:, 2], np.inf), np.where(mask[:, None], peak, 0.0))
+
+    # -- the certificate ------------------------------------------------------
+    def lyapunov(self, actions) -> np.ndarray:
+        """(N,) L = 1/2 dq^T M dq + W (+ 1/2 e^T A e in impedance mode, e = q - q_target) [J]."""
+        actions = self.check_actions(actions)
+        e = self._y[:, : self.scene.nq] - actions if self.control == "impedance" else 0.0
+        return self.kinetic + self.potential + 0.5 * np.sum(self.A * e * e, axis=-1)
+
+    def energy_bound(self, actions) -> np.ndarray:
+        """(N,) an upper bound on L, hence on every avoidance function V, over the next control
+        period with ``actions`` held from the current states (DESIGN.md 3) [J].
+
+        impedance: dL/dt = -dq^T B dq <= 0 for a fixed target, so L stays below its value now,
+        computed with the new target. torque: dL/dt = dq^T tau <= |dq| |tau| and
+        |dq| <= sqrt(2 L / lambda_min), lambda_min from ``mass_matrix_lower_bound``, so
+        sqrt(L) grows by at most ctrl_dt |tau| / sqrt(2 lambda_min). The implicit scheme
+        rejects any step that breaks this bound (with energy_tol of slack, included here), so
+        it holds for the discrete trajectory; the rk4 scheme holds it to its balance check.
+        """
+        root = np.sqrt(np.maximum(self.lyapunov(actions), 0.0)) + self.ctrl_dt * self._growth(actions)
+        bound = root * root
+        if self.scheme == "implicit":  # the kernel enforces L <= bound + energy_tol max(bound, 1) on every step
+            bound = bound + self.energy_tol * np.maximum(bound, 1.0)
+        return bound
+
+    def _growth(self, actions) -> np.ndarray:
+        """(N,) the rate bound d sqrt(L)/dt <= |tau| / sqrt(2 lambda_min) (torque mode; 0 in
+        impedance mode, where dL/dt <= 0 for a held target)."""
+        if self.control == "impedance":
+            return np.zeros(self.num_envs)
+        return np.linalg.norm(self.check_actions(actions), axis=-1) / math.sqrt(2 * self._lambda_min)
+
+
 class Simulator:
-    """One scene, one shield, one control mode, one integrator.
+    """One state of one scene, one shield, one control mode, one integrator.
 
     scene: the ``Scene``; shield: ``"apf"``, ``"spheres"``, None (or a shield object);
     control: ``"impedance"`` (action = joint target q_target [rad], (nq,)) or ``"torque"``
     (action = tau_policy [N m], (nq,)); gains A, B: ``scene.stiffness`` / ``scene.damping``
     (needed in impedance mode); ctrl_dt, sim_dt [s]: control period and integrator step
-    (ctrl_dt must be a whole multiple of sim_dt); integrator: ``"fast"`` or ``"reference"``.
+    (ctrl_dt must be a whole multiple of sim_dt; None: the scheme's default); integrator:
+    ``"implicit"`` or ``"rk4"`` (a one-env ``VecSimulator``) or ``"reference"`` (Radau on
+    the numpy implementation, rtol/atol; sim_dt unused).
     """
 
     def __init__(
@@ -87,8 +358,8 @@ class Simulator:
         shield="apf",
         control: str = "impedance",
         ctrl_dt: float = DEFAULT_CTRL_DT,
-        sim_dt: float = DEFAULT_SIM_DT,
-        integrator: str = "fast",
+        sim_dt: float | None = None,
+        integrator: str = DEFAULT_INTEGRATOR,
         rtol: float = 1e-10,
         atol: float = 1e-10,
         max_halvings: int = 16,
@@ -96,29 +367,28 @@ class Simulator:
     ):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
-        if control not in CONTROL_MODES:
-            raise ValueError(f"control must be one of {CONTROL_MODES}, got {control!r}")
         if integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
-        for name, v in (("ctrl_dt", ctrl_dt), ("sim_dt", sim_dt), ("rtol", rtol), ("atol", atol),
-                        ("energy_tol", energy_tol)):
+        sim_dt = default_sim_dt(integrator) if sim_dt is None else sim_dt
+        for name, v in (("rtol", rtol), ("atol", atol)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        substeps = ctrl_dt / sim_dt
-        if abs(substeps - round(substeps)) > 1e-9 * substeps or round(substeps) < 1:
-            raise ValueError(f"ctrl_dt ({ctrl_dt}) must be a whole multiple of sim_dt ({sim_dt})")
-        if not (isinstance(max_halvings, int) and 0 <= max_halvings <= 40):
-            raise ValueError(f"max_halvings must be an integer in [0, 40], got {max_halvings!r}")
+        self.substeps = _check_rates(control, ctrl_dt, sim_dt, max_halvings, energy_tol)
         self.scene = scene
-        self.shield = make_shield(scene, shield)
         self.control = control
         self.ctrl_dt = float(ctrl_dt)
         self.sim_dt = float(sim_dt)
-        self.substeps = int(round(substeps))
         self.integrator = integrator
         self.rtol, self.atol = float(rtol), float(atol)
         self.max_halvings = max_halvings
         self.energy_tol = float(energy_tol)
+        self._vec = None
+        if integrator in SCHEMES:
+            self._vec = VecSimulator(scene, shield, control, ctrl_dt, sim_dt, 1, max_halvings, energy_tol,
+                                     scheme=integrator)
+            self.shield = self._vec.shield
+        else:
+            self.shield = make_shield(scene, shield)
         nq = scene.nq
         if control == "impedance":
             self.A, self.B = scene.gain_vectors()
@@ -129,7 +399,14 @@ class Simulator:
         self.t = 0.0
         self._y = None
         self._terms = None
-        self.shield_evaluations = 0  # every evaluation, in accepted and rejected steps alike
+        self._reference_evaluations = 0
+
+    @property
+    def shield_evaluations(self) -> int:
+        """Shield evaluations since reset, in accepted and rejected steps alike."""
+        if self._vec is not None:
+            return int(self._vec.evaluations[0]) if self.shield is not None else 0
+        return self._reference_evaluations
 
     # -- state --------------------------------------------------------------
     @property
@@ -155,18 +432,23 @@ class Simulator:
             q = scene.initial
         q = self._vector(q, "q")
         dq = np.zeros(scene.nq) if dq is None else self._vector(dq, "dq")
-        self.shield_evaluations = 0
-        terms = self.terms(q, dq)
-        if terms.shield is not None and terms.shield.gap.size:
-            k = int(np.argmin(terms.shield.gap))
-            gap = float(terms.shield.gap[k])
-            if not gap > 0:
-                raise ValueError(
-                    f"initial configuration is unsafe: pair {self.shield.pair_name(k)} has clearance "
-                    f"D - r = {gap:.6g} m (must be > 0 for every guarded pair)"
-                )
-        self._y = np.concatenate((q, dq, [0.0]))
-        self._terms = terms
+        if self._vec is not None:
+            self._vec.reset(q, dq)
+            self._y = self._vec._y[0].copy()
+            self._terms = None
+        else:
+            self._reference_evaluations = 0
+            terms = self.terms(q, dq)
+            if terms.shield is not None and terms.shield.gap.size:
+                k = int(np.argmin(terms.shield.gap))
+                gap = float(terms.shield.gap[k])
+                if not gap > 0:
+                    raise ValueError(
+                        f"initial configuration is unsafe: pair {self.shield.pair_name(k)} has clearance "
+                        f"D - r = {gap:.6g} m (must be > 0 for every guarded pair)"
+                    )
+            self._y = np.concatenate((q, dq, [0.0]))
+            self._terms = terms
         self.t, self._k = 0.0, 0
 
     def _vector(self, v, name) -> np.ndarray:
@@ -185,9 +467,9 @@ class Simulator:
         what = "joint target q_target" if self.control == "impedance" else "policy torque"
         return self._vector(action, f"action ({what})")
 
-    # -- the closed loop ----------------------------------------------------
+    # -- the closed loop (numpy reference) -------------------------------------
     def terms(self, q, dq) -> Terms:
-        """M, C dq, the kinematics and the shield at (q, dq)."""
+        """M, C dq, the kinematics and the shield at (q, dq), by the numpy implementation."""
         kins, Ms, cor = [], [], []
         for arm, s in zip(self.scene.arms, self._slices):
             kin = forward_kinematics(arm, q[s])
@@ -197,7 +479,7 @@ class Simulator:
         shield = None
         if self.shield is not None:
             shield = self.shield.evaluate(kins)
-            self.shield_evaluations += 1
+            self._reference_evaluations += 1
         return Terms(Ms, np.concatenate(cor), kins, shield)
 
     def gravity_torque(self, terms: Terms) -> np.ndarray:
@@ -209,14 +491,20 @@ class Simulator:
         """Terms at (q, dq); at the current state (both None) the cached ones."""
         nq = self.scene.nq
         if q is None and dq is None:
-            return self._terms, self._y[:nq], self._y[nq: 2 * nq]
+            return self.current_terms, self._y[:nq], self._y[nq: 2 * nq]
         q = self._y[:nq] if q is None else np.asarray(q, dtype=float)
         dq = self._y[nq: 2 * nq] if dq is None else np.asarray(dq, dtype=float)
         return self.terms(q, dq), q, dq
 
     @property
     def current_terms(self) -> Terms:
-        """M, C dq, kinematics and the shield output at the current state (no re-evaluation)."""
+        """M, C dq, kinematics and the shield output at the current state (numpy; computed once
+        per state, on first use)."""
+        if self._terms is None:
+            nq = self.scene.nq
+            count = self._reference_evaluations
+            self._terms = self.terms(self._y[:nq], self._y[nq: 2 * nq])
+            self._reference_evaluations = count  # a report, not an integrator evaluation
         return self._terms
 
     def policy_torque(self, q, dq, action) -> np.ndarray:
@@ -239,15 +527,10 @@ class Simulator:
         return self._lyapunov(np.concatenate((q, dq)), action, terms)
 
     def energy_bound(self, action) -> float:
-        """An upper bound on L, hence on every avoidance function V, over the next control
-        period with ``action`` held from the current state (DESIGN.md 3) [J].
-
-        impedance: dL/dt = -dq^T B dq <= 0 for a fixed target, so L stays below its value now,
-        computed with the new target. torque: dL/dt = dq^T tau <= |dq| |tau| and
-        |dq| <= sqrt(2 L / lambda_min), lambda_min from ``mass_matrix_lower_bound``, so
-        sqrt(L) grows by at most ctrl_dt |tau| / sqrt(2 lambda_min).
-        """
+        """``VecSimulator.energy_bound`` at the current state [J]."""
         action = self.check_action(action)
+        if self._vec is not None:
+            return float(self._vec.energy_bound(action[None])[0])
         L = self.lyapunov(action)
         if self.control == "impedance":
             return L
@@ -276,6 +559,7 @@ class Simulator:
         return np.concatenate((dq, ddq, [power]))
 
     def rhs(self, y, action) -> tuple[np.ndarray, Terms]:
+        """(d/dt of the state y = (q, dq, supplied), Terms at y), by the numpy implementation."""
         nq = self.scene.nq
         terms = self.terms(y[:nq], y[nq: 2 * nq])
         return self._deriv(y, action, terms), terms
@@ -286,8 +570,15 @@ class Simulator:
         if self._y is None:
             raise RuntimeError("call reset() before step()")
         action = self.check_action(action)
-        if self.integrator == "fast":
-            return self._step_fast(action)
+        if self._vec is not None:
+            vec = self._vec
+            info = vec.step(action[None])
+            self._y = vec._y[0].copy()
+            self._terms = None
+            self._k += 1
+            self.t = self._k * self.ctrl_dt  # no drift from summing ctrl_dt
+            return StepInfo(int(info.steps[0]), int(info.rejected[0]), float(info.min_gap[0]),
+                            info.peak_shield_torque[0])
         return self._step_reference(action)
 
     def _safe(self, terms: Terms, y) -> bool:
@@ -297,66 +588,10 @@ class Simulator:
             return True
         return bool(terms.shield.gap.size == 0 or np.min(terms.shield.gap) > 0)
 
-    def _try_rk4(self, y, h, action, terms1):
-        """One RK4 step; returns (y_new, terms at y_new) or None if any stage is unsafe."""
-        with np.errstate(all="ignore"):  # a blown-up trial step is rejected below, not warned about
-            return self._rk4(y, h, action, terms1)
-
-    def _rk4(self, y, h, action, terms1):
-        k = [self._deriv(y, action, terms1)]
-        for c in (0.5, 0.5, 1.0):
-            y_stage = y + c * h * k[-1]
-            k_stage, t_stage = self.rhs(y_stage, action)
-            if not self._safe(t_stage, y_stage):
-                return None
-            k.append(k_stage)
-        y_new = y + (h / 6.0) * (k[0] + 2 * k[1] + 2 * k[2] + k[3])
-        nq = self.scene.nq
-        t_new = self.terms(y_new[:nq], y_new[nq: 2 * nq]) if np.all(np.isfinite(y_new)) else None
-        if t_new is None or not self._safe(t_new, y_new):
-            return None
-        # The certificate needs L - supplied to stay constant; a step that breaks that balance
-        # (an unstable or inaccurate step near a stiff barrier) is rejected like an unsafe one.
-        L_old, L_new = self._lyapunov(y, action, terms1), self._lyapunov(y_new, action, t_new)
-        drift = (L_new - L_old) - (y_new[-1] - y[-1])
-        if not abs(drift) <= self.energy_tol * max(abs(L_old), 1.0):
-            return None
-        return y_new, t_new
-
     def _shield_norms(self, terms: Terms) -> np.ndarray:
         if terms.shield is None:
             return np.zeros(len(self._slices))
         return np.array([np.linalg.norm(terms.shield.torque[s]) for s in self._slices])
-
-    def _advance(self, y, terms, h, action, depth, stats):
-        out = self._try_rk4(y, h, action, terms)
-        if out is not None:
-            stats[0] += 1
-            if out[1].shield is not None and out[1].shield.gap.size:
-                stats[2] = min(stats[2], float(np.min(out[1].shield.gap)))
-                stats[3] = np.maximum(stats[3], self._shield_norms(out[1]))
-            return out
-        stats[1] += 1
-        if depth >= self.max_halvings:
-            gap = terms.shield.gap if terms.shield is not None else np.array([np.nan])
-            k = int(np.nanargmin(gap)) if np.isfinite(gap).any() else 0
-            raise UnsafeStepError(
-                f"t = {self.t:.6f} s: no step down to {h:.3g} s keeps every guarded pair outside its barrier "
-                f"with the Lyapunov balance within energy_tol = {self.energy_tol:g} (closest pair {self.shield.pair_name(k) if self.shield else '-'} at D - r = {gap[k]:.3g} m); "
-                "the state was not advanced"
-            )
-        y, terms = self._advance(y, terms, h / 2, action, depth + 1, stats)
-        return self._advance(y, terms, h / 2, action, depth + 1, stats)
-
-    def _step_fast(self, action) -> StepInfo:
-        stats = [0, 0, math.inf, self._shield_norms(self._terms)]
-        y, terms = self._y, self._terms
-        for _ in range(self.substeps):
-            y, terms = self._advance(y, terms, self.sim_dt, action, 0, stats)
-        self._y, self._terms = y, terms
-        self._k += 1
-        self.t = self._k * self.ctrl_dt  # no drift from summing ctrl_dt
-        return StepInfo(stats[0], stats[1], stats[2], stats[3])
 
     def _step_reference(self, action) -> StepInfo:
         from scipy.integrate import solve_ivp
@@ -380,7 +615,7 @@ class Simulator:
             raise UnsafeStepError(f"t = {sol.t[-1]:.6f} s: the reference trajectory reached D - r = 0")
         if not sol.success:
             raise UnsafeStepError(f"t = {self.t:.6f} s: solve_ivp failed: {sol.message}")
-        peak = self._shield_norms(self._terms)
+        peak = self._shield_norms(self.current_terms)
         y = sol.y[:, -1]
         terms = self.terms(y[:nq], y[nq: 2 * nq])
         if not self._safe(terms, y):

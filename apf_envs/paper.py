@@ -16,7 +16,7 @@ import numpy as np
 
 from agents.pd import PDAgent
 
-from .integrate import DEFAULT_CTRL_DT, DEFAULT_SIM_DT, Simulator
+from .integrate import DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, Simulator
 from .scene import Scene, paper_scene
 from .safety import certified_floor, pair_distance
 from .shield import APFShield
@@ -30,9 +30,9 @@ def run_method(
     scene: Scene,
     shield: str | None,
     duration: float = 15.0,
-    integrator: str = "fast",
+    integrator: str = DEFAULT_INTEGRATOR,
     ctrl_dt: float = DEFAULT_CTRL_DT,
-    sim_dt: float = DEFAULT_SIM_DT,
+    sim_dt: float | None = None,
     progress=None,
 ) -> dict:
     """Simulate ``scene`` under the PD agent (impedance mode) with ``shield`` for ``duration`` s.
@@ -97,7 +97,7 @@ def run_method(
         shield=shield or "none",
         integrator=integrator,
         ctrl_dt=ctrl_dt,
-        sim_dt=sim_dt,
+        sim_dt=sim.sim_dt,
         wall_s=wall,
         integrator_steps=steps,
         rejected_steps=rejected,
@@ -229,7 +229,7 @@ def table(all_metrics: list[dict]) -> str:
             "-" if m["certificate"] is None
             else f"{m['certificate']['min_floor_m']:.2e} ({m['certificate']['min_margin_m']:.3f})",
             f"{m['lyapunov_balance_error']:.2e}",
-            f"{m['integrator']} (sim_dt {m['sim_dt']:g} s)" if m["integrator"] == "fast" else "reference (Radau)",
+            f"{m['integrator']} (sim_dt {m['sim_dt']:g} s)" if m["integrator"] != "reference" else "reference (Radau)",
             f"{m['integrator_steps']} ({m['rejected_steps']})", f"{m['wall_s']:.1f}",
         )) + " |")
     return "\n".join(lines)
@@ -353,13 +353,13 @@ def save_trajectory(scene: Scene, runs: dict, path):
     np.savez_compressed(path, **arrays)
 
 
-def reproduce(out_dir, integrator: str = "fast", duration: float = 15.0, sim_dt: float = DEFAULT_SIM_DT,
+def reproduce(out_dir, integrator: str = DEFAULT_INTEGRATOR, duration: float = 15.0, sim_dt: float | None = None,
               ctrl_dt: float = DEFAULT_CTRL_DT, check_reference: bool = True, methods=METHODS, echo=print,
               video: bool = True) -> dict:
     """Run every method, write fig3.png, fig4.png, metrics.json and trajectory.npz into ``out_dir``,
     and (``video``, with the proposed method) paper_apf.mp4, the proposed run at 1 / ctrl_dt fps.
 
-    With the fast integrator and ``check_reference``, the proposed method is also run with the
+    With a compiled scheme and ``check_reference``, the proposed method is also run with the
     reference integrator and their disagreement is reported (``metrics.json["reference_check"]``).
     """
     from ._optional import require
@@ -373,7 +373,7 @@ def reproduce(out_dir, integrator: str = "fast", duration: float = 15.0, sim_dt:
     scene = paper_scene()
     n = int(round(duration / ctrl_dt))
     jobs = [(m, integrator) for m in methods]
-    if integrator == "fast" and check_reference and "apf" in methods:
+    if integrator != "reference" and check_reference and "apf" in methods:
         jobs.append(("apf", "reference"))
     runs, refs = {}, {}
     with tqdm(total=n * len(jobs), unit="ctrl step", desc="paper scene", smoothing=0.05) as bar:
@@ -396,7 +396,7 @@ def reproduce(out_dir, integrator: str = "fast", duration: float = 15.0, sim_dt:
         written.append(write_run_video(scene, runs["apf"], out / "paper_apf.mp4"))
     echo(table(all_metrics))
     for m, c in report.get("reference_check", {}).items():
-        echo(f"\nfast vs reference ({METHOD_LABELS[m]}): final q differs by {c['final_q_max_abs_diff_rad']:.2e} rad "
+        echo(f"\n{integrator} vs reference ({METHOD_LABELS[m]}): final q differs by {c['final_q_max_abs_diff_rad']:.2e} rad "
              f"(max over the run {c['q_max_abs_diff_rad']:.2e}), minimum exact clearance by "
              f"{c['min_exact_clearance_diff_m']:.2e} m; the reference took {c['reference_wall_s']:.1f} s")
     echo("\nwrote " + ", ".join(str(p) for p in written))

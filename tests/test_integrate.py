@@ -97,6 +97,6 @@ def test_energy_bound_bounds_the_lyapunov_function_over_the_period(control):
         L0 = sim.lyapunov(action)
         sim.step(action)
         L1 = sim.lyapunov(action)
-        assert L1 <= bound * (1 + 1e-6) + 1e-9
+        assert L1 <= bound * (1 + 1e-12) + 1e-12  # the implicit scheme enforces it on every step
         if control == "torque":
             assert L0 <= bound

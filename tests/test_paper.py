@@ -22,12 +22,13 @@ def test_cli_writes_every_output(tmp_path, capsys):
         assert sum(1 for _ in reader) == 31  # one frame per control instant
     report = json.loads((out / "metrics.json").read_text())
     assert [m["method"] for m in report["methods"]] == ["apf", "spheres", "none"]
-    assert report["reference_check"]["apf"]["final_q_max_abs_diff_rad"] < 1e-6
+    # mid-swing, a first-order scheme at 10 ms is a few mrad off; at the end it is not (below)
+    assert report["reference_check"]["apf"]["final_q_max_abs_diff_rad"] < 1e-2
     traj = np.load(out / "trajectory.npz")
     assert traj["t"].shape == (31,)
     assert traj["apf/arm_1/tau"].shape == (31, 4)
     printed = capsys.readouterr().out
-    assert "| proposed (eq. 10) | arm_0 |" in printed and "fast vs reference" in printed
+    assert "| proposed (eq. 10) | arm_0 |" in printed and "implicit vs reference" in printed
 
 
 def test_cli_rejects_bad_arguments(tmp_path, capsys):
@@ -47,21 +48,29 @@ def test_paper_claims_full_run():
     assert all(a["final_err"] < 0.01 for a in proposed["arms"])
     assert all(a["min_exact"] > 0 and a["min_gap"] > 0 for a in proposed["arms"])
     assert proposed["certificate"]["holds"] and proposed["certificate"]["min_margin_m"] >= 0
-    assert proposed["lyapunov_balance_error"] < 5e-5  # measured 9.7e-6 at sim_dt = 5 ms
+    # the implicit scheme enforces the certificate's premise: with the target fixed, L never rises
+    run = run_method(scene, "apf", duration=4.0)
+    assert np.all(np.diff(run["lyapunov"]) <= 1e-6 * np.maximum(run["lyapunov"][:-1], 1.0))
+    rk4 = metrics(scene, run_method(scene, "apf", duration=4.0, integrator="rk4"))
+    assert rk4["lyapunov_balance_error"] < 5e-5  # measured 9.7e-6 at sim_dt = 5 ms (15 s)
     none = metrics(scene, run_method(scene, None, duration=6.0))
     assert none["overlap"]
 
 
-def test_fast_scheme_matches_reference_full_run():
-    """The default fast scheme reaches the reference outcome over the paper's 15 s
-    (issue target: final configuration within 1e-3 rad, minimum clearance within 5 mm)."""
-    scene = paper_scene()
-    fast = run_method(scene, "apf", duration=15.0)
-    ref = run_method(scene, "apf", duration=15.0, integrator="reference")
-    diff = compare(fast, ref)
+@pytest.fixture(scope="module")
+def reference_run():
+    return run_method(paper_scene(), "apf", duration=15.0, integrator="reference")
+
+
+@pytest.mark.parametrize("integrator", ["implicit", "rk4"])
+def test_compiled_schemes_match_reference_full_run(integrator, reference_run):
+    """Each compiled scheme at its default step reaches the reference outcome over the paper's
+    15 s (issue target: final configuration within 1e-3 rad, minimum clearance within 5 mm)."""
+    run = run_method(paper_scene(), "apf", duration=15.0, integrator=integrator)
+    diff = compare(run, reference_run)
     assert diff["final_q_max_abs_diff_rad"] < 1e-3
     assert diff["min_exact_clearance_diff_m"] < 5e-3
-    assert np.min(ref["exact"]) > 0
+    assert np.min(reference_run["exact"]) > 0 and np.min(run["exact"]) > 0
 
 
 def test_missing_extra_names_the_extra(monkeypatch, tmp_path):

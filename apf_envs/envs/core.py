@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces
 
-from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_SIM_DT, Simulator
+from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, Simulator
 from ..safety import certified_floor, pair_distance
 from ..scene import Scene, paper_scene
 from ..shield import APFShield
@@ -49,7 +49,8 @@ class EnvConfig:
     control: str = "impedance"
     shield: str | None = "apf"
     ctrl_dt: float = DEFAULT_CTRL_DT
-    sim_dt: float = DEFAULT_SIM_DT
+    sim_dt: float | None = None
+    integrator: str = DEFAULT_INTEGRATOR
     max_cycles: int = 1500
     render_mode: str | None = None
     target_range: float = math.pi
@@ -94,7 +95,9 @@ class EnvConfig:
         choice("out_of_range", OUT_OF_RANGE)
         choice("arm_termination", ARM_TERMINATION)
         choice("render_mode", RENDER_MODES + (None,))
-        for name in ("ctrl_dt", "sim_dt", "target_range", "tau_max", "success_tol", "success_vel_tol"):
+        choice("integrator", SCHEMES)
+        number("sim_dt", allow_none=True)
+        for name in ("ctrl_dt", "target_range", "tau_max", "success_tol", "success_vel_tol"):
             number(name)
         for name in ("error_weight", "effort_weight", "success_bonus", "start_margin"):
             number(name, strict=False)
@@ -147,7 +150,7 @@ class ArmsTask:
         self.scene = _resolve_scene(config)
         scene = self.scene
         self.sim = Simulator(scene, shield=config.shield, control=config.control,
-                             ctrl_dt=config.ctrl_dt, sim_dt=config.sim_dt)
+                             ctrl_dt=config.ctrl_dt, sim_dt=config.sim_dt, integrator=config.integrator)
         self.max_cycles = config.max_cycles
         self.n_arms = len(scene.arms)
         self.agents = tuple(f"arm_{i}" for i in range(self.n_arms))

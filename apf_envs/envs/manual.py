@@ -11,8 +11,9 @@ COMMON = r"""
     Several planar n-DOF revolute arms with rectangular links share a workspace with
     rectangular walls; full rigid-body dynamics ``M(q) ddq + C(q, dq) dq + g(q) = tau``
     (eq. (3) of the paper). Every control period ``ctrl_dt`` the policy's action is held
-    while the integrator (RK4 at ``sim_dt`` with safe-step rejection, ``apf_envs.integrate``)
-    applies, at every stage, exact gravity compensation, the APF shield's avoidance torque
+    while the integrator (compiled, with safe-step rejection, ``apf_envs.integrate``:
+    semi-implicit Euler with implicit damping at ``sim_dt`` = 10 ms, RK4 at 5 ms inside any
+    avoidance range; or RK4 throughout) applies, at every stage, exact gravity compensation, the APF shield's avoidance torque
     (eq. (6b), ``apf_envs.shield``) and, in impedance mode, the impedance law. No two links
     and no link and wall ever collide with the shield on: a step that would put a guarded
     pair at ``D <= r`` is retried smaller, and one that cannot be made safe raises
@@ -122,7 +123,8 @@ COMMON = r"""
     ``control``          ``"impedance"``  ``"impedance"`` (joint targets) or ``"torque"``
     ``shield``           ``"apf"``        ``"apf"`` (eq. (10)), ``"spheres"`` (Table I), ``None``
     ``ctrl_dt``          ``0.01``         control period [s]; ``render_fps = 1 / ctrl_dt``
-    ``sim_dt``           ``0.005``        integrator step [s]; ``ctrl_dt`` must be a multiple
+    ``sim_dt``           ``None``         integrator step [s] (None: 0.01 implicit, 0.005 rk4)
+    ``integrator``       ``"implicit"``   ``"implicit"`` or ``"rk4"`` (``apf_envs.integrate``)
     ``max_cycles``       ``1500``         control periods before truncation (15 s at 0.01 s)
     ``render_mode``      ``None``         ``None``, ``"human"`` or ``"rgb_array"``
     ``target_range``     ``pi``           impedance: target offset of a full action [rad]

@@ -1,0 +1,858 @@
+"""The compiled closed-loop kernel: eq. (3) under eq. (6a)/(6b), and the safe RK4 step,
+for a batch of states at once (numba).
+
+One function, :func:`_eval`, computes everything the integrator needs at one state: the
+kinematics, the mass matrix, ``C(q, dq) dq``, the shield (eq. (7) over eq. (10) pairs, or
+over sphere pairs) with its torque ``tau_avoid = -dW/dq`` of eq. (6b), the policy torque,
+``ddq``, the Lyapunov function and the guarded gaps ``D - r``. It is a transcription of the
+plain numpy implementation (``dynamics``, ``safe_distance``, ``shield``), which stays the
+reference: the tests compare the two to 1e-12 on random states, both shields, mixed DOF.
+
+Broadphase culling (exact): a pair whose centres are at least ``bound + rho`` apart, with
+``bound`` the proven upper bound on its ``r`` (``safe_distance_bound``; for sphere pairs of a
+link pair, the bounding radii of the two covers), has ``V = 0``, zero gradient and
+``D - r >= rho > 0``, so skipping it changes no torque, no potential and no safety decision.
+
+:func:`step_batch` advances every state of a batch by one control period with the
+rejection rules of ``integrate`` (a step any stage of which leaves ``D > r`` for some
+guarded pair, yields a non-finite state or breaks the Lyapunov balance by more than
+``energy_tol`` is rejected and retried as two half steps), running the batch over threads
+when it is large.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .safe_distance import safe_distance_bound
+from .scene import Scene
+from .shield import APFShield, SphereShield
+
+# Shield kinds and control modes as the kernel sees them.
+NO_SHIELD, APF, SPHERES = 0, 1, 2
+IMPEDANCE, TORQUE = 0, 1
+RK4, IMPLICIT = 0, 1
+# Status codes of one environment's control period.
+OK, UNSAFE = 0, 1
+# Batches at least this large run over threads (prange); smaller ones run serially.
+PARALLEL_MIN_BATCH = 16
+
+
+@njit(cache=True)
+def _kinematics(q, arm_start, bases, lengths, ox, oy, cx, cy, phi, ux, uy):
+    """phi_j = q_1 + ... + q_j; o_j = o_{j-1} + l_j u_j; p_j = o_{j-1} + l_j u_j / 2
+    (``dynamics.forward_kinematics``). ox, oy: the start point (joint) of every link."""
+    for i in range(arm_start.shape[0] - 1):
+        x, y, ang = bases[i, 0], bases[i, 1], 0.0
+        for j in range(arm_start[i], arm_start[i + 1]):
+            ang += q[j]
+            c, s = math.cos(ang), math.sin(ang)
+            ox[j], oy[j] = x, y
+            cx[j] = x + 0.5 * lengths[j] * c
+            cy[j] = y + 0.5 * lengths[j] * s
+            x += lengths[j] * c
+            y += lengths[j] * s
+            phi[j], ux[j], uy[j] = ang, c, s
+
+
+@njit(cache=True)
+def _pow(x, p):
+    """x ** p, by repeated squaring when p is a small whole number (eq. (10) with delta = 8)."""
+    if p == math.floor(p) and 0.0 < p <= 64.0:
+        n = int(p)
+        out = 1.0
+        while n:
+            if n & 1:
+                out *= x
+            x *= x
+            n >>= 1
+        return out
+    return x ** p
+
+
+@njit(cache=True)
+def _safe_distance(pax, pay, cA, sA, la, wa, pbx, pby, cB, sB, lb, wb, eps, delta):
+    """r of eq. (10) alone (``safe_distance.safe_distance``, one pair)."""
+    e2 = eps * eps
+    dx = pbx - pax
+    dy = pby - pay
+    c = cA * cB + sA * sB
+    sn = sA * cB - cA * sB
+    sc = math.sqrt(e2 + c * c)
+    ss = math.sqrt(e2 + sn * sn)
+    D = math.hypot(dx, dy)
+    if D > 0.0:
+        ux, uy = dx / D, dy / D
+    else:
+        ux, uy = 1.0, 0.0
+    x = _varrho_only(0.5 * (la + lb * sc + wb * ss), 0.5 * (wa + lb * ss + wb * sc), ux * cA + uy * sA,
+                     uy * cA - ux * sA, eps, e2)
+    y = _varrho_only(0.5 * (lb + la * sc + wa * ss), 0.5 * (wb + la * ss + wa * sc), ux * cB + uy * sB,
+                     uy * cB - ux * sB, eps, e2)
+    m = min(x, y)
+    M = max(x, y)
+    return m * (2.0 / (1.0 + _pow(m / M, delta))) ** (1.0 / delta), D
+
+
+@njit(cache=True)
+def _varrho_only(beta, gamma, ca, sa, eps, e2):
+    u = gamma * ca + beta * sa
+    v = gamma * ca - beta * sa
+    zeta = math.sqrt(e2 + u * u)
+    eta = math.sqrt(e2 + v * v)
+    return 2.0 * beta * gamma / (u * u / (zeta + eps) + v * v / (eta + eps))
+
+
+@njit(cache=True)
+def _varrho(beta, gamma, ca, sa, eps, e2):
+    """Eq. (9a)-(9c) and d/dbeta, d/dgamma, d/da (``safe_distance._varrho``)."""
+    u = gamma * ca + beta * sa
+    v = gamma * ca - beta * sa
+    zeta = math.sqrt(e2 + u * u)
+    eta = math.sqrt(e2 + v * v)
+    den = u * u / (zeta + eps) + v * v / (eta + eps)
+    rho = 2.0 * beta * gamma / den
+    ku = u / zeta
+    kv = v / eta
+    kd = ku - kv
+    ks = ku + kv
+    inv = 1.0 / den
+    d_beta = (2.0 * gamma - rho * sa * kd) * inv
+    d_gamma = (2.0 * beta - rho * ca * ks) * inv
+    d_a = -rho * (beta * ca * kd - gamma * sa * ks) * inv
+    return rho, d_beta, d_gamma, d_a
+
+
+@njit(cache=True)
+def _safe_distance_grad(pax, pay, cA, sA, la, wa, pbx, pby, cB, sB, lb, wb, eps, delta):
+    """r of eq. (10) (eqs. (8)-(10)) and dr/dp_b (= -dr/dp_a), dr/dphi_a, dr/dphi_b
+    (``safe_distance._core`` with grad, one pair)."""
+    e2 = eps * eps
+    dx = pbx - pax
+    dy = pby - pay
+    c = cA * cB + sA * sB
+    sn = sA * cB - cA * sB
+    sc = math.sqrt(e2 + c * c)
+    ss = math.sqrt(e2 + sn * sn)
+    beta_a = 0.5 * (la + lb * sc + wb * ss)
+    gamma_a = 0.5 * (wa + lb * ss + wb * sc)
+    beta_b = 0.5 * (lb + la * sc + wa * ss)
+    gamma_b = 0.5 * (wb + la * ss + wa * sc)
+    D = math.hypot(dx, dy)
+    if D > 0.0:
+        ux, uy = dx / D, dy / D
+    else:
+        ux, uy = 1.0, 0.0
+    ca_a = ux * cA + uy * sA
+    sa_a = uy * cA - ux * sA
+    ca_b = ux * cB + uy * sB
+    sa_b = uy * cB - ux * sB
+    x, dx_beta, dx_gamma, dx_a = _varrho(beta_a, gamma_a, ca_a, sa_a, eps, e2)
+    y, dy_beta, dy_gamma, dy_a = _varrho(beta_b, gamma_b, ca_b, sa_b, eps, e2)
+    m = min(x, y)
+    M = max(x, y)
+    r = m * (2.0 / (1.0 + _pow(m / M, delta))) ** (1.0 / delta)
+    wx = 0.5 * _pow(r / x, delta + 1.0)
+    wy = 0.5 * _pow(r / y, delta + 1.0)
+    cs = 0.5 * c * sn
+    isc = cs / sc
+    iss = cs / ss
+    dbeta_a = wb * iss - lb * isc
+    dgamma_a = lb * iss - wb * isc
+    dbeta_b = wa * iss - la * isc
+    dgamma_b = la * iss - wa * isc
+    dr_ddphi = wx * (dx_beta * dbeta_a + dx_gamma * dgamma_a) + wy * (dy_beta * dbeta_b + dy_gamma * dgamma_b)
+    ta = wx * dx_a
+    tb = wy * dy_a
+    dr_dpsi = ta + tb
+    k = dr_dpsi / max(D * D, 1e-300)
+    return r, D, -dy * k, dx * k, dr_ddphi - ta, -dr_ddphi - tb
+
+
+@njit(cache=True)
+def _potential(D, r, rho):
+    """Eq. (7): V, dV/dD, dV/dr (``shield.avoidance_potential``)."""
+    x = D * D
+    R = r + rho
+    den = x - r * r
+    f = min(0.0, (x - R * R) / den)
+    two_f_over_den = 2.0 * f / den
+    return f * f, two_f_over_den * (R * R - r * r) / den * 2.0 * D, two_f_over_den * (-2.0 * R + 2.0 * r * f)
+
+
+@njit(cache=True)
+def _point_rectangle(px, py, ocx, ocy, oc, os, olen, owid):
+    """Exact signed distance from a point to a rectangle and its gradient
+    (``safety.point_rectangle_distance``)."""
+    rx, ry = px - ocx, py - ocy
+    q1 = rx * oc + ry * os
+    q2 = -rx * os + ry * oc
+    d1 = abs(q1) - 0.5 * olen
+    d2 = abs(q2) - 0.5 * owid
+    o1 = max(d1, 0.0)
+    o2 = max(d2, 0.0)
+    outside = math.hypot(o1, o2)
+    dist = outside + min(max(d1, d2), 0.0)
+    s1 = 1.0 if q1 >= 0.0 else -1.0
+    s2 = 1.0 if q2 >= 0.0 else -1.0
+    if outside > 0.0:
+        g1, g2 = o1 / outside * s1, o2 / outside * s2
+    elif d1 >= d2:
+        g1, g2 = s1, 0.0
+    else:
+        g1, g2 = 0.0, s2
+    return dist, g1 * oc - g2 * os, g1 * os + g2 * oc
+
+
+@njit(cache=True)
+def _body(k, nq, cx, cy, ux, uy, obs):
+    """Centre, axis and (length, width) of body k: link k < nq, else obstacle k - nq."""
+    if k < nq:
+        return cx[k], cy[k], ux[k], uy[k]
+    o = k - nq
+    return obs[o, 0], obs[o, 1], obs[o, 2], obs[o, 3]
+
+
+@njit(cache=True)
+def _apf(nq, cx, cy, phi, ux, uy, sizes, obs, pairs, bound, rho, eps, delta, cull, fx, fy, mz, gap, rr):
+    """Eq. (6b) summed over eq. (10) pairs: accumulates link forces and moments (fx, fy, mz)
+    and returns (W, min D - r over evaluated pairs, number of active pairs). gap, rr: filled
+    for evaluated pairs (NaN for culled ones)."""
+    W, gmin, active = 0.0, math.inf, 0
+    for p in range(pairs.shape[0]):
+        a, b = pairs[p, 0], pairs[p, 1]
+        pax, pay, cA, sA = cx[a], cy[a], ux[a], uy[a]
+        pbx, pby, cB, sB = _body(b, nq, cx, cy, ux, uy, obs)
+        if cull:
+            ddx, ddy = pbx - pax, pby - pay
+            lim = bound[p] + rho
+            if ddx * ddx + ddy * ddy >= lim * lim:
+                gap[p] = math.nan
+                rr[p] = math.nan
+                continue
+        r, D, gbx, gby, dphia, dphib = _safe_distance_grad(
+            pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[b, 0], sizes[b, 1], eps, delta)
+        gap[p] = D - r
+        rr[p] = r
+        gmin = min(gmin, D - r) if D - r == D - r else -math.inf  # NaN: unsafe
+        V, dV_dD, dV_dr = _potential(D, r, rho)
+        if not V > 0.0:
+            if V != 0.0:
+                gmin = -math.inf
+            continue
+        active += 1
+        W += V
+        Dm = max(D, 1e-300)
+        nx, ny = (pbx - pax) / Dm, (pby - pay) / Dm
+        # force = -dV/dp: dV/dp_b = dV/dD n + dV/dr dr/dp_b, dV/dp_a = -dV/dD n - dV/dr dr/dp_b
+        Fbx = -(dV_dD * nx + dV_dr * gbx)
+        Fby = -(dV_dD * ny + dV_dr * gby)
+        fx[a] -= Fbx
+        fy[a] -= Fby
+        mz[a] -= dV_dr * dphia
+        if b < nq:
+            fx[b] += Fbx
+            fy[b] += Fby
+            mz[b] -= dV_dr * dphib
+    return W, gmin, active
+
+
+@njit(cache=True)
+def _spheres(nq, cx, cy, ux, uy, obs, s_link, s_off, s_rad, lp, lp_start, lp_reach, ss, so, so_reach, rho, cull,
+             fx, fy, mz, gap, rr):
+    """The sphere shield (``shield.SphereShield.evaluate``): eq. (7) over sphere pairs (r = r_a +
+    r_b) grouped by link pair (lp, lp_start), and sphere-obstacle pairs (so: sphere, obstacle)
+    with the exact point-rectangle distance. lp_reach: per link pair, a bound on every sphere
+    pair's r plus the centre offsets (culling); so_reach: per sphere-obstacle pair, r plus the
+    obstacle's half diagonal. Returns (W, min gap, active) like ``_apf``."""
+    W, gmin, active = 0.0, math.inf, 0
+    n_ss = ss.shape[0]
+    for k in range(lp.shape[0]):
+        la, lb = lp[k, 0], lp[k, 1]
+        if cull:
+            ddx, ddy = cx[lb] - cx[la], cy[lb] - cy[la]
+            lim = lp_reach[k] + rho
+            if ddx * ddx + ddy * ddy >= lim * lim:
+                for p in range(lp_start[k], lp_start[k + 1]):
+                    gap[p] = math.nan
+                    rr[p] = math.nan
+                continue
+        for p in range(lp_start[k], lp_start[k + 1]):
+            sa, sb = ss[p, 0], ss[p, 1]
+            ax = cx[la] + s_off[sa] * ux[la]
+            ay = cy[la] + s_off[sa] * uy[la]
+            bx = cx[lb] + s_off[sb] * ux[lb]
+            by = cy[lb] + s_off[sb] * uy[lb]
+            dx, dy = bx - ax, by - ay
+            D = math.sqrt(dx * dx + dy * dy)
+            r = s_rad[sa] + s_rad[sb]
+            gap[p] = D - r
+            rr[p] = r
+            gmin = min(gmin, D - r) if D - r == D - r else -math.inf
+            if cull and D >= r + rho:
+                continue
+            V, dV_dD, _ = _potential(D, r, rho)
+            if not V > 0.0:
+                if V != 0.0:
+                    gmin = -math.inf
+                continue
+            active += 1
+            W += V
+            Dm = max(D, 1e-300)
+            gx, gy = dV_dD * dx / Dm, dV_dD * dy / Dm  # dV/dc_b; force on a is +g, on b is -g
+            fx[la] += gx
+            fy[la] += gy
+            mz[la] += s_off[sa] * (ux[la] * gy - uy[la] * gx)
+            fx[lb] -= gx
+            fy[lb] -= gy
+            mz[lb] -= s_off[sb] * (ux[lb] * gy - uy[lb] * gx)
+    for k in range(so.shape[0]):
+        s, o = so[k, 0], so[k, 1]
+        l = s_link[s]
+        px = cx[l] + s_off[s] * ux[l]
+        py = cy[l] + s_off[s] * uy[l]
+        p = n_ss + k
+        if cull:
+            ddx, ddy = px - obs[o, 0], py - obs[o, 1]
+            lim = so_reach[k] + rho
+            if ddx * ddx + ddy * ddy >= lim * lim:
+                gap[p] = math.nan
+                rr[p] = math.nan
+                continue
+        D, gx, gy = _point_rectangle(px, py, obs[o, 0], obs[o, 1], obs[o, 2], obs[o, 3], obs[o, 4], obs[o, 5])
+        r = s_rad[s]
+        gap[p] = D - r
+        rr[p] = r
+        gmin = min(gmin, D - r) if D - r == D - r else -math.inf
+        V, dV_dD, _ = _potential(D, r, rho)
+        if not V > 0.0:
+            if V != 0.0:
+                gmin = -math.inf
+            continue
+        active += 1
+        W += V
+        Fx, Fy = -dV_dD * gx, -dV_dD * gy
+        fx[l] += Fx
+        fy[l] += Fy
+        mz[l] += s_off[s] * (ux[l] * Fy - uy[l] * Fx)
+    return W, gmin, active
+
+
+@njit(cache=True)
+def _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, out):
+    """tau_m = sum_{j >= m} (p_j - o_m) x F_j + T_j over one arm's links [lo, hi)
+    (``dynamics.wrench_to_torque``)."""
+    for m in range(lo, hi):
+        t = 0.0
+        for j in range(m, hi):
+            t += (cx[j] - ox[m]) * fy[j] - (cy[j] - oy[m]) * fx[j] + mz[j]
+        out[m] = t
+
+
+@njit(cache=True)
+def _state_terms(y, model, shield_kind, cull, hdamp, ws, tau_sh, gap, rr):
+    """Everything at state y = (q, dq, supplied) that does not depend on the action: the
+    kinematics; the shield's tau_avoid (tau_sh, (nq,)) with its gaps and r (gap, rr; NaN where
+    culled); rhs_state = tau_avoid - C(q, dq) dq; and the Cholesky factor of M + hdamp B (in
+    the workspace). Returns (KE = 1/2 dq^T M dq, W, min gap over evaluated terms, active terms).
+    """
+    (arm_start, bases, lengths, sizes, masses, inertias, A, B, obs, pairs, bound, s_link, s_off, s_rad, lp,
+     lp_start, lp_reach, ss, so, so_reach, rho, eps, delta) = model
+    nq = lengths.shape[0]
+    ox, oy, cx, cy, phi, ux, uy, fx, fy, mz, rhs, Lf = ws
+    _kinematics(y[:nq], arm_start, bases, lengths, ox, oy, cx, cy, phi, ux, uy)
+    fx[:] = 0.0
+    fy[:] = 0.0
+    mz[:] = 0.0
+    W, gmin, active = 0.0, math.inf, 0
+    if shield_kind == APF:
+        W, gmin, active = _apf(nq, cx, cy, phi, ux, uy, sizes, obs, pairs, bound, rho, eps, delta, cull,
+                               fx, fy, mz, gap, rr)
+    elif shield_kind == SPHERES:
+        W, gmin, active = _spheres(nq, cx, cy, ux, uy, obs, s_link, s_off, s_rad, lp, lp_start, lp_reach, ss, so,
+                                   so_reach, rho, cull, fx, fy, mz, gap, rr)
+    n_arms = arm_start.shape[0] - 1
+    for i in range(n_arms):
+        _wrench(arm_start[i], arm_start[i + 1], ox, oy, cx, cy, fx, fy, mz, tau_sh)
+    # C(q, dq) dq = sum_j m_j J_j^T a_j with a_j the centre accelerations at ddq = 0
+    # (``dynamics._centre_accelerations``); here as forces -m_j a_j. Arm i's block of M (+ hdamp
+    # B) and then its Cholesky factor live in rows lo..hi of Lf.
+    ke = 0.0
+    for i in range(n_arms):
+        lo, hi = arm_start[i], arm_start[i + 1]
+        om, ax, ay = 0.0, 0.0, 0.0
+        for j in range(lo, hi):
+            om += y[nq + j]
+            w2 = om * om * lengths[j]
+            sx, sy = -w2 * ux[j], -w2 * uy[j]
+            fx[j] = -masses[j] * (ax + 0.5 * sx)
+            fy[j] = -masses[j] * (ay + 0.5 * sy)
+            ax += sx
+            ay += sy
+        mz[lo:hi] = 0.0
+        _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, rhs)
+        for j in range(lo, hi):
+            rhs[j] += tau_sh[j]
+        n = hi - lo
+        # M = sum_j m_j J_j^T J_j + I_j G_j^T G_j: M_mk = sum_{j >= max(m, k)} m_j (p_j - o_m).(p_j - o_k) + I_j
+        for m in range(n):
+            for k in range(m, n):
+                t = 0.0
+                for j in range(lo + k, hi):
+                    t += masses[j] * ((cx[j] - ox[lo + m]) * (cx[j] - ox[lo + k])
+                                      + (cy[j] - oy[lo + m]) * (cy[j] - oy[lo + k])) + inertias[j]
+                Lf[lo + m, k] = t
+                Lf[lo + k, m] = t
+        for m in range(n):
+            for k in range(n):
+                ke += 0.5 * y[nq + lo + m] * Lf[lo + m, k] * y[nq + lo + k]
+        if hdamp > 0.0:
+            for m in range(n):
+                Lf[lo + m, m] += hdamp * B[lo + m]
+        for m in range(n):  # Cholesky, in place (lower triangle)
+            t = Lf[lo + m, m]
+            for k in range(m):
+                t -= Lf[lo + m, k] * Lf[lo + m, k]
+            d = math.sqrt(t)
+            Lf[lo + m, m] = d
+            for r in range(m + 1, n):
+                t = Lf[lo + r, m]
+                for k in range(m):
+                    t -= Lf[lo + r, k] * Lf[lo + m, k]
+                Lf[lo + r, m] = t / d
+    return ke, W, gmin, active
+
+
+@njit(cache=True)
+def _accel(y, act, model, mode, ws, ddq):
+    """ddq = (M + hdamp B)^-1 (rhs_state + tau_policy) with the factor ``_state_terms`` left in
+    the workspace; tau_policy = -A (q - act) - B dq (impedance) or act (torque). Returns
+    (power, PE): power = d(supplied)/dt = dq^T (tau_policy + A e) (impedance; = -dq^T B dq) or
+    dq^T tau_policy (torque); PE = 1/2 e^T A e (impedance) or 0."""
+    arm_start, A, B = model[0], model[6], model[7]
+    nq = arm_start[-1]
+    rhs, Lf = ws[10], ws[11]
+    power, pe = 0.0, 0.0
+    for j in range(nq):
+        qj, dqj = y[j], y[nq + j]
+        if mode == IMPEDANCE:
+            e = qj - act[j]
+            pol = -A[j] * e - B[j] * dqj
+            power += dqj * (pol + A[j] * e)
+            pe += 0.5 * A[j] * e * e
+        else:
+            pol = act[j]
+            power += dqj * pol
+        ddq[j] = rhs[j] + pol
+    for i in range(arm_start.shape[0] - 1):
+        lo, hi = arm_start[i], arm_start[i + 1]
+        n = hi - lo
+        for m in range(n):
+            t = ddq[lo + m]
+            for k in range(m):
+                t -= Lf[lo + m, k] * ddq[lo + k]
+            ddq[lo + m] = t / Lf[lo + m, m]
+        for m in range(n - 1, -1, -1):
+            t = ddq[lo + m]
+            for k in range(m + 1, n):
+                t -= Lf[lo + k, m] * ddq[lo + k]
+            ddq[lo + m] = t / Lf[lo + m, m]
+    return power, pe
+
+
+@njit(cache=True)
+def _eval(y, act, model, shield_kind, mode, cull, hdamp, ws, ddq, tau_sh, gap, rr):
+    """Everything at state y = (q, dq, supplied) under action act: fills ddq (nq,), tau_sh
+    (nq,) (tau_avoid), gap, rr (the shield's terms); returns (L, power, min gap, KE, W, active).
+
+    L = 1/2 dq^T M dq + W (+ 1/2 e^T A e, impedance); power = d(supplied)/dt (see ``_accel``).
+    Gravity compensation is exact (eq. (6a) with g cancels eq. (3)'s g), so
+    M ddq = tau_avoid + tau_policy - C dq. With hdamp = h > 0, ddq = (M + h B)^-1 (tau_avoid +
+    tau_policy - C dq) instead: the velocity increment / h of a step that treats the damping
+    -B dq implicitly.
+    """
+    ke, W, gmin, active = _state_terms(y, model, shield_kind, cull, hdamp, ws, tau_sh, gap, rr)
+    power, pe = _accel(y, act, model, mode, ws, ddq)
+    return ke + W + pe, power, gmin, ke, W, active
+
+
+@njit(cache=True)
+def _all_finite(v):
+    for x in v:
+        if not math.isfinite(x):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _arm_norms(tau, arm_start, out):
+    for i in range(arm_start.shape[0] - 1):
+        s = 0.0
+        for j in range(arm_start[i], arm_start[i + 1]):
+            s += tau[j] * tau[j]
+        out[i] = max(out[i], math.sqrt(s))
+
+
+# One env's scratch row: a header (cache of the current state's terms), then the views of
+# ``_carve``. The cache lets a period start from the terms the previous period ended with.
+_HEAD = 8  # [valid, hdamp, KE, W, min gap, active, -, -]
+
+
+def scratch_size(nq: int, max_dof: int, n_gap: int) -> int:
+    """Length of one env's float scratch row (see ``_carve``)."""
+    ny = 2 * nq + 1
+    return _HEAD + 13 * nq + nq * max_dof + 2 * max(n_gap, 1) + 8 * ny
+
+
+@njit(cache=True)
+def _carve(buf, nq, max_dof, n_gap):
+    """Views into one env's scratch row: the workspace of ``_state_terms`` (ox, oy, cx, cy, phi,
+    ux, uy, fx, fy, mz, rhs_state, the per-arm factors Lf), gap, r, tau, ddq, and the
+    integrator's stage vectors k1..k4, ys, yn, cur, kn (no allocation inside the threads)."""
+    ny = 2 * nq + 1
+    g = max(n_gap, 1)
+    v = _HEAD
+    o = v + 13 * nq
+    Lf = buf[o:o + nq * max_dof].reshape((nq, max_dof))
+    o += nq * max_dof
+    gap = buf[o:o + g]
+    rr = buf[o + g:o + 2 * g]
+    o += 2 * g
+    ws = (buf[v:v + nq], buf[v + nq:v + 2 * nq], buf[v + 2 * nq:v + 3 * nq], buf[v + 3 * nq:v + 4 * nq],
+          buf[v + 4 * nq:v + 5 * nq], buf[v + 5 * nq:v + 6 * nq], buf[v + 6 * nq:v + 7 * nq],
+          buf[v + 7 * nq:v + 8 * nq], buf[v + 8 * nq:v + 9 * nq], buf[v + 9 * nq:v + 10 * nq],
+          buf[v + 10 * nq:v + 11 * nq], Lf)
+    return (ws, gap, rr, buf[v + 11 * nq:v + 12 * nq], buf[v + 12 * nq:v + 13 * nq], buf[o:o + ny],
+            buf[o + ny:o + 2 * ny], buf[o + 2 * ny:o + 3 * ny], buf[o + 3 * ny:o + 4 * ny],
+            buf[o + 4 * ny:o + 5 * ny], buf[o + 5 * ny:o + 6 * ny], buf[o + 6 * ny:o + 7 * ny],
+            buf[o + 7 * ny:o + 8 * ny])
+
+
+@njit(cache=True)
+def _fill_report(model, shield_kind, n_gap, n_pairs, buf, ws, gap, rr, tau, OUT, GAP, RR, SGAP, SR, TAU):
+    """The report of the state whose terms are in the scratch row: tau_avoid, KE, W, active,
+    and every term's gap and r exactly (culled entries recomputed, r alone), plus the eq. (10)
+    gap and r of every scene pair whatever shield acts."""
+    (arm_start, bases, lengths, sizes, masses, inertias, A, B, obs, pairs, bound, s_link, s_off, s_rad, lp,
+     lp_start, lp_reach, ss, so, so_reach, rho, eps, delta) = model
+    nq = lengths.shape[0]
+    cx, cy, ux, uy = ws[2], ws[3], ws[5], ws[6]
+    TAU[:] = tau
+    OUT[0], OUT[1], OUT[2] = buf[2], buf[3], buf[5]
+    if shield_kind == SPHERES:
+        n_ss = ss.shape[0]
+        for k in range(lp.shape[0]):
+            la, lb = lp[k, 0], lp[k, 1]
+            for p in range(lp_start[k], lp_start[k + 1]):
+                if gap[p] == gap[p]:
+                    continue
+                sa, sb = ss[p, 0], ss[p, 1]
+                ax = cx[la] + s_off[sa] * ux[la]  # as in _spheres, to the last bit
+                ay = cy[la] + s_off[sa] * uy[la]
+                dx = cx[lb] + s_off[sb] * ux[lb] - ax
+                dy = cy[lb] + s_off[sb] * uy[lb] - ay
+                rr[p] = s_rad[sa] + s_rad[sb]
+                gap[p] = math.sqrt(dx * dx + dy * dy) - rr[p]
+        for k in range(so.shape[0]):
+            p = n_ss + k
+            if gap[p] == gap[p]:
+                continue
+            s, o = so[k, 0], so[k, 1]
+            l = s_link[s]
+            D, _, _ = _point_rectangle(cx[l] + s_off[s] * ux[l], cy[l] + s_off[s] * uy[l], obs[o, 0], obs[o, 1],
+                                       obs[o, 2], obs[o, 3], obs[o, 4], obs[o, 5])
+            rr[p] = s_rad[s]
+            gap[p] = D - rr[p]
+    for p in range(n_pairs):
+        if shield_kind == APF and gap[p] == gap[p]:
+            SGAP[p], SR[p] = gap[p], rr[p]
+            continue
+        a, b = pairs[p, 0], pairs[p, 1]
+        pbx, pby, cB, sB = _body(b, nq, cx, cy, ux, uy, obs)
+        r, D = _safe_distance(cx[a], cy[a], ux[a], uy[a], sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[b, 0],
+                              sizes[b, 1], eps, delta)
+        SGAP[p], SR[p] = D - r, r
+    if shield_kind == APF:
+        GAP[:] = SGAP
+        RR[:] = SR
+    else:
+        GAP[:] = gap[:n_gap]
+        RR[:] = rr[:n_gap]
+
+
+@njit(cache=True)
+def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings, energy_tol,
+            max_dof, n_gap, buf, stack, stats, peak):
+    """One control period with the action held, for one state y (modified in place only when
+    the whole period succeeds). Returns OK, or UNSAFE with y untouched.
+
+    scheme RK4: classical RK4 at sim_dt; a step is rejected when a stage or its end state is
+    non-finite or has a guarded pair at D - r <= 0, or when |(L_new - L_old) - (supplied_new
+    - supplied_old)| > energy_tol max(|L_old|, 1).
+
+    scheme IMPLICIT: while no shield term is inside its range (W = 0 at the step's start),
+    semi-implicit Euler with the damping implicit, dq+ = dq + h (M + h B)^-1 (tau_avoid +
+    tau_policy - C dq), q+ = q + h dq+ (one evaluation per step); inside a range (W > 0, where
+    the barrier's curvature would make a first-order step gain energy) RK4 at sim_dt / 2 with
+    the RK4 checks. Every step, either kind, is also rejected when L rises above the
+    certificate's bound for the period: L_cap(t) = (sqrt(L_0) + t growth)^2, L_0 the L at the
+    period's start (with the new action), growth = |tau| / sqrt(2 lambda_min) in torque mode
+    and 0 in impedance mode (dL/dt <= 0), up to energy_tol max(L_cap, 1).
+
+    A rejected step is retried as two half steps, down to sim_dt / 2**max_halvings.
+    stats: [accepted, rejected, min gap of accepted end states, evaluations]; peak: per-arm max
+    ||tau_avoid|| at the start and at accepted end states. The scratch row's header caches the
+    final state's terms (and the damping factor they were built with) for the next period.
+    """
+    arm_start = model[0]
+    nq = arm_start[-1]
+    ny = y.shape[0]
+    ws, gap, rr, tau, dd, k1, k2, k3, k4, ys, yn, cur, kn = _carve(buf, nq, max_dof, n_gap)
+    cur[:] = y
+    implicit = scheme == IMPLICIT
+    valid = buf[0] == 1.0
+    buf[0] = 0.0
+    if valid:
+        h_k1, ke, W_cur = buf[1], buf[2], buf[3]
+    else:
+        h_k1 = sim_dt if implicit else 0.0
+        ke, W_cur, _, _ = _state_terms(cur, model, shield_kind, cull, h_k1, ws, tau, gap, rr)
+        stats[3] += 1
+    power, pe = _accel(cur, act, model, mode, ws, dd)
+    L = ke + W_cur + pe
+    L0 = max(L, 0.0)
+    elapsed = 0.0
+    k1[:nq] = cur[nq:2 * nq]
+    k1[nq:2 * nq] = dd
+    k1[-1] = power
+    _arm_norms(tau, arm_start, peak)
+    stack[:substeps] = 0
+    top = substeps
+    ke_n, W_n, gm, act_n, Ln, pw = 0.0, 0.0, math.inf, 0, 0.0, 0.0
+    while top > 0:
+        top -= 1
+        depth = stack[top]
+        h = sim_dt / 2.0 ** depth
+        rk4 = not implicit or W_cur > 0.0
+        if implicit and rk4 and depth == 0:  # inside a shell: finer steps, not a rejection
+            stack[top] = 1
+            stack[top + 1] = 1
+            top += 2
+            continue
+        need = 0.0 if rk4 else h
+        if h_k1 != need:  # the cached derivative was built for another damping factor
+            _state_terms(cur, model, shield_kind, cull, need, ws, tau, gap, rr)
+            _accel(cur, act, model, mode, ws, dd)
+            stats[3] += 1
+            k1[nq:2 * nq] = dd
+            h_k1 = need
+        ok = True
+        if not rk4:
+            for t in range(nq):
+                yn[nq + t] = cur[nq + t] + h * k1[nq + t]
+                yn[t] = cur[t] + h * yn[nq + t]
+            yn[-1] = cur[-1]
+            ok = _all_finite(yn)
+            if ok:
+                ke_n, W_n, gm, act_n = _state_terms(yn, model, shield_kind, cull, h, ws, tau, gap, rr)
+                pw, pe = _accel(yn, act, model, mode, ws, dd)
+                stats[3] += 1
+                Ln = ke_n + W_n + pe
+                yn[-1] = cur[-1] + h * pw
+                ok = gm > 0.0
+        else:
+            for stage in range(3):
+                c = 0.5 if stage < 2 else 1.0
+                kprev = k1 if stage == 0 else (k2 if stage == 1 else k3)
+                for t in range(ny):
+                    ys[t] = cur[t] + c * h * kprev[t]
+                _, _, gs, _ = _state_terms(ys, model, shield_kind, cull, 0.0, ws, tau, gap, rr)
+                pws, _ = _accel(ys, act, model, mode, ws, dd)
+                stats[3] += 1
+                kk = k2 if stage == 0 else (k3 if stage == 1 else k4)
+                kk[:nq] = ys[nq:2 * nq]
+                kk[nq:2 * nq] = dd
+                kk[-1] = pws
+                if not (_all_finite(ys) and gs > 0.0):
+                    ok = False
+                    break
+            if ok:
+                for t in range(ny):
+                    yn[t] = cur[t] + (h / 6.0) * (k1[t] + 2.0 * k2[t] + 2.0 * k3[t] + k4[t])
+                ok = _all_finite(yn)
+            if ok:
+                ke_n, W_n, gm, act_n = _state_terms(yn, model, shield_kind, cull, 0.0, ws, tau, gap, rr)
+                pw, pe = _accel(yn, act, model, mode, ws, dd)
+                stats[3] += 1
+                Ln = ke_n + W_n + pe
+                drift = (Ln - L) - (yn[-1] - cur[-1])
+                ok = gm > 0.0 and abs(drift) <= energy_tol * max(abs(L), 1.0)
+        if ok and implicit:
+            root = math.sqrt(L0) + (elapsed + h) * growth
+            cap = root * root
+            ok = Ln <= cap + energy_tol * max(cap, 1.0)
+        if ok:
+            stats[0] += 1
+            stats[2] = min(stats[2], gm)
+            _arm_norms(tau, arm_start, peak)
+            cur[:] = yn
+            L = Ln
+            W_cur = W_n
+            elapsed += h
+            h_k1 = 0.0 if rk4 else h
+            k1[:nq] = yn[nq:2 * nq]
+            k1[nq:2 * nq] = dd
+            k1[-1] = pw
+            continue
+        stats[1] += 1
+        if depth >= max_halvings:
+            return UNSAFE
+        stack[top] = depth + 1
+        stack[top + 1] = depth + 1
+        top += 2
+    y[:] = cur
+    # The last evaluation was the accepted final state's: cache its terms.
+    buf[0], buf[1], buf[2], buf[3], buf[4], buf[5] = 1.0, h_k1, ke_n, W_n, gm, act_n
+    return OK
+
+
+@njit(cache=True)
+def _period_at(b, Y, ACT, GROWTH, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings,
+               energy_tol, max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR, TAU):
+    STATS[b, 0] = 0.0
+    STATS[b, 1] = 0.0
+    STATS[b, 2] = math.inf
+    STATS[b, 3] = 0.0
+    PEAK[b, :] = 0.0
+    STATUS[b] = _period(Y[b], ACT[b], GROWTH[b], model, shield_kind, mode, cull, scheme, substeps, sim_dt,
+                        max_halvings, energy_tol, max_dof, n_gap, BUF[b], STACK[b], STATS[b], PEAK[b])
+    if STATUS[b] == OK:
+        ws, gap, rr, tau, _, _, _, _, _, _, _, _, _ = _carve(BUF[b], model[0][-1], max_dof, n_gap)
+        _fill_report(model, shield_kind, n_gap, n_pairs, BUF[b], ws, gap, rr, tau, OUT[b], GAP[b], RR[b], SGAP[b],
+                     SR[b], TAU[b])
+
+
+@njit(cache=True)
+def _step_serial(Y, ACT, GROWTH, mask, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings,
+                 energy_tol, max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR, TAU):
+    for b in range(Y.shape[0]):
+        if mask[b]:
+            _period_at(b, Y, ACT, GROWTH, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings,
+                       energy_tol, max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR,
+                       TAU)
+
+
+@njit(cache=True, parallel=True)
+def _step_parallel(Y, ACT, GROWTH, mask, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings,
+                   energy_tol, max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR, TAU):
+    for b in prange(Y.shape[0]):
+        if mask[b]:
+            _period_at(b, Y, ACT, GROWTH, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings,
+                       energy_tol, max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR,
+                       TAU)
+
+
+def step_batch(Y, ACT, GROWTH, mask, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings,
+               energy_tol, max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR, TAU):
+    """Advance the masked states of Y (N, 2 nq + 1) in place by one control period each
+    (``_period``) and write each stepped env's report (``_fill_report``: OUT (N, 3) = [KE, W,
+    active], GAP, RR (N, n_gap), SGAP, SR (N, n_pairs), TAU (N, nq)). BUF (N, scratch_size),
+    STACK (N, substeps + max_halvings + 2) int64: scratch; STATS (N, 4) [accepted, rejected,
+    min gap, evaluations], PEAK (N, n_arms), STATUS (N,) int64: outputs. Over threads for
+    large batches."""
+    fn = _step_parallel if int(np.count_nonzero(mask)) >= PARALLEL_MIN_BATCH else _step_serial
+    fn(Y, ACT, GROWTH, mask, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings, energy_tol,
+       max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR, TAU)
+
+
+@njit(cache=True)
+def _reset_at(b, Y, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU):
+    ws, gap, rr, tau, _, _, _, _, _, _, _, _, _ = _carve(BUF[b], model[0][-1], max_dof, n_gap)
+    buf = BUF[b]
+    ke, W, gm, active = _state_terms(Y[b], model, shield_kind, True, hdamp, ws, tau, gap, rr)
+    buf[0], buf[1], buf[2], buf[3], buf[4], buf[5] = 1.0, hdamp, ke, W, gm, active
+    _fill_report(model, shield_kind, n_gap, n_pairs, buf, ws, gap, rr, tau, OUT[b], GAP[b], RR[b], SGAP[b], SR[b],
+                 TAU[b])
+
+
+@njit(cache=True)
+def _report_serial(Y, mask, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU):
+    for b in range(Y.shape[0]):
+        if mask[b]:
+            _reset_at(b, Y, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU)
+
+
+@njit(cache=True, parallel=True)
+def _report_parallel(Y, mask, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU):
+    for b in prange(Y.shape[0]):
+        if mask[b]:
+            _reset_at(b, Y, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU)
+
+
+def report_batch(Y, mask, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU):
+    """Evaluate the masked states of Y afresh (after a reset): the scratch cache (with the
+    factor of M + hdamp B) and the report arrays of ``step_batch``."""
+    fn = _report_parallel if int(np.count_nonzero(mask)) >= PARALLEL_MIN_BATCH else _report_serial
+    fn(Y, mask, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU)
+
+
+@njit(cache=True)
+def eval_batch(Y, ACT, model, shield_kind, mode, cull, hdamp, max_dof, n_gap, BUF, DDQ, TAU, GAP, RR, OUT):
+    """``_eval`` at every state of Y: DDQ, TAU (N, nq), GAP, RR (N, n_gap), OUT (N, 6) =
+    [L, power, min gap, KE, W, active]. For the tests (kernel against the numpy reference)."""
+    nq = model[0][-1]
+    for b in range(Y.shape[0]):
+        ws = _carve(BUF[b], nq, max_dof, n_gap)[0]
+        L, pw, gm, ke, W, active = _eval(Y[b], ACT[b], model, shield_kind, mode, cull, hdamp, ws, DDQ[b], TAU[b],
+                                         GAP[b], RR[b])
+        OUT[b, 0], OUT[b, 1], OUT[b, 2], OUT[b, 3], OUT[b, 4], OUT[b, 5] = L, pw, gm, ke, W, active
+
+
+def pack(scene: Scene, shield, A, B) -> tuple:
+    """The kernel's model of a scene: (model tuple, shield kind, number of shield terms, number
+    of scene pairs). shield: an ``APFShield``, a ``SphereShield`` or None; A, B: (nq,) gains
+    (zeros in torque mode)."""
+    f8 = np.float64
+    nq = scene.nq
+    arm_start = np.cumsum((0,) + scene.dofs).astype(np.int64)
+    bases = np.asarray([arm.base for arm in scene.arms], dtype=f8)
+    lengths = np.asarray([l for arm in scene.arms for l in arm.lengths], dtype=f8)
+    masses = np.asarray([m for arm in scene.arms for m in arm.masses], dtype=f8)
+    inertias = np.asarray([i for arm in scene.arms for i in arm.inertias], dtype=f8)
+    sizes = scene.body_sizes().astype(f8)
+    obs = np.asarray([(o.center[0], o.center[1], math.cos(o.angle), math.sin(o.angle), o.length, o.width)
+                      for o in scene.obstacles], dtype=f8).reshape(-1, 6)
+    pairs = scene.pairs().astype(np.int64)
+    bound = safe_distance_bound(sizes[pairs[:, 0]], sizes[pairs[:, 1]], eps=scene.eps, delta=scene.delta)
+    i2, e2, e1 = np.zeros((0, 2), np.int64), np.zeros(0, f8), np.zeros(0, np.int64)
+    s_link, s_off, s_rad, lp, lp_start, lp_reach, ss, so, so_reach = e1, e2, e2, i2, np.zeros(1, np.int64), e2, i2, i2, e2
+    if isinstance(shield, SphereShield):
+        kind = SPHERES
+        s_link = shield.sphere_link.astype(np.int64)
+        s_off = shield.sphere_offset.astype(f8)
+        s_rad = shield.sphere_radius.astype(f8)
+        # Link pairs in the order SphereShield lays out its sphere pairs (Scene.pairs order).
+        link_pairs = [(a, b) for a, b in shield.body_pairs if b < nq]
+        counts = [int(np.sum(s_link == a) * np.sum(s_link == b)) for a, b in link_pairs]
+        lp = np.asarray(link_pairs, dtype=np.int64).reshape(-1, 2)
+        lp_start = np.cumsum([0] + counts).astype(np.int64)
+        reach = [np.max(s_rad[s_link == l]) + np.max(np.abs(s_off[s_link == l])) for l in range(nq)]
+        lp_reach = np.asarray([reach[a] + reach[b] for a, b in link_pairs], dtype=f8)
+        ss = np.column_stack((shield._ssa, shield._ssb)).astype(np.int64).reshape(-1, 2)
+        so = np.column_stack((shield._sos, shield._soo)).astype(np.int64).reshape(-1, 2)
+        half_diag = 0.5 * np.hypot(obs[:, 4], obs[:, 5])
+        so_reach = (s_rad[so[:, 0]] + half_diag[so[:, 1]]).astype(f8)
+        n_gap = len(ss) + len(so)
+    elif isinstance(shield, APFShield):
+        kind, n_gap = APF, len(pairs)
+    elif shield is None:
+        kind, n_gap = NO_SHIELD, 0
+    else:
+        raise ValueError(f"the compiled kernel knows APFShield, SphereShield and None, got {type(shield).__name__}")
+    model = (arm_start, bases, lengths, sizes, masses, inertias, np.asarray(A, f8), np.asarray(B, f8), obs, pairs,
+             np.asarray(bound, f8), s_link, s_off, s_rad, lp, lp_start, lp_reach, ss, so, so_reach,
+             float(scene.rho), float(scene.eps), float(scene.delta))
+    return model, kind, n_gap, len(pairs)

@@ -1,0 +1,207 @@
+"""The compiled kernel against the plain numpy implementation, culling, and the batched
+simulator against one-state simulators."""
+
+import math
+
+import numpy as np
+import pytest
+
+from apf_envs import Arm, Obstacle, Scene, kernel, paper_scene
+from apf_envs.integrate import Simulator, UnsafeStepError, VecSimulator
+from apf_envs.shield import APFShield
+
+
+def mixed_scene():
+    """Three arms of 2, 4 and 3 links (different sizes and masses), a floor and a tilted wall."""
+    arms = (
+        Arm(base=(-1.2, 0.1), lengths=(0.8, 0.6), widths=(0.12, 0.08), masses=(1.5, 0.7), mount=0),
+        Arm(base=(0.0, 0.1), lengths=(0.5, 0.4, 0.4, 0.3), widths=(0.1, 0.1, 0.08, 0.06),
+            masses=(1.0, 0.8, 0.6, 0.4), mount=0),
+        Arm(base=(1.1, 0.1), lengths=(0.7, 0.5, 0.35), widths=(0.14, 0.1, 0.07), masses=(1.8, 1.0, 0.5), mount=0),
+    )
+    obstacles = (Obstacle(center=(0.0, 0.0), angle=0.0, length=4.0, width=0.1),
+                 Obstacle(center=(0.4, 1.6), angle=0.5, length=0.8, width=0.1))
+    return Scene(arms=arms, obstacles=obstacles, stiffness=((5, 3), (6, 4, 3, 2), (7, 4, 2)),
+                 damping=((6, 5), (8, 7, 6, 5), (8, 6, 4)), name="mixed")
+
+
+SCENES = {"paper": paper_scene, "mixed": mixed_scene}
+
+
+def random_states(scene, shield, n, rng, margin=0.02):
+    """n states with every guarded term at D - r >= margin (the states an integrator accepts,
+    away from round-off amplification at the barrier), some of them inside the avoidance range."""
+    out = []
+    while len(out) < n:
+        q = rng.uniform(-math.pi, math.pi, size=(256, scene.nq))
+        if scene.initial is not None:
+            q[:128] = scene.flat(scene.initial) + 0.4 * rng.standard_normal((128, scene.nq))
+        gap = shield(q).gap
+        out.extend(q[np.all(gap >= margin, axis=-1)])
+    q = np.asarray(out[:n])
+    dq = 2.0 * rng.standard_normal((n, scene.nq))
+    return np.concatenate((q, dq, np.zeros((n, 1))), axis=1)
+
+
+def kernel_eval(vec, Y, act, cull, hdamp=0.0):
+    N, nq = Y.shape[0], vec.scene.nq
+    g = max(vec.n_terms, 1)
+    buf = np.zeros((N, kernel.scratch_size(nq, vec._max_dof, vec.n_terms)))
+    out = dict(DDQ=np.zeros((N, nq)), TAU=np.zeros((N, nq)), GAP=np.zeros((N, g)), RR=np.zeros((N, g)),
+               OUT=np.zeros((N, 6)))
+    kernel.eval_batch(Y, act, vec._model, vec._kind, vec._mode, cull, hdamp, vec._max_dof, vec.n_terms, buf,
+                      out["DDQ"], out["TAU"], out["GAP"], out["RR"], out["OUT"])
+    return out
+
+
+def rel(a, b):
+    """Norm-wise relative difference (the barrier makes single entries of tau ~1e5 N m)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.max(np.abs(a - b)) / (1.0 + np.max(np.abs(b))))
+
+
+@pytest.mark.parametrize("scene_name", list(SCENES))
+@pytest.mark.parametrize("shield_name", ["apf", "spheres", None])
+@pytest.mark.parametrize("control", ["impedance", "torque"])
+def test_kernel_equals_numpy_reference(scene_name, shield_name, control):
+    scene = SCENES[scene_name]()
+    rng = np.random.default_rng(1)
+    vec = VecSimulator(scene, shield_name, control=control)
+    ref = Simulator(scene, shield_name, control=control, integrator="reference")
+    Y = random_states(scene, APFShield(scene) if shield_name is None else vec.shield, 60, rng)
+    act = (Y[:, : scene.nq] + 0.5 * rng.standard_normal((60, scene.nq)) if control == "impedance"
+           else 20 * rng.standard_normal((60, scene.nq)))
+    active = 0
+    for hdamp in (0.0, 0.01):
+        for cull in (False, True):
+            out = kernel_eval(vec, Y, act, cull, hdamp)
+            for b in range(len(Y)):
+                d, terms = ref.rhs(Y[b], act[b])
+                nq = scene.nq
+                ddq_ref = d[nq: 2 * nq]
+                if hdamp:
+                    # (M + h B) ddq = M ddq_explicit, block by block (B diagonal)
+                    ddq_ref = np.concatenate([np.linalg.solve(M + hdamp * np.diag(ref.B[s]), M @ ddq_ref[s])
+                                              for M, s in zip(terms.M, scene.arm_slices)])
+                assert rel(out["DDQ"][b], ddq_ref) < 1e-12
+                assert rel(out["OUT"][b, 0], ref._lyapunov(Y[b], act[b], terms)) < 1e-12
+                assert rel(out["OUT"][b, 1], d[-1]) < 1e-12
+                if terms.shield is None:
+                    assert out["OUT"][b, 4] == 0.0 and not out["TAU"][b].any()
+                    continue
+                assert rel(out["TAU"][b], terms.shield.torque) < 1e-12
+                assert rel(out["OUT"][b, 4], terms.shield.potential) < 1e-12
+                assert out["OUT"][b, 5] == terms.shield.active
+                active += int(terms.shield.active)
+                evaluated = ~np.isnan(out["GAP"][b, : vec.n_terms])
+                if not cull:
+                    assert evaluated.all()
+                np.testing.assert_allclose(out["GAP"][b, : vec.n_terms][evaluated], terms.shield.gap[evaluated],
+                                           rtol=0, atol=1e-12)
+                np.testing.assert_allclose(out["RR"][b, : vec.n_terms][evaluated], terms.shield.r[evaluated],
+                                           rtol=0, atol=1e-12)
+                # a culled term is one whose potential is provably 0: D - r >= rho
+                assert np.all(terms.shield.gap[~evaluated] >= scene.rho)
+    if shield_name is not None:
+        assert active > 0, "some states must have shield terms inside their range"
+
+
+@pytest.mark.parametrize("shield_name", ["apf", "spheres"])
+def test_culling_changes_no_torque(shield_name):
+    scene = mixed_scene()
+    rng = np.random.default_rng(2)
+    vec = VecSimulator(scene, shield_name)
+    Y = random_states(scene, vec.shield, 200, rng)
+    act = Y[:, : scene.nq].copy()
+    full, culled = kernel_eval(vec, Y, act, False), kernel_eval(vec, Y, act, True)
+    for key in ("DDQ", "TAU"):
+        np.testing.assert_array_equal(full[key], culled[key])
+    np.testing.assert_array_equal(full["OUT"][:, [0, 1, 3, 4, 5]], culled["OUT"][:, [0, 1, 3, 4, 5]])
+    n_culled = int(np.isnan(culled["GAP"][:, : vec.n_terms]).sum())
+    assert n_culled > 0.3 * Y.shape[0] * vec.n_terms, "the test scene must cull a good share of its terms"
+    # whole trajectories, too: culling on and off step to identical states
+    runs = []
+    for culling in (True, False):
+        v = VecSimulator(scene, shield_name, num_envs=len(Y[:20]), culling=culling)
+        v.reset(Y[:20, : scene.nq])
+        for _ in range(30):
+            v.step(act[:20])
+        runs.append((v.q, v.dq, v.gap.copy()))
+    for a, b in zip(*runs):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_safe_distance_bound_covers_every_culled_pair():
+    """The culling radius is a proven bound on r: check it on random poses of every scene pair."""
+    scene = mixed_scene()
+    shield = APFShield(scene)
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-math.pi, math.pi, size=(20000, scene.nq))
+    r = shield.clearance(shield.kinematics(q))[1]
+    vec = VecSimulator(scene, "apf")
+    bound = vec._model[10]
+    assert np.all(r <= bound)
+
+
+@pytest.mark.parametrize("scheme", ["implicit", "rk4"])
+@pytest.mark.parametrize("control", ["impedance", "torque"])
+def test_vector_simulator_equals_single_simulators(scheme, control):
+    """N envs stepped together (serially and over threads) give the trajectories of N
+    one-state simulators, bit for bit."""
+    scene = paper_scene()
+    rng = np.random.default_rng(4)
+    N = kernel.PARALLEL_MIN_BATCH + 3  # large enough for the threaded path
+    q0 = scene.flat(scene.initial) + 0.05 * rng.standard_normal((N, scene.nq))
+    vec = VecSimulator(scene, "apf", control=control, num_envs=N, scheme=scheme)
+    vec.reset(q0)
+    singles = [Simulator(scene, "apf", control=control, integrator=scheme) for _ in range(N)]
+    for s, q in zip(singles, q0):
+        s.reset(q)
+    base = scene.flat(scene.goals) if control == "impedance" else np.zeros(scene.nq)
+    for k in range(40):
+        act = base + (0.3 if control == "impedance" else 15.0) * rng.standard_normal((N, scene.nq))
+        mask = np.ones(N, dtype=bool)
+        mask[k % N] = False  # one env sits out each step
+        info = vec.step(act, mask)
+        for b, s in enumerate(singles):
+            if mask[b]:
+                one = s.step(act[b])
+                assert info.steps[b] == one.steps and info.rejected[b] == one.rejected
+                np.testing.assert_array_equal(info.peak_shield_torque[b], one.peak_shield_torque)
+            np.testing.assert_array_equal(vec.q[b], s.q)
+            np.testing.assert_array_equal(vec.dq[b], s.dq)
+
+
+def test_vector_reset_refuses_an_unsafe_env_and_changes_nothing():
+    scene = paper_scene()
+    vec = VecSimulator(scene, "apf", num_envs=3)
+    q = np.tile(scene.flat(scene.initial), (3, 1))
+    vec.reset(q)
+    before = vec.q
+    bad = q.copy()
+    bad[1, 0:4] = [0.0, 0.0, 0.0, 0.0]  # arm 0 straight out along the pedestal: into arm 1's base link
+    with pytest.raises(ValueError, match=r"env 1: initial configuration is unsafe: pair arm_0\.link_\d / arm_1"):
+        vec.reset(bad)
+    np.testing.assert_array_equal(vec.q, before)
+    with pytest.raises(ValueError, match=r"must have shape \(3, 8\)"):
+        vec.reset(np.zeros((2, 8)))
+    with pytest.raises(ValueError, match="mask must be a bool array of shape"):
+        vec.step(np.zeros((3, 8)), mask=[1, 0, 1])
+    with pytest.raises(ValueError, match="finite"):
+        vec.step(np.full((3, 8), np.nan))
+
+
+def test_vector_step_that_cannot_be_made_safe_advances_no_env():
+    scene = paper_scene()
+    vec = VecSimulator(scene, "apf", control="torque", ctrl_dt=0.02, sim_dt=0.02, num_envs=2, max_halvings=0)
+    vec.reset(scene.flat(scene.initial))
+    ram = np.zeros((2, scene.nq))
+    ram[:, 0], ram[:, 4] = -100.0, 100.0
+    ram[0] = 0.0  # env 0 is harmless; env 1 rams until a step fails
+    with pytest.raises(UnsafeStepError, match="env 1: .*the state was not advanced"):
+        for _ in range(200):
+            before = vec.q, vec.dq, vec.gap.copy()
+            vec.step(ram)
+    for now, then in zip((vec.q, vec.dq, vec.gap), before):
+        np.testing.assert_array_equal(now, then)
+    assert vec.gap.min() > 0
