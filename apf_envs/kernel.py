@@ -593,11 +593,11 @@ def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, si
     non-finite or has a guarded pair at D - r <= 0, or when |(L_new - L_old) - (supplied_new
     - supplied_old)| > energy_tol max(|L_old|, 1).
 
-    scheme IMPLICIT: while no shield term is inside its range (W = 0 at the step's start),
-    semi-implicit Euler with the damping implicit, dq+ = dq + h (M + h B)^-1 (tau_avoid +
-    tau_policy - C dq), q+ = q + h dq+ (one evaluation per step); inside a range (W > 0, where
-    the barrier's curvature would make a first-order step gain energy) RK4 at sim_dt / 2 with
-    the RK4 checks. Every step, either kind, is also rejected when L rises above the
+    scheme IMPLICIT: a step of the full size is semi-implicit Euler with the damping implicit,
+    dq+ = dq + h (M + h B)^-1 (tau_avoid + tau_policy - C dq), q+ = q + h dq+ (one evaluation);
+    its retries (half steps and below) are RK4, which does not gain energy on a stiff barrier
+    the way a first-order step does. Every step, either kind, is rejected when its end state
+    is non-finite or has a pair at D - r <= 0 (RK4: at any stage), or when L rises above the
     certificate's bound for the period: L_cap(t) = (sqrt(L_0) + t growth)^2, L_0 the L at the
     period's start (with the new action), growth = |tau| / sqrt(2 lambda_min) in torque mode
     and 0 in impedance mode (dL/dt <= 0), up to energy_tol max(L_cap, 1).
@@ -616,13 +616,13 @@ def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, si
     valid = buf[0] == 1.0
     buf[0] = 0.0
     if valid:
-        h_k1, ke, W_cur = buf[1], buf[2], buf[3]
+        h_k1, ke, W = buf[1], buf[2], buf[3]
     else:
         h_k1 = sim_dt if implicit else 0.0
-        ke, W_cur, _, _ = _state_terms(cur, model, shield_kind, cull, h_k1, ws, tau, gap, rr)
+        ke, W, _, _ = _state_terms(cur, model, shield_kind, cull, h_k1, ws, tau, gap, rr)
         stats[3] += 1
     power, pe = _accel(cur, act, model, mode, ws, dd)
-    L = ke + W_cur + pe
+    L = ke + W + pe
     L0 = max(L, 0.0)
     elapsed = 0.0
     k1[:nq] = cur[nq:2 * nq]
@@ -636,12 +636,7 @@ def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, si
         top -= 1
         depth = stack[top]
         h = sim_dt / 2.0 ** depth
-        rk4 = not implicit or W_cur > 0.0
-        if implicit and rk4 and depth == 0:  # inside a shell: finer steps, not a rejection
-            stack[top] = 1
-            stack[top + 1] = 1
-            top += 2
-            continue
+        rk4 = not implicit or depth > 0
         need = 0.0 if rk4 else h
         if h_k1 != need:  # the cached derivative was built for another damping factor
             _state_terms(cur, model, shield_kind, cull, need, ws, tau, gap, rr)
@@ -689,7 +684,7 @@ def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, si
                 stats[3] += 1
                 Ln = ke_n + W_n + pe
                 drift = (Ln - L) - (yn[-1] - cur[-1])
-                ok = gm > 0.0 and abs(drift) <= energy_tol * max(abs(L), 1.0)
+                ok = gm > 0.0 and (implicit or abs(drift) <= energy_tol * max(abs(L), 1.0))
         if ok and implicit:
             root = math.sqrt(L0) + (elapsed + h) * growth
             cap = root * root
@@ -700,7 +695,6 @@ def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, si
             _arm_norms(tau, arm_start, peak)
             cur[:] = yn
             L = Ln
-            W_cur = W_n
             elapsed += h
             h_k1 = 0.0 if rk4 else h
             k1[:nq] = yn[nq:2 * nq]

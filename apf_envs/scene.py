@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["PAPER_SPHERE_RADII", "Arm", "Obstacle", "Scene", "paper_scene"]
+__all__ = ["PAPER_SPHERE_RADII", "Arm", "Obstacle", "Scene", "arms8x6_scene", "paper_scene"]
 
 
 def _floats(name: str, values, *, length: int | None = None, positive: bool = False) -> tuple:
@@ -304,3 +304,30 @@ def paper_scene(base_separation: float = 3.0) -> Scene:
         name="paper",
         decorations=pedestals,
     )
+
+
+def arms8x6_scene() -> Scene:
+    """Eight 6-link arms in a row on one floor, every arm within reach of its neighbours: the
+    benchmark scene for scaling (8 x 6 = 48 links, 1,112 guarded pairs).
+
+    Our design, not the paper's: bases 1 m apart on the floor (a 9 m x 0.05 m wall at y = 0,
+    the arms' mount), side walls at x = +-5.6 m; links 0.4, 0.35, 0.3, 0.3, 0.25, 0.2 m long
+    (reach 1.8 m), 0.08 to 0.05 m wide, 0.8 to 0.3 kg. Every arm starts straight up; every
+    goal leans the arm to the left, over its neighbour's starting position, so each arm must
+    pass its neighbour's links on the way.
+    Gains A = diag(8, 6, 5, 4, 3, 2), B = diag(6, 5, 4, 3, 2, 1.5); rho, eps, delta as the
+    paper's.
+    """
+    pi = math.pi
+    lengths = (0.4, 0.35, 0.3, 0.3, 0.25, 0.2)
+    widths = (0.08, 0.07, 0.06, 0.06, 0.05, 0.05)
+    masses = (0.8, 0.7, 0.6, 0.5, 0.4, 0.3)
+    xs = [-3.5 + i for i in range(8)]
+    arms = tuple(Arm(base=(x, 0.025), lengths=lengths, widths=widths, masses=masses, mount=0) for x in xs)
+    floor = Obstacle(center=(0.0, 0.0), angle=0.0, length=9.0, width=0.05)
+    walls = tuple(Obstacle(center=(x, 1.2), angle=pi / 2, length=2.4, width=0.05) for x in (-5.6, 5.6))
+    lean = (0.6, 0.3, 0.2, 0.1, -0.2, -0.3)
+    goals = tuple(tuple((pi / 2 if j == 0 else 0.0) + v for j, v in enumerate(lean)) for _ in range(8))
+    initial = tuple((pi / 2, 0.0, 0.0, 0.0, 0.0, 0.0) for _ in range(8))
+    return Scene(arms=arms, obstacles=(floor,) + walls, goals=goals, initial=initial,
+                 stiffness=((8, 6, 5, 4, 3, 2),) * 8, damping=((6, 5, 4, 3, 2, 1.5),) * 8, name="arms8x6")
