@@ -67,7 +67,7 @@ class _ArmsEnvMixin:
             from ..render import nearest_overlay
 
             overlay = nearest_overlay(self.scene, q, gap, exact)
-        return self._renderer.frame(q, goals=goal, overlay=overlay, caption=f"t = {self._task.sim.t:.2f} s")
+        return self._renderer.frame(q, goals=goal, overlay=overlay, caption=f"t = {self._task.sim.t[0]:.2f} s")
 
     def close(self):
         if self._renderer is not None:

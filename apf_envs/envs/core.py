@@ -1,9 +1,10 @@
 """The one task implementation behind every env: configuration, reset, step, observation,
-reward, cost and the per-step safety audit.
+reward, cost and the per-step safety audit, for a batch of N envs at once.
 
-``ArmsTask`` drives one ``Simulator`` (the physics, shield and integrator of the core) and
-turns its state into what the PettingZoo and Gymnasium envs hand out. The envs only adapt
-its per-arm results to their API; nothing here is re-typed there.
+``ArmsTask`` drives one ``VecSimulator`` (the compiled physics, shield and integrator of the
+core) over N envs and turns their states into what the envs hand out. The PettingZoo and
+Gymnasium envs run it with N = 1, the vector env with N = num_envs; they only adapt its
+arrays to their API, and nothing here is re-typed there.
 """
 
 from __future__ import annotations
@@ -15,14 +16,14 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces
 
-from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, Simulator
+from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator
 from ..safety import certified_floor, pair_distance
-from ..scene import Scene, paper_scene
+from ..scene import Scene, arms8x6_scene, paper_scene
 from ..shield import APFShield
 
-__all__ = ["DQ_OBS_MAX", "ERR_OBS_MAX", "EnvConfig", "ArmsTask", "make_config"]
+__all__ = ["DQ_OBS_MAX", "ERR_OBS_MAX", "EnvConfig", "ArmsTask", "INFO_COMBINE", "make_config"]
 
-SCENES = {"paper": paper_scene}
+SCENES = {"paper": paper_scene, "arms8x6": arms8x6_scene}
 TASKS = ("paper", "random")
 SHIELDS = ("apf", "spheres", None)
 OUT_OF_RANGE = ("clip", "error")
@@ -34,6 +35,11 @@ DQ_OBS_MAX = 50.0  # rad/s
 ERR_OBS_MAX = 2 * math.pi  # rad
 _SAMPLE_BATCH = 256
 _SAMPLE_TRIES = 40  # batches
+# Per-arm info keys and how an env-level info combines them over arms (Gymnasium envs).
+INFO_COMBINE = {"cost": np.max, "clearance": np.min, "exact_clearance": np.min, "certified_floor": np.min,
+                "certificate_holds": np.all, "shield_torque": np.max, "shield_active": np.any, "success": np.all,
+                "action_clipped": np.any, "reward_error": np.sum, "reward_effort": np.sum,
+                "reward_success": np.sum}
 
 
 @dataclass(frozen=True)
@@ -137,33 +143,38 @@ def _resolve_scene(config: EnvConfig) -> Scene:
 
 
 class ArmsTask:
-    """One scene under one shield, stepped one control period at a time, for every arm.
+    """N envs of one scene under one shield, stepped one control period at a time, every arm.
 
-    Actions are normalized, one (n_i,) array per arm in [-1, 1]: in impedance mode the joint
-    target is ``goal + target_range * a`` [rad] (a = 0 is the paper's PD law), in torque mode
-    the policy torque is ``tau_max * a`` [N m]. An arm whose episode has ended is driven by
-    the hold action a = 0 until every arm is done.
+    Actions are normalized, (N, nq) in [-1, 1] (every arm's joints concatenated): in
+    impedance mode the joint target is ``goal + target_range * a`` [rad] (a = 0 is the
+    paper's PD law), in torque mode the policy torque is ``tau_max * a`` [N m]. An arm whose
+    episode has ended is driven by the hold action a = 0 until every arm of its env is done.
+    Per-env, per-arm results are arrays with a leading (N, n_arms); ``arm_infos`` turns one
+    env's into dicts.
     """
 
-    def __init__(self, config: EnvConfig):
+    def __init__(self, config: EnvConfig, num_envs: int = 1):
         self.config = config
         self.scene = _resolve_scene(config)
         scene = self.scene
-        self.sim = Simulator(scene, shield=config.shield, control=config.control,
-                             ctrl_dt=config.ctrl_dt, sim_dt=config.sim_dt, integrator=config.integrator)
+        self.sim = VecSimulator(scene, shield=config.shield, control=config.control, ctrl_dt=config.ctrl_dt,
+                                sim_dt=config.sim_dt, num_envs=num_envs, scheme=config.integrator)
+        self.num_envs = N = self.sim.num_envs
         self.max_cycles = config.max_cycles
         self.n_arms = len(scene.arms)
         self.agents = tuple(f"arm_{i}" for i in range(self.n_arms))
         self._slices = scene.arm_slices
-        self._audit = APFShield(scene)  # eq. (10) clearance of the scene pairs, whatever shield acts
+        self._audit = APFShield(scene)  # eq. (10) of the scene pairs (sampling, names), whatever shield acts
         pairs = scene.pairs()
         owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
         self._pairs = pairs
         self._sizes = scene.body_sizes()
-        self._pair_mask = [(owner[pairs[:, 0]] == i) | (owner[pairs[:, 1]] == i) for i in range(self.n_arms)]
+        self._pair_mask = np.array([(owner[pairs[:, 0]] == i) | (owner[pairs[:, 1]] == i)
+                                    for i in range(self.n_arms)]).reshape(self.n_arms, len(pairs))
         shield = self.sim.shield
         terms = shield.pair_bodies if shield is not None else pairs
-        self._term_mask = [(owner[terms[:, 0]] == i) | (owner[terms[:, 1]] == i) for i in range(self.n_arms)]
+        self._term_mask = np.array([(owner[terms[:, 0]] == i) | (owner[terms[:, 1]] == i)
+                                    for i in range(self.n_arms)]).reshape(self.n_arms, len(terms))
         self._term_names = shield.pair_name if shield is not None else scene.pair_name
         # Bodies each arm can meet: the other side of its pairs, its own links excluded.
         self._others = []
@@ -171,15 +182,17 @@ class ArmsTask:
             mine = pairs[self._pair_mask[i]]
             other = np.where(owner[mine[:, 0]] == i, mine[:, 1], mine[:, 0])
             self._others.append(np.unique(other[owner[other] != i]))
+        self._bases = np.asarray([arm.base for arm in scene.arms])
         self._mount_pairs = self._mount_pair_list()
         self._build_spaces()
         if config.task == "paper":
             self._check_start(scene.flat(scene.initial, "initial"), scene.flat(scene.goals, "goals"))
-        self.goal = None
+        self.goal = np.zeros((N, scene.nq))
+        self.done = np.ones((N, self.n_arms), dtype=bool)
+        self.cycles = np.zeros(N, dtype=np.int64)
+        self.V_bar = np.zeros(N)
+        self._started = np.zeros(N, dtype=bool)
         self._feat = None
-        self.done = np.zeros(self.n_arms, dtype=bool)
-        self.cycles = 0
-        self.V_bar = 0.0
 
     # -- spaces ---------------------------------------------------------------
     def _position_bound(self, i: int) -> float:
@@ -230,8 +243,9 @@ class ArmsTask:
             first += arm.dof
         return np.asarray(out, dtype=np.intp).reshape(-1, 2)
 
-    def _exact(self, kins, pairs) -> np.ndarray:
-        return pair_distance(*self._audit.body_poses(kins), self._sizes, pairs)
+    def _exact(self, q, pairs) -> np.ndarray:
+        """Exact signed rectangle distance of body pairs at configurations q (..., nq)."""
+        return pair_distance(*self._audit.body_poses(self._audit.kinematics(q)), self._sizes, pairs)
 
     def _admissible(self, q) -> np.ndarray:
         """(...,) whether configurations q (..., nq) keep every guarded term at D - r >=
@@ -242,18 +256,18 @@ class ArmsTask:
         if self.sim.shield is not None and not isinstance(self.sim.shield, APFShield):
             ok &= np.all(self.sim.shield.evaluate(kins).gap >= margin, axis=-1)
         if len(self._mount_pairs):
-            ok &= np.all(self._exact(kins, self._mount_pairs) > 0, axis=-1)
+            ok &= np.all(self._exact(q, self._mount_pairs) > 0, axis=-1)
         return ok
 
     def _check_start(self, q0, goal):
         """Refuse a task whose start (or goal) is unsafe, naming the pair."""
-        self.sim.reset(q0)  # raises ValueError naming the pair if any guarded D - r <= 0
         for what, q in (("initial", q0), ("goal", goal)):
             gap = self._audit.clearance(self._audit.kinematics(q))[0]
             if gap.size and not np.min(gap) > 0:
                 k = int(np.argmin(gap))
                 raise ValueError(f"the {what} configuration is unsafe: pair {self.scene.pair_name(k)} has "
                                  f"D - r = {gap[k]:.6g} m (eq. (10)); it must be > 0 for every pair")
+        self.sim.reset(q0)  # raises ValueError naming the pair if a term of the acting shield has D - r <= 0
 
     def _sample(self, rng: np.random.Generator) -> np.ndarray:
         for _ in range(_SAMPLE_TRIES):
@@ -266,192 +280,248 @@ class ArmsTask:
             f"(start_margin = {self.config.start_margin} m): the scene is too crowded; "
             "spread the bases (base_separation) or lower start_margin")
 
-    def reset(self, rng: np.random.Generator):
+    def reset(self, rngs, mask=None) -> dict:
+        """Start new episodes in the masked envs (default all); ``rngs``: one Generator per env
+        (only the masked ones are used, for the random task). Returns the info arrays."""
+        N, scene = self.num_envs, self.scene
+        mask = np.ones(N, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        idx = np.flatnonzero(mask)
+        q0 = np.zeros((N, scene.nq))
         if self.config.task == "paper":
-            q0 = self.scene.flat(self.scene.initial, "initial")
-            self.goal = self.scene.flat(self.scene.goals, "goals")
+            q0[idx] = scene.flat(scene.initial, "initial")
+            self.goal[idx] = scene.flat(scene.goals, "goals")
         else:
-            q0, self.goal = self._sample(rng), self._sample(rng)
-        self.sim.reset(q0)
-        self.done[:] = False
-        self.cycles = 0
-        sh = self.sim.current_terms.shield
-        self.V_bar = float(sh.potential) if sh is not None else 0.0  # every V <= W at t = 0
+            for b in idx:
+                q0[b], self.goal[b] = self._sample(rngs[b]), self._sample(rngs[b])
+        self.sim.reset(q0, mask=mask)
+        self.done[idx] = False
+        self.cycles[idx] = 0
+        # every V <= W at t = 0
+        self.V_bar[idx] = self.sim.potential[idx] if self.sim.shield is not None else 0.0
+        self._started[idx] = True
         self._feat = None
-        return self._infos(np.zeros(self.n_arms, dtype=bool), None)
+        return self._info(mask, np.zeros((N, self.n_arms), dtype=bool), None)
 
     # -- actions ----------------------------------------------------------------
-    def check_action(self, i: int, action) -> tuple[np.ndarray, bool]:
-        """Validate arm i's normalized action: shape (n_i,), real numbers, finite; then clip it
-        to [-1, 1] (``out_of_range="clip"``, reported in info) or refuse it (``"error"``)."""
+    def check_arm_action(self, i: int, action, env: int | None = None) -> np.ndarray:
+        """Arm i's normalized action as a float array: real numbers of shape (n_i,)."""
         n, agent = self.scene.arms[i].dof, self.agents[i]
+        where = f" (env {env})" if env is not None else ""
         arr = np.asarray(action)
         if arr.dtype.kind not in "iuf":  # not bool, complex, str or object
-            raise ValueError(f"action of {agent} must be real numbers (a float array of shape ({n},)), "
+            raise ValueError(f"action of {agent}{where} must be real numbers (a float array of shape ({n},)), "
                              f"got dtype {arr.dtype}")
         if arr.shape != (n,):
-            raise ValueError(f"action of {agent} must have shape ({n},), got {arr.shape}")
-        arr = arr.astype(float)
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"action of {agent} must be finite (no NaN or inf), got {arr.tolist()}")
-        outside = bool(np.any(np.abs(arr) > 1.0))
-        if outside and self.config.out_of_range == "error":
-            raise ValueError(f"action of {agent} must lie in [-1, 1] (out_of_range='error'), got {arr.tolist()}")
-        return np.clip(arr, -1.0, 1.0), outside
+            raise ValueError(f"action of {agent}{where} must have shape ({n},), got {arr.shape}")
+        return arr.astype(float)
+
+    def check_actions(self, a: np.ndarray, live: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Validate flat normalized actions a (N, nq) of the live arms (N, n_arms): finite; then
+        clip them to [-1, 1] (``out_of_range="clip"``, reported per arm) or refuse them
+        (``"error"``). Returns (actions with done arms' entries 0, clipped (N, n_arms))."""
+        a = np.array(a, dtype=float)
+        clipped = np.zeros(live.shape, dtype=bool)
+        for i, s in enumerate(self._slices):
+            part = a[:, s]
+            bad = live[:, i] & ~np.all(np.isfinite(part), axis=1)
+            if bad.any():
+                b = int(np.flatnonzero(bad)[0])
+                where = f" (env {b})" if self.num_envs > 1 else ""
+                raise ValueError(f"action of {self.agents[i]}{where} must be finite (no NaN or inf), "
+                                 f"got {part[b].tolist()}")
+            outside = live[:, i] & np.any(np.abs(part) > 1.0, axis=1)
+            if outside.any() and self.config.out_of_range == "error":
+                b = int(np.flatnonzero(outside)[0])
+                where = f" (env {b})" if self.num_envs > 1 else ""
+                raise ValueError(f"action of {self.agents[i]}{where} must lie in [-1, 1] (out_of_range='error'), "
+                                 f"got {part[b].tolist()}")
+            clipped[:, i] = outside
+            a[:, s] = np.where(live[:, i, None], np.clip(part, -1.0, 1.0), 0.0)
+        return a, clipped
 
     def command(self, a: np.ndarray) -> np.ndarray:
-        """The simulator action of a flat normalized action (nq,): joint targets [rad] or torques [N m]."""
+        """The simulator actions of flat normalized actions (N, nq): joint targets [rad] or torques [N m]."""
         if self.config.control == "impedance":
             return self.goal + self.config.target_range * a
         return self.config.tau_max * a
 
-    def to_action(self, command) -> np.ndarray:
-        """The flat normalized action (nq,) that commands ``command`` (the inverse of ``command``)."""
+    def to_action(self, command, env: int = 0) -> np.ndarray:
+        """The flat normalized action (nq,) that commands ``command`` in env ``env`` (the
+        inverse of ``command``)."""
         command = np.asarray(command, dtype=float)
         if self.config.control == "impedance":
-            return (command - self.goal) / self.config.target_range
+            return (command - self.goal[env]) / self.config.target_range
         return command / self.config.tau_max
 
     # -- step -------------------------------------------------------------------
-    def step(self, actions: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
-        """One control period. ``actions``: one entry per arm, a normalized (n_i,) action or
-        None (a done arm: hold action). Returns rewards, terminated, truncated (n_arms,) and one
-        info dict per arm (see the manual)."""
-        if self.goal is None:
+    def step(self, a, mask=None):
+        """One control period of the masked envs (default all). ``a``: (N, nq) normalized
+        actions (entries of done arms are ignored). Returns rewards, terminated, truncated
+        (N, n_arms) (zeros / False outside the mask and for arms already done) and the info
+        arrays (see ``arm_infos``)."""
+        N = self.num_envs
+        mask = np.ones(N, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        if not self._started[mask].all():
             raise RuntimeError("call reset() before step()")
-        live = ~self.done
-        a = np.zeros(self.scene.nq)
-        clipped = np.zeros(self.n_arms, dtype=bool)
-        for i, (act, s) in enumerate(zip(actions, self._slices)):
-            if live[i] and act is not None:
-                a[s], clipped[i] = self.check_action(i, act)
-            elif live[i]:
-                raise ValueError(f"{self.agents[i]} is live and needs an action, got None")
+        live = ~self.done & mask[:, None]
+        a, clipped = self.check_actions(a, live)
         cmd = self.command(a)
         if self.sim.shield is not None:
-            self.V_bar = max(self.V_bar, self.sim.energy_bound(cmd))
-        step = self.sim.step(cmd)
+            self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim.energy_bound(cmd)), self.V_bar)
+        step = self.sim.step(cmd, mask)
         self._feat = None
-        self.cycles += 1
-        infos = self._infos(clipped, step)
+        self.cycles[mask] += 1
+        info = self._info(mask, clipped, step)
         c = self.config
-        success = np.array([info["success"] for info in infos])
-        collided = np.array([info["cost"] > 0 for info in infos])
+        success, collided = info["success"], info["cost"] > 0
         if c.arm_termination == "together":  # one team episode: all succeed, or any collision ends it
-            terminated = np.full(self.n_arms, success.all() or collided.any())
+            terminated = np.repeat((success.all(axis=1) | collided.any(axis=1))[:, None], self.n_arms, axis=1)
         else:
             terminated = success | collided
         terminated &= live
-        truncated = live & ~terminated & (self.cycles >= self.max_cycles)
+        truncated = live & ~terminated & (self.cycles >= self.max_cycles)[:, None]
         self.done |= terminated | truncated
-        rewards = np.zeros(self.n_arms)
-        for i, (info, s) in enumerate(zip(infos, self._slices)):
-            info["reward_error"] = -c.error_weight * info["error"]
-            info["reward_effort"] = -c.effort_weight * float(a[s] @ a[s])
-            # paid once, on the step the success ends the arm's episode
-            info["reward_success"] = c.success_bonus if terminated[i] and success[i] else 0.0
-            rewards[i] = info["reward_error"] + info["reward_effort"] + info["reward_success"]
-        return np.where(live, rewards, 0.0), terminated, truncated, infos
+        info["reward_error"] = -c.error_weight * info["error"]
+        info["reward_effort"] = -c.effort_weight * np.stack([np.sum(a[:, s] ** 2, axis=1) for s in self._slices], 1)
+        # paid once, on the step the success ends the arm's episode
+        info["reward_success"] = np.where(terminated & success, c.success_bonus, 0.0)
+        rewards = info["reward_error"] + info["reward_effort"] + info["reward_success"]
+        return np.where(live, rewards, 0.0), terminated, truncated, info
 
     # -- observation, state, info -----------------------------------------------
     def _features(self):
-        """Quantities every output needs at the current state, computed once per step."""
-        if self._feat is not None:
-            return self._feat
-        terms = self.sim.current_terms
-        q, dq = self.sim.q, self.sim.dq
-        if isinstance(self.sim.shield, APFShield):
-            gap = terms.shield.gap  # the acting shield already computed exactly this
-        else:
-            gap = self._audit.clearance(terms.kins)[0]
-        centers, angles = self._audit.body_poses(terms.kins)
-        feats = {"q": q, "dq": dq, "gap": gap, "centers": centers, "angles": angles, "terms": terms,
-                 "clear": np.clip(gap / self.scene.rho, -1.0, 1.0)}
-        self._feat = feats
-        return feats
+        """Quantities every observation needs at the current states, computed once per step."""
+        if self._feat is None:
+            q, dq = self.sim.q, self.sim.dq
+            kins = self._audit.kinematics(q)
+            centers, angles = self._audit.body_poses(kins)
+            self._feat = {"q": q, "dq": dq, "centers": centers, "angles": angles,
+                          "clear": np.clip(self.sim.scene_gap / self.scene.rho, -1.0, 1.0)}
+        return self._feat
 
     def _own(self, f, i):
         s = self._slices[i]
-        q, dq, g = f["q"][s], f["dq"][s], self.goal[s]
+        q, dq, g = f["q"][:, s], f["dq"][:, s], self.goal[:, s]
         return [np.sin(q), np.cos(q), np.clip(dq, -DQ_OBS_MAX, DQ_OBS_MAX), np.sin(g), np.cos(g),
                 np.clip(q - g, -ERR_OBS_MAX, ERR_OBS_MAX)]
 
     def observe(self, i: int) -> np.ndarray:
-        """Arm i's observation, float32 (see ``observation_layout``)."""
+        """Arm i's observations, (N, obs_dim_i) float32 (see ``observation_layout``)."""
         f = self._features()
         others = self._others[i]
-        rel = f["centers"][others] - np.asarray(self.scene.arms[i].base)
-        phi = f["angles"][others]
-        pose = np.column_stack((rel, np.sin(phi), np.cos(phi))).ravel()
-        parts = self._own(f, i) + [pose, f["clear"][self._pair_mask[i]]]
-        return np.concatenate(parts).astype(np.float32)
+        rel = f["centers"][:, others] - self._bases[i]
+        phi = f["angles"][:, others]
+        pose = np.stack((rel[..., 0], rel[..., 1], np.sin(phi), np.cos(phi)), axis=-1).reshape(self.num_envs, -1)
+        parts = self._own(f, i) + [pose, f["clear"][:, self._pair_mask[i]]]
+        return np.concatenate(parts, axis=1).astype(np.float32)
 
     def state(self) -> np.ndarray:
-        """The global state, float32: every arm's own block, then every scene pair's clearance."""
+        """The global states, (N, state_dim) float32: every arm's own block, then every scene
+        pair's clearance."""
         f = self._features()
         parts = [p for i in range(self.n_arms) for p in self._own(f, i)] + [f["clear"]]
-        return np.concatenate(parts).astype(np.float32)
+        return np.concatenate(parts, axis=1).astype(np.float32)
 
-    def _infos(self, clipped, step) -> list[dict]:
-        f = self._features()
-        c, sim = self.config, self.sim
-        sh = f["terms"].shield
-        gap = sh.gap if sh is not None else f["gap"]
-        floor = certified_floor(sh.r, self.scene.rho, self.V_bar) if sh is not None else None
-        exact = self._exact(f["terms"].kins, self._pairs) if c.exact_audit else None
-        infos = []
-        for i, s in enumerate(self._slices):
-            m = self._term_mask[i]
-            k = int(np.flatnonzero(m)[np.argmin(gap[m])]) if m.any() else None
-            clearance = float(gap[k]) if k is not None else math.inf
-            err = f["q"][s] - self.goal[s]
-            error, speed = float(np.linalg.norm(err)), float(np.linalg.norm(f["dq"][s]))
-            info = {
-                "error": error,
-                "success": bool(error < c.success_tol and speed < c.success_vel_tol),
-                "clearance": clearance,
-                "closest_pair": self._term_names(k) if k is not None else "",
-            }
-            cost = clearance <= 0
-            if exact is not None:
-                mine = exact[self._pair_mask[i]]
-                info["exact_clearance"] = float(mine.min()) if mine.size else math.inf
-                cost = cost or info["exact_clearance"] <= 0
-            info["cost"] = float(cost)
-            if floor is not None and m.any():
-                info["certified_floor"] = float(floor[m].min())
-                info["certificate_holds"] = bool(np.all(gap[m] >= floor[m]))
-            else:
-                info["certified_floor"] = -math.inf  # no shield: nothing is certified
-                info["certificate_holds"] = True
-            peak = float(step.peak_shield_torque[i]) if step is not None else (
-                float(np.linalg.norm(sh.torque[s])) if sh is not None else 0.0)
-            info["shield_torque"] = peak
-            info["shield_active"] = peak > 0
-            info["action_clipped"] = bool(clipped[i])
-            if step is not None:
-                info["integrator_steps"] = step.steps
-                info["rejected_steps"] = step.rejected
-            info["t"] = sim.t
-            infos.append(info)
-        return infos
+    @staticmethod
+    def _masked_min(values, masks):
+        """Per arm, the min over each arm's mask (n_arms, P) of values (N, P), and the global
+        index of the minimizing entry (-1 for an arm with no entries): two (N, n_arms) arrays."""
+        N, n_arms = values.shape[0], masks.shape[0]
+        low, where = np.full((N, n_arms), np.inf), np.full((N, n_arms), -1, dtype=np.intp)
+        for i, m in enumerate(masks):
+            index = np.flatnonzero(m)
+            if len(index):
+                k = np.argmin(values[:, index], axis=1)
+                where[:, i] = index[k]
+                low[:, i] = values[np.arange(N), index[k]]
+        return low, where
+
+    def _info(self, mask, clipped, step) -> dict:
+        """Per-env, per-arm info arrays (N, n_arms) (and (N,) for the env-wide keys)."""
+        c, sim, N = self.config, self.sim, self.num_envs
+        q, dq = sim.q, sim.dq
+        err = np.stack([np.linalg.norm(q[:, s] - self.goal[:, s], axis=1) for s in self._slices], 1)
+        speed = np.stack([np.linalg.norm(dq[:, s], axis=1) for s in self._slices], 1)
+        shielded = sim.shield is not None
+        gap = sim.gap if shielded else sim.scene_gap
+        clearance, k = self._masked_min(gap, self._term_mask)
+        info = {"error": err, "success": (err < c.success_tol) & (speed < c.success_vel_tol),
+                "clearance": clearance, "closest_term": k}
+        cost = clearance <= 0
+        if c.exact_audit:
+            exact = self._exact(q, self._pairs)
+            info["exact_clearance"] = self._masked_min(exact, self._pair_mask)[0]
+            cost = cost | (info["exact_clearance"] <= 0)
+        info["cost"] = cost.astype(float)
+        if shielded:
+            floor = certified_floor(sim.r, self.scene.rho, self.V_bar[:, None])
+            low = self._masked_min(floor, self._term_mask)[0]
+            info["certified_floor"] = np.where(np.isfinite(low), low, -math.inf)
+            below = gap < floor
+            info["certificate_holds"] = np.stack([~below[:, m].any(axis=1) for m in self._term_mask], 1)
+        else:
+            info["certified_floor"] = np.full((N, self.n_arms), -math.inf)  # no shield: nothing is certified
+            info["certificate_holds"] = np.ones((N, self.n_arms), dtype=bool)
+        if step is not None:
+            peak = step.peak_shield_torque
+        else:
+            peak = np.stack([np.linalg.norm(sim.shield_torque[:, s], axis=1) for s in self._slices], 1)
+        info["shield_torque"] = peak
+        info["shield_active"] = peak > 0
+        info["action_clipped"] = clipped
+        if step is not None:
+            info["integrator_steps"] = step.steps
+            info["rejected_steps"] = step.rejected
+        info["t"] = sim.t
+        return info
+
+    _ENV_KEYS = ("integrator_steps", "rejected_steps", "t")
+
+    def arm_infos(self, info: dict, env: int = 0) -> list[dict]:
+        """One info dict per arm of env ``env`` (the manual's info keys, Python scalars)."""
+        out = []
+        for i in range(self.n_arms):
+            d = {}
+            for key, v in info.items():
+                if key == "closest_term":
+                    k = int(v[env, i])
+                    d["closest_pair"] = self._term_names(k) if k >= 0 else ""
+                elif key in self._ENV_KEYS:
+                    d[key] = v[env].item()
+                else:
+                    d[key] = v[env, i].item()
+            out.append(d)
+        return out
+
+    def combined_info(self, info: dict) -> dict:
+        """Env-level info arrays (N,): every per-arm key folded over arms (``INFO_COMBINE``),
+        the env-wide keys, and ``closest_pair`` of the arm with the smallest clearance."""
+        out = {key: INFO_COMBINE[key](info[key], axis=1) for key in INFO_COMBINE if key in info}
+        for key in self._ENV_KEYS:
+            if key in info:
+                out[key] = info[key]
+        arm = np.argmin(info["clearance"], axis=1)
+        k = info["closest_term"][np.arange(self.num_envs), arm]
+        out["closest_pair"] = np.array([self._term_names(int(t)) if t >= 0 else "" for t in k], dtype=object)
+        return out
 
     # -- read-only views ----------------------------------------------------------
-    def joint_angles(self) -> list[np.ndarray]:
-        """One (n_i,) array of joint angles [rad] per arm, in arm order (copies)."""
-        return [self.sim.q[s] for s in self._slices]
+    def joint_angles(self, env: int = 0) -> list[np.ndarray]:
+        """One (n_i,) array of joint angles [rad] per arm of env ``env``, in arm order (copies)."""
+        q = self.sim.q[env]
+        return [q[s].copy() for s in self._slices]
 
-    def joint_velocities(self) -> list[np.ndarray]:
-        """One (n_i,) array of joint velocities [rad/s] per arm, in arm order (copies)."""
-        return [self.sim.dq[s] for s in self._slices]
+    def joint_velocities(self, env: int = 0) -> list[np.ndarray]:
+        """One (n_i,) array of joint velocities [rad/s] per arm of env ``env``, in arm order (copies)."""
+        dq = self.sim.dq[env]
+        return [dq[s].copy() for s in self._slices]
 
-    def goals(self) -> list[np.ndarray]:
-        """One (n_i,) array of goal joint angles [rad] per arm, in arm order (copies)."""
-        return [self.goal[s].copy() for s in self._slices]
+    def goals(self, env: int = 0) -> list[np.ndarray]:
+        """One (n_i,) array of goal joint angles [rad] per arm of env ``env``, in arm order (copies)."""
+        return [self.goal[env, s].copy() for s in self._slices]
 
-    def render_inputs(self):
-        """(q, goal, gap, exact) for the renderer: the current configuration, the goals, and the
-        eq. (10) clearance and exact distance of every scene pair."""
-        f = self._features()
-        exact = self._exact(f["terms"].kins, self._pairs)
-        return f["q"], self.goal, f["gap"], exact
+    def render_inputs(self, env: int = 0):
+        """(q, goal, gap, exact) of env ``env`` for the renderer: the configuration, the goals,
+        and the eq. (10) clearance and exact distance of every scene pair."""
+        q = self.sim.q[env]
+        return q, self.goal[env].copy(), self.sim.scene_gap[env].copy(), self._exact(q, self._pairs)

@@ -9,10 +9,6 @@ from . import manual
 from .base import RENDER_MODES, _ArmsEnvMixin
 from .core import ArmsTask, make_config
 
-# Per-arm info keys and how the env-level info combines them over arms.
-_COMBINE = {"cost": max, "clearance": min, "exact_clearance": min, "certified_floor": min,
-            "certificate_holds": all, "shield_torque": max, "shield_active": any, "success": all,
-            "action_clipped": any, "reward_error": sum, "reward_effort": sum, "reward_success": sum}
 
 
 class PlanarArmsEnv(_ArmsEnvMixin, gym.Env):
@@ -36,37 +32,34 @@ class PlanarArmsEnv(_ArmsEnvMixin, gym.Env):
                for name, n in self._task.observation_layout(i)[:6]]  # the six per-arm blocks
         return own + [(f"clearance[{self.scene.pair_name(p)}]", 1) for p in self.scene.pairs()]
 
-    def _combine(self, infos: list[dict]) -> dict:
-        out = {key: fold(info[key] for info in infos) for key, fold in _COMBINE.items() if key in infos[0]}
-        for key in ("integrator_steps", "rejected_steps", "t"):
-            if key in infos[0]:
-                out[key] = infos[0][key]
-        out["closest_pair"] = min(infos, key=lambda i: i["clearance"])["closest_pair"]
-        out["arms"] = {f"arm_{i}": info for i, info in enumerate(infos)}
+    def _combine(self, info: dict) -> dict:
+        out = {key: v[0] if v.dtype == object else v[0].item() for key, v in self._task.combined_info(info).items()}
+        out["arms"] = dict(zip(self._task.agents, self._task.arm_infos(info, 0)))
         return out
 
     def reset(self, *, seed=None, options=None):
         """Start an episode; ``seed`` seeds the random task. ``options`` is not used."""
         super().reset(seed=seed)
-        infos = self._task.reset(self.np_random)
+        info = self._task.reset([self.np_random])
         if self.render_mode == "human":
             self.render()
-        return self._task.state(), self._combine(infos)
+        return self._task.state()[0], self._combine(info)
 
     def step(self, action):
-        if self._task.done.all():
-            raise RuntimeError("the episode has ended; call reset() to start a new one")
+        task = self._task
+        if not task._started[0] or task.done[0].all():
+            raise RuntimeError("the episode has ended (or not begun); call reset() to start a new one")
         arr = np.asarray(action)
         nq = self.scene.nq
         if arr.shape != (nq,):
             raise ValueError(f"action must have shape ({nq},) (every arm's joints concatenated), got {arr.shape}")
-        split = [arr[s] if not done else None for s, done in zip(self.scene.arm_slices, self._task.done)]
-        rewards, terminated, truncated, infos = self._task.step(split)
-        info = self._combine(infos)
+        flat = np.concatenate([task.check_arm_action(i, arr[s]) for i, s in enumerate(self.scene.arm_slices)])
+        rewards, terminated, truncated, info = task.step(flat[None])
         if self.render_mode == "human":
             self.render()
-        trunc = bool(truncated.any())
-        return self._task.state(), float(rewards.sum()), bool(self._task.done.all()) and not trunc, trunc, info
+        trunc = bool(truncated[0].any())
+        done = bool(task.done[0].all())
+        return task.state()[0], float(rewards[0].sum()), done and not trunc, trunc, self._combine(info)
 
 
 PlanarArmsEnv.__doc__ = """Planar multi-arm workspace with an APF shield, all arms under one policy.

@@ -65,9 +65,10 @@ class PlanarArmsParallelEnv(_ArmsEnvMixin, ParallelEnv):
         is given); ``options`` is accepted for API compatibility and not used."""
         if seed is not None or self._rng is None:
             self._rng, _ = seeding.np_random(seed)
-        infos = self._task.reset(self._rng)
+        task = self._task
+        infos = task.arm_infos(task.reset([self._rng]), 0)
         self.agents = list(self.possible_agents)
-        obs = {a: self._task.observe(i) for i, a in enumerate(self.possible_agents)}
+        obs = {a: task.observe(i)[0] for i, a in enumerate(self.possible_agents)}
         if self.render_mode == "human":
             self.render()
         return obs, dict(zip(self.possible_agents, infos))
@@ -84,21 +85,25 @@ class PlanarArmsParallelEnv(_ArmsEnvMixin, ParallelEnv):
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"missing actions for live agents {missing}")
+        task = self._task
         live = [(i, a) for i, a in enumerate(self.possible_agents) if a in self.agents]
-        rewards, terminated, truncated, infos = self._task.step(
-            [actions[a] if a in self.agents else None for a in self.possible_agents])
-        out = ({a: self._task.observe(i) for i, a in live},
-               {a: float(rewards[i]) for i, a in live},
-               {a: bool(terminated[i]) for i, a in live},
-               {a: bool(truncated[i]) for i, a in live},
+        flat = np.zeros(self.scene.nq)
+        for i, a in live:
+            flat[self.scene.arm_slices[i]] = task.check_arm_action(i, actions[a])
+        rewards, terminated, truncated, info = task.step(flat[None])
+        infos = task.arm_infos(info, 0)
+        out = ({a: task.observe(i)[0] for i, a in live},
+               {a: float(rewards[0, i]) for i, a in live},
+               {a: bool(terminated[0, i]) for i, a in live},
+               {a: bool(truncated[0, i]) for i, a in live},
                {a: infos[i] for i, a in live})
-        self.agents = [a for i, a in live if not self._task.done[i]]
+        self.agents = [a for i, a in live if not task.done[0, i]]
         if self.render_mode == "human":
             self.render()
         return out
 
     def state(self) -> np.ndarray:
-        return self._task.state()
+        return self._task.state()[0]
 
 
 PlanarArmsParallelEnv.__doc__ = """Planar multi-arm workspace with an APF shield, one PettingZoo agent per arm.
