@@ -1,12 +1,14 @@
-"""The envs: one task implementation (``core.ArmsTask``) behind a PettingZoo ``ParallelEnv``
-and Gymnasium envs; ``register_envs`` registers the Gymnasium ids."""
+"""The envs: one task implementation (``core.ArmsTask``, batched) behind a PettingZoo
+``ParallelEnv``, Gymnasium envs and the native Gymnasium vector env; ``register_envs``
+registers the Gymnasium ids (with their vector entry points)."""
 
 from .core import ArmsTask, EnvConfig, make_config
 from .gym_env import PaperArmsEnv, PlanarArmsEnv
 from .parallel import PlanarArmsParallelEnv
+from .vector import PaperArmsVectorEnv, PlanarArmsVectorEnv
 
-__all__ = ["ArmsTask", "EnvConfig", "PaperArmsEnv", "PlanarArmsEnv", "PlanarArmsParallelEnv", "make_config",
-           "register_envs"]
+__all__ = ["ArmsTask", "EnvConfig", "PaperArmsEnv", "PaperArmsVectorEnv", "PlanarArmsEnv", "PlanarArmsParallelEnv",
+           "PlanarArmsVectorEnv", "make_config", "register_envs"]
 
 ENV_IDS = ("apf_envs/PlanarArms-v0", "apf_envs/PaperArms-v0")
 
@@ -18,6 +20,7 @@ def register_envs() -> None:
     from .core import EnvConfig
 
     steps = EnvConfig.max_cycles
-    for env_id, entry in zip(ENV_IDS, ("PlanarArmsEnv", "PaperArmsEnv")):
+    for env_id, entry in zip(ENV_IDS, ("PlanarArms", "PaperArms")):
         if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point=f"apf_envs.envs.gym_env:{entry}", max_episode_steps=steps)
+            gym.register(id=env_id, entry_point=f"apf_envs.envs.gym_env:{entry}Env",
+                         vector_entry_point=f"apf_envs.envs.vector:{entry}VectorEnv", max_episode_steps=steps)

@@ -35,6 +35,7 @@ DQ_OBS_MAX = 50.0  # rad/s
 ERR_OBS_MAX = 2 * math.pi  # rad
 _SAMPLE_BATCH = 256
 _SAMPLE_TRIES = 40  # batches
+_SAMPLE_CHUNK = 32  # envs whose batches are checked in one call
 # Per-arm info keys and how an env-level info combines them over arms (Gymnasium envs).
 INFO_COMBINE = {"cost": np.max, "clearance": np.min, "exact_clearance": np.min, "certified_floor": np.min,
                 "certificate_holds": np.all, "shield_torque": np.max, "shield_active": np.any, "success": np.all,
@@ -269,12 +270,28 @@ class ArmsTask:
                                  f"D - r = {gap[k]:.6g} m (eq. (10)); it must be > 0 for every pair")
         self.sim.reset(q0)  # raises ValueError naming the pair if a term of the acting shield has D - r <= 0
 
-    def _sample(self, rng: np.random.Generator) -> np.ndarray:
+    def _sample(self, rngs, envs) -> np.ndarray:
+        """An admissible configuration per env in ``envs``, each from its own generator: up to
+        ``_SAMPLE_TRIES`` batches of ``_SAMPLE_BATCH`` uniform draws in [-pi, pi], the first
+        admissible one kept (the envs' batches are checked together, in chunks)."""
+        nq = self.scene.nq
+        out = np.zeros((len(envs), nq))
+        pending = list(range(len(envs)))
         for _ in range(_SAMPLE_TRIES):
-            q = rng.uniform(-math.pi, math.pi, size=(_SAMPLE_BATCH, self.scene.nq))
-            good = np.flatnonzero(self._admissible(q))
-            if len(good):
-                return q[good[0]]
+            still = []
+            for lo in range(0, len(pending), _SAMPLE_CHUNK):
+                chunk = pending[lo:lo + _SAMPLE_CHUNK]
+                q = np.stack([rngs[envs[j]].uniform(-math.pi, math.pi, size=(_SAMPLE_BATCH, nq)) for j in chunk])
+                ok = self._admissible(q.reshape(-1, nq)).reshape(len(chunk), _SAMPLE_BATCH)
+                for row, j in enumerate(chunk):
+                    good = np.flatnonzero(ok[row])
+                    if len(good):
+                        out[j] = q[row, good[0]]
+                    else:
+                        still.append(j)
+            pending = still
+            if not pending:
+                return out
         raise RuntimeError(
             f"no admissible configuration in {_SAMPLE_TRIES * _SAMPLE_BATCH} uniform samples "
             f"(start_margin = {self.config.start_margin} m): the scene is too crowded; "
@@ -291,8 +308,8 @@ class ArmsTask:
             q0[idx] = scene.flat(scene.initial, "initial")
             self.goal[idx] = scene.flat(scene.goals, "goals")
         else:
-            for b in idx:
-                q0[b], self.goal[b] = self._sample(rngs[b]), self._sample(rngs[b])
+            q0[idx] = self._sample(rngs, idx)
+            self.goal[idx] = self._sample(rngs, idx)
         self.sim.reset(q0, mask=mask)
         self.done[idx] = False
         self.cycles[idx] = 0
