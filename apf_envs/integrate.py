@@ -326,6 +326,7 @@ class VecSimulator:
         rejects any step that breaks this bound (with energy_tol of slack, included here), so
         it holds for the discrete trajectory; the rk4 scheme holds it to its balance check.
         """
+        actions = self.check_actions(actions)
         root = np.sqrt(np.maximum(self.lyapunov(actions), 0.0)) + self.ctrl_dt * self._growth(actions)
         bound = root * root
         if self.scheme == "implicit":  # the kernel enforces L <= bound + energy_tol max(bound, 1) on every step
@@ -337,7 +338,7 @@ class VecSimulator:
         impedance mode, where dL/dt <= 0 for a held target)."""
         if self.control == "impedance":
             return np.zeros(self.num_envs)
-        return np.linalg.norm(self.check_actions(actions), axis=-1) / math.sqrt(2 * self._lambda_min)
+        return np.linalg.norm(actions, axis=-1) / math.sqrt(2 * self._lambda_min)  # actions already checked
 
 
 class Simulator:

@@ -850,3 +850,256 @@ def pack(scene: Scene, shield, A, B) -> tuple:
              np.asarray(bound, f8), s_link, s_off, s_rad, lp, lp_start, lp_reach, ss, so, so_reach,
              float(scene.rho), float(scene.eps), float(scene.delta))
     return model, kind, n_gap, len(pairs)
+
+
+# -- the exact audit and the per-arm report of the envs -------------------------------------
+_SIGNS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+
+
+@njit(cache=True)
+def _corners(cx, cy, c, s, l, w, out):
+    for k in range(4):
+        hx = 0.5 * l * _SIGNS[k, 0]
+        hy = 0.5 * w * _SIGNS[k, 1]
+        out[k, 0] = cx + hx * c + hy * (-s)
+        out[k, 1] = cy + hx * s + hy * c
+
+
+@njit(cache=True)
+def _segment_d2(px, py, sx, sy, ex, ey):
+    dx, dy = px - sx, py - sy
+    t = min(max((dx * ex + dy * ey) / (ex * ex + ey * ey), 0.0), 1.0)
+    rx, ry = dx - t * ex, dy - t * ey
+    return rx * rx + ry * ry
+
+
+@njit(cache=True)
+def rect_distance(ax, ay, ca, sa, la, wa, bx, by, cb, sb, lb, wb, corners_a, corners_b):
+    """Exact signed distance between two rectangles (``safety.rectangle_distance``, one pair):
+    the Euclidean distance when disjoint, minus the penetration depth (separating-axis theorem
+    over the 4 edge normals) when they overlap. corners_a, corners_b: (4, 2) scratch."""
+    dx, dy = bx - ax, by - ay
+    depth = math.inf
+    for k in range(4):
+        if k == 0:
+            nx, ny = ca, sa
+        elif k == 1:
+            nx, ny = -sa, ca
+        elif k == 2:
+            nx, ny = cb, sb
+        else:
+            nx, ny = -sb, cb
+        h = 0.5 * (la * abs(nx * ca + ny * sa) + wa * abs(nx * (-sa) + ny * ca)) + 0.5 * (
+            lb * abs(nx * cb + ny * sb) + wb * abs(nx * (-sb) + ny * cb))
+        depth = min(depth, h - abs(nx * dx + ny * dy))
+    if depth > 0.0:
+        return -depth
+    _corners(ax, ay, ca, sa, la, wa, corners_a)
+    _corners(bx, by, cb, sb, lb, wb, corners_b)
+    d2 = math.inf
+    for i in range(4):
+        j = (i + 1) % 4
+        eax, eay = corners_a[j, 0] - corners_a[i, 0], corners_a[j, 1] - corners_a[i, 1]
+        ebx, eby = corners_b[j, 0] - corners_b[i, 0], corners_b[j, 1] - corners_b[i, 1]
+        for k in range(4):
+            d2 = min(d2, _segment_d2(corners_a[k, 0], corners_a[k, 1], corners_b[i, 0], corners_b[i, 1], ebx, eby))
+            d2 = min(d2, _segment_d2(corners_b[k, 0], corners_b[k, 1], corners_a[i, 0], corners_a[i, 1], eax, eay))
+    return math.sqrt(d2)
+
+
+@njit(cache=True)
+def _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho, OUT, IDX):
+    """One env's per-arm audit, OUT (n_arms, 7) = [error ||q - goal||, speed ||dq||, clearance
+    (min D - r over the arm's terms), exact clearance (min exact distance over the arm's scene
+    pairs, ``rect_distance``), certified floor (min over its terms, DESIGN.md 3), certificate
+    holds (1/0: every term at or above its floor), ||tau_avoid||]; IDX (n_arms,) the arm's
+    closest term (-1: none). Empty minima are inf."""
+    (arm_start, bases, lengths, sizes, masses, inertias, A, B, obs, pairs, bound, s_link, s_off, s_rad, lp,
+     lp_start, lp_reach, ss, so, so_reach, _, _, _) = model
+    nq = lengths.shape[0]
+    n_arms = arm_start.shape[0] - 1
+    y = Y[b]
+    out = OUT[b]
+    idx = IDX[b]
+    for i in range(n_arms):
+        e2, v2, t2 = 0.0, 0.0, 0.0
+        for j in range(arm_start[i], arm_start[i + 1]):
+            e = y[j] - GOAL[b, j]
+            e2 += e * e
+            v2 += y[nq + j] * y[nq + j]
+            t2 += TAU[b, j] * TAU[b, j]
+        out[i, 0], out[i, 1], out[i, 6] = math.sqrt(e2), math.sqrt(v2), math.sqrt(t2)
+        out[i, 2], out[i, 3], out[i, 4], out[i, 5] = math.inf, math.inf, math.inf, 1.0
+        idx[i] = -1
+    gap, rr = GAP[b], RR[b]
+    root = math.sqrt(VBAR[b])
+    for t in range(term_arms.shape[0]):
+        g = gap[t]
+        if shielded:
+            r = rr[t]
+            floor = math.sqrt(r * r + ((r + rho) ** 2 - r * r) / (1.0 + root)) - r
+        for side in range(2):
+            i = term_arms[t, side]
+            if i < 0 or (side == 1 and i == term_arms[t, 0]):
+                continue
+            if g < out[i, 2]:
+                out[i, 2], idx[i] = g, t
+            if shielded:
+                out[i, 4] = min(out[i, 4], floor)
+                if g < floor:
+                    out[i, 5] = 0.0
+    if exact_on:
+        cx, cy, cs, sn = np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq)
+        for i in range(n_arms):
+            x, yy, ang = bases[i, 0], bases[i, 1], 0.0
+            for j in range(arm_start[i], arm_start[i + 1]):
+                ang += y[j]
+                c, s = math.cos(ang), math.sin(ang)
+                cx[j], cy[j], cs[j], sn[j] = x + 0.5 * lengths[j] * c, yy + 0.5 * lengths[j] * s, c, s
+                x += lengths[j] * c
+                yy += lengths[j] * s
+        ca, cb = np.empty((4, 2)), np.empty((4, 2))
+        for p in range(pairs.shape[0]):
+            a, o = pairs[p, 0], pairs[p, 1]
+            if o < nq:
+                bx, by, bc, bs = cx[o], cy[o], cs[o], sn[o]
+            else:
+                bx, by, bc, bs = obs[o - nq, 0], obs[o - nq, 1], obs[o - nq, 2], obs[o - nq, 3]
+            # branch and bound: the exact distance is at least the centre distance less both
+            # half diagonals; a pair that cannot lower any of its arms' minimum is skipped
+            i0, i1 = pair_arms[p, 0], pair_arms[p, 1]
+            best = max(out[i0, 3] if i0 >= 0 else -math.inf, out[i1, 3] if i1 >= 0 else -math.inf)
+            lower = math.hypot(bx - cx[a], by - cy[a]) - 0.5 * (math.hypot(sizes[a, 0], sizes[a, 1])
+                                                                 + math.hypot(sizes[o, 0], sizes[o, 1]))
+            if lower >= best:
+                continue
+            d = rect_distance(cx[a], cy[a], cs[a], sn[a], sizes[a, 0], sizes[a, 1], bx, by, bc, bs, sizes[o, 0],
+                              sizes[o, 1], ca, cb)
+            for side in range(2):
+                i = pair_arms[p, side]
+                if i >= 0:
+                    out[i, 3] = min(out[i, 3], d)
+
+
+@njit(cache=True)
+def _arm_report_serial(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho, OUT,
+                       IDX):
+    for b in range(Y.shape[0]):
+        if mask[b]:
+            _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho, OUT, IDX)
+
+
+@njit(cache=True, parallel=True)
+def _arm_report_parallel(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho,
+                         OUT, IDX):
+    for b in prange(Y.shape[0]):
+        if mask[b]:
+            _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho, OUT, IDX)
+
+
+def arm_report(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho, OUT, IDX):
+    """``_arm_report`` for the masked envs: OUT (N, n_arms, 7), IDX (N, n_arms) int64. term_arms
+    (n_terms, 2), pair_arms (P, 2): the arm of each side of every term / scene pair (-1: an
+    obstacle)."""
+    fn = _arm_report_parallel if int(np.count_nonzero(mask)) >= PARALLEL_MIN_BATCH else _arm_report_serial
+    fn(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho, OUT, IDX)
+
+
+@njit(cache=True)
+def pair_distance_batch(C, ANG, sizes, pairs, OUT):
+    """``rect_distance`` of body pairs: C (N, n_bodies, 2), ANG (N, n_bodies), sizes (n_bodies,
+    2), pairs (P, 2) into OUT (N, P). For the tests (against ``safety.pair_distance``)."""
+    ca, cb = np.empty((4, 2)), np.empty((4, 2))
+    for n in range(C.shape[0]):
+        for p in range(pairs.shape[0]):
+            a, o = pairs[p, 0], pairs[p, 1]
+            OUT[n, p] = rect_distance(C[n, a, 0], C[n, a, 1], math.cos(ANG[n, a]), math.sin(ANG[n, a]), sizes[a, 0],
+                                      sizes[a, 1], C[n, o, 0], C[n, o, 1], math.cos(ANG[n, o]), math.sin(ANG[n, o]),
+                                      sizes[o, 0], sizes[o, 1], ca, cb)
+
+
+@njit(cache=True)
+def _observe(b, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max, OBS, STATE):
+    """Env b's per-arm observations (concatenated along OBS[b]) and global state
+    (``ArmsTask.observation_layout``): per arm sin q, cos q, clip(dq), sin goal, cos goal,
+    clip(q - goal); then (arm obs only) the pose (x, y relative to the arm's base, sin phi,
+    cos phi) of every body the arm can meet and the clearance clip((D - r) / rho) of its
+    scene pairs; the state ends with every scene pair's clearance."""
+    arm_start, bases, lengths, obs = model[0], model[1], model[2], model[8]
+    rho = model[20]
+    nq = lengths.shape[0]
+    n_arms = arm_start.shape[0] - 1
+    y = Y[b]
+    cx, cy, ph = np.empty(nq), np.empty(nq), np.empty(nq)
+    for i in range(n_arms):
+        x, yy, ang = bases[i, 0], bases[i, 1], 0.0
+        for j in range(arm_start[i], arm_start[i + 1]):
+            ang += y[j]
+            c, s = math.cos(ang), math.sin(ang)
+            cx[j], cy[j], ph[j] = x + 0.5 * lengths[j] * c, yy + 0.5 * lengths[j] * s, ang
+            x += lengths[j] * c
+            yy += lengths[j] * s
+    o, st = OBS[b], STATE[b]
+    k, ks = 0, 0
+    for i in range(n_arms):
+        lo, hi = arm_start[i], arm_start[i + 1]
+        for block in range(6):
+            for j in range(lo, hi):
+                q, g = y[j], GOAL[b, j]
+                if block == 0:
+                    v = math.sin(q)
+                elif block == 1:
+                    v = math.cos(q)
+                elif block == 2:
+                    v = min(max(y[nq + j], -dq_max), dq_max)
+                elif block == 3:
+                    v = math.sin(g)
+                elif block == 4:
+                    v = math.cos(g)
+                else:
+                    v = min(max(q - g, -err_max), err_max)
+                o[k] = v
+                st[ks] = v
+                k += 1
+                ks += 1
+        for m in range(others_ptr[i], others_ptr[i + 1]):
+            body = others_idx[m]
+            if body < nq:
+                bx, by, bp = cx[body], cy[body], ph[body]
+            else:
+                bx, by, bp = obs[body - nq, 0], obs[body - nq, 1], math.atan2(obs[body - nq, 3], obs[body - nq, 2])
+            o[k], o[k + 1], o[k + 2], o[k + 3] = bx - bases[i, 0], by - bases[i, 1], math.sin(bp), math.cos(bp)
+            k += 4
+        for m in range(opairs_ptr[i], opairs_ptr[i + 1]):
+            o[k] = min(max(SGAP[b, opairs_idx[m]] / rho, -1.0), 1.0)
+            k += 1
+    for p in range(SGAP.shape[1]):
+        st[ks] = min(max(SGAP[b, p] / rho, -1.0), 1.0)
+        ks += 1
+
+
+@njit(cache=True, parallel=True)
+def _observe_parallel(mask, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max,
+                      OBS, STATE):
+    for b in prange(Y.shape[0]):
+        if mask[b]:
+            _observe(b, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max, OBS,
+                     STATE)
+
+
+@njit(cache=True)
+def _observe_serial(mask, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max,
+                    OBS, STATE):
+    for b in range(Y.shape[0]):
+        if mask[b]:
+            _observe(b, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max, OBS,
+                     STATE)
+
+
+def observe_batch(mask, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max, OBS,
+                  STATE):
+    """``_observe`` for the masked envs into OBS (N, sum of the arms' obs sizes) and STATE
+    (N, state size), float32. others_*, opairs_*: per arm (CSR) the bodies it observes and
+    its scene pairs."""
+    fn = _observe_parallel if int(np.count_nonzero(mask)) >= PARALLEL_MIN_BATCH else _observe_serial
+    fn(mask, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max, OBS, STATE)

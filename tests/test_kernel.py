@@ -205,3 +205,89 @@ def test_vector_step_that_cannot_be_made_safe_advances_no_env():
     for now, then in zip((vec.q, vec.dq, vec.gap), before):
         np.testing.assert_array_equal(now, then)
     assert vec.gap.min() > 0
+
+
+def test_exact_distance_kernel_equals_numpy_geometry():
+    """The compiled exact audit (``kernel.rect_distance``) against ``safety.pair_distance``
+    (itself checked against shapely), overlaps and obstacles included."""
+    from apf_envs.safety import pair_distance
+
+    scene = mixed_scene()
+    shield = APFShield(scene)
+    rng = np.random.default_rng(6)
+    q = rng.uniform(-math.pi, math.pi, size=(3000, scene.nq))
+    C, ANG = shield.body_poses(shield.kinematics(q))
+    pairs = scene.pairs().astype(np.int64)
+    ref = pair_distance(C, ANG, scene.body_sizes(), pairs)
+    out = np.zeros_like(ref)
+    kernel.pair_distance_batch(np.ascontiguousarray(C), np.ascontiguousarray(ANG), scene.body_sizes(), pairs, out)
+    assert (ref < 0).mean() > 0.02 and (ref > 0).mean() > 0.5
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("shield_name", ["apf", "spheres", None])
+def test_arm_report_equals_numpy(shield_name):
+    """Per-arm clearance, closest term, exact clearance, certified floor and its check, from
+    the compiled audit, against numpy over the same terms."""
+    from apf_envs.safety import certified_floor, pair_distance
+
+    scene = mixed_scene()
+    rng = np.random.default_rng(7)
+    N = 40
+    vec = VecSimulator(scene, shield_name, num_envs=N)
+    audit = APFShield(scene)
+    Y = random_states(scene, audit if shield_name is None else vec.shield, N, rng)
+    vec.reset(Y[:, : scene.nq], Y[:, scene.nq: 2 * scene.nq])
+    goal = Y[:, : scene.nq] + 0.1
+    V_bar = rng.uniform(0, 50, N)
+    owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
+    terms = vec.shield.pair_bodies if vec.shield is not None else scene.pairs()
+    gap, r = (vec.gap, vec.r) if vec.shield is not None else (vec.scene_gap, vec.scene_r)
+    out = np.zeros((N, 3, 7))
+    idx = np.zeros((N, 3), dtype=np.int64)
+    kernel.arm_report(np.ones(N, dtype=bool), vec._y, goal, vec._model, gap, r, vec.shield_torque, V_bar,
+                      owner[terms].astype(np.int64), owner[scene.pairs()].astype(np.int64), True,
+                      vec.shield is not None, scene.rho, out, idx)
+    exact = pair_distance(*audit.body_poses(audit.kinematics(Y[:, : scene.nq])), scene.body_sizes(), scene.pairs())
+    floor = certified_floor(r, scene.rho, V_bar[:, None])
+    for i, s in enumerate(scene.arm_slices):
+        mine = (owner[terms] == i).any(axis=1)
+        mine_pairs = (owner[scene.pairs()] == i).any(axis=1)
+        np.testing.assert_allclose(out[:, i, 0], np.linalg.norm(Y[:, s] - goal[:, s], axis=1), rtol=1e-14)
+        np.testing.assert_array_equal(out[:, i, 2], gap[:, mine].min(axis=1))
+        np.testing.assert_array_equal(idx[:, i], np.flatnonzero(mine)[np.argmin(gap[:, mine], axis=1)])
+        np.testing.assert_allclose(out[:, i, 3], exact[:, mine_pairs].min(axis=1), rtol=0, atol=1e-12)
+        if vec.shield is not None:
+            np.testing.assert_allclose(out[:, i, 4], floor[:, mine].min(axis=1), rtol=1e-12)
+            np.testing.assert_array_equal(out[:, i, 5] > 0.5, np.all(gap[:, mine] >= floor[:, mine], axis=1))
+            np.testing.assert_allclose(out[:, i, 6], np.linalg.norm(vec.shield_torque[:, s], axis=1), rtol=1e-14)
+
+
+@pytest.mark.parametrize("shield_name", ["apf", "spheres", None])
+def test_report_arrays_equal_numpy(shield_name):
+    """What VecSimulator reports after a reset and after steps (every term's gap and r, the
+    scene pairs' eq. (10) gap and r, tau_avoid, W, KE) equals the numpy implementation at
+    the same states, culled terms included."""
+    scene = mixed_scene()
+    rng = np.random.default_rng(8)
+    N = 12
+    vec = VecSimulator(scene, shield_name, num_envs=N)
+    audit = APFShield(scene)
+    Y = random_states(scene, audit if shield_name is None else vec.shield, N, rng)
+    vec.reset(Y[:, : scene.nq])
+    for k in range(3):
+        if k:
+            vec.step(Y[:, : scene.nq] + 0.2)
+        ref = Simulator(scene, shield_name, integrator="reference")
+        for b in range(N):
+            terms = ref.terms(vec.q[b], vec.dq[b])
+            gap, r = audit.clearance(terms.kins)
+            np.testing.assert_allclose(vec.scene_gap[b], gap, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(vec.scene_r[b], r, rtol=0, atol=1e-12)
+            ke = sum(0.5 * vec.dq[b][s] @ M @ vec.dq[b][s] for M, s in zip(terms.M, scene.arm_slices))
+            assert rel(vec.kinetic[b], ke) < 1e-12
+            if terms.shield is not None:
+                np.testing.assert_allclose(vec.gap[b], terms.shield.gap, rtol=0, atol=1e-12)
+                np.testing.assert_allclose(vec.r[b], terms.shield.r, rtol=0, atol=1e-12)
+                assert rel(vec.shield_torque[b], terms.shield.torque) < 1e-12
+                assert rel(vec.potential[b], terms.shield.potential) < 1e-12

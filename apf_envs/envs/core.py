@@ -16,8 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces
 
+from .. import kernel
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator
-from ..safety import certified_floor, pair_distance
+from ..safety import pair_distance
 from ..scene import Scene, arms8x6_scene, paper_scene
 from ..shield import APFShield
 
@@ -177,15 +178,26 @@ class ArmsTask:
         self._term_mask = np.array([(owner[terms[:, 0]] == i) | (owner[terms[:, 1]] == i)
                                     for i in range(self.n_arms)]).reshape(self.n_arms, len(terms))
         self._term_names = shield.pair_name if shield is not None else scene.pair_name
+        # names of the terms, indexable by the kernel's closest-term index (-1: the last, "")
+        self._names = np.array([self._term_names(k) for k in range(len(terms))] + [""], dtype=object)
+        self._term_arms = np.where(owner[terms] >= 0, owner[terms], -1).astype(np.int64).reshape(-1, 2)
+        self._pair_arms = owner[pairs].astype(np.int64).reshape(-1, 2)
         # Bodies each arm can meet: the other side of its pairs, its own links excluded.
         self._others = []
         for i in range(self.n_arms):
             mine = pairs[self._pair_mask[i]]
             other = np.where(owner[mine[:, 0]] == i, mine[:, 1], mine[:, 0])
             self._others.append(np.unique(other[owner[other] != i]))
-        self._bases = np.asarray([arm.base for arm in scene.arms])
         self._mount_pairs = self._mount_pair_list()
         self._build_spaces()
+        # CSR lists of what each arm observes, for kernel.observe_batch
+        sizes = [self.observation_spaces[a].shape[0] for a in self.agents]
+        self._obs_ptr = np.cumsum([0] + sizes)
+        pair_lists = [np.flatnonzero(m) for m in self._pair_mask]
+        self._obs_index = (np.cumsum([0] + [len(o) for o in self._others]).astype(np.int64),
+                           np.concatenate(self._others).astype(np.int64),
+                           np.cumsum([0] + [len(p) for p in pair_lists]).astype(np.int64),
+                           np.concatenate(pair_lists).astype(np.int64))
         if config.task == "paper":
             self._check_start(scene.flat(scene.initial, "initial"), scene.flat(scene.goals, "goals"))
         self.goal = np.zeros((N, scene.nq))
@@ -406,83 +418,48 @@ class ArmsTask:
         return np.where(live, rewards, 0.0), terminated, truncated, info
 
     # -- observation, state, info -----------------------------------------------
-    def _features(self):
-        """Quantities every observation needs at the current states, computed once per step."""
+    def _observations(self):
+        """(per-arm observations concatenated, states), (N, .) float32, computed once per step
+        by the compiled ``kernel.observe_batch``."""
         if self._feat is None:
-            q, dq = self.sim.q, self.sim.dq
-            kins = self._audit.kinematics(q)
-            centers, angles = self._audit.body_poses(kins)
-            self._feat = {"q": q, "dq": dq, "centers": centers, "angles": angles,
-                          "clear": np.clip(self.sim.scene_gap / self.scene.rho, -1.0, 1.0)}
+            N = self.num_envs
+            obs, state = np.empty((N, self._obs_ptr[-1]), np.float32), np.empty((N, self.state_space.shape[0]),
+                                                                                 np.float32)
+            kernel.observe_batch(np.ones(N, dtype=bool), self.sim._y, self.goal, self.sim.scene_gap, self.sim._model,
+                                 *self._obs_index, DQ_OBS_MAX, ERR_OBS_MAX, obs, state)
+            self._feat = obs, state
         return self._feat
-
-    def _own(self, f, i):
-        s = self._slices[i]
-        q, dq, g = f["q"][:, s], f["dq"][:, s], self.goal[:, s]
-        return [np.sin(q), np.cos(q), np.clip(dq, -DQ_OBS_MAX, DQ_OBS_MAX), np.sin(g), np.cos(g),
-                np.clip(q - g, -ERR_OBS_MAX, ERR_OBS_MAX)]
 
     def observe(self, i: int) -> np.ndarray:
         """Arm i's observations, (N, obs_dim_i) float32 (see ``observation_layout``)."""
-        f = self._features()
-        others = self._others[i]
-        rel = f["centers"][:, others] - self._bases[i]
-        phi = f["angles"][:, others]
-        pose = np.stack((rel[..., 0], rel[..., 1], np.sin(phi), np.cos(phi)), axis=-1).reshape(self.num_envs, -1)
-        parts = self._own(f, i) + [pose, f["clear"][:, self._pair_mask[i]]]
-        return np.concatenate(parts, axis=1).astype(np.float32)
+        return self._observations()[0][:, self._obs_ptr[i]:self._obs_ptr[i + 1]]
 
     def state(self) -> np.ndarray:
         """The global states, (N, state_dim) float32: every arm's own block, then every scene
         pair's clearance."""
-        f = self._features()
-        parts = [p for i in range(self.n_arms) for p in self._own(f, i)] + [f["clear"]]
-        return np.concatenate(parts, axis=1).astype(np.float32)
-
-    @staticmethod
-    def _masked_min(values, masks):
-        """Per arm, the min over each arm's mask (n_arms, P) of values (N, P), and the global
-        index of the minimizing entry (-1 for an arm with no entries): two (N, n_arms) arrays."""
-        N, n_arms = values.shape[0], masks.shape[0]
-        low, where = np.full((N, n_arms), np.inf), np.full((N, n_arms), -1, dtype=np.intp)
-        for i, m in enumerate(masks):
-            index = np.flatnonzero(m)
-            if len(index):
-                k = np.argmin(values[:, index], axis=1)
-                where[:, i] = index[k]
-                low[:, i] = values[np.arange(N), index[k]]
-        return low, where
+        return self._observations()[1]
 
     def _info(self, mask, clipped, step) -> dict:
-        """Per-env, per-arm info arrays (N, n_arms) (and (N,) for the env-wide keys)."""
+        """Per-env, per-arm info arrays (N, n_arms) (and (N,) for the env-wide keys), from the
+        compiled audit (``kernel.arm_report``) of the current states."""
         c, sim, N = self.config, self.sim, self.num_envs
-        q, dq = sim.q, sim.dq
-        err = np.stack([np.linalg.norm(q[:, s] - self.goal[:, s], axis=1) for s in self._slices], 1)
-        speed = np.stack([np.linalg.norm(dq[:, s], axis=1) for s in self._slices], 1)
         shielded = sim.shield is not None
-        gap = sim.gap if shielded else sim.scene_gap
-        clearance, k = self._masked_min(gap, self._term_mask)
-        info = {"error": err, "success": (err < c.success_tol) & (speed < c.success_vel_tol),
-                "clearance": clearance, "closest_term": k}
-        cost = clearance <= 0
+        out = np.full((N, self.n_arms, 7), np.nan)
+        closest = np.full((N, self.n_arms), -1, dtype=np.int64)
+        kernel.arm_report(mask, sim._y, self.goal, sim._model, sim.gap if shielded else sim.scene_gap,
+                          sim.r if shielded else sim.scene_r, sim.shield_torque, self.V_bar, self._term_arms,
+                          self._pair_arms, c.exact_audit, shielded, self.scene.rho, out, closest)
+        info = {"error": out[..., 0], "success": (out[..., 0] < c.success_tol) & (out[..., 1] < c.success_vel_tol),
+                "clearance": out[..., 2], "closest_term": closest}
+        cost = out[..., 2] <= 0
         if c.exact_audit:
-            exact = self._exact(q, self._pairs)
-            info["exact_clearance"] = self._masked_min(exact, self._pair_mask)[0]
-            cost = cost | (info["exact_clearance"] <= 0)
+            info["exact_clearance"] = out[..., 3]
+            cost = cost | (out[..., 3] <= 0)
         info["cost"] = cost.astype(float)
-        if shielded:
-            floor = certified_floor(sim.r, self.scene.rho, self.V_bar[:, None])
-            low = self._masked_min(floor, self._term_mask)[0]
-            info["certified_floor"] = np.where(np.isfinite(low), low, -math.inf)
-            below = gap < floor
-            info["certificate_holds"] = np.stack([~below[:, m].any(axis=1) for m in self._term_mask], 1)
-        else:
-            info["certified_floor"] = np.full((N, self.n_arms), -math.inf)  # no shield: nothing is certified
-            info["certificate_holds"] = np.ones((N, self.n_arms), dtype=bool)
-        if step is not None:
-            peak = step.peak_shield_torque
-        else:
-            peak = np.stack([np.linalg.norm(sim.shield_torque[:, s], axis=1) for s in self._slices], 1)
+        # no shield (or no terms): nothing is certified, -inf (not NaN: infos are compared with ==)
+        info["certified_floor"] = np.where(shielded & (out[..., 4] < np.inf), out[..., 4], -math.inf)
+        info["certificate_holds"] = out[..., 5] > 0.5
+        peak = step.peak_shield_torque if step is not None else out[..., 6]
         info["shield_torque"] = peak
         info["shield_active"] = peak > 0
         info["action_clipped"] = clipped
@@ -501,8 +478,7 @@ class ArmsTask:
             d = {}
             for key, v in info.items():
                 if key == "closest_term":
-                    k = int(v[env, i])
-                    d["closest_pair"] = self._term_names(k) if k >= 0 else ""
+                    d["closest_pair"] = self._names[v[env, i]]
                 elif key in self._ENV_KEYS:
                     d[key] = v[env].item()
                 else:
@@ -518,8 +494,7 @@ class ArmsTask:
             if key in info:
                 out[key] = info[key]
         arm = np.argmin(info["clearance"], axis=1)
-        k = info["closest_term"][np.arange(self.num_envs), arm]
-        out["closest_pair"] = np.array([self._term_names(int(t)) if t >= 0 else "" for t in k], dtype=object)
+        out["closest_pair"] = self._names[info["closest_term"][np.arange(self.num_envs), arm]]
         return out
 
     # -- read-only views ----------------------------------------------------------

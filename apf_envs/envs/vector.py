@@ -29,10 +29,13 @@ def _fields(values: dict, mask: np.ndarray) -> dict:
     where the mask is empty."""
     if not mask.any():
         return {}
+    full = bool(mask.all())
     out = {}
     for key, v in values.items():
         if isinstance(v, dict):
             out[key] = _fields(v, mask)
+        elif full:
+            out[key] = np.array(v)
         else:
             v = np.asarray(v)
             out[key] = np.where(mask, v, None if v.dtype == object else np.zeros((), v.dtype)).astype(v.dtype)
@@ -154,8 +157,7 @@ class PlanarArmsVectorEnv(VectorEnv):
             arm = {}
             for key, v in info.items():
                 if key == "closest_term":
-                    arm["closest_pair"] = np.array([task._term_names(int(k)) if k >= 0 else "" for k in v[:, i]],
-                                                   dtype=object)
+                    arm["closest_pair"] = task._names[v[:, i]]
                 elif key in task._ENV_KEYS:
                     arm[key] = v
                 else:
