@@ -1,81 +1,482 @@
-"""Env speed (a benchmark, not a test): run ``python benchmarks/bench_envs.py``.
+"""Env speed and memory against Gymnasium's Reacher-v5 (a benchmark, not a test).
 
-Prints env steps per second of the PettingZoo parallel env and the Gymnasium env, with the
-exact audit on and off, for the PD agent (action 0, the paper task) and for uniform random
-actions (the random task), and where the time goes (integrator steps per env step,
-rejected ones included). One env step is one control period (ctrl_dt = 0.01 s).
+Run ``python benchmarks/bench_envs.py`` (a minute or two with the defaults), or
+``python benchmarks/bench_envs.py --quick`` for a smoke run (0.5 s per case, vector N of
+1 and 64 only). ``--cases paper,reacher`` runs the cases whose name contains one of the
+comma-separated words (or matches one of them as a glob, ``'*-vec-*'``); ``--list`` prints
+the case names. ``--audit {on,off,both}`` sets ``exact_audit`` for our envs (default
+``on``, the env default).
+
+Prints a header (CPU, cores, versions), then one markdown table row per case: the env, the
+API, N (envs stepped together), env steps/s (summed over the N envs), simulated seconds
+per wall second (env steps/s times the env's simulated seconds per env step), that figure
+divided by the matching Reacher-v5 figure (equal simulated time; the footnotes say which
+Reacher row each row is compared with), and memory per env. Cases:
+
+* Gymnasium ``Reacher-v5`` (MuJoCo; ``env.unwrapped.dt`` = 0.02 s per step): ``gym.make``
+  and ``gym.make_vec(..., vectorization_mode="sync")`` at N = 8 and 64.
+* PettingZoo MPE ``simple_spread_v3`` from ``mpe2`` (parallel API, its default discrete
+  actions; ``env.unwrapped.world.dt`` = 0.1 s per step).
+* Ours, ``apf_envs/PlanarArms-v0`` with uniform random actions on ``scene="paper"`` (2 arms
+  x 4 links, ``task="random"``) and ``scene="arms8x6"`` (8 arms x 6 links, its preset start
+  and goals, ``task="paper"``: uniform joint sampling finds no collision-free configuration
+  of 48 links in 10^4 draws), ``config.ctrl_dt`` = 0.01 s per step:
+  the PettingZoo parallel env, the Gymnasium env (``gym.make``), and the native vector env
+  (``gym.make_vec(..., vectorization_mode="vector_entry_point")``) at N = 1, 64 and 1024.
+
+A case that cannot run (MuJoCo or mpe2 missing, a scene preset or the vector entry point not
+there yet) prints a note under the table instead of a row.
+
+Timing: each case runs in a fresh subprocess (this script re-invoked with ``--child``). It
+creates the env, warms up outside the timing (reset + 20 steps, so a numba kernel's JIT
+compilation is not timed), pre-samples random actions from the action space into a numpy
+array, then steps for ``--seconds`` of wall time (default 3 s) or ``--min-steps`` env steps
+(default 200; at least 3 calls of a vector env), whichever is longer. Episode resets of the
+single and parallel envs are inside the timing, as in use; vector envs reset themselves
+(Gymnasium's sync vector env spends one step call on each reset, its default next-step
+autoreset, and that call counts as a step).
+
+Memory per env: the growth of the process's resident set size (RSS, current, from
+``/proc/self/statm``; ``resource`` peak RSS where there is no /proc) from just before the
+env's package is imported (interpreter, numpy and gymnasium already loaded: that baseline is
+excluded) to just after the warm-up (``gc.collect()`` before both readings), divided by N.
+It includes loading the env's libraries (MuJoCo, pettingzoo, mpe2, apf_envs with scipy and
+numba and its JIT code), which the first env of a process pays, so the per-env figures at
+N = 1 are upper bounds; the pre-sampled actions are not included. The Python-heap column is
+the same difference measured with ``tracemalloc`` (Python objects and numpy arrays that are
+still alive; not MuJoCo's or numba's C allocations), in a second fresh subprocess so that
+tracemalloc's own overhead does not enter the RSS figure (``--no-heap`` skips it).
 """
 
 from __future__ import annotations
 
 import argparse
+import fnmatch
+import gc
+import json
+import math
+import os
 import platform
+import subprocess
+import sys
 import time
+import tracemalloc
+from importlib import metadata
 
 import gymnasium as gym
 import numpy as np
 
-import apf_envs  # noqa: F401 - registers the Gymnasium ids
-from apf_envs import planar_arms_v0
+OURS_ID = "apf_envs/PlanarArms-v0"
+SCENES = {"paper": "2 arms x 4 links", "arms8x6": "8 arms x 6 links"}
+REACHER_N = (8, 64)
+OURS_N = (1, 64, 1024)
+QUICK_N = (1, 64)
+WARMUP_STEPS = 20
+RESULT_TAG = "@@bench_envs@@"
+BANK_BYTES = 16 * 2**20  # the pre-sampled actions: at most this much, 8 to 1024 step calls
+MiB = 2**20
 
 
-def _run(env, step, steps, seed, reset):
-    rng = np.random.default_rng(seed)
-    reset(env, seed)
-    sim_steps = 0
-    start = time.perf_counter()
-    for _ in range(steps):
-        done, info = step(env, rng)
-        sim_steps += info["integrator_steps"] + info["rejected_steps"]
-        if done:
-            reset(env, seed)
-    return steps / (time.perf_counter() - start), sim_steps / steps
+class Skip(Exception):
+    """The case cannot run here (a missing package, scene preset or entry point)."""
 
 
-def gym_case(agent, audit, steps, seed):
-    task = "paper" if agent == "pd" else "random"
-    env = gym.make("apf_envs/PlanarArms-v0", task=task, exact_audit=audit)
-
-    def reset(e, s):
-        e.reset(seed=s)
-
-    def step(e, rng):
-        a = np.zeros(8, np.float32) if agent == "pd" else rng.uniform(-1, 1, 8).astype(np.float32)
-        _, _, term, trunc, info = e.step(a)
-        return term or trunc, info
-
-    return _run(env, step, steps, seed, reset)
+# ---------------------------------------------------------------------------------------
+# The cases (a case is a JSON-able dict; its name is what --cases selects on).
 
 
-def parallel_case(agent, audit, steps, seed):
-    task = "paper" if agent == "pd" else "random"
-    env = planar_arms_v0.parallel_env(task=task, exact_audit=audit)
+def build_cases(quick: bool, audit: str) -> list[dict]:
+    audits = {"on": (True,), "off": (False,), "both": (True, False)}[audit]
+    reacher_n = tuple(n for n in REACHER_N if n in QUICK_N) if quick else REACHER_N
+    ours_n = QUICK_N if quick else OURS_N
+    cases = [{"name": "reacher", "family": "reacher", "api": "single", "n": 1}]
+    cases += [{"name": f"reacher-sync-{n}", "family": "reacher", "api": "sync", "n": n} for n in reacher_n]
+    cases.append({"name": "mpe-spread", "family": "mpe", "api": "parallel", "n": 1})
+    for scene in SCENES:
+        for on in audits:
+            tag = f"audit-{'on' if on else 'off'}"
+            base = {"family": "ours", "scene": scene, "audit": on}
+            cases.append({**base, "name": f"{scene}-parallel-{tag}", "api": "parallel", "n": 1})
+            cases.append({**base, "name": f"{scene}-gym-{tag}", "api": "single", "n": 1})
+            cases += [{**base, "name": f"{scene}-vec-{n}-{tag}", "api": "vector", "n": n} for n in ours_n]
+    return cases
 
-    def reset(e, s):
-        e.reset(seed=s)
 
-    def step(e, rng):
-        actions = {a: np.zeros(4) if agent == "pd" else rng.uniform(-1, 1, 4) for a in e.agents}
-        _, _, term, trunc, info = e.step(actions)
-        done = not e.agents
-        return done, next(iter(info.values()))
+def select(cases: list[dict], patterns: str | None) -> list[dict]:
+    if not patterns:
+        return cases
+    words = [w.strip() for w in patterns.split(",") if w.strip()]
 
-    return _run(env, step, steps, seed, reset)
+    def hit(name, word):
+        return fnmatch.fnmatchcase(name, word) if any(c in word for c in "*?[") else word in name
+
+    return [c for c in cases if any(hit(c["name"], w) for w in words)]
+
+
+def env_label(case: dict) -> str:
+    if case["family"] == "reacher":
+        return "Reacher-v5 (MuJoCo)"
+    if case["family"] == "mpe":
+        return "MPE simple_spread_v3 (mpe2)"
+    return f"PlanarArms-v0 `{case['scene']}` ({SCENES[case['scene']]}), audit {'on' if case['audit'] else 'off'}"
+
+
+API_LABELS = {"single": "Gymnasium (gym.make)", "sync": "Gymnasium sync vector (make_vec)",
+              "parallel": "PettingZoo parallel", "vector": "Gymnasium native vector (make_vec)"}
+
+
+# ---------------------------------------------------------------------------------------
+# Child side: build one env, warm it up, measure memory, time it.
+
+
+class Runner:
+    """One env behind four callables: ``reset()``, ``step(action) -> done`` (vector envs
+    return False: they reset themselves), ``sample(k) -> list of k actions`` and ``close()``;
+    ``dt`` is its simulated seconds per env step."""
+
+    def __init__(self, env, dt, reset, step, sample):
+        self.env, self.dt, self.reset, self.step, self.sample = env, float(dt), reset, step, sample
+
+    def close(self):
+        try:
+            self.env.close()
+        except Exception:  # closing is not what is measured
+            pass
+
+
+def _gym_runner(env, dt, seed=0):
+    env.action_space.seed(seed)
+    first = [True]
+
+    def reset():
+        env.reset(seed=seed if first[0] else None)
+        first[0] = False
+
+    def step(action):
+        _, _, term, trunc, _ = env.step(action)
+        return bool(term or trunc)
+
+    def sample(k):
+        return list(np.stack([env.action_space.sample() for _ in range(k)]))
+
+    return Runner(env, dt, reset, step, sample)
+
+
+def _vector_runner(envs, dt, seed=0):
+    envs.action_space.seed(seed)
+
+    def reset():
+        envs.reset(seed=seed)
+
+    def step(actions):
+        envs.step(actions)
+        return False
+
+    def sample(k):
+        return list(np.stack([envs.action_space.sample() for _ in range(k)]))
+
+    return Runner(envs, dt, reset, step, sample)
+
+
+def _parallel_runner(env, dt, seed=0):
+    agents = list(env.possible_agents)
+    spaces = {a: env.action_space(a) for a in agents}
+    for i, a in enumerate(agents):
+        spaces[a].seed(seed + i)
+    first = [True]
+
+    def reset():
+        env.reset(seed=seed if first[0] else None)
+        first[0] = False
+
+    def step(actions):
+        env.step(actions)
+        return not env.agents
+
+    def sample(k):
+        banks = {a: np.stack([spaces[a].sample() for _ in range(k)]) for a in agents}
+        return [{a: banks[a][j] for a in agents} for j in range(k)]
+
+    return Runner(env, dt, reset, step, sample)
+
+
+def make_reacher(case):
+    try:
+        if case["api"] == "single":
+            env = gym.make("Reacher-v5")
+            return _gym_runner(env, env.unwrapped.dt)
+        envs = gym.make_vec("Reacher-v5", num_envs=case["n"], vectorization_mode="sync")
+        return _vector_runner(envs, envs.envs[0].unwrapped.dt)
+    except Exception as err:  # MuJoCo missing or broken
+        raise Skip(f"Reacher-v5 unavailable (MuJoCo missing?): {type(err).__name__}: {err}") from err
+
+
+def make_mpe(case):
+    try:
+        from mpe2 import simple_spread_v3
+    except ImportError as err:
+        raise Skip(f"mpe2 not installed (`pip install mpe2`): {err}") from err
+    env = simple_spread_v3.parallel_env()
+    return _parallel_runner(env, env.unwrapped.world.dt)
+
+
+def _ours_ctrl_dt(env, kwargs):
+    for get in (lambda: env.unwrapped.config.ctrl_dt, lambda: env.unwrapped.ctrl_dt,
+                lambda: env.get_attr("config")[0].ctrl_dt):
+        try:
+            return float(get())
+        except Exception:
+            pass
+    from apf_envs.envs import make_config  # the vector env does not expose it: the config does
+
+    return float(make_config(**kwargs).ctrl_dt)
+
+
+def make_ours(case):
+    import apf_envs  # noqa: F401 - registers the Gymnasium ids
+    from apf_envs import planar_arms_v0
+
+    task = "random" if case["scene"] == "paper" else "paper"  # see the module docstring
+    kwargs = {"scene": case["scene"], "task": task, "exact_audit": case["audit"]}
+    if case["api"] == "vector":
+        if gym.spec(OURS_ID).vector_entry_point is None:
+            raise Skip(f"{OURS_ID} has no vector entry point yet")
+        try:
+            envs = gym.make_vec(OURS_ID, num_envs=case["n"], vectorization_mode="vector_entry_point", **kwargs)
+        except Exception as err:
+            raise Skip(f"gym.make_vec(vectorization_mode='vector_entry_point') raised "
+                       f"{type(err).__name__}: {err}") from err
+        return _vector_runner(envs, _ours_ctrl_dt(envs, kwargs))
+    try:
+        if case["api"] == "parallel":
+            env = planar_arms_v0.parallel_env(**kwargs)
+            return _parallel_runner(env, _ours_ctrl_dt(env, kwargs))
+        env = gym.make(OURS_ID, **kwargs)
+    except ValueError as err:
+        raise Skip(f"scene {case['scene']!r} not available ({err})") from err
+    return _gym_runner(env, _ours_ctrl_dt(env, kwargs))
+
+
+FAMILIES = {"reacher": make_reacher, "mpe": make_mpe, "ours": make_ours}
+
+
+def rss_bytes() -> int:
+    """The current resident set size (peak RSS where there is no /proc)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:
+        import resource
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return peak if sys.platform == "darwin" else peak * 1024
+
+
+def _peak_rss_bytes() -> int | None:
+    try:
+        import resource
+    except ImportError:
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak if sys.platform == "darwin" else peak * 1024
+
+
+def run_child(case: dict, seconds: float, min_steps: int, heap: bool) -> dict:
+    gc.collect()
+    if heap:
+        tracemalloc.start()
+    heap0 = tracemalloc.get_traced_memory()[0] if heap else 0
+    rss0 = rss_bytes()
+    try:
+        runner = FAMILIES[case["family"]](case)
+    except Skip as why:
+        return {"skip": str(why)}
+    runner.reset()
+    warm = runner.sample(WARMUP_STEPS)
+    for action in warm:
+        if runner.step(action):
+            runner.reset()
+    del warm
+    gc.collect()
+    rss1 = rss_bytes()
+    if heap:
+        heap1 = tracemalloc.get_traced_memory()[0]
+        tracemalloc.stop()
+        runner.close()
+        return {"heap_bytes": heap1 - heap0}
+    out = {"rss_bytes": rss1 - rss0, "rss_baseline_bytes": rss0, "peak_rss_bytes": _peak_rss_bytes(),
+           "dt": runner.dt, "n": case["n"]}
+
+    probe = runner.sample(1)[0]
+    per_call = sum(np.asarray(v).nbytes for v in (probe.values() if isinstance(probe, dict) else [probe]))
+    bank = runner.sample(int(min(1024, max(8, BANK_BYTES // max(per_call, 1)))))
+    k, n = len(bank), case["n"]
+    min_calls = max(3, math.ceil(min_steps / n))
+    step, reset, clock = runner.step, runner.reset, time.perf_counter
+    calls = i = 0
+    start = clock()
+    while True:
+        if step(bank[i]):
+            reset()
+        calls += 1
+        i = i + 1 if i + 1 < k else 0
+        wall = clock() - start
+        if calls >= min_calls and wall >= seconds:
+            break
+    runner.close()
+    out.update(calls=calls, env_steps=calls * n, wall_s=wall, steps_per_s=calls * n / wall,
+               sim_per_wall=calls * n * runner.dt / wall)
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# Parent side: one subprocess per case (and one more for the heap figure), then the table.
+
+
+def spawn(case: dict, args, heap: bool) -> dict:
+    cmd = [sys.executable, os.path.abspath(__file__), "--child", json.dumps(case),
+           "--seconds", repr(args.seconds), "--min-steps", str(args.min_steps)]
+    if heap:
+        cmd.append("--heap")
+    env = {**os.environ, "PYGAME_HIDE_SUPPORT_PROMPT": "1"}
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout, env=env)
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {args.timeout:g} s"}
+    for line in reversed(proc.stdout.splitlines()):
+        if line.startswith(RESULT_TAG):
+            return json.loads(line[len(RESULT_TAG):])
+    tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+    return {"error": f"exit status {proc.returncode}: " + " | ".join(tail)}
+
+
+def versions() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count()
+
+    def ver(dist):
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return "not installed"
+
+    return (f"# Env speed: {cpu}, {os.cpu_count()} cores ({usable} usable), python "
+            f"{platform.python_version()}, numpy {np.__version__}, gymnasium {gym.__version__}, "
+            f"mujoco {ver('mujoco')}, pettingzoo {ver('pettingzoo')}, mpe2 {ver('mpe2')}, "
+            f"apf-envs {ver('apf-envs')}")
+
+
+def reference(case: dict, results: list[tuple[dict, dict]]):
+    """(Reacher figure, footnote) that ``case`` is compared with, or (None, None)."""
+    reacher = {(c["api"], c["n"]): r for c, r in results if c["family"] == "reacher" and "sim_per_wall" in r}
+    single = reacher.get(("single", 1))
+    if case["api"] not in ("sync", "vector"):
+        return (single["sim_per_wall"], "Reacher-v5 single env (gym.make)") if single else (None, None)
+    sync = {n: r for (api, n), r in reacher.items() if api == "sync"}
+    if case["n"] in sync:
+        return sync[case["n"]]["sim_per_wall"], f"Reacher-v5 sync vector env at the same N = {case['n']}"
+    if sync:
+        n = max(sync)
+        return sync[n]["sim_per_wall"], f"Reacher-v5 sync vector env at N = {n} (the largest measured)"
+    if single:
+        return single["sim_per_wall"], "Reacher-v5 single env (no sync vector env measured)"
+    return None, None
+
+
+def _num(x: float) -> str:
+    """Three significant digits for small figures, a thousands separator for large ones."""
+    return f"{x:,.0f}" if x >= 100 else f"{x:.1f}" if x >= 10 else f"{x:#.3g}"
+
+
+def table(results: list[tuple[dict, dict]]) -> list[str]:
+    lines = ["| env | API | N | env steps/s | simulated s per wall s | x Reacher-v5 (equal simulated "
+             "time) | memory per env (MiB) | Python heap per env (MiB) |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    notes, skipped = [], []
+    for case, res in results:
+        if "sim_per_wall" not in res:
+            skipped.append(f"- skipped `{case['name']}`: {res.get('skip') or res.get('error')}")
+            continue
+        ref, why = reference(case, results)
+        if ref is None:
+            ratio = "n/a"
+        else:
+            if why not in notes:
+                notes.append(why)
+            ratio = f"{_num(res['sim_per_wall'] / ref)} [{notes.index(why) + 1}]"
+        heap = f"{res['heap_bytes'] / case['n'] / MiB:.2f}" if "heap_bytes" in res else "n/a"
+        lines.append(f"| {env_label(case)} | {API_LABELS[case['api']]} | {case['n']} | "
+                     f"{_num(res['steps_per_s'])} | {_num(res['sim_per_wall'])} | {ratio} | "
+                     f"{res['rss_bytes'] / case['n'] / MiB:.2f} | {heap} |")
+    lines.append("")
+    lines += [f"[{i + 1}] compared with {why}." for i, why in enumerate(notes)]
+    dts = sorted({(env_label(c).split(" ")[0], r["dt"]) for c, r in results if "dt" in r})
+    if dts:
+        lines.append("Simulated seconds per env step: " + ", ".join(f"{e} {dt:g} s" for e, dt in dts) + ".")
+    return lines + skipped
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--steps", type=int, default=600, help="env steps per case (default 600)")
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=None,
+                        help="timed wall seconds per case (default 3.0; 0.5 with --quick)")
+    parser.add_argument("--min-steps", type=int, default=200,
+                        help="at least this many env steps per case (vector envs: at least 3 calls; default 200)")
+    parser.add_argument("--quick", action="store_true", help="smoke run: 0.5 s per case, vector N of 1 and 64 only")
+    parser.add_argument("--cases", help="comma-separated substrings or globs of case names (see --list)")
+    parser.add_argument("--list", action="store_true", help="print the case names and exit")
+    parser.add_argument("--audit", choices=("on", "off", "both"), default="on",
+                        help="exact_audit for our envs (default on, the env default)")
+    parser.add_argument("--no-heap", action="store_true", help="skip the tracemalloc subprocess of each case")
+    parser.add_argument("--timeout", type=float, default=900.0, help="seconds before a case's subprocess is killed")
+    parser.add_argument("--child", help=argparse.SUPPRESS)
+    parser.add_argument("--heap", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    print(f"# apf-envs env speed, {platform.processor() or platform.machine()}, numpy {np.__version__}")
-    print("| API | agent (task) | exact audit | env steps/s | simulated s per wall s | integrator steps per env step (accepted + rejected) |")
-    print("|---|---|---|---|---|---|")
-    for name, case in (("PettingZoo parallel", parallel_case), ("Gymnasium", gym_case)):
-        for agent in ("pd", "random"):
-            for audit in (True, False):
-                rate, per_step = case(agent, audit, args.steps, seed=0)
-                label = "PD (paper)" if agent == "pd" else "random (random)"
-                print(f"| {name} | {label} | {'on' if audit else 'off'} | {rate:.0f} | {rate * 0.01:.2f} | {per_step:.1f} |")
+    if args.seconds is None:
+        args.seconds = 0.5 if args.quick else 3.0
+
+    if args.child:
+        try:
+            result = run_child(json.loads(args.child), args.seconds, args.min_steps, args.heap)
+        except Exception as err:
+            result = {"error": f"{type(err).__name__}: {err}"}
+        print(RESULT_TAG + json.dumps(result), flush=True)
+        return result
+
+    cases = select(build_cases(args.quick, args.audit), args.cases)
+    if args.list:
+        print("\n".join(c["name"] for c in cases))
+        return None
+    if not cases:
+        parser.error(f"no case matches --cases {args.cases!r} (see --list)")
+    start = time.perf_counter()
+    print(versions(), flush=True)
+    results = []
+    for case in cases:
+        print(f"running {case['name']} ...", file=sys.stderr, flush=True)
+        res = spawn(case, args, heap=False)
+        if "sim_per_wall" in res and not args.no_heap:
+            res["heap_bytes"] = spawn(case, args, heap=True).get("heap_bytes")
+            if res["heap_bytes"] is None:
+                del res["heap_bytes"]
+        results.append((case, res))
+    print(f"{args.seconds:g} s (at least {args.min_steps} env steps) timed per case after a "
+          f"{WARMUP_STEPS}-step warm-up; each case in a fresh subprocess.\n")
+    print("\n".join(table(results)))
+    heap = ("not measured (--no-heap)" if args.no_heap
+            else "the same difference under tracemalloc, in its own subprocess")
+    print(f"\nMemory per env: RSS growth from before importing the env's package to after the warm-up, "
+          f"divided by N (library loads included: N = 1 figures are upper bounds); Python heap: "
+          f"{heap}.\nTotal wall time of this run: {time.perf_counter() - start:.0f} s.")
+    return results
 
 
 if __name__ == "__main__":
