@@ -403,11 +403,17 @@ class Simulator:
         self._reference_evaluations = 0
 
     @property
-    def shield_evaluations(self) -> int:
-        """Shield evaluations since reset, in accepted and rejected steps alike."""
+    def evaluations(self) -> int:
+        """Closed-loop evaluations (dynamics and shield) since reset, in accepted and rejected
+        steps alike."""
         if self._vec is not None:
-            return int(self._vec.evaluations[0]) if self.shield is not None else 0
+            return int(self._vec.evaluations[0])
         return self._reference_evaluations
+
+    @property
+    def shield_evaluations(self) -> int:
+        """Shield evaluations since reset (``evaluations`` with a shield, else 0)."""
+        return self.evaluations if self.shield is not None else 0
 
     # -- state --------------------------------------------------------------
     @property
@@ -477,10 +483,8 @@ class Simulator:
             kins.append(kin)
             Ms.append(mass_matrix(arm, q[s], kin))
             cor.append(coriolis(arm, q[s], dq[s], kin))
-        shield = None
-        if self.shield is not None:
-            shield = self.shield.evaluate(kins)
-            self._reference_evaluations += 1
+        shield = self.shield.evaluate(kins) if self.shield is not None else None
+        self._reference_evaluations += 1
         return Terms(Ms, np.concatenate(cor), kins, shield)
 
     def gravity_torque(self, terms: Terms) -> np.ndarray:

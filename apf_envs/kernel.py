@@ -959,19 +959,33 @@ def _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exa
                 x += lengths[j] * c
                 yy += lengths[j] * s
         ca, cb = np.empty((4, 2)), np.empty((4, 2))
+        # Branch and bound, exact: a pair's distance lies in [D - half diagonals, D] (D: centre
+        # distance; each centre is inside its rectangle), so an arm's minimum is at most its
+        # smallest D (ub), and a pair whose lower bound exceeds ub for each of its arms, or is
+        # at least the minimum found so far, cannot be the minimum and is skipped.
+        ub = np.full(n_arms, math.inf)
+        for p in range(pairs.shape[0]):
+            a, o = pairs[p, 0], pairs[p, 1]
+            bx, by = (cx[o], cy[o]) if o < nq else (obs[o - nq, 0], obs[o - nq, 1])
+            D = math.hypot(bx - cx[a], by - cy[a])
+            for side in range(2):
+                i = pair_arms[p, side]
+                if i >= 0:
+                    ub[i] = min(ub[i], D)
         for p in range(pairs.shape[0]):
             a, o = pairs[p, 0], pairs[p, 1]
             if o < nq:
                 bx, by, bc, bs = cx[o], cy[o], cs[o], sn[o]
             else:
                 bx, by, bc, bs = obs[o - nq, 0], obs[o - nq, 1], obs[o - nq, 2], obs[o - nq, 3]
-            # branch and bound: the exact distance is at least the centre distance less both
-            # half diagonals; a pair that cannot lower any of its arms' minimum is skipped
-            i0, i1 = pair_arms[p, 0], pair_arms[p, 1]
-            best = max(out[i0, 3] if i0 >= 0 else -math.inf, out[i1, 3] if i1 >= 0 else -math.inf)
             lower = math.hypot(bx - cx[a], by - cy[a]) - 0.5 * (math.hypot(sizes[a, 0], sizes[a, 1])
                                                                  + math.hypot(sizes[o, 0], sizes[o, 1]))
-            if lower >= best:
+            useful = False
+            for side in range(2):
+                i = pair_arms[p, side]
+                if i >= 0 and lower <= ub[i] and lower < out[i, 3]:
+                    useful = True
+            if not useful:
                 continue
             d = rect_distance(cx[a], cy[a], cs[a], sn[a], sizes[a, 0], sizes[a, 1], bx, by, bc, bs, sizes[o, 0],
                               sizes[o, 1], ca, cb)

@@ -104,6 +104,7 @@ def run_method(
         min_guarded_gap=min_guarded_gap,
         n_guarded_pairs=sim.shield.n_pairs if sim.shield is not None else 0,
         shield_evaluations=sim.shield_evaluations,
+        evaluations=sim.evaluations,
     )
     return out
 
