@@ -233,11 +233,16 @@ def _apf(nq, cx, cy, phi, ux, uy, sizes, obs, pairs, bound, rho, eps, delta, cul
                 gap[p] = math.nan
                 rr[p] = math.nan
                 continue
-        r, D, gbx, gby, dphia, dphib = _safe_distance_grad(
-            pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[b, 0], sizes[b, 1], eps, delta)
+        # r alone first; the gradient only for a pair inside its range (V > 0 needs D < r + rho)
+        r, D = _safe_distance(pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[b, 0], sizes[b, 1],
+                              eps, delta)
         gap[p] = D - r
         rr[p] = r
         gmin = min(gmin, D - r) if D - r == D - r else -math.inf  # NaN: unsafe
+        if D >= r + rho:
+            continue
+        r, D, gbx, gby, dphia, dphib = _safe_distance_grad(
+            pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[b, 0], sizes[b, 1], eps, delta)
         V, dV_dD, dV_dr = _potential(D, r, rho)
         if not V > 0.0:
             if V != 0.0:
