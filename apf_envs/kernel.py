@@ -217,6 +217,14 @@ def _body(k, nq, cx, cy, ux, uy, obs):
 
 
 @njit(cache=True)
+def _note(gap, rr, p, D, r, gmin):
+    """Record term p's D - r and r; return the running min gap (-inf once a gap is NaN)."""
+    gap[p] = D - r
+    rr[p] = r
+    return min(gmin, D - r) if D - r == D - r else -math.inf
+
+
+@njit(cache=True)
 def _apf(nq, cx, cy, phi, ux, uy, sizes, obs, pairs, bound, rho, eps, delta, cull, fx, fy, mz, gap, rr):
     """Eq. (6b) summed over eq. (10) pairs: accumulates link forces and moments (fx, fy, mz)
     and returns (W, min D - r over evaluated pairs, number of active pairs). gap, rr: filled
@@ -236,9 +244,7 @@ def _apf(nq, cx, cy, phi, ux, uy, sizes, obs, pairs, bound, rho, eps, delta, cul
         # r alone first; the gradient only for a pair inside its range (V > 0 needs D < r + rho)
         r, D = _safe_distance(pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[b, 0], sizes[b, 1],
                               eps, delta)
-        gap[p] = D - r
-        rr[p] = r
-        gmin = min(gmin, D - r) if D - r == D - r else -math.inf  # NaN: unsafe
+        gmin = _note(gap, rr, p, D, r, gmin)
         if D >= r + rho:
             continue
         r, D, gbx, gby, dphia, dphib = _safe_distance_grad(
@@ -294,9 +300,7 @@ def _spheres(nq, cx, cy, ux, uy, obs, s_link, s_off, s_rad, lp, lp_start, lp_rea
             dx, dy = bx - ax, by - ay
             D = math.sqrt(dx * dx + dy * dy)
             r = s_rad[sa] + s_rad[sb]
-            gap[p] = D - r
-            rr[p] = r
-            gmin = min(gmin, D - r) if D - r == D - r else -math.inf
+            gmin = _note(gap, rr, p, D, r, gmin)
             if cull and D >= r + rho:
                 continue
             V, dV_dD, _ = _potential(D, r, rho)
@@ -328,11 +332,8 @@ def _spheres(nq, cx, cy, ux, uy, obs, s_link, s_off, s_rad, lp, lp_start, lp_rea
                 rr[p] = math.nan
                 continue
         D, gx, gy = _point_rectangle(px, py, obs[o, 0], obs[o, 1], obs[o, 2], obs[o, 3], obs[o, 4], obs[o, 5])
-        r = s_rad[s]
-        gap[p] = D - r
-        rr[p] = r
-        gmin = min(gmin, D - r) if D - r == D - r else -math.inf
-        V, dV_dD, _ = _potential(D, r, rho)
+        gmin = _note(gap, rr, p, D, s_rad[s], gmin)
+        V, dV_dD, _ = _potential(D, s_rad[s], rho)
         if not V > 0.0:
             if V != 0.0:
                 gmin = -math.inf
