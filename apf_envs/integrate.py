@@ -311,7 +311,9 @@ class VecSimulator:
     # -- the certificate ------------------------------------------------------
     def lyapunov(self, actions) -> np.ndarray:
         """(N,) L = 1/2 dq^T M dq + W (+ 1/2 e^T A e in impedance mode, e = q - q_target) [J]."""
-        actions = self.check_actions(actions)
+        return self._lyapunov(self.check_actions(actions))
+
+    def _lyapunov(self, actions) -> np.ndarray:
         e = self._y[:, : self.scene.nq] - actions if self.control == "impedance" else 0.0
         return self.kinetic + self.potential + 0.5 * np.sum(self.A * e * e, axis=-1)
 
@@ -327,7 +329,7 @@ class VecSimulator:
         it holds for the discrete trajectory; the rk4 scheme holds it to its balance check.
         """
         actions = self.check_actions(actions)
-        root = np.sqrt(np.maximum(self.lyapunov(actions), 0.0)) + self.ctrl_dt * self._growth(actions)
+        root = np.sqrt(np.maximum(self._lyapunov(actions), 0.0)) + self.ctrl_dt * self._growth(actions)
         bound = root * root
         if self.scheme == "implicit":  # the kernel enforces L <= bound + energy_tol max(bound, 1) on every step
             bound = bound + self.energy_tol * np.maximum(bound, 1.0)

@@ -38,10 +38,10 @@ _SAMPLE_BATCH = 256
 _SAMPLE_TRIES = 40  # batches
 _SAMPLE_CHUNK = 32  # envs whose batches are checked in one call
 # Per-arm info keys and how an env-level info combines them over arms (Gymnasium envs).
-INFO_COMBINE = {"cost": np.max, "clearance": np.min, "exact_clearance": np.min, "certified_floor": np.min,
-                "certificate_holds": np.all, "shield_torque": np.max, "shield_active": np.any, "success": np.all,
-                "action_clipped": np.any, "reward_error": np.sum, "reward_effort": np.sum,
-                "reward_success": np.sum}
+INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "certified_floor": "min",
+                "certificate_holds": "all", "shield_torque": "max", "shield_active": "any", "success": "all",
+                "action_clipped": "any", "reward_error": "sum", "reward_effort": "sum", "reward_success": "sum"}
+_FOLDS = {"max": np.max, "min": np.min, "all": np.all, "any": np.any, "sum": np.sum}
 
 
 @dataclass(frozen=True)
@@ -166,6 +166,7 @@ class ArmsTask:
         self.n_arms = len(scene.arms)
         self.agents = tuple(f"arm_{i}" for i in range(self.n_arms))
         self._slices = scene.arm_slices
+        self._arm_starts = np.asarray([sl.start for sl in self._slices])
         self._audit = APFShield(scene)  # eq. (10) of the scene pairs (sampling, names), whatever shield acts
         pairs = scene.pairs()
         owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
@@ -349,24 +350,16 @@ class ArmsTask:
         clip them to [-1, 1] (``out_of_range="clip"``, reported per arm) or refuse them
         (``"error"``). Returns (actions with done arms' entries 0, clipped (N, n_arms))."""
         a = np.array(a, dtype=float)
-        clipped = np.zeros(live.shape, dtype=bool)
-        for i, s in enumerate(self._slices):
-            part = a[:, s]
-            bad = live[:, i] & ~np.all(np.isfinite(part), axis=1)
-            if bad.any():
-                b = int(np.flatnonzero(bad)[0])
+        starts = self._arm_starts
+        bad = live & ~np.logical_and.reduceat(np.isfinite(a), starts, axis=1)
+        outside = live & np.logical_or.reduceat(np.abs(a) > 1.0, starts, axis=1)
+        for flags, what in ((bad, "be finite (no NaN or inf)"), (outside, "lie in [-1, 1] (out_of_range='error')")):
+            if flags.any() and (flags is bad or self.config.out_of_range == "error"):
+                b, i = (int(v[0]) for v in np.nonzero(flags))
                 where = f" (env {b})" if self.num_envs > 1 else ""
-                raise ValueError(f"action of {self.agents[i]}{where} must be finite (no NaN or inf), "
-                                 f"got {part[b].tolist()}")
-            outside = live[:, i] & np.any(np.abs(part) > 1.0, axis=1)
-            if outside.any() and self.config.out_of_range == "error":
-                b = int(np.flatnonzero(outside)[0])
-                where = f" (env {b})" if self.num_envs > 1 else ""
-                raise ValueError(f"action of {self.agents[i]}{where} must lie in [-1, 1] (out_of_range='error'), "
-                                 f"got {part[b].tolist()}")
-            clipped[:, i] = outside
-            a[:, s] = np.where(live[:, i, None], np.clip(part, -1.0, 1.0), 0.0)
-        return a, clipped
+                raise ValueError(f"action of {self.agents[i]}{where} must {what}, got {a[b, self._slices[i]].tolist()}")
+        a = np.where(np.repeat(live, self.scene.dofs, axis=1), np.clip(a, -1.0, 1.0), 0.0)
+        return a, outside
 
     def command(self, a: np.ndarray) -> np.ndarray:
         """The simulator actions of flat normalized actions (N, nq): joint targets [rad] or torques [N m]."""
@@ -469,7 +462,7 @@ class ArmsTask:
         info["t"] = sim.t
         return info
 
-    _ENV_KEYS = ("integrator_steps", "rejected_steps", "t")
+    ENV_KEYS = ("integrator_steps", "rejected_steps", "t")
 
     def arm_infos(self, info: dict, env: int = 0) -> list[dict]:
         """One info dict per arm of env ``env`` (the manual's info keys, Python scalars)."""
@@ -479,7 +472,7 @@ class ArmsTask:
             for key, v in info.items():
                 if key == "closest_term":
                     d["closest_pair"] = self._names[v[env, i]]
-                elif key in self._ENV_KEYS:
+                elif key in self.ENV_KEYS:
                     d[key] = v[env].item()
                 else:
                     d[key] = v[env, i].item()
@@ -489,8 +482,8 @@ class ArmsTask:
     def combined_info(self, info: dict) -> dict:
         """Env-level info arrays (N,): every per-arm key folded over arms (``INFO_COMBINE``),
         the env-wide keys, and ``closest_pair`` of the arm with the smallest clearance."""
-        out = {key: INFO_COMBINE[key](info[key], axis=1) for key in INFO_COMBINE if key in info}
-        for key in self._ENV_KEYS:
+        out = {key: _FOLDS[fold](info[key], axis=1) for key, fold in INFO_COMBINE.items() if key in info}
+        for key in self.ENV_KEYS:
             if key in info:
                 out[key] = info[key]
         arm = np.argmin(info["clearance"], axis=1)

@@ -7,7 +7,9 @@ import numpy as np
 
 from . import manual
 from .base import RENDER_MODES, _ArmsEnvMixin
-from .core import ArmsTask, make_config
+from .core import INFO_COMBINE, ArmsTask, make_config
+
+_FOLDS = {"max": max, "min": min, "all": all, "any": any, "sum": sum}
 
 
 
@@ -33,8 +35,15 @@ class PlanarArmsEnv(_ArmsEnvMixin, gym.Env):
         return own + [(f"clearance[{self.scene.pair_name(p)}]", 1) for p in self.scene.pairs()]
 
     def _combine(self, info: dict) -> dict:
-        out = {key: v[0] if v.dtype == object else v[0].item() for key, v in self._task.combined_info(info).items()}
-        out["arms"] = dict(zip(self._task.agents, self._task.arm_infos(info, 0)))
+        """``ArmsTask.combined_info`` of the one env, folded in Python over the per-arm dicts
+        (the same folds, ``INFO_COMBINE``; cheaper than numpy on two numbers)."""
+        arms = self._task.arm_infos(info, 0)
+        out = {key: _FOLDS[fold](a[key] for a in arms) for key, fold in INFO_COMBINE.items() if key in arms[0]}
+        for key in self._task.ENV_KEYS:
+            if key in arms[0]:
+                out[key] = arms[0][key]
+        out["closest_pair"] = min(arms, key=lambda a: a["clearance"])["closest_pair"]
+        out["arms"] = dict(zip(self._task.agents, arms))
         return out
 
     def reset(self, *, seed=None, options=None):

@@ -158,7 +158,7 @@ class PlanarArmsVectorEnv(VectorEnv):
             for key, v in info.items():
                 if key == "closest_term":
                     arm["closest_pair"] = task._names[v[:, i]]
-                elif key in task._ENV_KEYS:
+                elif key in task.ENV_KEYS:
                     arm[key] = v
                 else:
                     arm[key] = v[:, i]
