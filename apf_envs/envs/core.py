@@ -176,12 +176,11 @@ class ArmsTask:
                                     for i in range(self.n_arms)]).reshape(self.n_arms, len(pairs))
         shield = self.sim.shield
         terms = shield.pair_bodies if shield is not None else pairs
-        self._term_mask = np.array([(owner[terms[:, 0]] == i) | (owner[terms[:, 1]] == i)
-                                    for i in range(self.n_arms)]).reshape(self.n_arms, len(terms))
         self._term_names = shield.pair_name if shield is not None else scene.pair_name
         # names of the terms, indexable by the kernel's closest-term index (-1: the last, "")
         self._names = np.array([self._term_names(k) for k in range(len(terms))] + [""], dtype=object)
-        self._term_arms = np.where(owner[terms] >= 0, owner[terms], -1).astype(np.int64).reshape(-1, 2)
+        # the arm of each side of every term and scene pair (-1: an obstacle), for kernel.arm_report
+        self._term_arms = owner[terms].astype(np.int64).reshape(-1, 2)
         self._pair_arms = owner[pairs].astype(np.int64).reshape(-1, 2)
         # Bodies each arm can meet: the other side of its pairs, its own links excluded.
         self._others = []
