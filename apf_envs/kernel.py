@@ -1,4 +1,4 @@
-"""The compiled closed-loop kernel: eq. (3) under eq. (6a)/(6b), and the safe RK4 step,
+"""The compiled closed-loop kernel: eq. (3) under eq. (6a)/(6b), and the safe integrator step,
 for a batch of states at once (numba).
 
 One function, :func:`_eval`, computes everything the integrator needs at one state: the
@@ -14,10 +14,12 @@ link pair, the bounding radii of the two covers), has ``V = 0``, zero gradient a
 ``D - r >= rho > 0``, so skipping it changes no torque, no potential and no safety decision.
 
 :func:`step_batch` advances every state of a batch by one control period with the
-rejection rules of ``integrate`` (a step any stage of which leaves ``D > r`` for some
-guarded pair, yields a non-finite state or breaks the Lyapunov balance by more than
-``energy_tol`` is rejected and retried as two half steps), running the batch over threads
-when it is large.
+rejection rules of ``integrate`` (``_period``: the implicit scheme and RK4), then writes each
+env's report; :func:`arm_report` is the per-arm audit of the envs (exact rectangle distance
+by the separating-axis theorem, ``rect_distance``, checked against ``safety``), and
+:func:`observe_batch` their observations. Batches of ``PARALLEL_MIN_BATCH`` envs or more run
+over threads (numba ``prange``); each env has its own scratch row, so the threads allocate
+nothing in the integrator.
 """
 
 from __future__ import annotations
@@ -510,14 +512,14 @@ _HEAD = 8  # [valid, hdamp, KE, W, min gap, active, -, -]
 def scratch_size(nq: int, max_dof: int, n_gap: int) -> int:
     """Length of one env's float scratch row (see ``_carve``)."""
     ny = 2 * nq + 1
-    return _HEAD + 13 * nq + nq * max_dof + 2 * max(n_gap, 1) + 8 * ny
+    return _HEAD + 13 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny
 
 
 @njit(cache=True)
 def _carve(buf, nq, max_dof, n_gap):
     """Views into one env's scratch row: the workspace of ``_state_terms`` (ox, oy, cx, cy, phi,
     ux, uy, fx, fy, mz, rhs_state, the per-arm factors Lf), gap, r, tau, ddq, and the
-    integrator's stage vectors k1..k4, ys, yn, cur, kn (no allocation inside the threads)."""
+    integrator's stage vectors k1..k4, ys, yn, cur (no allocation inside the threads)."""
     ny = 2 * nq + 1
     g = max(n_gap, 1)
     v = _HEAD
@@ -533,8 +535,7 @@ def _carve(buf, nq, max_dof, n_gap):
           buf[v + 10 * nq:v + 11 * nq], Lf)
     return (ws, gap, rr, buf[v + 11 * nq:v + 12 * nq], buf[v + 12 * nq:v + 13 * nq], buf[o:o + ny],
             buf[o + ny:o + 2 * ny], buf[o + 2 * ny:o + 3 * ny], buf[o + 3 * ny:o + 4 * ny],
-            buf[o + 4 * ny:o + 5 * ny], buf[o + 5 * ny:o + 6 * ny], buf[o + 6 * ny:o + 7 * ny],
-            buf[o + 7 * ny:o + 8 * ny])
+            buf[o + 4 * ny:o + 5 * ny], buf[o + 5 * ny:o + 6 * ny], buf[o + 6 * ny:o + 7 * ny])
 
 
 @njit(cache=True)
@@ -616,7 +617,7 @@ def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, si
     arm_start = model[0]
     nq = arm_start[-1]
     ny = y.shape[0]
-    ws, gap, rr, tau, dd, k1, k2, k3, k4, ys, yn, cur, kn = _carve(buf, nq, max_dof, n_gap)
+    ws, gap, rr, tau, dd, k1, k2, k3, k4, ys, yn, cur = _carve(buf, nq, max_dof, n_gap)
     cur[:] = y
     implicit = scheme == IMPLICIT
     valid = buf[0] == 1.0
@@ -730,7 +731,7 @@ def _period_at(b, Y, ACT, GROWTH, model, shield_kind, mode, cull, scheme, subste
     STATUS[b] = _period(Y[b], ACT[b], GROWTH[b], model, shield_kind, mode, cull, scheme, substeps, sim_dt,
                         max_halvings, energy_tol, max_dof, n_gap, BUF[b], STACK[b], STATS[b], PEAK[b])
     if STATUS[b] == OK:
-        ws, gap, rr, tau, _, _, _, _, _, _, _, _, _ = _carve(BUF[b], model[0][-1], max_dof, n_gap)
+        ws, gap, rr, tau, _, _, _, _, _, _, _, _ = _carve(BUF[b], model[0][-1], max_dof, n_gap)
         _fill_report(model, shield_kind, n_gap, n_pairs, BUF[b], ws, gap, rr, tau, OUT[b], GAP[b], RR[b], SGAP[b],
                      SR[b], TAU[b])
 
@@ -770,7 +771,7 @@ def step_batch(Y, ACT, GROWTH, mask, model, shield_kind, mode, cull, scheme, sub
 
 @njit(cache=True)
 def _reset_at(b, Y, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU):
-    ws, gap, rr, tau, _, _, _, _, _, _, _, _, _ = _carve(BUF[b], model[0][-1], max_dof, n_gap)
+    ws, gap, rr, tau, _, _, _, _, _, _, _, _ = _carve(BUF[b], model[0][-1], max_dof, n_gap)
     buf = BUF[b]
     ke, W, gm, active = _state_terms(Y[b], model, shield_kind, True, hdamp, ws, tau, gap, rr)
     buf[0], buf[1], buf[2], buf[3], buf[4], buf[5] = 1.0, hdamp, ke, W, gm, active
