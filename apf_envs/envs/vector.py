@@ -212,11 +212,11 @@ class PlanarArmsVectorEnv(VectorEnv):
                                "reset(options={'reset_mask': mask})")
         stepping = ~resetting
         rewards, terminated, truncated, info = task.step(arr, stepping)
-        done_all = task.done.all(axis=1)
-        trunc = truncated.any(axis=1)
+        own_trunc = truncated.any(axis=1)
+        term = stepping & task.done.all(axis=1) & ~own_trunc  # as PlanarArmsEnv.step
+        trunc = own_trunc.copy()
         if self.max_episode_steps is not None:  # what gym.make's TimeLimit adds
             trunc |= stepping & (task.cycles >= self.max_episode_steps)
-        term = stepping & done_all & ~truncated.any(axis=1)
         reward = rewards.sum(axis=1)
         vinfo = self._vector_info(info, stepping)
         ended = term | trunc
