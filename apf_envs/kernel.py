@@ -956,15 +956,9 @@ def _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exa
                 if g < floor:
                     out[i, 5] = 0.0
     if exact_on:
-        cx, cy, cs, sn = np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq)
-        for i in range(n_arms):
-            x, yy, ang = bases[i, 0], bases[i, 1], 0.0
-            for j in range(arm_start[i], arm_start[i + 1]):
-                ang += y[j]
-                c, s = math.cos(ang), math.sin(ang)
-                cx[j], cy[j], cs[j], sn[j] = x + 0.5 * lengths[j] * c, yy + 0.5 * lengths[j] * s, c, s
-                x += lengths[j] * c
-                yy += lengths[j] * s
+        ox, oy, cx, cy, ph, cs, sn = (np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq),
+                                      np.empty(nq), np.empty(nq))
+        _kinematics(y[:nq], arm_start, bases, lengths, ox, oy, cx, cy, ph, cs, sn)
         ca, cb = np.empty((4, 2)), np.empty((4, 2))
         # Branch and bound, exact: a pair's distance lies in [D - half diagonals, D] (D: centre
         # distance; each centre is inside its rectangle), so an arm's minimum is at most its
@@ -1051,15 +1045,9 @@ def _observe(b, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs
     nq = lengths.shape[0]
     n_arms = arm_start.shape[0] - 1
     y = Y[b]
-    cx, cy, ph = np.empty(nq), np.empty(nq), np.empty(nq)
-    for i in range(n_arms):
-        x, yy, ang = bases[i, 0], bases[i, 1], 0.0
-        for j in range(arm_start[i], arm_start[i + 1]):
-            ang += y[j]
-            c, s = math.cos(ang), math.sin(ang)
-            cx[j], cy[j], ph[j] = x + 0.5 * lengths[j] * c, yy + 0.5 * lengths[j] * s, ang
-            x += lengths[j] * c
-            yy += lengths[j] * s
+    ox, oy, cx, cy, ph, ux, uy = (np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq),
+                                  np.empty(nq), np.empty(nq))
+    _kinematics(y[:nq], arm_start, bases, lengths, ox, oy, cx, cy, ph, ux, uy)
     o, st = OBS[b], STATE[b]
     k, ks = 0, 0
     for i in range(n_arms):

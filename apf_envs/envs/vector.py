@@ -23,6 +23,11 @@ def _autoreset_mode(mode) -> AutoresetMode:
                      f"got {mode!r}")
 
 
+def _zeroed(v: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """v with the entries outside mask zeroed (None for object arrays), as SyncVectorEnv leaves them."""
+    return np.where(mask, v, None if v.dtype == object else np.zeros((), v.dtype)).astype(v.dtype)
+
+
 def _fields(values: dict, mask: np.ndarray) -> dict:
     """A Gymnasium vector info: every (N,) array with its ``_key`` mask (entries outside the
     mask zeroed, as ``SyncVectorEnv`` leaves them), nested dicts recursively; no key at all
@@ -38,7 +43,7 @@ def _fields(values: dict, mask: np.ndarray) -> dict:
             out[key] = np.array(v)
         else:
             v = np.asarray(v)
-            out[key] = np.where(mask, v, None if v.dtype == object else np.zeros((), v.dtype)).astype(v.dtype)
+            out[key] = _zeroed(v, mask)
         out[f"_{key}"] = mask.copy()
     return out
 
@@ -55,7 +60,7 @@ def _restrict(vinfo: dict, mask: np.ndarray) -> dict:
         if isinstance(v, dict):
             out[key] = _restrict(v, mask)
         else:
-            out[key] = np.where(m, v, None if v.dtype == object else np.zeros((), v.dtype)).astype(v.dtype)
+            out[key] = _zeroed(v, m)
         out[f"_{key}"] = m
     return out
 
