@@ -25,7 +25,7 @@ from ..shield import APFShield
 __all__ = ["DQ_OBS_MAX", "ERR_OBS_MAX", "EnvConfig", "ArmsTask", "INFO_COMBINE", "make_config"]
 
 SCENES = {"paper": paper_scene, "arms8x6": arms8x6_scene}
-TASKS = ("paper", "random")
+TASKS = ("paper", "random", "crossing")
 SHIELDS = ("apf", "spheres", None)
 OUT_OF_RANGE = ("clip", "error")
 ARM_TERMINATION = ("each", "together")
@@ -40,7 +40,8 @@ _SAMPLE_CHUNK = 32  # envs whose batches are checked in one call
 # Per-arm info keys and how an env-level info combines them over arms (Gymnasium envs).
 INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "certified_floor": "min",
                 "certificate_holds": "all", "shield_torque": "max", "shield_active": "any", "success": "all",
-                "action_clipped": "any", "reward_error": "sum", "reward_effort": "sum", "reward_success": "sum"}
+                "action_clipped": "any", "reward_error": "sum", "reward_effort": "sum", "reward_success": "sum",
+                "reward_collision": "sum"}
 _FOLDS = {"max": np.max, "min": np.min, "all": np.all, "any": np.any, "sum": np.sum}
 
 
@@ -67,10 +68,12 @@ class EnvConfig:
     error_weight: float = 1.0
     effort_weight: float = 0.01
     success_bonus: float = 10.0
+    collision_penalty: float = 0.0
     success_tol: float = 0.1
     success_vel_tol: float = 0.1
     arm_termination: str = "each"
     start_margin: float = 0.05
+    goal_spread: float = 0.3
     exact_audit: bool = True
     render_overlay: bool = True
     render_width: int = 720
@@ -107,7 +110,8 @@ class EnvConfig:
         number("sim_dt", allow_none=True)
         for name in ("ctrl_dt", "target_range", "tau_max", "success_tol", "success_vel_tol"):
             number(name)
-        for name in ("error_weight", "effort_weight", "success_bonus", "start_margin"):
+        for name in ("error_weight", "effort_weight", "success_bonus", "collision_penalty", "start_margin",
+                     "goal_spread"):
             number(name, strict=False)
         for name in ("max_cycles", "render_width", "render_height"):
             v = getattr(self, name)
@@ -141,6 +145,9 @@ def _resolve_scene(config: EnvConfig) -> Scene:
     if config.task == "paper" and (scene.initial is None or scene.goals is None):
         raise ValueError("task='paper' needs a scene with initial and goals configurations; "
                          "pass Scene(initial=..., goals=...) or use task='random'")
+    if config.task == "crossing" and scene.goals is None:
+        raise ValueError("task='crossing' needs a scene with goals (it perturbs them and starts each arm at "
+                         "their mirror image); pass Scene(goals=...) or use task='random'")
     return scene
 
 
@@ -282,18 +289,31 @@ class ArmsTask:
                                  f"D - r = {gap[k]:.6g} m (eq. (10)); it must be > 0 for every pair")
         self.sim.reset(q0)  # raises ValueError naming the pair if a term of the acting shield has D - r <= 0
 
-    def _sample(self, rngs, envs) -> np.ndarray:
+    def mirror(self, q) -> np.ndarray:
+        """Each arm's configuration reflected about the vertical through its base, (..., nq):
+        q_1 -> pi - q_1, q_k -> -q_k (k > 1); the paper preset's start is its goal's mirror."""
+        out = -np.asarray(q, dtype=float)
+        out[..., self._arm_starts] += math.pi
+        return out
+
+    def _sample(self, rngs, envs, centre=None) -> np.ndarray:
         """An admissible configuration per env in ``envs``, each from its own generator: up to
-        ``_SAMPLE_TRIES`` batches of ``_SAMPLE_BATCH`` uniform draws in [-pi, pi], the first
-        admissible one kept (the envs' batches are checked together, in chunks)."""
+        ``_SAMPLE_TRIES`` batches of ``_SAMPLE_BATCH`` draws, uniform in [-pi, pi] (``centre``
+        None) or in ``centre[j] +- goal_spread`` per joint (``centre``: (len(envs), nq)), the
+        first admissible one kept (the envs' batches are checked together, in chunks)."""
         nq = self.scene.nq
+        if centre is None:
+            low, high = np.full((len(envs), 1, nq), -math.pi), np.full((len(envs), 1, nq), math.pi)
+        else:
+            spread = self.config.goal_spread
+            low, high = centre[:, None] - spread, centre[:, None] + spread
         out = np.zeros((len(envs), nq))
         pending = list(range(len(envs)))
         for _ in range(_SAMPLE_TRIES):
             still = []
             for lo in range(0, len(pending), _SAMPLE_CHUNK):
                 chunk = pending[lo:lo + _SAMPLE_CHUNK]
-                q = np.stack([rngs[envs[j]].uniform(-math.pi, math.pi, size=(_SAMPLE_BATCH, nq)) for j in chunk])
+                q = np.stack([rngs[envs[j]].uniform(low[j], high[j], size=(_SAMPLE_BATCH, nq)) for j in chunk])
                 ok = self._admissible(q.reshape(-1, nq)).reshape(len(chunk), _SAMPLE_BATCH)
                 for row, j in enumerate(chunk):
                     good = np.flatnonzero(ok[row])
@@ -307,7 +327,7 @@ class ArmsTask:
         raise RuntimeError(
             f"no admissible configuration in {_SAMPLE_TRIES * _SAMPLE_BATCH} uniform samples "
             f"(start_margin = {self.config.start_margin} m): the scene is too crowded; "
-            "spread the bases (base_separation) or lower start_margin")
+            "spread the bases (base_separation), lower start_margin or (task='crossing') widen goal_spread")
 
     def reset(self, rngs, mask=None) -> dict:
         """Start new episodes in the masked envs (default all); ``rngs``: one Generator per env
@@ -319,9 +339,13 @@ class ArmsTask:
         if self.config.task == "paper":
             q0[idx] = scene.flat(scene.initial, "initial")
             self.goal[idx] = scene.flat(scene.goals, "goals")
-        else:
+        elif self.config.task == "random":
             q0[idx] = self._sample(rngs, idx)
             self.goal[idx] = self._sample(rngs, idx)
+        else:  # crossing: a perturbed goal, and a start near its mirror image
+            goals = np.broadcast_to(scene.flat(scene.goals, "goals"), (len(idx), scene.nq))
+            self.goal[idx] = self._sample(rngs, idx, goals)
+            q0[idx] = self._sample(rngs, idx, self.mirror(self.goal[idx]))
         self.sim.reset(q0, mask=mask)
         self.done[idx] = False
         self.cycles[idx] = 0
@@ -406,7 +430,10 @@ class ArmsTask:
         info["reward_effort"] = -c.effort_weight * np.stack([np.sum(a[:, s] ** 2, axis=1) for s in self._slices], 1)
         # paid once, on the step the success ends the arm's episode
         info["reward_success"] = np.where(terminated & success, c.success_bonus, 0.0)
-        rewards = info["reward_error"] + info["reward_effort"] + info["reward_success"]
+        # paid on the step a collision ends the episode: with negative step rewards, ending
+        # early would otherwise pay (an unshielded learner would learn to crash)
+        info["reward_collision"] = np.where(terminated & collided, -c.collision_penalty, 0.0)
+        rewards = info["reward_error"] + info["reward_effort"] + info["reward_success"] + info["reward_collision"]
         return np.where(live, rewards, 0.0), terminated, truncated, info
 
     # -- observation, state, info -----------------------------------------------

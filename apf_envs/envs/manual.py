@@ -64,8 +64,10 @@ COMMON = r"""
     -------
     Per arm and step, named in ``info``: ``reward_error = -error_weight * ||q_i - goal_i||``,
     ``reward_effort = -effort_weight * ||a_i||^2`` (normalized action, after clipping),
-    ``reward_success = success_bonus`` on the step its success ends the arm's episode. The
-    reward is their sum; 0 for an arm whose episode has ended.
+    ``reward_success = success_bonus`` on the step its success ends the arm's episode,
+    and ``reward_collision``, ``-collision_penalty`` on the step its collision ends it (possible
+    only without a shield; set it when training unshielded, since with negative step rewards
+    an early end would otherwise pay). The reward is their sum; 0 for an arm whose episode has ended.
 
     Costs and info
     --------------
@@ -99,7 +101,12 @@ COMMON = r"""
     paper preset, DESIGN.md 2b: each arm starts as the mirror image of its goal).
     ``task="random"``: start and goal drawn uniformly from ``[-pi, pi]`` per joint with the
     env's seed, each kept only if every guarded term is at ``D - r >= start_margin`` and no
-    mounted first link overlaps its mount. ``base_separation`` (paper preset) is the
+    mounted first link overlaps its mount. ``task="crossing"`` (deadlock-prone, for learning):
+    each goal joint drawn uniformly in the scene's goal ``+- goal_spread``, and the start in
+    the goal's mirror image (each arm reflected about the vertical through its base:
+    ``q_1 -> pi - q_1``, ``q_k -> -q_k``) ``+- goal_spread``, each kept only if admissible as
+    above; on the paper preset every arm must swing over its shoulder, past the other arm,
+    into the shared middle. ``base_separation`` (paper preset) is the
     difficulty knob: smaller crowds the arms (2.5 m gives the APF deadlock of DESIGN.md 2b).
     A scene whose initial or goal configuration is unsafe is refused with the pair named.
 
@@ -114,34 +121,36 @@ COMMON = r"""
 
     Arguments
     ---------
-    ===================  ===============  ==========================================================
-    name                 default          meaning
-    ===================  ===============  ==========================================================
-    ``scene``            ``"paper"``      a preset name (``"paper"``) or an ``apf_envs.Scene``
-    ``base_separation``  ``None``         paper preset only: distance between the bases [m] (3.0)
-    ``task``             ``"paper"``      ``"paper"`` (the scene's start and goals) or ``"random"``
-    ``control``          ``"impedance"``  ``"impedance"`` (joint targets) or ``"torque"``
-    ``shield``           ``"apf"``        ``"apf"`` (eq. (10)), ``"spheres"`` (Table I), ``None``
-    ``ctrl_dt``          ``0.01``         control period [s]; ``render_fps = 1 / ctrl_dt``
-    ``sim_dt``           ``None``         integrator step [s] (None: 0.01 implicit, 0.005 rk4)
-    ``integrator``       ``"implicit"``   ``"implicit"`` or ``"rk4"`` (``apf_envs.integrate``)
-    ``max_cycles``       ``1500``         control periods before truncation (15 s at 0.01 s)
-    ``render_mode``      ``None``         ``None``, ``"human"`` or ``"rgb_array"``
-    ``target_range``     ``pi``           impedance: target offset of a full action [rad]
-    ``tau_max``          ``10.0``         torque: policy torque of a full action [N m]
-    ``out_of_range``     ``"clip"``       ``"clip"`` or ``"error"`` for actions outside [-1, 1]
-    ``error_weight``     ``1.0``          weight of ``reward_error`` [1/rad]
-    ``effort_weight``    ``0.01``         weight of ``reward_effort``
-    ``success_bonus``    ``10.0``         ``reward_success`` on success
-    ``success_tol``      ``0.1``          success: ``||q_i - goal_i||`` below this [rad]
-    ``success_vel_tol``  ``0.1``          success: ``||dq_i||`` below this [rad/s]
-    ``arm_termination``  ``"each"``       ``"each"`` arm on its own, or all ``"together"``
-    ``start_margin``     ``0.05``         random task: least ``D - r`` of a sampled start/goal [m]
-    ``exact_audit``      ``True``         compute ``exact_clearance`` on every step
-    ``render_overlay``   ``True``         draw the nearest pair's envelope and the clearance
-    ``render_width``     ``720``          frame width [px]
-    ``render_height``    ``480``          frame height [px]
-    ===================  ===============  ==========================================================
+    =====================  ===============  ==========================================================
+    name                   default          meaning
+    =====================  ===============  ==========================================================
+    ``scene``              ``"paper"``      a preset name (``"paper"``) or an ``apf_envs.Scene``
+    ``base_separation``    ``None``         paper preset only: distance between the bases [m] (3.0)
+    ``task``               ``"paper"``      ``"paper"``, ``"random"`` or ``"crossing"`` (Starting State)
+    ``control``            ``"impedance"``  ``"impedance"`` (joint targets) or ``"torque"``
+    ``shield``             ``"apf"``        ``"apf"`` (eq. (10)), ``"spheres"`` (Table I), ``None``
+    ``ctrl_dt``            ``0.01``         control period [s]; ``render_fps = 1 / ctrl_dt``
+    ``sim_dt``             ``None``         integrator step [s] (None: 0.01 implicit, 0.005 rk4)
+    ``integrator``         ``"implicit"``   ``"implicit"`` or ``"rk4"`` (``apf_envs.integrate``)
+    ``max_cycles``         ``1500``         control periods before truncation (15 s at 0.01 s)
+    ``render_mode``        ``None``         ``None``, ``"human"`` or ``"rgb_array"``
+    ``target_range``       ``pi``           impedance: target offset of a full action [rad]
+    ``tau_max``            ``10.0``         torque: policy torque of a full action [N m]
+    ``out_of_range``       ``"clip"``       ``"clip"`` or ``"error"`` for actions outside [-1, 1]
+    ``error_weight``       ``1.0``          weight of ``reward_error`` [1/rad]
+    ``effort_weight``      ``0.01``         weight of ``reward_effort``
+    ``success_bonus``      ``10.0``         ``reward_success`` on success
+    ``collision_penalty``  ``0.0``          ``-reward_collision`` on a collision (no shield)
+    ``success_tol``        ``0.1``          success: ``||q_i - goal_i||`` below this [rad]
+    ``success_vel_tol``    ``0.1``          success: ``||dq_i||`` below this [rad/s]
+    ``arm_termination``    ``"each"``       ``"each"`` arm on its own, or all ``"together"``
+    ``start_margin``       ``0.05``         random task: least ``D - r`` of a sampled start/goal [m]
+    ``goal_spread``        ``0.3``          crossing task: half-width of the goal and start draws [rad]
+    ``exact_audit``        ``True``         compute ``exact_clearance`` on every step
+    ``render_overlay``     ``True``         draw the nearest pair's envelope and the clearance
+    ``render_width``       ``720``          frame width [px]
+    ``render_height``      ``480``          frame height [px]
+    =====================  ===============  ==========================================================
 
     Unknown keyword arguments raise ``TypeError`` listing the accepted ones; invalid values
     raise ``ValueError`` saying what is accepted.
