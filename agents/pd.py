@@ -19,6 +19,7 @@ class PDAgent:
     ctrl_dt = 0.01 s (DESIGN.md 2c): use it with a small ctrl_dt or prefer impedance.
 
     goals, stiffness, damping: flat (nq,) arrays or per-arm sequences; default the scene's.
+    ``action(obs, env)`` acts in an env, toward that episode's goals.
     """
 
     def __init__(self, scene: Scene, mode: str = "impedance", goals=None, stiffness=None, damping=None):
@@ -44,8 +45,17 @@ class PDAgent:
             raise ValueError(f"{name} must be {self.scene.nq} finite numbers, got {v!r}")
         return arr
 
-    def act(self, q, dq) -> np.ndarray:
-        """The action for state (q, dq), both flat (nq,): q^d (impedance) or the PD torque."""
+    def act(self, q, dq, goal=None) -> np.ndarray:
+        """The command for state (q, dq), both flat (nq,): q^d (impedance) or the PD torque;
+        toward ``goal`` (flat (nq,)) if given, else the agent's goals."""
+        goal = self.goal if goal is None else np.asarray(goal, dtype=float)
         if self.mode == "impedance":
-            return self.goal.copy()
-        return -self.A * (np.asarray(q) - self.goal) - self.B * np.asarray(dq)
+            return goal.copy()
+        return -self.A * (np.asarray(q) - goal) - self.B * np.asarray(dq)
+
+    def action(self, obs, env) -> np.ndarray:
+        """The agents' common interface (``SB3Agent`` has it too): the normalized flat action
+        for ``apf_envs/PlanarArms-v0`` env ``env`` (unwrapped) at its current state, the PD law
+        toward the episode's goals (``obs`` is not needed)."""
+        q, dq = np.concatenate(env.joint_angles()), np.concatenate(env.joint_velocities())
+        return env.to_action(self.act(q, dq, goal=np.concatenate(env.goals())))

@@ -34,6 +34,11 @@ class PlanarArmsEnv(_ArmsEnvMixin, gym.Env):
                for name, n in self._task.observation_layout(i)[:6]]  # the six per-arm blocks
         return own + [(f"clearance[{self.scene.pair_name(p)}]", 1) for p in self.scene.pairs()]
 
+    def arm_observations(self) -> dict:
+        """Each arm's own observation (the PettingZoo env's, ``observation_layout`` of
+        ``planar_arms_v0``), by agent: what a parameter-sharing policy reads."""
+        return {a: self._task.observe(i)[0].copy() for i, a in enumerate(self._task.agents)}
+
     def _combine(self, info: dict) -> dict:
         """``ArmsTask.combined_info`` of the one env, folded in Python over the per-arm dicts
         (the same folds, ``INFO_COMBINE``; cheaper than numpy on two numbers)."""

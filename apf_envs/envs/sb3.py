@@ -8,7 +8,11 @@ step's (``info["final_info"]``), with the final observation (``info["final_obs"]
 ``terminal_observation`` and ``TimeLimit.truncated = truncated and not terminated``; its reset
 info goes to ``reset_infos``. This needs ``AutoresetMode.SAME_STEP`` (the vector env resets a
 finished env inside ``step``, as SB3 does); other modes are refused. ``make_sb3_vec_env``
-builds one from an env id. Not imported by ``apf_envs.envs``.
+builds one from an env id.
+
+``SharedPolicyVecEnv(parallel_envs)`` is parameter sharing for PettingZoo: every agent of every
+``ParallelEnv`` is one entry of an SB3 ``VecEnv``, so one policy acts for all of them. Not
+imported by ``apf_envs.envs``.
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ from stable_baselines3.common.vec_env.base_vec_env import (  # noqa: E402
     VecEnvStepReturn,
 )
 
-__all__ = ["SB3VecEnv", "make_sb3_vec_env"]
+__all__ = ["SB3VecEnv", "SharedPolicyVecEnv", "make_sb3_vec_env"]
 
 
 def _scalar(value: Any) -> Any:
@@ -289,3 +293,112 @@ def make_sb3_vec_env(env_id: str = "apf_envs/PlanarArms-v0", num_envs: int = 8,
     if seed is not None:
         env.seed(seed)
     return env
+
+
+class SharedPolicyVecEnv(VecEnv):
+    """SB3 ``VecEnv`` of every agent of K PettingZoo ``ParallelEnv``s: entry ``k * n + j`` is
+    agent j (``possible_agents`` order) of env k, so a single SB3 policy plays every agent
+    (parameter sharing).
+
+    Every agent must have the same observation and action space, and the agents of an env must
+    end their episodes together (for ``planar_arms_v0``: ``arm_termination="together"``; an env
+    where some agents leave before the others raises ``RuntimeError``). When an env's episode
+    ends, each of its entries is done; its info is the final step's, with
+    ``terminal_observation`` and ``TimeLimit.truncated``, and the env is reset at once (its
+    reset infos in ``reset_infos``). Unlike SuperSuit's vector wrapper, the final step's info
+    is kept whole, so ``info["cost"]`` of a colliding step reaches callbacks. Seeding: env k is
+    reset with the seed of its first entry (``seed(s)`` gives entry i ``s + i``; env k gets
+    ``s + k n``). ``get_attr`` / ``set_attr`` / ``env_method`` reach each entry's env.
+    """
+
+    def __init__(self, parallel_envs):
+        self.envs = list(parallel_envs)
+        if not self.envs:
+            raise ValueError("SharedPolicyVecEnv needs at least one ParallelEnv")
+        agents = list(self.envs[0].possible_agents)
+        for env in self.envs:
+            if list(env.possible_agents) != agents:
+                raise ValueError(f"every env must have the same possible_agents; got {agents} and "
+                                 f"{list(env.possible_agents)}")
+        obs_space, act_space = self.envs[0].observation_space(agents[0]), self.envs[0].action_space(agents[0])
+        for a in agents:
+            if self.envs[0].observation_space(a) != obs_space or self.envs[0].action_space(a) != act_space:
+                raise ValueError(
+                    f"parameter sharing needs one observation and action space for every agent; {a} has "
+                    f"{self.envs[0].observation_space(a)} and {self.envs[0].action_space(a)}, {agents[0]} "
+                    f"has {obs_space} and {act_space}")
+        self.agents = agents
+        self._actions: np.ndarray | None = None
+        super().__init__(len(self.envs) * len(agents), obs_space, act_space)
+        self.metadata = dict(getattr(self.envs[0], "metadata", {}))
+
+    def _stack(self, per_env: list[dict]) -> np.ndarray:
+        return np.stack([d[a] for d in per_env for a in self.agents])
+
+    def _reset_env(self, k: int):
+        n = len(self.agents)
+        seed = self._seeds[k * n]
+        options = self._options[k * n] or None
+        obs, infos = self.envs[k].reset(seed=None if seed is None else int(seed), options=options)
+        for j, a in enumerate(self.agents):
+            self.reset_infos[k * n + j] = dict(infos.get(a, {}))
+        return obs
+
+    def reset(self) -> VecEnvObs:
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        obs = [self._reset_env(k) for k in range(len(self.envs))]
+        self._reset_seeds()  # seeds and options are used once
+        self._reset_options()
+        return self._stack(obs)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        n = len(self.agents)
+        obs_out, rewards, dones, infos = [], np.zeros(self.num_envs, np.float32), np.zeros(self.num_envs, bool), []
+        for k, env in enumerate(self.envs):
+            live = list(env.agents)
+            actions = {a: self._actions[k * n + j] for j, a in enumerate(self.agents) if a in live}
+            obs, rew, term, trunc, info = env.step(actions)
+            if env.agents and set(env.agents) != set(live):
+                raise RuntimeError(
+                    f"env {k}: agents {sorted(set(live) - set(env.agents))} ended before the others; "
+                    "parameter sharing needs them to end together (arm_termination='together')")
+            done = not env.agents
+            for j, a in enumerate(self.agents):
+                i = k * n + j
+                rewards[i] = rew[a]
+                dones[i] = done
+                d = dict(info[a])
+                d["TimeLimit.truncated"] = bool(trunc[a] and not term[a])
+                if done:
+                    d["terminal_observation"] = obs[a].copy()
+                infos.append(d)
+            obs_out.append(self._reset_env(k) if done else obs)
+        return self._stack(obs_out), rewards, dones, infos
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        frames = [env.render() for env in self.envs]
+        return [frames[i // len(self.agents)] for i in range(self.num_envs)]
+
+    def _entry_envs(self, indices: VecEnvIndices):
+        return [self.envs[i // len(self.agents)] for i in self._get_indices(indices)]
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        return [getattr(env, attr_name) for env in self._entry_envs(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        for env in self._entry_envs(indices):
+            setattr(env, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None,
+                   **method_kwargs) -> list[Any]:
+        return [getattr(env, method_name)(*method_args, **method_kwargs) for env in self._entry_envs(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]

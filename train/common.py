@@ -1,0 +1,178 @@
+"""What every training script shares: the learning task, the safety counter, logging and saving.
+
+The task (``TaskArgs``) is the deadlock-prone ``task="crossing"`` on the paper scene with the
+bases 2.5 m apart (DESIGN.md 2b): each arm starts near the mirror image of a perturbed paper
+goal and must swing past the other arm into the shared middle. The paper's PD + APF law
+reaches both goals in about two thirds of these episodes and stalls in an APF local minimum
+in the rest (``train/evaluate.py --model pd`` measures it). Actions are joint-target offsets
+from the goal (``control="impedance"``): ``a = 0`` is the PD law, so a policy learns what to
+add to it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+SHIELDS = {"apf": "apf", "spheres": "spheres", "none": None}
+ALGOS = ("ppo", "ppo_shared", "sac")
+
+
+@dataclass
+class TaskArgs:
+    """The env every script trains on, and ``train/evaluate.py`` evaluates on."""
+
+    shield: Literal["apf", "spheres", "none"] = "apf"
+    """the safety shield under the policy: the paper's APF (eq. (10)), the sphere cover, or none"""
+    base_separation: float = 2.5
+    """distance between the two bases [m] (3.0 is the paper preset; smaller is more crowded)"""
+    goal_spread: float = 0.3
+    """half-width of the uniform perturbation of the paper goals and mirrored starts [rad]"""
+    ctrl_dt: float = 0.05
+    """control period [s]: the policy picks a joint target 20 times a second"""
+    max_cycles: int = 300
+    """control periods per episode (15 s at ctrl_dt = 0.05)"""
+    target_range: float = 1.0
+    """joint-target offset of a full action [rad]"""
+    collision_penalty: float = 200.0
+    """reward lost per arm on a collision (no shield): ending an episode early must not pay"""
+
+    def env_kwargs(self) -> dict:
+        """Keyword arguments of ``apf_envs/PlanarArms-v0`` and ``planar_arms_v0.parallel_env``.
+
+        The arms end their episodes together (both at their goals at once, or at the first
+        collision), so the centralized and the parameter-sharing forms play the same episodes."""
+        if self.shield not in SHIELDS:
+            raise ValueError(f"shield must be one of {tuple(SHIELDS)}, got {self.shield!r}")
+        return dict(scene="paper", task="crossing", base_separation=self.base_separation,
+                    goal_spread=self.goal_spread, ctrl_dt=self.ctrl_dt, max_cycles=self.max_cycles,
+                    target_range=self.target_range, collision_penalty=self.collision_penalty,
+                    shield=SHIELDS[self.shield], arm_termination="together")
+
+
+@dataclass
+class RunArgs:
+    """What every training run records and how long it runs."""
+
+    seed: int = 0
+    """seed of the envs (sub-env i starts from seed + i) and of the policy"""
+    total_timesteps: int = 1_000_000
+    """env steps to train for (all sub-envs together; one per arm for ppo_shared)"""
+    run_dir: str | None = None
+    """where the model, arguments, logs and safety counts go (default runs/<algo>_<shield>_s<seed>)"""
+    progress_bar: bool = True
+    """show a progress bar (tqdm + rich)"""
+    tensorboard: bool = True
+    """log to TensorBoard (events file in run_dir) besides stdout and progress.csv"""
+    torch_threads: int = 1
+    """torch CPU threads (1: the env and the learner share 2 cores best this way)"""
+
+
+def resolve_run_dir(algo: str, args) -> Path:
+    run_dir = Path(args.run_dir or f"runs/{algo}_{args.shield}_s{args.seed}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return run_dir
+
+
+def make_logger(run_dir: Path, tensorboard: bool):
+    """SB3's logger to stdout, ``progress.csv`` and (optionally) TensorBoard in ``run_dir``."""
+    from stable_baselines3.common.logger import configure
+
+    return configure(str(run_dir), ["stdout", "csv"] + (["tensorboard"] if tensorboard else []))
+
+
+def set_threads(n: int) -> None:
+    import torch
+
+    if n < 1:
+        raise ValueError(f"torch_threads must be >= 1, got {n}")
+    torch.set_num_threads(n)
+
+
+class SafetyCounter:
+    """Counts what the shield is there to prevent, over every env step a learner sees.
+
+    Fed the ``infos`` of each vector step (one dict per sub-env, the env-level or per-arm
+    info of ``apf_envs``; a finished sub-env's info is its final step's, as SB3 VecEnvs give
+    it): ``collisions`` counts entries with ``cost > 0`` (a guarded pair at ``D <= r``, or
+    rectangles touching), ``overlaps`` entries with ``exact_clearance <= 0`` (the exact
+    rectangle audit), ``shield_active`` entries where the shield torque was nonzero.
+    ``min_exact_clearance`` [m] is the smallest exact clearance seen. With ``dones``, entries
+    that end count as ``episodes``, and those whose final info has ``success`` as ``successes``
+    (``recent``: the outcomes of the last 100).
+    """
+
+    def __init__(self):
+        self.steps = self.collisions = self.overlaps = self.shield_active = 0
+        self.episodes = self.successes = 0
+        self.recent = deque(maxlen=100)
+        self.min_exact_clearance = math.inf
+
+    def update(self, infos, dones=None) -> None:
+        for k, info in enumerate(infos):
+            if dones is not None and dones[k]:
+                success = bool(info.get("success", False))
+                self.episodes += 1
+                self.successes += success
+                self.recent.append(success)
+            self.steps += 1
+            self.collisions += info["cost"] > 0
+            exact = info.get("exact_clearance", math.inf)
+            self.overlaps += exact <= 0
+            self.min_exact_clearance = min(self.min_exact_clearance, exact)
+            self.shield_active += bool(info.get("shield_active", False))
+
+    def summary(self) -> dict:
+        return {"steps": self.steps, "collisions": int(self.collisions), "overlaps": int(self.overlaps),
+                "min_exact_clearance": float(self.min_exact_clearance),
+                "shield_active_fraction": self.shield_active / max(self.steps, 1),
+                "episodes": self.episodes, "successes": self.successes}
+
+
+def safety_callback(counter: SafetyCounter):
+    """An SB3 callback feeding ``counter`` on every step and logging its totals at each rollout."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class SafetyCallback(BaseCallback):
+        def _on_step(self) -> bool:
+            counter.update(self.locals["infos"], self.locals["dones"])
+            return True
+
+        def _on_rollout_end(self) -> None:
+            summary = counter.summary()
+            for key in ("collisions", "overlaps", "min_exact_clearance", "shield_active_fraction"):
+                self.logger.record(f"safety/{key}", summary[key])
+            if counter.recent:  # as SB3's ep_rew_mean: the last 100 episodes
+                self.logger.record("rollout/success_rate", sum(counter.recent) / len(counter.recent))
+
+    return SafetyCallback()
+
+
+def save_run(model, algo: str, args, run_dir: Path, counter: SafetyCounter, wall_s: float) -> dict:
+    """Write ``model.zip``, ``args.json`` (the script, its arguments, the env kwargs) and
+    ``safety.json`` (the counter, the wall time) to ``run_dir``; returns the safety summary."""
+    model.save(run_dir / "model.zip")
+    # what agents.SB3Agent needs to load and feed the policy, without importing train/
+    record = {"algo": algo, "sb3_class": type(model).__name__, "form": "shared" if algo == "ppo_shared" else
+              "centralized", "args": dataclasses.asdict(args), "env_kwargs": args.env_kwargs()}
+    (run_dir / "args.json").write_text(json.dumps(record, indent=2) + "\n")
+    summary = {**counter.summary(), "total_timesteps": int(model.num_timesteps), "wall_s": round(wall_s, 1)}
+    (run_dir / "safety.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def train(model, algo: str, args, run_dir: Path) -> dict:
+    """``model.learn`` for ``args.total_timesteps`` with the safety counter, then ``save_run``."""
+    counter = SafetyCounter()
+    model.set_logger(make_logger(run_dir, args.tensorboard))
+    start = time.perf_counter()
+    model.learn(args.total_timesteps, callback=safety_callback(counter), progress_bar=args.progress_bar)
+    summary = save_run(model, algo, args, run_dir, counter, time.perf_counter() - start)
+    print(f"[{algo}] {run_dir}: {json.dumps(summary)}")
+    return summary
