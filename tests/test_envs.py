@@ -469,3 +469,41 @@ def test_documented_info_keys_are_the_info_keys():
 def test_registered_on_import():
     assert all(env_id in gym.registry for env_id in ENV_IDS)
     assert apf_envs.planar_arms_v0 is planar_arms_v0
+
+
+# -- the crossing task ------------------------------------------------------------------------
+def test_crossing_task_draws_goals_near_the_scene_goals_and_starts_at_their_mirror():
+    from apf_envs.envs.core import ArmsTask, make_config
+
+    spread = 0.3
+    task = ArmsTask(make_config(task="crossing", base_separation=2.5, goal_spread=spread), num_envs=64)
+    task.reset([np.random.default_rng(s) for s in range(64)])
+    scene_goal = task.scene.flat(task.scene.goals, "goals")
+    assert np.all(np.abs(task.goal - scene_goal) <= spread)
+    assert np.all(np.abs(task.sim.q - task.mirror(task.goal)) <= spread)
+    assert len(np.unique(task.goal[:, 0])) == 64  # every env its own draw
+    # the paper preset's start is the mirror image of its goal (DESIGN.md 2b)
+    np.testing.assert_allclose(task.mirror(scene_goal), task.scene.flat(task.scene.initial, "initial"), atol=1e-12)
+    gap = task._audit.clearance(task._audit.kinematics(task.sim.q))[0]
+    assert np.all(gap >= EnvConfig.start_margin)
+    # seeded: the same seed draws the same episode in the single env
+    env = gym.make("apf_envs/PlanarArms-v0", task="crossing", base_separation=2.5)
+    env.reset(seed=5)
+    np.testing.assert_array_equal(np.concatenate(env.unwrapped.goals()), task.goal[5])
+
+
+def test_crossing_task_needs_goals_and_collision_penalty_is_paid_once():
+    from apf_envs import Arm, Scene
+
+    scene = Scene(arms=(Arm(base=(0, 0), lengths=(1.0,), widths=(0.1,), masses=(1.0,)),))
+    with pytest.raises(ValueError, match="task='crossing' needs a scene with goals"):
+        planar_arms_v0.parallel_env(scene=scene, task="crossing", control="torque")
+    env = gym.make("apf_envs/PlanarArms-v0", shield=None, collision_penalty=50.0).unwrapped
+    env.reset(seed=0)
+    for _ in range(1500):
+        _, reward, terminated, truncated, info = env.step(np.zeros(8))
+        if info["cost"] > 0:
+            break
+    arms = info["arms"].values()
+    assert info["cost"] == 1.0 and info["reward_collision"] == -50.0 * sum(a["cost"] for a in arms)
+    assert reward == pytest.approx(sum(a["reward_error"] + a["reward_effort"] + a["reward_collision"] for a in arms))
