@@ -180,8 +180,14 @@ def test_pd_evaluation_is_the_pd_law_under_the_shield(tmp_path):
     assert row["success_rate"] == np.mean([e["success"] == "True" for e in eps])
 
 
-@pytest.mark.skipif(not (RESULTS / "ppo_apf" / "model.zip").is_file(), reason="no committed results")
-@pytest.mark.parametrize("name", ["ppo_apf", "ppo_none"])
+COMMITTED = sorted(p.parent.name for p in RESULTS.glob("*/args.json"))
+
+
+def test_results_are_committed():
+    assert {"ppo_apf", "ppo_none"} <= set(COMMITTED)
+
+
+@pytest.mark.parametrize("name", COMMITTED)
 def test_committed_models_reproduce_their_committed_episodes(name, tmp_path):
     """The first episodes of the committed evaluation, rerun from the committed model."""
     committed = RESULTS / name / "eval"

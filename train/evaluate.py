@@ -59,7 +59,7 @@ def make_env_and_agent(args: Args):
 
     if args.model == "pd":
         kwargs, agent = args.env_kwargs(), None
-        label = "PD + APF" if kwargs["shield"] == "apf" else f"PD, shield {kwargs['shield']}"
+        label = {"apf": "PD + APF", "spheres": "PD + spheres", "none": "PD, no shield"}[args.shield]
     else:
         agent = SB3Agent(args.model, deterministic=args.deterministic)
         kwargs = dict(agent.env_kwargs)
@@ -113,12 +113,12 @@ def summarize(episodes: list[dict], label: str, shield) -> dict:
             "mean_shield_torque_Nm": sum(e["shield_torque_sum"] for e in episodes) / steps}
 
 
-def markdown(rows: list[dict]) -> str:
-    """A markdown table of summary rows (``COLUMNS``)."""
+def markdown(rows: list[dict], columns=COLUMNS) -> str:
+    """A markdown table of rows (dicts with every name in ``columns``), floats to 4 digits."""
     def cell(v):
         return f"{v:.4g}" if isinstance(v, float) else str(v)
-    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-    lines += ["| " + " | ".join(cell(r[c]) for c in COLUMNS) + " |" for r in rows]
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cell(r[c]) for c in columns) + " |" for r in rows]
     return "\n".join(lines) + "\n"
 
 
