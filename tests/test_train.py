@@ -202,3 +202,16 @@ def test_committed_models_reproduce_their_committed_episodes(name, tmp_path):
         assert e["success"] == g["success"] and e["steps"] == g["steps"], (e, g)
         for key in ("return", "min_exact_clearance_m"):
             assert math.isclose(float(e[key]), float(g[key]), rel_tol=1e-6, abs_tol=1e-9), (key, e, g)
+
+
+def test_report_evaluates_every_run_and_the_baselines(tiny_run, tmp_path):
+    import shutil
+
+    from train import report
+
+    shutil.copytree(tiny_run, tmp_path / "ppo_tiny", ignore=shutil.ignore_patterns("eval*"))
+    text = report.main(report.Args(results=str(tmp_path), episodes=1, separations=(2.5, 3.0), video=False))
+    assert (tmp_path / "table.md").read_text() == text
+    for name in ("pd_apf/eval", "pd_none/eval", "pd_sweep/sep3_apf", "ppo_tiny/eval"):
+        assert (tmp_path / name / "summary.json").is_file(), name
+    assert "| PD + APF | apf | 1 |" in text and "| ppo_tiny | ppo | apf | 256 |" in text

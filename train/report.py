@@ -2,11 +2,13 @@
 
     python -m train.report --results results
 
-Evaluates the PD agent with the APF shield and without a shield, then every run directory
+First the PD law alone on the task at several base separations, with and without the APF
+shield (``pd_sweep/``). Then it evaluates the PD agent with the APF shield and without a
+shield, and every run directory
 in ``--results`` (each trained by a ``train/`` script: ``model.zip`` and ``args.json``) on
 its own env, and each run trained without a shield once more with the APF shield under it.
-Writes ``<results>/table.md``: the evaluation table (``train/evaluate.py``'s columns) and the
-training table (steps, wall time, what the safety counter saw during training).
+Writes ``<results>/table.md``: the PD sweep, the evaluation table (``train/evaluate.py``'s
+columns) and the training table (steps, wall time, what the safety counter saw in training).
 """
 
 from __future__ import annotations
@@ -18,7 +20,10 @@ from pathlib import Path
 import tyro
 
 from train import evaluate
+from train.common import TaskArgs
 
+SWEEP_COLUMNS = ("base_separation_m", "shield", "episodes", "success_rate", "mean_time_to_goal_s",
+                 "collision_episodes", "min_exact_clearance_m")
 TRAIN_COLUMNS = ("run", "algo", "shield", "env_steps", "wall_min", "collision_steps", "overlap_steps",
                  "min_exact_clearance_m")
 
@@ -33,13 +38,24 @@ class Args:
     """episode k of every row is reset with seed + k"""
     video: bool = True
     """write each row's video.mp4 (episode 0)"""
+    separations: tuple[float, ...] = (2.25, 2.5, 2.75, 3.0)
+    """base separations [m] of the PD sweep; the training task's (2.5) gives the table's PD rows"""
 
 
 def main(args: Args) -> str:
     results = Path(args.results)
     common = dict(episodes=args.episodes, seed=args.seed, video=args.video)
-    rows = [evaluate.main(evaluate.Args(model="pd", shield=s, out=str(results / f"pd_{s}" / "eval"), **common))
-            for s in ("apf", "none")]
+    task_separation = TaskArgs().base_separation
+    sweep, rows = [], []
+    for sep in args.separations:
+        for shield in ("apf", "none"):
+            here = sep == task_separation  # the baseline rows of the main table, with videos
+            out = results / f"pd_{shield}" / "eval" if here else results / "pd_sweep" / f"sep{sep:g}_{shield}"
+            row = evaluate.main(evaluate.Args(model="pd", shield=shield, base_separation=sep, out=str(out),
+                                              **{**common, "video": args.video and here}))
+            sweep.append({**row, "base_separation_m": sep})
+            if here:
+                rows.append(row)
     train_rows = []
     for record_path in sorted(results.glob("*/args.json")):
         run = record_path.parent
@@ -54,7 +70,8 @@ def main(args: Args) -> str:
                            "collision_steps": safety["collisions"], "overlap_steps": safety["overlaps"],
                            "min_exact_clearance_m": safety["min_exact_clearance"]})
     text = (f"Evaluation: {args.episodes} held-out episodes (seeds {args.seed}..{args.seed + args.episodes - 1}), "
-            "deterministic policies.\n\n" + evaluate.markdown(rows)
+            "deterministic policies.\n\nThe PD law alone across base separations:\n\n"
+            + evaluate.markdown(sweep, SWEEP_COLUMNS) + "\nOn the training task (2.5 m):\n\n" + evaluate.markdown(rows)
             + "\nTraining (what the safety counter saw on every training step):\n\n" + evaluate.markdown(train_rows, TRAIN_COLUMNS))
     (results / "table.md").write_text(text)
     print(text)
