@@ -128,7 +128,10 @@ def main(args: Args) -> dict:
         raise ValueError(f"episodes must be >= 1 and video_episode in [0, episodes), got {args.episodes} "
                          f"and {args.video_episode}")
     env, policy, kwargs, label = make_env_and_agent(args)
-    out = Path(args.out or (Path(args.model) / "eval" if args.model != "pd" else f"runs/pd_{args.shield}/eval"))
+    if args.out is not None:
+        out = Path(args.out)
+    else:
+        out = Path(f"runs/pd_{args.shield}/eval") if args.model == "pd" else policy.path / "eval"
     out.mkdir(parents=True, exist_ok=True)
     try:
         episodes = [run_episode(env, policy, args.seed + k) for k in range(args.episodes)]
