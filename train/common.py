@@ -167,12 +167,33 @@ def save_run(model, algo: str, args, run_dir: Path, counter: SafetyCounter, wall
     return summary
 
 
-def train(model, algo: str, args, run_dir: Path) -> dict:
-    """``model.learn`` for ``args.total_timesteps`` with the safety counter, then ``save_run``."""
-    counter = SafetyCounter()
-    model.set_logger(make_logger(run_dir, args.tensorboard))
-    start = time.perf_counter()
-    model.learn(args.total_timesteps, callback=safety_callback(counter), progress_bar=args.progress_bar)
-    summary = save_run(model, algo, args, run_dir, counter, time.perf_counter() - start)
+def centralized_env(args, num_envs: int, normalize_reward: bool = False, gamma: float = 0.99):
+    """The SB3 VecEnv of ``num_envs`` ``apf_envs/PlanarArms-v0`` envs on the native vector
+    env, seeded (sub-env i: seed + i), with episode statistics; optionally with rewards
+    scaled by a running estimate of the return's std (observations untouched)."""
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    from apf_envs.envs.sb3 import make_sb3_vec_env
+
+    env = VecMonitor(make_sb3_vec_env("apf_envs/PlanarArms-v0", num_envs=num_envs, seed=args.seed,
+                                      **args.env_kwargs()))
+    return VecNormalize(env, norm_obs=False, norm_reward=True, gamma=gamma) if normalize_reward else env
+
+
+def train(algo: str, args, make_env, build_model) -> dict:
+    """Build the env (``make_env(args)``) and the model (``build_model(env)``), ``learn`` for
+    ``args.total_timesteps`` with the safety counter, then ``save_run``; returns the summary."""
+    set_threads(args.torch_threads)
+    run_dir = resolve_run_dir(algo, args)
+    env = make_env(args)
+    try:
+        model = build_model(env)
+        counter = SafetyCounter()
+        model.set_logger(make_logger(run_dir, args.tensorboard))
+        start = time.perf_counter()
+        model.learn(args.total_timesteps, callback=safety_callback(counter), progress_bar=args.progress_bar)
+        summary = save_run(model, algo, args, run_dir, counter, time.perf_counter() - start)
+    finally:
+        env.close()
     print(f"[{algo}] {run_dir}: {json.dumps(summary)}")
     return summary

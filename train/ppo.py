@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import tyro
 
-from train.common import RunArgs, TaskArgs, resolve_run_dir, set_threads, train
+from train.common import RunArgs, TaskArgs, centralized_env, train
 
 ALGO = "ppo"
 
@@ -46,33 +46,23 @@ class Args(TaskArgs, RunArgs):
 
 def make_env(args: Args):
     """The SB3 VecEnv of ``args.num_envs`` envs on the native vector env, seeded (seed + i)."""
-    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+    return centralized_env(args, args.num_envs, args.normalize_reward, args.gamma)
 
-    from apf_envs.envs.sb3 import make_sb3_vec_env
 
-    env = VecMonitor(make_sb3_vec_env("apf_envs/PlanarArms-v0", num_envs=args.num_envs, seed=args.seed,
-                                      **args.env_kwargs()))
-    if args.normalize_reward:
-        env = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=args.gamma)
-    return env
+def build_model(env, args: Args):
+    """SB3's PPO with ``args``' hyperparameters on ``env``."""
+    from stable_baselines3 import PPO
+
+    return PPO("MlpPolicy", env, n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs,
+               learning_rate=args.learning_rate, gamma=args.gamma, gae_lambda=args.gae_lambda,
+               clip_range=args.clip_range, ent_coef=args.ent_coef, seed=args.seed, device="cpu",
+               policy_kwargs=dict(log_std_init=args.log_std_init, net_arch=list(args.net_arch)), verbose=1)
 
 
 def main(args: Args) -> dict:
     """Train, save ``model.zip``, ``args.json``, ``safety.json`` and the logs in the run dir;
     returns the safety summary."""
-    from stable_baselines3 import PPO
-
-    set_threads(args.torch_threads)
-    run_dir = resolve_run_dir(ALGO, args)
-    env = make_env(args)
-    model = PPO("MlpPolicy", env, n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs,
-                learning_rate=args.learning_rate, gamma=args.gamma, gae_lambda=args.gae_lambda,
-                clip_range=args.clip_range, ent_coef=args.ent_coef, seed=args.seed, device="cpu",
-                policy_kwargs=dict(log_std_init=args.log_std_init, net_arch=list(args.net_arch)), verbose=1)
-    try:
-        return train(model, ALGO, args, run_dir)
-    finally:
-        env.close()
+    return train(ALGO, args, make_env, lambda env: build_model(env, args))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import tyro
 
-from train.common import RunArgs, TaskArgs, resolve_run_dir, set_threads, train
+from train.common import RunArgs, TaskArgs, centralized_env, train
 
 ALGO = "sac"
 
@@ -41,30 +41,23 @@ class Args(TaskArgs, RunArgs):
 
 def make_env(args: Args):
     """The SB3 VecEnv of ``args.num_envs`` envs on the native vector env, seeded (seed + i)."""
-    from stable_baselines3.common.vec_env import VecMonitor
+    return centralized_env(args, args.num_envs)
 
-    from apf_envs.envs.sb3 import make_sb3_vec_env
 
-    return VecMonitor(make_sb3_vec_env("apf_envs/PlanarArms-v0", num_envs=args.num_envs, seed=args.seed,
-                                       **args.env_kwargs()))
+def build_model(env, args: Args):
+    """SB3's SAC with ``args``' hyperparameters on ``env`` (one update per vector step)."""
+    from stable_baselines3 import SAC
+
+    return SAC("MlpPolicy", env, buffer_size=args.buffer_size, learning_starts=args.learning_starts,
+               batch_size=args.batch_size, learning_rate=args.learning_rate, gamma=args.gamma, tau=args.tau,
+               train_freq=1, gradient_steps=args.gradient_steps, seed=args.seed, device="cpu",
+               policy_kwargs=dict(net_arch=list(args.net_arch)), verbose=1)
 
 
 def main(args: Args) -> dict:
     """Train, save ``model.zip``, ``args.json``, ``safety.json`` and the logs in the run dir;
     returns the safety summary."""
-    from stable_baselines3 import SAC
-
-    set_threads(args.torch_threads)
-    run_dir = resolve_run_dir(ALGO, args)
-    env = make_env(args)
-    model = SAC("MlpPolicy", env, buffer_size=args.buffer_size, learning_starts=args.learning_starts,
-                batch_size=args.batch_size, learning_rate=args.learning_rate, gamma=args.gamma, tau=args.tau,
-                train_freq=1, gradient_steps=args.gradient_steps, seed=args.seed, device="cpu",
-                policy_kwargs=dict(net_arch=list(args.net_arch)), verbose=1)
-    try:
-        return train(model, ALGO, args, run_dir)
-    finally:
-        env.close()
+    return train(ALGO, args, make_env, lambda env: build_model(env, args))
 
 
 if __name__ == "__main__":
