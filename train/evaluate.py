@@ -73,11 +73,14 @@ def make_env_and_agent(args: Args):
 
 
 def run_episode(env, agent, seed: int) -> dict:
-    """One episode of ``agent`` in ``env`` (a ``gym.make`` env), reset with ``seed``."""
+    """One episode of ``agent`` in ``env`` (a ``gym.make`` env), reset with ``seed``. The
+    clearance and collision figures are over the states after each step: the start state is
+    drawn (at ``D - r >= start_margin``), not driven, and would otherwise set the minimum of
+    most rows."""
     base = env.unwrapped
-    obs, info = env.reset(seed=seed)
+    obs, _ = env.reset(seed=seed)
     ep = {"seed": seed, "success": False, "time_to_goal_s": math.nan, "return": 0.0, "steps": 0,
-          "collision_steps": 0, "overlap_steps": 0, "min_exact_clearance_m": info.get("exact_clearance", math.inf),
+          "collision_steps": 0, "overlap_steps": 0, "min_exact_clearance_m": math.inf,
           "shield_active_steps": 0, "shield_torque_sum": 0.0}
     while True:
         obs, reward, terminated, truncated, info = env.step(agent.action(obs, base))
