@@ -215,3 +215,20 @@ def test_report_evaluates_every_run_and_the_baselines(tiny_run, tmp_path):
     for name in ("pd_apf/eval", "pd_none/eval", "pd_sweep/sep3_apf", "ppo_tiny/eval"):
         assert (tmp_path / name / "summary.json").is_file(), name
     assert "| PD + APF | apf | 1 |" in text and "| ppo_tiny | ppo | apf | 256 |" in text
+
+
+def test_scripts_run_as_modules_from_any_folder(tmp_path):
+    """``python -m train.<name>`` from outside the repository (the installed package), with
+    tyro's command line."""
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-m", "train.ppo_shared", "--total-timesteps", "128", "--num-envs", "1",
+                          "--n-steps", "64", "--batch-size", "64", "--n-epochs", "1", "--run-dir", "run",
+                          "--no-progress-bar", "--no-tensorboard", "--shield", "none"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert json.loads((tmp_path / "run" / "args.json").read_text())["env_kwargs"]["shield"] is None
+    bad = subprocess.run([sys.executable, "-m", "train.ppo", "--shield", "walls"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "walls" in bad.stderr + bad.stdout
