@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Literal
 
 SHIELDS = {"apf": "apf", "spheres": "spheres", "none": None}
-ALGOS = ("ppo", "ppo_shared", "sac")
 
 
 @dataclass
