@@ -214,7 +214,8 @@ def test_report_evaluates_every_run_and_the_baselines(tiny_run, tmp_path):
     assert (tmp_path / "table.md").read_text() == text
     for name in ("pd_apf/eval", "pd_none/eval", "pd_sweep/sep3_apf", "ppo_tiny/eval"):
         assert (tmp_path / name / "summary.json").is_file(), name
-    assert "| PD + APF | apf | 1 |" in text and "| ppo_tiny | ppo | apf | 256 |" in text
+    assert "| PD + APF | apf | 1 |" in text and "| ppo (apf-trained, seed 0) |" in text
+    assert "| ppo_tiny | ppo | apf | 256 |" in text
 
 
 def test_scripts_run_as_modules_from_any_folder(tmp_path):

@@ -65,7 +65,7 @@ def make_env_and_agent(args: Args):
         kwargs = dict(agent.env_kwargs)
         if args.shield_override is not None:
             kwargs["shield"] = SHIELDS[args.shield_override]
-        label = f"{agent.algo} ({agent.args['shield']}-trained)"
+        label = f"{agent.algo} ({agent.args['shield']}-trained, seed {agent.args['seed']})"
     env = gym.make("apf_envs/PlanarArms-v0", max_episode_steps=kwargs["max_cycles"], **kwargs)
     if agent is None:
         agent = PDAgent(env.unwrapped.scene, mode=env.unwrapped.config.control)
