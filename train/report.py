@@ -3,10 +3,10 @@
     python -m train.report --results results
 
 First the PD law alone on the task at several base separations, with and without the APF
-shield (``pd_sweep/``). Then it evaluates the PD agent with the APF shield and without a
-shield, and every run directory
-in ``--results`` (each trained by a ``train/`` script: ``model.zip`` and ``args.json``) on
-its own env, and each run trained without a shield once more with the APF shield under it.
+shield (``pd_sweep/``; at the training task's separation, ``pd_apf/`` and ``pd_none/``). Then
+every run directory in ``--results`` (each trained by a ``train/`` script: ``model.zip`` and
+``args.json``) on its own env, and each run trained without a shield once more with the APF
+shield under it.
 Writes ``<results>/table.md``: the PD sweep, the evaluation table (``train/evaluate.py``'s
 columns) and the training table (steps, wall time, what the safety counter saw in training).
 """
@@ -71,7 +71,7 @@ def main(args: Args) -> str:
                            "min_exact_clearance_m": safety["min_exact_clearance"]})
     text = (f"Evaluation: {args.episodes} held-out episodes (seeds {args.seed}..{args.seed + args.episodes - 1}), "
             "deterministic policies.\n\nThe PD law alone across base separations:\n\n"
-            + evaluate.markdown(sweep, SWEEP_COLUMNS) + "\nOn the training task (2.5 m):\n\n" + evaluate.markdown(rows)
+            + evaluate.markdown(sweep, SWEEP_COLUMNS) + f"\nOn the training task ({task_separation:g} m):\n\n" + evaluate.markdown(rows)
             + "\nTraining (what the safety counter saw on every training step):\n\n" + evaluate.markdown(train_rows, TRAIN_COLUMNS))
     (results / "table.md").write_text(text)
     print(text)

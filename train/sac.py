@@ -3,7 +3,7 @@ the native vector env (``gym.make_vec``, SAME_STEP autoreset, through
 ``apf_envs.envs.sb3.SB3VecEnv``). Off-policy: slower per env step than PPO on 2 cores, but
 it reuses every transition.
 
-    python -m train.sac --shield apf --total-timesteps 200000
+    python -m train.sac --shield apf --total-timesteps 250000
 """
 
 from __future__ import annotations
