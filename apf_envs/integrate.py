@@ -263,11 +263,11 @@ class VecSimulator:
             if not np.all(gmin > 0):
                 b = int(np.argmin(np.nan_to_num(gmin, nan=-np.inf)))
                 k = int(np.nanargmin(self.gap[b]))
+                message = (f"{self._where(b)}initial configuration is unsafe: pair {self.shield.pair_name(k)} has "
+                           f"clearance D - r = {self.gap[b, k]:.6g} m (must be > 0 for every guarded pair)")
                 self._y, self._ready = old
-                self._report(mask & self._ready)
-                raise ValueError(
-                    f"{self._where(b)}initial configuration is unsafe: pair {self.shield.pair_name(k)} has "
-                    f"clearance D - r = {self.gap[b, k]:.6g} m (must be > 0 for every guarded pair)")
+                self._report(mask & self._ready)  # the report of the restored states
+                raise ValueError(message)
         self._k[mask] = 0
         self.evaluations[mask] = 0
         self._ready |= mask

@@ -25,6 +25,7 @@ nothing in the integrator.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
@@ -914,15 +915,22 @@ def rect_distance(ax, ay, ca, sa, la, wa, bx, by, cb, sb, lb, wb, corners_a, cor
     return math.sqrt(d2)
 
 
+# Columns of the per-arm audit (``arm_report``'s OUT[..., column]).
+ERROR, SPEED, CLEARANCE, EXACT, FLOOR, HOLDS, SHIELD_TORQUE, MOUNT = range(8)
+REPORT_COLUMNS = ("error", "speed", "clearance", "exact", "floor", "holds", "shield_torque", "mount")
+
+
 @njit(cache=True)
-def _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho, OUT, IDX):
-    """One env's per-arm audit, OUT (n_arms, 7) = [error ||q - goal||, speed ||dq||, clearance
-    (min D - r over the arm's terms), exact clearance (min exact distance over the arm's scene
-    pairs, ``rect_distance``), certified floor (min over its terms, DESIGN.md 3), certificate
-    holds (1/0: every term at or above its floor), ||tau_avoid||]; IDX (n_arms,) the arm's
-    closest term (-1: none). Empty minima are inf."""
-    (arm_start, bases, lengths, sizes, masses, inertias, A, B, obs, pairs, bound, s_link, s_off, s_rad, lp,
-     lp_start, lp_reach, ss, so, so_reach, _, _, _) = model
+def _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho, OUT, IDX):
+    """One env's per-arm audit into OUT (n_arms, 8), columns ``REPORT_COLUMNS``: error
+    ||q - goal||, speed ||dq||, clearance (min D - r over the arm's terms), exact (min exact
+    distance over the arm's audited pairs, ``rect_distance``), floor (the certified floor,
+    min over its terms, DESIGN.md 3), holds (1/0: every term at or above its floor),
+    shield_torque ||tau_avoid||, mount (exact distance of its first link, joint housing
+    excluded, to its mount: the one audited pair no shield guards); IDX (n_arms,) the arm's
+    closest term (-1: none). Empty minima are inf. audit: an ``Audit``."""
+    arm_start, bases, lengths, sizes, obs = model[0], model[1], model[2], model[3], model[8]
+    pairs, trim, pair_arms, n_guarded = audit.pairs, audit.trim, audit.arms, audit.n_guarded
     nq = lengths.shape[0]
     n_arms = arm_start.shape[0] - 1
     y = Y[b]
@@ -935,8 +943,9 @@ def _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exa
             e2 += e * e
             v2 += y[nq + j] * y[nq + j]
             t2 += TAU[b, j] * TAU[b, j]
-        out[i, 0], out[i, 1], out[i, 6] = math.sqrt(e2), math.sqrt(v2), math.sqrt(t2)
-        out[i, 2], out[i, 3], out[i, 4], out[i, 5] = math.inf, math.inf, math.inf, 1.0
+        out[i, ERROR], out[i, SPEED], out[i, SHIELD_TORQUE] = math.sqrt(e2), math.sqrt(v2), math.sqrt(t2)
+        out[i, CLEARANCE], out[i, EXACT], out[i, FLOOR], out[i, HOLDS] = math.inf, math.inf, math.inf, 1.0
+        out[i, MOUNT] = math.inf
         idx[i] = -1
     gap, rr = GAP[b], RR[b]
     root = math.sqrt(VBAR[b])
@@ -949,12 +958,12 @@ def _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exa
             i = term_arms[t, side]
             if i < 0 or (side == 1 and i == term_arms[t, 0]):
                 continue
-            if g < out[i, 2]:
-                out[i, 2], idx[i] = g, t
+            if g < out[i, CLEARANCE]:
+                out[i, CLEARANCE], idx[i] = g, t
             if shielded:
-                out[i, 4] = min(out[i, 4], floor)
+                out[i, FLOOR] = min(out[i, FLOOR], floor)
                 if g < floor:
-                    out[i, 5] = 0.0
+                    out[i, HOLDS] = 0.0
     if exact_on:
         ox, oy, cx, cy, ph, cs, sn = (np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq),
                                       np.empty(nq), np.empty(nq))
@@ -963,12 +972,14 @@ def _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exa
         # Branch and bound, exact: a pair's distance lies in [D - half diagonals, D] (D: centre
         # distance; each centre is inside its rectangle), so an arm's minimum is at most its
         # smallest D (ub), and a pair whose lower bound exceeds ub for each of its arms, or is
-        # at least the minimum found so far, cannot be the minimum and is skipped.
+        # at least the minimum found so far, cannot be the minimum and is skipped. Mount pairs
+        # (p >= n_guarded) are always measured: their distance is reported on its own.
         ub = np.full(n_arms, math.inf)
         for p in range(pairs.shape[0]):
             a, o = pairs[p, 0], pairs[p, 1]
             bx, by = (cx[o], cy[o]) if o < nq else (obs[o - nq, 0], obs[o - nq, 1])
-            D = math.hypot(bx - cx[a], by - cy[a])
+            ax, ay = cx[a] + 0.5 * trim[p] * cs[a], cy[a] + 0.5 * trim[p] * sn[a]
+            D = math.hypot(bx - ax, by - ay)
             for side in range(2):
                 i = pair_arms[p, side]
                 if i >= 0:
@@ -979,45 +990,68 @@ def _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exa
                 bx, by, bc, bs = cx[o], cy[o], cs[o], sn[o]
             else:
                 bx, by, bc, bs = obs[o - nq, 0], obs[o - nq, 1], obs[o - nq, 2], obs[o - nq, 3]
-            lower = math.hypot(bx - cx[a], by - cy[a]) - 0.5 * (math.hypot(sizes[a, 0], sizes[a, 1])
-                                                                 + math.hypot(sizes[o, 0], sizes[o, 1]))
-            useful = False
+            # body a's rectangle after the trim: centre moved by trim / 2 along its axis
+            la = sizes[a, 0] - trim[p]
+            ax, ay = cx[a] + 0.5 * trim[p] * cs[a], cy[a] + 0.5 * trim[p] * sn[a]
+            lower = math.hypot(bx - ax, by - ay) - 0.5 * (math.hypot(la, sizes[a, 1])
+                                                          + math.hypot(sizes[o, 0], sizes[o, 1]))
+            useful = p >= n_guarded
             for side in range(2):
                 i = pair_arms[p, side]
-                if i >= 0 and lower <= ub[i] and lower < out[i, 3]:
+                if i >= 0 and lower <= ub[i] and lower < out[i, EXACT]:
                     useful = True
             if not useful:
                 continue
-            d = rect_distance(cx[a], cy[a], cs[a], sn[a], sizes[a, 0], sizes[a, 1], bx, by, bc, bs, sizes[o, 0],
-                              sizes[o, 1], ca, cb)
+            d = rect_distance(ax, ay, cs[a], sn[a], la, sizes[a, 1], bx, by, bc, bs, sizes[o, 0], sizes[o, 1], ca, cb)
             for side in range(2):
                 i = pair_arms[p, side]
                 if i >= 0:
-                    out[i, 3] = min(out[i, 3], d)
+                    out[i, EXACT] = min(out[i, EXACT], d)
+                    if p >= n_guarded:
+                        out[i, MOUNT] = d
 
 
 @njit(cache=True)
-def _arm_report_serial(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho, OUT,
+def _arm_report_serial(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho, OUT,
                        IDX):
     for b in range(Y.shape[0]):
         if mask[b]:
-            _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho, OUT, IDX)
+            _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho, OUT, IDX)
 
 
 @njit(cache=True, parallel=True)
-def _arm_report_parallel(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho,
+def _arm_report_parallel(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho,
                          OUT, IDX):
     for b in prange(Y.shape[0]):
         if mask[b]:
-            _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho, OUT, IDX)
+            _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho, OUT, IDX)
 
 
-def arm_report(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho, OUT, IDX):
-    """``_arm_report`` for the masked envs: OUT (N, n_arms, 7), IDX (N, n_arms) int64. term_arms
-    (n_terms, 2), pair_arms (P, 2): the arm of each side of every term / scene pair (-1: an
-    obstacle)."""
+class Audit(NamedTuple):
+    """The pairs the exact audit covers (``Scene.audit_pairs``): pairs (P, 2) int64 body
+    indices; trim (P,) [m] cut from body a at its joint end; arms (P, 2) int64, the arm of
+    each side (-1: an obstacle); n_guarded: pairs[:n_guarded] are ``Scene.pairs()``, the
+    rest the mount pairs."""
+
+    pairs: np.ndarray
+    trim: np.ndarray
+    arms: np.ndarray
+    n_guarded: int
+
+
+def audit_of(scene: Scene) -> Audit:
+    """The ``Audit`` of a scene: every pair that can physically meet."""
+    pairs, trim = scene.audit_pairs()
+    owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
+    return Audit(pairs.astype(np.int64), trim.astype(np.float64), owner[pairs].astype(np.int64).reshape(-1, 2),
+                 len(scene.pairs()))
+
+
+def arm_report(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho, OUT, IDX):
+    """``_arm_report`` for the masked envs: OUT (N, n_arms, 8), IDX (N, n_arms) int64. term_arms
+    (n_terms, 2): the arm of each side of every term (-1: an obstacle); audit: ``audit_of``."""
     fn = _arm_report_parallel if int(np.count_nonzero(mask)) >= PARALLEL_MIN_BATCH else _arm_report_serial
-    fn(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, pair_arms, exact_on, shielded, rho, OUT, IDX)
+    fn(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho, OUT, IDX)
 
 
 @njit(cache=True)

@@ -40,8 +40,9 @@ def run_method(
     Returns arrays sampled at every control instant (t = 0, ctrl_dt, ...): ``t`` (T,),
     ``q``, ``dq``, ``tau`` (total applied torque), ``g`` (its gravity part), ``tau_shield``
     (T, nq); ``gap`` (T, P): D - r of eq. (10) for every body pair of the scene (an audit for
-    every method, whatever shield acts); ``exact`` (T, P): the exact signed rectangle
-    distance of the same pairs; ``lyapunov``, ``supplied`` (T,); ``active`` (T,) shield
+    every method, whatever shield acts); ``exact`` (T, P_audit): the exact signed rectangle
+    distance of every pair that can meet (``Scene.audit_pairs``: the same pairs first, then
+    each first link with its mount); ``lyapunov``, ``supplied`` (T,); ``active`` (T,) shield
     terms inside their range; ``guarded_gap``, ``guarded_r`` (T, P_shield): D - r and r of
     the acting shield's own pairs; and the run's scalars (wall time, integrator steps,
     shield evaluations).
@@ -50,7 +51,7 @@ def run_method(
                     integrator=integrator)
     agent = PDAgent(scene, mode="impedance")
     audit = APFShield(scene)
-    pairs = scene.pairs()
+    audit_pairs, trim = scene.audit_pairs()
     sizes = scene.body_sizes()
     n_steps = int(round(duration / ctrl_dt))
     sim.reset()
@@ -63,7 +64,7 @@ def run_method(
         q, dq = sim.q, sim.dq
         tq = sim.torques(action)
         kins = sim.current_terms.kins
-        exact = pair_distance(*audit.body_poses(kins), sizes, pairs)
+        exact = pair_distance(*audit.body_poses(kins), sizes, audit_pairs, trim)
         rec["t"].append(sim.t)
         rec["q"].append(q)
         rec["dq"].append(dq)
@@ -129,6 +130,7 @@ def metrics(scene: Scene, run: dict) -> dict:
     goal = scene.flat(scene.goals, "goals")
     names = scene.body_names()
     pairs = scene.pairs()
+    audit_pairs, _ = scene.audit_pairs()
     owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
     L0 = run["lyapunov"][0]
     balance = run["lyapunov"] - L0 - run["supplied"]
@@ -145,10 +147,11 @@ def metrics(scene: Scene, run: dict) -> dict:
         tau = np.linalg.norm(run["tau"][:, s], axis=1)
         tau_ng = np.linalg.norm(run["tau"][:, s] - run["g"][:, s], axis=1)
         mine = (owner[pairs[:, 0]] == i) | (owner[pairs[:, 1]] == i)
-        gap, exact = run["gap"][:, mine], run["exact"][:, mine]
+        mine_audit = (owner[audit_pairs[:, 0]] == i) | (owner[audit_pairs[:, 1]] == i)
+        gap, exact = run["gap"][:, mine], run["exact"][:, mine_audit]
         kg = np.unravel_index(np.argmin(gap), gap.shape)
         ke = np.unravel_index(np.argmin(exact), exact.shape)
-        pg, pe = pairs[mine][kg[1]], pairs[mine][ke[1]]
+        pg, pe = pairs[mine][kg[1]], audit_pairs[mine_audit][ke[1]]
         per_arm.append({
             "arm": f"arm_{i}",
             **{f"time_to_err_{th}": _settling_time(t, err, th) for th in THRESHOLDS},
@@ -410,7 +413,8 @@ def write_run_video(scene: Scene, run: dict, path) -> Path:
     from .render import nearest_overlay, render_trajectory
 
     goal = scene.flat(scene.goals, "goals")
-    overlays = [nearest_overlay(scene, q, gap, exact) for q, gap, exact in zip(run["q"], run["gap"], run["exact"])]
+    P = len(scene.pairs())  # the audit's first P pairs are scene.pairs(), which the overlay draws
+    overlays = [nearest_overlay(scene, q, gap, exact[:P]) for q, gap, exact in zip(run["q"], run["gap"], run["exact"])]
     label = METHOD_LABELS.get(run["shield"], run["shield"])
     captions = [f"{label}   t = {t:.2f} s" for t in run["t"]]
     render_trajectory(scene, run["q"], path, fps=1.0 / run["ctrl_dt"], goals=goal, captions=captions,

@@ -100,11 +100,24 @@ def rectangle_distance(center_a, angle_a, size_a, center_b, angle_b, size_b):
     return np.where(depth > 0.0, -depth, np.sqrt(d2))
 
 
-def pair_distance(centers, angles, sizes, pairs):
+def pair_distance(centers, angles, sizes, pairs, trim=None):
     """``rectangle_distance`` of body pairs: centers (..., B, 2) [m], angles (..., B) [rad],
-    sizes (B, 2) (length, width) [m], pairs (P, 2) body indices; returns (..., P) [m]."""
+    sizes (B, 2) (length, width) [m], pairs (P, 2) body indices; returns (..., P) [m].
+
+    trim: None or (P,) [m], a length cut from body a of each pair at its start (joint) end
+    before measuring: the rectangle from ``trim`` to ``l`` along the link (``Scene.audit_pairs``
+    uses it to leave a mounted first link's joint housing out of its pair with the mount).
+    """
     a, b = np.asarray(pairs, dtype=np.intp).reshape(-1, 2).T
-    return rectangle_distance(centers[..., a, :], angles[..., a], sizes[a], centers[..., b, :], angles[..., b], sizes[b])
+    size_a, center_a, angle_a = sizes[a], centers[..., a, :], angles[..., a]
+    if trim is not None:
+        trim = np.asarray(trim, dtype=float)
+        if trim.shape != a.shape or np.any(trim < 0) or np.any(trim >= size_a[:, 0]):
+            raise ValueError(f"trim must be ({len(a)},), each in [0, length of body a), got {trim!r}")
+        axis = np.stack([np.cos(angle_a), np.sin(angle_a)], axis=-1)
+        center_a = center_a + 0.5 * trim[:, None] * axis
+        size_a = size_a - np.stack([trim, np.zeros_like(trim)], axis=-1)
+    return rectangle_distance(center_a, angle_a, size_a, centers[..., b, :], angles[..., b], sizes[b])
 
 
 def contact_distance(angle_a, size_a, angle_b, size_b, direction):

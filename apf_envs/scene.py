@@ -49,8 +49,11 @@ class Arm:
 
     base: (2,) position of joint 0 [m]; lengths, widths: (n,) [m]; masses: (n,) [kg].
     Link j's centre is at mid-link, its inertia about the centre is m (l^2 + w^2) / 12.
-    mount: index into ``Scene.obstacles`` of the obstacle link 0 stands on (that one
-    pair is not guarded), or None.
+    mount: index into ``Scene.obstacles`` of the obstacle link 0 stands on, or None. The two
+    are in contact at the joint by construction, so that one pair is not guarded by the
+    shield (joint limits are what keep a first link off its mount); it is audited all the
+    same, with the link's joint housing (its first ``w/2`` of length) excluded
+    (``Scene.audit_pairs``).
     spheres: (n,) number of covering spheres per link for the traditional sphere shield;
     None picks ``ceil(l / (2 w))`` per link.
     """
@@ -96,12 +99,16 @@ class Arm:
 
 @dataclass(frozen=True)
 class Obstacle:
-    """A static rectangle: centre (2,) [m], angle [rad] of its length axis, length and width [m]."""
+    """A static rectangle: centre (2,) [m], angle [rad] of its length axis, length and width [m].
+
+    name: how ``Scene.body_names`` calls it (default ``obstacle_<index>``).
+    """
 
     center: tuple[float, float]
     angle: float
     length: float
     width: float
+    name: str | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "center", _floats("Obstacle.center", self.center, length=2))
@@ -109,6 +116,8 @@ class Obstacle:
         object.__setattr__(self, "angle", angle)
         object.__setattr__(self, "length", _positive("Obstacle.length", self.length))
         object.__setattr__(self, "width", _positive("Obstacle.width", self.width))
+        if self.name is not None and not (isinstance(self.name, str) and self.name):
+            raise ValueError(f"Obstacle.name must be None or a non-empty string, got {self.name!r}")
 
 
 @dataclass(frozen=True)
@@ -131,7 +140,8 @@ class Scene:
     stiffness: tuple[tuple[float, ...], ...] | None = None
     damping: tuple[tuple[float, ...], ...] | None = None
     name: str = "custom"
-    # Bodies drawn but never collided with (e.g. the paper preset's pedestals): (center, angle, l, w).
+    # Bodies drawn but never collided with: (center, angle, l, w). The presets have none: what
+    # an arm can touch is an obstacle, so the shield guards it and the audit checks it.
     decorations: tuple[Obstacle, ...] = field(default=())
 
     def __post_init__(self):
@@ -192,7 +202,9 @@ class Scene:
 
     def body_names(self) -> tuple[str, ...]:
         names = [f"arm_{i}.link_{j}" for i, arm in enumerate(self.arms) for j in range(arm.dof)]
-        names += [f"obstacle_{k}" for k in range(len(self.obstacles))]
+        names += [o.name or f"obstacle_{k}" for k, o in enumerate(self.obstacles)]
+        if len(set(names)) != len(names):
+            raise ValueError(f"body names must be unique, got {names}")
         return tuple(names)
 
     def body_sizes(self) -> np.ndarray:
@@ -227,6 +239,25 @@ class Scene:
                         continue
                     out.append((a, self.n_links + o))
         return np.asarray(out, dtype=np.intp).reshape(-1, 2)
+
+    def mount_pairs(self) -> np.ndarray:
+        """(k, 2) global body indices (first link, mount) of every mounted arm: the pairs in
+        contact at the joint by construction, left out of ``pairs()``."""
+        firsts = np.cumsum((0,) + self.dofs)[:-1]
+        out = [(int(firsts[i]), self.n_links + arm.mount) for i, arm in enumerate(self.arms) if arm.mount is not None]
+        return np.asarray(out, dtype=np.intp).reshape(-1, 2)
+
+    def audit_pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every pair of bodies that can physically meet, for the exact audit: ``pairs()``, then
+        ``mount_pairs()``. Returns (pairs (P_audit, 2), trim (P_audit,) [m]): the length cut
+        from body a of each pair at its joint end before the exact distance is taken. It is 0
+        but for a mount pair, where it is the link's half width: the joint housing, which
+        touches the mount by construction, is excluded geometrically (not the whole pair), so
+        a first link swung into what it stands on is an overlap like any other."""
+        mounts = self.mount_pairs()
+        widths = self.body_sizes()[:, 1]
+        trim = np.concatenate([np.zeros(len(self.pairs())), 0.5 * widths[mounts[:, 0]]])
+        return np.concatenate([self.pairs(), mounts]).astype(np.intp).reshape(-1, 2), trim
 
     def pair_name(self, pair: int | Sequence[int]) -> str:
         a, b = self.pairs()[pair] if np.ndim(pair) == 0 else pair
@@ -268,10 +299,13 @@ def paper_scene(base_separation: float = 3.0) -> Scene:
 
     The paper gives neither base positions nor initial configurations; these are
     ours (DESIGN.md 2b): bases at (-1.5, 0.5) and (+1.5, 0.5) on 0.5 m pedestals
-    above the wall (the pedestals are drawn, not collided with); each arm starts as
-    the mirror image of its goal, q1(0) = [pi/2, pi/2, pi/2, -pi/2] and
-    q2(0) = [pi/2, -pi/2, -pi/6, -pi/2]. The wall (6 m x 0.05 m, centred at the
-    origin, angle 0) is paired with links 2..4 of each arm; link 1 stands on it.
+    above the wall; each arm starts as the mirror image of its goal,
+    q1(0) = [pi/2, pi/2, pi/2, -pi/2] and q2(0) = [pi/2, -pi/2, -pi/6, -pi/2].
+    Obstacles: the wall (``obstacle_0``: 6 m x 0.05 m, centred at the origin, angle 0),
+    paired with every link (a 1.0 m first link on a 0.5 m pedestal reaches it), and the two
+    pedestals (``pedestal_0``, ``pedestal_1``: 0.2 m wide, from the wall's top to the base),
+    paired with every link but the first link standing on each (its mount: in contact at
+    the joint by construction, audited with the joint housing excluded).
     Paper values: A = diag(9, 6, 4, 4), B = diag(8, 8, 8, 8), rho = 0.25 m,
     eps = 0.02, delta = 8, q1d = [pi/2, -pi/2, -pi/2, pi/2], q2d = [pi/2, pi/2, pi/6, pi/2].
 
@@ -281,18 +315,18 @@ def paper_scene(base_separation: float = 3.0) -> Scene:
     half = _positive("base_separation", base_separation) / 2
     pi = math.pi
     arm1 = Arm(base=(-half, 0.5), lengths=(1.0, 0.5, 1.0, 0.5), widths=(0.15, 0.15, 0.1, 0.1),
-               masses=(2.0, 1.0, 2.0, 1.0), mount=0, spheres=(4, 3, 4, 3))
+               masses=(2.0, 1.0, 2.0, 1.0), mount=1, spheres=(4, 3, 4, 3))
     arm2 = Arm(base=(half, 0.5), lengths=(1.0, 1.0, 0.5, 0.5), widths=(0.15, 0.15, 0.1, 0.1),
-               masses=(2.0, 2.0, 1.0, 1.0), mount=0, spheres=(4, 4, 3, 3))
+               masses=(2.0, 2.0, 1.0, 1.0), mount=2, spheres=(4, 4, 3, 3))
     wall = Obstacle(center=(0.0, 0.0), angle=0.0, length=6.0, width=0.05)
     pedestal_h = 0.5 - 0.025
     pedestals = tuple(
-        Obstacle(center=(x, 0.025 + pedestal_h / 2), angle=pi / 2, length=pedestal_h, width=0.2)
-        for x in (-half, half)
+        Obstacle(center=(x, 0.025 + pedestal_h / 2), angle=pi / 2, length=pedestal_h, width=0.2, name=f"pedestal_{k}")
+        for k, x in enumerate((-half, half))
     )
     return Scene(
         arms=(arm1, arm2),
-        obstacles=(wall,),
+        obstacles=(wall,) + pedestals,
         rho=0.25,
         eps=0.02,
         delta=8.0,
@@ -302,13 +336,15 @@ def paper_scene(base_separation: float = 3.0) -> Scene:
         stiffness=((9, 6, 4, 4), (9, 6, 4, 4)),
         damping=((8, 8, 8, 8), (8, 8, 8, 8)),
         name="paper",
-        decorations=pedestals,
     )
 
 
 def arms8x6_scene() -> Scene:
     """Eight 6-link arms in a row on one floor, every arm within reach of its neighbours: the
-    benchmark scene for scaling (8 x 6 = 48 links, 1,112 guarded pairs).
+    benchmark scene for scaling (8 x 6 = 48 links, 1,224 guarded pairs). Every base stands on
+    the floor (its mount): a first link and the floor are in contact by construction, so that
+    pair is audited (joint housing excluded) but not guarded; nothing but joint limits, which
+    this scene does not have yet, keeps a first link from swinging into the floor.
 
     Our design, not the paper's: bases 1 m apart on the floor (a 9 m x 0.05 m wall at y = 0,
     the arms' mount), side walls at x = +-5.6 m; links 0.4, 0.35, 0.3, 0.3, 0.25, 0.2 m long

@@ -81,13 +81,13 @@ def test_module_exports_and_spaces():
     for agent in par.agents:
         space = par.observation_space(agent)
         assert space is par.observation_space(agent) and par.action_space(agent) is par.action_space(agent)
-        assert space.shape == (66,) and space.contains(obs[agent])
+        assert space.shape == (82,) and space.contains(obs[agent])
         assert np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))
         assert sum(n for _, n in par.observation_layout(agent)) == space.shape[0]
         assert par.action_space(agent) == gym.spaces.Box(-1, 1, (4,), np.float32)
-    assert par.state_space.shape == (76,) and par.state_space.contains(par.state())
+    assert par.state_space.shape == (92,) and par.state_space.contains(par.state())
     env = gym.make("apf_envs/PaperArms-v0").unwrapped
-    assert sum(n for _, n in env.observation_layout()) == env.observation_space.shape[0] == 76
+    assert sum(n for _, n in env.observation_layout()) == env.observation_space.shape[0] == 92
     with pytest.raises(ValueError, match="unknown agent 'arm_7'"):
         par.observation_space("arm_7")
 
@@ -239,7 +239,7 @@ def test_supersuit_parameter_sharing_vec_env_runs_whole_episodes():
     venv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(env), 1, num_cpus=0,
                                  base_class="stable_baselines3")
     obs = venv.reset()
-    assert obs.shape == (2, 66)
+    assert obs.shape == (2, 82)
     for k in range(1500):  # noqa: B007 - k is read after the loop
         obs, rewards, dones, infos = venv.step(np.zeros((2, 4)))
         if dones.any():
@@ -247,7 +247,7 @@ def test_supersuit_parameter_sharing_vec_env_runs_whole_episodes():
     # SuperSuit merges the auto-reset's info into the step's, so t and success read the new episode
     assert dones.all() and 600 < k < 1000 and np.all(rewards > EnvConfig.success_bonus - 1)
     assert all(i["reward_success"] == EnvConfig.success_bonus for i in infos)
-    assert obs.shape == (2, 66) and all("terminal_observation" in i for i in infos)
+    assert obs.shape == (2, 82) and all("terminal_observation" in i for i in infos)
     venv.close()
 
 
@@ -352,13 +352,23 @@ def test_shield_keeps_cost_zero_under_random_and_extreme_actions(shield, control
     """Cost 0, exact clearance > 0, and every measured clearance above its certified floor,
     on a run that collides when the shield is off."""
     assert any(info["cost"] == 1.0 for info in _stress(None, control))
-    active = 0
+    active = mount_hits = 0
     for info in _stress(shield, control):
+        # the shield guards every pair but a first link against its mount (in contact at the
+        # joint by construction; joint limits are what keep it off): a cost may only come
+        # from there, and the audit must say so (issue 11)
+        if info["mount_clearance"] <= 0:
+            mount_hits += 1
+            assert info["cost"] == 1.0 and info["exact_clearance"] <= info["mount_clearance"]
+            break  # the episode ends at a collision
         assert info["cost"] == 0.0
         assert info["exact_clearance"] > 0 and info["clearance"] > 0
         assert info["certificate_holds"] and info["clearance"] >= info["certified_floor"] > 0
         active += info["shield_active"]
     assert active > 10  # the shield acted (16 steps measured, impedance + apf)
+    # measured: full-push torques lay a first link flat on its pedestal (torque mode); the PD
+    # targets of the impedance run never do
+    assert mount_hits == (control == "torque")
 
 
 # -- bad input ------------------------------------------------------------------------

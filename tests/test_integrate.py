@@ -14,8 +14,8 @@ def test_unsafe_initial_configuration_is_refused_with_the_pair():
     q[4:8] = [np.pi / 2 + 0.0, 0, 0, 0]  # arm 1 straight up: fine
     sim = Simulator(scene)
     sim.reset(q)
-    q[0] = 0.0  # arm 0's first link lies flat along the pedestal height, through nothing...
-    q[1:4] = [0.0, 0.0, 0.0]  # ...and straight out to x = 1.5: into arm 1's base link
+    q[0] = 0.2  # arm 0 straight out, up across the middle (flat, it would lie on the pedestals)...
+    q[1:4] = [0.0, 0.0, 0.0]  # ...into arm 1's base link
     with pytest.raises(ValueError, match=r"initial configuration is unsafe: pair arm_0\.link_\d / arm_1\.link_0 has clearance"):
         sim.reset(q)
 

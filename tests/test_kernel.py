@@ -179,8 +179,9 @@ def test_vector_reset_refuses_an_unsafe_env_and_changes_nothing():
     vec.reset(q)
     before = vec.q
     bad = q.copy()
-    bad[1, 0:4] = [0.0, 0.0, 0.0, 0.0]  # arm 0 straight out along the pedestal: into arm 1's base link
-    with pytest.raises(ValueError, match=r"env 1: initial configuration is unsafe: pair arm_0\.link_\d / arm_1"):
+    bad[1, 0:4] = [0.2, 0.0, 0.0, 0.0]  # arm 0 straight out, up across the middle: into arm 1's base link
+    with pytest.raises(ValueError, match=r"env 1: initial configuration is unsafe: pair arm_0\.link_\d / arm_1.* "
+                                         r"D - r = -"):
         vec.reset(bad)
     np.testing.assert_array_equal(vec.q, before)
     with pytest.raises(ValueError, match=r"must have shape \(3, 8\)"):
@@ -243,20 +244,27 @@ def test_arm_report_equals_numpy(shield_name):
     owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
     terms = vec.shield.pair_bodies if vec.shield is not None else scene.pairs()
     gap, r = (vec.gap, vec.r) if vec.shield is not None else (vec.scene_gap, vec.scene_r)
-    out = np.zeros((N, 3, 7))
+    out = np.zeros((N, 3, len(kernel.REPORT_COLUMNS)))
     idx = np.zeros((N, 3), dtype=np.int64)
     kernel.arm_report(np.ones(N, dtype=bool), vec._y, goal, vec._model, gap, r, vec.shield_torque, V_bar,
-                      owner[terms].astype(np.int64), owner[scene.pairs()].astype(np.int64), True,
+                      owner[terms].astype(np.int64), kernel.audit_of(scene), True,
                       vec.shield is not None, scene.rho, out, idx)
-    exact = pair_distance(*audit.body_poses(audit.kinematics(Y[:, : scene.nq])), scene.body_sizes(), scene.pairs())
+    # the exact audit covers every pair that can meet: the guarded ones, then each first link
+    # with its mount, its joint housing trimmed (Scene.audit_pairs)
+    audit_pairs, trim = scene.audit_pairs()
+    assert len(audit_pairs) == len(scene.pairs()) + 3 and np.all(trim[-3:] > 0)
+    exact = pair_distance(*audit.body_poses(audit.kinematics(Y[:, : scene.nq])), scene.body_sizes(), audit_pairs,
+                          trim)
     floor = certified_floor(r, scene.rho, V_bar[:, None])
     for i, s in enumerate(scene.arm_slices):
         mine = (owner[terms] == i).any(axis=1)
-        mine_pairs = (owner[scene.pairs()] == i).any(axis=1)
+        mine_pairs = (owner[audit_pairs] == i).any(axis=1)
         np.testing.assert_allclose(out[:, i, 0], np.linalg.norm(Y[:, s] - goal[:, s], axis=1), rtol=1e-14)
         np.testing.assert_array_equal(out[:, i, 2], gap[:, mine].min(axis=1))
         np.testing.assert_array_equal(idx[:, i], np.flatnonzero(mine)[np.argmin(gap[:, mine], axis=1)])
         np.testing.assert_allclose(out[:, i, 3], exact[:, mine_pairs].min(axis=1), rtol=0, atol=1e-12)
+        mount = np.flatnonzero(mine_pairs[len(scene.pairs()):]) + len(scene.pairs())  # its first link's mount
+        np.testing.assert_allclose(out[:, i, kernel.MOUNT], exact[:, mount].min(axis=1), rtol=0, atol=1e-12)
         if vec.shield is not None:
             np.testing.assert_allclose(out[:, i, 4], floor[:, mine].min(axis=1), rtol=1e-12)
             np.testing.assert_array_equal(out[:, i, 5] > 0.5, np.all(gap[:, mine] >= floor[:, mine], axis=1))

@@ -123,7 +123,7 @@ def test_nearest_overlay_argmin_and_drawn(renderer):
     plain = renderer.frame(Q0)
     drawn = renderer.frame(Q0, overlay=ov)
     assert np.count_nonzero(np.any(plain != drawn, axis=-1)) > 100
-    with pytest.raises(ValueError, match=r"gap must have shape \(28,\)"):
+    with pytest.raises(ValueError, match=r"gap must have shape \(44,\)"):
         nearest_overlay(SCENE, Q0, gap[:-1])
 
 
@@ -169,8 +169,8 @@ def test_bad_q(renderer):
     with pytest.raises(ValueError, match=r"goals must be .*shape \(8,\)"):
         renderer.frame(Q0, goals=QG[None])
     ov = nearest_overlay(SCENE, Q0, _gaps(SCENE, Q0)[0])
-    with pytest.raises(ValueError, match=r"overlay bodies must be indices in \[0, 9\)"):
-        renderer.frame(Q0, overlay=ov._replace(body_b=9))
+    with pytest.raises(ValueError, match=r"overlay bodies must be indices in \[0, 11\)"):  # 8 links, 3 obstacles
+        renderer.frame(Q0, overlay=ov._replace(body_b=11))
 
 
 def test_human_mode_headless():

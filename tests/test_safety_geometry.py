@@ -238,3 +238,26 @@ def test_pair_distance_is_rectangle_distance_per_pair_with_batch_axes():
         for k, (a, b) in enumerate(pairs):
             want = rectangle_distance(centers[t, a], angles[t, a], sizes[a], centers[t, b], angles[t, b], sizes[b])
             assert got[t, k] == want
+
+
+def test_pair_distance_trim_cuts_body_a_at_its_joint_end_as_shapely_does():
+    """A trimmed pair (a mounted first link against its mount) measures the rectangle from
+    ``trim`` to ``l`` along body a's axis: checked against shapely's polygons of that piece."""
+    rng = np.random.default_rng(9)
+    n = 2000
+    centers, angles = rng.uniform(-0.5, 0.5, (n, 2, 2)), rng.uniform(-np.pi, np.pi, (n, 2))
+    sizes = np.array([[1.0, 0.15], [0.475, 0.2]])
+    trim = np.array([0.075])
+    got = pair_distance(centers, angles, sizes, [[0, 1]], trim)[:, 0]
+    joint = centers[:, 0] - 0.5 * sizes[0, 0] * np.stack([np.cos(angles[:, 0]), np.sin(angles[:, 0])], -1)
+    axis = np.stack([np.cos(angles[:, 0]), np.sin(angles[:, 0])], -1)
+    piece = _polygons(joint + (0.075 + 0.5 * 0.925) * axis, angles[:, 0], np.array([0.925, 0.15]))
+    other = _polygons(centers[:, 1], angles[:, 1], sizes[1])
+    apart = ~shapely.intersects(piece, other)
+    assert 0.2 < apart.mean() < 0.95
+    np.testing.assert_allclose(got[apart], shapely.distance(piece, other)[apart], rtol=0, atol=1e-12)
+    assert np.all(got[~apart] <= 0)
+    untrimmed = pair_distance(centers, angles, sizes, [[0, 1]])[:, 0]
+    assert np.all(got >= untrimmed - 1e-12) and np.any(got > untrimmed + 1e-3)
+    with pytest.raises(ValueError, match="trim must be"):
+        pair_distance(centers, angles, sizes, [[0, 1]], [1.0])

@@ -15,11 +15,21 @@ def arm(n=3, base=(0.0, 0.0), **kw):
 def test_paper_scene_pairs():
     scene = paper_scene()
     pairs = {tuple(p) for p in scene.pairs()}
-    assert len(pairs) == 28  # 2 x 3 intra-arm, 4 x 4 inter-arm, 2 x 3 wall
-    wall = 8
-    # an arm's first link stands on the wall; links 2..4 are guarded against it
-    assert (0, wall) not in pairs and (4, wall) not in pairs
-    assert {(1, wall), (2, wall), (3, wall), (5, wall), (6, wall), (7, wall)} <= pairs
+    # 2 x 3 intra-arm, 4 x 4 inter-arm, 2 x 4 wall, 2 x 7 pedestal (issue 11: every pair that
+    # can touch; until then the first links and the wall, and the pedestals, were never paired)
+    assert len(pairs) == 44
+    wall, ped0, ped1 = 8, 9, 10
+    assert scene.body_names()[8:] == ("obstacle_0", "pedestal_0", "pedestal_1")
+    # a 1.0 m first link on a 0.5 m pedestal reaches the wall: every link is guarded against it
+    assert {(j, wall) for j in range(8)} <= pairs
+    # each first link stands on its own pedestal (in contact by construction: audited, not
+    # guarded); every other link is guarded against both pedestals
+    assert (0, ped0) not in pairs and (4, ped1) not in pairs
+    assert {(j, p) for j in range(8) for p in (ped0, ped1)} - {(0, ped0), (4, ped1)} <= pairs
+    np.testing.assert_array_equal(scene.mount_pairs(), [[0, ped0], [4, ped1]])
+    audit, trim = scene.audit_pairs()
+    np.testing.assert_array_equal(audit, np.concatenate([scene.pairs(), scene.mount_pairs()]))
+    np.testing.assert_array_equal(trim, [0.0] * 44 + [0.075, 0.075])  # half the first links' width
     # adjacent links of one arm are never paired, non-adjacent ones always
     assert (0, 1) not in pairs and (2, 3) not in pairs and (0, 2) in pairs and (1, 3) in pairs
     assert all((a, b) in pairs for a in range(4) for b in range(4, 8))
@@ -90,3 +100,15 @@ def test_scene_is_frozen_and_flat_split_roundtrip():
     np.testing.assert_array_equal(np.concatenate(parts), q)
     with pytest.raises(ValueError, match="last axis of length nq = 8"):
         scene.split(np.zeros(7))
+
+
+def test_audit_pairs_add_every_mount_pair_with_the_joint_housing_trimmed():
+    arms = (arm(2, mount=0), arm(3, base=(2, 0)), arm(2, base=(4, 0), mount=1))
+    scene = Scene(arms=arms, obstacles=(Obstacle((0, -0.1), 0, 8, 0.2), Obstacle((4, -0.1), 0, 1, 0.2, name="step")))
+    np.testing.assert_array_equal(scene.mount_pairs(), [[0, 7], [5, 8]])
+    pairs, trim = scene.audit_pairs()
+    assert len(pairs) == len(scene.pairs()) + 2 and trim.tolist() == [0.0] * len(scene.pairs()) + [0.05, 0.05]
+    assert not {(0, 7), (5, 8)} & {tuple(p) for p in scene.pairs()}
+    assert scene.body_names()[-2:] == ("obstacle_0", "step")
+    with pytest.raises(ValueError, match="Obstacle.name"):
+        Obstacle((0, 0), 0, 1, 1, name="")

@@ -38,9 +38,9 @@ _SAMPLE_BATCH = 256
 _SAMPLE_TRIES = 40  # batches
 _SAMPLE_CHUNK = 32  # envs whose batches are checked in one call
 # Per-arm info keys and how an env-level info combines them over arms (Gymnasium envs).
-INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "certified_floor": "min",
-                "certificate_holds": "all", "shield_torque": "max", "shield_active": "any", "success": "all",
-                "action_clipped": "any", "reward_error": "sum", "reward_effort": "sum", "reward_success": "sum",
+INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mount_clearance": "min",
+                "certified_floor": "min", "certificate_holds": "all", "shield_torque": "max", "shield_active": "any",
+                "success": "all", "action_clipped": "any", "reward_error": "sum", "reward_effort": "sum", "reward_success": "sum",
                 "reward_collision": "sum"}
 _FOLDS = {"max": np.max, "min": np.min, "all": np.all, "any": np.any, "sum": np.sum}
 
@@ -188,14 +188,18 @@ class ArmsTask:
         self._names = np.array([self._term_names(k) for k in range(len(terms))] + [""], dtype=object)
         # the arm of each side of every term and scene pair (-1: an obstacle), for kernel.arm_report
         self._term_arms = owner[terms].astype(np.int64).reshape(-1, 2)
-        self._pair_arms = owner[pairs].astype(np.int64).reshape(-1, 2)
+        # every pair that can physically meet (the guarded ones and each first link with its
+        # mount), for the exact audit of kernel.arm_report
+        self._audit_pairs = kernel.audit_of(scene)
         # Bodies each arm can meet: the other side of its pairs, its own links excluded.
         self._others = []
         for i in range(self.n_arms):
             mine = pairs[self._pair_mask[i]]
             other = np.where(owner[mine[:, 0]] == i, mine[:, 1], mine[:, 0])
             self._others.append(np.unique(other[owner[other] != i]))
-        self._mount_pairs = self._mount_pair_list()
+        # not guarded, but a sampled start must not overlap them: each first link and its mount
+        self._mount_pairs = self._audit_pairs.pairs[len(pairs):]
+        self._mount_trim = self._audit_pairs.trim[len(pairs):]
         self._build_spaces()
         # CSR lists of what each arm observes, for kernel.observe_batch
         sizes = [self.observation_spaces[a].shape[0] for a in self.agents]
@@ -253,19 +257,10 @@ class ArmsTask:
         return blocks
 
     # -- reset ----------------------------------------------------------------
-    def _mount_pair_list(self) -> np.ndarray:
-        """(k, 2) body pairs the shield does not guard but a sampled start must not overlap:
-        an arm's first link and the obstacle it stands on."""
-        out, first = [], 0
-        for arm in self.scene.arms:
-            if arm.mount is not None:
-                out.append((first, self.scene.n_links + arm.mount))
-            first += arm.dof
-        return np.asarray(out, dtype=np.intp).reshape(-1, 2)
-
-    def _exact(self, q, pairs) -> np.ndarray:
-        """Exact signed rectangle distance of body pairs at configurations q (..., nq)."""
-        return pair_distance(*self._audit.body_poses(self._audit.kinematics(q)), self._sizes, pairs)
+    def _exact(self, q, pairs, trim=None) -> np.ndarray:
+        """Exact signed rectangle distance of body pairs at configurations q (..., nq); trim:
+        see ``safety.pair_distance``."""
+        return pair_distance(*self._audit.body_poses(self._audit.kinematics(q)), self._sizes, pairs, trim)
 
     def _admissible(self, q) -> np.ndarray:
         """(...,) whether configurations q (..., nq) keep every guarded term at D - r >=
@@ -276,7 +271,7 @@ class ArmsTask:
         if self.sim.shield is not None and not isinstance(self.sim.shield, APFShield):
             ok &= np.all(self.sim.shield.evaluate(kins).gap >= margin, axis=-1)
         if len(self._mount_pairs):
-            ok &= np.all(self._exact(q, self._mount_pairs) > 0, axis=-1)
+            ok &= np.all(self._exact(q, self._mount_pairs, self._mount_trim) > 0, axis=-1)
         return ok
 
     def _check_start(self, q0, goal):
@@ -463,22 +458,26 @@ class ArmsTask:
         compiled audit (``kernel.arm_report``) of the current states."""
         c, sim, N = self.config, self.sim, self.num_envs
         shielded = sim.shield is not None
-        out = np.full((N, self.n_arms, 7), np.nan)
+        K = kernel
+        out = np.full((N, self.n_arms, len(K.REPORT_COLUMNS)), np.nan)
         closest = np.full((N, self.n_arms), -1, dtype=np.int64)
-        kernel.arm_report(mask, sim._y, self.goal, sim._model, sim.gap if shielded else sim.scene_gap,
-                          sim.r if shielded else sim.scene_r, sim.shield_torque, self.V_bar, self._term_arms,
-                          self._pair_arms, c.exact_audit, shielded, self.scene.rho, out, closest)
-        info = {"error": out[..., 0], "success": (out[..., 0] < c.success_tol) & (out[..., 1] < c.success_vel_tol),
-                "clearance": out[..., 2], "closest_term": closest}
-        cost = out[..., 2] <= 0
+        K.arm_report(mask, sim._y, self.goal, sim._model, sim.gap if shielded else sim.scene_gap,
+                     sim.r if shielded else sim.scene_r, sim.shield_torque, self.V_bar, self._term_arms,
+                     self._audit_pairs, c.exact_audit, shielded, self.scene.rho, out, closest)
+        error, speed = out[..., K.ERROR], out[..., K.SPEED]
+        info = {"error": error, "success": (error < c.success_tol) & (speed < c.success_vel_tol),
+                "clearance": out[..., K.CLEARANCE], "closest_term": closest}
+        cost = out[..., K.CLEARANCE] <= 0
         if c.exact_audit:
-            info["exact_clearance"] = out[..., 3]
-            cost = cost | (out[..., 3] <= 0)
+            info["exact_clearance"] = out[..., K.EXACT]
+            info["mount_clearance"] = out[..., K.MOUNT]
+            cost = cost | (out[..., K.EXACT] <= 0)
         info["cost"] = cost.astype(float)
         # no shield (or no terms): nothing is certified, -inf (not NaN: infos are compared with ==)
-        info["certified_floor"] = np.where(shielded & (out[..., 4] < np.inf), out[..., 4], -math.inf)
-        info["certificate_holds"] = out[..., 5] > 0.5
-        peak = step.peak_shield_torque if step is not None else out[..., 6]
+        floor = out[..., K.FLOOR]
+        info["certified_floor"] = np.where(shielded & (floor < np.inf), floor, -math.inf)
+        info["certificate_holds"] = out[..., K.HOLDS] > 0.5
+        peak = step.peak_shield_torque if step is not None else out[..., K.SHIELD_TORQUE]
         info["shield_torque"] = peak
         info["shield_active"] = peak > 0
         info["action_clipped"] = clipped

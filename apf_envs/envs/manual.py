@@ -39,7 +39,7 @@ COMMON = r"""
     Observation Space
     -----------------
     Per arm ``i`` a float32 ``Box`` with finite bounds (``observation_layout(agent)`` lists
-    the blocks live; sizes for the paper scene: 66 per arm):
+    the blocks live; sizes for the paper scene: 82 per arm):
 
     ====================  =================  =================================================
     block                 size               content
@@ -57,7 +57,7 @@ COMMON = r"""
 
     The global state (``state()``, ``state_space``; the Gymnasium env's observation) is every
     arm's first six blocks in arm order, then ``clearance`` of every scene pair
-    (``Scene.pairs()`` order): 76 numbers for the paper scene. Velocities and errors are
+    (``Scene.pairs()`` order): 92 numbers for the paper scene. Velocities and errors are
     clipped in the observation only, never in the simulated state.
 
     Rewards
@@ -74,14 +74,21 @@ COMMON = r"""
     ``info`` per arm (each key a float, bool or str):
 
     - ``cost``: 1.0 when any guarded term with a link of this arm is at ``D <= r`` or (exact
-      audit on) its rectangles touch or overlap, else 0.0 (safety-gymnasium's sense). With a
-      shield it is 0 on every step, by design.
+      audit on) any pair of its bodies that can physically meet touches or overlaps, else 0.0
+      (safety-gymnasium's sense). The shield keeps every guarded pair apart, so with a shield
+      the cost can only come from an unguarded pair: an arm's first link swung into the
+      body it stands on (its mount: in contact at the joint by construction, so the shield
+      does not guard it; joint limits are what will keep it off).
     - ``clearance`` [m]: the smallest ``D - r`` over the acting shield's terms with this arm
       (the sphere pairs for ``shield="spheres"``; the eq. (10) pairs without a shield), and
       ``closest_pair``, that term's name.
-    - ``exact_clearance`` [m]: the smallest exact rectangle distance over this arm's scene
-      pairs (negative: penetration depth); computed on every step, absent with
-      ``exact_audit=False``.
+    - ``exact_clearance`` [m]: the smallest exact rectangle distance over every pair with a
+      link of this arm that can physically meet (negative: penetration depth): the guarded
+      pairs and its first link against its mount, with the link's joint housing (its first
+      ``w/2`` of length) left out (``Scene.audit_pairs``); computed on every step, absent
+      with ``exact_audit=False``. ``mount_clearance`` [m]: that first-link-to-mount distance
+      alone (``inf`` for an arm on no mount): the one premise of a collision-free run that no
+      shield enforces yet, reported on every step.
     - ``certified_floor`` [m]: DESIGN.md section 3 for the episode so far. ``V_bar`` is the
       largest energy bound of any control period so far (impedance: ``L`` at its start with
       the new target, ``L = 1/2 dq^T M dq + 1/2 e^T A e + W``; torque:
