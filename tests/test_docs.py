@@ -1,0 +1,40 @@
+"""The docs: every relative link and image in README.md and docs/*.md points at a file that
+exists, and the README stays a newcomer's page (under 400 lines)."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+# ](target) or ](target "title"): markdown links and images alike
+LINK = re.compile(r"\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
+FENCE = re.compile(r"^```.*?^```", flags=re.M | re.S)
+
+
+def relative_links(page: Path) -> list[str]:
+    text = FENCE.sub("", page.read_text(encoding="utf-8"))  # code blocks hold no links
+    targets = []
+    for target in LINK.findall(text):
+        if re.match(r"^[a-z][a-z0-9+.-]*:", target, flags=re.I) or target.startswith("#"):
+            continue  # http(s), mailto and the like; anchors within the page
+        targets.append(target.split("#", 1)[0])
+    return targets
+
+
+def test_the_pages_exist_and_link_somewhere():
+    assert (ROOT / "README.md").is_file()
+    assert len(PAGES) > 1, "docs/*.md is missing"
+    assert relative_links(ROOT / "README.md")
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_relative_link_resolves(page):
+    missing = [t for t in relative_links(page) if not (page.parent / t).exists()]
+    assert not missing, f"{page.relative_to(ROOT)}: links to missing files {missing}"
+
+
+def test_readme_is_under_400_lines():
+    n = len((ROOT / "README.md").read_text(encoding="utf-8").splitlines())
+    assert n < 400, f"README.md has {n} lines; move long sections to docs/"
