@@ -12,11 +12,14 @@ COMMON = r"""
     rectangular walls; full rigid-body dynamics ``M(q) ddq + C(q, dq) dq + g(q) = tau``
     (eq. (3) of the paper). Every control period ``ctrl_dt`` the policy's action is held
     while the integrator (compiled, with safe-step rejection, ``apf_envs.integrate``:
-    semi-implicit Euler with implicit damping at ``sim_dt`` = 10 ms, RK4 at 5 ms inside any
-    avoidance range; or RK4 throughout) applies, at every stage, exact gravity compensation, the APF shield's avoidance torque
-    (eq. (6b), ``apf_envs.shield``) and, in impedance mode, the impedance law. No two links
-    and no link and wall ever collide with the shield on: a step that would put a guarded
-    pair at ``D <= r`` is retried smaller, and one that cannot be made safe raises
+    ``integrator="implicit"``, the default, is semi-implicit Euler with implicit damping at
+    ``sim_dt`` = 10 ms, and runs RK4 only for the half steps that retry a rejected step;
+    ``"rk4"`` is RK4 throughout, at 5 ms) applies, at every stage, exact gravity
+    compensation, the APF shield's avoidance torque (eq. (6b), ``apf_envs.shield``) and, in
+    impedance mode, the impedance law. No two links and no link and wall ever collide with
+    the shield on: a step that would put a guarded pair at ``D <= r`` is retried smaller
+    (the implicit scheme also retries one that would raise the Lyapunov function above the
+    certificate's bound), and one that cannot be made safe raises
     ``apf_envs.integrate.UnsafeStepError`` (never a silent penetration).
 
     Action Space
@@ -124,7 +127,8 @@ COMMON = r"""
     =====================  ===============  ==========================================================
     name                   default          meaning
     =====================  ===============  ==========================================================
-    ``scene``              ``"paper"``      a preset name (``"paper"``) or an ``apf_envs.Scene``
+    ``scene``              ``"paper"``      a preset, ``"paper"`` (2 x 4 links) or ``"arms8x6"``
+                                            (8 x 6 links), or an ``apf_envs.Scene``
     ``base_separation``    ``None``         paper preset only: distance between the bases [m] (3.0)
     ``task``               ``"paper"``      ``"paper"``, ``"random"`` or ``"crossing"`` (Starting State)
     ``control``            ``"impedance"``  ``"impedance"`` (joint targets) or ``"torque"``
