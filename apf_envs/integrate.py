@@ -11,9 +11,10 @@ Integrators:
 - ``"implicit"`` (default): semi-implicit Euler with the linear damping ``-B dq`` treated
   implicitly, ``dq+ = dq + h (M + h B)^-1 (tau_avoid + tau_policy - C dq)``,
   ``q+ = q + h dq+``, at ``sim_dt`` = 10 ms (one evaluation per step). Its stability does
-  not hinge on ``B / inertia``; it was chosen by measurement against the reference (README,
-  "Choosing the integrator"). A step is rejected when its end state breaks the
-  certificate's own premise, ``L <= L_cap`` (``L`` at the period's start with the new
+  not hinge on ``B / inertia``; it was chosen by measurement against the reference
+  (``docs/integrator.md``). Full-size steps are always this scheme; only the retries of a
+  rejected step (half steps and below) are RK4. A step is rejected when its end state
+  breaks the certificate's own premise, ``L <= L_cap`` (``L`` at the period's start with the new
   action, grown in torque mode by ``|tau| / sqrt(2 lambda_min)``; see ``kernel._period``),
   so the certified floor holds for the discrete trajectory, not only the continuous one.
 - ``"rk4"``: classical RK4 at ``sim_dt`` (default 5 ms); a step is also rejected when it
@@ -54,8 +55,8 @@ __all__ = ["CONTROL_MODES", "DEFAULT_CTRL_DT", "DEFAULT_INTEGRATOR", "DEFAULT_SI
            "default_sim_dt"]
 
 CONTROL_MODES = ("impedance", "torque")
-# Defaults chosen by measurement against the reference on the paper scene (README,
-# "Choosing the integrator"; benchmarks/integrator_sweep.py).
+# Defaults chosen by measurement against the reference on the paper scene
+# (docs/integrator.md; benchmarks/integrator_sweep.py).
 DEFAULT_CTRL_DT = 0.01
 DEFAULT_SIM_DT = 0.01  # the implicit scheme's step
 RK4_SIM_DT = 0.005  # the rk4 scheme's step

@@ -124,7 +124,7 @@ def _integral(t, y):
 
 
 def metrics(scene: Scene, run: dict) -> dict:
-    """Per-arm and per-run figures of one ``run_method`` record (see the README for each key)."""
+    """Per-arm and per-run figures of one ``run_method`` record (keys: ``docs/reproduction.md``)."""
     t = run["t"]
     goal = scene.flat(scene.goals, "goals")
     names = scene.body_names()

@@ -308,7 +308,7 @@ def paper_scene(base_separation: float = 3.0) -> Scene:
 
 def arms8x6_scene() -> Scene:
     """Eight 6-link arms in a row on one floor, every arm within reach of its neighbours: the
-    benchmark scene for scaling (8 x 6 = 48 links, 1,112 guarded pairs).
+    benchmark scene for scaling (8 x 6 = 48 links, 1,224 guarded pairs).
 
     Our design, not the paper's: bases 1 m apart on the floor (a 9 m x 0.05 m wall at y = 0,
     the arms' mount), side walls at x = +-5.6 m; links 0.4, 0.35, 0.3, 0.3, 0.25, 0.2 m long
