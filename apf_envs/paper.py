@@ -14,9 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.pd import PDAgent
-
 from .integrate import DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, Simulator
+from .pd import PDAgent
 from .scene import Scene, paper_scene
 from .safety import certified_floor, pair_distance
 from .shield import APFShield

@@ -14,7 +14,7 @@ AGENTS = ("pd", "random")
 def record_episode(out, agent="pd", seed: int | None = 0, **env_kwargs) -> dict:
     """Run one episode of ``agent`` and write it to ``out`` (mp4); returns a summary.
 
-    agent: ``"pd"`` (the paper's law, ``agents.pd.PDAgent``, toward the episode's goals),
+    agent: ``"pd"`` (the paper's law, ``apf_envs.pd.PDAgent``, toward the episode's goals),
     ``"random"`` (uniform actions, seeded with ``seed``) or an agent object with
     ``action(obs, env)`` (``agents.SB3Agent``: a trained policy); env_kwargs: any
     ``apf_envs/PlanarArms-v0`` argument (``scene``, ``task``, ``shield``, ``control``, ...).
@@ -23,7 +23,7 @@ def record_episode(out, agent="pd", seed: int | None = 0, **env_kwargs) -> dict:
     """
     import gymnasium as gym
 
-    from agents.pd import PDAgent
+    from .pd import PDAgent
 
     from ._optional import require
 

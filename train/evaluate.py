@@ -55,7 +55,8 @@ class Args(TaskArgs):
 def make_env_and_agent(args: Args):
     """(env, agent, env kwargs, label): the PD agent on the TaskArgs flags' env, or a saved
     policy on the env it was trained on."""
-    from agents import PDAgent, SB3Agent
+    from agents import SB3Agent
+    from apf_envs.pd import PDAgent
 
     if args.model == "pd":
         kwargs, agent = args.env_kwargs(), None
