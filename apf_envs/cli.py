@@ -7,6 +7,7 @@ import argparse
 import sys
 
 from .integrate import DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, DEFAULT_SIM_DT, INTEGRATORS, RK4_SIM_DT
+from .tasks import task_names
 
 
 def main(argv=None) -> int:
@@ -27,7 +28,8 @@ def main(argv=None) -> int:
     v = sub.add_parser("video", help="record one episode of an agent in apf_envs/PlanarArms-v0 as an mp4")
     v.add_argument("--out", default="episode.mp4", help="output mp4 (default: episode.mp4)")
     v.add_argument("--scene", default="paper", help="scene preset (default: paper)")
-    v.add_argument("--task", choices=("paper", "random", "crossing"), default="paper", help="paper, random or crossing (seeded) starts/goals")
+    v.add_argument("--task", choices=task_names(), default="paper",
+                   help=f"starts/goals: one of {', '.join(task_names())} (apf_envs.tasks; default paper)")
     v.add_argument("--agent", choices=("pd", "random"), default="pd", help="pd: the paper's law; random: uniform actions")
     v.add_argument("--shield", choices=("apf", "spheres", "none"), default="apf", help="shield (default: apf)")
     v.add_argument("--control", choices=("impedance", "torque"), default="impedance", help="action mode")

@@ -21,11 +21,12 @@ from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHE
 from ..safety import pair_distance
 from ..scene import Scene, arms8x6_scene, paper_scene
 from ..shield import APFShield
+from ..tasks import REWARD_TERMS, TASKS, make_task
 
 __all__ = ["DQ_OBS_MAX", "ERR_OBS_MAX", "EnvConfig", "ArmsTask", "INFO_COMBINE", "make_config"]
 
 SCENES = {"paper": paper_scene, "arms8x6": arms8x6_scene}
-TASKS = ("paper", "random", "crossing")
+# TASKS (imported from ..tasks): the read-only registry of task names -> task classes
 SHIELDS = ("apf", "spheres", None)
 OUT_OF_RANGE = ("clip", "error")
 ARM_TERMINATION = ("each", "together")
@@ -100,7 +101,9 @@ class EnvConfig:
         if self.base_separation is not None and self.scene != "paper":
             raise ValueError("base_separation applies to scene='paper' only (it sets the preset's base distance)")
         number("base_separation", allow_none=True)
-        choice("task", TASKS)
+        if not (isinstance(self.task, str) and self.task in TASKS):
+            raise ValueError(f"task must be one of {tuple(TASKS)} (apf_envs.tasks.register_task adds one), "
+                             f"got {self.task!r}")
         choice("control", CONTROL_MODES)
         choice("shield", SHIELDS)
         choice("out_of_range", OUT_OF_RANGE)
@@ -142,12 +145,6 @@ def _resolve_scene(config: EnvConfig) -> Scene:
     if config.control == "impedance" and (scene.stiffness is None or scene.damping is None):
         raise ValueError("control='impedance' needs a scene with stiffness and damping gains "
                          "(Scene(stiffness=..., damping=...)); or use control='torque'")
-    if config.task == "paper" and (scene.initial is None or scene.goals is None):
-        raise ValueError("task='paper' needs a scene with initial and goals configurations; "
-                         "pass Scene(initial=..., goals=...) or use task='random'")
-    if config.task == "crossing" and scene.goals is None:
-        raise ValueError("task='crossing' needs a scene with goals (it perturbs them and starts each arm at "
-                         "their mirror image); pass Scene(goals=...) or use task='random'")
     return scene
 
 
@@ -159,13 +156,15 @@ class ArmsTask:
     paper's PD law), in torque mode the policy torque is ``tau_max * a`` [N m]. An arm whose
     episode has ended is driven by the hold action a = 0 until every arm of its env is done.
     Per-env, per-arm results are arrays with a leading (N, n_arms); ``arm_infos`` turns one
-    env's into dicts.
+    env's into dicts. The task object ``self.task`` (``apf_envs.tasks``, built from
+    ``config.task``) draws starts and goals and computes success and rewards.
     """
 
     def __init__(self, config: EnvConfig, num_envs: int = 1):
         self.config = config
         self.scene = _resolve_scene(config)
         scene = self.scene
+        self.task = make_task(config.task, scene, config)  # refuses a scene the task cannot use
         self.sim = VecSimulator(scene, shield=config.shield, control=config.control, ctrl_dt=config.ctrl_dt,
                                 sim_dt=config.sim_dt, num_envs=num_envs, scheme=config.integrator)
         self.num_envs = N = self.sim.num_envs
@@ -205,8 +204,7 @@ class ArmsTask:
                            np.concatenate(self._others).astype(np.int64),
                            np.cumsum([0] + [len(p) for p in pair_lists]).astype(np.int64),
                            np.concatenate(pair_lists).astype(np.int64))
-        if config.task == "paper":
-            self._check_start(scene.flat(scene.initial, "initial"), scene.flat(scene.goals, "goals"))
+        self.task.check(self)  # the paper task: refuse an unsafe start or goal
         self.goal = np.zeros((N, scene.nq))
         self.done = np.ones((N, self.n_arms), dtype=bool)
         self.cycles = np.zeros(N, dtype=np.int64)
@@ -331,21 +329,18 @@ class ArmsTask:
 
     def reset(self, rngs, mask=None) -> dict:
         """Start new episodes in the masked envs (default all); ``rngs``: one Generator per env
-        (only the masked ones are used, for the random task). Returns the info arrays."""
+        (only the masked ones are used, by the tasks that draw). The task object gives the starts
+        and goals (``Task.reset``). Returns the info arrays."""
         N, scene = self.num_envs, self.scene
         mask = np.ones(N, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         idx = np.flatnonzero(mask)
         q0 = np.zeros((N, scene.nq))
-        if self.config.task == "paper":
-            q0[idx] = scene.flat(scene.initial, "initial")
-            self.goal[idx] = scene.flat(scene.goals, "goals")
-        elif self.config.task == "random":
-            q0[idx] = self._sample(rngs, idx)
-            self.goal[idx] = self._sample(rngs, idx)
-        else:  # crossing: a perturbed goal, and a start near its mirror image
-            goals = np.broadcast_to(scene.flat(scene.goals, "goals"), (len(idx), scene.nq))
-            self.goal[idx] = self._sample(rngs, idx, goals)
-            q0[idx] = self._sample(rngs, idx, self.mirror(self.goal[idx]))
+        start, goal = self.task.reset(self, rngs, idx)
+        for what, arr in (("start", start), ("goal", goal)):
+            if np.shape(arr) != (len(idx), scene.nq) or not np.all(np.isfinite(arr)):
+                raise ValueError(f"task {self.config.task!r}: reset must return finite (start, goal) arrays of "
+                                 f"shape {(len(idx), scene.nq)}; the {what} has shape {np.shape(arr)}")
+        q0[idx], self.goal[idx] = start, goal
         self.sim.reset(q0, mask=mask)
         self.done[idx] = False
         self.cycles[idx] = 0
@@ -417,22 +412,20 @@ class ArmsTask:
         self._feat = None
         self.cycles[mask] += 1
         info = self._info(mask, clipped, step)
-        c = self.config
         success, collided = info["success"], info["cost"] > 0
-        if c.arm_termination == "together":  # one team episode: all succeed, or any collision ends it
+        if self.config.arm_termination == "together":  # one team episode: all succeed, or any collision ends it
             terminated = np.repeat((success.all(axis=1) | collided.any(axis=1))[:, None], self.n_arms, axis=1)
         else:
             terminated = success | collided
         terminated &= live
         truncated = live & ~terminated & (self.cycles >= self.max_cycles)[:, None]
         self.done |= terminated | truncated
-        info["reward_error"] = -c.error_weight * info["error"]
-        info["reward_effort"] = -c.effort_weight * np.stack([np.sum(a[:, s] ** 2, axis=1) for s in self._slices], 1)
-        # paid once, on the step the success ends the arm's episode
-        info["reward_success"] = np.where(terminated & success, c.success_bonus, 0.0)
-        # paid on the step a collision ends the episode: with negative step rewards, ending
-        # early would otherwise pay (an unshielded learner would learn to crash)
-        info["reward_collision"] = np.where(terminated & collided, -c.collision_penalty, 0.0)
+        terms = self.task.reward(self, a, info, terminated)
+        if set(terms) != set(REWARD_TERMS) or any(np.shape(terms[k]) != (N, self.n_arms) for k in REWARD_TERMS):
+            raise ValueError(f"task {self.config.task!r}: reward must return the terms {REWARD_TERMS}, each of "
+                             f"shape {(N, self.n_arms)}; got {({k: np.shape(v) for k, v in terms.items()})}")
+        for key in REWARD_TERMS:
+            info[key] = np.asarray(terms[key], dtype=float)
         rewards = info["reward_error"] + info["reward_effort"] + info["reward_success"] + info["reward_collision"]
         return np.where(live, rewards, 0.0), terminated, truncated, info
 
@@ -468,7 +461,7 @@ class ArmsTask:
         kernel.arm_report(mask, sim._y, self.goal, sim._model, sim.gap if shielded else sim.scene_gap,
                           sim.r if shielded else sim.scene_r, sim.shield_torque, self.V_bar, self._term_arms,
                           self._pair_arms, c.exact_audit, shielded, self.scene.rho, out, closest)
-        info = {"error": out[..., 0], "success": (out[..., 0] < c.success_tol) & (out[..., 1] < c.success_vel_tol),
+        info = {"error": out[..., 0], "success": np.asarray(self.task.success(self, out[..., 0], out[..., 1]), bool),
                 "clearance": out[..., 2], "closest_term": closest}
         cost = out[..., 2] <= 0
         if c.exact_audit:

@@ -2,8 +2,33 @@
 
 ``PlanarArmsParallelEnv.__doc__`` and ``PlanarArmsEnv.__doc__`` are built from these, so
 the two never drift; ``tests/test_envs.py`` checks the Arguments table against
-``EnvConfig`` and the layout table against the live observation.
+``EnvConfig`` and the layout table against the live observation. The task names and the
+Starting State paragraphs come from the task registry (``apf_envs.tasks``) as it stands
+when the envs are imported (the built-ins).
 """
+
+import re
+import textwrap
+
+from ..tasks import TASKS
+
+
+def task_names_text(names) -> str:
+    """``"a"``, ``"b"`` or ``"c"``: the names as the manual lists them."""
+    quoted = [f'``"{n}"``' for n in names]
+    return quoted[0] if len(quoted) == 1 else ", ".join(quoted[:-1]) + " or " + quoted[-1]
+
+
+def starting_state(tasks) -> str:
+    """The Starting State paragraphs: one per task, its ``description``, wrapped (never inside
+    an inline literal)."""
+    def fill(text):
+        text = re.sub(r"``.*?``", lambda m: m.group(0).replace(" ", "\0"), text)
+        return textwrap.fill(text, width=94, initial_indent="    ", subsequent_indent="    ",
+                             break_on_hyphens=False, break_long_words=False).replace("\0", " ")
+
+    return "\n".join(fill(f'``task="{name}"``: {cls.description}') for name, cls in tasks.items())
+
 
 COMMON = r"""
     Description
@@ -97,17 +122,9 @@ COMMON = r"""
 
     Starting State
     --------------
-    ``task="paper"``: the scene's ``initial`` configuration at rest and its ``goals`` (for the
-    paper preset, DESIGN.md 2b: each arm starts as the mirror image of its goal).
-    ``task="random"``: start and goal drawn uniformly from ``[-pi, pi]`` per joint with the
-    env's seed, each kept only if every guarded term is at ``D - r >= start_margin`` and no
-    mounted first link overlaps its mount. ``task="crossing"`` (deadlock-prone, for learning):
-    each goal joint drawn uniformly in the scene's goal ``+- goal_spread``, and the start in
-    the goal's mirror image (each arm reflected about the vertical through its base:
-    ``q_1 -> pi - q_1``, ``q_k -> -q_k``) ``+- goal_spread``, each kept only if admissible as
-    above; on the paper preset every arm must swing over its shoulder, past the other arm,
-    into the shared middle. ``base_separation`` (paper preset) is the
-    difficulty knob: smaller crowds the arms (2.5 m gives the APF deadlock of DESIGN.md 2b).
+@STARTING_STATE@
+    ``base_separation`` (paper preset) is the difficulty knob: smaller crowds the arms (2.5 m
+    gives the APF deadlock of DESIGN.md 2b). Other tasks: ``apf_envs.tasks.register_task``.
     A scene whose initial or goal configuration is unsafe is refused with the pair named.
 
     Episode End
@@ -126,7 +143,7 @@ COMMON = r"""
     =====================  ===============  ==========================================================
     ``scene``              ``"paper"``      a preset name (``"paper"``) or an ``apf_envs.Scene``
     ``base_separation``    ``None``         paper preset only: distance between the bases [m] (3.0)
-    ``task``               ``"paper"``      ``"paper"``, ``"random"`` or ``"crossing"`` (Starting State)
+    ``task``               ``"paper"``      @TASK_NAMES@ (Starting State)
     ``control``            ``"impedance"``  ``"impedance"`` (joint targets) or ``"torque"``
     ``shield``             ``"apf"``        ``"apf"`` (eq. (10)), ``"spheres"`` (Table I), ``None``
     ``ctrl_dt``            ``0.01``         control period [s]; ``render_fps = 1 / ctrl_dt``
@@ -159,3 +176,4 @@ COMMON = r"""
     ---------------
     - v0: initial release (apf-envs 0.1).
 """
+COMMON = COMMON.replace("@STARTING_STATE@", starting_state(TASKS)).replace("@TASK_NAMES@", task_names_text(TASKS))
