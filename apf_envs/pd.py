@@ -1,6 +1,6 @@
 """The paper's PD law, eq. (6a) without its avoidance sum (the shield adds that).
 
-eq. (6a): tau_i = g_i(q_i) - A_i (q_i - q_i^d) - B_i dq_i + (the APF avoidance terms). ``PDAgent``
+eq. (6a): ``tau_i = g_i - A_i (q_i - q_i^d) - B_i dq_i + tau_avoid_i``. ``PDAgent``
 implements the PD part; the simulator adds gravity compensation and the shield the avoidance sum.
 It lives in the package because ``paper`` and ``video`` use it; ``agents.pd`` re-exports it.
 """
