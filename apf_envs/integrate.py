@@ -162,8 +162,11 @@ class VecSimulator:
         self._mode = kernel.IMPEDANCE if control == "impedance" else kernel.TORQUE
         self.scheme = scheme
         self._scheme = kernel.RK4 if scheme == "rk4" else kernel.IMPLICIT
-        self._model, self._kind, self.n_terms, self.n_pairs = kernel.pack(scene, self.shield, self.A, self.B)
-        self._lambda_min = min(mass_matrix_lower_bound(arm) for arm in scene.arms)
+        self._model, self.n_terms, self.n_pairs = kernel.pack(scene, self.shield, self.A, self.B)
+        # per-env worlds (kernel.World): every env starts in the scene's own; set_world changes one
+        self._world = kernel.world_of(scene, self._model, N)
+        self.scenes = [scene] * N
+        self._lambda_min = np.full(N, min(mass_matrix_lower_bound(arm) for arm in scene.arms))
         self._max_dof = max(scene.dofs)
         self._buf = np.zeros((N, kernel.scratch_size(nq, self._max_dof, self.n_terms)))
         self._stack = np.zeros((N, self.substeps + max_halvings + 2), dtype=np.int64)
@@ -177,8 +180,38 @@ class VecSimulator:
         self._out = np.zeros((N, 3))  # [KE, W, active]
         self._stats, self._peak = np.zeros((N, 4)), np.zeros((N, len(scene.arms)))
         self._status = np.zeros(N, dtype=np.int64)
-        # the damping factor h B the cached terms are built with (the implicit scheme's first step)
+        # the damping factor h B the cached terms are built with (the implicit first step)
         self._hdamp = self.sim_dt if scheme == "implicit" else 0.0
+        self._cfg = kernel.Config(self._mode, self._scheme, self.substeps, self.sim_dt, max_halvings, self.energy_tol,
+                                  self._max_dof, self.n_terms, self.n_pairs, self.culling, self._hdamp)
+
+    def _state(self, Y, actions=None, growth=None) -> kernel.State:
+        """The kernel's ``State`` over the simulator's arrays (Y: the states to advance)."""
+        N, nq = self.num_envs, self.scene.nq
+        actions = np.zeros((N, nq)) if actions is None else actions
+        growth = np.zeros(N) if growth is None else growth
+        return kernel.State(Y, actions, growth, self._buf, self._stack, self._stats, self._peak, self._status,
+                            self._out, self.gap, self.r, self.scene_gap, self.scene_r, self.shield_torque)
+
+    def set_world(self, b: int, scene: Scene) -> None:
+        """Put env b in another world: ``scene`` has this simulator's arms (joint counts, link
+        lengths and widths, mounts) and obstacle count; its base positions, obstacle poses and
+        sizes, and link masses may differ (domain randomization). Takes effect at the next
+        ``reset`` of env b, which must come before its next ``step``."""
+        ref = self.scene
+        same = (isinstance(scene, Scene) and scene.dofs == ref.dofs and len(scene.obstacles) == len(ref.obstacles)
+                and all(a.lengths == r.lengths and a.widths == r.widths and a.mount == r.mount
+                        for a, r in zip(scene.arms, ref.arms)))
+        if not same:
+            raise ValueError("set_world needs a Scene with the simulator's arms (joint counts, link lengths and "
+                             "widths, mounts) and obstacle count; only bases, obstacle poses and sizes, and link "
+                             "masses may differ")
+        if not 0 <= b < self.num_envs:
+            raise ValueError(f"env index must be in [0, {self.num_envs}), got {b}")
+        kernel.set_world(self._world, b, scene, self._model)
+        self.scenes[b] = scene
+        self._lambda_min[b] = min(mass_matrix_lower_bound(arm) for arm in scene.arms)
+        self._ready[b] = False
 
     @property
     def kinetic(self) -> np.ndarray:
@@ -244,9 +277,7 @@ class VecSimulator:
 
     def _report(self, mask):
         """Evaluate the masked envs' current states afresh: the kernel's cache and the report."""
-        kernel.report_batch(self._y, mask, self._model, self._kind, self._hdamp, self._max_dof, self.n_terms,
-                            self.n_pairs, self._buf, self._out, self.gap, self.r, self.scene_gap, self.scene_r,
-                            self.shield_torque)
+        kernel.report_batch(mask, self._model, self._world, self._cfg, self._state(self._y))
 
     def reset(self, q, dq=None, mask=None) -> None:
         """Set the masked envs' states to (q, dq) ((N, nq) or (nq,); dq default 0), at t = 0;
@@ -287,10 +318,8 @@ class VecSimulator:
         actions = np.ascontiguousarray(self.check_actions(actions, mask))
         Y = self._y.copy()
         stats, peak, status = self._stats, self._peak, self._status
-        kernel.step_batch(Y, actions, self._growth(actions), mask, self._model, self._kind, self._mode, self.culling,
-                          self._scheme, self.substeps, self.sim_dt, self.max_halvings, self.energy_tol, self._max_dof,
-                          self.n_terms, self.n_pairs, self._buf, self._stack, stats, peak, status, self._out,
-                          self.gap, self.r, self.scene_gap, self.scene_r, self.shield_torque)
+        cfg = self._cfg if self._cfg.cull == self.culling else self._cfg._replace(cull=self.culling)
+        kernel.step_batch(mask, self._model, self._world, cfg, self._state(Y, actions, self._growth(actions)))
         failed = np.flatnonzero(mask & (status != kernel.OK))
         if len(failed):
             self._report(mask)  # the envs that did step wrote reports of states now discarded
@@ -341,7 +370,7 @@ class VecSimulator:
         impedance mode, where dL/dt <= 0 for a held target)."""
         if self.control == "impedance":
             return np.zeros(self.num_envs)
-        return np.linalg.norm(actions, axis=-1) / math.sqrt(2 * self._lambda_min)  # actions already checked
+        return np.linalg.norm(actions, axis=-1) / np.sqrt(2 * self._lambda_min)  # actions already checked
 
 
 class Simulator:

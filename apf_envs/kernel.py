@@ -1,6 +1,19 @@
 """The compiled closed-loop kernel: eq. (3) under eq. (6a)/(6b), and the safe integrator step,
 for a batch of states at once (numba).
 
+Its data comes in a few named structures, split as MuJoCo splits ``mjModel`` from ``mjData``:
+
+- ``Model``: what is fixed for a simulation and the same in every env (link lengths, gains,
+  pair lists, sphere covers, the shield's family and constants), built once by ``pack``;
+- ``World``: what may differ from env to env, each field with a leading axis of N (base
+  positions, obstacle poses and sizes, link masses and inertias, and the culling bounds that
+  depend on them), built by ``world_of`` and rewritten per env by ``set_world``, so a reset
+  can draw a new world (domain randomization) without touching the model;
+- ``Config``: the integrator's scalars (scheme, rates, tolerances, sizes);
+- ``State``: every env's state, scratch and report arrays (N leading);
+- ``Work``: one env's views into its scratch row (kinematics, forces, the factor of M, the
+  integrator's stages), so the threads allocate nothing.
+
 One function, :func:`_eval`, computes everything the integrator needs at one state: the
 kinematics, the mass matrix, ``C(q, dq) dq``, the shield (eq. (7) over eq. (10) pairs, or
 over sphere pairs) with its torque ``tau_avoid = -dW/dq`` of eq. (6b), the policy torque,
@@ -18,8 +31,10 @@ rejection rules of ``integrate`` (``_period``: the implicit scheme and RK4), the
 env's report; :func:`arm_report` is the per-arm audit of the envs (exact rectangle distance
 by the separating-axis theorem, ``rect_distance``, checked against ``safety``), and
 :func:`observe_batch` their observations. Batches of ``PARALLEL_MIN_BATCH`` envs or more run
-over threads (numba ``prange``); each env has its own scratch row, so the threads allocate
-nothing in the integrator.
+over threads (numba ``prange``). Each batched kernel is a per-env body and a serial and a
+threaded loop over it; the loops are written out because numba caches neither closures nor
+functions that take other compiled functions as arguments (measured: both recompile in
+every process), and a compile in every process is what ``cache=True`` is here to avoid.
 """
 
 from __future__ import annotations
@@ -44,10 +59,125 @@ OK, UNSAFE = 0, 1
 PARALLEL_MIN_BATCH = 16
 
 
+class Model(NamedTuple):
+    """What every env of a simulation shares (``pack``). Bodies are numbered links first
+    (arm order), then obstacles; pairs index them."""
+
+    arm_start: np.ndarray  # (n_arms + 1,) int64: arm i's joints are arm_start[i]:arm_start[i + 1]
+    lengths: np.ndarray  # (nq,) link lengths [m]
+    A: np.ndarray  # (nq,) stiffness of eq. (6a) (zeros in torque mode)
+    B: np.ndarray  # (nq,) damping of eq. (6a) (zeros in torque mode)
+    pairs: np.ndarray  # (P, 2) int64: Scene.pairs(), the eq. (10) terms of the apf family
+    s_link: np.ndarray  # (S,) int64: the link of each covering sphere (sphere family)
+    s_off: np.ndarray  # (S,) offset of each sphere's centre along its link [m]
+    s_rad: np.ndarray  # (S,) covering radius [m]
+    lp: np.ndarray  # (K, 2) int64: link pairs whose sphere pairs are terms
+    lp_start: np.ndarray  # (K + 1,) int64: lp[k]'s sphere pairs are ss[lp_start[k]:lp_start[k + 1]]
+    lp_reach: np.ndarray  # (K,) bound on every sphere pair's r plus the centre offsets [m]
+    ss: np.ndarray  # (n_ss, 2) int64: sphere-sphere terms
+    so: np.ndarray  # (n_so, 2) int64: sphere-obstacle terms (sphere, obstacle)
+    kind: int  # NO_SHIELD, APF or SPHERES
+    rho: float  # avoidance range of eq. (7) [m]
+    eps: float  # eq. (8)-(9)
+    delta: float  # eq. (10)
+
+
+class World(NamedTuple):
+    """What may differ from env to env: each field has a leading axis N (``world_of``;
+    ``set_world`` rewrites one env's rows from a ``Scene``)."""
+
+    bases: np.ndarray  # (N, n_arms, 2) joint 0 of every arm [m]
+    obs: np.ndarray  # (N, n_obs, 6) every obstacle's centre x, y, cos, sin of its angle, length, width
+    sizes: np.ndarray  # (N, n_bodies, 2) (length, width) of every body [m]
+    masses: np.ndarray  # (N, nq) link masses [kg]
+    inertias: np.ndarray  # (N, nq) link inertias about their centres [kg m^2]
+    bound: np.ndarray  # (N, P) upper bound on r of every scene pair (culling, safe_distance_bound) [m]
+    so_reach: np.ndarray  # (N, n_so) sphere radius plus the obstacle's half diagonal (culling) [m]
+
+
+class Config(NamedTuple):
+    """The integrator's scalars (``VecSimulator`` builds it)."""
+
+    mode: int  # IMPEDANCE or TORQUE
+    scheme: int  # RK4 or IMPLICIT
+    substeps: int  # sim_dt steps per control period
+    sim_dt: float  # [s]
+    max_halvings: int  # a rejected step is retried down to sim_dt / 2**max_halvings
+    energy_tol: float  # relative slack of the energy checks
+    max_dof: int  # the largest arm's joint count (scratch layout)
+    n_gap: int  # terms of the acting shield
+    n_pairs: int  # scene pairs (the eq. (10) report of every pair)
+    cull: bool  # skip pairs proven out of range (exact)
+    hdamp: float  # the damping factor h B a fresh evaluation is built with (the implicit first step)
+
+
+class State(NamedTuple):
+    """Every env's state, scratch and report (N leading; ``step_batch``, ``report_batch``)."""
+
+    Y: np.ndarray  # (N, 2 nq + 1) q, dq, supplied energy
+    ACT: np.ndarray  # (N, nq) the held action: joint targets [rad] or torques [N m]
+    GROWTH: np.ndarray  # (N,) the certificate's rate bound on sqrt(L) (torque mode)
+    BUF: np.ndarray  # (N, scratch_size) scratch rows (``Work``)
+    STACK: np.ndarray  # (N, substeps + max_halvings + 2) int64 scratch
+    STATS: np.ndarray  # (N, 4) [accepted, rejected, min gap, evaluations] of the period
+    PEAK: np.ndarray  # (N, n_arms) the period's peak ||tau_avoid|| per arm
+    STATUS: np.ndarray  # (N,) int64 OK or UNSAFE
+    OUT: np.ndarray  # (N, 3) [KE, W, active]
+    GAP: np.ndarray  # (N, n_gap) D - r of the acting shield's terms
+    RR: np.ndarray  # (N, n_gap) their r
+    SGAP: np.ndarray  # (N, P) D - r of eq. (10) for every scene pair
+    SR: np.ndarray  # (N, P) its r
+    TAU: np.ndarray  # (N, nq) tau_avoid [N m]
+
+
+class Kin(NamedTuple):
+    """One state's kinematics (``dynamics.forward_kinematics``), (nq,) each."""
+
+    ox: np.ndarray  # start point (joint) of every link
+    oy: np.ndarray
+    cx: np.ndarray  # link centres
+    cy: np.ndarray
+    phi: np.ndarray  # absolute link angles
+    ux: np.ndarray  # cos phi, sin phi
+    uy: np.ndarray
+
+
+class Work(NamedTuple):
+    """One env's views into its scratch row (``_carve``)."""
+
+    head: np.ndarray  # (_HEAD,) the cache of the current state's terms: slots H_VALID .. H_ACTIVE
+    kin: Kin
+    fx: np.ndarray  # (nq,) link-centre forces and moments (shield, C dq)
+    fy: np.ndarray
+    mz: np.ndarray
+    rhs: np.ndarray  # (nq,) tau_avoid - C dq
+    Lf: np.ndarray  # (nq, max_dof) per-arm Cholesky factors of M (+ h B)
+    gap: np.ndarray  # (n_gap,) the shield's D - r and r (NaN where culled)
+    rr: np.ndarray
+    tau: np.ndarray  # (nq,) tau_avoid
+    dd: np.ndarray  # (nq,) ddq
+    k1: np.ndarray  # (2 nq + 1,) the integrator's stages and states
+    k2: np.ndarray
+    k3: np.ndarray
+    k4: np.ndarray
+    ys: np.ndarray
+    yn: np.ndarray
+    cur: np.ndarray
+
+
 @njit(cache=True)
-def _kinematics(q, arm_start, bases, lengths, ox, oy, cx, cy, phi, ux, uy):
+def _world_row(world, b):
+    """Env b's world (the same fields without the leading axis)."""
+    return World(world.bases[b], world.obs[b], world.sizes[b], world.masses[b], world.inertias[b], world.bound[b],
+                 world.so_reach[b])
+
+
+@njit(cache=True)
+def _kinematics(q, model, bases, kin):
     """phi_j = q_1 + ... + q_j; o_j = o_{j-1} + l_j u_j; p_j = o_{j-1} + l_j u_j / 2
-    (``dynamics.forward_kinematics``). ox, oy: the start point (joint) of every link."""
+    (``dynamics.forward_kinematics``) into kin (a ``Kin``); bases (n_arms, 2): this env's."""
+    arm_start, lengths = model.arm_start, model.lengths
+    ox, oy, cx, cy, phi, ux, uy = kin
     for i in range(arm_start.shape[0] - 1):
         x, y, ang = bases[i, 0], bases[i, 1], 0.0
         for j in range(arm_start[i], arm_start[i + 1]):
@@ -59,6 +189,11 @@ def _kinematics(q, arm_start, bases, lengths, ox, oy, cx, cy, phi, ux, uy):
             x += lengths[j] * c
             y += lengths[j] * s
             phi[j], ux[j], uy[j] = ang, c, s
+
+
+@njit(cache=True)
+def _new_kin(nq):
+    return Kin(np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq))
 
 
 @njit(cache=True)
@@ -211,10 +346,10 @@ def _point_rectangle(px, py, ocx, ocy, oc, os, olen, owid):
 
 
 @njit(cache=True)
-def _body(k, nq, cx, cy, ux, uy, obs):
-    """Centre, axis and (length, width) of body k: link k < nq, else obstacle k - nq."""
+def _body(k, nq, kin, obs):
+    """Centre and axis (cos, sin) of body k: link k < nq, else obstacle k - nq."""
     if k < nq:
-        return cx[k], cy[k], ux[k], uy[k]
+        return kin.cx[k], kin.cy[k], kin.ux[k], kin.uy[k]
     o = k - nq
     return obs[o, 0], obs[o, 1], obs[o, 2], obs[o, 3]
 
@@ -228,15 +363,20 @@ def _note(gap, rr, p, D, r, gmin):
 
 
 @njit(cache=True)
-def _apf(nq, cx, cy, phi, ux, uy, sizes, obs, pairs, bound, rho, eps, delta, cull, fx, fy, mz, gap, rr):
-    """Eq. (6b) summed over eq. (10) pairs: accumulates link forces and moments (fx, fy, mz)
-    and returns (W, min D - r over evaluated pairs, number of active pairs). gap, rr: filled
-    for evaluated pairs (NaN for culled ones)."""
+def _apf(model, w, work, cull):
+    """Eq. (6b) summed over eq. (10) pairs: accumulates link forces and moments (work.fx, fy,
+    mz) and returns (W, min D - r over evaluated pairs, number of active pairs). work.gap, rr:
+    filled for evaluated pairs (NaN for culled ones). w: this env's ``World`` row."""
+    cx, cy, ux, uy = work.kin.cx, work.kin.cy, work.kin.ux, work.kin.uy
+    fx, fy, mz, gap, rr = work.fx, work.fy, work.mz, work.gap, work.rr
+    pairs, sizes, obs, bound = model.pairs, w.sizes, w.obs, w.bound
+    rho, eps, delta = model.rho, model.eps, model.delta
+    nq = model.lengths.shape[0]
     W, gmin, active = 0.0, math.inf, 0
     for p in range(pairs.shape[0]):
         a, b = pairs[p, 0], pairs[p, 1]
         pax, pay, cA, sA = cx[a], cy[a], ux[a], uy[a]
-        pbx, pby, cB, sB = _body(b, nq, cx, cy, ux, uy, obs)
+        pbx, pby, cB, sB = _body(b, nq, work.kin, obs)
         if cull:
             ddx, ddy = pbx - pax, pby - pay
             lim = bound[p] + rho
@@ -275,13 +415,16 @@ def _apf(nq, cx, cy, phi, ux, uy, sizes, obs, pairs, bound, rho, eps, delta, cul
 
 
 @njit(cache=True)
-def _spheres(nq, cx, cy, ux, uy, obs, s_link, s_off, s_rad, lp, lp_start, lp_reach, ss, so, so_reach, rho, cull,
-             fx, fy, mz, gap, rr):
+def _spheres(model, w, work, cull):
     """The sphere shield (``shield.SphereShield.evaluate``): eq. (7) over sphere pairs (r = r_a +
-    r_b) grouped by link pair (lp, lp_start), and sphere-obstacle pairs (so: sphere, obstacle)
-    with the exact point-rectangle distance. lp_reach: per link pair, a bound on every sphere
-    pair's r plus the centre offsets (culling); so_reach: per sphere-obstacle pair, r plus the
+    r_b) grouped by link pair (model.lp, lp_start), and sphere-obstacle pairs (model.so) with
+    the exact point-rectangle distance. lp_reach: per link pair, a bound on every sphere pair's
+    r plus the centre offsets (culling); w.so_reach: per sphere-obstacle pair, r plus the
     obstacle's half diagonal. Returns (W, min gap, active) like ``_apf``."""
+    cx, cy, ux, uy = work.kin.cx, work.kin.cy, work.kin.ux, work.kin.uy
+    fx, fy, mz, gap, rr = work.fx, work.fy, work.mz, work.gap, work.rr
+    s_link, s_off, s_rad, ss, so = model.s_link, model.s_off, model.s_rad, model.ss, model.so
+    lp, lp_start, lp_reach, obs, so_reach, rho = model.lp, model.lp_start, model.lp_reach, w.obs, w.so_reach, model.rho
     W, gmin, active = 0.0, math.inf, 0
     n_ss = ss.shape[0]
     for k in range(lp.shape[0]):
@@ -351,9 +494,10 @@ def _spheres(nq, cx, cy, ux, uy, obs, s_link, s_off, s_rad, lp, lp_start, lp_rea
 
 
 @njit(cache=True)
-def _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, out):
+def _wrench(lo, hi, kin, fx, fy, mz, out):
     """tau_m = sum_{j >= m} (p_j - o_m) x F_j + T_j over one arm's links [lo, hi)
     (``dynamics.wrench_to_torque``)."""
+    ox, oy, cx, cy = kin.ox, kin.oy, kin.cx, kin.cy
     for m in range(lo, hi):
         t = 0.0
         for j in range(m, hi):
@@ -362,30 +506,30 @@ def _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, out):
 
 
 @njit(cache=True)
-def _state_terms(y, model, shield_kind, cull, hdamp, ws, tau_sh, gap, rr):
-    """Everything at state y = (q, dq, supplied) that does not depend on the action: the
-    kinematics; the shield's tau_avoid (tau_sh, (nq,)) with its gaps and r (gap, rr; NaN where
-    culled); rhs_state = tau_avoid - C(q, dq) dq; and the Cholesky factor of M + hdamp B (in
-    the workspace). Returns (KE = 1/2 dq^T M dq, W, min gap over evaluated terms, active terms).
-    """
-    (arm_start, bases, lengths, sizes, masses, inertias, A, B, obs, pairs, bound, s_link, s_off, s_rad, lp,
-     lp_start, lp_reach, ss, so, so_reach, rho, eps, delta) = model
+def _state_terms(y, model, w, cull, hdamp, work):
+    """Everything at state y = (q, dq, supplied) that does not depend on the action, in env
+    world w: the kinematics; the shield's tau_avoid (work.tau) with its gaps and r (work.gap,
+    rr; NaN where culled); rhs_state = tau_avoid - C(q, dq) dq (work.rhs); and the Cholesky
+    factor of M + hdamp B (work.Lf). Returns (KE = 1/2 dq^T M dq, W, min gap over evaluated
+    terms, active terms)."""
+    arm_start, lengths, B = model.arm_start, model.lengths, model.B
+    masses, inertias = w.masses, w.inertias
     nq = lengths.shape[0]
-    ox, oy, cx, cy, phi, ux, uy, fx, fy, mz, rhs, Lf = ws
-    _kinematics(y[:nq], arm_start, bases, lengths, ox, oy, cx, cy, phi, ux, uy)
+    kin = work.kin
+    ox, oy, cx, cy, ux, uy = kin.ox, kin.oy, kin.cx, kin.cy, kin.ux, kin.uy
+    fx, fy, mz, rhs, Lf, tau_sh = work.fx, work.fy, work.mz, work.rhs, work.Lf, work.tau
+    _kinematics(y[:nq], model, w.bases, kin)
     fx[:] = 0.0
     fy[:] = 0.0
     mz[:] = 0.0
     W, gmin, active = 0.0, math.inf, 0
-    if shield_kind == APF:
-        W, gmin, active = _apf(nq, cx, cy, phi, ux, uy, sizes, obs, pairs, bound, rho, eps, delta, cull,
-                               fx, fy, mz, gap, rr)
-    elif shield_kind == SPHERES:
-        W, gmin, active = _spheres(nq, cx, cy, ux, uy, obs, s_link, s_off, s_rad, lp, lp_start, lp_reach, ss, so,
-                                   so_reach, rho, cull, fx, fy, mz, gap, rr)
+    if model.kind == APF:
+        W, gmin, active = _apf(model, w, work, cull)
+    elif model.kind == SPHERES:
+        W, gmin, active = _spheres(model, w, work, cull)
     n_arms = arm_start.shape[0] - 1
     for i in range(n_arms):
-        _wrench(arm_start[i], arm_start[i + 1], ox, oy, cx, cy, fx, fy, mz, tau_sh)
+        _wrench(arm_start[i], arm_start[i + 1], kin, fx, fy, mz, tau_sh)
     # C(q, dq) dq = sum_j m_j J_j^T a_j with a_j the centre accelerations at ddq = 0
     # (``dynamics._centre_accelerations``); here as forces -m_j a_j. Arm i's block of M (+ hdamp
     # B) and then its Cholesky factor live in rows lo..hi of Lf.
@@ -402,7 +546,7 @@ def _state_terms(y, model, shield_kind, cull, hdamp, ws, tau_sh, gap, rr):
             ax += sx
             ay += sy
         mz[lo:hi] = 0.0
-        _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, rhs)
+        _wrench(lo, hi, kin, fx, fy, mz, rhs)
         for j in range(lo, hi):
             rhs[j] += tau_sh[j]
         n = hi - lo
@@ -436,14 +580,14 @@ def _state_terms(y, model, shield_kind, cull, hdamp, ws, tau_sh, gap, rr):
 
 
 @njit(cache=True)
-def _accel(y, act, model, mode, ws, ddq):
-    """ddq = (M + hdamp B)^-1 (rhs_state + tau_policy) with the factor ``_state_terms`` left in
-    the workspace; tau_policy = -A (q - act) - B dq (impedance) or act (torque). Returns
-    (power, PE): power = d(supplied)/dt = dq^T (tau_policy + A e) (impedance; = -dq^T B dq) or
-    dq^T tau_policy (torque); PE = 1/2 e^T A e (impedance) or 0."""
-    arm_start, A, B = model[0], model[6], model[7]
+def _accel(y, act, model, mode, work):
+    """work.dd = ddq = (M + hdamp B)^-1 (rhs_state + tau_policy) with the factor
+    ``_state_terms`` left in work.Lf; tau_policy = -A (q - act) - B dq (impedance) or act
+    (torque). Returns (power, PE): power = d(supplied)/dt = dq^T (tau_policy + A e)
+    (impedance; = -dq^T B dq) or dq^T tau_policy (torque); PE = 1/2 e^T A e (impedance) or 0."""
+    arm_start, A, B = model.arm_start, model.A, model.B
     nq = arm_start[-1]
-    rhs, Lf = ws[10], ws[11]
+    rhs, Lf, ddq = work.rhs, work.Lf, work.dd
     power, pe = 0.0, 0.0
     for j in range(nq):
         qj, dqj = y[j], y[nq + j]
@@ -473,9 +617,10 @@ def _accel(y, act, model, mode, ws, ddq):
 
 
 @njit(cache=True)
-def _eval(y, act, model, shield_kind, mode, cull, hdamp, ws, ddq, tau_sh, gap, rr):
-    """Everything at state y = (q, dq, supplied) under action act: fills ddq (nq,), tau_sh
-    (nq,) (tau_avoid), gap, rr (the shield's terms); returns (L, power, min gap, KE, W, active).
+def _eval(y, act, model, w, mode, cull, hdamp, work):
+    """Everything at state y = (q, dq, supplied) under action act, in env world w: fills
+    work.dd (ddq), work.tau (tau_avoid), work.gap, work.rr (the shield's terms); returns
+    (L, power, min gap, KE, W, active).
 
     L = 1/2 dq^T M dq + W (+ 1/2 e^T A e, impedance); power = d(supplied)/dt (see ``_accel``).
     Gravity compensation is exact (eq. (6a) with g cancels eq. (3)'s g), so
@@ -483,8 +628,8 @@ def _eval(y, act, model, shield_kind, mode, cull, hdamp, ws, ddq, tau_sh, gap, r
     tau_policy - C dq) instead: the velocity increment / h of a step that treats the damping
     -B dq implicitly.
     """
-    ke, W, gmin, active = _state_terms(y, model, shield_kind, cull, hdamp, ws, tau_sh, gap, rr)
-    power, pe = _accel(y, act, model, mode, ws, ddq)
+    ke, W, gmin, active = _state_terms(y, model, w, cull, hdamp, work)
+    power, pe = _accel(y, act, model, mode, work)
     return ke + W + pe, power, gmin, ke, W, active
 
 
@@ -507,7 +652,8 @@ def _arm_norms(tau, arm_start, out):
 
 # One env's scratch row: a header (cache of the current state's terms), then the views of
 # ``_carve``. The cache lets a period start from the terms the previous period ended with.
-_HEAD = 8  # [valid, hdamp, KE, W, min gap, active, -, -]
+_HEAD = 8
+H_VALID, H_HDAMP, H_KE, H_W, H_GMIN, H_ACTIVE = range(6)  # the header's slots (two spare)
 
 
 def scratch_size(nq: int, max_dof: int, n_gap: int) -> int:
@@ -518,39 +664,37 @@ def scratch_size(nq: int, max_dof: int, n_gap: int) -> int:
 
 @njit(cache=True)
 def _carve(buf, nq, max_dof, n_gap):
-    """Views into one env's scratch row: the workspace of ``_state_terms`` (ox, oy, cx, cy, phi,
-    ux, uy, fx, fy, mz, rhs_state, the per-arm factors Lf), gap, r, tau, ddq, and the
-    integrator's stage vectors k1..k4, ys, yn, cur (no allocation inside the threads)."""
+    """One env's ``Work``: views into its scratch row (after the ``_HEAD`` header)."""
     ny = 2 * nq + 1
     g = max(n_gap, 1)
     v = _HEAD
     o = v + 13 * nq
     Lf = buf[o:o + nq * max_dof].reshape((nq, max_dof))
     o += nq * max_dof
-    gap = buf[o:o + g]
-    rr = buf[o + g:o + 2 * g]
-    o += 2 * g
-    ws = (buf[v:v + nq], buf[v + nq:v + 2 * nq], buf[v + 2 * nq:v + 3 * nq], buf[v + 3 * nq:v + 4 * nq],
-          buf[v + 4 * nq:v + 5 * nq], buf[v + 5 * nq:v + 6 * nq], buf[v + 6 * nq:v + 7 * nq],
-          buf[v + 7 * nq:v + 8 * nq], buf[v + 8 * nq:v + 9 * nq], buf[v + 9 * nq:v + 10 * nq],
-          buf[v + 10 * nq:v + 11 * nq], Lf)
-    return (ws, gap, rr, buf[v + 11 * nq:v + 12 * nq], buf[v + 12 * nq:v + 13 * nq], buf[o:o + ny],
-            buf[o + ny:o + 2 * ny], buf[o + 2 * ny:o + 3 * ny], buf[o + 3 * ny:o + 4 * ny],
-            buf[o + 4 * ny:o + 5 * ny], buf[o + 5 * ny:o + 6 * ny], buf[o + 6 * ny:o + 7 * ny])
+    kin = Kin(buf[v:v + nq], buf[v + nq:v + 2 * nq], buf[v + 2 * nq:v + 3 * nq], buf[v + 3 * nq:v + 4 * nq],
+              buf[v + 4 * nq:v + 5 * nq], buf[v + 5 * nq:v + 6 * nq], buf[v + 6 * nq:v + 7 * nq])
+    return Work(buf[:_HEAD], kin, buf[v + 7 * nq:v + 8 * nq], buf[v + 8 * nq:v + 9 * nq], buf[v + 9 * nq:v + 10 * nq],
+                buf[v + 10 * nq:v + 11 * nq], Lf, buf[o:o + g], buf[o + g:o + 2 * g], buf[v + 11 * nq:v + 12 * nq],
+                buf[v + 12 * nq:v + 13 * nq], buf[o + 2 * g:o + 2 * g + ny], buf[o + 2 * g + ny:o + 2 * g + 2 * ny],
+                buf[o + 2 * g + 2 * ny:o + 2 * g + 3 * ny], buf[o + 2 * g + 3 * ny:o + 2 * g + 4 * ny],
+                buf[o + 2 * g + 4 * ny:o + 2 * g + 5 * ny], buf[o + 2 * g + 5 * ny:o + 2 * g + 6 * ny],
+                buf[o + 2 * g + 6 * ny:o + 2 * g + 7 * ny])
 
 
 @njit(cache=True)
-def _fill_report(model, shield_kind, n_gap, n_pairs, buf, ws, gap, rr, tau, OUT, GAP, RR, SGAP, SR, TAU):
-    """The report of the state whose terms are in the scratch row: tau_avoid, KE, W, active,
-    and every term's gap and r exactly (culled entries recomputed, r alone), plus the eq. (10)
-    gap and r of every scene pair whatever shield acts."""
-    (arm_start, bases, lengths, sizes, masses, inertias, A, B, obs, pairs, bound, s_link, s_off, s_rad, lp,
-     lp_start, lp_reach, ss, so, so_reach, rho, eps, delta) = model
-    nq = lengths.shape[0]
-    cx, cy, ux, uy = ws[2], ws[3], ws[5], ws[6]
-    TAU[:] = tau
-    OUT[0], OUT[1], OUT[2] = buf[2], buf[3], buf[5]
-    if shield_kind == SPHERES:
+def _fill_report(b, model, w, cfg, state, work):
+    """Env b's report of the state whose terms are in its scratch row: tau_avoid, KE, W,
+    active, and every term's gap and r exactly (culled entries recomputed, r alone), plus the
+    eq. (10) gap and r of every scene pair whatever shield acts."""
+    head, OUT, GAP, RR, SGAP, SR = work.head, state.OUT[b], state.GAP[b], state.RR[b], state.SGAP[b], state.SR[b]
+    gap, rr, kin, obs, sizes = work.gap, work.rr, work.kin, w.obs, w.sizes
+    s_link, s_off, s_rad, lp, lp_start, ss, so = (model.s_link, model.s_off, model.s_rad, model.lp, model.lp_start,
+                                                  model.ss, model.so)
+    nq = model.lengths.shape[0]
+    cx, cy, ux, uy = kin.cx, kin.cy, kin.ux, kin.uy
+    state.TAU[b, :] = work.tau
+    OUT[0], OUT[1], OUT[2] = head[H_KE], head[H_W], head[H_ACTIVE]
+    if model.kind == SPHERES:
         n_ss = ss.shape[0]
         for k in range(lp.shape[0]):
             la, lb = lp[k, 0], lp[k, 1]
@@ -574,28 +718,28 @@ def _fill_report(model, shield_kind, n_gap, n_pairs, buf, ws, gap, rr, tau, OUT,
                                        obs[o, 2], obs[o, 3], obs[o, 4], obs[o, 5])
             rr[p] = s_rad[s]
             gap[p] = D - rr[p]
-    for p in range(n_pairs):
-        if shield_kind == APF and gap[p] == gap[p]:
+    pairs = model.pairs
+    for p in range(cfg.n_pairs):
+        if model.kind == APF and gap[p] == gap[p]:
             SGAP[p], SR[p] = gap[p], rr[p]
             continue
-        a, b = pairs[p, 0], pairs[p, 1]
-        pbx, pby, cB, sB = _body(b, nq, cx, cy, ux, uy, obs)
-        r, D = _safe_distance(cx[a], cy[a], ux[a], uy[a], sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[b, 0],
-                              sizes[b, 1], eps, delta)
+        a, c = pairs[p, 0], pairs[p, 1]
+        pbx, pby, cB, sB = _body(c, nq, kin, obs)
+        r, D = _safe_distance(cx[a], cy[a], ux[a], uy[a], sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[c, 0],
+                              sizes[c, 1], model.eps, model.delta)
         SGAP[p], SR[p] = D - r, r
-    if shield_kind == APF:
+    if model.kind == APF:
         GAP[:] = SGAP
         RR[:] = SR
     else:
-        GAP[:] = gap[:n_gap]
-        RR[:] = rr[:n_gap]
+        GAP[:] = gap[:cfg.n_gap]
+        RR[:] = rr[:cfg.n_gap]
 
 
 @njit(cache=True)
-def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings, energy_tol,
-            max_dof, n_gap, buf, stack, stats, peak):
-    """One control period with the action held, for one state y (modified in place only when
-    the whole period succeeds). Returns OK, or UNSAFE with y untouched.
+def _period(y, act, growth, model, w, cfg, work, stack, stats, peak):
+    """One control period with the action held, for one state y in env world w (modified in
+    place only when the whole period succeeds). Returns OK, or UNSAFE with y untouched.
 
     scheme RK4: classical RK4 at sim_dt; a step is rejected when a stage or its end state is
     non-finite or has a guarded pair at D - r <= 0, or when |(L_new - L_old) - (supplied_new
@@ -615,21 +759,23 @@ def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, si
     ||tau_avoid|| at the start and at accepted end states. The scratch row's header caches the
     final state's terms (and the damping factor they were built with) for the next period.
     """
-    arm_start = model[0]
+    arm_start = model.arm_start
     nq = arm_start[-1]
     ny = y.shape[0]
-    ws, gap, rr, tau, dd, k1, k2, k3, k4, ys, yn, cur = _carve(buf, nq, max_dof, n_gap)
+    mode, cull, sim_dt, energy_tol = cfg.mode, cfg.cull, cfg.sim_dt, cfg.energy_tol
+    head, tau, dd, k1, k2, k3, k4 = work.head, work.tau, work.dd, work.k1, work.k2, work.k3, work.k4
+    ys, yn, cur = work.ys, work.yn, work.cur
     cur[:] = y
-    implicit = scheme == IMPLICIT
-    valid = buf[0] == 1.0
-    buf[0] = 0.0
+    implicit = cfg.scheme == IMPLICIT
+    valid = head[H_VALID] == 1.0
+    head[H_VALID] = 0.0
     if valid:
-        h_k1, ke, W = buf[1], buf[2], buf[3]
+        h_k1, ke, W = head[H_HDAMP], head[H_KE], head[H_W]
     else:
         h_k1 = sim_dt if implicit else 0.0
-        ke, W, _, _ = _state_terms(cur, model, shield_kind, cull, h_k1, ws, tau, gap, rr)
+        ke, W, _, _ = _state_terms(cur, model, w, cull, h_k1, work)
         stats[3] += 1
-    power, pe = _accel(cur, act, model, mode, ws, dd)
+    power, pe = _accel(cur, act, model, mode, work)
     L = ke + W + pe
     L0 = max(L, 0.0)
     elapsed = 0.0
@@ -637,6 +783,7 @@ def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, si
     k1[nq:2 * nq] = dd
     k1[-1] = power
     _arm_norms(tau, arm_start, peak)
+    substeps = cfg.substeps
     stack[:substeps] = 0
     top = substeps
     ke_n, W_n, gm, act_n, Ln, pw = 0.0, 0.0, math.inf, 0, 0.0, 0.0
@@ -647,8 +794,8 @@ def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, si
         rk4 = not implicit or depth > 0
         need = 0.0 if rk4 else h
         if h_k1 != need:  # the cached derivative was built for another damping factor
-            _state_terms(cur, model, shield_kind, cull, need, ws, tau, gap, rr)
-            _accel(cur, act, model, mode, ws, dd)
+            _state_terms(cur, model, w, cull, need, work)
+            _accel(cur, act, model, mode, work)
             stats[3] += 1
             k1[nq:2 * nq] = dd
             h_k1 = need
@@ -660,8 +807,8 @@ def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, si
             yn[-1] = cur[-1]
             ok = _all_finite(yn)
             if ok:
-                ke_n, W_n, gm, act_n = _state_terms(yn, model, shield_kind, cull, h, ws, tau, gap, rr)
-                pw, pe = _accel(yn, act, model, mode, ws, dd)
+                ke_n, W_n, gm, act_n = _state_terms(yn, model, w, cull, h, work)
+                pw, pe = _accel(yn, act, model, mode, work)
                 stats[3] += 1
                 Ln = ke_n + W_n + pe
                 yn[-1] = cur[-1] + h * pw
@@ -672,8 +819,8 @@ def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, si
                 kprev = k1 if stage == 0 else (k2 if stage == 1 else k3)
                 for t in range(ny):
                     ys[t] = cur[t] + c * h * kprev[t]
-                _, _, gs, _ = _state_terms(ys, model, shield_kind, cull, 0.0, ws, tau, gap, rr)
-                pws, _ = _accel(ys, act, model, mode, ws, dd)
+                _, _, gs, _ = _state_terms(ys, model, w, cull, 0.0, work)
+                pws, _ = _accel(ys, act, model, mode, work)
                 stats[3] += 1
                 kk = k2 if stage == 0 else (k3 if stage == 1 else k4)
                 kk[:nq] = ys[nq:2 * nq]
@@ -687,8 +834,8 @@ def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, si
                     yn[t] = cur[t] + (h / 6.0) * (k1[t] + 2.0 * k2[t] + 2.0 * k3[t] + k4[t])
                 ok = _all_finite(yn)
             if ok:
-                ke_n, W_n, gm, act_n = _state_terms(yn, model, shield_kind, cull, 0.0, ws, tau, gap, rr)
-                pw, pe = _accel(yn, act, model, mode, ws, dd)
+                ke_n, W_n, gm, act_n = _state_terms(yn, model, w, cull, 0.0, work)
+                pw, pe = _accel(yn, act, model, mode, work)
                 stats[3] += 1
                 Ln = ke_n + W_n + pe
                 drift = (Ln - L) - (yn[-1] - cur[-1])
@@ -710,127 +857,125 @@ def _period(y, act, growth, model, shield_kind, mode, cull, scheme, substeps, si
             k1[-1] = pw
             continue
         stats[1] += 1
-        if depth >= max_halvings:
+        if depth >= cfg.max_halvings:
             return UNSAFE
         stack[top] = depth + 1
         stack[top + 1] = depth + 1
         top += 2
     y[:] = cur
     # The last evaluation was the accepted final state's: cache its terms.
-    buf[0], buf[1], buf[2], buf[3], buf[4], buf[5] = 1.0, h_k1, ke_n, W_n, gm, act_n
+    head[H_VALID], head[H_HDAMP], head[H_KE], head[H_W], head[H_GMIN], head[H_ACTIVE] = 1.0, h_k1, ke_n, W_n, gm, act_n
     return OK
 
 
 @njit(cache=True)
-def _period_at(b, Y, ACT, GROWTH, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings,
-               energy_tol, max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR, TAU):
-    STATS[b, 0] = 0.0
-    STATS[b, 1] = 0.0
-    STATS[b, 2] = math.inf
-    STATS[b, 3] = 0.0
-    PEAK[b, :] = 0.0
-    STATUS[b] = _period(Y[b], ACT[b], GROWTH[b], model, shield_kind, mode, cull, scheme, substeps, sim_dt,
-                        max_halvings, energy_tol, max_dof, n_gap, BUF[b], STACK[b], STATS[b], PEAK[b])
-    if STATUS[b] == OK:
-        ws, gap, rr, tau, _, _, _, _, _, _, _, _ = _carve(BUF[b], model[0][-1], max_dof, n_gap)
-        _fill_report(model, shield_kind, n_gap, n_pairs, BUF[b], ws, gap, rr, tau, OUT[b], GAP[b], RR[b], SGAP[b],
-                     SR[b], TAU[b])
+def _period_at(b, model, world, cfg, state):
+    """Env b's control period (``_period``) and, if it succeeded, its report (``_fill_report``)."""
+    stats, peak = state.STATS[b], state.PEAK[b]
+    stats[0], stats[1], stats[2], stats[3] = 0.0, 0.0, math.inf, 0.0
+    peak[:] = 0.0
+    w = _world_row(world, b)
+    work = _carve(state.BUF[b], model.lengths.shape[0], cfg.max_dof, cfg.n_gap)
+    state.STATUS[b] = _period(state.Y[b], state.ACT[b], state.GROWTH[b], model, w, cfg, work, state.STACK[b], stats,
+                              peak)
+    if state.STATUS[b] == OK:
+        _fill_report(b, model, w, cfg, state, work)
 
 
 @njit(cache=True)
-def _step_serial(Y, ACT, GROWTH, mask, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings,
-                 energy_tol, max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR, TAU):
-    for b in range(Y.shape[0]):
+def _step_serial(mask, model, world, cfg, state):
+    for b in range(mask.shape[0]):
         if mask[b]:
-            _period_at(b, Y, ACT, GROWTH, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings,
-                       energy_tol, max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR,
-                       TAU)
+            _period_at(b, model, world, cfg, state)
 
 
 @njit(cache=True, parallel=True)
-def _step_parallel(Y, ACT, GROWTH, mask, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings,
-                   energy_tol, max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR, TAU):
-    for b in prange(Y.shape[0]):
+def _step_parallel(mask, model, world, cfg, state):
+    for b in prange(mask.shape[0]):
         if mask[b]:
-            _period_at(b, Y, ACT, GROWTH, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings,
-                       energy_tol, max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR,
-                       TAU)
+            _period_at(b, model, world, cfg, state)
 
 
-def step_batch(Y, ACT, GROWTH, mask, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings,
-               energy_tol, max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR, TAU):
-    """Advance the masked states of Y (N, 2 nq + 1) in place by one control period each
-    (``_period``) and write each stepped env's report (``_fill_report``: OUT (N, 3) = [KE, W,
-    active], GAP, RR (N, n_gap), SGAP, SR (N, n_pairs), TAU (N, nq)). BUF (N, scratch_size),
-    STACK (N, substeps + max_halvings + 2) int64: scratch; STATS (N, 4) [accepted, rejected,
-    min gap, evaluations], PEAK (N, n_arms), STATUS (N,) int64: outputs. Over threads for
-    large batches."""
-    fn = _step_parallel if int(np.count_nonzero(mask)) >= PARALLEL_MIN_BATCH else _step_serial
-    fn(Y, ACT, GROWTH, mask, model, shield_kind, mode, cull, scheme, substeps, sim_dt, max_halvings, energy_tol,
-       max_dof, n_gap, n_pairs, BUF, STACK, STATS, PEAK, STATUS, OUT, GAP, RR, SGAP, SR, TAU)
+def _threads(mask) -> bool:
+    return int(np.count_nonzero(mask)) >= PARALLEL_MIN_BATCH
+
+
+def step_batch(mask, model, world, cfg, state):
+    """Advance the masked envs' states (state.Y, in place) by one control period each with
+    state.ACT held (``_period``) and write each stepped env's report (``_fill_report``: OUT,
+    GAP, RR, SGAP, SR, TAU); STATS, PEAK, STATUS per env. Over threads for large batches."""
+    (_step_parallel if _threads(mask) else _step_serial)(mask, model, world, cfg, state)
 
 
 @njit(cache=True)
-def _reset_at(b, Y, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU):
-    ws, gap, rr, tau, _, _, _, _, _, _, _, _ = _carve(BUF[b], model[0][-1], max_dof, n_gap)
-    buf = BUF[b]
-    ke, W, gm, active = _state_terms(Y[b], model, shield_kind, True, hdamp, ws, tau, gap, rr)
-    buf[0], buf[1], buf[2], buf[3], buf[4], buf[5] = 1.0, hdamp, ke, W, gm, active
-    _fill_report(model, shield_kind, n_gap, n_pairs, buf, ws, gap, rr, tau, OUT[b], GAP[b], RR[b], SGAP[b], SR[b],
-                 TAU[b])
+def _reset_at(b, model, world, cfg, state):
+    w = _world_row(world, b)
+    work = _carve(state.BUF[b], model.lengths.shape[0], cfg.max_dof, cfg.n_gap)
+    ke, W, gm, active = _state_terms(state.Y[b], model, w, True, cfg.hdamp, work)
+    head = work.head
+    head[H_VALID], head[H_HDAMP], head[H_KE], head[H_W], head[H_GMIN], head[H_ACTIVE] = 1.0, cfg.hdamp, ke, W, gm, active
+    _fill_report(b, model, w, cfg, state, work)
 
 
 @njit(cache=True)
-def _report_serial(Y, mask, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU):
-    for b in range(Y.shape[0]):
+def _report_serial(mask, model, world, cfg, state):
+    for b in range(mask.shape[0]):
         if mask[b]:
-            _reset_at(b, Y, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU)
+            _reset_at(b, model, world, cfg, state)
 
 
 @njit(cache=True, parallel=True)
-def _report_parallel(Y, mask, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU):
-    for b in prange(Y.shape[0]):
+def _report_parallel(mask, model, world, cfg, state):
+    for b in prange(mask.shape[0]):
         if mask[b]:
-            _reset_at(b, Y, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU)
+            _reset_at(b, model, world, cfg, state)
 
 
-def report_batch(Y, mask, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU):
-    """Evaluate the masked states of Y afresh (after a reset): the scratch cache (with the
-    factor of M + hdamp B) and the report arrays of ``step_batch``."""
-    fn = _report_parallel if int(np.count_nonzero(mask)) >= PARALLEL_MIN_BATCH else _report_serial
-    fn(Y, mask, model, shield_kind, hdamp, max_dof, n_gap, n_pairs, BUF, OUT, GAP, RR, SGAP, SR, TAU)
+def report_batch(mask, model, world, cfg, state):
+    """Evaluate the masked envs' states afresh (after a reset or a new world): the scratch
+    cache (with the factor of M + cfg.hdamp B) and the report arrays of ``step_batch``."""
+    (_report_parallel if _threads(mask) else _report_serial)(mask, model, world, cfg, state)
+
+
+class EvalOut(NamedTuple):
+    """What ``eval_batch`` writes, N leading: DDQ, TAU (N, nq); GAP, RR (N, n_gap); OUT (N, 6)
+    = [L, power, min gap, KE, W, active]."""
+
+    DDQ: np.ndarray
+    TAU: np.ndarray
+    GAP: np.ndarray
+    RR: np.ndarray
+    OUT: np.ndarray
 
 
 @njit(cache=True)
-def eval_batch(Y, ACT, model, shield_kind, mode, cull, hdamp, max_dof, n_gap, BUF, DDQ, TAU, GAP, RR, OUT):
-    """``_eval`` at every state of Y: DDQ, TAU (N, nq), GAP, RR (N, n_gap), OUT (N, 6) =
-    [L, power, min gap, KE, W, active]. For the tests (kernel against the numpy reference)."""
-    nq = model[0][-1]
+def eval_batch(model, world, cfg, Y, ACT, BUF, ev):
+    """``_eval`` at every state of Y (env b in world b) with cfg.mode, cfg.cull, cfg.hdamp into
+    ev (an ``EvalOut``). For the tests and benchmarks (the kernel against the numpy reference)."""
+    nq = model.lengths.shape[0]
     for b in range(Y.shape[0]):
-        ws = _carve(BUF[b], nq, max_dof, n_gap)[0]
-        L, pw, gm, ke, W, active = _eval(Y[b], ACT[b], model, shield_kind, mode, cull, hdamp, ws, DDQ[b], TAU[b],
-                                         GAP[b], RR[b])
-        OUT[b, 0], OUT[b, 1], OUT[b, 2], OUT[b, 3], OUT[b, 4], OUT[b, 5] = L, pw, gm, ke, W, active
+        work = _carve(BUF[b], nq, cfg.max_dof, cfg.n_gap)
+        L, pw, gm, ke, W, active = _eval(Y[b], ACT[b], model, _world_row(world, b), cfg.mode, cfg.cull, cfg.hdamp,
+                                         work)
+        ev.DDQ[b, :] = work.dd
+        ev.TAU[b, :] = work.tau
+        ev.GAP[b, :cfg.n_gap] = work.gap[:cfg.n_gap]
+        ev.RR[b, :cfg.n_gap] = work.rr[:cfg.n_gap]
+        out = ev.OUT[b]
+        out[0], out[1], out[2], out[3], out[4], out[5] = L, pw, gm, ke, W, active
 
 
-def pack(scene: Scene, shield, A, B) -> tuple:
-    """The kernel's model of a scene: (model tuple, shield kind, number of shield terms, number
+def pack(scene: Scene, shield, A, B) -> tuple[Model, int, int]:
+    """The kernel's model of a scene under a shield: (``Model``, number of shield terms, number
     of scene pairs). shield: an ``APFShield``, a ``SphereShield`` or None; A, B: (nq,) gains
     (zeros in torque mode)."""
     f8 = np.float64
     nq = scene.nq
     arm_start = np.cumsum((0,) + scene.dofs).astype(np.int64)
-    bases = np.asarray([arm.base for arm in scene.arms], dtype=f8)
     lengths = np.asarray([l for arm in scene.arms for l in arm.lengths], dtype=f8)
-    masses = np.asarray([m for arm in scene.arms for m in arm.masses], dtype=f8)
-    inertias = np.asarray([i for arm in scene.arms for i in arm.inertias], dtype=f8)
-    sizes = scene.body_sizes().astype(f8)
-    obs = np.asarray([(o.center[0], o.center[1], math.cos(o.angle), math.sin(o.angle), o.length, o.width)
-                      for o in scene.obstacles], dtype=f8).reshape(-1, 6)
     pairs = scene.pairs().astype(np.int64)
-    bound = safe_distance_bound(sizes[pairs[:, 0]], sizes[pairs[:, 1]], eps=scene.eps, delta=scene.delta)
     i2, e2, e1 = np.zeros((0, 2), np.int64), np.zeros(0, f8), np.zeros(0, np.int64)
-    s_link, s_off, s_rad, lp, lp_start, lp_reach, ss, so, so_reach = e1, e2, e2, i2, np.zeros(1, np.int64), e2, i2, i2, e2
+    s_link, s_off, s_rad, lp, lp_start, lp_reach, ss, so = e1, e2, e2, i2, np.zeros(1, np.int64), e2, i2, i2
     if isinstance(shield, SphereShield):
         kind = SPHERES
         s_link = shield.sphere_link.astype(np.int64)
@@ -845,8 +990,6 @@ def pack(scene: Scene, shield, A, B) -> tuple:
         lp_reach = np.asarray([reach[a] + reach[b] for a, b in link_pairs], dtype=f8)
         ss = np.column_stack((shield._ssa, shield._ssb)).astype(np.int64).reshape(-1, 2)
         so = np.column_stack((shield._sos, shield._soo)).astype(np.int64).reshape(-1, 2)
-        half_diag = 0.5 * np.hypot(obs[:, 4], obs[:, 5])
-        so_reach = (s_rad[so[:, 0]] + half_diag[so[:, 1]]).astype(f8)
         n_gap = len(ss) + len(so)
     elif isinstance(shield, APFShield):
         kind, n_gap = APF, len(pairs)
@@ -854,10 +997,38 @@ def pack(scene: Scene, shield, A, B) -> tuple:
         kind, n_gap = NO_SHIELD, 0
     else:
         raise ValueError(f"the compiled kernel knows APFShield, SphereShield and None, got {type(shield).__name__}")
-    model = (arm_start, bases, lengths, sizes, masses, inertias, np.asarray(A, f8), np.asarray(B, f8), obs, pairs,
-             np.asarray(bound, f8), s_link, s_off, s_rad, lp, lp_start, lp_reach, ss, so, so_reach,
-             float(scene.rho), float(scene.eps), float(scene.delta))
-    return model, kind, n_gap, len(pairs)
+    model = Model(arm_start, lengths, np.asarray(A, f8), np.asarray(B, f8), pairs, s_link, s_off, s_rad, lp, lp_start,
+                  lp_reach, ss, so, kind, float(scene.rho), float(scene.eps), float(scene.delta))
+    return model, n_gap, len(pairs)
+
+
+def _world_fields(scene: Scene, model: Model) -> tuple:
+    """One env's ``World`` fields (no leading axis) from a scene of the model's topology."""
+    f8 = np.float64
+    bases = np.asarray([arm.base for arm in scene.arms], dtype=f8).reshape(-1, 2)
+    obs = np.asarray([(o.center[0], o.center[1], math.cos(o.angle), math.sin(o.angle), o.length, o.width)
+                      for o in scene.obstacles], dtype=f8).reshape(-1, 6)
+    sizes = scene.body_sizes().astype(f8)
+    masses = np.asarray([m for arm in scene.arms for m in arm.masses], dtype=f8)
+    inertias = np.asarray([i for arm in scene.arms for i in arm.inertias], dtype=f8)
+    pairs = model.pairs
+    bound = np.asarray(safe_distance_bound(sizes[pairs[:, 0]], sizes[pairs[:, 1]], eps=model.eps, delta=model.delta),
+                       dtype=f8).reshape(len(pairs))
+    half_diag = 0.5 * np.hypot(obs[:, 4], obs[:, 5])
+    so_reach = (model.s_rad[model.so[:, 0]] + half_diag[model.so[:, 1]]).astype(f8)
+    return bases, obs, sizes, masses, inertias, bound, so_reach
+
+
+def world_of(scene: Scene, model: Model, num_envs: int) -> World:
+    """The ``World`` of N envs that all hold ``scene``'s world."""
+    return World(*(np.ascontiguousarray(np.broadcast_to(f, (num_envs,) + f.shape)) for f in _world_fields(scene, model)))
+
+
+def set_world(world: World, b: int, scene: Scene, model: Model) -> None:
+    """Rewrite env b's rows of ``world`` from ``scene`` (same arms' joint counts and lengths,
+    same obstacle count: what ``model`` was packed from; the caller checks)."""
+    for field, value in zip(world, _world_fields(scene, model)):
+        field[b] = value
 
 
 # -- the exact audit and the per-arm report of the envs -------------------------------------
@@ -921,21 +1092,25 @@ REPORT_COLUMNS = ("error", "speed", "clearance", "exact", "floor", "holds", "shi
 
 
 @njit(cache=True)
-def _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho, OUT, IDX):
+def _arm_report(b, model, world, audit, data):
     """One env's per-arm audit into OUT (n_arms, 8), columns ``REPORT_COLUMNS``: error
     ||q - goal||, speed ||dq||, clearance (min D - r over the arm's terms), exact (min exact
     distance over the arm's audited pairs, ``rect_distance``), floor (the certified floor,
     min over its terms, DESIGN.md 3), holds (1/0: every term at or above its floor),
     shield_torque ||tau_avoid||, mount (exact distance of its first link, joint housing
     excluded, to its mount: the one audited pair no shield guards); IDX (n_arms,) the arm's
-    closest term (-1: none). Empty minima are inf. audit: an ``Audit``."""
-    arm_start, bases, lengths, sizes, obs = model[0], model[1], model[2], model[3], model[8]
+    closest term (-1: none). Empty minima are inf. audit: an ``Audit``; data: an
+    ``AuditData`` (OUT, IDX: env b's rows written)."""
+    arm_start, lengths = model.arm_start, model.lengths
+    bases, sizes, obs = world.bases[b], world.sizes[b], world.obs[b]
     pairs, trim, pair_arms, n_guarded = audit.pairs, audit.trim, audit.arms, audit.n_guarded
+    term_arms, exact_on, shielded, rho = audit.term_arms, audit.exact_on, audit.shielded, audit.rho
+    GOAL, TAU = data.GOAL, data.TAU
     nq = lengths.shape[0]
     n_arms = arm_start.shape[0] - 1
-    y = Y[b]
-    out = OUT[b]
-    idx = IDX[b]
+    y = data.Y[b]
+    out = data.OUT[b]
+    idx = data.IDX[b]
     for i in range(n_arms):
         e2, v2, t2 = 0.0, 0.0, 0.0
         for j in range(arm_start[i], arm_start[i + 1]):
@@ -947,8 +1122,8 @@ def _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_o
         out[i, CLEARANCE], out[i, EXACT], out[i, FLOOR], out[i, HOLDS] = math.inf, math.inf, math.inf, 1.0
         out[i, MOUNT] = math.inf
         idx[i] = -1
-    gap, rr = GAP[b], RR[b]
-    root = math.sqrt(VBAR[b])
+    gap, rr = data.GAP[b], data.RR[b]
+    root = math.sqrt(data.VBAR[b])
     for t in range(term_arms.shape[0]):
         g = gap[t]
         if shielded:
@@ -965,9 +1140,9 @@ def _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_o
                 if g < floor:
                     out[i, HOLDS] = 0.0
     if exact_on:
-        ox, oy, cx, cy, ph, cs, sn = (np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq),
-                                      np.empty(nq), np.empty(nq))
-        _kinematics(y[:nq], arm_start, bases, lengths, ox, oy, cx, cy, ph, cs, sn)
+        kin = _new_kin(nq)
+        _kinematics(y[:nq], model, bases, kin)
+        cx, cy, cs, sn = kin.cx, kin.cy, kin.ux, kin.uy
         ca, cb = np.empty((4, 2)), np.empty((4, 2))
         # Branch and bound, exact: a pair's distance lies in [D - half diagonals, D] (D: centre
         # distance; each centre is inside its rectangle), so an arm's minimum is at most its
@@ -1012,46 +1187,66 @@ def _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_o
 
 
 @njit(cache=True)
-def _arm_report_serial(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho, OUT,
-                       IDX):
-    for b in range(Y.shape[0]):
+def _arm_report_serial(mask, model, world, audit, data):
+    for b in range(mask.shape[0]):
         if mask[b]:
-            _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho, OUT, IDX)
+            _arm_report(b, model, world, audit, data)
 
 
 @njit(cache=True, parallel=True)
-def _arm_report_parallel(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho,
-                         OUT, IDX):
-    for b in prange(Y.shape[0]):
+def _arm_report_parallel(mask, model, world, audit, data):
+    for b in prange(mask.shape[0]):
         if mask[b]:
-            _arm_report(b, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho, OUT, IDX)
+            _arm_report(b, model, world, audit, data)
 
 
 class Audit(NamedTuple):
-    """The pairs the exact audit covers (``Scene.audit_pairs``): pairs (P, 2) int64 body
-    indices; trim (P,) [m] cut from body a at its joint end; arms (P, 2) int64, the arm of
-    each side (-1: an obstacle); n_guarded: pairs[:n_guarded] are ``Scene.pairs()``, the
-    rest the mount pairs."""
+    """What the per-arm audit covers (``audit_of``): pairs (P, 2) int64 body indices of every
+    pair that can meet (``Scene.audit_pairs``); trim (P,) [m] cut from body a at its joint end;
+    arms (P, 2) int64, the arm of each side (-1: an obstacle); n_guarded: pairs[:n_guarded]
+    are ``Scene.pairs()``, the rest the mount pairs; term_arms (n_terms, 2) int64, the arm of
+    each side of every term of the acting shield (the scene pairs without one); exact_on: run
+    the exact audit; shielded: a shield acts (the certified floor is computed); rho [m]."""
 
     pairs: np.ndarray
     trim: np.ndarray
     arms: np.ndarray
     n_guarded: int
+    term_arms: np.ndarray
+    exact_on: bool
+    shielded: bool
+    rho: float
 
 
-def audit_of(scene: Scene) -> Audit:
-    """The ``Audit`` of a scene: every pair that can physically meet."""
+class AuditData(NamedTuple):
+    """The per-arm audit's inputs and outputs, N leading: Y (N, 2 nq + 1); GOAL (N, nq); GAP,
+    RR (N, n_terms) the terms' D - r and r; TAU (N, nq) tau_avoid; VBAR (N,) the energy bound;
+    OUT (N, n_arms, len(REPORT_COLUMNS)); IDX (N, n_arms) int64."""
+
+    Y: np.ndarray
+    GOAL: np.ndarray
+    GAP: np.ndarray
+    RR: np.ndarray
+    TAU: np.ndarray
+    VBAR: np.ndarray
+    OUT: np.ndarray
+    IDX: np.ndarray
+
+
+def audit_of(scene: Scene, term_bodies=None, exact_on: bool = True, shielded: bool = True) -> Audit:
+    """The ``Audit`` of a scene: every pair that can physically meet. term_bodies (n_terms, 2):
+    the bodies of each of the acting shield's terms (default: the scene pairs)."""
     pairs, trim = scene.audit_pairs()
     owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
+    terms = scene.pairs() if term_bodies is None else np.asarray(term_bodies)
     return Audit(pairs.astype(np.int64), trim.astype(np.float64), owner[pairs].astype(np.int64).reshape(-1, 2),
-                 len(scene.pairs()))
+                 len(scene.pairs()), owner[terms].astype(np.int64).reshape(-1, 2), bool(exact_on), bool(shielded),
+                 float(scene.rho))
 
 
-def arm_report(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho, OUT, IDX):
-    """``_arm_report`` for the masked envs: OUT (N, n_arms, 8), IDX (N, n_arms) int64. term_arms
-    (n_terms, 2): the arm of each side of every term (-1: an obstacle); audit: ``audit_of``."""
-    fn = _arm_report_parallel if int(np.count_nonzero(mask)) >= PARALLEL_MIN_BATCH else _arm_report_serial
-    fn(mask, Y, GOAL, model, GAP, RR, TAU, VBAR, term_arms, audit, exact_on, shielded, rho, OUT, IDX)
+def arm_report(mask, model, world, audit, data):
+    """``_arm_report`` for the masked envs (into data.OUT, data.IDX)."""
+    (_arm_report_parallel if _threads(mask) else _arm_report_serial)(mask, model, world, audit, data)
 
 
 @njit(cache=True)
@@ -1068,21 +1263,26 @@ def pair_distance_batch(C, ANG, sizes, pairs, OUT):
 
 
 @njit(cache=True)
-def _observe(b, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max, OBS, STATE):
+def _observe(b, model, world, index, data):
     """Env b's per-arm observations (concatenated along OBS[b]) and global state
     (``ArmsTask.observation_layout``): per arm sin q, cos q, clip(dq), sin goal, cos goal,
     clip(q - goal); then (arm obs only) the pose (x, y relative to the arm's base, sin phi,
     cos phi) of every body the arm can meet and the clearance clip((D - r) / rho) of its
-    scene pairs; the state ends with every scene pair's clearance."""
-    arm_start, bases, lengths, obs = model[0], model[1], model[2], model[8]
-    rho = model[20]
+    scene pairs; the state ends with every scene pair's clearance. index: an ``ObsIndex``;
+    data: an ``ObsData`` (OBS, STATE: env b's rows written)."""
+    arm_start, lengths, rho = model.arm_start, model.lengths, model.rho
+    bases, obs = world.bases[b], world.obs[b]
+    others_ptr, others_idx, opairs_ptr, opairs_idx = index.others_ptr, index.others_idx, index.opairs_ptr, \
+        index.opairs_idx
+    dq_max, err_max = index.dq_max, index.err_max
+    GOAL, SGAP = data.GOAL, data.SGAP
     nq = lengths.shape[0]
     n_arms = arm_start.shape[0] - 1
-    y = Y[b]
-    ox, oy, cx, cy, ph, ux, uy = (np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq),
-                                  np.empty(nq), np.empty(nq))
-    _kinematics(y[:nq], arm_start, bases, lengths, ox, oy, cx, cy, ph, ux, uy)
-    o, st = OBS[b], STATE[b]
+    y = data.Y[b]
+    kin = _new_kin(nq)
+    _kinematics(y[:nq], model, bases, kin)
+    cx, cy, ph = kin.cx, kin.cy, kin.phi
+    o, st = data.OBS[b], data.STATE[b]
     k, ks = 0, 0
     for i in range(n_arms):
         lo, hi = arm_start[i], arm_start[i + 1]
@@ -1122,27 +1322,43 @@ def _observe(b, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs
 
 
 @njit(cache=True, parallel=True)
-def _observe_parallel(mask, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max,
-                      OBS, STATE):
-    for b in prange(Y.shape[0]):
+def _observe_parallel(mask, model, world, index, data):
+    for b in prange(mask.shape[0]):
         if mask[b]:
-            _observe(b, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max, OBS,
-                     STATE)
+            _observe(b, model, world, index, data)
 
 
 @njit(cache=True)
-def _observe_serial(mask, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max,
-                    OBS, STATE):
-    for b in range(Y.shape[0]):
+def _observe_serial(mask, model, world, index, data):
+    for b in range(mask.shape[0]):
         if mask[b]:
-            _observe(b, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max, OBS,
-                     STATE)
+            _observe(b, model, world, index, data)
 
 
-def observe_batch(mask, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max, OBS,
-                  STATE):
-    """``_observe`` for the masked envs into OBS (N, sum of the arms' obs sizes) and STATE
-    (N, state size), float32. others_*, opairs_*: per arm (CSR) the bodies it observes and
-    its scene pairs."""
-    fn = _observe_parallel if int(np.count_nonzero(mask)) >= PARALLEL_MIN_BATCH else _observe_serial
-    fn(mask, Y, GOAL, SGAP, model, others_ptr, others_idx, opairs_ptr, opairs_idx, dq_max, err_max, OBS, STATE)
+class ObsIndex(NamedTuple):
+    """What each arm observes (CSR over arms): others_ptr (n_arms + 1,), others_idx: the bodies
+    whose pose it sees; opairs_ptr (n_arms + 1,), opairs_idx: its scene pairs; dq_max, err_max:
+    the clips of its velocities [rad/s] and errors [rad]."""
+
+    others_ptr: np.ndarray
+    others_idx: np.ndarray
+    opairs_ptr: np.ndarray
+    opairs_idx: np.ndarray
+    dq_max: float
+    err_max: float
+
+
+class ObsData(NamedTuple):
+    """Observation inputs and outputs, N leading: Y, GOAL (N, nq), SGAP (N, P); OBS (N, sum of
+    the arms' observation sizes), STATE (N, state size) float32."""
+
+    Y: np.ndarray
+    GOAL: np.ndarray
+    SGAP: np.ndarray
+    OBS: np.ndarray
+    STATE: np.ndarray
+
+
+def observe_batch(mask, model, world, index, data):
+    """``_observe`` for the masked envs (into data.OBS, data.STATE)."""
+    (_observe_parallel if _threads(mask) else _observe_serial)(mask, model, world, index, data)

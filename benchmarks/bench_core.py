@@ -49,10 +49,12 @@ def kernel_eval(scene, shield, q, cull, n=512):
     act = np.tile(scene.flat(scene.goals), (n, 1))
     g = max(vec.n_terms, 1)
     buf = np.zeros((n, kernel.scratch_size(nq, vec._max_dof, vec.n_terms)))
-    out = [np.zeros((n, nq)), np.zeros((n, nq)), np.zeros((n, g)), np.zeros((n, g)), np.zeros((n, 6))]
+    ev = kernel.EvalOut(np.zeros((n, nq)), np.zeros((n, nq)), np.zeros((n, g)), np.zeros((n, g)), np.zeros((n, 6)))
+    world = kernel.world_of(scene, vec._model, n)
+    cfg = vec._cfg._replace(cull=cull, hdamp=0.0)
 
     def call():
-        kernel.eval_batch(Y, act, vec._model, vec._kind, vec._mode, cull, 0.0, vec._max_dof, vec.n_terms, buf, *out)
+        kernel.eval_batch(vec._model, world, cfg, Y, act, buf, ev)
 
     call()
     return best_of(call, repeat=5, number=20) / n

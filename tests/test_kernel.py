@@ -49,8 +49,9 @@ def kernel_eval(vec, Y, act, cull, hdamp=0.0):
     buf = np.zeros((N, kernel.scratch_size(nq, vec._max_dof, vec.n_terms)))
     out = dict(DDQ=np.zeros((N, nq)), TAU=np.zeros((N, nq)), GAP=np.zeros((N, g)), RR=np.zeros((N, g)),
                OUT=np.zeros((N, 6)))
-    kernel.eval_batch(Y, act, vec._model, vec._kind, vec._mode, cull, hdamp, vec._max_dof, vec.n_terms, buf,
-                      out["DDQ"], out["TAU"], out["GAP"], out["RR"], out["OUT"])
+    world = kernel.world_of(vec.scene, vec._model, N)  # every state in the scene's own world
+    cfg = vec._cfg._replace(cull=cull, hdamp=hdamp)
+    kernel.eval_batch(vec._model, world, cfg, Y, act, buf, kernel.EvalOut(**out))
     return out
 
 
@@ -139,7 +140,7 @@ def test_safe_distance_bound_covers_every_culled_pair():
     q = rng.uniform(-math.pi, math.pi, size=(20000, scene.nq))
     r = shield.clearance(shield.kinematics(q))[1]
     vec = VecSimulator(scene, "apf")
-    bound = vec._model[10]
+    bound = vec._world.bound[0]
     assert np.all(r <= bound)
 
 
@@ -246,9 +247,9 @@ def test_arm_report_equals_numpy(shield_name):
     gap, r = (vec.gap, vec.r) if vec.shield is not None else (vec.scene_gap, vec.scene_r)
     out = np.zeros((N, 3, len(kernel.REPORT_COLUMNS)))
     idx = np.zeros((N, 3), dtype=np.int64)
-    kernel.arm_report(np.ones(N, dtype=bool), vec._y, goal, vec._model, gap, r, vec.shield_torque, V_bar,
-                      owner[terms].astype(np.int64), kernel.audit_of(scene), True,
-                      vec.shield is not None, scene.rho, out, idx)
+    audit_spec = kernel.audit_of(scene, terms, exact_on=True, shielded=vec.shield is not None)
+    kernel.arm_report(np.ones(N, dtype=bool), vec._model, vec._world, audit_spec,
+                      kernel.AuditData(vec._y, goal, gap, r, vec.shield_torque, V_bar, out, idx))
     # the exact audit covers every pair that can meet: the guarded ones, then each first link
     # with its mount, its joint housing trimmed (Scene.audit_pairs)
     audit_pairs, trim = scene.audit_pairs()

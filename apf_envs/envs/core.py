@@ -185,11 +185,9 @@ class ArmsTask:
         self._term_names = shield.pair_name if shield is not None else scene.pair_name
         # names of the terms, indexable by the kernel's closest-term index (-1: the last, "")
         self._names = np.array([self._term_names(k) for k in range(len(terms))] + [""], dtype=object)
-        # the arm of each side of every term and scene pair (-1: an obstacle), for kernel.arm_report
-        self._term_arms = owner[terms].astype(np.int64).reshape(-1, 2)
-        # every pair that can physically meet (the guarded ones and each first link with its
-        # mount), for the exact audit of kernel.arm_report
-        self._audit_pairs = kernel.audit_of(scene)
+        # what kernel.arm_report covers: the acting shield's terms, and every pair that can
+        # physically meet (the guarded ones and each first link with its mount)
+        self._audit_pairs = kernel.audit_of(scene, terms, config.exact_audit, shield is not None)
         # Bodies each arm can meet: the other side of its pairs, its own links excluded.
         self._others = []
         for i in range(self.n_arms):
@@ -204,10 +202,10 @@ class ArmsTask:
         sizes = [self.observation_spaces[a].shape[0] for a in self.agents]
         self._obs_ptr = np.cumsum([0] + sizes)
         pair_lists = [np.flatnonzero(m) for m in self._pair_mask]
-        self._obs_index = (np.cumsum([0] + [len(o) for o in self._others]).astype(np.int64),
-                           np.concatenate(self._others).astype(np.int64),
-                           np.cumsum([0] + [len(p) for p in pair_lists]).astype(np.int64),
-                           np.concatenate(pair_lists).astype(np.int64))
+        self._obs_index = kernel.ObsIndex(np.cumsum([0] + [len(o) for o in self._others]).astype(np.int64),
+                                          np.concatenate(self._others).astype(np.int64),
+                                          np.cumsum([0] + [len(p) for p in pair_lists]).astype(np.int64),
+                                          np.concatenate(pair_lists).astype(np.int64), DQ_OBS_MAX, ERR_OBS_MAX)
         self.task.check(self)  # the paper task: refuse an unsafe start or goal
         self.goal = np.zeros((N, scene.nq))
         self.done = np.ones((N, self.n_arms), dtype=bool)
@@ -432,8 +430,9 @@ class ArmsTask:
             N = self.num_envs
             obs, state = np.empty((N, self._obs_ptr[-1]), np.float32), np.empty((N, self.state_space.shape[0]),
                                                                                  np.float32)
-            kernel.observe_batch(np.ones(N, dtype=bool), self.sim._y, self.goal, self.sim.scene_gap, self.sim._model,
-                                 *self._obs_index, DQ_OBS_MAX, ERR_OBS_MAX, obs, state)
+            sim = self.sim
+            kernel.observe_batch(np.ones(N, dtype=bool), sim._model, sim._world, self._obs_index,
+                                 kernel.ObsData(sim._y, self.goal, sim.scene_gap, obs, state))
             self._feat = obs, state
         return self._feat
 
@@ -454,9 +453,9 @@ class ArmsTask:
         K = kernel
         out = np.full((N, self.n_arms, len(K.REPORT_COLUMNS)), np.nan)
         closest = np.full((N, self.n_arms), -1, dtype=np.int64)
-        K.arm_report(mask, sim._y, self.goal, sim._model, sim.gap if shielded else sim.scene_gap,
-                     sim.r if shielded else sim.scene_r, sim.shield_torque, self.V_bar, self._term_arms,
-                     self._audit_pairs, c.exact_audit, shielded, self.scene.rho, out, closest)
+        data = K.AuditData(sim._y, self.goal, sim.gap if shielded else sim.scene_gap, sim.r if shielded else sim.scene_r,
+                           sim.shield_torque, self.V_bar, out, closest)
+        K.arm_report(mask, sim._model, sim._world, self._audit_pairs, data)
         error, speed = out[..., K.ERROR], out[..., K.SPEED]
         info = {"error": error, "success": np.asarray(self.task.success(self, error, speed), bool),
                 "clearance": out[..., K.CLEARANCE], "closest_term": closest}
