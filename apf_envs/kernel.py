@@ -1021,7 +1021,7 @@ def _world_fields(scene: Scene, model: Model) -> tuple:
 
 def world_of(scene: Scene, model: Model, num_envs: int) -> World:
     """The ``World`` of N envs that all hold ``scene``'s world."""
-    return World(*(np.ascontiguousarray(np.broadcast_to(f, (num_envs,) + f.shape)) for f in _world_fields(scene, model)))
+    return World(*(np.broadcast_to(f, (num_envs,) + f.shape).copy() for f in _world_fields(scene, model)))
 
 
 def set_world(world: World, b: int, scene: Scene, model: Model) -> None:

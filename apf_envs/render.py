@@ -161,16 +161,21 @@ class Renderer:
     def _pix(self, xy) -> list:
         return np.rint(self.world_to_pixel(xy)).astype(int).tolist()
 
-    def frame(self, q, goals=None, overlay: Overlay | None = None, caption: str | None = None):
+    def frame(self, q, goals=None, overlay: Overlay | None = None, caption: str | None = None,
+              world: Scene | None = None):
         """Draw flat q (nq,) [rad]; goals (nq,) [rad] outlined in red; overlay; caption text.
+        world: the env's own world (a scene of the same arms, with its bases, obstacles and
+        masses: ``randomize``); default the renderer's scene. The view stays the scene's.
 
         Returns an (height, width, 3) uint8 array in "rgb_array" mode, None in "human"."""
-        pg, surf, scene = self._pg, self._surface, self.scene
+        pg, surf, scene = self._pg, self._surface, self.scene if world is None else world
         q = _check_q(scene, q, "q")
         surf.fill(BACKGROUND_COLOUR)
         for poly in self._decorations:
             pg.draw.polygon(surf, DECORATION_COLOUR, poly)
-        for poly in self._obstacles:
+        obstacles = self._obstacles if world is None else [
+            self._pix(rectangle_corners(np.asarray(o.center), o.angle, (o.length, o.width))) for o in world.obstacles]
+        for poly in obstacles:
             pg.draw.polygon(surf, OBSTACLE_COLOUR, poly)
         n_links = scene.n_links
         owner = scene.link_owner()

@@ -62,12 +62,14 @@ class _ArmsEnvMixin:
             self._renderer = Renderer(self.scene, render_mode=self.render_mode, width=c.render_width,
                                       height=c.render_height, fps=self.metadata["render_fps"])
         q, goal, gap, exact = self._task.render_inputs()
+        world = self._task.world_scene()
         overlay = None
         if self._config.render_overlay and len(gap):
             from ..render import nearest_overlay
 
-            overlay = nearest_overlay(self.scene, q, gap, exact)
-        return self._renderer.frame(q, goals=goal, overlay=overlay, caption=f"t = {self._task.sim.t[0]:.2f} s")
+            overlay = nearest_overlay(world, q, gap, exact)
+        return self._renderer.frame(q, goals=goal, overlay=overlay, caption=f"t = {self._task.sim.t[0]:.2f} s",
+                                    world=world)
 
     def close(self):
         if self._renderer is not None:

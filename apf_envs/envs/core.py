@@ -20,7 +20,8 @@ from .. import kernel
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator
 from ..safety import pair_distance
 from ..scene import Scene, arms8x6_scene, paper_scene
-from ..shield import APFShield
+from ..shield import APFShield, make_shield
+from ..worlds import world_ranges
 from ..tasks import REWARD_TERMS, TASKS, make_task
 
 __all__ = ["DQ_OBS_MAX", "ERR_OBS_MAX", "EnvConfig", "ArmsTask", "INFO_COMBINE", "make_config"]
@@ -79,6 +80,7 @@ class EnvConfig:
     render_overlay: bool = True
     render_width: int = 720
     render_height: int = 480
+    randomize: object = None
 
     def __post_init__(self):
         def choice(name, options):
@@ -123,6 +125,10 @@ class EnvConfig:
         for name in ("exact_audit", "render_overlay"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        object.__setattr__(self, "randomize", world_ranges(self.randomize))  # a dict becomes WorldRanges
+        if self.randomize is not None and self.task == "paper":
+            raise ValueError("randomize draws a new world per episode: it applies to tasks that draw their starts "
+                             "(task='random' or 'crossing'), not to task='paper' (the scene's fixed start)")
 
 
 def make_config(**kwargs) -> EnvConfig:
@@ -174,6 +180,9 @@ class ArmsTask:
         self._slices = scene.arm_slices
         self._arm_starts = np.asarray([sl.start for sl in self._slices])
         self._audit = APFShield(scene)  # eq. (10) of the scene pairs (sampling, names), whatever shield acts
+        # per env: (its world's scene, its eq. (10) audit, the acting shield's numpy form), for
+        # sampling starts and the exact audit in that env's own world
+        self._worlds = [(scene, self._audit, self.sim.shield)] * self.num_envs
         pairs = scene.pairs()
         owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
         self._pairs = pairs
@@ -220,7 +229,8 @@ class ArmsTask:
         base = np.asarray(self.scene.arms[i].base)
         reach = [np.linalg.norm(np.asarray(a.base) - base) + sum(a.lengths) for a in self.scene.arms]
         far = [np.linalg.norm(np.asarray(o.center) - base) for o in self.scene.obstacles]
-        return float(max(reach + far)) + 1.0
+        shift = self.config.randomize.centre_shift() if self.config.randomize is not None else 0.0
+        return float(max(reach + far)) + 1.0 + shift
 
     def _own_bounds(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         high = np.concatenate([np.ones(2 * n), np.full(n, DQ_OBS_MAX), np.ones(2 * n), np.full(n, ERR_OBS_MAX)])
@@ -253,22 +263,37 @@ class ArmsTask:
         return blocks
 
     # -- reset ----------------------------------------------------------------
-    def _exact(self, q, pairs, trim=None) -> np.ndarray:
-        """Exact signed rectangle distance of body pairs at configurations q (..., nq); trim:
-        see ``safety.pair_distance``."""
-        return pair_distance(*self._audit.body_poses(self._audit.kinematics(q)), self._sizes, pairs, trim)
+    def _exact(self, q, pairs, trim=None, env: int = 0) -> np.ndarray:
+        """Exact signed rectangle distance of body pairs at configurations q (..., nq) in env
+        ``env``'s world; trim: see ``safety.pair_distance``."""
+        world, audit, _ = self._worlds[env]
+        return pair_distance(*audit.body_poses(audit.kinematics(q)), world.body_sizes(), pairs, trim)
 
-    def _admissible(self, q) -> np.ndarray:
+    def _admissible(self, q, env: int = 0) -> np.ndarray:
         """(...,) whether configurations q (..., nq) keep every guarded term at D - r >=
-        start_margin and every mounted first link off its mount."""
-        kins = self._audit.kinematics(q)
+        start_margin and every mounted first link off its mount, in env ``env``'s world."""
+        _, audit, shield = self._worlds[env]
+        kins = audit.kinematics(q)
         margin = self.config.start_margin
-        ok = np.all(self._audit.clearance(kins)[0] >= margin, axis=-1)
-        if self.sim.shield is not None and not isinstance(self.sim.shield, APFShield):
-            ok &= np.all(self.sim.shield.evaluate(kins).gap >= margin, axis=-1)
+        ok = np.all(audit.clearance(kins)[0] >= margin, axis=-1)
+        if shield is not None and not isinstance(shield, APFShield):
+            ok &= np.all(shield.evaluate(kins).gap >= margin, axis=-1)
         if len(self._mount_pairs):
-            ok &= np.all(self._exact(q, self._mount_pairs, self._mount_trim) > 0, axis=-1)
+            ok &= np.all(self._exact(q, self._mount_pairs, self._mount_trim, env) > 0, axis=-1)
         return ok
+
+    def world_scene(self, env: int = 0) -> Scene:
+        """The scene of env ``env``'s current world (the nominal scene unless ``randomize``)."""
+        return self._worlds[env][0]
+
+    def _draw_worlds(self, rngs, idx) -> None:
+        """A new world for each env in idx from its generator (``randomize``), before its
+        start and goal are drawn."""
+        ranges = self.config.randomize
+        for b in idx:
+            world = ranges.draw(self.scene, rngs[b])
+            self.sim.set_world(int(b), world)
+            self._worlds[b] = (world, APFShield(world), make_shield(world, self.config.shield))
 
     def _check_start(self, q0, goal):
         """Refuse a task whose start (or goal) is unsafe, naming the pair."""
@@ -305,7 +330,10 @@ class ArmsTask:
             for lo in range(0, len(pending), _SAMPLE_CHUNK):
                 chunk = pending[lo:lo + _SAMPLE_CHUNK]
                 q = np.stack([rngs[envs[j]].uniform(low[j], high[j], size=(_SAMPLE_BATCH, nq)) for j in chunk])
-                ok = self._admissible(q.reshape(-1, nq)).reshape(len(chunk), _SAMPLE_BATCH)
+                if self.config.randomize is None:  # one world: the chunk's batches checked in one call
+                    ok = self._admissible(q.reshape(-1, nq)).reshape(len(chunk), _SAMPLE_BATCH)
+                else:
+                    ok = np.stack([self._admissible(q[row], int(envs[j])) for row, j in enumerate(chunk)])
                 for row, j in enumerate(chunk):
                     good = np.flatnonzero(ok[row])
                     if len(good):
@@ -315,10 +343,12 @@ class ArmsTask:
             pending = still
             if not pending:
                 return out
+        hint = ("; or narrow the randomize ranges, which drew this world: "
+                f"{self.config.randomize}") if self.config.randomize is not None else ""
         raise RuntimeError(
             f"no admissible configuration in {_SAMPLE_TRIES * _SAMPLE_BATCH} uniform samples "
             f"(start_margin = {self.config.start_margin} m): the scene is too crowded; "
-            "spread the bases (base_separation), lower start_margin or (task='crossing') widen goal_spread")
+            f"spread the bases (base_separation), lower start_margin or (task='crossing') widen goal_spread{hint}")
 
     def reset(self, rngs, mask=None) -> dict:
         """Start new episodes in the masked envs (default all); ``rngs``: one Generator per env
@@ -328,6 +358,8 @@ class ArmsTask:
         mask = np.ones(N, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         idx = np.flatnonzero(mask)
         q0 = np.zeros((N, scene.nq))
+        if self.config.randomize is not None:
+            self._draw_worlds(rngs, idx)
         start, goal = self.task.reset(self, rngs, idx)
         for what, arr in (("start", start), ("goal", goal)):
             if np.shape(arr) != (len(idx), scene.nq) or not np.all(np.isfinite(arr)):
@@ -526,4 +558,4 @@ class ArmsTask:
         """(q, goal, gap, exact) of env ``env`` for the renderer: the configuration, the goals,
         and the eq. (10) clearance and exact distance of every scene pair."""
         q = self.sim.q[env]
-        return q, self.goal[env].copy(), self.sim.scene_gap[env].copy(), self._exact(q, self._pairs)
+        return q, self.goal[env].copy(), self.sim.scene_gap[env].copy(), self._exact(q, self._pairs, env=env)

@@ -178,10 +178,27 @@ COMMON = r"""
     ``render_overlay``     ``True``         draw the nearest pair's envelope and the clearance
     ``render_width``       ``720``          frame width [px]
     ``render_height``      ``480``          frame height [px]
+    ``randomize``          ``None``         random and crossing tasks: a new world per episode
+                                            (Starting State); ``None`` is the scene's own
     =====================  ===============  ==========================================================
 
     Unknown keyword arguments raise ``TypeError`` listing the accepted ones; invalid values
     raise ``ValueError`` saying what is accepted.
+
+    Randomized worlds
+    -----------------
+    ``randomize`` (a ``apf_envs.worlds.WorldRanges`` or a dict of its ranges; tasks
+    ``"random"`` and ``"crossing"``) draws each env's world at every reset from that env's
+    generator, before its start and goal: ``base_x`` (low, high) [m] added to each arm's base
+    x (a mount under one arm only, like the paper's pedestals, moves with it; a shared one
+    stays); ``obstacle_xy`` [m] added to x and y, ``obstacle_angle`` [rad] to the angle and
+    ``obstacle_scale`` (factor) on the length and width of every obstacle that is no mount;
+    ``mass_scale`` (factor) on every link's mass (its inertia follows). Defaults: (0, 0) for
+    offsets, (1, 1) for factors. The shield, the certificate, the audit, the observations
+    (poses relative to the env's own bases) and ``render`` all use the env's world; the
+    observation bounds grow by the largest shift the ranges allow. An inverted, non-finite
+    or non-positive-factor range is a ``ValueError`` naming it; a world with no admissible
+    start in the sampling budget is a ``RuntimeError`` that names the ranges.
 
     Version History
     ---------------

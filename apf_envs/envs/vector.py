@@ -255,8 +255,9 @@ class PlanarArmsVectorEnv(VectorEnv):
         frames = []
         for b in range(self.num_envs):
             q, goal, gap, exact = self._task.render_inputs(b)
-            overlay = nearest_overlay(self.scene, q, gap, exact) if c.render_overlay and len(gap) else None
-            frames.append(self._renderer.frame(q, goals=goal, overlay=overlay,
+            world = self._task.world_scene(b)
+            overlay = nearest_overlay(world, q, gap, exact) if c.render_overlay and len(gap) else None
+            frames.append(self._renderer.frame(q, goals=goal, overlay=overlay, world=world,
                                                caption=f"env {b}   t = {self._task.sim.t[b]:.2f} s"))
         return tuple(frames)
 

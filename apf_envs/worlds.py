@@ -1,0 +1,109 @@
+"""Per-episode worlds: seeded randomization of base positions, obstacle poses and sizes, and
+link masses (domain randomization).
+
+A ``WorldRanges`` holds uniform ranges; ``draw(scene, rng)`` returns a new ``Scene`` of the same
+topology (arms, joint counts, link lengths and widths, mounts, obstacle count) with the drawn
+world, which the simulator takes per env (``VecSimulator.set_world``). Every range's default is
+the identity, and the envs draw nothing at all unless ``randomize`` is given, so an env without
+it runs exactly as before (the same generator draws in the same order).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .scene import Scene
+
+__all__ = ["WorldRanges", "world_ranges"]
+
+
+def _range(name: str, value, positive: bool = False) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"randomize.{name} must be a (low, high) pair of numbers, got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"randomize.{name} must be finite, got {value!r}")
+    if lo > hi:
+        raise ValueError(f"randomize.{name} is inverted: low {lo:g} > high {hi:g}")
+    if positive and lo <= 0:
+        raise ValueError(f"randomize.{name} is a scale factor: it must be > 0, got {value!r}")
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class WorldRanges:
+    """Uniform ranges a reset draws each env's world from (each draw from that env's generator).
+
+    base_x: (low, high) [m] added to each arm's base x (one draw per arm; bases stay at their
+    height, on their mounts); a mount that carries one arm only (the paper preset's
+    pedestals) moves with its arm, a shared one (the ``arms8x6`` floor) stays.
+    obstacle_xy: (low, high) [m] added to x and to y of every obstacle that is no mount (two
+    draws each). obstacle_angle: (low, high) [rad] added to its angle. obstacle_scale: (low,
+    high) factor on its length and width (one draw each, > 0).
+    mass_scale: (low, high) factor on every link's mass (one draw per link, > 0); the inertia
+    follows (``Arm.inertias``).
+    The defaults are the identity: (0, 0) for offsets, (1, 1) for scales.
+    """
+
+    base_x: tuple[float, float] = (0.0, 0.0)
+    obstacle_xy: tuple[float, float] = (0.0, 0.0)
+    obstacle_angle: tuple[float, float] = (0.0, 0.0)
+    obstacle_scale: tuple[float, float] = (1.0, 1.0)
+    mass_scale: tuple[float, float] = (1.0, 1.0)
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = _range(f.name, getattr(self, f.name), positive=f.name.endswith("scale"))
+            object.__setattr__(self, f.name, value)
+
+    def centre_shift(self) -> float:
+        """An upper bound on how far any body centre moves relative to any base [m] (the
+        observation bounds grow by it)."""
+        bx = max(abs(v) for v in self.base_x)
+        ox = max(abs(v) for v in self.obstacle_xy)
+        return 2.0 * bx + math.hypot(ox, ox)
+
+    def draw(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        """A new world for ``scene``: the same topology, drawn bases, obstacles and masses."""
+        mounts = [arm.mount for arm in scene.arms if arm.mount is not None]
+        # a mount under one arm only moves with it
+        carried = {arm.mount: i for i, arm in enumerate(scene.arms) if arm.mount is not None
+                   and mounts.count(arm.mount) == 1}
+        dx = rng.uniform(*self.base_x, size=len(scene.arms))
+        arms = tuple(dataclasses.replace(arm, base=(arm.base[0] + dx[i], arm.base[1]),
+                                         masses=tuple(np.asarray(arm.masses) * rng.uniform(*self.mass_scale,
+                                                                                           size=arm.dof)))
+                     for i, arm in enumerate(scene.arms))
+        obstacles = []
+        for k, o in enumerate(scene.obstacles):
+            if k in carried:
+                obstacles.append(dataclasses.replace(o, center=(o.center[0] + dx[carried[k]], o.center[1])))
+            elif k in mounts:
+                obstacles.append(o)
+            else:
+                oxy = rng.uniform(*self.obstacle_xy, size=2)
+                angle = o.angle + rng.uniform(*self.obstacle_angle)
+                scale = rng.uniform(*self.obstacle_scale, size=2)
+                obstacles.append(dataclasses.replace(o, center=(o.center[0] + oxy[0], o.center[1] + oxy[1]),
+                                                     angle=angle, length=o.length * scale[0],
+                                                     width=o.width * scale[1]))
+        return dataclasses.replace(scene, arms=arms, obstacles=tuple(obstacles))
+
+
+def world_ranges(value) -> WorldRanges | None:
+    """``randomize`` as the envs accept it: None (off), a ``WorldRanges``, or a dict of its
+    fields (an unknown key is an error listing the accepted ones)."""
+    if value is None or isinstance(value, WorldRanges):
+        return value
+    if isinstance(value, dict):
+        names = [f.name for f in dataclasses.fields(WorldRanges)]
+        unknown = sorted(set(value) - set(names))
+        if unknown:
+            raise ValueError(f"randomize has unknown range(s) {unknown}; accepted: {names}")
+        return WorldRanges(**value)
+    raise ValueError(f"randomize must be None, a WorldRanges or a dict of its ranges, got {value!r}")
