@@ -9,21 +9,76 @@ distance from a sphere centre to an obstacle rectangle.
 Both take per-arm ``Kinematics`` with any leading batch axes and return a
 ``ShieldOutput``; both map body forces to joint torques with the same
 ``wrench_to_torque`` (J^T F + G^T T of eq. (6b)).
+
+The shield protocol
+-------------------
+Every shield class (``Shield`` is a base to subclass; any class with these members does)
+has:
+
+- ``name`` (str): the name it is registered under (``EnvConfig(shield=name)``).
+- ``family`` (str, one of ``FAMILIES``): which compiled evaluation ``apf_envs.kernel``
+  runs for it: ``"apf"``, eq. (7) over the eq. (10) body pairs of ``Scene.pairs()``
+  (in that order), or ``"spheres"``, eq. (7) over sphere pairs (every sphere of link a
+  against every sphere of link b, a-major, for each link pair of ``Scene.pairs()`` in
+  order, then every sphere of a link guarded against an obstacle). The compiled
+  evaluation must equal ``evaluate`` (the tests compare the two to 1e-12).
+- ``certifies`` (bool): whether ``certified_floor`` holds for it (True for potential
+  fields whose W is a sum of eq. (7)); with False the envs report ``certified_floor``
+  ``-inf`` and ``certificate_holds`` True (nothing certified, nothing broken).
+- ``__init__(scene)``: built from the ``Scene``.
+- ``evaluate(kins) -> ShieldOutput``: the numpy evaluation (the reference).
+- ``n_pairs`` (int), ``pair_name(k) -> str``, ``pair_bodies`` ((n_pairs, 2) global body
+  indices): the guarded terms, in the order of ``ShieldOutput.gap``.
+- ``kernel_data() -> dict``: what the compiled family needs, plain arrays and floats
+  (keys ``KERNEL_DATA[family]``): ``rho``, the avoidance range [m], for both families;
+  for ``"spheres"`` also ``sphere_link`` (S,) int, ``sphere_offset`` (S,) [m] along the
+  link axis from its centre, ``sphere_radius`` (S,) [m], ``sphere_pairs`` (P_ss, 2) int
+  sphere indices and ``sphere_obstacle_pairs`` (P_so, 2) int (sphere, obstacle index).
+- ``certified_floor(r, V_bar)``: the clearance floor (DESIGN.md section 3) a bound
+  ``V <= V_bar`` [J] on every avoidance function certifies, for terms of safe distance r [m].
+  The envs compute it compiled, as eq. (7)'s floor with ``kernel_data()["rho"]``
+  (``safety.certified_floor``): a shield that certifies must certify that one.
+
+The built-ins also have ``rho`` (default: the scene's ``rho``; a subclass may set its own
+as a class attribute), used by their numpy evaluation, ``kernel_data`` and
+``certified_floor``, and ``description``, the short phrase the env manual lists.
+
+The registry
+------------
+``register_shield(name, cls)`` adds a shield class; ``SHIELDS`` is a read-only, live view
+of the registry (name -> class), ``shield_names()`` its names; ``make_shield(scene, name)``
+builds one. The built-ins ``"apf"`` and ``"spheres"`` are registered at import. The
+registry is per process: register a shield before making envs (in every worker process
+of an async vector env).
 """
 
 from __future__ import annotations
 
+import inspect
+import math
 from collections.abc import Sequence
+from types import MappingProxyType
 from typing import NamedTuple
 
 import numpy as np
 
 from .dynamics import Kinematics, forward_kinematics, wrench_to_torque
 from .safe_distance import safe_distance, safe_distance_and_grad
-from .safety import point_rectangle_distance
+from .safety import certified_floor, point_rectangle_distance
 from .scene import Scene
 
-__all__ = ["APFShield", "ShieldOutput", "SphereShield", "avoidance_potential", "make_shield", "sphere_cover"]
+__all__ = ["APFShield", "BUILTIN_SHIELDS", "FAMILIES", "KERNEL_DATA", "REQUIRED_ATTRIBUTES", "REQUIRED_METHODS",
+           "SHIELDS", "Shield", "ShieldOutput", "SphereShield", "avoidance_potential", "make_shield",
+           "register_shield", "shield_names", "sphere_cover", "unregister_shield"]
+
+# The compiled evaluations apf_envs.kernel has, and the kernel_data() keys each one reads.
+FAMILIES = ("apf", "spheres")
+KERNEL_DATA = {"apf": ("rho",),
+               "spheres": ("rho", "sphere_link", "sphere_offset", "sphere_radius", "sphere_pairs",
+                           "sphere_obstacle_pairs")}
+REQUIRED_ATTRIBUTES = {"name": str, "family": str, "certifies": bool}
+REQUIRED_METHODS = ("evaluate", "kernel_data", "certified_floor", "pair_name")
+REQUIRED_PROPERTIES = ("n_pairs", "pair_bodies")
 
 
 def avoidance_potential(D, r, rho):
@@ -60,16 +115,26 @@ class ShieldOutput(NamedTuple):
     active: np.ndarray
 
 
-class _Shield:
-    """Shared bookkeeping: body poses, incidence of pair sides on links, torque mapping."""
+class Shield:
+    """A base for shields (the protocol of the module docstring): body poses, incidence of
+    pair sides on links, the torque mapping, ``rho`` and the eq. (7) certificate.
+
+    ``rho`` [m]: the avoidance range of eq. (7); None (the default) takes the scene's."""
 
     name = "base"
+    family: str | None = None  # a concrete shield names its compiled family (FAMILIES)
+    certifies = True
+    rho: float | None = None
+    description = ""
 
     def __init__(self, scene: Scene):
         if not isinstance(scene, Scene):
             raise ValueError(f"a shield needs a Scene, got {type(scene).__name__}")
         self.scene = scene
-        self.rho = scene.rho
+        rho = scene.rho if self.rho is None else self.rho
+        if not (isinstance(rho, (int, float, np.floating)) and math.isfinite(rho) and rho > 0):
+            raise ValueError(f"{type(self).__name__}.rho must be a finite number > 0 [m], got {rho!r}")
+        self.rho = float(rho)
         self.body_pairs = scene.pairs()
         n_obs = len(scene.obstacles)
         self._obs_centers = np.asarray([o.center for o in scene.obstacles], dtype=float).reshape(n_obs, 2)
@@ -117,6 +182,19 @@ class _Shield:
         guarded term, in the order of ``ShieldOutput.gap``."""
         raise NotImplementedError  # pragma: no cover
 
+    def kernel_data(self) -> dict:
+        """What the compiled family needs (``KERNEL_DATA[self.family]``): here ``rho`` [m]."""
+        return {"rho": self.rho}
+
+    def certified_floor(self, r, V_bar):
+        """The clearance floor [m], shape of r, that ``V <= V_bar`` [J] certifies for terms of safe
+        distance r (..., P) [m] (DESIGN.md section 3, from eq. (7) with this shield's rho):
+        ``safety.certified_floor(r, self.rho, V_bar)``."""
+        return certified_floor(r, self.rho, V_bar)
+
+
+_Shield = Shield  # the former private name
+
 
 def _incidence(index: np.ndarray, n_rows: int) -> np.ndarray:
     """(n_rows, len(index)) 0/1 matrix that sums per-pair values onto rows."""
@@ -125,11 +203,13 @@ def _incidence(index: np.ndarray, n_rows: int) -> np.ndarray:
     return S
 
 
-class APFShield(_Shield):
+class APFShield(Shield):
     """The paper's shield: eq. (6b) summed as in (6a), with r of eq. (10), over every guarded
     body pair of the scene (``Scene.pairs``)."""
 
     name = "apf"
+    family = "apf"
+    description = "eq. (10)"
 
     def __init__(self, scene: Scene):
         super().__init__(scene)
@@ -193,13 +273,15 @@ def sphere_cover(length: float, width: float, count: int) -> tuple[np.ndarray, f
     return offsets, float(np.hypot(length / (2 * count), width / 2))
 
 
-class SphereShield(_Shield):
+class SphereShield(Shield):
     """The traditional shield: links covered by spheres (``Arm.spheres`` per link, covering
     radii), eq. (7) for every pair of spheres of a guarded link pair with r = r_a + r_b, and
     for every sphere of a link guarded against an obstacle, D = the exact distance from the
     sphere centre to the obstacle rectangle and r = the sphere radius."""
 
     name = "spheres"
+    family = "spheres"
+    description = "Table I"
 
     def __init__(self, scene: Scene):
         super().__init__(scene)
@@ -264,6 +346,14 @@ class SphereShield(_Shield):
         obstacle_pairs = np.column_stack((link[self._sos], self.scene.n_links + self._soo))
         return np.concatenate((sphere_pairs, obstacle_pairs)).astype(np.intp)
 
+    def kernel_data(self) -> dict:
+        """``rho`` [m] and the sphere cover (module docstring): sphere_link (S,), sphere_offset
+        (S,) [m], sphere_radius (S,) [m], sphere_pairs (P_ss, 2), sphere_obstacle_pairs (P_so, 2)."""
+        return {"rho": self.rho, "sphere_link": self.sphere_link.copy(), "sphere_offset": self.sphere_offset.copy(),
+                "sphere_radius": self.sphere_radius.copy(),
+                "sphere_pairs": np.column_stack((self._ssa, self._ssb)).reshape(-1, 2),
+                "sphere_obstacle_pairs": np.column_stack((self._sos, self._soo)).reshape(-1, 2)}
+
     def sphere_centers(self, kins: Sequence[Kinematics]) -> np.ndarray:
         """(..., n_spheres, 2) sphere centres [m]."""
         centers = np.concatenate([k.centers for k in kins], axis=-2)
@@ -301,14 +391,106 @@ class SphereShield(_Shield):
         return ShieldOutput(V_total, tau, np.concatenate(gaps, axis=-1), np.concatenate(radii, axis=-1), active)
 
 
-def make_shield(scene: Scene, shield) -> _Shield | None:
-    """``"apf"`` -> APFShield, ``"spheres"`` -> SphereShield, None/"none" -> None; a shield passes through."""
-    if shield is None or shield == "none":
+BUILTIN_SHIELDS = {"apf": APFShield, "spheres": SphereShield}
+_REGISTRY: dict[str, type] = {}
+SHIELDS = MappingProxyType(_REGISTRY)  # read-only, live
+
+
+def _missing(cls) -> list[str]:
+    """What of the protocol class ``cls`` lacks, as phrases ("attribute family (a str)", ...)."""
+    missing = [f"attribute {a} (a {t.__name__})" for a, t in REQUIRED_ATTRIBUTES.items()
+               if not isinstance(getattr(cls, a, None), t)]
+    missing += [f"method {m}()" for m in REQUIRED_METHODS if not callable(getattr(cls, m, None))]
+    missing += [f"property {p}" for p in REQUIRED_PROPERTIES if not hasattr(cls, p)]
+    try:
+        inspect.signature(cls).bind(None)
+    except TypeError:
+        missing.append("__init__(scene)")
+    except ValueError:  # no signature to inspect (a builtin): let a call decide
+        pass
+    return missing
+
+
+def register_shield(name: str, cls: type) -> type:
+    """Register shield class ``cls`` as ``EnvConfig(shield=name)``; returns ``cls``. Refuses
+    (``ValueError``) a name that is not an identifier, ``"none"``, a name already taken, a
+    class lacking part of the protocol (attributes ``REQUIRED_ATTRIBUTES``, methods
+    ``REQUIRED_METHODS``, properties ``n_pairs`` and ``pair_bodies``, ``__init__(scene)``),
+    naming what is missing, a ``family`` the kernel does not have (``FAMILIES``) and a class
+    whose ``name`` is not ``name``."""
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ValueError(f"a shield name must be an identifier string, got {name!r}")
+    if name == "none":
+        raise ValueError("'none' means no shield; it cannot name a shield")
+    if name in _REGISTRY:
+        raise ValueError(f"shield {name!r} is already registered ({_REGISTRY[name].__qualname__}); "
+                         f"registered: {shield_names()}")
+    if not inspect.isclass(cls):
+        raise ValueError(f"shield {name!r} must be a class built as cls(scene), got {cls!r}")
+    missing = _missing(cls)
+    if missing:
+        raise ValueError(f"shield {name!r} ({cls.__qualname__}) lacks {', '.join(missing)}; see the protocol "
+                         f"in apf_envs.shield (subclass apf_envs.shield.APFShield or SphereShield)")
+    if cls.family not in FAMILIES:
+        raise ValueError(f"shield {name!r} ({cls.__qualname__}) has family {cls.family!r}; the compiled kernel "
+                         f"has {FAMILIES}")
+    if cls.name != name:
+        raise ValueError(f"shield {name!r} ({cls.__qualname__}) has name {cls.name!r}; a shield's name attribute "
+                         f"must be the name it is registered under")
+    _REGISTRY[name] = cls
+    return cls
+
+
+def unregister_shield(name: str) -> None:
+    """Remove a shield added with ``register_shield`` (the built-ins stay)."""
+    if name in BUILTIN_SHIELDS:
+        raise ValueError(f"the built-in shield {name!r} cannot be unregistered")
+    if name not in _REGISTRY:
+        raise ValueError(f"shield {name!r} is not registered; registered: {shield_names()}")
+    del _REGISTRY[name]
+
+
+def shield_names() -> tuple[str, ...]:
+    """The registered shield names, in registration order (the built-ins first)."""
+    return tuple(_REGISTRY)
+
+
+def _checked(shield):
+    """``shield`` if it meets the protocol and its ``kernel_data()`` has its family's keys, a
+    finite ``rho`` > 0 among them; else ``ValueError`` naming what is wrong."""
+    cls = type(shield)
+    missing = [m for m in _missing(cls) if m != "__init__(scene)"]
+    if missing:
+        raise ValueError(f"a shield object ({cls.__qualname__}) lacks {', '.join(missing)}; see apf_envs.shield")
+    if shield.family not in FAMILIES:
+        raise ValueError(f"shield {shield.name!r} has family {shield.family!r}; the compiled kernel has {FAMILIES}")
+    data = shield.kernel_data()
+    absent = [k for k in KERNEL_DATA[shield.family] if k not in data]
+    if absent:
+        raise ValueError(f"shield {shield.name!r}: kernel_data() lacks {absent} (family {shield.family!r} needs "
+                         f"{KERNEL_DATA[shield.family]})")
+    rho = data["rho"]
+    if not (isinstance(rho, (int, float, np.floating)) and math.isfinite(rho) and rho > 0):
+        raise ValueError(f"shield {shield.name!r}: kernel_data()['rho'] must be a finite number > 0 [m], got {rho!r}")
+    return shield
+
+
+def make_shield(scene: Scene, shield) -> Shield | None:
+    """The shield object of registered name ``shield`` for ``scene`` (``SHIELDS``: ``"apf"`` ->
+    APFShield, ``"spheres"`` -> SphereShield, ...); None/"none" -> None; a shield object
+    (one meeting the protocol) passes through."""
+    if shield is None or (isinstance(shield, str) and shield == "none"):
         return None
-    if isinstance(shield, _Shield):
-        return shield
-    if shield == "apf":
-        return APFShield(scene)
-    if shield == "spheres":
-        return SphereShield(scene)
-    raise ValueError(f"shield must be 'apf', 'spheres', None or 'none', got {shield!r}")
+    if not isinstance(shield, str):
+        if inspect.isclass(shield) or not hasattr(shield, "family"):
+            raise ValueError(f"shield must be one of {shield_names()}, None, 'none' or a shield object, "
+                             f"got {shield!r}")
+        return _checked(shield)
+    if shield not in _REGISTRY:
+        raise ValueError(f"shield must be one of {shield_names()}, None or 'none' "
+                         f"(apf_envs.shield.register_shield adds one), got {shield!r}")
+    return _checked(_REGISTRY[shield](scene))
+
+
+for _name, _cls in BUILTIN_SHIELDS.items():
+    register_shield(_name, _cls)
