@@ -32,7 +32,6 @@ from numba import njit, prange
 
 from .safe_distance import safe_distance_bound
 from .scene import Scene
-from .shield import APFShield, SphereShield
 
 # Shield kinds and control modes as the kernel sees them.
 NO_SHIELD, APF, SPHERES = 0, 1, 2
@@ -815,8 +814,9 @@ def eval_batch(Y, ACT, model, shield_kind, mode, cull, hdamp, max_dof, n_gap, BU
 
 def pack(scene: Scene, shield, A, B) -> tuple:
     """The kernel's model of a scene: (model tuple, shield kind, number of shield terms, number
-    of scene pairs). shield: an ``APFShield``, a ``SphereShield`` or None; A, B: (nq,) gains
-    (zeros in torque mode)."""
+    of scene pairs). shield: None or a shield of a compiled family (``shield.family``, what it
+    needs from ``shield.kernel_data()``: ``apf_envs.shield``); A, B: (nq,) gains (zeros in torque
+    mode)."""
     f8 = np.float64
     nq = scene.nq
     arm_start = np.cumsum((0,) + scene.dofs).astype(np.int64)
@@ -831,32 +831,35 @@ def pack(scene: Scene, shield, A, B) -> tuple:
     bound = safe_distance_bound(sizes[pairs[:, 0]], sizes[pairs[:, 1]], eps=scene.eps, delta=scene.delta)
     i2, e2, e1 = np.zeros((0, 2), np.int64), np.zeros(0, f8), np.zeros(0, np.int64)
     s_link, s_off, s_rad, lp, lp_start, lp_reach, ss, so, so_reach = e1, e2, e2, i2, np.zeros(1, np.int64), e2, i2, i2, e2
-    if isinstance(shield, SphereShield):
+    family = getattr(shield, "family", None)
+    data = shield.kernel_data() if family in ("apf", "spheres") else {}
+    if family == "spheres":
         kind = SPHERES
-        s_link = shield.sphere_link.astype(np.int64)
-        s_off = shield.sphere_offset.astype(f8)
-        s_rad = shield.sphere_radius.astype(f8)
-        # Link pairs in the order SphereShield lays out its sphere pairs (Scene.pairs order).
-        link_pairs = [(a, b) for a, b in shield.body_pairs if b < nq]
+        s_link = np.asarray(data["sphere_link"]).astype(np.int64)
+        s_off = np.asarray(data["sphere_offset"]).astype(f8)
+        s_rad = np.asarray(data["sphere_radius"]).astype(f8)
+        # Link pairs in the order the sphere pairs are laid out (Scene.pairs order).
+        link_pairs = [(a, b) for a, b in pairs if b < nq]
         counts = [int(np.sum(s_link == a) * np.sum(s_link == b)) for a, b in link_pairs]
         lp = np.asarray(link_pairs, dtype=np.int64).reshape(-1, 2)
         lp_start = np.cumsum([0] + counts).astype(np.int64)
         reach = [np.max(s_rad[s_link == l]) + np.max(np.abs(s_off[s_link == l])) for l in range(nq)]
         lp_reach = np.asarray([reach[a] + reach[b] for a, b in link_pairs], dtype=f8)
-        ss = np.column_stack((shield._ssa, shield._ssb)).astype(np.int64).reshape(-1, 2)
-        so = np.column_stack((shield._sos, shield._soo)).astype(np.int64).reshape(-1, 2)
+        ss = np.asarray(data["sphere_pairs"]).astype(np.int64).reshape(-1, 2)
+        so = np.asarray(data["sphere_obstacle_pairs"]).astype(np.int64).reshape(-1, 2)
         half_diag = 0.5 * np.hypot(obs[:, 4], obs[:, 5])
         so_reach = (s_rad[so[:, 0]] + half_diag[so[:, 1]]).astype(f8)
         n_gap = len(ss) + len(so)
-    elif isinstance(shield, APFShield):
+    elif family == "apf":
         kind, n_gap = APF, len(pairs)
     elif shield is None:
         kind, n_gap = NO_SHIELD, 0
     else:
-        raise ValueError(f"the compiled kernel knows APFShield, SphereShield and None, got {type(shield).__name__}")
+        raise ValueError(f"the compiled kernel knows the shield families 'apf' and 'spheres' and None, got "
+                         f"{type(shield).__name__} (family {family!r})")
     model = (arm_start, bases, lengths, sizes, masses, inertias, np.asarray(A, f8), np.asarray(B, f8), obs, pairs,
              np.asarray(bound, f8), s_link, s_off, s_rad, lp, lp_start, lp_reach, ss, so, so_reach,
-             float(scene.rho), float(scene.eps), float(scene.delta))
+             float(data.get("rho", scene.rho)), float(scene.eps), float(scene.delta))
     return model, kind, n_gap, len(pairs)
 
 

@@ -20,14 +20,14 @@ from .. import kernel
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator
 from ..safety import pair_distance
 from ..scene import Scene, arms8x6_scene, paper_scene
-from ..shield import APFShield
+from ..shield import SHIELDS, APFShield, shield_names
 from ..tasks import REWARD_TERMS, TASKS, make_task
 
 __all__ = ["DQ_OBS_MAX", "ERR_OBS_MAX", "EnvConfig", "ArmsTask", "INFO_COMBINE", "make_config"]
 
 SCENES = {"paper": paper_scene, "arms8x6": arms8x6_scene}
 # TASKS (imported from ..tasks): the read-only registry of task names -> task classes
-SHIELDS = ("apf", "spheres", None)
+# SHIELDS (imported from ..shield): the read-only registry of shield names -> shield classes
 OUT_OF_RANGE = ("clip", "error")
 ARM_TERMINATION = ("each", "together")
 RENDER_MODES = ("human", "rgb_array")
@@ -105,7 +105,9 @@ class EnvConfig:
             raise ValueError(f"task must be one of {tuple(TASKS)} (apf_envs.tasks.register_task adds one), "
                              f"got {self.task!r}")
         choice("control", CONTROL_MODES)
-        choice("shield", SHIELDS)
+        if not (self.shield is None or (isinstance(self.shield, str) and self.shield in SHIELDS)):
+            raise ValueError(f"shield must be one of {shield_names() + (None,)} "
+                             f"(apf_envs.shield.register_shield adds one), got {self.shield!r}")
         choice("out_of_range", OUT_OF_RANGE)
         choice("arm_termination", ARM_TERMINATION)
         choice("render_mode", RENDER_MODES + (None,))
@@ -181,6 +183,10 @@ class ArmsTask:
         self._pair_mask = np.array([(owner[pairs[:, 0]] == i) | (owner[pairs[:, 1]] == i)
                                     for i in range(self.n_arms)]).reshape(self.n_arms, len(pairs))
         shield = self.sim.shield
+        # the certified floor (DESIGN.md 3) is eq. (7)'s with the acting shield's rho (the one its
+        # compiled evaluation runs with), reported only for a shield that ``certifies``
+        self._certified = shield is not None and bool(shield.certifies)
+        self._rho = float(shield.kernel_data()["rho"]) if shield is not None else float(scene.rho)
         terms = shield.pair_bodies if shield is not None else pairs
         self._term_names = shield.pair_name if shield is not None else scene.pair_name
         # names of the terms, indexable by the kernel's closest-term index (-1: the last, "")
@@ -266,7 +272,7 @@ class ArmsTask:
         kins = self._audit.kinematics(q)
         margin = self.config.start_margin
         ok = np.all(self._audit.clearance(kins)[0] >= margin, axis=-1)
-        if self.sim.shield is not None and not isinstance(self.sim.shield, APFShield):
+        if self.sim.shield is not None and self.sim.shield.family != "apf":  # "apf": the terms are the audit's
             ok &= np.all(self.sim.shield.evaluate(kins).gap >= margin, axis=-1)
         if len(self._mount_pairs):
             ok &= np.all(self._exact(q, self._mount_pairs, self._mount_trim) > 0, axis=-1)
@@ -451,12 +457,13 @@ class ArmsTask:
         compiled audit (``kernel.arm_report``) of the current states."""
         c, sim, N = self.config, self.sim, self.num_envs
         shielded = sim.shield is not None
+        certified = self._certified
         K = kernel
         out = np.full((N, self.n_arms, len(K.REPORT_COLUMNS)), np.nan)
         closest = np.full((N, self.n_arms), -1, dtype=np.int64)
         K.arm_report(mask, sim._y, self.goal, sim._model, sim.gap if shielded else sim.scene_gap,
                      sim.r if shielded else sim.scene_r, sim.shield_torque, self.V_bar, self._term_arms,
-                     self._audit_pairs, c.exact_audit, shielded, self.scene.rho, out, closest)
+                     self._audit_pairs, c.exact_audit, certified, self._rho, out, closest)
         error, speed = out[..., K.ERROR], out[..., K.SPEED]
         info = {"error": error, "success": np.asarray(self.task.success(self, error, speed), bool),
                 "clearance": out[..., K.CLEARANCE], "closest_term": closest}
@@ -466,9 +473,10 @@ class ArmsTask:
             info["mount_clearance"] = out[..., K.MOUNT]
             cost = cost | (out[..., K.EXACT] <= 0)
         info["cost"] = cost.astype(float)
-        # no shield (or no terms): nothing is certified, -inf (not NaN: infos are compared with ==)
+        # no shield, one that certifies nothing, or no terms: nothing is certified, -inf (not NaN:
+        # infos are compared with ==), and the certificate holds (it asserts nothing)
         floor = out[..., K.FLOOR]
-        info["certified_floor"] = np.where(shielded & (floor < np.inf), floor, -math.inf)
+        info["certified_floor"] = np.where(certified & (floor < np.inf), floor, -math.inf)
         info["certificate_holds"] = out[..., K.HOLDS] > 0.5
         peak = step.peak_shield_torque if step is not None else out[..., K.SHIELD_TORQUE]
         info["shield_torque"] = peak
