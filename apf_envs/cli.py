@@ -7,6 +7,7 @@ import argparse
 import sys
 
 from .integrate import DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, DEFAULT_SIM_DT, INTEGRATORS, RK4_SIM_DT
+from .shield import shield_names
 from .tasks import task_names
 
 
@@ -31,7 +32,8 @@ def main(argv=None) -> int:
     v.add_argument("--task", choices=task_names(), default="paper",
                    help=f"starts/goals: one of {', '.join(task_names())} (apf_envs.tasks; default paper)")
     v.add_argument("--agent", choices=("pd", "random"), default="pd", help="pd: the paper's law; random: uniform actions")
-    v.add_argument("--shield", choices=("apf", "spheres", "none"), default="apf", help="shield (default: apf)")
+    v.add_argument("--shield", choices=shield_names() + ("none",), default="apf",
+                   help=f"shield: one of {', '.join(shield_names())} or none (apf_envs.shield; default apf)")
     v.add_argument("--control", choices=("impedance", "torque"), default="impedance", help="action mode")
     v.add_argument("--seed", type=int, default=0, help="seed of the random task and the random agent (default 0)")
     v.add_argument("--max-cycles", type=int, default=None, help="control periods before truncation (default 1500)")

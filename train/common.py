@@ -17,18 +17,48 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Literal
 
-SHIELDS = {"apf": "apf", "spheres": "spheres", "none": None}
+from apf_envs.shield import shield_names
+
+
+class _ShieldKwargs(Mapping):
+    """``TaskArgs.shield`` value -> the env's ``shield`` keyword: every registered shield name
+    (``apf_envs.shield.SHIELDS``, read live) to itself, and ``"none"`` to None."""
+
+    def __getitem__(self, name):
+        if name == "none":
+            return None
+        if isinstance(name, str) and name in shield_names():
+            return name
+        raise KeyError(name)
+
+    def __iter__(self):
+        return iter(shield_names() + ("none",))
+
+    def __len__(self):
+        return len(shield_names()) + 1
+
+
+SHIELDS = _ShieldKwargs()
+
+
+def shield_kwarg(name: str) -> str | None:
+    """The env's ``shield`` keyword for a CLI shield name (a registered name, or "none" -> None);
+    ``ValueError`` listing the accepted names otherwise."""
+    if name not in SHIELDS:
+        raise ValueError(f"shield must be one of {tuple(SHIELDS)}, got {name!r}")
+    return SHIELDS[name]
 
 
 @dataclass
 class TaskArgs:
     """The env every script trains on, and ``train/evaluate.py`` evaluates on."""
 
-    shield: Literal["apf", "spheres", "none"] = "apf"
-    """the safety shield under the policy: the paper's APF (eq. (10)), the sphere cover, or none"""
+    shield: str = "apf"
+    """the safety shield under the policy: a registered shield (apf_envs.shield.SHIELDS: "apf", the paper's
+    APF of eq. (10); "spheres", the sphere cover) or "none" (no shield)"""
     base_separation: float = 2.5
     """distance between the two bases [m] (3.0 is the paper preset; smaller is more crowded)"""
     goal_spread: float = 0.3
@@ -47,12 +77,11 @@ class TaskArgs:
 
         The arms end their episodes together (both at their goals at once, or at the first
         collision), so the centralized and the parameter-sharing forms play the same episodes."""
-        if self.shield not in SHIELDS:
-            raise ValueError(f"shield must be one of {tuple(SHIELDS)}, got {self.shield!r}")
+        shield = shield_kwarg(self.shield)
         return dict(scene="paper", task="crossing", base_separation=self.base_separation,
                     goal_spread=self.goal_spread, ctrl_dt=self.ctrl_dt, max_cycles=self.max_cycles,
                     target_range=self.target_range, collision_penalty=self.collision_penalty,
-                    shield=SHIELDS[self.shield], arm_termination="together")
+                    shield=shield, arm_termination="together")
 
 
 @dataclass

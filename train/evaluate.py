@@ -18,14 +18,13 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import gymnasium as gym
 import numpy as np
 import tyro
 
 import apf_envs  # noqa: F401 - registers the env ids
-from train.common import SHIELDS, TaskArgs
+from train.common import TaskArgs, shield_kwarg
 
 COLUMNS = ("agent", "shield", "episodes", "success_rate", "mean_time_to_goal_s", "mean_return",
            "collision_episodes", "collision_steps", "overlap_steps", "min_exact_clearance_m",
@@ -42,8 +41,9 @@ class Args(TaskArgs):
     """episode k is reset with seed + k"""
     out: str | None = None
     """output directory (default: <run dir>/eval, or runs/pd_<shield>/eval for pd)"""
-    shield_override: Literal["apf", "spheres", "none"] | None = None
-    """a saved model only: evaluate under this shield instead of the one it trained with"""
+    shield_override: str | None = None
+    """a saved model only: evaluate under this shield (a registered name or "none") instead of the one it
+    trained with"""
     video: bool = True
     """write video.mp4 of one episode (needs the render extra)"""
     video_episode: int = 0
@@ -60,12 +60,12 @@ def make_env_and_agent(args: Args):
 
     if args.model == "pd":
         kwargs, agent = args.env_kwargs(), None
-        label = {"apf": "PD + APF", "spheres": "PD + spheres", "none": "PD, no shield"}[args.shield]
+        label = {"apf": "PD + APF", "none": "PD, no shield"}.get(args.shield, f"PD + {args.shield}")
     else:
         agent = SB3Agent(args.model, deterministic=args.deterministic)
         kwargs = dict(agent.env_kwargs)
         if args.shield_override is not None:
-            kwargs["shield"] = SHIELDS[args.shield_override]
+            kwargs["shield"] = shield_kwarg(args.shield_override)
         label = f"{agent.algo} ({agent.args['shield']}-trained, seed {agent.args['seed']})"
     env = gym.make("apf_envs/PlanarArms-v0", max_episode_steps=kwargs["max_cycles"], **kwargs)
     if agent is None:

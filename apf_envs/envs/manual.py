@@ -3,13 +3,15 @@
 ``PlanarArmsParallelEnv.__doc__`` and ``PlanarArmsEnv.__doc__`` are built from these, so
 the two never drift; ``tests/test_envs.py`` checks the Arguments table against
 ``EnvConfig`` and the layout table against the live observation. The task names and the
-Starting State paragraphs come from the task registry (``apf_envs.tasks``) as it stands
+Starting State paragraphs come from the task registry (``apf_envs.tasks``), and the shield
+names of the Arguments table from the shield registry (``apf_envs.shield``), as they stand
 when the envs are imported (the built-ins).
 """
 
 import re
 import textwrap
 
+from ..shield import SHIELDS
 from ..tasks import TASKS
 
 
@@ -17,6 +19,14 @@ def task_names_text(names) -> str:
     """``"a"``, ``"b"`` or ``"c"``: the names as the manual lists them."""
     quoted = [f'``"{n}"``' for n in names]
     return quoted[0] if len(quoted) == 1 else ", ".join(quoted[:-1]) + " or " + quoted[-1]
+
+
+def shield_names_text(shields) -> str:
+    """``"a"`` (its description), ... or ``None``: the registered shields as the manual's
+    ``shield`` row lists them (one line: the table's meaning column)."""
+    quoted = [f'``"{n}"``' + (f" ({cls.description})" if getattr(cls, "description", "") else "")
+              for n, cls in shields.items()]
+    return ", ".join(quoted) + " or ``None``"
 
 
 def starting_state(tasks) -> str:
@@ -122,9 +132,10 @@ COMMON = r"""
       the new target, ``L = 1/2 dq^T M dq + 1/2 e^T A e + W``; torque:
       ``(sqrt(L) + ctrl_dt |tau| / sqrt(2 lambda_min))^2``); each term then satisfies
       ``D - r >= sqrt(r^2 + X) - r``, ``X = ((r + rho)^2 - r^2) / (1 + sqrt(V_bar))``. The
-      value is the smallest floor over this arm's terms (``-inf`` without a shield), and
-      ``certificate_holds`` says whether every term's measured clearance is above its own
-      floor (a False is a bug).
+      value is the smallest floor over this arm's terms (``-inf`` without a shield, or with a
+      shield whose ``certifies`` is False: ``apf_envs.shield``), with the acting shield's
+      ``rho``, and ``certificate_holds`` says whether every term's measured clearance is above
+      its own floor (a False is a bug; True when nothing is certified).
     - ``shield_torque`` [N m]: the largest ``||tau_avoid_i||`` over the step's integrator
       states; ``shield_active``: whether it was > 0.
     - ``error`` [rad] ``||q_i - goal_i||``, ``success``, the three reward terms,
@@ -156,7 +167,7 @@ COMMON = r"""
     ``base_separation``    ``None``         paper preset only: distance between the bases [m] (3.0)
     ``task``               ``"paper"``      @TASK_NAMES@ (Starting State)
     ``control``            ``"impedance"``  ``"impedance"`` (joint targets) or ``"torque"``
-    ``shield``             ``"apf"``        ``"apf"`` (eq. (10)), ``"spheres"`` (Table I), ``None``
+    ``shield``             ``"apf"``        @SHIELD_NAMES@
     ``ctrl_dt``            ``0.01``         control period [s]; ``render_fps = 1 / ctrl_dt``
     ``sim_dt``             ``None``         integrator step [s] (None: 0.01 implicit, 0.005 rk4)
     ``integrator``         ``"implicit"``   ``"implicit"`` or ``"rk4"`` (``apf_envs.integrate``)
@@ -187,4 +198,5 @@ COMMON = r"""
     ---------------
     - v0: initial release (apf-envs 0.1).
 """
-COMMON = COMMON.replace("@STARTING_STATE@", starting_state(TASKS)).replace("@TASK_NAMES@", task_names_text(TASKS))
+COMMON = (COMMON.replace("@STARTING_STATE@", starting_state(TASKS)).replace("@TASK_NAMES@", task_names_text(TASKS))
+          .replace("@SHIELD_NAMES@", shield_names_text(SHIELDS)))
