@@ -90,7 +90,8 @@ COMMON = r"""
                                              [m], sin and cos of its angle, for every other
                                              arm's link and obstacle this arm is paired with
     clearance[pair]       1 per pair         clip((D - r) / rho, -1, 1) for every scene pair
-                                             with a link of this arm (r of eq. (10))
+                                             with a link of this arm (r of eq. (10); rho:
+                                             the acting shield's, else the scene's)
     ====================  =================  =================================================
 
     The global state (``state()``, ``state_space``; the Gymnasium env's observation) is every
