@@ -47,7 +47,6 @@ from numba import njit, prange
 
 from .safe_distance import safe_distance_bound
 from .scene import Scene
-from .shield import APFShield, SphereShield
 
 # Shield kinds and control modes as the kernel sees them.
 NO_SHIELD, APF, SPHERES = 0, 1, 2
@@ -967,7 +966,8 @@ def eval_batch(model, world, cfg, Y, ACT, BUF, ev):
 
 def pack(scene: Scene, shield, A, B) -> tuple[Model, int, int]:
     """The kernel's model of a scene under a shield: (``Model``, number of shield terms, number
-    of scene pairs). shield: an ``APFShield``, a ``SphereShield`` or None; A, B: (nq,) gains
+    of scene pairs). shield: None or a shield of a compiled family (``shield.family``, and what
+    the family needs from ``shield.kernel_data()``: ``apf_envs.shield``); A, B: (nq,) gains
     (zeros in torque mode)."""
     f8 = np.float64
     nq = scene.nq
@@ -976,29 +976,33 @@ def pack(scene: Scene, shield, A, B) -> tuple[Model, int, int]:
     pairs = scene.pairs().astype(np.int64)
     i2, e2, e1 = np.zeros((0, 2), np.int64), np.zeros(0, f8), np.zeros(0, np.int64)
     s_link, s_off, s_rad, lp, lp_start, lp_reach, ss, so = e1, e2, e2, i2, np.zeros(1, np.int64), e2, i2, i2
-    if isinstance(shield, SphereShield):
+    family = getattr(shield, "family", None)
+    data = shield.kernel_data() if family in ("apf", "spheres") else {}
+    if family == "spheres":
         kind = SPHERES
-        s_link = shield.sphere_link.astype(np.int64)
-        s_off = shield.sphere_offset.astype(f8)
-        s_rad = shield.sphere_radius.astype(f8)
-        # Link pairs in the order SphereShield lays out its sphere pairs (Scene.pairs order).
-        link_pairs = [(a, b) for a, b in shield.body_pairs if b < nq]
+        s_link = np.asarray(data["sphere_link"]).astype(np.int64)
+        s_off = np.asarray(data["sphere_offset"]).astype(f8)
+        s_rad = np.asarray(data["sphere_radius"]).astype(f8)
+        # Link pairs in the order the sphere pairs are laid out (Scene.pairs order).
+        link_pairs = [(a, b) for a, b in pairs if b < nq]
         counts = [int(np.sum(s_link == a) * np.sum(s_link == b)) for a, b in link_pairs]
         lp = np.asarray(link_pairs, dtype=np.int64).reshape(-1, 2)
         lp_start = np.cumsum([0] + counts).astype(np.int64)
         reach = [np.max(s_rad[s_link == l]) + np.max(np.abs(s_off[s_link == l])) for l in range(nq)]
         lp_reach = np.asarray([reach[a] + reach[b] for a, b in link_pairs], dtype=f8)
-        ss = np.column_stack((shield._ssa, shield._ssb)).astype(np.int64).reshape(-1, 2)
-        so = np.column_stack((shield._sos, shield._soo)).astype(np.int64).reshape(-1, 2)
+        ss = np.asarray(data["sphere_pairs"]).astype(np.int64).reshape(-1, 2)
+        so = np.asarray(data["sphere_obstacle_pairs"]).astype(np.int64).reshape(-1, 2)
         n_gap = len(ss) + len(so)
-    elif isinstance(shield, APFShield):
+    elif family == "apf":
         kind, n_gap = APF, len(pairs)
     elif shield is None:
         kind, n_gap = NO_SHIELD, 0
     else:
-        raise ValueError(f"the compiled kernel knows APFShield, SphereShield and None, got {type(shield).__name__}")
+        raise ValueError(f"the compiled kernel knows the shield families 'apf' and 'spheres' and None, got "
+                         f"{type(shield).__name__} (family {family!r})")
+    # the avoidance range is the shield's own (its rho), the scene's without a shield
     model = Model(arm_start, lengths, np.asarray(A, f8), np.asarray(B, f8), pairs, s_link, s_off, s_rad, lp, lp_start,
-                  lp_reach, ss, so, kind, float(scene.rho), float(scene.eps), float(scene.delta))
+                  lp_reach, ss, so, kind, float(data.get("rho", scene.rho)), float(scene.eps), float(scene.delta))
     return model, n_gap, len(pairs)
 
 
@@ -1233,15 +1237,17 @@ class AuditData(NamedTuple):
     IDX: np.ndarray
 
 
-def audit_of(scene: Scene, term_bodies=None, exact_on: bool = True, shielded: bool = True) -> Audit:
+def audit_of(scene: Scene, term_bodies=None, exact_on: bool = True, shielded: bool = True,
+             rho: float | None = None) -> Audit:
     """The ``Audit`` of a scene: every pair that can physically meet. term_bodies (n_terms, 2):
-    the bodies of each of the acting shield's terms (default: the scene pairs)."""
+    the bodies of each of the acting shield's terms (default: the scene pairs); shielded: a
+    shield acts that certifies a floor; rho: its avoidance range (default the scene's)."""
     pairs, trim = scene.audit_pairs()
     owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
     terms = scene.pairs() if term_bodies is None else np.asarray(term_bodies)
     return Audit(pairs.astype(np.int64), trim.astype(np.float64), owner[pairs].astype(np.int64).reshape(-1, 2),
                  len(scene.pairs()), owner[terms].astype(np.int64).reshape(-1, 2), bool(exact_on), bool(shielded),
-                 float(scene.rho))
+                 float(scene.rho if rho is None else rho))
 
 
 def arm_report(mask, model, world, audit, data):
