@@ -82,7 +82,7 @@ def check_core(core, info=None):
     if info is not None:
         floor = shield.certified_floor(sim.r, core.V_bar[:, None])
         for i in range(core.n_arms):
-            mine = np.any(core._term_arms == i, axis=1)
+            mine = np.any(core._audit_pairs.term_arms == i, axis=1)
             np.testing.assert_allclose(info["certified_floor"][:, i], floor[:, mine].min(axis=1), rtol=1e-12, atol=0)
         assert info["certificate_holds"].all()
     return ref.gap
@@ -154,7 +154,7 @@ def test_the_compiled_kernel_runs_each_family_with_the_shields_rho(shields):
     for name in ("apf_wide", "spheres_wide"):
         vec = VecSimulator(scene, name, num_envs=6)
         shield = vec.shield
-        assert vec._model[20] == shield.rho != scene.rho
+        assert vec._model.rho == shield.rho != scene.rho
         q = []
         while len(q) < 6:
             c = scene.flat(scene.initial) + 0.3 * rng.standard_normal((256, scene.nq))
@@ -179,7 +179,7 @@ def test_registered_shield_in_the_gymnasium_env(shields):
     env = gym.make(ID, shield="apf_wide")
     env.reset(seed=0)
     core = env.unwrapped._task
-    assert isinstance(core.sim.shield, WideAPF) and core.sim._model[20] == WIDE_RHO
+    assert isinstance(core.sim.shield, WideAPF) and core.sim._model.rho == WIDE_RHO
     seen = False
     for _ in range(40):  # a = 0: the PD law drives the arms past each other
         _, _, terminated, truncated, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
