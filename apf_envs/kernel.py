@@ -1268,63 +1268,62 @@ def pair_distance_batch(C, ANG, sizes, pairs, OUT):
                                       sizes[o, 0], sizes[o, 1], ca, cb)
 
 
+# Observation features (``envs.observation``): one number per program row (feature, index, arm).
+F_SIN_Q, F_COS_Q, F_DQ, F_SIN_GOAL, F_COS_GOAL, F_ERROR, F_X, F_Y, F_SIN_PHI, F_COS_PHI, F_CLEARANCE = range(11)
+
+
+@njit(cache=True)
+def _fill(prog, out, y, goal, sgap, kin, bases, obs, index, rho):
+    """One observation vector ``out`` from its program (M, 3) rows (feature, index, arm):
+    joint features of joint ``index`` (sin, cos of q and of the goal; dq and q - goal clipped
+    to index.dq_max, index.err_max); pose features of body ``index`` relative to arm
+    ``arm``'s base (x, y; sin, cos of its angle); the clearance clip((D - r) / rho, -1, 1) of
+    scene pair ``index``."""
+    nq = goal.shape[0]
+    dq_max, err_max = index.dq_max, index.err_max
+    for m in range(prog.shape[0]):
+        f, k, i = prog[m, 0], prog[m, 1], prog[m, 2]
+        if f == F_SIN_Q:
+            v = math.sin(y[k])
+        elif f == F_COS_Q:
+            v = math.cos(y[k])
+        elif f == F_DQ:
+            v = min(max(y[nq + k], -dq_max), dq_max)
+        elif f == F_SIN_GOAL:
+            v = math.sin(goal[k])
+        elif f == F_COS_GOAL:
+            v = math.cos(goal[k])
+        elif f == F_ERROR:
+            v = min(max(y[k] - goal[k], -err_max), err_max)
+        elif f == F_CLEARANCE:
+            v = min(max(sgap[k] / rho, -1.0), 1.0)
+        else:
+            if k < nq:
+                bx, by, bp = kin.cx[k], kin.cy[k], kin.phi[k]
+            else:
+                bx, by, bp = obs[k - nq, 0], obs[k - nq, 1], math.atan2(obs[k - nq, 3], obs[k - nq, 2])
+            if f == F_X:
+                v = bx - bases[i, 0]
+            elif f == F_Y:
+                v = by - bases[i, 1]
+            elif f == F_SIN_PHI:
+                v = math.sin(bp)
+            else:
+                v = math.cos(bp)
+        out[m] = v
+
+
 @njit(cache=True)
 def _observe(b, model, world, index, data):
-    """Env b's per-arm observations (concatenated along OBS[b]) and global state
-    (``ArmsTask.observation_layout``): per arm sin q, cos q, clip(dq), sin goal, cos goal,
-    clip(q - goal); then (arm obs only) the pose (x, y relative to the arm's base, sin phi,
-    cos phi) of every body the arm can meet and the clearance clip((D - r) / rho) of its
-    scene pairs; the state ends with every scene pair's clearance. index: an ``ObsIndex``;
-    data: an ``ObsData`` (OBS, STATE: env b's rows written)."""
-    arm_start, lengths, rho = model.arm_start, model.lengths, model.rho
-    bases, obs = world.bases[b], world.obs[b]
-    others_ptr, others_idx, opairs_ptr, opairs_idx = index.others_ptr, index.others_idx, index.opairs_ptr, \
-        index.opairs_idx
-    dq_max, err_max = index.dq_max, index.err_max
-    GOAL, SGAP = data.GOAL, data.SGAP
-    nq = lengths.shape[0]
-    n_arms = arm_start.shape[0] - 1
+    """Env b's observations (every arm's, concatenated along OBS[b]) and global state from the
+    programs of ``envs.observation`` (index: an ``ObsIndex``; data: an ``ObsData``)."""
+    nq = model.lengths.shape[0]
     y = data.Y[b]
     kin = _new_kin(nq)
-    _kinematics(y[:nq], model, bases, kin)
-    cx, cy, ph = kin.cx, kin.cy, kin.phi
-    o, st = data.OBS[b], data.STATE[b]
-    k, ks = 0, 0
-    for i in range(n_arms):
-        lo, hi = arm_start[i], arm_start[i + 1]
-        for block in range(6):
-            for j in range(lo, hi):
-                q, g = y[j], GOAL[b, j]
-                if block == 0:
-                    v = math.sin(q)
-                elif block == 1:
-                    v = math.cos(q)
-                elif block == 2:
-                    v = min(max(y[nq + j], -dq_max), dq_max)
-                elif block == 3:
-                    v = math.sin(g)
-                elif block == 4:
-                    v = math.cos(g)
-                else:
-                    v = min(max(q - g, -err_max), err_max)
-                o[k] = v
-                st[ks] = v
-                k += 1
-                ks += 1
-        for m in range(others_ptr[i], others_ptr[i + 1]):
-            body = others_idx[m]
-            if body < nq:
-                bx, by, bp = cx[body], cy[body], ph[body]
-            else:
-                bx, by, bp = obs[body - nq, 0], obs[body - nq, 1], math.atan2(obs[body - nq, 3], obs[body - nq, 2])
-            o[k], o[k + 1], o[k + 2], o[k + 3] = bx - bases[i, 0], by - bases[i, 1], math.sin(bp), math.cos(bp)
-            k += 4
-        for m in range(opairs_ptr[i], opairs_ptr[i + 1]):
-            o[k] = min(max(SGAP[b, opairs_idx[m]] / rho, -1.0), 1.0)
-            k += 1
-    for p in range(SGAP.shape[1]):
-        st[ks] = min(max(SGAP[b, p] / rho, -1.0), 1.0)
-        ks += 1
+    _kinematics(y[:nq], model, world.bases[b], kin)
+    goal, sgap, bases, obs = data.GOAL[b], data.SGAP[b], world.bases[b], world.obs[b]
+    _fill(index.obs_prog, data.OBS[b], y, goal, sgap, kin, bases, obs, index, model.rho)
+    _fill(index.state_prog, data.STATE[b], y, goal, sgap, kin, bases, obs, index, model.rho)
 
 
 @njit(cache=True, parallel=True)
@@ -1342,14 +1341,12 @@ def _observe_serial(mask, model, world, index, data):
 
 
 class ObsIndex(NamedTuple):
-    """What each arm observes (CSR over arms): others_ptr (n_arms + 1,), others_idx: the bodies
-    whose pose it sees; opairs_ptr (n_arms + 1,), opairs_idx: its scene pairs; dq_max, err_max:
-    the clips of its velocities [rad/s] and errors [rad]."""
+    """The observation programs (``envs.observation``): obs_prog (M, 3) int64 rows (feature,
+    index, arm) of every arm's observation, concatenated; state_prog, the global state's;
+    dq_max, err_max: the clips of velocities [rad/s] and errors [rad]."""
 
-    others_ptr: np.ndarray
-    others_idx: np.ndarray
-    opairs_ptr: np.ndarray
-    opairs_idx: np.ndarray
+    obs_prog: np.ndarray
+    state_prog: np.ndarray
     dq_max: float
     err_max: float
 

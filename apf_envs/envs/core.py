@@ -22,6 +22,7 @@ from ..safety import pair_distance
 from ..scene import Scene, arms8x6_scene, paper_scene
 from ..shield import SHIELDS, APFShield, make_shield, shield_names
 from ..worlds import world_ranges
+from .observation import DQ_OBS_MAX, ERR_OBS_MAX, arm_program, state_program
 from ..tasks import REWARD_TERMS, TASKS, make_task
 
 __all__ = ["DQ_OBS_MAX", "ERR_OBS_MAX", "EnvConfig", "ArmsTask", "INFO_COMBINE", "make_config"]
@@ -32,10 +33,6 @@ SCENES = {"paper": paper_scene, "arms8x6": arms8x6_scene}
 OUT_OF_RANGE = ("clip", "error")
 ARM_TERMINATION = ("each", "together")
 RENDER_MODES = ("human", "rgb_array")
-# Observation bounds: joint velocities and joint errors are clipped to these in the
-# observation (never in the state the simulator integrates).
-DQ_OBS_MAX = 50.0  # rad/s
-ERR_OBS_MAX = 2 * math.pi  # rad
 _SAMPLE_BATCH = 256
 _SAMPLE_TRIES = 40  # batches
 _SAMPLE_CHUNK = 32  # envs whose batches are checked in one call
@@ -213,14 +210,6 @@ class ArmsTask:
         self._mount_pairs = self._audit_pairs.pairs[len(pairs):]
         self._mount_trim = self._audit_pairs.trim[len(pairs):]
         self._build_spaces()
-        # CSR lists of what each arm observes, for kernel.observe_batch
-        sizes = [self.observation_spaces[a].shape[0] for a in self.agents]
-        self._obs_ptr = np.cumsum([0] + sizes)
-        pair_lists = [np.flatnonzero(m) for m in self._pair_mask]
-        self._obs_index = kernel.ObsIndex(np.cumsum([0] + [len(o) for o in self._others]).astype(np.int64),
-                                          np.concatenate(self._others).astype(np.int64),
-                                          np.cumsum([0] + [len(p) for p in pair_lists]).astype(np.int64),
-                                          np.concatenate(pair_lists).astype(np.int64), DQ_OBS_MAX, ERR_OBS_MAX)
         self.task.check(self)  # the paper task: refuse an unsafe start or goal
         self.goal = np.zeros((N, scene.nq))
         self.done = np.ones((N, self.n_arms), dtype=bool)
@@ -238,35 +227,29 @@ class ArmsTask:
         shift = self.config.randomize.centre_shift() if self.config.randomize is not None else 0.0
         return float(max(reach + far)) + 1.0 + shift
 
-    def _own_bounds(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        high = np.concatenate([np.ones(2 * n), np.full(n, DQ_OBS_MAX), np.ones(2 * n), np.full(n, ERR_OBS_MAX)])
-        return -high, high
-
     def _build_spaces(self):
-        self.observation_spaces, self.action_spaces = {}, {}
+        """Spaces, layouts and the compiled fill's programs, all from ``envs.observation``."""
+        self.observation_spaces, self.action_spaces, self._layouts, progs = {}, {}, [], []
         for i, (agent, arm) in enumerate(zip(self.agents, self.scene.arms)):
-            low, high = self._own_bounds(arm.dof)
-            R = self._position_bound(i)
-            pose = np.tile([R, R, 1.0, 1.0], len(self._others[i]))
-            clear = np.ones(int(self._pair_mask[i].sum()))
-            high = np.concatenate([high, pose, clear])
-            low = np.concatenate([low, -pose, -clear])
-            self.observation_spaces[agent] = spaces.Box(low.astype(np.float32), high.astype(np.float32),
+            rows, high, layout = arm_program(self, i)
+            self.observation_spaces[agent] = spaces.Box(-high.astype(np.float32), high.astype(np.float32),
                                                         dtype=np.float32)
             self.action_spaces[agent] = spaces.Box(-1.0, 1.0, shape=(arm.dof,), dtype=np.float32)
-        own = [self._own_bounds(arm.dof) for arm in self.scene.arms]
-        P = len(self._pairs)
-        high = np.concatenate([h for _, h in own] + [np.ones(P)])
+            self._layouts.append(layout)
+            progs.append(rows)
+        rows, high, self._state_layout = state_program(self)
         self.state_space = spaces.Box(-high.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+        self._obs_ptr = np.cumsum([0] + [len(p) for p in progs])
+        self._obs_index = kernel.ObsIndex(np.concatenate(progs), rows, DQ_OBS_MAX, ERR_OBS_MAX)
 
     def observation_layout(self, i: int) -> list[tuple[str, int]]:
-        """(name, length) blocks of arm i's observation, in order (the manual's table, live)."""
-        n = self.scene.arms[i].dof
-        names = self.scene.body_names()
-        blocks = [("sin_q", n), ("cos_q", n), ("dq", n), ("sin_goal", n), ("cos_goal", n), ("error", n)]
-        blocks += [(f"pose[{names[b]}]", 4) for b in self._others[i]]
-        blocks += [(f"clearance[{self.scene.pair_name(p)}]", 1) for p in self._pairs[self._pair_mask[i]]]
-        return blocks
+        """(name, length) blocks of arm i's observation, in order (``envs.observation``)."""
+        return list(self._layouts[i])
+
+    def state_layout(self) -> list[tuple[str, int]]:
+        """(name, length) blocks of the global state, in order: each arm's own blocks (named
+        ``arm_<i>.<block>``), then every scene pair's clearance (``envs.observation``)."""
+        return list(self._state_layout)
 
     # -- reset ----------------------------------------------------------------
     def _exact(self, q, pairs, trim=None, env: int = 0) -> np.ndarray:

@@ -30,9 +30,7 @@ class PlanarArmsEnv(_ArmsEnvMixin, gym.Env):
 
     def observation_layout(self) -> list[tuple[str, int]]:
         """(name, length) blocks of the flat observation (the global state), in order."""
-        own = [(f"arm_{i}.{name}", n) for i in range(self._task.n_arms)
-               for name, n in self._task.observation_layout(i)[:6]]  # the six per-arm blocks
-        return own + [(f"clearance[{self.scene.pair_name(p)}]", 1) for p in self.scene.pairs()]
+        return self._task.state_layout()
 
     def arm_observations(self) -> dict:
         """Each arm's own observation (the PettingZoo env's, ``observation_layout`` of

@@ -13,6 +13,7 @@ import textwrap
 
 from ..shield import SHIELDS
 from ..tasks import TASKS
+from .observation import manual_table
 
 
 def task_names_text(names) -> str:
@@ -79,20 +80,7 @@ COMMON = r"""
     Per arm ``i`` a float32 ``Box`` with finite bounds (``observation_layout(agent)`` lists
     the blocks live; sizes for the paper scene: 82 per arm):
 
-    ====================  =================  =================================================
-    block                 size               content
-    ====================  =================  =================================================
-    sin_q, cos_q          n_i each           joint angles q_i [rad]
-    dq                    n_i                joint velocities [rad/s], clipped to +-50
-    sin_goal, cos_goal    n_i each           goal joint angles [rad]
-    error                 n_i                q_i - goal_i [rad], clipped to +-2 pi
-    pose[body]            4 per body         (x, y) of the centre relative to the arm's base
-                                             [m], sin and cos of its angle, for every other
-                                             arm's link and obstacle this arm is paired with
-    clearance[pair]       1 per pair         clip((D - r) / rho, -1, 1) for every scene pair
-                                             with a link of this arm (r of eq. (10); rho:
-                                             the acting shield's, else the scene's)
-    ====================  =================  =================================================
+@OBSERVATION_TABLE@
 
     The global state (``state()``, ``state_space``; the Gymnasium env's observation) is every
     arm's first six blocks in arm order, then ``clearance`` of every scene pair
@@ -217,4 +205,4 @@ COMMON = r"""
     - v0: initial release (apf-envs 0.1).
 """
 COMMON = (COMMON.replace("@STARTING_STATE@", starting_state(TASKS)).replace("@TASK_NAMES@", task_names_text(TASKS))
-          .replace("@SHIELD_NAMES@", shield_names_text(SHIELDS)))
+          .replace("@SHIELD_NAMES@", shield_names_text(SHIELDS)).replace("@OBSERVATION_TABLE@", manual_table()))
