@@ -57,11 +57,11 @@ from __future__ import annotations
 import inspect
 import math
 from collections.abc import Sequence
-from types import MappingProxyType
 from typing import NamedTuple
 
 import numpy as np
 
+from ._registry import Registry
 from .dynamics import Kinematics, forward_kinematics, wrench_to_torque
 from .safe_distance import safe_distance, safe_distance_and_grad
 from .safety import certified_floor, point_rectangle_distance
@@ -392,8 +392,6 @@ class SphereShield(Shield):
 
 
 BUILTIN_SHIELDS = {"apf": APFShield, "spheres": SphereShield}
-_REGISTRY: dict[str, type] = {}
-SHIELDS = MappingProxyType(_REGISTRY)  # read-only, live
 
 
 def _missing(cls) -> list[str]:
@@ -411,22 +409,7 @@ def _missing(cls) -> list[str]:
     return missing
 
 
-def register_shield(name: str, cls: type) -> type:
-    """Register shield class ``cls`` as ``EnvConfig(shield=name)``; returns ``cls``. Refuses
-    (``ValueError``) a name that is not an identifier, ``"none"``, a name already taken, a
-    class lacking part of the protocol (attributes ``REQUIRED_ATTRIBUTES``, methods
-    ``REQUIRED_METHODS``, properties ``n_pairs`` and ``pair_bodies``, ``__init__(scene)``),
-    naming what is missing, a ``family`` the kernel does not have (``FAMILIES``) and a class
-    whose ``name`` is not ``name``."""
-    if not isinstance(name, str) or not name.isidentifier():
-        raise ValueError(f"a shield name must be an identifier string, got {name!r}")
-    if name == "none":
-        raise ValueError("'none' means no shield; it cannot name a shield")
-    if name in _REGISTRY:
-        raise ValueError(f"shield {name!r} is already registered ({_REGISTRY[name].__qualname__}); "
-                         f"registered: {shield_names()}")
-    if not inspect.isclass(cls):
-        raise ValueError(f"shield {name!r} must be a class built as cls(scene), got {cls!r}")
+def _check_shield(name: str, cls: type) -> None:
     missing = _missing(cls)
     if missing:
         raise ValueError(f"shield {name!r} ({cls.__qualname__}) lacks {', '.join(missing)}; see the protocol "
@@ -437,22 +420,31 @@ def register_shield(name: str, cls: type) -> type:
     if cls.name != name:
         raise ValueError(f"shield {name!r} ({cls.__qualname__}) has name {cls.name!r}; a shield's name attribute "
                          f"must be the name it is registered under")
-    _REGISTRY[name] = cls
-    return cls
+
+
+_SHIELDS = Registry("shield", "cls(scene)", _check_shield,
+                    reserved={"none": "'none' means no shield; it cannot name a shield"})
+SHIELDS = _SHIELDS.view  # read-only, live: name -> shield class
+
+
+def register_shield(name: str, cls: type) -> type:
+    """Register shield class ``cls`` as ``EnvConfig(shield=name)``; returns ``cls``. Refuses
+    (``ValueError``) a name that is not an identifier, ``"none"``, a name already taken, a
+    class lacking part of the protocol (attributes ``REQUIRED_ATTRIBUTES``, methods
+    ``REQUIRED_METHODS``, properties ``n_pairs`` and ``pair_bodies``, ``__init__(scene)``),
+    naming what is missing, a ``family`` the kernel does not have (``FAMILIES``) and a class
+    whose ``name`` is not ``name``."""
+    return _SHIELDS.register(name, cls)
 
 
 def unregister_shield(name: str) -> None:
     """Remove a shield added with ``register_shield`` (the built-ins stay)."""
-    if name in BUILTIN_SHIELDS:
-        raise ValueError(f"the built-in shield {name!r} cannot be unregistered")
-    if name not in _REGISTRY:
-        raise ValueError(f"shield {name!r} is not registered; registered: {shield_names()}")
-    del _REGISTRY[name]
+    _SHIELDS.unregister(name)
 
 
 def shield_names() -> tuple[str, ...]:
     """The registered shield names, in registration order (the built-ins first)."""
-    return tuple(_REGISTRY)
+    return _SHIELDS.names()
 
 
 def _checked(shield):
@@ -486,11 +478,11 @@ def make_shield(scene: Scene, shield) -> Shield | None:
             raise ValueError(f"shield must be one of {shield_names()}, None, 'none' or a shield object, "
                              f"got {shield!r}")
         return _checked(shield)
-    if shield not in _REGISTRY:
+    if shield not in _SHIELDS:
         raise ValueError(f"shield must be one of {shield_names()}, None or 'none' "
                          f"(apf_envs.shield.register_shield adds one), got {shield!r}")
-    return _checked(_REGISTRY[shield](scene))
+    return _checked(_SHIELDS[shield](scene))
 
 
 for _name, _cls in BUILTIN_SHIELDS.items():
-    register_shield(_name, _cls)
+    _SHIELDS.register(_name, _cls, builtin=True)

@@ -25,10 +25,9 @@ an async vector env).
 
 from __future__ import annotations
 
-import inspect
-from types import MappingProxyType
-
 import numpy as np
+
+from ._registry import Registry
 
 __all__ = ["BUILTIN_TASKS", "REQUIRED_ATTRIBUTES", "REQUIRED_METHODS", "REWARD_TERMS", "TASKS", "CrossingTask",
            "PaperTask", "RandomTask", "Task", "make_task", "register_task", "task_names", "unregister_task"]
@@ -134,55 +133,46 @@ class CrossingTask(Task):
 
 
 BUILTIN_TASKS = {"paper": PaperTask, "random": RandomTask, "crossing": CrossingTask}
-_REGISTRY: dict[str, type] = {}
-TASKS = MappingProxyType(_REGISTRY)  # read-only, live
-
-
 def _missing(cls) -> list[str]:
     missing = [f"method {m}()" for m in REQUIRED_METHODS if not callable(getattr(cls, m, None))]
     missing += [f"attribute {a}" for a in REQUIRED_ATTRIBUTES if not isinstance(getattr(cls, a, None), str)]
     return missing
 
 
-def register_task(name: str, cls: type) -> type:
-    """Register task class ``cls`` as ``EnvConfig(task=name)``; returns ``cls``. Refuses
-    (``ValueError``) a name already taken or a class lacking part of the interface (methods
-    ``REQUIRED_METHODS``, a str ``description``), naming what is missing."""
-    if not isinstance(name, str) or not name.isidentifier():
-        raise ValueError(f"a task name must be an identifier string, got {name!r}")
-    if name in _REGISTRY:
-        raise ValueError(f"task {name!r} is already registered ({_REGISTRY[name].__qualname__}); "
-                         f"registered: {task_names()}")
-    if not inspect.isclass(cls):
-        raise ValueError(f"task {name!r} must be a class built as cls(scene, config), got {cls!r}")
+def _check_task(name: str, cls: type) -> None:
     missing = _missing(cls)
     if missing:
         raise ValueError(f"task {name!r} ({cls.__qualname__}) lacks {', '.join(missing)}; a task needs methods "
                          f"{REQUIRED_METHODS} and a str description (subclass apf_envs.tasks.Task)")
-    _REGISTRY[name] = cls
-    return cls
+
+
+_TASKS = Registry("task", "cls(scene, config)", _check_task)
+TASKS = _TASKS.view  # read-only, live: name -> task class
+
+
+def register_task(name: str, cls: type) -> type:
+    """Register task class ``cls`` as ``EnvConfig(task=name)``; returns ``cls``. Refuses
+    (``ValueError``) a name already taken or a class lacking part of the interface (methods
+    ``REQUIRED_METHODS``, a str ``description``), naming what is missing."""
+    return _TASKS.register(name, cls)
 
 
 def unregister_task(name: str) -> None:
     """Remove a task added with ``register_task`` (the built-ins stay)."""
-    if name in BUILTIN_TASKS:
-        raise ValueError(f"the built-in task {name!r} cannot be unregistered")
-    if name not in _REGISTRY:
-        raise ValueError(f"task {name!r} is not registered; registered: {task_names()}")
-    del _REGISTRY[name]
+    _TASKS.unregister(name)
 
 
 def task_names() -> tuple[str, ...]:
     """The registered task names, in registration order (the built-ins first)."""
-    return tuple(_REGISTRY)
+    return _TASKS.names()
 
 
 def make_task(name: str, scene, config):
     """The task object of registered task ``name`` for ``scene`` and ``config``."""
-    if name not in _REGISTRY:
+    if name not in _TASKS:
         raise ValueError(f"task must be one of {task_names()}, got {name!r}")
-    return _REGISTRY[name](scene, config)
+    return _TASKS[name](scene, config)
 
 
 for _name, _cls in BUILTIN_TASKS.items():
-    register_task(_name, _cls)
+    _TASKS.register(_name, _cls, builtin=True)
