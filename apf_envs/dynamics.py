@@ -5,6 +5,12 @@
 All functions take one ``Arm`` and joint arrays with any leading batch axes:
 ``q, dq, tau: (..., n)`` [rad, rad/s, N m]. Gravity acts along -y. Links are
 uniform rectangles (DESIGN.md section 2); joint 0 sits at ``arm.base``.
+
+The kinematics, M, C dq, g and J^T F are the compiled kernel's own primitives
+(``kernel._kinematics``, ``_mass_block``, ``_centre_forces``, ``_wrench``), looped over the
+batch: each equation is written once, for the envs and this array API alike. The plain numpy
+implementation they replaced is the tests' oracle (``tests/oracle/dynamics.py``), next to
+Pinocchio.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import kernel
 from .scene import Arm
 
 __all__ = [
@@ -49,17 +56,34 @@ def _check_q(arm: Arm, q, name: str = "q") -> np.ndarray:
     return q
 
 
+def _arm_arrays(arm: Arm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return np.asarray(arm.lengths, dtype=float), np.asarray(arm.masses, dtype=float), np.asarray(arm.inertias,
+                                                                                                dtype=float)
+
+
+def _flat_kin(kin: Kinematics, batch: tuple) -> tuple:
+    """The Kinematics arrays broadcast to ``batch`` and flattened to (B, ...), contiguous."""
+    n = kin.angles.shape[-1]
+    shapes = ((n + 1, 2), (n, 2), (n,), (n, 2))
+    return tuple(np.ascontiguousarray(np.broadcast_to(a, batch + s).reshape((-1,) + s), dtype=float)
+                 for a, s in zip(kin, shapes))
+
+
+def _batch(*arrays) -> tuple:
+    return np.broadcast_shapes(*(a.shape for a in arrays))
+
+
 def forward_kinematics(arm: Arm, q) -> Kinematics:
-    """phi_j = q_1 + ... + q_j; o_j = o_{j-1} + l_j [cos phi_j, sin phi_j]; p_j at mid-link."""
+    """phi_j = q_1 + ... + q_j; o_j = o_{j-1} + l_j [cos phi_j, sin phi_j]; p_j at mid-link
+    (DESIGN.md 2; the kernel's ``_kinematics``)."""
     q = _check_q(arm, q)
-    lengths = np.asarray(arm.lengths)
-    angles = np.cumsum(q, axis=-1)
-    axes = np.stack((np.cos(angles), np.sin(angles)), axis=-1)
-    segments = axes * lengths[:, None]
-    base = np.broadcast_to(np.asarray(arm.base), q.shape[:-1] + (1, 2))
-    joints = np.concatenate((base, base + np.cumsum(segments, axis=-2)), axis=-2)
-    centers = joints[..., :-1, :] + 0.5 * segments
-    return Kinematics(joints, centers, angles, axes)
+    n, batch = arm.dof, q.shape[:-1]
+    Q = np.ascontiguousarray(q.reshape(-1, n))
+    B = Q.shape[0]
+    J0, C, A, X = np.empty((B, n + 1, 2)), np.empty((B, n, 2)), np.empty((B, n)), np.empty((B, n, 2))
+    kernel.chain_kinematics(Q, _arm_arrays(arm)[0], np.asarray(arm.base, dtype=float)[None], J0, C, A, X)
+    return Kinematics(J0.reshape(batch + (n + 1, 2)), C.reshape(batch + (n, 2)), A.reshape(batch + (n,)),
+                      X.reshape(batch + (n, 2)))
 
 
 def _cross_z(v: np.ndarray) -> np.ndarray:
@@ -79,11 +103,15 @@ def link_jacobians(arm: Arm, q, kin: Kinematics | None = None) -> tuple[np.ndarr
 
 
 def mass_matrix(arm: Arm, q, kin: Kinematics | None = None) -> np.ndarray:
-    """M(q) = sum_j m_j J_j^T J_j + I_j G_j^T G_j, (..., n, n) [kg m^2]."""
-    J, G = link_jacobians(arm, q, kin)
-    masses = np.asarray(arm.masses)
-    M = np.einsum("j,...jcm,...jck->...mk", masses, J, J)
-    return M + np.einsum("j,jm,jk->mk", np.asarray(arm.inertias), G, G)
+    """M(q) = sum_j m_j J_j^T J_j + I_j G_j^T G_j, (..., n, n) [kg m^2] (eq. (3); the kernel's
+    ``_mass_block``)."""
+    kin = forward_kinematics(arm, q) if kin is None else kin
+    n, batch = arm.dof, kin.angles.shape[:-1]
+    flat = _flat_kin(kin, batch)
+    M = np.empty((flat[2].shape[0], n, n))
+    _, masses, inertias = _arm_arrays(arm)
+    kernel.chain_mass_matrix(*flat, masses, inertias, M)
+    return M.reshape(batch + (n, n))
 
 
 def mass_matrix_lower_bound(arm: Arm) -> float:
@@ -99,15 +127,16 @@ def mass_matrix_lower_bound(arm: Arm) -> float:
     return float(np.linalg.eigvalsh(M_rot)[0])
 
 
-def _centre_accelerations(arm: Arm, kin: Kinematics, dq: np.ndarray) -> np.ndarray:
-    """dJ_j/dt dq: the centre accelerations at ddq = 0, (..., n, 2) [m/s^2].
-
-    With Omega_k = dq_1 + ... + dq_k, a_j = -sum_{k<j} l_k Omega_k^2 u_k - (l_j/2) Omega_j^2 u_j."""
-    omega2 = np.cumsum(dq, axis=-1) ** 2
-    lengths = np.asarray(arm.lengths)
-    seg = -(lengths * omega2)[..., None] * kin.axes
-    before = np.cumsum(seg, axis=-2) - seg
-    return before + 0.5 * seg
+def _bias(arm: Arm, kin: Kinematics, dq, g0: float) -> np.ndarray:
+    """C(q, dq) dq + g0-gravity, (..., n) [N m] (the kernel's ``_centre_forces`` and ``_wrench``)."""
+    n = arm.dof
+    batch = _batch(kin.angles[..., 0], dq[..., 0])
+    flat = _flat_kin(kin, batch)
+    DQ = np.ascontiguousarray(np.broadcast_to(dq, batch + (n,)).reshape(-1, n), dtype=float)
+    out = np.empty((DQ.shape[0], n))
+    lengths, masses, _ = _arm_arrays(arm)
+    kernel.chain_bias(*flat, DQ, lengths, masses, float(g0), out)
+    return out.reshape(batch + (n,))
 
 
 def coriolis(arm: Arm, q, dq, kin: Kinematics | None = None) -> np.ndarray:
@@ -115,45 +144,36 @@ def coriolis(arm: Arm, q, dq, kin: Kinematics | None = None) -> np.ndarray:
 
     The rotational part contributes nothing in the plane: G is constant and
     omega x I omega = 0."""
-    q = _check_q(arm, q)
-    dq = _check_q(arm, dq, "dq")
-    kin = forward_kinematics(arm, q) if kin is None else kin
-    forces = np.asarray(arm.masses)[:, None] * _centre_accelerations(arm, kin, dq)
-    return wrench_to_torque(arm, kin, forces)
+    kin = forward_kinematics(arm, _check_q(arm, q)) if kin is None else kin
+    return _bias(arm, kin, _check_q(arm, dq, "dq"), 0.0)
 
 
 def gravity(arm: Arm, q, g0: float = 9.81, kin: Kinematics | None = None) -> np.ndarray:
     """g(q) = sum_j m_j g0 J_j^T [0, 1]^T, (..., n) [N m]."""
     kin = forward_kinematics(arm, q) if kin is None else kin
-    forces = np.zeros(kin.centers.shape)
-    forces[..., 1] = g0 * np.asarray(arm.masses)
-    return wrench_to_torque(arm, kin, forces)
+    return _bias(arm, kin, np.zeros(arm.dof), g0)
 
 
 def bias_forces(arm: Arm, q, dq, g0: float = 9.81, kin: Kinematics | None = None) -> np.ndarray:
     """C(q, dq) dq + g(q) in one pass, (..., n) [N m]."""
-    q = _check_q(arm, q)
-    kin = forward_kinematics(arm, q) if kin is None else kin
-    forces = np.asarray(arm.masses)[:, None] * _centre_accelerations(arm, kin, _check_q(arm, dq, "dq"))
-    forces[..., 1] += g0 * np.asarray(arm.masses)
-    return wrench_to_torque(arm, kin, forces)
+    kin = forward_kinematics(arm, _check_q(arm, q)) if kin is None else kin
+    return _bias(arm, kin, _check_q(arm, dq, "dq"), g0)
 
 
 def wrench_to_torque(arm: Arm, kin: Kinematics, forces, moments=None) -> np.ndarray:
     """Joint torques J^T F + G^T T of forces F (..., n, 2) [N] at the link centres and
-    moments T (..., n) [N m] on the links: tau_m = sum_{j >= m} (p_j - o_{m-1}) x F_j + T_j.
-
-    Computed with suffix sums in O(n): sum_{j>=m} p_j x F_j - o_{m-1} x sum_{j>=m} F_j."""
+    moments T (..., n) [N m] on the links: tau_m = sum_{j >= m} (p_j - o_{m-1}) x F_j + T_j
+    (the kernel's ``_wrench``)."""
     n = arm.dof
     forces = np.asarray(forces, dtype=float)
-    p = kin.centers
-    pxf = p[..., 0] * forces[..., 1] - p[..., 1] * forces[..., 0]
-    if moments is not None:
-        pxf = pxf + moments
-    suffix_m = np.flip(np.cumsum(np.flip(pxf, -1), -1), -1)
-    suffix_f = np.flip(np.cumsum(np.flip(forces, -2), -2), -2)
-    o = kin.joints[..., :n, :]
-    return suffix_m - (o[..., 0] * suffix_f[..., 1] - o[..., 1] * suffix_f[..., 0])
+    moments = np.zeros(forces.shape[:-1]) if moments is None else np.asarray(moments, dtype=float)
+    batch = _batch(kin.angles[..., 0], forces[..., 0, 0], moments[..., 0])
+    flat = _flat_kin(kin, batch)
+    F = np.ascontiguousarray(np.broadcast_to(forces, batch + (n, 2)).reshape(-1, n, 2))
+    T = np.ascontiguousarray(np.broadcast_to(moments, batch + (n,)).reshape(-1, n))
+    out = np.empty((F.shape[0], n))
+    kernel.chain_wrench(*flat, F, T, out)
+    return out.reshape(batch + (n,))
 
 
 def forward_dynamics(arm: Arm, q, dq, tau, g0: float = 9.81) -> np.ndarray:

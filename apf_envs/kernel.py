@@ -172,10 +172,10 @@ def _world_row(world, b):
 
 
 @njit(cache=True)
-def _kinematics(q, model, bases, kin):
-    """phi_j = q_1 + ... + q_j; o_j = o_{j-1} + l_j u_j; p_j = o_{j-1} + l_j u_j / 2
-    (``dynamics.forward_kinematics``) into kin (a ``Kin``); bases (n_arms, 2): this env's."""
-    arm_start, lengths = model.arm_start, model.lengths
+def _kinematics(q, arm_start, lengths, bases, kin):
+    """phi_j = q_1 + ... + q_j; o_j = o_{j-1} + l_j u_j; p_j = o_{j-1} + l_j u_j / 2 (DESIGN.md
+    2, ``dynamics.forward_kinematics``) into kin (a ``Kin``): arms arm_start[i]:arm_start[i + 1]
+    with link lengths ``lengths``, joint 0 of arm i at bases[i]."""
     ox, oy, cx, cy, phi, ux, uy = kin
     for i in range(arm_start.shape[0] - 1):
         x, y, ang = bases[i, 0], bases[i, 1], 0.0
@@ -505,6 +505,42 @@ def _wrench(lo, hi, kin, fx, fy, mz, out):
 
 
 @njit(cache=True)
+def _centre_forces(dq, lo, hi, lengths, kin, masses, sign, g0, fx, fy):
+    """Forces on the link centres of one arm [lo, hi) for its bias torques (eq. (3)): sign m_j
+    a_j with a_j the centre accelerations at ddq = 0 (``dynamics._centre_accelerations``:
+    Omega_k = dq_1 + ... + dq_k, a_j = -sum_{k<j} l_k Omega_k^2 u_k - (l_j / 2) Omega_j^2 u_j),
+    plus (0, m_j g0); J^T of them (``_wrench``) is sign C(q, dq) dq + g(q)."""
+    ux, uy = kin.ux, kin.uy
+    om, ax, ay = 0.0, 0.0, 0.0
+    for j in range(lo, hi):
+        om += dq[j]
+        w2 = om * om * lengths[j]
+        sx, sy = -w2 * ux[j], -w2 * uy[j]
+        fx[j] = sign * masses[j] * (ax + 0.5 * sx)
+        fy[j] = sign * masses[j] * (ay + 0.5 * sy)
+        if g0 != 0.0:
+            fy[j] += masses[j] * g0
+        ax += sx
+        ay += sy
+
+
+@njit(cache=True)
+def _mass_block(lo, hi, kin, masses, inertias, M):
+    """One arm's M of eq. (3) into rows lo..hi, columns 0..n of M: M = sum_j m_j J_j^T J_j +
+    I_j G_j^T G_j, i.e. M_mk = sum_{j >= max(m, k)} m_j (p_j - o_m).(p_j - o_k) + I_j."""
+    ox, oy, cx, cy = kin.ox, kin.oy, kin.cx, kin.cy
+    n = hi - lo
+    for m in range(n):
+        for k in range(m, n):
+            t = 0.0
+            for j in range(lo + k, hi):
+                t += masses[j] * ((cx[j] - ox[lo + m]) * (cx[j] - ox[lo + k])
+                                  + (cy[j] - oy[lo + m]) * (cy[j] - oy[lo + k])) + inertias[j]
+            M[lo + m, k] = t
+            M[lo + k, m] = t
+
+
+@njit(cache=True)
 def _state_terms(y, model, w, cull, hdamp, work):
     """Everything at state y = (q, dq, supplied) that does not depend on the action, in env
     world w: the kinematics; the shield's tau_avoid (work.tau) with its gaps and r (work.gap,
@@ -515,9 +551,8 @@ def _state_terms(y, model, w, cull, hdamp, work):
     masses, inertias = w.masses, w.inertias
     nq = lengths.shape[0]
     kin = work.kin
-    ox, oy, cx, cy, ux, uy = kin.ox, kin.oy, kin.cx, kin.cy, kin.ux, kin.uy
     fx, fy, mz, rhs, Lf, tau_sh = work.fx, work.fy, work.mz, work.rhs, work.Lf, work.tau
-    _kinematics(y[:nq], model, w.bases, kin)
+    _kinematics(y[:nq], arm_start, lengths, w.bases, kin)
     fx[:] = 0.0
     fy[:] = 0.0
     mz[:] = 0.0
@@ -533,31 +568,16 @@ def _state_terms(y, model, w, cull, hdamp, work):
     # (``dynamics._centre_accelerations``); here as forces -m_j a_j. Arm i's block of M (+ hdamp
     # B) and then its Cholesky factor live in rows lo..hi of Lf.
     ke = 0.0
+    dq = y[nq:2 * nq]
     for i in range(n_arms):
         lo, hi = arm_start[i], arm_start[i + 1]
-        om, ax, ay = 0.0, 0.0, 0.0
-        for j in range(lo, hi):
-            om += y[nq + j]
-            w2 = om * om * lengths[j]
-            sx, sy = -w2 * ux[j], -w2 * uy[j]
-            fx[j] = -masses[j] * (ax + 0.5 * sx)
-            fy[j] = -masses[j] * (ay + 0.5 * sy)
-            ax += sx
-            ay += sy
+        _centre_forces(dq, lo, hi, lengths, kin, masses, -1.0, 0.0, fx, fy)
         mz[lo:hi] = 0.0
         _wrench(lo, hi, kin, fx, fy, mz, rhs)
         for j in range(lo, hi):
             rhs[j] += tau_sh[j]
         n = hi - lo
-        # M = sum_j m_j J_j^T J_j + I_j G_j^T G_j: M_mk = sum_{j >= max(m, k)} m_j (p_j - o_m).(p_j - o_k) + I_j
-        for m in range(n):
-            for k in range(m, n):
-                t = 0.0
-                for j in range(lo + k, hi):
-                    t += masses[j] * ((cx[j] - ox[lo + m]) * (cx[j] - ox[lo + k])
-                                      + (cy[j] - oy[lo + m]) * (cy[j] - oy[lo + k])) + inertias[j]
-                Lf[lo + m, k] = t
-                Lf[lo + k, m] = t
+        _mass_block(lo, hi, kin, masses, inertias, Lf)
         for m in range(n):
             for k in range(n):
                 ke += 0.5 * y[nq + lo + m] * Lf[lo + m, k] * y[nq + lo + k]
@@ -1035,6 +1055,55 @@ def set_world(world: World, b: int, scene: Scene, model: Model) -> None:
         field[b] = value
 
 
+# -- the public array API's loops (``dynamics``): one arm at B states ------------------------
+@njit(cache=True)
+def _arm_kin(J0, C, A, X, b):
+    """State b's ``Kin`` as views of ``dynamics.Kinematics`` arrays flattened to (B, ...)."""
+    n = C.shape[1]
+    return Kin(J0[b, :n, 0], J0[b, :n, 1], C[b, :, 0], C[b, :, 1], A[b], X[b, :, 0], X[b, :, 1])
+
+
+@njit(cache=True)
+def chain_kinematics(Q, lengths, base, J0, C, A, X):
+    """``dynamics.forward_kinematics`` (``_kinematics``) of one arm at the states Q (B, n):
+    base (1, 2); into joints J0 (B, n + 1, 2), centres C (B, n, 2), angles A (B, n), axes X
+    (B, n, 2)."""
+    n = Q.shape[1]
+    start = np.array([0, n])
+    for b in range(Q.shape[0]):
+        _kinematics(Q[b], start, lengths, base, _arm_kin(J0, C, A, X, b))
+        J0[b, n, 0] = J0[b, n - 1, 0] + lengths[n - 1] * X[b, n - 1, 0]
+        J0[b, n, 1] = J0[b, n - 1, 1] + lengths[n - 1] * X[b, n - 1, 1]
+
+
+@njit(cache=True)
+def chain_mass_matrix(J0, C, A, X, masses, inertias, M):
+    """``_mass_block`` of one arm at B states (flattened ``Kinematics``) into M (B, n, n)."""
+    for b in range(C.shape[0]):
+        _mass_block(0, C.shape[1], _arm_kin(J0, C, A, X, b), masses, inertias, M[b])
+
+
+@njit(cache=True)
+def chain_bias(J0, C, A, X, DQ, lengths, masses, g0, OUT):
+    """C(q, dq) dq + g(q) of eq. (3) (``_centre_forces`` with sign +1, then ``_wrench``) of one
+    arm at B states: DQ (B, n) [rad/s], g0 [m/s^2]; into OUT (B, n) [N m]."""
+    n = C.shape[1]
+    fx, fy, mz = np.empty(n), np.empty(n), np.zeros(n)
+    for b in range(C.shape[0]):
+        kin = _arm_kin(J0, C, A, X, b)
+        _centre_forces(DQ[b], 0, n, lengths, kin, masses, 1.0, g0, fx, fy)
+        _wrench(0, n, kin, fx, fy, mz, OUT[b])
+
+
+@njit(cache=True)
+def chain_wrench(J0, C, A, X, F, T, OUT):
+    """J^T F + G^T T (``_wrench``) of one arm at B states: F (B, n, 2) [N] at the link centres,
+    T (B, n) [N m]; into OUT (B, n) [N m]."""
+    n = C.shape[1]
+    for b in range(C.shape[0]):
+        _wrench(0, n, _arm_kin(J0, C, A, X, b), F[b, :, 0], F[b, :, 1], T[b], OUT[b])
+
+
 # -- the exact audit and the per-arm report of the envs -------------------------------------
 _SIGNS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
 
@@ -1145,7 +1214,7 @@ def _arm_report(b, model, world, audit, data):
                     out[i, HOLDS] = 0.0
     if exact_on:
         kin = _new_kin(nq)
-        _kinematics(y[:nq], model, bases, kin)
+        _kinematics(y[:nq], arm_start, lengths, bases, kin)
         cx, cy, cs, sn = kin.cx, kin.cy, kin.ux, kin.uy
         ca, cb = np.empty((4, 2)), np.empty((4, 2))
         # Branch and bound, exact: a pair's distance lies in [D - half diagonals, D] (D: centre
@@ -1320,7 +1389,7 @@ def _observe(b, model, world, index, data):
     nq = model.lengths.shape[0]
     y = data.Y[b]
     kin = _new_kin(nq)
-    _kinematics(y[:nq], model, world.bases[b], kin)
+    _kinematics(y[:nq], model.arm_start, model.lengths, world.bases[b], kin)
     goal, sgap, bases, obs = data.GOAL[b], data.SGAP[b], world.bases[b], world.obs[b]
     _fill(index.obs_prog, data.OBS[b], y, goal, sgap, kin, bases, obs, index, model.rho)
     _fill(index.state_prog, data.STATE[b], y, goal, sgap, kin, bases, obs, index, model.rho)

@@ -16,6 +16,7 @@ from apf_envs.dynamics import (
     mass_matrix,
     mass_matrix_lower_bound,
     potential_energy,
+    wrench_to_torque,
 )
 from apf_envs.scene import Arm
 
@@ -140,3 +141,29 @@ def test_mass_matrix_lower_bound_holds_everywhere(n):
     G = np.tril(np.ones((n, n)))
     M_rot = sum(I * np.outer(G[j], G[j]) for j, I in enumerate(arm.inertias))
     assert bound == pytest.approx(np.linalg.eigvalsh(M_rot)[0], rel=1e-12)
+
+
+@pytest.mark.parametrize("n", [1, 3, 5])
+def test_compiled_public_api_equals_the_numpy_oracle(n):
+    """The package's dynamics (the kernel's primitives over the batch) against the plain numpy
+    implementation they replaced (tests/oracle/dynamics.py), with batch axes and broadcasting."""
+    from tests.oracle import dynamics as oracle
+
+    rng = np.random.default_rng(n)
+    arm = random_arm(rng, n)
+    q, dq = rng.uniform(-np.pi, np.pi, (4, 3, n)), rng.normal(size=(4, 3, n))
+    tau, forces, moments = rng.normal(size=(3, n)), rng.normal(size=(4, 3, n, 2)), rng.normal(size=(n,))
+    for a, b in zip(forward_kinematics(arm, q), oracle.forward_kinematics(arm, q)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    kin = oracle.forward_kinematics(arm, q)
+    pairs = [(mass_matrix(arm, q), oracle.mass_matrix(arm, q)),
+             (coriolis(arm, q, dq), oracle.coriolis(arm, q, dq)),
+             (gravity(arm, None, 9.81, kin), oracle.gravity(arm, q)),
+             (bias_forces(arm, q, dq[0]), oracle.bias_forces(arm, q, dq[0])),
+             (wrench_to_torque(arm, kin, forces, moments), oracle.wrench_to_torque(arm, kin, forces, moments)),
+             (forward_dynamics(arm, q, dq, tau), oracle.forward_dynamics(arm, q, dq, tau)),
+             (kinetic_energy(arm, q, dq), oracle.kinetic_energy(arm, q, dq)),
+             (potential_energy(arm, q), oracle.potential_energy(arm, q))]
+    for got, want in pairs:
+        assert got.shape == want.shape
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
