@@ -29,8 +29,10 @@ raises ``UnsafeStepError``, never returns an unsafe state. Near a stiff barrier 
 what makes either scheme take smaller steps only where it must. Pairs farther apart than
 a proven bound on their ``r + rho`` are culled (exactly: they contribute nothing).
 - ``"reference"``: scipy ``solve_ivp`` (Radau, rtol = atol = 1e-10 by default) over
-  each control period, with a terminal event at ``min(D - r) = 0``, on the plain numpy
-  implementation (``dynamics``, ``shield``): independent of the compiled kernel.
+  each control period, with a terminal event at ``min(D - r) = 0``, on the same compiled
+  right-hand side as the two schemes (``kernel._eval``), so a comparison with it measures
+  the integration alone; the kernel itself is checked against the numpy shields and the
+  oracles of ``tests/`` (Pinocchio, shapely, finite differences).
 
 The state carries one more number than (q, dq): the energy the policy and damping
 have supplied, ``int dq^T (tau_policy + A e) dt`` in impedance mode (= -int dq^T B dq
@@ -381,8 +383,10 @@ class Simulator:
     (action = tau_policy [N m], (nq,)); gains A, B: ``scene.stiffness`` / ``scene.damping``
     (needed in impedance mode); ctrl_dt, sim_dt [s]: control period and integrator step
     (ctrl_dt must be a whole multiple of sim_dt; None: the scheme's default); integrator:
-    ``"implicit"`` or ``"rk4"`` (a one-env ``VecSimulator``) or ``"reference"`` (Radau on
-    the numpy implementation, rtol/atol; sim_dt unused).
+    ``"implicit"`` or ``"rk4"`` (a one-env ``VecSimulator``) or ``"reference"`` (scipy's Radau,
+    rtol/atol, on the same compiled right-hand side as the fast schemes, ``kernel.eval_batch``;
+    sim_dt unused; what it reports, ``terms``, ``torques``, ``lyapunov``, is computed by the
+    array API and the numpy shields).
     """
 
     def __init__(
@@ -427,6 +431,16 @@ class Simulator:
             self.A, self.B = scene.gain_vectors()
         else:
             self.A, self.B = np.zeros(nq), np.zeros(nq)
+        if integrator == "reference":  # Radau runs the compiled kernel's right-hand side (kernel._eval)
+            model, n_terms, n_pairs = kernel.pack(scene, self.shield, self.A, self.B)
+            mode = kernel.IMPEDANCE if control == "impedance" else kernel.TORQUE
+            cfg = kernel.Config(mode, kernel.RK4, self.substeps, self.sim_dt, max_halvings, self.energy_tol,
+                                max(scene.dofs), n_terms, n_pairs, True, 0.0)
+            g = max(n_terms, 1)
+            ev = kernel.EvalOut(np.zeros((1, nq)), np.zeros((1, nq)), np.zeros((1, g)), np.zeros((1, g)),
+                                np.zeros((1, 6)))
+            buf = np.zeros((1, kernel.scratch_size(nq, cfg.max_dof, n_terms)))
+            self._kernel = (model, kernel.world_of(scene, model, 1), cfg, buf, ev)
         self._slices = scene.arm_slices
         self._lambda_min = min(mass_matrix_lower_bound(arm) for arm in scene.arms)
         self.t = 0.0
@@ -595,6 +609,15 @@ class Simulator:
         power = dq @ (pol + self.A * (q - action)) if self.control == "impedance" else dq @ pol
         return np.concatenate((dq, ddq, [power]))
 
+    def _kernel_rhs(self, y, action) -> tuple[np.ndarray, float]:
+        """(d/dt of the state y, the smallest D - r of the shield's terms evaluated; inf with
+        none), by the compiled kernel (``kernel.eval_batch``: the fast schemes' own RHS)."""
+        model, world, cfg, buf, ev = self._kernel
+        kernel.eval_batch(model, world, cfg, np.ascontiguousarray(y)[None], action[None], buf, ev)
+        self._reference_evaluations += 1
+        nq = self.scene.nq
+        return np.concatenate((y[nq: 2 * nq], ev.DDQ[0], ev.OUT[0, 1:2])), float(ev.OUT[0, 2])
+
     def rhs(self, y, action) -> tuple[np.ndarray, Terms]:
         """(d/dt of the state y = (q, dq, supplied), Terms at y), by the numpy implementation."""
         nq = self.scene.nq
@@ -636,12 +659,14 @@ class Simulator:
         nq = self.scene.nq
 
         def f(t, y):
-            return self.rhs(y, action)[0]
+            return self._kernel_rhs(y, action)[0]
 
         events = None
         if self.shield is not None:
-            def barrier(t, y):
-                return float(np.min(self.terms(y[:nq], y[nq: 2 * nq]).shield.gap))
+            rho = self._kernel[0].rho
+
+            def barrier(t, y):  # culled terms are at D - r >= rho: min(., rho) is the same event
+                return min(self._kernel_rhs(y, action)[1], rho)
 
             barrier.terminal = True
             barrier.direction = -1
