@@ -21,8 +21,14 @@ over sphere pairs) with its torque ``tau_avoid = -dW/dq`` of eq. (6b), the polic
 plain numpy implementation (``dynamics``, ``safe_distance``, ``shield``), which stays the
 reference: the tests compare the two to 1e-12 on random states, both shields, mixed DOF.
 
+An obstacle is a rectangle or a circle (``World.obs[..., 6]``: 0 or 1, ``Scene.body_shapes``);
+a link against a circle takes the circle envelope (``safe_distance.circle_safe_distance``)
+in the apf family, the exact ``|c_s - c_o| - R`` in the sphere family and the exact
+rectangle-circle distance in the audit.
+
 Broadphase culling (exact): a pair whose centres are at least ``bound + rho`` apart, with
-``bound`` the proven upper bound on its ``r`` (``safe_distance_bound``; for sphere pairs of a
+``bound`` the proven upper bound on its ``r`` (``safe_distance_bound``; a link-circle pair,
+``circle_safe_distance_bound``; for sphere pairs of a
 link pair, the bounding radii of the two covers), has ``V = 0``, zero gradient and
 ``D - r >= rho > 0``, so skipping it changes no torque, no potential and no safety decision.
 
@@ -45,7 +51,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange
 
-from .safe_distance import safe_distance_bound
+from .safe_distance import circle_safe_distance_bound, safe_distance_bound
 from .scene import Scene
 
 # Shield kinds and control modes as the kernel sees them.
@@ -86,12 +92,14 @@ class World(NamedTuple):
     ``set_world`` rewrites one env's rows from a ``Scene``)."""
 
     bases: np.ndarray  # (N, n_arms, 2) joint 0 of every arm [m]
-    obs: np.ndarray  # (N, n_obs, 6) every obstacle's centre x, y, cos, sin of its angle, length, width
+    obs: np.ndarray  # (N, n_obs, 7) every obstacle's centre x, y, cos, sin of its angle, length, width, shape
+    # (0.0 rectangle, 1.0 circle of diameter length = width, angle 0: Scene.body_shapes)
     sizes: np.ndarray  # (N, n_bodies, 2) (length, width) of every body [m]
     masses: np.ndarray  # (N, nq) link masses [kg]
     inertias: np.ndarray  # (N, nq) link inertias about their centres [kg m^2]
-    bound: np.ndarray  # (N, P) upper bound on r of every scene pair (culling, safe_distance_bound) [m]
-    so_reach: np.ndarray  # (N, n_so) sphere radius plus the obstacle's half diagonal (culling) [m]
+    bound: np.ndarray  # (N, P) upper bound on r of every scene pair (culling, safe_distance_bound or, a link
+    # against a circle, circle_safe_distance_bound) [m]
+    so_reach: np.ndarray  # (N, n_so) sphere radius plus the obstacle's half diagonal or radius (culling) [m]
 
 
 class Config(NamedTuple):
@@ -310,6 +318,60 @@ def _safe_distance_grad(pax, pay, cA, sA, la, wa, pbx, pby, cB, sB, lb, wb, eps,
 
 
 @njit(cache=True)
+def _circle_safe_distance(pax, pay, cA, sA, la, wa, ccx, ccy, R, eps):
+    """r of the circle envelope (``safe_distance.circle_safe_distance``, one pair: link a against
+    the circle of radius R at (ccx, ccy)): eq. (9) with beta = la/2 + R, gamma = wa/2 + R; and D."""
+    dx = ccx - pax
+    dy = ccy - pay
+    D = math.hypot(dx, dy)
+    if D > 0.0:
+        ux, uy = dx / D, dy / D
+    else:
+        ux, uy = 1.0, 0.0
+    return _varrho_only(0.5 * la + R, 0.5 * wa + R, ux * cA + uy * sA, uy * cA - ux * sA, eps, eps * eps), D
+
+
+@njit(cache=True)
+def _circle_safe_distance_grad(pax, pay, cA, sA, la, wa, ccx, ccy, R, eps):
+    """The circle envelope r, D, dr/dc (= -dr/dp_a) and dr/dphi_a
+    (``safe_distance.circle_safe_distance_and_grad``, one pair)."""
+    dx = ccx - pax
+    dy = ccy - pay
+    D = math.hypot(dx, dy)
+    if D > 0.0:
+        ux, uy = dx / D, dy / D
+    else:
+        ux, uy = 1.0, 0.0
+    r, _, _, d_a = _varrho(0.5 * la + R, 0.5 * wa + R, ux * cA + uy * sA, uy * cA - ux * sA, eps, eps * eps)
+    k = d_a / max(D * D, 1e-300)
+    return r, D, -dy * k, dx * k, -d_a
+
+
+@njit(cache=True)
+def _sphere_obstacle(px, py, obs, o):
+    """Exact distance from the point (px, py) [m] to obstacle o (a row of ``World.obs``) and its
+    gradient w.r.t. the point: ``_point_rectangle`` for a rectangle, ``|p - c_o| - R`` for a circle."""
+    if obs[o, 6] == 1.0:
+        rx, ry = px - obs[o, 0], py - obs[o, 1]
+        dist = math.sqrt(rx * rx + ry * ry)
+        dm = max(dist, 1e-300)
+        return dist - 0.5 * obs[o, 4], rx / dm, ry / dm
+    return _point_rectangle(px, py, obs[o, 0], obs[o, 1], obs[o, 2], obs[o, 3], obs[o, 4], obs[o, 5])
+
+
+@njit(cache=True)
+def _pair_r(a, c, nq, kin, obs, sizes, eps, delta):
+    """r and D of scene pair (a, c), r alone: eq. (10), or the circle envelope when body c is a
+    circular obstacle."""
+    pbx, pby, cB, sB = _body(c, nq, kin, obs)
+    if c >= nq and obs[c - nq, 6] == 1.0:
+        return _circle_safe_distance(kin.cx[a], kin.cy[a], kin.ux[a], kin.uy[a], sizes[a, 0], sizes[a, 1], pbx, pby,
+                                     0.5 * sizes[c, 0], eps)
+    return _safe_distance(kin.cx[a], kin.cy[a], kin.ux[a], kin.uy[a], sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB,
+                          sizes[c, 0], sizes[c, 1], eps, delta)
+
+
+@njit(cache=True)
 def _potential(D, r, rho):
     """Eq. (7): V, dV/dD, dV/dr (``shield.avoidance_potential``)."""
     x = D * D
@@ -365,7 +427,8 @@ def _note(gap, rr, p, D, r, gmin):
 def _apf(model, w, work, cull):
     """Eq. (6b) summed over eq. (10) pairs: accumulates link forces and moments (work.fx, fy,
     mz) and returns (W, min D - r over evaluated pairs, number of active pairs). work.gap, rr:
-    filled for evaluated pairs (NaN for culled ones). w: this env's ``World`` row."""
+    filled for evaluated pairs (NaN for culled ones). w: this env's ``World`` row. A pair whose
+    body b is a circular obstacle takes the circle envelope (``_circle_safe_distance``)."""
     cx, cy, ux, uy = work.kin.cx, work.kin.cy, work.kin.ux, work.kin.uy
     fx, fy, mz, gap, rr = work.fx, work.fy, work.mz, work.gap, work.rr
     pairs, sizes, obs, bound = model.pairs, w.sizes, w.obs, w.bound
@@ -383,14 +446,23 @@ def _apf(model, w, work, cull):
                 gap[p] = math.nan
                 rr[p] = math.nan
                 continue
+        circle = b >= nq and obs[b - nq, 6] == 1.0
         # r alone first; the gradient only for a pair inside its range (V > 0 needs D < r + rho)
-        r, D = _safe_distance(pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[b, 0], sizes[b, 1],
-                              eps, delta)
+        if circle:
+            r, D = _circle_safe_distance(pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby, 0.5 * sizes[b, 0], eps)
+        else:
+            r, D = _safe_distance(pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[b, 0],
+                                  sizes[b, 1], eps, delta)
         gmin = _note(gap, rr, p, D, r, gmin)
         if D >= r + rho:
             continue
-        r, D, gbx, gby, dphia, dphib = _safe_distance_grad(
-            pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[b, 0], sizes[b, 1], eps, delta)
+        if circle:
+            r, D, gbx, gby, dphia = _circle_safe_distance_grad(pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby,
+                                                               0.5 * sizes[b, 0], eps)
+            dphib = 0.0
+        else:
+            r, D, gbx, gby, dphia, dphib = _safe_distance_grad(
+                pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[b, 0], sizes[b, 1], eps, delta)
         V, dV_dD, dV_dr = _potential(D, r, rho)
         if not V > 0.0:
             if V != 0.0:
@@ -417,9 +489,10 @@ def _apf(model, w, work, cull):
 def _spheres(model, w, work, cull):
     """The sphere shield (``shield.SphereShield.evaluate``): eq. (7) over sphere pairs (r = r_a +
     r_b) grouped by link pair (model.lp, lp_start), and sphere-obstacle pairs (model.so) with
-    the exact point-rectangle distance. lp_reach: per link pair, a bound on every sphere pair's
-    r plus the centre offsets (culling); w.so_reach: per sphere-obstacle pair, r plus the
-    obstacle's half diagonal. Returns (W, min gap, active) like ``_apf``."""
+    the exact point-obstacle distance (``_sphere_obstacle``: point-rectangle, or |c_s - c_o| - R
+    for a circle). lp_reach: per link pair, a bound on every sphere pair's r plus the centre
+    offsets (culling); w.so_reach: per sphere-obstacle pair, r plus the obstacle's half diagonal
+    (a circle: its radius). Returns (W, min gap, active) like ``_apf``."""
     cx, cy, ux, uy = work.kin.cx, work.kin.cy, work.kin.ux, work.kin.uy
     fx, fy, mz, gap, rr = work.fx, work.fy, work.mz, work.gap, work.rr
     s_link, s_off, s_rad, ss, so = model.s_link, model.s_off, model.s_rad, model.ss, model.so
@@ -476,7 +549,7 @@ def _spheres(model, w, work, cull):
                 gap[p] = math.nan
                 rr[p] = math.nan
                 continue
-        D, gx, gy = _point_rectangle(px, py, obs[o, 0], obs[o, 1], obs[o, 2], obs[o, 3], obs[o, 4], obs[o, 5])
+        D, gx, gy = _sphere_obstacle(px, py, obs, o)
         gmin = _note(gap, rr, p, D, s_rad[s], gmin)
         V, dV_dD, _ = _potential(D, s_rad[s], rho)
         if not V > 0.0:
@@ -713,8 +786,7 @@ def _fill_report(b, model, w, cfg, state, work):
                 continue
             s, o = so[k, 0], so[k, 1]
             l = s_link[s]
-            D, _, _ = _point_rectangle(cx[l] + s_off[s] * ux[l], cy[l] + s_off[s] * uy[l], obs[o, 0], obs[o, 1],
-                                       obs[o, 2], obs[o, 3], obs[o, 4], obs[o, 5])
+            D, _, _ = _sphere_obstacle(cx[l] + s_off[s] * ux[l], cy[l] + s_off[s] * uy[l], obs, o)
             rr[p] = s_rad[s]
             gap[p] = D - rr[p]
     pairs = model.pairs
@@ -722,10 +794,7 @@ def _fill_report(b, model, w, cfg, state, work):
         if model.kind == APF and gap[p] == gap[p]:
             SGAP[p], SR[p] = gap[p], rr[p]
             continue
-        a, c = pairs[p, 0], pairs[p, 1]
-        pbx, pby, cB, sB = _body(c, nq, kin, obs)
-        r, D = _safe_distance(cx[a], cy[a], ux[a], uy[a], sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[c, 0],
-                              sizes[c, 1], model.eps, model.delta)
+        r, D = _pair_r(pairs[p, 0], pairs[p, 1], nq, kin, obs, sizes, model.eps, model.delta)
         SGAP[p], SR[p] = D - r, r
     if model.kind == APF:
         GAP[:] = SGAP
@@ -1010,15 +1079,19 @@ def _world_fields(scene: Scene, model: Model) -> tuple:
     """One env's ``World`` fields (no leading axis) from a scene of the model's topology."""
     f8 = np.float64
     bases = np.asarray([arm.base for arm in scene.arms], dtype=f8).reshape(-1, 2)
-    obs = np.asarray([(o.center[0], o.center[1], math.cos(o.angle), math.sin(o.angle), o.length, o.width)
-                      for o in scene.obstacles], dtype=f8).reshape(-1, 6)
+    obs = np.asarray([(o.center[0], o.center[1], math.cos(o.angle), math.sin(o.angle), o.length, o.width,
+                       float(o.shape == "circle")) for o in scene.obstacles], dtype=f8).reshape(-1, 7)
     sizes = scene.body_sizes().astype(f8)
     masses = np.asarray([m for arm in scene.arms for m in arm.masses], dtype=f8)
     inertias = np.asarray([i for arm in scene.arms for i in arm.inertias], dtype=f8)
     pairs = model.pairs
     bound = np.asarray(safe_distance_bound(sizes[pairs[:, 0]], sizes[pairs[:, 1]], eps=model.eps, delta=model.delta),
                        dtype=f8).reshape(len(pairs))
-    half_diag = 0.5 * np.hypot(obs[:, 4], obs[:, 5])
+    circle = scene.body_shapes()[pairs[:, 1]] == 1  # link-circle pairs: the circle envelope's bound
+    if circle.any():
+        bound[circle] = circle_safe_distance_bound(sizes[pairs[circle, 0]], 0.5 * sizes[pairs[circle, 1], 0],
+                                                   eps=model.eps)
+    half_diag = np.where(obs[:, 6] == 1.0, 0.5 * obs[:, 4], 0.5 * np.hypot(obs[:, 4], obs[:, 5]))
     so_reach = (model.s_rad[model.so[:, 0]] + half_diag[model.so[:, 1]]).astype(f8)
     return bases, obs, sizes, masses, inertias, bound, so_reach
 
@@ -1099,7 +1172,8 @@ REPORT_COLUMNS = ("error", "speed", "clearance", "exact", "floor", "holds", "shi
 def _arm_report(b, model, world, audit, data):
     """One env's per-arm audit into OUT (n_arms, 8), columns ``REPORT_COLUMNS``: error
     ||q - goal||, speed ||dq||, clearance (min D - r over the arm's terms), exact (min exact
-    distance over the arm's audited pairs, ``rect_distance``), floor (the certified floor,
+    distance over the arm's audited pairs, ``rect_distance``, or against a circular obstacle the
+    exact rectangle-circle distance, ``_point_rectangle`` less the radius), floor (the certified floor,
     min over its terms, DESIGN.md 3), holds (1/0: every term at or above its floor),
     shield_torque ||tau_avoid||, mount (exact distance of its first link, joint housing
     excluded, to its mount: the one audited pair no shield guards); IDX (n_arms,) the arm's
@@ -1149,7 +1223,8 @@ def _arm_report(b, model, world, audit, data):
         cx, cy, cs, sn = kin.cx, kin.cy, kin.ux, kin.uy
         ca, cb = np.empty((4, 2)), np.empty((4, 2))
         # Branch and bound, exact: a pair's distance lies in [D - half diagonals, D] (D: centre
-        # distance; each centre is inside its rectangle), so an arm's minimum is at most its
+        # distance; each centre is inside its rectangle; a circle's half diagonal is its radius:
+        # every point of the disc is within R of its centre), so an arm's minimum is at most its
         # smallest D (ub), and a pair whose lower bound exceeds ub for each of its arms, or is
         # at least the minimum found so far, cannot be the minimum and is skipped. Mount pairs
         # (p >= n_guarded) are always measured: their distance is reported on its own.
@@ -1172,8 +1247,9 @@ def _arm_report(b, model, world, audit, data):
             # body a's rectangle after the trim: centre moved by trim / 2 along its axis
             la = sizes[a, 0] - trim[p]
             ax, ay = cx[a] + 0.5 * trim[p] * cs[a], cy[a] + 0.5 * trim[p] * sn[a]
-            lower = math.hypot(bx - ax, by - ay) - 0.5 * (math.hypot(la, sizes[a, 1])
-                                                          + math.hypot(sizes[o, 0], sizes[o, 1]))
+            circle = o >= nq and obs[o - nq, 6] == 1.0
+            reach_o = 0.5 * sizes[o, 0] if circle else 0.5 * math.hypot(sizes[o, 0], sizes[o, 1])
+            lower = math.hypot(bx - ax, by - ay) - (0.5 * math.hypot(la, sizes[a, 1]) + reach_o)
             useful = p >= n_guarded
             for side in range(2):
                 i = pair_arms[p, side]
@@ -1181,7 +1257,11 @@ def _arm_report(b, model, world, audit, data):
                     useful = True
             if not useful:
                 continue
-            d = rect_distance(ax, ay, cs[a], sn[a], la, sizes[a, 1], bx, by, bc, bs, sizes[o, 0], sizes[o, 1], ca, cb)
+            if circle:  # the circle's centre to the (trimmed) link rectangle, less the radius
+                d = _point_rectangle(bx, by, ax, ay, cs[a], sn[a], la, sizes[a, 1])[0] - 0.5 * sizes[o, 0]
+            else:
+                d = rect_distance(ax, ay, cs[a], sn[a], la, sizes[a, 1], bx, by, bc, bs, sizes[o, 0], sizes[o, 1], ca,
+                                  cb)
             for side in range(2):
                 i = pair_arms[p, side]
                 if i >= 0:

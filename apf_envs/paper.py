@@ -63,7 +63,7 @@ def run_method(
         q, dq = sim.q, sim.dq
         tq = sim.torques(action)
         kins = sim.current_terms.kins
-        exact = pair_distance(*audit.body_poses(kins), sizes, audit_pairs, trim)
+        exact = pair_distance(*audit.body_poses(kins), sizes, audit_pairs, trim, shapes=scene.body_shapes())
         rec["t"].append(sim.t)
         rec["q"].append(q)
         rec["dq"].append(dq)
@@ -260,11 +260,14 @@ def _draw_scene(ax, scene: Scene, q, alpha=1.0, goal=False):
 
 
 def _draw_static(ax, scene: Scene):
-    from matplotlib.patches import Polygon
+    from matplotlib.patches import Circle, Polygon
 
     from .safety import rectangle_corners
 
     for o, color in [(o, "0.35") for o in scene.obstacles] + [(d, "0.75") for d in scene.decorations]:
+        if o.shape == "circle":
+            ax.add_patch(Circle(o.center, o.radius, facecolor=color, edgecolor="none", zorder=2))
+            continue
         c = rectangle_corners(np.asarray(o.center), o.angle, np.asarray([o.length, o.width]))
         ax.add_patch(Polygon(c, closed=True, facecolor=color, edgecolor="none", zorder=2))
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from ._optional import require
 from .dynamics import forward_kinematics
-from .safe_distance import safe_distance
+from .safe_distance import circle_safe_distance, safe_distance
 from .safety import rectangle_corners
 from .scene import Scene
 
@@ -76,20 +76,25 @@ def _body_poses(scene: Scene, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return centers, angles, np.concatenate([k.joints for k in kins])
 
 
-def envelope_points(scene: Scene, center_a, angle_a, size_a, angle_b, size_b, n: int = 96) -> np.ndarray:
+def envelope_points(scene: Scene, center_a, angle_a, size_a, angle_b, size_b, n: int = 96,
+                    circle_b: bool = False) -> np.ndarray:
     """(n, 2) world points [m]: where body b's centre sits when D = r, both orientations held.
 
     ``center_a + r(theta) [cos theta, sin theta]`` for n equally spaced theta, with r the
     safe distance of eq. (10) in that direction (r depends on the centres only through the
     direction of p_b - p_a). This is the region the shield keeps b's centre out of.
     center_a: (2,) [m]; angle_a, angle_b: [rad]; size_a, size_b: (length, width) [m].
+    circle_b: body b is a circle of diameter size_b[0] (r of ``circle_safe_distance``).
     """
     if not isinstance(n, (int, np.integer)) or n < 3:
         raise ValueError(f"n must be an integer >= 3 (points on the curve), got {n!r}")
     center_a = np.asarray(center_a, dtype=float)
     theta = np.linspace(0.0, 2.0 * math.pi, int(n), endpoint=False)
     u = np.stack([np.cos(theta), np.sin(theta)], axis=-1)
-    r = safe_distance(center_a, angle_a, size_a, center_a + u, angle_b, size_b, scene.eps, scene.delta)
+    if circle_b:
+        r = circle_safe_distance(center_a, angle_a, size_a, center_a + u, 0.5 * np.asarray(size_b, float)[0], scene.eps)
+    else:
+        r = safe_distance(center_a, angle_a, size_a, center_a + u, angle_b, size_b, scene.eps, scene.delta)
     return center_a + r[:, None] * u
 
 
@@ -110,8 +115,14 @@ def nearest_overlay(scene: Scene, q, gap, exact=None) -> Overlay:
     a, b = (int(i) for i in pairs[k])
     centers, angles, _ = _body_poses(scene, q)
     sizes = scene.body_sizes()
-    env = envelope_points(scene, centers[a], angles[a], sizes[a], angles[b], sizes[b])
+    env = envelope_points(scene, centers[a], angles[a], sizes[a], angles[b], sizes[b],
+                          circle_b=bool(scene.body_shapes()[b] == 1))
     return Overlay(a, b, float(gap[k]), None if exact is None else float(np.asarray(exact)[k]), env)
+
+
+def _outline(o) -> np.ndarray:
+    """An obstacle's outline [m]: its 4 corners, or for a circle its bounding square's (the view's extent)."""
+    return rectangle_corners(np.asarray(o.center), o.angle, (o.length, o.width))
 
 
 class Renderer:
@@ -140,8 +151,7 @@ class Renderer:
         self._window = self._clock = None
         self._sizes = scene.body_sizes()
 
-        static = [rectangle_corners(np.asarray(o.center), o.angle, (o.length, o.width))
-                  for o in scene.obstacles + scene.decorations]
+        static = [_outline(o) for o in scene.obstacles + scene.decorations]
         reach = [np.asarray(a.base) + s * sum(a.lengths) for a in scene.arms for s in (-1.0, 1.0)]
         pts = np.concatenate([np.reshape(static, (-1, 2)), np.reshape(reach, (-1, 2))])
         lo, hi = pts.min(axis=0), pts.max(axis=0)
@@ -149,9 +159,9 @@ class Renderer:
         self._scale = float(min((self.width - 2 * _MARGIN_PX) / span[0],
                                 (self.height - 2 * _MARGIN_PX) / span[1]))
         self._mid = 0.5 * (lo + hi)
-        # Static bodies never move, so their pixel polygons are computed once.
-        self._obstacles = [self._pix(c) for c in static[:len(scene.obstacles)]]
-        self._decorations = [self._pix(c) for c in static[len(scene.obstacles):]]
+        # Static bodies never move, so their pixel shapes are computed once.
+        self._obstacles = [self._shape(o) for o in scene.obstacles]
+        self._decorations = [self._shape(o) for o in scene.decorations]
 
     def world_to_pixel(self, xy) -> np.ndarray:
         """(..., 2) world points [m] -> (..., 2) float pixel coordinates (x right, y down)."""
@@ -160,6 +170,18 @@ class Renderer:
 
     def _pix(self, xy) -> list:
         return np.rint(self.world_to_pixel(xy)).astype(int).tolist()
+
+    def _shape(self, o) -> tuple:
+        """What draws obstacle o: ("polygon", corners [px]) or ("circle", centre [px], radius [px])."""
+        if o.shape == "circle":
+            return "circle", self._pix(o.center), max(1, int(round(o.radius * self._scale)))
+        return "polygon", self._pix(_outline(o))
+
+    def _fill(self, colour, shape):
+        if shape[0] == "circle":
+            self._pg.draw.circle(self._surface, colour, shape[1], shape[2])
+        else:
+            self._pg.draw.polygon(self._surface, colour, shape[1])
 
     def frame(self, q, goals=None, overlay: Overlay | None = None, caption: str | None = None,
               world: Scene | None = None):
@@ -171,12 +193,11 @@ class Renderer:
         pg, surf, scene = self._pg, self._surface, self.scene if world is None else world
         q = _check_q(scene, q, "q")
         surf.fill(BACKGROUND_COLOUR)
-        for poly in self._decorations:
-            pg.draw.polygon(surf, DECORATION_COLOUR, poly)
-        obstacles = self._obstacles if world is None else [
-            self._pix(rectangle_corners(np.asarray(o.center), o.angle, (o.length, o.width))) for o in world.obstacles]
-        for poly in obstacles:
-            pg.draw.polygon(surf, OBSTACLE_COLOUR, poly)
+        for shape in self._decorations:
+            self._fill(DECORATION_COLOUR, shape)
+        obstacles = self._obstacles if world is None else [self._shape(o) for o in world.obstacles]
+        for shape in obstacles:
+            self._fill(OBSTACLE_COLOUR, shape)
         n_links = scene.n_links
         owner = scene.link_owner()
         if goals is not None:

@@ -20,6 +20,10 @@ Why it is conservative (the argument the tests check against exact geometry):
   ``delta > 0`` lies above ``min(varrho_ab, varrho_ba)``. Hence ``r >= t*``, the exact
   contact distance along ``psi``, and ``r -> t*`` as ``eps -> 0``, ``delta -> inf``.
 
+For a rectangle against a circle (a round obstacle), :func:`circle_safe_distance` is the same
+construction with the disc in place of the second rectangle: one eq. (9) polar radius, no
+power mean (its docstring has the proof).
+
 Everything is vectorised numpy and broadcasts over arbitrary leading axes.
 """
 
@@ -30,7 +34,8 @@ from numbers import Real
 
 import numpy as np
 
-__all__ = ["safe_distance", "safe_distance_and_grad", "safe_distance_bound"]
+__all__ = ["circle_safe_distance", "circle_safe_distance_and_grad", "circle_safe_distance_bound", "safe_distance",
+           "safe_distance_and_grad", "safe_distance_bound"]
 
 # Floor on D^2 in dpsi/dp: coincident centres give finite (meaningless) gradients.
 _D2_FLOOR = 1e-300
@@ -323,3 +328,139 @@ def safe_distance_bound(size_a, size_b, eps=0.02, delta=None):
         delta = _check_positive_scalar("delta", delta)
         bound = np.minimum(bound, 2.0 ** (1.0 / delta) * np.minimum(bound_ab, bound_ba))
     return bound
+
+
+# -- a rectangle against a circle --------------------------------------------------------------
+
+
+def _check_radius(name, radius):
+    radius = np.asarray(radius, dtype=float)
+    if radius.size and not (radius.min() > 0.0 and radius.max() < np.inf):
+        bad = radius[~(np.isfinite(radius) & (radius > 0.0))].ravel()[0]
+        raise ValueError(f"{name} must hold finite radii > 0 [m], got {float(bad)!r}")
+    return radius
+
+
+def _circle_core(p_a, phi_a, size_a, center, radius, eps, grad):
+    eps = _check_positive_scalar("eps", eps)
+    size_a = _check_size("size_a", size_a)
+    p_a = _check_point("p_a", p_a)
+    center = _check_point("center", center)
+    radius = _check_radius("radius", radius)
+    phi_a = np.asarray(phi_a, dtype=float)
+    e2 = eps * eps
+    # The bounding box of the Minkowski sum of the rectangle and the disc, in the link's frame.
+    beta = 0.5 * size_a[..., 0] + radius
+    gamma = 0.5 * size_a[..., 1] + radius
+    dx = center[..., 0] - p_a[..., 0]
+    dy = center[..., 1] - p_a[..., 1]
+    cA, sA = np.cos(phi_a), np.sin(phi_a)
+    D = np.hypot(dx, dy)
+    pos = D > 0.0
+    Dsafe = np.where(pos, D, 1.0)
+    ux = np.where(pos, dx, 1.0) / Dsafe
+    uy = dy / Dsafe
+    ca = ux * cA + uy * sA  # cos(psi - phi_a)
+    sa = uy * cA - ux * sA  # sin(psi - phi_a)
+    r, _, _, d_a = _varrho(beta, gamma, ca, sa, eps, e2, grad)
+    if not grad:
+        return r
+    # r depends on the pose only through a = psi - phi_a: dr/dphi_a = -dr/da, dr/dpsi = dr/da,
+    # dpsi/dc = [-dy, dx] / D^2.
+    k = d_a / np.maximum(D * D, _D2_FLOOR)
+    dr_dc = np.stack([-dy * k, dx * k], axis=-1)
+    return r, -dr_dc, -d_a, dr_dc
+
+
+def circle_safe_distance(p_a, phi_a, size_a, center, radius, eps=0.02):
+    """Safe centre distance ``r`` between a rectangle (a link) and a circle, in the spirit of
+    eqs. (8)-(10): ``r = varrho(beta, gamma, a)`` of Eq. (9a)-(9c) with ``beta = l/2 + R``,
+    ``gamma = w/2 + R`` and ``a = psi - phi_a``, ``psi`` the direction from the rectangle's
+    centre to the circle's. ``|center - p_a| > r`` implies the two do not overlap.
+
+    Parameters
+    ----------
+    p_a : (..., 2) array
+        The rectangle's centre [m].
+    phi_a : (...) array
+        Its length axis [rad].
+    size_a : (..., 2) array
+        Its ``(length, width)`` [m], finite and > 0.
+    center : (..., 2) array
+        The circle's centre [m].
+    radius : (...) array
+        Its radius ``R`` [m], finite and > 0.
+    eps : float
+        The smoothing ``epsilon > 0`` of Eq. (9) (a length there).
+
+    Returns
+    -------
+    r : (...) array [m]; all inputs broadcast together.
+
+    Proof of conservativeness
+    -------------------------
+    Let ``A`` be the centred rectangle (half sides ``l/2`` along its axis ``e1``, ``w/2``
+    along ``e2``) and ``B_R`` the disc of radius ``R`` about the origin. The rectangle and the
+    circle overlap (share a point) iff ``d = center - p_a`` lies in the Minkowski sum
+    ``K = A (+) B_R``. A point ``x + v`` of ``K`` (``x`` in ``A``, ``|v| <= R``) has
+    ``|(x + v).e1| <= l/2 + R = beta`` and ``|(x + v).e2| <= w/2 + R = gamma``, so ``K`` lies in
+    the box ``Q`` of half sides ``(beta, gamma)`` in the rectangle's frame. ``Q`` is convex and
+    holds the origin, so the ray from the origin at angle ``a`` from ``e1`` leaves ``Q`` for
+    good at ``t_Q(a) = min(beta / |cos a|, gamma / |sin a|) = beta gamma / max(gamma |cos a|,
+    beta |sin a|)``. With ``u, v = gamma cos a +- beta sin a``, ``|u| + |v| = 2 max(gamma |cos
+    a|, beta |sin a|)``, so at ``eps = 0`` Eq. (9c) is exactly ``t_Q(a)``; with ``eps > 0`` each
+    term of its denominator, ``s(x) - eps = x^2 / (s(x) + eps)``, is ``<= |x|``, so
+    ``varrho >= t_Q``. Hence ``D = |d| > r >= t_Q(a)`` puts ``d`` outside the closed box ``Q``,
+    outside ``K``, and the exact distance (``safety.circle_rectangle_distance``) is > 0.
+
+    No power mean (Eq. (10)) is needed: it combines the boxes of two frames (each rectangle's)
+    because the Minkowski sum of two rectangles is their intersection; a disc has no frame of
+    its own (it is rotation invariant), and its Minkowski sum with the rectangle is bounded by
+    the one box ``Q``. So ``delta`` does not enter; ``r`` exceeds the exact contact distance
+    only by the ``eps`` rounding and near ``Q``'s corners, which the disc rounds off.
+    """
+    return _circle_core(p_a, phi_a, size_a, center, radius, eps, grad=False)
+
+
+def circle_safe_distance_and_grad(p_a, phi_a, size_a, center, radius, eps=0.02):
+    """:func:`circle_safe_distance` and its analytic gradient (chain rule through Eq. (9),
+    ``safe_distance._varrho``'s ``d/da``). Arguments as there.
+
+    Returns
+    -------
+    r : (...) array [m].
+    dr_dp_a : (..., 2) array
+        ``dr/dp_a`` [m/m] (``= -dr/dcenter``: ``r`` depends on the centres only through the
+        direction ``psi`` of ``center - p_a``).
+    dr_dphi_a : (...) array
+        ``dr/dphi_a`` [m/rad] (``= -dr/da``, ``a = psi - phi_a``).
+    dr_dcenter : (..., 2) array
+        ``dr/dcenter = (dr/da) [-dy, dx] / D^2`` [m/m]; at coincident centres ``D^2`` is floored
+        at 1e-300 (as in :func:`safe_distance_and_grad`).
+    """
+    return _circle_core(p_a, phi_a, size_a, center, radius, eps, grad=True)
+
+
+def circle_safe_distance_bound(size_a, radius, eps=0.02):
+    """A proven upper bound on :func:`circle_safe_distance` over all poses, (...) [m]:
+    ``hypot(beta, gamma) (sqrt(1 + (eps / tau)^2) + eps / tau)`` with ``beta = l/2 + R``,
+    ``gamma = w/2 + R``, ``tau = beta gamma / hypot(beta, gamma)``. size_a (..., 2) [m]; radius
+    (...) [m]. For culling: a link-circle pair whose centres are at least ``bound + rho`` apart
+    has ``V = 0`` in Eq. (7).
+
+    Proof: step 2 of :func:`safe_distance_bound`, with ``beta`` and ``gamma`` now constants.
+    With ``h(x) = s(x) - eps`` (even, convex, increasing in ``|x|``), the denominator of Eq.
+    (9c) is ``h(u) + h(v) >= 2 h((|u| + |v|) / 2) = 2 h(max(gamma |cos a|, beta |sin a|)) >= 2
+    h(tau)`` (Jensen; the max is smallest, ``tau``, where ``gamma |cos a| = beta |sin a|``).
+    So ``r = 2 beta gamma / (h(u) + h(v)) <= beta gamma / h(tau) = beta gamma (s(tau) + eps) /
+    tau^2 = hypot(beta, gamma) (s(tau) + eps) / tau``, the bound. As ``eps -> 0`` it tends to
+    ``hypot(beta, gamma)``, the half diagonal of the box ``Q`` (attained at its corners).
+    """
+    eps = _check_positive_scalar("eps", eps)
+    size_a = _check_size("size_a", size_a)
+    radius = _check_radius("radius", radius)
+    beta = 0.5 * size_a[..., 0] + radius
+    gamma = 0.5 * size_a[..., 1] + radius
+    diag = np.hypot(beta, gamma)
+    k = eps * diag / (beta * gamma)  # eps / tau
+    return diag * (np.sqrt(1.0 + k * k) + k)

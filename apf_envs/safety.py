@@ -1,9 +1,9 @@
-"""Exact rectangle geometry for auditing the shield (independent of Eq. (10)), and the
-clearance floor the shield's Lyapunov bound certifies (DESIGN.md section 3).
+"""Exact rectangle and circle geometry for auditing the shield (independent of Eq. (10)), and
+the clearance floor the shield's Lyapunov bound certifies (DESIGN.md section 3).
 
 Rectangles are given by a centre ``(..., 2)`` [m], an angle ``(...)`` [rad] of the length
-axis, and a size ``(..., 2) = (length, width)`` [m]. All functions are vectorised numpy
-and broadcast over arbitrary leading axes.
+axis, and a size ``(..., 2) = (length, width)`` [m]; circles by a centre and a radius [m].
+All functions are vectorised numpy and broadcast over arbitrary leading axes.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import numpy as np
 
 __all__ = [
     "certified_floor",
+    "circle_rectangle_distance",
     "contact_distance",
     "pair_distance",
     "point_rectangle_distance",
@@ -100,13 +101,26 @@ def rectangle_distance(center_a, angle_a, size_a, center_b, angle_b, size_b):
     return np.where(depth > 0.0, -depth, np.sqrt(d2))
 
 
-def pair_distance(centers, angles, sizes, pairs, trim=None):
+def circle_rectangle_distance(center, radius, rect_center, rect_angle, rect_size):
+    """Exact signed distance between a circle (centre (..., 2) [m], radius (...) [m]) and a
+    rectangle [m], shape (...): ``point_rectangle_distance(center, rect) - radius``. The disc is
+    the set of points within ``radius`` of its centre, so the distance between the two sets is
+    the centre's distance to the rectangle less the radius when positive; when negative, minus
+    the penetration depth (the minimum translation: the centre's signed distance to the
+    rectangle's boundary, plus the radius)."""
+    return point_rectangle_distance(center, rect_center, rect_angle, rect_size) - np.asarray(radius, dtype=float)
+
+
+def pair_distance(centers, angles, sizes, pairs, trim=None, shapes=None):
     """``rectangle_distance`` of body pairs: centers (..., B, 2) [m], angles (..., B) [rad],
     sizes (B, 2) (length, width) [m], pairs (P, 2) body indices; returns (..., P) [m].
 
     trim: None or (P,) [m], a length cut from body a of each pair at its start (joint) end
     before measuring: the rectangle from ``trim`` to ``l`` along the link (``Scene.audit_pairs``
     uses it to leave a mounted first link's joint housing out of its pair with the mount).
+    shapes: None (every body a rectangle) or (B,) shape codes (``Scene.body_shapes``: 0
+    rectangle, 1 circle of diameter ``sizes[k, 0]``); a pair whose body b is a circle is
+    measured by ``circle_rectangle_distance`` (body a is a rectangle: a link).
     """
     a, b = np.asarray(pairs, dtype=np.intp).reshape(-1, 2).T
     size_a, center_a, angle_a = sizes[a], centers[..., a, :], angles[..., a]
@@ -117,7 +131,18 @@ def pair_distance(centers, angles, sizes, pairs, trim=None):
         axis = np.stack([np.cos(angle_a), np.sin(angle_a)], axis=-1)
         center_a = center_a + 0.5 * trim[:, None] * axis
         size_a = size_a - np.stack([trim, np.zeros_like(trim)], axis=-1)
-    return rectangle_distance(center_a, angle_a, size_a, centers[..., b, :], angles[..., b], sizes[b])
+    d = rectangle_distance(center_a, angle_a, size_a, centers[..., b, :], angles[..., b], sizes[b])
+    if shapes is not None:
+        shapes = np.asarray(shapes)
+        if shapes.shape != (len(sizes),):
+            raise ValueError(f"shapes must be None or ({len(sizes)},) shape codes, got shape {shapes.shape}")
+        if np.any(shapes[a] != 0):
+            raise ValueError("body a of every pair must be a rectangle (a link); a circle goes as body b")
+        circ = np.flatnonzero(shapes[b] == 1)
+        if len(circ):
+            d[..., circ] = circle_rectangle_distance(centers[..., b[circ], :], 0.5 * sizes[b[circ], 0],
+                                                     center_a[..., circ, :], angle_a[..., circ], size_a[circ])
+    return d
 
 
 def contact_distance(angle_a, size_a, angle_b, size_b, direction):

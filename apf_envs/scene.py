@@ -1,4 +1,4 @@
-"""Scene model: arms, rectangular obstacles, and the pairs a shield must guard.
+"""Scene model: arms, obstacles (rectangles and circles), and the pairs a shield must guard.
 
 Everything here is a frozen dataclass validated on construction, so a scene that
 exists is a scene the simulator can run. Bodies are numbered globally: the links
@@ -14,7 +14,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["PAPER_SPHERE_RADII", "Arm", "Obstacle", "Scene", "arms8x6_scene", "paper_scene"]
+__all__ = ["OBSTACLE_SHAPES", "PAPER_SPHERE_RADII", "Arm", "Obstacle", "Scene", "arms8x6_scene", "paper_scene"]
+
+# The shapes an obstacle can have; the index is the shape code of ``Scene.body_shapes`` and of
+# the kernel's ``World.obs[..., 6]`` (0 = rectangle, 1 = circle).
+OBSTACLE_SHAPES = ("rectangle", "circle")
 
 
 def _floats(name: str, values, *, length: int | None = None, positive: bool = False) -> tuple:
@@ -99,8 +103,12 @@ class Arm:
 
 @dataclass(frozen=True)
 class Obstacle:
-    """A static rectangle: centre (2,) [m], angle [rad] of its length axis, length and width [m].
+    """A static body: centre (2,) [m], angle [rad] of its length axis, length and width [m].
 
+    shape: ``"rectangle"`` (the default: a length x width rectangle) or ``"circle"`` (a disc of
+    diameter ``length == width``, radius ``radius``; its angle is 0: a disc has no orientation,
+    ``Obstacle.circle`` makes one). ``Scene.body_sizes`` gives a circle as (2 R, 2 R), its
+    bounding square; the shields and the audit treat it as the disc.
     name: how ``Scene.body_names`` calls it (default ``obstacle_<index>``).
     """
 
@@ -109,6 +117,7 @@ class Obstacle:
     length: float
     width: float
     name: str | None = None
+    shape: str = "rectangle"
 
     def __post_init__(self):
         object.__setattr__(self, "center", _floats("Obstacle.center", self.center, length=2))
@@ -118,6 +127,32 @@ class Obstacle:
         object.__setattr__(self, "width", _positive("Obstacle.width", self.width))
         if self.name is not None and not (isinstance(self.name, str) and self.name):
             raise ValueError(f"Obstacle.name must be None or a non-empty string, got {self.name!r}")
+        if not (isinstance(self.shape, str) and self.shape in OBSTACLE_SHAPES):
+            raise ValueError(f"Obstacle.shape must be one of {OBSTACLE_SHAPES}, got {self.shape!r}")
+        if self.shape == "circle":
+            if self.length != self.width:
+                raise ValueError(f"a circle's length and width are its diameter and must be equal, got length "
+                                 f"{self.length!r} and width {self.width!r} (Obstacle.circle(center, radius))")
+            if self.angle != 0.0:
+                raise ValueError(f"a circle has no orientation: its angle must be 0, got {self.angle!r}")
+
+    @classmethod
+    def circle(cls, center, radius, name: str | None = None) -> Obstacle:
+        """A disc of ``radius`` [m] centred at ``center`` (2,) [m]: length = width = 2 radius, angle 0."""
+        radius = _positive("Obstacle.circle radius", radius)
+        return cls(center=center, angle=0.0, length=2.0 * radius, width=2.0 * radius, name=name, shape="circle")
+
+    @property
+    def radius(self) -> float:
+        """A circle's radius [m]; for a rectangle, its half diagonal (the radius of the smallest
+        disc about its centre that holds it)."""
+        if self.shape == "circle":
+            return 0.5 * self.length
+        return 0.5 * math.hypot(self.length, self.width)
+
+    @property
+    def is_circle(self) -> bool:
+        return self.shape == "circle"
 
 
 @dataclass(frozen=True)
@@ -212,6 +247,12 @@ class Scene:
         sizes = [(l, w) for arm in self.arms for l, w in zip(arm.lengths, arm.widths)]
         sizes += [(o.length, o.width) for o in self.obstacles]
         return np.asarray(sizes, dtype=float).reshape(-1, 2)
+
+    def body_shapes(self) -> np.ndarray:
+        """(n_bodies,) int shape code of every body (index into ``OBSTACLE_SHAPES``): 0 for a
+        rectangle (every link, rectangular obstacles), 1 for a circle."""
+        codes = [0] * self.n_links + [OBSTACLE_SHAPES.index(o.shape) for o in self.obstacles]
+        return np.asarray(codes, dtype=np.int64)
 
     def link_owner(self) -> np.ndarray:
         """(n_links,) arm index of every link."""

@@ -1,10 +1,11 @@
 """The APF shields: avoidance torques tau_avoid = -dW/dq, W = sum of eq. (7) over guarded pairs.
 
 ``APFShield`` is the paper's method: one avoidance function per pair of bodies, with
-the shape- and orientation-aware safe distance r of eq. (10). ``SphereShield`` is the
+the shape- and orientation-aware safe distance r of eq. (10) (for a link against a circular
+obstacle, ``safe_distance.circle_safe_distance``). ``SphereShield`` is the
 traditional comparison: every link covered by spheres (Table I counts, covering
 radii), one avoidance function per pair of spheres with r = r_a + r_b, and the exact
-distance from a sphere centre to an obstacle rectangle.
+distance from a sphere centre to an obstacle (rectangle or circle).
 
 Both take per-arm ``Kinematics`` with any leading batch axes and return a
 ``ShieldOutput``; both map body forces to joint torques with the same
@@ -63,7 +64,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .dynamics import Kinematics, forward_kinematics, wrench_to_torque
-from .safe_distance import safe_distance, safe_distance_and_grad
+from .safe_distance import circle_safe_distance, circle_safe_distance_and_grad, safe_distance, safe_distance_and_grad
 from .safety import certified_floor, point_rectangle_distance
 from .scene import Scene
 
@@ -205,7 +206,8 @@ def _incidence(index: np.ndarray, n_rows: int) -> np.ndarray:
 
 class APFShield(Shield):
     """The paper's shield: eq. (6b) summed as in (6a), with r of eq. (10), over every guarded
-    body pair of the scene (``Scene.pairs``)."""
+    body pair of the scene (``Scene.pairs``); a pair whose body b is a circular obstacle takes
+    r of ``circle_safe_distance`` instead (one eq. (9) radius of the link grown by the radius)."""
 
     name = "apf"
     family = "apf"
@@ -217,6 +219,9 @@ class APFShield(Shield):
         a, b = self.body_pairs.T
         self._a, self._b = a, b
         self._size_a, self._size_b = sizes[a], sizes[b]
+        # pairs whose body b is a circle (index into the pairs) and those circles' radii [m]
+        self._circ = np.flatnonzero(scene.body_shapes()[b] == 1)
+        self._circ_radius = 0.5 * sizes[b[self._circ], 0]
         n_links = scene.n_links
         # Obstacle sides of a pair get forces too; they are dropped by slicing [:n_links].
         self._Sa = _incidence(a, scene.n_bodies)[:n_links]
@@ -240,6 +245,10 @@ class APFShield(Shield):
         pa, pb = centers[..., self._a, :], centers[..., self._b, :]
         r = safe_distance(pa, angles[..., self._a], self._size_a, pb, angles[..., self._b], self._size_b,
                           eps=self.scene.eps, delta=self.scene.delta)
+        c = self._circ
+        if len(c):
+            r[..., c] = circle_safe_distance(pa[..., c, :], angles[..., self._a[c]], self._size_a[c], pb[..., c, :],
+                                             self._circ_radius, eps=self.scene.eps)
         return np.linalg.norm(pb - pa, axis=-1) - r, r
 
     def evaluate(self, kins: Sequence[Kinematics]) -> ShieldOutput:
@@ -249,6 +258,11 @@ class APFShield(Shield):
         r, dr_dpa, dr_dphia, dr_dpb, dr_dphib = safe_distance_and_grad(
             pa, phia, self._size_a, pb, phib, self._size_b, eps=self.scene.eps, delta=self.scene.delta
         )
+        c = self._circ
+        if len(c):  # link-circle pairs: the circle envelope; the circle has no angle to turn
+            r[..., c], dr_dpa[..., c, :], dr_dphia[..., c], dr_dpb[..., c, :] = circle_safe_distance_and_grad(
+                pa[..., c, :], phia[..., c], self._size_a[c], pb[..., c, :], self._circ_radius, eps=self.scene.eps)
+            dr_dphib[..., c] = 0.0
         d = pb - pa
         D = np.sqrt(np.einsum("...c,...c->...", d, d))
         V, dV_dD, dV_dr = avoidance_potential(D, r, self.rho)
@@ -277,7 +291,8 @@ class SphereShield(Shield):
     """The traditional shield: links covered by spheres (``Arm.spheres`` per link, covering
     radii), eq. (7) for every pair of spheres of a guarded link pair with r = r_a + r_b, and
     for every sphere of a link guarded against an obstacle, D = the exact distance from the
-    sphere centre to the obstacle rectangle and r = the sphere radius."""
+    sphere centre to the obstacle (a rectangle: ``point_rectangle_distance``; a circle of radius
+    R_o at c_o: ``|c_s - c_o| - R_o``) and r = the sphere radius."""
 
     name = "spheres"
     family = "spheres"
@@ -317,6 +332,10 @@ class SphereShield(Shield):
         self._r_so = self.sphere_radius[self._sos]
         obs = scene.obstacles
         self._obs_size = np.asarray([(o.length, o.width) for o in obs], dtype=float).reshape(-1, 2)
+        # sphere-obstacle terms against a circle (index into them) and its radius [m]
+        circle = np.asarray([o.shape == "circle" for o in obs], dtype=bool)
+        self._so_circ = np.flatnonzero(circle[self._soo]) if len(obs) else np.zeros(0, np.intp)
+        self._so_circ_radius = 0.5 * self._obs_size[self._soo[self._so_circ], 0]
         n_s = len(link_of)
         self._Sssa = _incidence(self._ssa, n_s)
         self._Sssb = _incidence(self._ssb, n_s)
@@ -376,6 +395,12 @@ class SphereShield(Shield):
             D_so, grad = point_rectangle_distance(
                 c[..., self._sos, :], self._obs_centers[o], self._obs_angles[o], self._obs_size[o], return_grad=True
             )
+            k = self._so_circ
+            if len(k):  # a circle: D = |c_s - c_o| - R_o, dD/dc_s the unit vector from c_o
+                rel = c[..., self._sos[k], :] - self._obs_centers[o[k]]
+                dist = np.sqrt(np.einsum("...c,...c->...", rel, rel))
+                D_so[..., k] = dist - self._so_circ_radius
+                grad[..., k, :] = rel / np.maximum(dist, 1e-300)[..., None]
             V_so, dV_dD_so, _ = avoidance_potential(D_so, self._r_so, self.rho)
             F = F - self._Ssos @ (dV_dD_so[..., None] * grad)
             gaps.append(D_so - self._r_so)

@@ -44,7 +44,8 @@ class WorldRanges:
     pedestals) moves with its arm, a shared one (the ``arms8x6`` floor) stays.
     obstacle_xy: (low, high) [m] added to x and to y of every obstacle that is no mount (two
     draws each). obstacle_angle: (low, high) [rad] added to its angle. obstacle_scale: (low,
-    high) factor on its length and width (one draw each, > 0).
+    high) factor on its length and width (one draw each, > 0). A circle is drawn the same way
+    but keeps angle 0 and takes the first scale draw as the factor on its radius.
     mass_scale: (low, high) factor on every link's mass (one draw per link, > 0); the inertia
     follows (``Arm.inertias``).
     The defaults are the identity: (0, 0) for offsets, (1, 1) for scales.
@@ -89,6 +90,8 @@ class WorldRanges:
                 oxy = rng.uniform(*self.obstacle_xy, size=2)
                 angle = o.angle + rng.uniform(*self.obstacle_angle)
                 scale = rng.uniform(*self.obstacle_scale, size=2)
+                if o.shape == "circle":  # the same draws; a disc keeps angle 0 and scales by scale[0]
+                    angle, scale[1] = 0.0, scale[0]
                 obstacles.append(dataclasses.replace(o, center=(o.center[0] + oxy[0], o.center[1] + oxy[1]),
                                                      angle=angle, length=o.length * scale[0],
                                                      width=o.width * scale[1]))

@@ -25,7 +25,15 @@ def mixed_scene():
                  damping=((6, 5), (8, 7, 6, 5), (8, 6, 4)), name="mixed")
 
 
-SCENES = {"paper": paper_scene, "mixed": mixed_scene}
+def circle_scene():
+    """The mixed scene with a round column (a circular obstacle) in the arms' reach."""
+    base = mixed_scene()
+    column = Obstacle.circle((0.55, 0.75), 0.12, name="column")
+    return Scene(arms=base.arms, obstacles=base.obstacles + (column,), stiffness=base.stiffness,
+                 damping=base.damping, name="mixed_circle")
+
+
+SCENES = {"paper": paper_scene, "mixed": mixed_scene, "circle": circle_scene}
 
 
 def random_states(scene, shield, n, rng, margin=0.02):

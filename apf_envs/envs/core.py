@@ -270,10 +270,11 @@ class ArmsTask:
 
     # -- reset ----------------------------------------------------------------
     def _exact(self, q, pairs, trim=None, env: int = 0) -> np.ndarray:
-        """Exact signed rectangle distance of body pairs at configurations q (..., nq) in env
-        ``env``'s world; trim: see ``safety.pair_distance``."""
+        """Exact signed distance (rectangles; a circular obstacle as a disc) of body pairs at
+        configurations q (..., nq) in env ``env``'s world; trim: see ``safety.pair_distance``."""
         world, audit, _ = self._worlds[env]
-        return pair_distance(*audit.body_poses(audit.kinematics(q)), world.body_sizes(), pairs, trim)
+        return pair_distance(*audit.body_poses(audit.kinematics(q)), world.body_sizes(), pairs, trim,
+                             shapes=world.body_shapes())
 
     def _admissible(self, q, env: int = 0) -> np.ndarray:
         """(...,) whether configurations q (..., nq) keep every guarded term at D - r >=
