@@ -21,7 +21,7 @@ from apf_envs.safe_distance import (  # noqa: E402
     circle_safe_distance_bound,
 )
 from apf_envs.safety import circle_rectangle_distance, pair_distance, rectangle_corners  # noqa: E402
-from apf_envs.shield import APFShield, SphereShield  # noqa: E402
+from apf_envs.shield import APFShield  # noqa: E402
 
 N = 100_000 if os.environ.get("APF_ENVS_FAST_TESTS") != "1" else 20_000
 COLUMN = Obstacle.circle((1.0, 2.0), 0.15, name="column")
@@ -133,8 +133,8 @@ def test_circle_envelope_is_conservative(eps):
     far = D > r
     assert far.sum() > 0.2 * N
     exact = circle_rectangle_distance(c, R, p, phi, size)
-    # Measured (N = 1e5, eps = 0.02): 14,2xx cases with D > r (the count is printed); the smallest
-    # exact distance among them is 1.3e-4 m.
+    # Measured (N = 1e5): cases with D > r / smallest exact distance among them: 45,357 / 6.0e-3 m
+    # (eps 0.02); 46,665 / 5.3e-4 m (1e-3); 46,738 / 5.9e-6 m (1e-6); 39,791 / 1.1e-2 m (0.1).
     print(f"eps={eps}: {far.sum()} of {N} cases with D > r, smallest exact distance {exact[far].min():.3e} m")
     assert np.all(exact[far] > 0.0), exact[far].min()
     u = np.stack([np.cos(psi), np.sin(psi)], -1)
@@ -237,7 +237,8 @@ def test_kernel_equals_numpy_with_a_column(shield_name, control):
         buf = np.zeros((N, kernel.scratch_size(nq, vec._max_dof, g)))
         out = dict(DDQ=np.zeros((N, nq)), TAU=np.zeros((N, nq)), GAP=np.zeros((N, g)), RR=np.zeros((N, g)),
                    OUT=np.zeros((N, 6)))
-        kernel.eval_batch(vec._model, world, vec._cfg._replace(cull=cull, hdamp=0.0), Y, act, buf, kernel.EvalOut(**out))
+        cfg = vec._cfg._replace(cull=cull, hdamp=0.0)
+        kernel.eval_batch(vec._model, world, cfg, Y, act, buf, kernel.EvalOut(**out))
         near = 0
         for b in range(N):
             d, terms = ref.rhs(Y[b], act[b])
@@ -441,3 +442,30 @@ def test_parallel_env_with_a_column_random_and_full_push():
                 break
     print(f"closest exact distance of a link to the column: {closest:.4f} m")
     assert closest < 0.25, closest  # measured: 0.107 m (full push)
+
+
+def test_randomized_worlds_move_and_scale_the_column_per_env():
+    """WorldRanges draws a circle as a circle (angle 0, one scale on its radius); per-env worlds
+    carry its shape, and the report in each env's world equals numpy in that world."""
+    from apf_envs.worlds import WorldRanges
+
+    scene = column_scene()
+    ranges = WorldRanges(obstacle_xy=(-0.2, 0.2), obstacle_angle=(-1.0, 1.0), obstacle_scale=(0.5, 1.5))
+    rng = np.random.default_rng(16)
+    worlds = [ranges.draw(scene, rng) for _ in range(4)]
+    for w in worlds:
+        col = w.obstacles[-1]
+        assert col.shape == "circle" and col.angle == 0.0 and col.length == col.width != COLUMN.length
+    # the sim's worlds: the wall must stay level for the initial configuration to be safe
+    worlds = [WorldRanges(obstacle_xy=(-0.1, 0.1), obstacle_scale=(0.5, 1.5)).draw(scene, rng) for _ in range(4)]
+    vec = VecSimulator(scene, "apf", num_envs=4)
+    q = np.tile(scene.flat(scene.initial), (4, 1))
+    for b, w in enumerate(worlds):
+        vec.set_world(b, w)
+    vec.reset(q)
+    assert np.all(vec._world.obs[:, -1, 6] == 1.0)
+    for b, w in enumerate(worlds):
+        shield = APFShield(w)
+        gap, r = shield.clearance(shield.kinematics(q[b]))
+        np.testing.assert_allclose(vec.scene_gap[b], gap, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(vec._world.bound[b], kernel.world_of(w, vec._model, 1).bound[0])
