@@ -22,7 +22,8 @@ def main(argv=None) -> int:
     p.add_argument("--duration", type=float, default=15.0, help="simulated seconds (default 15)")
     p.add_argument("--sim-dt", type=float, default=None,
                    help=f"integrator step [s] (default {DEFAULT_SIM_DT} implicit, {RK4_SIM_DT} rk4)")
-    p.add_argument("--ctrl-dt", type=float, default=DEFAULT_CTRL_DT, help=f"control period [s] (default {DEFAULT_CTRL_DT})")
+    p.add_argument("--ctrl-dt", type=float, default=DEFAULT_CTRL_DT,
+                   help=f"control period [s] (default {DEFAULT_CTRL_DT})")
     p.add_argument("--no-reference-check", action="store_true",
                    help="skip the reference run of the proposed method that measures the scheme's error")
     p.add_argument("--no-video", action="store_true", help="skip paper_apf.mp4, the video of the proposed run")
@@ -31,7 +32,8 @@ def main(argv=None) -> int:
     v.add_argument("--scene", default="paper", help="scene preset (default: paper)")
     v.add_argument("--task", choices=task_names(), default="paper",
                    help=f"starts/goals: one of {', '.join(task_names())} (apf_envs.tasks; default paper)")
-    v.add_argument("--agent", choices=("pd", "random"), default="pd", help="pd: the paper's law; random: uniform actions")
+    v.add_argument("--agent", choices=("pd", "random"), default="pd",
+                   help="pd: the paper's law; random: uniform actions")
     v.add_argument("--shield", choices=shield_names() + ("none",), default="apf",
                    help=f"shield: one of {', '.join(shield_names())} or none (apf_envs.shield; default apf)")
     v.add_argument("--control", choices=("impedance", "torque"), default="impedance", help="action mode")
@@ -51,7 +53,8 @@ def main(argv=None) -> int:
             parser.error(str(err))
         print(f"wrote {s['path']}: {s['frames']} frames, {s['t']:.2f} s simulated, episode {s['end']}; "
               f"reward {s['reward']:.1f}, max cost {s['max_cost']:g}, min clearance {s['min_clearance']:.4f} m, "
-              f"min exact clearance {s['min_exact_clearance']:.4f} m, min certified floor {s['min_certified_floor']:.4g} m")
+              f"min exact clearance {s['min_exact_clearance']:.4f} m, "
+              f"min certified floor {s['min_certified_floor']:.4g} m")
     if args.command == "paper":
         from .paper import reproduce
 

@@ -330,7 +330,8 @@ class VecSimulator:
             h = self.sim_dt / 2 ** self.max_halvings
             raise UnsafeStepError(
                 f"{self._where(b)}t = {self.t[b]:.6f} s: no step down to {h:.3g} s keeps every guarded pair outside "
-                f"its barrier with the {self.scheme} scheme's energy check (energy_tol = {self.energy_tol:g}; closest pair "
+                f"its barrier with the {self.scheme} scheme's energy check (energy_tol = {self.energy_tol:g}; "
+                f"closest pair "
                 f"{self.shield.pair_name(k) if self.shield else '-'} at D - r = "
                 f"{self.gap[b, k] if self.n_terms else math.nan:.3g} m); the state was not advanced")
         self._y = Y

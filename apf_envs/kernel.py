@@ -49,9 +49,9 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, vectorize
 
-from .safe_distance import circle_safe_distance_bound, safe_distance_bound
+from . import safe_distance as _sd  # a module (not names): safe_distance's array API runs this kernel
 from .scene import Scene
 
 # Shield kinds and control modes as the kernel sees them.
@@ -371,7 +371,7 @@ def _pair_r(a, c, nq, kin, obs, sizes, eps, delta):
                           sizes[c, 0], sizes[c, 1], eps, delta)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")  # D = r exactly: inf, as in numpy (a state never accepted), not a raise
 def _potential(D, r, rho):
     """Eq. (7): V, dV/dD, dV/dr (``shield.avoidance_potential``)."""
     x = D * D
@@ -1001,7 +1001,8 @@ def _reset_at(b, model, world, cfg, state):
     work = _carve(state.BUF[b], model.lengths.shape[0], cfg.max_dof, cfg.n_gap)
     ke, W, gm, active = _state_terms(state.Y[b], model, w, True, cfg.hdamp, work)
     head = work.head
-    head[H_VALID], head[H_HDAMP], head[H_KE], head[H_W], head[H_GMIN], head[H_ACTIVE] = 1.0, cfg.hdamp, ke, W, gm, active
+    head[H_VALID], head[H_HDAMP], head[H_KE] = 1.0, cfg.hdamp, ke
+    head[H_W], head[H_GMIN], head[H_ACTIVE] = W, gm, active
     _fill_report(b, model, w, cfg, state, work)
 
 
@@ -1105,11 +1106,12 @@ def _world_fields(scene: Scene, model: Model) -> tuple:
     masses = np.asarray([m for arm in scene.arms for m in arm.masses], dtype=f8)
     inertias = np.asarray([i for arm in scene.arms for i in arm.inertias], dtype=f8)
     pairs = model.pairs
-    bound = np.asarray(safe_distance_bound(sizes[pairs[:, 0]], sizes[pairs[:, 1]], eps=model.eps, delta=model.delta),
+    bound = np.asarray(_sd.safe_distance_bound(sizes[pairs[:, 0]], sizes[pairs[:, 1]], eps=model.eps,
+                                               delta=model.delta),
                        dtype=f8).reshape(len(pairs))
     circle = scene.body_shapes()[pairs[:, 1]] == 1  # link-circle pairs: the circle envelope's bound
     if circle.any():
-        bound[circle] = circle_safe_distance_bound(sizes[pairs[circle, 0]], 0.5 * sizes[pairs[circle, 1], 0],
+        bound[circle] = _sd.circle_safe_distance_bound(sizes[pairs[circle, 0]], 0.5 * sizes[pairs[circle, 1], 0],
                                                    eps=model.eps)
     half_diag = np.where(obs[:, 6] == 1.0, 0.5 * obs[:, 4], 0.5 * np.hypot(obs[:, 4], obs[:, 5]))
     so_reach = (model.s_rad[model.so[:, 0]] + half_diag[model.so[:, 1]]).astype(f8)
@@ -1126,6 +1128,75 @@ def set_world(world: World, b: int, scene: Scene, model: Model) -> None:
     same obstacle count: what ``model`` was packed from; the caller checks)."""
     for field, value in zip(world, _world_fields(scene, model)):
         field[b] = value
+
+
+@njit(cache=True)
+def _certified_floor(r, rho, root):
+    """The clearance a bound V <= V_bar certifies (DESIGN.md 3), root = sqrt(V_bar):
+    D - r >= sqrt(r^2 + X) - r, X = ((r + rho)^2 - r^2) / (1 + root) (eq. (7) solved for D)."""
+    return math.sqrt(r * r + ((r + rho) ** 2 - r * r) / (1.0 + root)) - r
+
+
+@vectorize(["float64(float64, float64, float64)"], cache=True)
+def certified_floor_ufunc(r, rho, V_bar):
+    """``_certified_floor`` as a broadcasting ufunc of (r, rho, V_bar) (``safety.certified_floor``)."""
+    return _certified_floor(r, rho, math.sqrt(V_bar))
+
+
+# -- the public array API's loops (``safe_distance``, ``safety``, ``shield``) ----------------
+@njit(cache=True)
+def safe_distance_batch(PA, PHA, SA, PB, PHB, SB, eps, delta, grad, OUT):
+    """Eq. (10) at B pairs (``_safe_distance``, with ``grad`` ``_safe_distance_grad``): centres
+    PA, PB (B, 2) [m], angles PHA, PHB (B,) [rad], sizes SA, SB (B, 2) [m]; into OUT (B, 6) =
+    [r, D, dr/dp_b (x, y), dr/dphi_a, dr/dphi_b] (the gradient columns only with grad)."""
+    for k in range(PA.shape[0]):
+        cA, sA, cB, sB = math.cos(PHA[k]), math.sin(PHA[k]), math.cos(PHB[k]), math.sin(PHB[k])
+        args = (PA[k, 0], PA[k, 1], cA, sA, SA[k, 0], SA[k, 1], PB[k, 0], PB[k, 1], cB, sB, SB[k, 0], SB[k, 1])
+        if grad:
+            r, D, gx, gy, da, db = _safe_distance_grad(*args, eps, delta)
+            OUT[k, 0], OUT[k, 1], OUT[k, 2], OUT[k, 3], OUT[k, 4], OUT[k, 5] = r, D, gx, gy, da, db
+        else:
+            OUT[k, 0], OUT[k, 1] = _safe_distance(*args, eps, delta)
+
+
+@njit(cache=True)
+def circle_safe_distance_batch(PA, PHA, SA, C, R, eps, grad, OUT):
+    """The circle envelope at B pairs (``_circle_safe_distance``, with ``grad``
+    ``_circle_safe_distance_grad``): link centres PA (B, 2), angles PHA (B,), sizes SA (B, 2);
+    circle centres C (B, 2), radii R (B,); into OUT (B, 5) = [r, D, dr/dc (x, y), dr/dphi_a]."""
+    for k in range(PA.shape[0]):
+        args = (PA[k, 0], PA[k, 1], math.cos(PHA[k]), math.sin(PHA[k]), SA[k, 0], SA[k, 1], C[k, 0], C[k, 1], R[k])
+        if grad:
+            r, D, gx, gy, da = _circle_safe_distance_grad(*args, eps)
+            OUT[k, 0], OUT[k, 1], OUT[k, 2], OUT[k, 3], OUT[k, 4] = r, D, gx, gy, da
+        else:
+            OUT[k, 0], OUT[k, 1] = _circle_safe_distance(*args, eps)
+
+
+@njit(cache=True)
+def rectangle_distance_batch(CA, AA, SA, CB, AB, SB, OUT):
+    """``rect_distance`` at B pairs: centres CA, CB (B, 2), angles AA, AB (B,), sizes SA, SB
+    (B, 2); into OUT (B,) [m]."""
+    ca, cb = np.empty((4, 2)), np.empty((4, 2))
+    for k in range(CA.shape[0]):
+        OUT[k] = rect_distance(CA[k, 0], CA[k, 1], math.cos(AA[k]), math.sin(AA[k]), SA[k, 0], SA[k, 1], CB[k, 0],
+                               CB[k, 1], math.cos(AB[k]), math.sin(AB[k]), SB[k, 0], SB[k, 1], ca, cb)
+
+
+@njit(cache=True)
+def point_rectangle_batch(P, C, A, S, OUT):
+    """``_point_rectangle`` at B points P (B, 2) and rectangles (centres C (B, 2), angles A
+    (B,), sizes S (B, 2)); into OUT (B, 3) = [distance, gradient x, y]."""
+    for k in range(P.shape[0]):
+        OUT[k, 0], OUT[k, 1], OUT[k, 2] = _point_rectangle(P[k, 0], P[k, 1], C[k, 0], C[k, 1], math.cos(A[k]),
+                                                           math.sin(A[k]), S[k, 0], S[k, 1])
+
+
+@njit(cache=True)
+def potential_batch(D, R, RHO, OUT):
+    """Eq. (7) (``_potential``) at B points: D, R, RHO (B,); into OUT (B, 3) = [V, dV/dD, dV/dr]."""
+    for k in range(D.shape[0]):
+        OUT[k, 0], OUT[k, 1], OUT[k, 2] = _potential(D[k], R[k], RHO[k])
 
 
 # -- the public array API's loops (``dynamics``): one arm at B states ------------------------
@@ -1275,7 +1346,7 @@ def _arm_report(b, model, world, audit, data):
         g = gap[t]
         if shielded:
             r = rr[t]
-            floor = math.sqrt(r * r + ((r + rho) ** 2 - r * r) / (1.0 + root)) - r
+            floor = _certified_floor(r, rho, root)
         for side in range(2):
             i = term_arms[t, side]
             if i < 0 or (side == 1 and i == term_arms[t, 0]):
@@ -1402,19 +1473,6 @@ def audit_of(scene: Scene, term_bodies=None, exact_on: bool = True, shielded: bo
 def arm_report(mask, model, world, audit, data):
     """``_arm_report`` for the masked envs (into data.OUT, data.IDX)."""
     (_arm_report_parallel if _threads(mask) else _arm_report_serial)(mask, model, world, audit, data)
-
-
-@njit(cache=True)
-def pair_distance_batch(C, ANG, sizes, pairs, OUT):
-    """``rect_distance`` of body pairs: C (N, n_bodies, 2), ANG (N, n_bodies), sizes (n_bodies,
-    2), pairs (P, 2) into OUT (N, P). For the tests (against ``safety.pair_distance``)."""
-    ca, cb = np.empty((4, 2)), np.empty((4, 2))
-    for n in range(C.shape[0]):
-        for p in range(pairs.shape[0]):
-            a, o = pairs[p, 0], pairs[p, 1]
-            OUT[n, p] = rect_distance(C[n, a, 0], C[n, a, 1], math.cos(ANG[n, a]), math.sin(ANG[n, a]), sizes[a, 0],
-                                      sizes[a, 1], C[n, o, 0], C[n, o, 1], math.cos(ANG[n, o]), math.sin(ANG[n, o]),
-                                      sizes[o, 0], sizes[o, 1], ca, cb)
 
 
 # Observation features (``envs.observation``): one number per program row (feature, index, arm).

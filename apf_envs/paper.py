@@ -402,7 +402,8 @@ def reproduce(out_dir, integrator: str = DEFAULT_INTEGRATOR, duration: float = 1
         written.append(write_run_video(scene, runs["apf"], out / "paper_apf.mp4"))
     echo(table(all_metrics))
     for m, c in report.get("reference_check", {}).items():
-        echo(f"\n{integrator} vs reference ({METHOD_LABELS[m]}): final q differs by {c['final_q_max_abs_diff_rad']:.2e} rad "
+        echo(f"\n{integrator} vs reference ({METHOD_LABELS[m]}): "
+             f"final q differs by {c['final_q_max_abs_diff_rad']:.2e} rad "
              f"(max over the run {c['q_max_abs_diff_rad']:.2e}), minimum exact clearance by "
              f"{c['min_exact_clearance_diff_m']:.2e} m; the reference took {c['reference_wall_s']:.1f} s")
     echo("\nwrote " + ", ".join(str(p) for p in written))

@@ -24,7 +24,11 @@ For a rectangle against a circle (a round obstacle), :func:`circle_safe_distance
 construction with the disc in place of the second rectangle: one eq. (9) polar radius, no
 power mean (its docstring has the proof).
 
-Everything is vectorised numpy and broadcasts over arbitrary leading axes.
+Every function broadcasts over arbitrary leading axes; the arithmetic is the compiled
+kernel's own (``kernel._safe_distance``, ``_safe_distance_grad``, ``_varrho``,
+``_circle_safe_distance``), so the shield in the envs and this array API share one
+implementation of each equation. The plain numpy one it replaced is the tests' oracle
+(``tests/oracle/safe_distance.py``), next to shapely and finite differences.
 """
 
 from __future__ import annotations
@@ -34,11 +38,11 @@ from numbers import Real
 
 import numpy as np
 
+from . import kernel
+
 __all__ = ["circle_safe_distance", "circle_safe_distance_and_grad", "circle_safe_distance_bound", "safe_distance",
            "safe_distance_and_grad", "safe_distance_bound"]
 
-# Floor on D^2 in dpsi/dp: coincident centres give finite (meaningless) gradients.
-_D2_FLOOR = 1e-300
 
 
 def _check_positive_scalar(name, value):
@@ -79,34 +83,15 @@ def _check_point(name, p):
     return _check_last2(name, p, "(x, y) [m]")
 
 
-def _varrho(beta, gamma, ca, sa, eps, e2, grad):
-    """Eq. (9a)-(9c): smoothed polar radius of the rectangle with half-sides ``beta`` (along
-    the reference rectangle's length axis) and ``gamma`` (across it), in the direction at
-    angle ``a`` from that axis (``ca = cos a``, ``sa = sin a``).
-
-    Returns ``varrho`` and, with ``grad``, ``(d/dbeta, d/dgamma, d/da)``.
-    """
-    u = gamma * ca + beta * sa
-    v = gamma * ca - beta * sa
-    zeta = np.sqrt(e2 + u * u)  # Eq. (9a)
-    eta = np.sqrt(e2 + v * v)  # Eq. (9b)
-    # zeta - eps == u^2 / (zeta + eps), free of cancellation when |u| << eps.
-    den = u * u / (zeta + eps) + v * v / (eta + eps)
-    rho = 2.0 * beta * gamma / den  # Eq. (9c)
-    if not grad:
-        return rho, None, None, None
-    ku = u / zeta
-    kv = v / eta
-    kd = ku - kv
-    ks = ku + kv
-    inv = 1.0 / den
-    d_beta = (2.0 * gamma - rho * sa * kd) * inv
-    d_gamma = (2.0 * beta - rho * ca * ks) * inv
-    d_a = -rho * (beta * ca * kd - gamma * sa * ks) * inv
-    return rho, d_beta, d_gamma, d_a
+def _flat(batch, *pairs):
+    """Each (array, trailing shape) broadcast to ``batch`` and flattened to (B, ...), contiguous."""
+    return [np.ascontiguousarray(np.broadcast_to(a, batch + tail).reshape((-1,) + tail), dtype=float)
+            for a, tail in pairs]
 
 
 def _core(p_a, phi_a, size_a, p_b, phi_b, size_b, eps, delta, grad):
+    """Eqs. (8)-(10) by the kernel's primitives (``kernel._safe_distance``,
+    ``_safe_distance_grad``) over the broadcast batch."""
     eps = _check_positive_scalar("eps", eps)
     delta = _check_positive_scalar("delta", delta)
     size_a = _check_size("size_a", size_a)
@@ -115,79 +100,16 @@ def _core(p_a, phi_a, size_a, p_b, phi_b, size_b, eps, delta, grad):
     p_b = _check_point("p_b", p_b)
     phi_a = np.asarray(phi_a, dtype=float)
     phi_b = np.asarray(phi_b, dtype=float)
-
-    e2 = eps * eps
-    la, wa = size_a[..., 0], size_a[..., 1]
-    lb, wb = size_b[..., 0], size_b[..., 1]
-    dx = p_b[..., 0] - p_a[..., 0]
-    dy = p_b[..., 1] - p_a[..., 1]
-
-    # One cos/sin per angle; everything else by the angle-difference identities.
-    cA, sA = np.cos(phi_a), np.sin(phi_a)
-    cB, sB = np.cos(phi_b), np.sin(phi_b)
-    c = cA * cB + sA * sB  # cos(dphi), dphi = phi_a - phi_b
-    sn = sA * cB - cA * sB  # sin(dphi)
-    sc = np.sqrt(e2 + c * c)  # s(cos dphi)
-    ss = np.sqrt(e2 + sn * sn)  # s(sin dphi)
-
-    # Eq. (8a), (8b) for reference a (other b) and for reference b (other a); s() is even,
-    # so dphi_ba = -dphi_ab gives the same s(cos), s(sin).
-    beta_a = 0.5 * (la + lb * sc + wb * ss)
-    gamma_a = 0.5 * (wa + lb * ss + wb * sc)
-    beta_b = 0.5 * (lb + la * sc + wa * ss)
-    gamma_b = 0.5 * (wb + la * ss + wa * sc)
-
-    # Direction psi = atan2(dy, dx) as a unit vector; atan2(0, 0) = 0 at coincident centres.
-    D = np.hypot(dx, dy)
-    pos = D > 0.0
-    Dsafe = np.where(pos, D, 1.0)
-    ux = np.where(pos, dx, 1.0) / Dsafe
-    uy = dy / Dsafe
-    # a = psi - phi_a; for reference b the direction is psi + pi, and both zeta and eta
-    # are even in (cos, sin) -> (-cos, -sin), so psi - phi_b serves.
-    ca_a = ux * cA + uy * sA
-    sa_a = uy * cA - ux * sA
-    ca_b = ux * cB + uy * sB
-    sa_b = uy * cB - ux * sB
-
-    x, dx_beta, dx_gamma, dx_a = _varrho(beta_a, gamma_a, ca_a, sa_a, eps, e2, grad)
-    y, dy_beta, dy_gamma, dy_a = _varrho(beta_b, gamma_b, ca_b, sa_b, eps, e2, grad)
-
-    # Eq. (10), overflow-safe: r = m (2 / (1 + (m/M)^delta))^(1/delta).
-    m = np.minimum(x, y)
-    M = np.maximum(x, y)
-    r = m * (2.0 / (1.0 + (m / M) ** delta)) ** (1.0 / delta)
+    batch = np.broadcast_shapes(p_a.shape[:-1], phi_a.shape, size_a.shape[:-1], p_b.shape[:-1], phi_b.shape,
+                                size_b.shape[:-1])
+    flat = _flat(batch, (p_a, (2,)), (phi_a, ()), (size_a, (2,)), (p_b, (2,)), (phi_b, ()), (size_b, (2,)))
+    out = np.empty((flat[0].shape[0], 6))
+    kernel.safe_distance_batch(*flat, eps, delta, grad, out)
+    r = out[:, 0].reshape(batch)[()]  # [()]: a scalar for scalar inputs
     if not grad:
         return r
-
-    # dr/dx = (r/x)^(delta+1) / 2 (from r^-delta = (x^-delta + y^-delta)/2), smooth across
-    # x = y; r/x <= 2^(1/delta) for the smaller one, so no overflow.
-    wx = 0.5 * (r / x) ** (delta + 1.0)
-    wy = 0.5 * (r / y) ** (delta + 1.0)
-
-    # d s(cos dphi)/d dphi = -c sn / sc, d s(sin dphi)/d dphi = c sn / ss.
-    cs = 0.5 * c * sn
-    isc = cs / sc
-    iss = cs / ss
-    dbeta_a = wb * iss - lb * isc
-    dgamma_a = lb * iss - wb * isc
-    dbeta_b = wa * iss - la * isc
-    dgamma_b = la * iss - wa * isc
-
-    dr_ddphi = wx * (dx_beta * dbeta_a + dx_gamma * dgamma_a) + wy * (
-        dy_beta * dbeta_b + dy_gamma * dgamma_b
-    )
-    ta = wx * dx_a  # through a = psi - phi_a
-    tb = wy * dy_a  # through psi - phi_b
-    dr_dpsi = ta + tb
-    dr_dphi_a = dr_ddphi - ta
-    dr_dphi_b = -dr_ddphi - tb
-
-    # dpsi/dp_b = [-dy, dx] / D^2 (meaningless at D = 0, where the floor keeps it finite).
-    k = dr_dpsi / np.maximum(D * D, _D2_FLOOR)
-    dr_dp_b = np.stack([-dy * k, dx * k], axis=-1)
-    dr_dp_a = -dr_dp_b
-    return r, dr_dp_a, dr_dphi_a, dr_dp_b, dr_dphi_b
+    dr_dp_b = out[:, 2:4].reshape(batch + (2,))
+    return r, -dr_dp_b, out[:, 4].reshape(batch)[()], dr_dp_b, out[:, 5].reshape(batch)[()]
 
 
 def safe_distance(p_a, phi_a, size_a, p_b, phi_b, size_b, eps=0.02, delta=8.0):
@@ -342,34 +264,23 @@ def _check_radius(name, radius):
 
 
 def _circle_core(p_a, phi_a, size_a, center, radius, eps, grad):
+    """The circle envelope by the kernel's primitives (``kernel._circle_safe_distance``,
+    ``_circle_safe_distance_grad``) over the broadcast batch."""
     eps = _check_positive_scalar("eps", eps)
     size_a = _check_size("size_a", size_a)
     p_a = _check_point("p_a", p_a)
     center = _check_point("center", center)
     radius = _check_radius("radius", radius)
     phi_a = np.asarray(phi_a, dtype=float)
-    e2 = eps * eps
-    # The bounding box of the Minkowski sum of the rectangle and the disc, in the link's frame.
-    beta = 0.5 * size_a[..., 0] + radius
-    gamma = 0.5 * size_a[..., 1] + radius
-    dx = center[..., 0] - p_a[..., 0]
-    dy = center[..., 1] - p_a[..., 1]
-    cA, sA = np.cos(phi_a), np.sin(phi_a)
-    D = np.hypot(dx, dy)
-    pos = D > 0.0
-    Dsafe = np.where(pos, D, 1.0)
-    ux = np.where(pos, dx, 1.0) / Dsafe
-    uy = dy / Dsafe
-    ca = ux * cA + uy * sA  # cos(psi - phi_a)
-    sa = uy * cA - ux * sA  # sin(psi - phi_a)
-    r, _, _, d_a = _varrho(beta, gamma, ca, sa, eps, e2, grad)
+    batch = np.broadcast_shapes(p_a.shape[:-1], phi_a.shape, size_a.shape[:-1], center.shape[:-1], radius.shape)
+    flat = _flat(batch, (p_a, (2,)), (phi_a, ()), (size_a, (2,)), (center, (2,)), (radius, ()))
+    out = np.empty((flat[0].shape[0], 5))
+    kernel.circle_safe_distance_batch(*flat, eps, grad, out)
+    r = out[:, 0].reshape(batch)[()]
     if not grad:
         return r
-    # r depends on the pose only through a = psi - phi_a: dr/dphi_a = -dr/da, dr/dpsi = dr/da,
-    # dpsi/dc = [-dy, dx] / D^2.
-    k = d_a / np.maximum(D * D, _D2_FLOOR)
-    dr_dc = np.stack([-dy * k, dx * k], axis=-1)
-    return r, -dr_dc, -d_a, dr_dc
+    dr_dc = out[:, 2:4].reshape(batch + (2,))
+    return r, -dr_dc, out[:, 4].reshape(batch)[()], dr_dc
 
 
 def circle_safe_distance(p_a, phi_a, size_a, center, radius, eps=0.02):

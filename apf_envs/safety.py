@@ -3,12 +3,17 @@ the clearance floor the shield's Lyapunov bound certifies (DESIGN.md section 3).
 
 Rectangles are given by a centre ``(..., 2)`` [m], an angle ``(...)`` [rad] of the length
 axis, and a size ``(..., 2) = (length, width)`` [m]; circles by a centre and a radius [m].
-All functions are vectorised numpy and broadcast over arbitrary leading axes.
+All functions broadcast over arbitrary leading axes. The exact distances and the certified
+floor are the compiled kernel's own (``kernel.rect_distance``, ``_point_rectangle``,
+``_certified_floor``), which the envs' audit runs on every step; the plain numpy versions they
+replaced are the tests' oracle (``tests/oracle/safety.py``), next to shapely.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from . import kernel
 
 __all__ = [
     "certified_floor",
@@ -61,44 +66,24 @@ def _sat(angle_a, size_a, angle_b, size_b):
     return n, _support(n, e1a, e2a, size_a) + _support(n, e1b, e2b, size_b)
 
 
-def _segment_distance2(points, start, edge):
-    """Squared distance from points (..., P, 1, 2) to segments start + t edge (..., 1, S, 2)."""
-    d = points - start
-    t = np.clip(np.sum(d * edge, axis=-1) / np.sum(edge * edge, axis=-1), 0.0, 1.0)
-    r = d - t[..., None] * edge
-    return np.sum(r * r, axis=-1)
+def _flat(batch, *pairs):
+    """Each (array, trailing shape) broadcast to ``batch`` and flattened to (B, ...), contiguous."""
+    return [np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=float), batch + tail).reshape((-1,) + tail))
+            for a, tail in pairs]
 
 
 def rectangle_distance(center_a, angle_a, size_a, center_b, angle_b, size_b):
     """Exact signed distance between two rectangles [m]: the Euclidean distance between them when
     disjoint; minus the penetration depth (minimum translation distance, from the separating-axis
-    theorem over the 4 edge normals) when they overlap; 0 when touching. Shape (...)."""
-    center_a = np.asarray(center_a, dtype=float)
-    center_b = np.asarray(center_b, dtype=float)
-    angle_a = np.asarray(angle_a, dtype=float)
-    angle_b = np.asarray(angle_b, dtype=float)
-    size_a = np.asarray(size_a, dtype=float)
-    size_b = np.asarray(size_b, dtype=float)
-
-    n, h = _sat(angle_a, size_a, angle_b, size_b)
-    d = center_b - center_a
-    # Overlap of the two projections on each axis; the minimum over the 4 edge normals is
-    # the penetration depth (convex polygons: the MTD is along an edge normal).
-    overlap = h - np.abs(np.sum(n * d[..., None, :], axis=-1))
-    depth = np.min(overlap, axis=-1)
-
-    ca = rectangle_corners(center_a, angle_a, size_a)
-    cb = rectangle_corners(center_b, angle_b, size_b)
-    ea = np.roll(ca, -1, axis=-2) - ca
-    eb = np.roll(cb, -1, axis=-2) - cb
-    # Disjoint convex polygons: the closest pair involves a vertex of one and an edge of the other.
-    d2 = np.minimum(
-        np.min(_segment_distance2(ca[..., :, None, :], cb[..., None, :, :], eb[..., None, :, :]),
-               axis=(-2, -1)),
-        np.min(_segment_distance2(cb[..., :, None, :], ca[..., None, :, :], ea[..., None, :, :]),
-               axis=(-2, -1)),
-    )
-    return np.where(depth > 0.0, -depth, np.sqrt(d2))
+    theorem over the 4 edge normals) when they overlap; 0 when touching. Shape (...), all inputs
+    broadcasting. The kernel's ``rect_distance`` over the batch (the envs' exact audit)."""
+    parts = [np.asarray(a, dtype=float) for a in (center_a, angle_a, size_a, center_b, angle_b, size_b)]
+    batch = np.broadcast_shapes(parts[0].shape[:-1], parts[1].shape, parts[2].shape[:-1], parts[3].shape[:-1],
+                                parts[4].shape, parts[5].shape[:-1])
+    flat = _flat(batch, *zip(parts, ((2,), (), (2,), (2,), (), (2,))))
+    out = np.empty(flat[0].shape[0])
+    kernel.rectangle_distance_batch(*flat, out)
+    return out.reshape(batch)[()]  # [()]: a scalar for scalar inputs
 
 
 def circle_rectangle_distance(center, radius, rect_center, rect_angle, rect_size):
@@ -168,33 +153,15 @@ def contact_distance(angle_a, size_a, angle_b, size_b, direction):
 def point_rectangle_distance(point, center, angle, size, return_grad=False):
     """Exact signed distance from a point to a rectangle (negative inside: minus the distance to the
     boundary). With return_grad=True also returns d(distance)/d(point), (..., 2) (the unit vector
-    from the nearest boundary point outward; any valid subgradient at ties)."""
-    point = np.asarray(point, dtype=float)
-    center = np.asarray(center, dtype=float)
-    angle = np.asarray(angle, dtype=float)
-    size = np.asarray(size, dtype=float)
-    e1, e2 = _axes(angle)
-    rel = point - center
-    q1 = np.sum(rel * e1, axis=-1)
-    q2 = np.sum(rel * e2, axis=-1)
-    d1 = np.abs(q1) - 0.5 * size[..., 0]
-    d2 = np.abs(q2) - 0.5 * size[..., 1]
-    o1 = np.maximum(d1, 0.0)
-    o2 = np.maximum(d2, 0.0)
-    outside = np.hypot(o1, o2)
-    inside = np.minimum(np.maximum(d1, d2), 0.0)
-    dist = outside + inside
-    if not return_grad:
-        return dist
-    s1 = np.where(q1 >= 0.0, 1.0, -1.0)
-    s2 = np.where(q2 >= 0.0, 1.0, -1.0)
-    out = outside > 0.0
-    safe = np.where(out, outside, 1.0)
-    axis1 = d1 >= d2  # inside or on the boundary: the nearest edge's outward normal
-    g1 = np.where(out, o1 / safe, np.where(axis1, 1.0, 0.0)) * s1
-    g2 = np.where(out, o2 / safe, np.where(axis1, 0.0, 1.0)) * s2
-    grad = g1[..., None] * e1 + g2[..., None] * e2
-    return dist, grad
+    from the nearest boundary point outward; any valid subgradient at ties). The kernel's
+    ``_point_rectangle`` over the batch (the sphere shield's obstacle distance)."""
+    parts = [np.asarray(a, dtype=float) for a in (point, center, angle, size)]
+    batch = np.broadcast_shapes(parts[0].shape[:-1], parts[1].shape[:-1], parts[2].shape, parts[3].shape[:-1])
+    flat = _flat(batch, *zip(parts, ((2,), (2,), (), (2,))))
+    out = np.empty((flat[0].shape[0], 3))
+    kernel.point_rectangle_batch(*flat, out)
+    dist = out[:, 0].reshape(batch)[()]
+    return (dist, out[:, 1:].reshape(batch + (2,))) if return_grad else dist
 
 
 def certified_floor(r, rho, V_bar):
@@ -204,6 +171,5 @@ def certified_floor(r, rho, V_bar):
     From eq. (7): ``V <= V_bar`` means ``(R^2 - D^2) / (D^2 - r^2) <= sqrt(V_bar)`` inside the
     range (R = r + rho), i.e. ``D^2 >= r^2 + X``. A measured ``D - r`` below this floor is a bug.
     """
-    r = np.asarray(r, dtype=float)
-    X = ((r + rho) ** 2 - r * r) / (1.0 + np.sqrt(V_bar))
-    return np.sqrt(r * r + X) - r
+    return kernel.certified_floor_ufunc(np.asarray(r, dtype=float), np.asarray(rho, dtype=float),
+                                        np.asarray(V_bar, dtype=float))

@@ -62,6 +62,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import kernel
 from ._registry import Registry
 from .dynamics import Kinematics, forward_kinematics, wrench_to_torque
 from .safe_distance import circle_safe_distance, circle_safe_distance_and_grad, safe_distance, safe_distance_and_grad
@@ -88,19 +89,16 @@ def avoidance_potential(D, r, rho):
     D: (...) centre distance [m]; r: (...) safe distance [m]; rho: avoidance range [m].
     Returns (V, dV/dD, dV/dr). V = 0 for D >= r + rho and grows without bound as D -> r+.
     Only meaningful for D > r: for D <= r the min{0, .} is zero again (DESIGN.md 2c), which
-    is why the integrators never accept such a state.
+    is why the integrators never accept such a state. The kernel's ``_potential`` over the
+    batch (the oracle: ``tests/oracle/shield.py``).
     """
-    D = np.asarray(D, dtype=float)
-    x = D * D
-    R = r + rho
-    den = x - r * r
-    f = np.minimum(0.0, (x - R * R) / den)
-    V = f * f
-    two_f_over_den = 2.0 * f / den
-    # f = (x - R^2) / (x - r^2): df/dx = (R^2 - r^2) / den^2, df/dR = -2R / den, df/dr = 2 r f / den
-    dV_dD = two_f_over_den * (R * R - r * r) / den * 2.0 * D
-    dV_dr = two_f_over_den * (-2.0 * R + 2.0 * r * f)
-    return V, dV_dD, dV_dr
+    D, r, rho = (np.asarray(a, dtype=float) for a in (D, r, rho))
+    batch = np.broadcast_shapes(D.shape, r.shape, rho.shape)
+    flat = [np.ascontiguousarray(np.broadcast_to(a, batch).reshape(-1)) for a in (D, r, rho)]
+    out = np.empty((flat[0].shape[0], 3))
+    with np.errstate(all="ignore"):  # D = r: inf or NaN, as the formula gives (never an accepted state)
+        kernel.potential_batch(*flat, out)
+    return tuple(out[:, k].reshape(batch)[()] for k in range(3))  # [()]: a scalar for scalar input
 
 
 class ShieldOutput(NamedTuple):

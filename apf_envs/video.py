@@ -40,7 +40,8 @@ def record_episode(out, agent="pd", seed: int | None = 0, **env_kwargs) -> dict:
     env.action_space.seed(seed)
     policy = PDAgent(base.scene, mode=base.config.control) if agent == "pd" else agent
     summary = {"agent": agent if isinstance(agent, str) else type(agent).__name__, "frames": 0, "end": "running",
-               "reward": 0.0, "max_cost": 0.0, "min_clearance": info["clearance"], "min_exact_clearance": info.get("exact_clearance", math.nan),
+               "reward": 0.0, "max_cost": 0.0, "min_clearance": info["clearance"],
+               "min_exact_clearance": info.get("exact_clearance", math.nan),
                "min_certified_floor": info["certified_floor"]}
 
     def frames():

@@ -38,3 +38,14 @@ def test_every_relative_link_resolves(page):
 def test_readme_is_under_400_lines():
     n = len((ROOT / "README.md").read_text(encoding="utf-8").splitlines())
     assert n < 400, f"README.md has {n} lines; move long sections to docs/"
+
+
+def test_ruff_passes_with_the_line_length_enforced():
+    """pyproject.toml's ruff settings (line-length 120 with E501 selected) hold for the tree."""
+    import shutil
+    import subprocess
+
+    ruff = shutil.which("ruff")
+    assert ruff, "ruff is in the dev extra"
+    out = subprocess.run([ruff, "check", "--quiet", str(ROOT)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr

@@ -16,7 +16,8 @@ def test_unsafe_initial_configuration_is_refused_with_the_pair():
     sim.reset(q)
     q[0] = 0.2  # arm 0 straight out, up across the middle (flat, it would lie on the pedestals)...
     q[1:4] = [0.0, 0.0, 0.0]  # ...into arm 1's base link
-    with pytest.raises(ValueError, match=r"initial configuration is unsafe: pair arm_0\.link_\d / arm_1\.link_0 has clearance"):
+    with pytest.raises(ValueError,
+                       match=r"initial configuration is unsafe: pair arm_0\.link_\d / arm_1\.link_0 has clearance"):
         sim.reset(q)
 
 

@@ -218,19 +218,20 @@ def test_vector_step_that_cannot_be_made_safe_advances_no_env():
 
 
 def test_exact_distance_kernel_equals_numpy_geometry():
-    """The compiled exact audit (``kernel.rect_distance``) against ``safety.pair_distance``
-    (itself checked against shapely), overlaps and obstacles included."""
+    """The compiled exact audit (``kernel.rect_distance``, which ``safety.pair_distance`` runs)
+    against the numpy oracle (tests/oracle/safety.py, checked against shapely), overlaps,
+    obstacles and trimmed mount pairs included."""
     from apf_envs.safety import pair_distance
+    from tests.oracle import safety as oracle
 
     scene = mixed_scene()
     shield = APFShield(scene)
     rng = np.random.default_rng(6)
     q = rng.uniform(-math.pi, math.pi, size=(3000, scene.nq))
     C, ANG = shield.body_poses(shield.kinematics(q))
-    pairs = scene.pairs().astype(np.int64)
-    ref = pair_distance(C, ANG, scene.body_sizes(), pairs)
-    out = np.zeros_like(ref)
-    kernel.pair_distance_batch(np.ascontiguousarray(C), np.ascontiguousarray(ANG), scene.body_sizes(), pairs, out)
+    pairs, trim = scene.audit_pairs()
+    ref = oracle.pair_distance(C, ANG, scene.body_sizes(), pairs, trim)
+    out = pair_distance(C, ANG, scene.body_sizes(), pairs, trim)
     assert (ref < 0).mean() > 0.02 and (ref > 0).mean() > 0.5
     np.testing.assert_allclose(out, ref, rtol=0, atol=1e-12)
 

@@ -264,3 +264,34 @@ def test_tends_to_exact_contact_distance(many_cases):
     # Measured: 6.2, 0.60, 6.0e-2, 6.0e-3, 7.7e-4, 1.8e-4.
     errors = [max_rel_error(10.0 ** -k, 4.0**k) for k in range(1, 7)]
     assert all(e1 < e0 for e0, e1 in zip(errors, errors[1:])), errors
+
+
+def test_compiled_array_api_equals_the_numpy_oracle():
+    """safe_distance(_and_grad), the circle envelope, eq. (7), the exact distances and the
+    certified floor run the kernel's primitives; the numpy versions they replaced
+    (tests/oracle/) agree to 1e-12 with broadcasting batch axes and scalar inputs."""
+    from apf_envs import safety
+    from apf_envs.safe_distance import circle_safe_distance_and_grad
+    from apf_envs.shield import avoidance_potential
+    from tests.oracle import safe_distance as osd
+    from tests.oracle import safety as osf
+    from tests.oracle import shield as osh
+
+    rng = np.random.default_rng(12)
+    pa, pb = rng.normal(size=(40, 3, 2)), rng.normal(size=(3, 2))
+    fa, fb = rng.uniform(-np.pi, np.pi, (40, 3)), rng.uniform(-np.pi, np.pi)
+    sa, sb = rng.uniform(0.05, 1.5, (40, 3, 2)), np.array([6.0, 0.05])
+    cases = [(safe_distance_and_grad(pa, fa, sa, pb, fb, sb), osd.safe_distance_and_grad(pa, fa, sa, pb, fb, sb)),
+             (circle_safe_distance_and_grad(pa, fa, sa, pb, 0.2),
+              osd.circle_safe_distance_and_grad(pa, fa, sa, pb, 0.2)),
+             ((safety.rectangle_distance(pa, fa, sa, pb, fb, sb),), (osf.rectangle_distance(pa, fa, sa, pb, fb, sb),)),
+             (safety.point_rectangle_distance(pa, pb, fb, sb, return_grad=True),
+              osf.point_rectangle_distance(pa, pb, fb, sb, return_grad=True)),
+             ((safety.certified_floor(sa[..., 0], 0.25, 7.0),), (osf.certified_floor(sa[..., 0], 0.25, 7.0),))]
+    D = rng.uniform(0.31, 1.0, (40, 3))
+    cases.append((avoidance_potential(D, 0.3, 0.25), osh.avoidance_potential(D, 0.3, 0.25)))
+    for got, want in cases:
+        for g, w in zip(got, want):
+            assert np.shape(g) == np.shape(w)
+            np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12)
+    assert np.ndim(safe_distance(pa[0, 0], fa[0, 0], sa[0, 0], pb[0], fb, sb)) == 0

@@ -68,10 +68,10 @@ def test_avoidance_potential_shape_and_derivatives():
     assert np.all(np.diff(V[D < r + rho]) < 0)  # decreasing in D inside the range
     assert V[0] > 1e5
     h = 1e-7
-    np.testing.assert_allclose(dV_dD, (avoidance_potential(D + h, r, rho)[0] - avoidance_potential(D - h, r, rho)[0]) / (2 * h),
-                               rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(dV_dr, (avoidance_potential(D, r + h, rho)[0] - avoidance_potential(D, r - h, rho)[0]) / (2 * h),
-                               rtol=1e-5, atol=1e-6)
+    fd_D = (avoidance_potential(D + h, r, rho)[0] - avoidance_potential(D - h, r, rho)[0]) / (2 * h)
+    np.testing.assert_allclose(dV_dD, fd_D, rtol=1e-5, atol=1e-6)
+    fd_r = (avoidance_potential(D, r + h, rho)[0] - avoidance_potential(D, r - h, rho)[0]) / (2 * h)
+    np.testing.assert_allclose(dV_dr, fd_r, rtol=1e-5, atol=1e-6)
 
 
 def test_sphere_cover_covers_the_rectangle():

@@ -59,7 +59,8 @@ def test_ppo_shared_tiny_budget_shielded_reports_no_collision(tmp_path):
 
 
 def test_sac_tiny_budget_shielded_reports_no_collision(tmp_path):
-    args = sac.Args(total_timesteps=400, num_envs=2, learning_starts=100, batch_size=32, net_arch=(32, 32), max_cycles=25,
+    args = sac.Args(total_timesteps=400, num_envs=2, learning_starts=100, batch_size=32, net_arch=(32, 32),
+                    max_cycles=25,
                     run_dir=str(tmp_path), **TINY)
     summary = sac.main(args)
     _check_run(tmp_path, summary, "sac")

@@ -71,8 +71,9 @@ def main(args: Args) -> str:
                            "min_exact_clearance_m": safety["min_exact_clearance"]})
     text = (f"Evaluation: {args.episodes} held-out episodes (seeds {args.seed}..{args.seed + args.episodes - 1}), "
             "deterministic policies.\n\nThe PD law alone across base separations:\n\n"
-            + evaluate.markdown(sweep, SWEEP_COLUMNS) + f"\nOn the training task ({task_separation:g} m):\n\n" + evaluate.markdown(rows)
-            + "\nTraining (what the safety counter saw on every training step):\n\n" + evaluate.markdown(train_rows, TRAIN_COLUMNS))
+            + evaluate.markdown(sweep, SWEEP_COLUMNS) + f"\nOn the training task ({task_separation:g} m):\n\n"
+            + evaluate.markdown(rows) + "\nTraining (what the safety counter saw on every training step):\n\n"
+            + evaluate.markdown(train_rows, TRAIN_COLUMNS))
     (results / "table.md").write_text(text)
     print(text)
     return text

@@ -39,7 +39,8 @@ _SAMPLE_CHUNK = 32  # envs whose batches are checked in one call
 # Per-arm info keys and how an env-level info combines them over arms (Gymnasium envs).
 INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mount_clearance": "min",
                 "certified_floor": "min", "certificate_holds": "all", "shield_torque": "max", "shield_active": "any",
-                "success": "all", "action_clipped": "any", "reward_error": "sum", "reward_effort": "sum", "reward_success": "sum",
+                "success": "all", "action_clipped": "any", "reward_error": "sum", "reward_effort": "sum",
+                "reward_success": "sum",
                 "reward_collision": "sum"}
 _FOLDS = {"max": np.max, "min": np.min, "all": np.all, "any": np.any, "sum": np.sum}
 
@@ -476,8 +477,8 @@ class ArmsTask:
         K = kernel
         out = np.full((N, self.n_arms, len(K.REPORT_COLUMNS)), np.nan)
         closest = np.full((N, self.n_arms), -1, dtype=np.int64)
-        data = K.AuditData(sim._y, self.goal, sim.gap if shielded else sim.scene_gap, sim.r if shielded else sim.scene_r,
-                           sim.shield_torque, self.V_bar, out, closest)
+        gap, r = (sim.gap, sim.r) if shielded else (sim.scene_gap, sim.scene_r)
+        data = K.AuditData(sim._y, self.goal, gap, r, sim.shield_torque, self.V_bar, out, closest)
         K.arm_report(mask, sim._model, sim._world, self._audit_pairs, data)
         error, speed = out[..., K.ERROR], out[..., K.SPEED]
         info = {"error": error, "success": np.asarray(self.task.success(self, error, speed), bool),

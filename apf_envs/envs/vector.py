@@ -208,7 +208,8 @@ class PlanarArmsVectorEnv(VectorEnv):
         if arr.shape != (N, nq):
             raise ValueError(f"actions must have shape ({N}, {nq}) (num_envs, every arm's joints), got {arr.shape}")
         if arr.dtype.kind not in "iuf":
-            raise ValueError(f"actions must be real numbers (a float array of shape ({N}, {nq})), got dtype {arr.dtype}")
+            raise ValueError(f"actions must be real numbers (a float array of shape ({N}, {nq})), "
+                             f"got dtype {arr.dtype}")
         mode = self.autoreset_mode
         resetting = self._ended.copy() if mode == AutoresetMode.NEXT_STEP else np.zeros(N, dtype=bool)
         if mode == AutoresetMode.DISABLED and self._ended.any():
