@@ -219,8 +219,11 @@ def _pow(x, p):
 
 
 @njit(cache=True)
-def _safe_distance(pax, pay, cA, sA, la, wa, pbx, pby, cB, sB, lb, wb, eps, delta):
-    """r of eq. (10) alone (``safe_distance.safe_distance``, one pair)."""
+def _safe_distance(pose_a, pose_b, eps, delta):
+    """r of eq. (10) alone (``safe_distance.safe_distance``, one pair) and D. A pose is a tuple
+    (x, y, cos phi, sin phi, length, width) of a rectangle [m, -, -, m, m]."""
+    pax, pay, cA, sA, la, wa = pose_a
+    pbx, pby, cB, sB, lb, wb = pose_b
     e2 = eps * eps
     dx = pbx - pax
     dy = pby - pay
@@ -272,9 +275,11 @@ def _varrho(beta, gamma, ca, sa, eps, e2):
 
 
 @njit(cache=True)
-def _safe_distance_grad(pax, pay, cA, sA, la, wa, pbx, pby, cB, sB, lb, wb, eps, delta):
+def _safe_distance_grad(pose_a, pose_b, eps, delta):
     """r of eq. (10) (eqs. (8)-(10)) and dr/dp_b (= -dr/dp_a), dr/dphi_a, dr/dphi_b
     (``safe_distance._core`` with grad, one pair)."""
+    pax, pay, cA, sA, la, wa = pose_a
+    pbx, pby, cB, sB, lb, wb = pose_b
     e2 = eps * eps
     dx = pbx - pax
     dy = pby - pay
@@ -318,9 +323,10 @@ def _safe_distance_grad(pax, pay, cA, sA, la, wa, pbx, pby, cB, sB, lb, wb, eps,
 
 
 @njit(cache=True)
-def _circle_safe_distance(pax, pay, cA, sA, la, wa, ccx, ccy, R, eps):
+def _circle_safe_distance(pose_a, ccx, ccy, R, eps):
     """r of the circle envelope (``safe_distance.circle_safe_distance``, one pair: link a against
     the circle of radius R at (ccx, ccy)): eq. (9) with beta = la/2 + R, gamma = wa/2 + R; and D."""
+    pax, pay, cA, sA, la, wa = pose_a
     dx = ccx - pax
     dy = ccy - pay
     D = math.hypot(dx, dy)
@@ -332,9 +338,10 @@ def _circle_safe_distance(pax, pay, cA, sA, la, wa, ccx, ccy, R, eps):
 
 
 @njit(cache=True)
-def _circle_safe_distance_grad(pax, pay, cA, sA, la, wa, ccx, ccy, R, eps):
+def _circle_safe_distance_grad(pose_a, ccx, ccy, R, eps):
     """The circle envelope r, D, dr/dc (= -dr/dp_a) and dr/dphi_a
     (``safe_distance.circle_safe_distance_and_grad``, one pair)."""
+    pax, pay, cA, sA, la, wa = pose_a
     dx = ccx - pax
     dy = ccy - pay
     D = math.hypot(dx, dy)
@@ -364,11 +371,10 @@ def _pair_r(a, c, nq, kin, obs, sizes, eps, delta):
     """r and D of scene pair (a, c), r alone: eq. (10), or the circle envelope when body c is a
     circular obstacle."""
     pbx, pby, cB, sB = _body(c, nq, kin, obs)
+    pose_a = (kin.cx[a], kin.cy[a], kin.ux[a], kin.uy[a], sizes[a, 0], sizes[a, 1])
     if c >= nq and obs[c - nq, 6] == 1.0:
-        return _circle_safe_distance(kin.cx[a], kin.cy[a], kin.ux[a], kin.uy[a], sizes[a, 0], sizes[a, 1], pbx, pby,
-                                     0.5 * sizes[c, 0], eps)
-    return _safe_distance(kin.cx[a], kin.cy[a], kin.ux[a], kin.uy[a], sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB,
-                          sizes[c, 0], sizes[c, 1], eps, delta)
+        return _circle_safe_distance(pose_a, pbx, pby, 0.5 * sizes[c, 0], eps)
+    return _safe_distance(pose_a, (pbx, pby, cB, sB, sizes[c, 0], sizes[c, 1]), eps, delta)
 
 
 @njit(cache=True, error_model="numpy")  # D = r exactly: inf, as in numpy (a state never accepted), not a raise
@@ -447,22 +453,21 @@ def _apf(model, w, work, cull):
                 rr[p] = math.nan
                 continue
         circle = b >= nq and obs[b - nq, 6] == 1.0
+        pose_a = (pax, pay, cA, sA, sizes[a, 0], sizes[a, 1])
+        pose_b = (pbx, pby, cB, sB, sizes[b, 0], sizes[b, 1])
         # r alone first; the gradient only for a pair inside its range (V > 0 needs D < r + rho)
         if circle:
-            r, D = _circle_safe_distance(pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby, 0.5 * sizes[b, 0], eps)
+            r, D = _circle_safe_distance(pose_a, pbx, pby, 0.5 * sizes[b, 0], eps)
         else:
-            r, D = _safe_distance(pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[b, 0],
-                                  sizes[b, 1], eps, delta)
+            r, D = _safe_distance(pose_a, pose_b, eps, delta)
         gmin = _note(gap, rr, p, D, r, gmin)
         if D >= r + rho:
             continue
         if circle:
-            r, D, gbx, gby, dphia = _circle_safe_distance_grad(pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby,
-                                                               0.5 * sizes[b, 0], eps)
+            r, D, gbx, gby, dphia = _circle_safe_distance_grad(pose_a, pbx, pby, 0.5 * sizes[b, 0], eps)
             dphib = 0.0
         else:
-            r, D, gbx, gby, dphia, dphib = _safe_distance_grad(
-                pax, pay, cA, sA, sizes[a, 0], sizes[a, 1], pbx, pby, cB, sB, sizes[b, 0], sizes[b, 1], eps, delta)
+            r, D, gbx, gby, dphia, dphib = _safe_distance_grad(pose_a, pose_b, eps, delta)
         V, dV_dD, dV_dr = _potential(D, r, rho)
         if not V > 0.0:
             if V != 0.0:
@@ -1150,13 +1155,13 @@ def safe_distance_batch(PA, PHA, SA, PB, PHB, SB, eps, delta, grad, OUT):
     PA, PB (B, 2) [m], angles PHA, PHB (B,) [rad], sizes SA, SB (B, 2) [m]; into OUT (B, 6) =
     [r, D, dr/dp_b (x, y), dr/dphi_a, dr/dphi_b] (the gradient columns only with grad)."""
     for k in range(PA.shape[0]):
-        cA, sA, cB, sB = math.cos(PHA[k]), math.sin(PHA[k]), math.cos(PHB[k]), math.sin(PHB[k])
-        args = (PA[k, 0], PA[k, 1], cA, sA, SA[k, 0], SA[k, 1], PB[k, 0], PB[k, 1], cB, sB, SB[k, 0], SB[k, 1])
+        pose_a = (PA[k, 0], PA[k, 1], math.cos(PHA[k]), math.sin(PHA[k]), SA[k, 0], SA[k, 1])
+        pose_b = (PB[k, 0], PB[k, 1], math.cos(PHB[k]), math.sin(PHB[k]), SB[k, 0], SB[k, 1])
         if grad:
-            r, D, gx, gy, da, db = _safe_distance_grad(*args, eps, delta)
+            r, D, gx, gy, da, db = _safe_distance_grad(pose_a, pose_b, eps, delta)
             OUT[k, 0], OUT[k, 1], OUT[k, 2], OUT[k, 3], OUT[k, 4], OUT[k, 5] = r, D, gx, gy, da, db
         else:
-            OUT[k, 0], OUT[k, 1] = _safe_distance(*args, eps, delta)
+            OUT[k, 0], OUT[k, 1] = _safe_distance(pose_a, pose_b, eps, delta)
 
 
 @njit(cache=True)
@@ -1165,12 +1170,12 @@ def circle_safe_distance_batch(PA, PHA, SA, C, R, eps, grad, OUT):
     ``_circle_safe_distance_grad``): link centres PA (B, 2), angles PHA (B,), sizes SA (B, 2);
     circle centres C (B, 2), radii R (B,); into OUT (B, 5) = [r, D, dr/dc (x, y), dr/dphi_a]."""
     for k in range(PA.shape[0]):
-        args = (PA[k, 0], PA[k, 1], math.cos(PHA[k]), math.sin(PHA[k]), SA[k, 0], SA[k, 1], C[k, 0], C[k, 1], R[k])
+        pose_a = (PA[k, 0], PA[k, 1], math.cos(PHA[k]), math.sin(PHA[k]), SA[k, 0], SA[k, 1])
         if grad:
-            r, D, gx, gy, da = _circle_safe_distance_grad(*args, eps)
+            r, D, gx, gy, da = _circle_safe_distance_grad(pose_a, C[k, 0], C[k, 1], R[k], eps)
             OUT[k, 0], OUT[k, 1], OUT[k, 2], OUT[k, 3], OUT[k, 4] = r, D, gx, gy, da
         else:
-            OUT[k, 0], OUT[k, 1] = _circle_safe_distance(*args, eps)
+            OUT[k, 0], OUT[k, 1] = _circle_safe_distance(pose_a, C[k, 0], C[k, 1], R[k], eps)
 
 
 @njit(cache=True)
@@ -1179,8 +1184,8 @@ def rectangle_distance_batch(CA, AA, SA, CB, AB, SB, OUT):
     (B, 2); into OUT (B,) [m]."""
     ca, cb = np.empty((4, 2)), np.empty((4, 2))
     for k in range(CA.shape[0]):
-        OUT[k] = rect_distance(CA[k, 0], CA[k, 1], math.cos(AA[k]), math.sin(AA[k]), SA[k, 0], SA[k, 1], CB[k, 0],
-                               CB[k, 1], math.cos(AB[k]), math.sin(AB[k]), SB[k, 0], SB[k, 1], ca, cb)
+        OUT[k] = rect_distance((CA[k, 0], CA[k, 1], math.cos(AA[k]), math.sin(AA[k]), SA[k, 0], SA[k, 1]),
+                               (CB[k, 0], CB[k, 1], math.cos(AB[k]), math.sin(AB[k]), SB[k, 0], SB[k, 1]), ca, cb)
 
 
 @njit(cache=True)
@@ -1270,10 +1275,12 @@ def _segment_d2(px, py, sx, sy, ex, ey):
 
 
 @njit(cache=True)
-def rect_distance(ax, ay, ca, sa, la, wa, bx, by, cb, sb, lb, wb, corners_a, corners_b):
+def rect_distance(pose_a, pose_b, corners_a, corners_b):
     """Exact signed distance between two rectangles (``safety.rectangle_distance``, one pair):
     the Euclidean distance when disjoint, minus the penetration depth (separating-axis theorem
     over the 4 edge normals) when they overlap. corners_a, corners_b: (4, 2) scratch."""
+    ax, ay, ca, sa, la, wa = pose_a
+    bx, by, cb, sb, lb, wb = pose_b
     dx, dy = bx - ax, by - ay
     depth = math.inf
     for k in range(4):
@@ -1400,8 +1407,8 @@ def _arm_report(b, model, world, audit, data):
             if circle:  # the circle's centre to the (trimmed) link rectangle, less the radius
                 d = _point_rectangle(bx, by, ax, ay, cs[a], sn[a], la, sizes[a, 1])[0] - 0.5 * sizes[o, 0]
             else:
-                d = rect_distance(ax, ay, cs[a], sn[a], la, sizes[a, 1], bx, by, bc, bs, sizes[o, 0], sizes[o, 1], ca,
-                                  cb)
+                d = rect_distance((ax, ay, cs[a], sn[a], la, sizes[a, 1]), (bx, by, bc, bs, sizes[o, 0], sizes[o, 1]),
+                                  ca, cb)
             for side in range(2):
                 i = pair_arms[p, side]
                 if i >= 0:
