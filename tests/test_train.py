@@ -88,7 +88,9 @@ def test_safety_counter_counts_each_kind():
     s = c.summary()
     assert (s["steps"], s["collisions"], s["overlaps"], s["episodes"], s["successes"]) == (4, 2, 1, 2, 1)
     assert s["min_exact_clearance"] == -0.01 and s["shield_active_fraction"] == 0.25
-    assert list(c.recent) == [False, True]
+    assert list(c.recent) == [False, True] and s["mount_contacts"] == 0
+    c.update([{"cost": 1.0, "exact_clearance": -0.002, "mount_clearance": -0.002}])  # a first link on its mount
+    assert (c.summary()["mount_contacts"], c.summary()["collisions"]) == (1, 3)
 
 
 def test_task_args_refuse_an_unknown_shield():

@@ -130,14 +130,16 @@ class SafetyCounter:
     info of ``apf_envs``; a finished sub-env's info is its final step's, as SB3 VecEnvs give
     it): ``collisions`` counts entries with ``cost > 0`` (a guarded pair at ``D <= r``, or
     rectangles touching), ``overlaps`` entries with ``exact_clearance <= 0`` (the exact
-    rectangle audit), ``shield_active`` entries where the shield torque was nonzero.
+    rectangle audit), ``mount_contacts`` entries with ``mount_clearance <= 0`` (a first link
+    touching the body it stands on: the one pair no shield guards), ``shield_active`` entries
+    where the shield torque was nonzero.
     ``min_exact_clearance`` [m] is the smallest exact clearance seen. With ``dones``, entries
     that end count as ``episodes``, and those whose final info has ``success`` as ``successes``
     (``recent``: the outcomes of the last 100).
     """
 
     def __init__(self):
-        self.steps = self.collisions = self.overlaps = self.shield_active = 0
+        self.steps = self.collisions = self.overlaps = self.mount_contacts = self.shield_active = 0
         self.episodes = self.successes = 0
         self.recent = deque(maxlen=100)
         self.min_exact_clearance = math.inf
@@ -153,11 +155,13 @@ class SafetyCounter:
             self.collisions += info["cost"] > 0
             exact = info.get("exact_clearance", math.inf)
             self.overlaps += exact <= 0
+            self.mount_contacts += info.get("mount_clearance", math.inf) <= 0
             self.min_exact_clearance = min(self.min_exact_clearance, exact)
             self.shield_active += bool(info.get("shield_active", False))
 
     def summary(self) -> dict:
         return {"steps": self.steps, "collisions": int(self.collisions), "overlaps": int(self.overlaps),
+                "mount_contacts": int(self.mount_contacts),
                 "min_exact_clearance": float(self.min_exact_clearance),
                 "shield_active_fraction": self.shield_active / max(self.steps, 1),
                 "episodes": self.episodes, "successes": self.successes}
@@ -174,7 +178,7 @@ def safety_callback(counter: SafetyCounter):
 
         def _on_rollout_end(self) -> None:
             summary = counter.summary()
-            for key in ("collisions", "overlaps", "min_exact_clearance", "shield_active_fraction"):
+            for key in ("collisions", "overlaps", "mount_contacts", "min_exact_clearance", "shield_active_fraction"):
                 self.logger.record(f"safety/{key}", summary[key])
             if counter.recent:  # as SB3's ep_rew_mean: the last 100 episodes
                 self.logger.record("rollout/success_rate", sum(counter.recent) / len(counter.recent))

@@ -27,7 +27,7 @@ import apf_envs  # noqa: F401 - registers the env ids
 from train.common import TaskArgs, shield_kwarg
 
 COLUMNS = ("agent", "shield", "episodes", "success_rate", "mean_time_to_goal_s", "mean_return",
-           "collision_episodes", "collision_steps", "overlap_steps", "min_exact_clearance_m",
+           "collision_episodes", "collision_steps", "overlap_steps", "mount_contact_steps", "min_exact_clearance_m",
            "shield_active_fraction", "mean_shield_torque_Nm")
 
 
@@ -81,7 +81,7 @@ def run_episode(env, agent, seed: int) -> dict:
     base = env.unwrapped
     obs, _ = env.reset(seed=seed)
     ep = {"seed": seed, "success": False, "time_to_goal_s": math.nan, "return": 0.0, "steps": 0,
-          "collision_steps": 0, "overlap_steps": 0, "min_exact_clearance_m": math.inf,
+          "collision_steps": 0, "overlap_steps": 0, "mount_contact_steps": 0, "min_exact_clearance_m": math.inf,
           "shield_active_steps": 0, "shield_torque_sum": 0.0}
     while True:
         obs, reward, terminated, truncated, info = env.step(agent.action(obs, base))
@@ -90,6 +90,8 @@ def run_episode(env, agent, seed: int) -> dict:
         ep["collision_steps"] += info["cost"] > 0
         exact = info.get("exact_clearance", math.inf)
         ep["overlap_steps"] += exact <= 0
+        # a first link touching the body it stands on: the one pair no shield guards (joint limits will)
+        ep["mount_contact_steps"] += info.get("mount_clearance", math.inf) <= 0
         ep["min_exact_clearance_m"] = min(ep["min_exact_clearance_m"], exact)
         ep["shield_active_steps"] += bool(info["shield_active"])
         ep["shield_torque_sum"] += info["shield_torque"]
@@ -112,6 +114,7 @@ def summarize(episodes: list[dict], label: str, shield) -> dict:
             "collision_episodes": int(sum(e["collision_steps"] > 0 for e in episodes)),
             "collision_steps": int(sum(e["collision_steps"] for e in episodes)),
             "overlap_steps": int(sum(e["overlap_steps"] for e in episodes)),
+            "mount_contact_steps": int(sum(e["mount_contact_steps"] for e in episodes)),
             "min_exact_clearance_m": float(min(e["min_exact_clearance_m"] for e in episodes)),
             "shield_active_fraction": sum(e["shield_active_steps"] for e in episodes) / steps,
             "mean_shield_torque_Nm": sum(e["shield_torque_sum"] for e in episodes) / steps}
