@@ -107,12 +107,13 @@ def main(argv=None):
     print("\none closed-loop evaluation of the paper scene (compiled kernel, per state, batched):")
     none = kernel_eval(scene, None, q, True)
     print(f"  dynamics only (no shield):               {none * 1e6:6.2f} us")
-    for name, n_terms in (("apf", 28), ("spheres", 289)):
+    for name, cls in (("apf", APFShield), ("spheres", SphereShield)):
+        n_terms = cls(scene).n_pairs
         for cull in (False, True):
             t = kernel_eval(scene, name, q, cull)
             print(f"  shield {name:8s} ({n_terms:3d} terms), culling {'on ' if cull else 'off'}: {t * 1e6:6.2f} us "
                   f"(shield share {max(t - none, 0.0) * 1e6:5.2f} us)")
-    print("\nplain numpy reference, one state per call:")
+    print("\nthe shields' array-API evaluate (numpy assembly over the compiled primitives), one state per call:")
     for cls in (APFShield, SphereShield):
         shield = cls(scene)
         kins = shield.kinematics(q)
