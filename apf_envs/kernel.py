@@ -366,17 +366,6 @@ def _sphere_obstacle(px, py, obs, o):
     return _point_rectangle(px, py, obs[o, 0], obs[o, 1], obs[o, 2], obs[o, 3], obs[o, 4], obs[o, 5])
 
 
-@njit(cache=True)
-def _pair_r(a, c, nq, kin, obs, sizes, eps, delta):
-    """r and D of scene pair (a, c), r alone: eq. (10), or the circle envelope when body c is a
-    circular obstacle."""
-    pbx, pby, cB, sB = _body(c, nq, kin, obs)
-    pose_a = (kin.cx[a], kin.cy[a], kin.ux[a], kin.uy[a], sizes[a, 0], sizes[a, 1])
-    if c >= nq and obs[c - nq, 6] == 1.0:
-        return _circle_safe_distance(pose_a, pbx, pby, 0.5 * sizes[c, 0], eps)
-    return _safe_distance(pose_a, (pbx, pby, cB, sB, sizes[c, 0], sizes[c, 1]), eps, delta)
-
-
 @njit(cache=True, error_model="numpy")  # D = r exactly: inf, as in numpy (a state never accepted), not a raise
 def _potential(D, r, rho):
     """Eq. (7): V, dV/dD, dV/dr (``shield.avoidance_potential``)."""
@@ -413,10 +402,11 @@ def _point_rectangle(px, py, ocx, ocy, oc, os, olen, owid):
 
 
 @njit(cache=True)
-def _body(k, nq, kin, obs):
-    """Centre and axis (cos, sin) of body k: link k < nq, else obstacle k - nq."""
+def _body(k, nq, cx, cy, ux, uy, obs):
+    """Centre and axis (cos, sin) of body k: link k < nq, else obstacle k - nq. (Arrays, not a
+    ``Kin``: a NamedTuple of arrays passed in a hot loop costs a reference count per array.)"""
     if k < nq:
-        return kin.cx[k], kin.cy[k], kin.ux[k], kin.uy[k]
+        return cx[k], cy[k], ux[k], uy[k]
     o = k - nq
     return obs[o, 0], obs[o, 1], obs[o, 2], obs[o, 3]
 
@@ -444,7 +434,7 @@ def _apf(model, w, work, cull):
     for p in range(pairs.shape[0]):
         a, b = pairs[p, 0], pairs[p, 1]
         pax, pay, cA, sA = cx[a], cy[a], ux[a], uy[a]
-        pbx, pby, cB, sB = _body(b, nq, work.kin, obs)
+        pbx, pby, cB, sB = _body(b, nq, cx, cy, ux, uy, obs)
         if cull:
             ddx, ddy = pbx - pax, pby - pay
             lim = bound[p] + rho
@@ -819,7 +809,13 @@ def _fill_report(b, model, w, cfg, state, work):
         if model.kind == APF and gap[p] == gap[p]:
             SGAP[p], SR[p] = gap[p], rr[p]
             continue
-        r, D = _pair_r(pairs[p, 0], pairs[p, 1], nq, kin, obs, sizes, model.eps, model.delta)
+        a, c = pairs[p, 0], pairs[p, 1]
+        pbx, pby, cB, sB = _body(c, nq, cx, cy, ux, uy, obs)
+        pose_a = (cx[a], cy[a], ux[a], uy[a], sizes[a, 0], sizes[a, 1])
+        if c >= nq and obs[c - nq, 6] == 1.0:  # the circle envelope
+            r, D = _circle_safe_distance(pose_a, pbx, pby, 0.5 * sizes[c, 0], model.eps)
+        else:
+            r, D = _safe_distance(pose_a, (pbx, pby, cB, sB, sizes[c, 0], sizes[c, 1]), model.eps, model.delta)
         SGAP[p], SR[p] = D - r, r
     if model.kind == APF:
         GAP[:] = SGAP
