@@ -561,10 +561,10 @@ def _spheres(model, w, work, cull):
 
 
 @njit(cache=True)
-def _wrench(lo, hi, kin, fx, fy, mz, out):
+def _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, out):
     """tau_m = sum_{j >= m} (p_j - o_m) x F_j + T_j over one arm's links [lo, hi)
-    (``dynamics.wrench_to_torque``)."""
-    ox, oy, cx, cy = kin.ox, kin.oy, kin.cx, kin.cy
+    (``dynamics.wrench_to_torque``): o the joints, p the link centres (the primitives take
+    arrays, not a ``Kin``: see ``_body``)."""
     for m in range(lo, hi):
         t = 0.0
         for j in range(m, hi):
@@ -573,12 +573,13 @@ def _wrench(lo, hi, kin, fx, fy, mz, out):
 
 
 @njit(cache=True)
-def _centre_forces(dq, lo, hi, lengths, kin, masses, sign, g0, fx, fy):
+def _centre_forces(dq, lo, hi, lengths, ux, uy, masses, coef, fx, fy):
     """Forces on the link centres of one arm [lo, hi) for its bias torques (eq. (3)): sign m_j
     a_j with a_j the centre accelerations at ddq = 0 (``dynamics._centre_accelerations``:
     Omega_k = dq_1 + ... + dq_k, a_j = -sum_{k<j} l_k Omega_k^2 u_k - (l_j / 2) Omega_j^2 u_j),
-    plus (0, m_j g0); J^T of them (``_wrench``) is sign C(q, dq) dq + g(q)."""
-    ux, uy = kin.ux, kin.uy
+    plus (0, m_j g0), with coef = (sign, g0); J^T of them (``_wrench``) is sign C(q, dq) dq +
+    g(q)."""
+    sign, g0 = coef
     om, ax, ay = 0.0, 0.0, 0.0
     for j in range(lo, hi):
         om += dq[j]
@@ -593,10 +594,9 @@ def _centre_forces(dq, lo, hi, lengths, kin, masses, sign, g0, fx, fy):
 
 
 @njit(cache=True)
-def _mass_block(lo, hi, kin, masses, inertias, M):
+def _mass_block(lo, hi, ox, oy, cx, cy, masses, inertias, M):
     """One arm's M of eq. (3) into rows lo..hi, columns 0..n of M: M = sum_j m_j J_j^T J_j +
     I_j G_j^T G_j, i.e. M_mk = sum_{j >= max(m, k)} m_j (p_j - o_m).(p_j - o_k) + I_j."""
-    ox, oy, cx, cy = kin.ox, kin.oy, kin.cx, kin.cy
     n = hi - lo
     for m in range(n):
         for k in range(m, n):
@@ -619,6 +619,7 @@ def _state_terms(y, model, w, cull, hdamp, work):
     masses, inertias = w.masses, w.inertias
     nq = lengths.shape[0]
     kin = work.kin
+    ox, oy, cx, cy, ux, uy = kin.ox, kin.oy, kin.cx, kin.cy, kin.ux, kin.uy
     fx, fy, mz, rhs, Lf, tau_sh = work.fx, work.fy, work.mz, work.rhs, work.Lf, work.tau
     _kinematics(y[:nq], arm_start, lengths, w.bases, kin)
     fx[:] = 0.0
@@ -631,7 +632,7 @@ def _state_terms(y, model, w, cull, hdamp, work):
         W, gmin, active = _spheres(model, w, work, cull)
     n_arms = arm_start.shape[0] - 1
     for i in range(n_arms):
-        _wrench(arm_start[i], arm_start[i + 1], kin, fx, fy, mz, tau_sh)
+        _wrench(arm_start[i], arm_start[i + 1], ox, oy, cx, cy, fx, fy, mz, tau_sh)
     # C(q, dq) dq = sum_j m_j J_j^T a_j with a_j the centre accelerations at ddq = 0
     # (``dynamics._centre_accelerations``); here as forces -m_j a_j. Arm i's block of M (+ hdamp
     # B) and then its Cholesky factor live in rows lo..hi of Lf.
@@ -639,13 +640,13 @@ def _state_terms(y, model, w, cull, hdamp, work):
     dq = y[nq:2 * nq]
     for i in range(n_arms):
         lo, hi = arm_start[i], arm_start[i + 1]
-        _centre_forces(dq, lo, hi, lengths, kin, masses, -1.0, 0.0, fx, fy)
+        _centre_forces(dq, lo, hi, lengths, ux, uy, masses, (-1.0, 0.0), fx, fy)
         mz[lo:hi] = 0.0
-        _wrench(lo, hi, kin, fx, fy, mz, rhs)
+        _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, rhs)
         for j in range(lo, hi):
             rhs[j] += tau_sh[j]
         n = hi - lo
-        _mass_block(lo, hi, kin, masses, inertias, Lf)
+        _mass_block(lo, hi, ox, oy, cx, cy, masses, inertias, Lf)
         for m in range(n):
             for k in range(n):
                 ke += 0.5 * y[nq + lo + m] * Lf[lo + m, k] * y[nq + lo + k]
@@ -1225,7 +1226,8 @@ def chain_kinematics(Q, lengths, base, J0, C, A, X):
 def chain_mass_matrix(J0, C, A, X, masses, inertias, M):
     """``_mass_block`` of one arm at B states (flattened ``Kinematics``) into M (B, n, n)."""
     for b in range(C.shape[0]):
-        _mass_block(0, C.shape[1], _arm_kin(J0, C, A, X, b), masses, inertias, M[b])
+        k = _arm_kin(J0, C, A, X, b)
+        _mass_block(0, C.shape[1], k.ox, k.oy, k.cx, k.cy, masses, inertias, M[b])
 
 
 @njit(cache=True)
@@ -1236,8 +1238,8 @@ def chain_bias(J0, C, A, X, DQ, lengths, masses, g0, OUT):
     fx, fy, mz = np.empty(n), np.empty(n), np.zeros(n)
     for b in range(C.shape[0]):
         kin = _arm_kin(J0, C, A, X, b)
-        _centre_forces(DQ[b], 0, n, lengths, kin, masses, 1.0, g0, fx, fy)
-        _wrench(0, n, kin, fx, fy, mz, OUT[b])
+        _centre_forces(DQ[b], 0, n, lengths, kin.ux, kin.uy, masses, (1.0, g0), fx, fy)
+        _wrench(0, n, kin.ox, kin.oy, kin.cx, kin.cy, fx, fy, mz, OUT[b])
 
 
 @njit(cache=True)
@@ -1246,7 +1248,8 @@ def chain_wrench(J0, C, A, X, F, T, OUT):
     T (B, n) [N m]; into OUT (B, n) [N m]."""
     n = C.shape[1]
     for b in range(C.shape[0]):
-        _wrench(0, n, _arm_kin(J0, C, A, X, b), F[b, :, 0], F[b, :, 1], T[b], OUT[b])
+        k = _arm_kin(J0, C, A, X, b)
+        _wrench(0, n, k.ox, k.oy, k.cx, k.cy, F[b, :, 0], F[b, :, 1], T[b], OUT[b])
 
 
 # -- the exact audit and the per-arm report of the envs -------------------------------------
