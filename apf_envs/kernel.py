@@ -17,9 +17,11 @@ Its data comes in a few named structures, split as MuJoCo splits ``mjModel`` fro
 One function, :func:`_eval`, computes everything the integrator needs at one state: the
 kinematics, the mass matrix, ``C(q, dq) dq``, the shield (eq. (7) over eq. (10) pairs, or
 over sphere pairs) with its torque ``tau_avoid = -dW/dq`` of eq. (6b), the policy torque,
-``ddq``, the Lyapunov function and the guarded gaps ``D - r``. It is a transcription of the
-plain numpy implementation (``dynamics``, ``safe_distance``, ``shield``), which stays the
-reference: the tests compare the two to 1e-12 on random states, both shields, mixed DOF.
+``ddq``, the Lyapunov function and the guarded gaps ``D - r``. Each equation is written here
+once: the array API (``dynamics``, ``safe_distance``, ``safety``) runs these primitives over
+its batch, and the Radau reference integrator runs ``_eval``. The plain numpy implementation
+is the tests' oracle (``tests/oracle/``), and the numpy shields' ``evaluate`` assembles eq. (6b)
+from the same primitives; the tests hold the kernel to both at 1e-12.
 
 An obstacle is a rectangle or a circle (``World.obs[..., 6]``: 0 or 1, ``Scene.body_shapes``);
 a link against a circle takes the circle envelope (``safe_distance.circle_safe_distance``)
