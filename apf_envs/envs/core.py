@@ -180,9 +180,9 @@ class ArmsTask:
         self._slices = scene.arm_slices
         self._arm_starts = np.asarray([sl.start for sl in self._slices])
         self._audit = APFShield(scene)  # eq. (10) of the scene pairs (sampling, names), whatever shield acts
-        # per env: (its world's scene, its eq. (10) audit, the acting shield's numpy form), for
-        # sampling starts and the exact audit in that env's own world
-        self._worlds = [(scene, self._audit, self.sim.shield)] * self.num_envs
+        # per env: (its eq. (10) audit, the acting shield's numpy form) in its own world (the
+        # world's scene itself is sim.scenes[env]), for sampling starts and the exact audit
+        self._audits = [(self._audit, self.sim.shield)] * self.num_envs
         pairs = scene.pairs()
         owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
         self._pairs = pairs
@@ -256,14 +256,14 @@ class ArmsTask:
     def _exact(self, q, pairs, trim=None, env: int = 0) -> np.ndarray:
         """Exact signed distance (rectangles; a circular obstacle as a disc) of body pairs at
         configurations q (..., nq) in env ``env``'s world; trim: see ``safety.pair_distance``."""
-        world, audit, _ = self._worlds[env]
+        world, audit = self.sim.scenes[env], self._audits[env][0]
         return pair_distance(*audit.body_poses(audit.kinematics(q)), world.body_sizes(), pairs, trim,
                              shapes=world.body_shapes())
 
     def _admissible(self, q, env: int = 0) -> np.ndarray:
         """(...,) whether configurations q (..., nq) keep every guarded term at D - r >=
         start_margin and every mounted first link off its mount, in env ``env``'s world."""
-        _, audit, shield = self._worlds[env]
+        audit, shield = self._audits[env]
         kins = audit.kinematics(q)
         margin = self.config.start_margin
         ok = np.all(audit.clearance(kins)[0] >= margin, axis=-1)
@@ -275,7 +275,7 @@ class ArmsTask:
 
     def world_scene(self, env: int = 0) -> Scene:
         """The scene of env ``env``'s current world (the nominal scene unless ``randomize``)."""
-        return self._worlds[env][0]
+        return self.sim.scenes[env]
 
     def _draw_worlds(self, rngs, idx) -> None:
         """A new world for each env in idx from its generator (``randomize``), before its
@@ -284,7 +284,7 @@ class ArmsTask:
         for b in idx:
             world = ranges.draw(self.scene, rngs[b])
             self.sim.set_world(int(b), world)
-            self._worlds[b] = (world, APFShield(world), make_shield(world, self.config.shield))
+            self._audits[b] = (APFShield(world), make_shield(world, self.config.shield))
 
     def _check_start(self, q0, goal):
         """Refuse a task whose start (or goal) is unsafe, naming the pair."""
