@@ -221,6 +221,16 @@ def _pow(x, p):
 
 
 @njit(cache=True)
+def _direction(dx, dy):
+    """(D, unit vector) of the offset (dx, dy): the direction psi of eq. (9); (1, 0) at D = 0
+    (atan2(0, 0) = 0)."""
+    D = math.hypot(dx, dy)
+    if D > 0.0:
+        return D, dx / D, dy / D
+    return D, 1.0, 0.0
+
+
+@njit(cache=True)
 def _safe_distance(pose_a, pose_b, eps, delta):
     """r of eq. (10) alone (``safe_distance.safe_distance``, one pair) and D. A pose is a tuple
     (x, y, cos phi, sin phi, length, width) of a rectangle [m, -, -, m, m]."""
@@ -233,11 +243,7 @@ def _safe_distance(pose_a, pose_b, eps, delta):
     sn = sA * cB - cA * sB
     sc = math.sqrt(e2 + c * c)
     ss = math.sqrt(e2 + sn * sn)
-    D = math.hypot(dx, dy)
-    if D > 0.0:
-        ux, uy = dx / D, dy / D
-    else:
-        ux, uy = 1.0, 0.0
+    D, ux, uy = _direction(dx, dy)
     x = _varrho_only(0.5 * (la + lb * sc + wb * ss), 0.5 * (wa + lb * ss + wb * sc), ux * cA + uy * sA,
                      uy * cA - ux * sA, eps, e2)
     y = _varrho_only(0.5 * (lb + la * sc + wa * ss), 0.5 * (wb + la * ss + wa * sc), ux * cB + uy * sB,
@@ -293,11 +299,7 @@ def _safe_distance_grad(pose_a, pose_b, eps, delta):
     gamma_a = 0.5 * (wa + lb * ss + wb * sc)
     beta_b = 0.5 * (lb + la * sc + wa * ss)
     gamma_b = 0.5 * (wb + la * ss + wa * sc)
-    D = math.hypot(dx, dy)
-    if D > 0.0:
-        ux, uy = dx / D, dy / D
-    else:
-        ux, uy = 1.0, 0.0
+    D, ux, uy = _direction(dx, dy)
     ca_a = ux * cA + uy * sA
     sa_a = uy * cA - ux * sA
     ca_b = ux * cB + uy * sB
@@ -331,11 +333,7 @@ def _circle_safe_distance(pose_a, ccx, ccy, R, eps):
     pax, pay, cA, sA, la, wa = pose_a
     dx = ccx - pax
     dy = ccy - pay
-    D = math.hypot(dx, dy)
-    if D > 0.0:
-        ux, uy = dx / D, dy / D
-    else:
-        ux, uy = 1.0, 0.0
+    D, ux, uy = _direction(dx, dy)
     return _varrho_only(0.5 * la + R, 0.5 * wa + R, ux * cA + uy * sA, uy * cA - ux * sA, eps, eps * eps), D
 
 
@@ -346,11 +344,7 @@ def _circle_safe_distance_grad(pose_a, ccx, ccy, R, eps):
     pax, pay, cA, sA, la, wa = pose_a
     dx = ccx - pax
     dy = ccy - pay
-    D = math.hypot(dx, dy)
-    if D > 0.0:
-        ux, uy = dx / D, dy / D
-    else:
-        ux, uy = 1.0, 0.0
+    D, ux, uy = _direction(dx, dy)
     r, _, _, d_a = _varrho(0.5 * la + R, 0.5 * wa + R, ux * cA + uy * sA, uy * cA - ux * sA, eps, eps * eps)
     k = d_a / max(D * D, 1e-300)
     return r, D, -dy * k, dx * k, -d_a
