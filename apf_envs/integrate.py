@@ -186,6 +186,7 @@ class VecSimulator:
         self._hdamp = self.sim_dt if scheme == "implicit" else 0.0
         self._cfg = kernel.Config(self._mode, self._scheme, self.substeps, self.sim_dt, max_halvings, self.energy_tol,
                                   self._max_dof, self.n_terms, self.n_pairs, self.culling, self._hdamp)
+        self._step_kernel, self._report_kernel = kernel.bind("step"), kernel.bind("report")
 
     def _state(self, Y, actions=None, growth=None) -> kernel.State:
         """The kernel's ``State`` over the simulator's arrays (Y: the states to advance)."""
@@ -258,7 +259,7 @@ class VecSimulator:
         mask = np.asarray(mask)
         if mask.shape != (self.num_envs,) or mask.dtype != bool:
             raise ValueError(f"mask must be a bool array of shape ({self.num_envs},), got {mask.dtype} {mask.shape}")
-        return mask
+        return np.ascontiguousarray(mask)
 
     def _batch(self, v, name, mask) -> np.ndarray:
         N, nq = self.num_envs, self.scene.nq
@@ -279,7 +280,7 @@ class VecSimulator:
 
     def _report(self, mask):
         """Evaluate the masked envs' current states afresh: the kernel's cache and the report."""
-        kernel.report_batch(mask, self._model, self._world, self._cfg, self._state(self._y))
+        self._report_kernel(mask, self._model, self._world, self._cfg, self._state(self._y))
 
     def reset(self, q, dq=None, mask=None) -> None:
         """Set the masked envs' states to (q, dq) ((N, nq) or (nq,); dq default 0), at t = 0;
@@ -321,7 +322,7 @@ class VecSimulator:
         Y = self._y.copy()
         stats, peak, status = self._stats, self._peak, self._status
         cfg = self._cfg if self._cfg.cull == self.culling else self._cfg._replace(cull=self.culling)
-        kernel.step_batch(mask, self._model, self._world, cfg, self._state(Y, actions, self._growth(actions)))
+        self._step_kernel(mask, self._model, self._world, cfg, self._state(Y, actions, self._growth(actions)))
         failed = np.flatnonzero(mask & (status != kernel.OK))
         if len(failed):
             self._report(mask)  # the envs that did step wrote reports of states now discarded

@@ -986,6 +986,37 @@ def _threads(mask) -> bool:
     return int(np.count_nonzero(mask)) >= PARALLEL_MIN_BATCH
 
 
+class Bound:
+    """A batched kernel (its serial and threaded loops) called through the compiled entry
+    points, each bound to the argument types of its first call.
+
+    numba's dispatcher types every argument on every call: for these NamedTuple arguments
+    that costs about 11 us a call (docs/speed.md), a twentieth of a single env's step. An
+    owner (a simulator, an env core) holds one ``Bound`` per kernel and passes arguments of
+    the same types on every call, its own arrays; the module-level ``step_batch`` and its
+    peers go through the dispatcher and take any types."""
+
+    __slots__ = ("name", "_loops", "_entries")
+
+    def __init__(self, name, serial, parallel):
+        self.name = name
+        self._loops = (serial, parallel)
+        self._entries = [None, None]
+
+    def __reduce__(self):  # pickle and copy by name; the copy binds afresh
+        return bind, (self.name,)
+
+    def __call__(self, mask, *args):
+        k = int(_threads(mask))
+        entry = self._entries[k]
+        if entry is None:
+            fn = self._loops[k]
+            types = tuple(fn.typeof_pyval(a) for a in (mask,) + args)
+            fn.compile(types)
+            entry = self._entries[k] = fn.overloads[types].entry_point
+        entry(mask, *args)
+
+
 def step_batch(mask, model, world, cfg, state):
     """Advance the masked envs' states (state.Y, in place) by one control period each with
     state.ACT held (``_period``) and write each stepped env's report (``_fill_report``: OUT,
@@ -1574,3 +1605,14 @@ class ObsData(NamedTuple):
 def observe_batch(mask, model, world, index, data):
     """``_observe`` for the masked envs (into data.OBS, data.STATE)."""
     (_observe_parallel if _threads(mask) else _observe_serial)(mask, model, world, index, data)
+
+
+def bind(name: str) -> Bound:
+    """A ``Bound`` of a batched kernel: ``"step"`` (``step_batch``), ``"report"``
+    (``report_batch``), ``"arm_report"`` or ``"observe"`` (``observe_batch``)."""
+    loops = {"step": (_step_serial, _step_parallel), "report": (_report_serial, _report_parallel),
+             "arm_report": (_arm_report_serial, _arm_report_parallel),
+             "observe": (_observe_serial, _observe_parallel)}
+    if name not in loops:
+        raise ValueError(f"no batched kernel {name!r}; accepted: {sorted(loops)}")
+    return Bound(name, *loops[name])

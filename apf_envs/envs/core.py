@@ -242,6 +242,7 @@ class ArmsTask:
         self.state_space = spaces.Box(-high.astype(np.float32), high.astype(np.float32), dtype=np.float32)
         self._obs_ptr = np.cumsum([0] + [len(p) for p in progs])
         self._obs_index = kernel.ObsIndex(np.concatenate(progs), rows, DQ_OBS_MAX, ERR_OBS_MAX)
+        self._observe_kernel, self._audit_kernel = kernel.bind("observe"), kernel.bind("arm_report")
 
     def observation_layout(self, i: int) -> list[tuple[str, int]]:
         """(name, length) blocks of arm i's observation, in order (``envs.observation``)."""
@@ -454,7 +455,7 @@ class ArmsTask:
             obs, state = np.empty((N, self._obs_ptr[-1]), np.float32), np.empty((N, self.state_space.shape[0]),
                                                                                  np.float32)
             sim = self.sim
-            kernel.observe_batch(np.ones(N, dtype=bool), sim._model, sim._world, self._obs_index,
+            self._observe_kernel(np.ones(N, dtype=bool), sim._model, sim._world, self._obs_index,
                                  kernel.ObsData(sim._y, self.goal, sim.scene_gap, obs, state))
             self._feat = obs, state
         return self._feat
@@ -479,7 +480,7 @@ class ArmsTask:
         closest = np.full((N, self.n_arms), -1, dtype=np.int64)
         gap, r = (sim.gap, sim.r) if shielded else (sim.scene_gap, sim.scene_r)
         data = K.AuditData(sim._y, self.goal, gap, r, sim.shield_torque, self.V_bar, out, closest)
-        K.arm_report(mask, sim._model, sim._world, self._audit_pairs, data)
+        self._audit_kernel(np.ascontiguousarray(mask), sim._model, sim._world, self._audit_pairs, data)
         error, speed = out[..., K.ERROR], out[..., K.SPEED]
         info = {"error": error, "success": np.asarray(self.task.success(self, error, speed), bool),
                 "clearance": out[..., K.CLEARANCE], "closest_term": closest}
