@@ -8,13 +8,15 @@ Links and joints are counted from 0 in code; the paper counts from 1.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["OBSTACLE_SHAPES", "PAPER_SPHERE_RADII", "Arm", "Obstacle", "Scene", "arms8x6_scene", "paper_scene"]
+__all__ = ["OBSTACLE_SHAPES", "PAPER_SPHERE_RADII", "Arm", "Obstacle", "Scene", "arms8x6_scene",
+           "holding_torque_limits", "paper_scene", "preset_joint_limits"]
 
 # The shapes an obstacle can have; the index is the shape code of ``Scene.body_shapes`` and of
 # the kernel's ``World.obs[..., 6]`` (0 = rectangle, 1 = circle).
@@ -60,6 +62,10 @@ class Arm:
     (``Scene.audit_pairs``).
     spheres: (n,) number of covering spheres per link for the traditional sphere shield;
     None picks ``ceil(l / (2 w))`` per link.
+    torque_limits: (n,) the largest torque each joint's motor delivers [N m] (> 0), or None
+    (unlimited). joint_limits: (n,) pairs (lower, upper) [rad], lower < upper, of each joint's
+    travel, or None (a joint turns freely). A scene checks its goals and starts against them
+    (``Scene``); ``docs/limits.md`` says how the presets' values were chosen.
     """
 
     base: tuple[float, float]
@@ -68,6 +74,8 @@ class Arm:
     masses: tuple[float, ...]
     mount: int | None = None
     spheres: tuple[int, ...] | None = None
+    torque_limits: tuple[float, ...] | None = None
+    joint_limits: tuple[tuple[float, float], ...] | None = None
 
     def __post_init__(self):
         lengths = _floats("Arm.lengths", self.lengths, positive=True)
@@ -90,10 +98,35 @@ class Arm:
                 )
             counts = tuple(int(c) for c in counts)
         object.__setattr__(self, "spheres", counts)
+        if self.torque_limits is not None:
+            object.__setattr__(self, "torque_limits",
+                               _floats("Arm.torque_limits", self.torque_limits, length=n, positive=True))
+        if self.joint_limits is not None:
+            try:
+                lim = np.asarray(self.joint_limits, dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"Arm.joint_limits must be {n} pairs (lower, upper) [rad], got "
+                                 f"{self.joint_limits!r}") from None
+            if lim.shape != (n, 2):
+                raise ValueError(f"Arm.joint_limits must be {n} pairs (lower, upper) [rad] (one per joint), got "
+                                 f"shape {lim.shape}")
+            for j, (lo, hi) in enumerate(lim):
+                if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                    raise ValueError(f"Arm.joint_limits[{j}] must be finite with lower < upper [rad], got "
+                                     f"({lo!r}, {hi!r})")
+            object.__setattr__(self, "joint_limits", tuple((float(lo), float(hi)) for lo, hi in lim))
 
     @property
     def dof(self) -> int:
         return len(self.lengths)
+
+    def max_gravity_torque(self, g0: float = 9.81) -> np.ndarray:
+        """(n,) the largest static gravity torque |g_j(q)| over every configuration [N m]: the
+        arm stretched horizontally, g0 sum_{k >= j} m_k (distance from joint j to link k's centre)."""
+        reach = np.cumsum((0.0,) + self.lengths)  # joint j sits at reach[j] along a straight arm
+        centres = reach[:-1] + 0.5 * np.asarray(self.lengths)
+        m = np.asarray(self.masses)
+        return np.array([abs(g0) * np.sum(m[j:] * (centres[j:] - reach[j])) for j in range(self.dof)])
 
     @property
     def inertias(self) -> tuple[float, ...]:
@@ -162,6 +195,12 @@ class Scene:
     rho: avoidance range of eq. (7) [m]; eps, delta: envelope parameters of eqs. (8)-(10).
     gravity: g0 [m/s^2] along -y. goals, initial: per-arm joint configurations [rad];
     stiffness, damping: per-arm diagonals of A and B in eq. (6a).
+    rho_joint: the avoidance range of a joint limit [rad] (the joint-space eq. (7) term a shield
+    adds for every limited joint, ``docs/limits.md``).
+
+    An arm's limits (``Arm.torque_limits``, ``Arm.joint_limits``) are checked against the
+    scene: every goal and start must lie strictly inside the joint limits, and every joint's
+    torque limit must exceed the gravity torque that holds its goal.
     """
 
     arms: tuple[Arm, ...]
@@ -175,6 +214,7 @@ class Scene:
     stiffness: tuple[tuple[float, ...], ...] | None = None
     damping: tuple[tuple[float, ...], ...] | None = None
     name: str = "custom"
+    rho_joint: float = 0.2
     # Bodies drawn but never collided with: (center, angle, l, w). The presets have none: what
     # an arm can touch is an obstacle, so the shield guards it and the audit checks it.
     decorations: tuple[Obstacle, ...] = field(default=())
@@ -194,7 +234,7 @@ class Scene:
         object.__setattr__(self, "arms", arms)
         object.__setattr__(self, "obstacles", obstacles)
         object.__setattr__(self, "decorations", tuple(self.decorations))
-        for key in ("rho", "eps", "delta"):
+        for key in ("rho", "eps", "delta", "rho_joint"):
             object.__setattr__(self, key, _positive(f"Scene.{key}", getattr(self, key)))
         object.__setattr__(self, "gravity", _floats("Scene.gravity", [self.gravity])[0])
         for key, positive in (("goals", False), ("initial", False), ("stiffness", True), ("damping", True)):
@@ -211,6 +251,42 @@ class Scene:
                     for i, (v, arm) in enumerate(zip(value, arms))
                 ),
             )
+        self._check_limits()
+
+    def _check_limits(self) -> None:
+        """Goals and starts inside the joint limits; goals held against gravity within the torque limits."""
+        from .dynamics import gravity  # dynamics imports this module
+
+        for key in ("initial", "goals"):
+            for i, (arm, q) in enumerate(zip(self.arms, getattr(self, key) or ())):
+                for j, (lo, hi) in enumerate(arm.joint_limits or ()):
+                    if not lo < q[j] < hi:
+                        raise ValueError(f"Scene.{key}[{i}] (arm {i}) joint {j} is {q[j]:.6g} rad, outside its joint "
+                                         f"limits ({lo:.6g}, {hi:.6g}) rad (Arm.joint_limits)")
+        for i, (arm, q) in enumerate(zip(self.arms, self.goals or ())):
+            if arm.torque_limits is None:
+                continue
+            need = np.abs(gravity(arm, np.asarray(q), self.gravity))
+            for j, (t, lim) in enumerate(zip(need, arm.torque_limits)):
+                if t >= lim:
+                    raise ValueError(f"arm {i} joint {j}: torque limit {lim:.6g} N m cannot hold the goal against "
+                                     f"gravity ({t:.6g} N m needed; Arm.torque_limits)")
+
+    @property
+    def has_limits(self) -> bool:
+        """Whether any arm has torque or joint limits."""
+        return any(a.torque_limits is not None or a.joint_limits is not None for a in self.arms)
+
+    def torque_limit_vector(self) -> np.ndarray:
+        """(nq,) every joint's torque limit [N m], all arms concatenated; inf where unlimited."""
+        return np.concatenate([np.asarray(a.torque_limits if a.torque_limits is not None else [math.inf] * a.dof)
+                               for a in self.arms])
+
+    def joint_limit_vectors(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper), each (nq,) [rad], all arms concatenated; -inf and inf where a joint is free."""
+        lim = np.concatenate([np.asarray(a.joint_limits if a.joint_limits is not None else [(-math.inf, math.inf)]
+                                         * a.dof).reshape(-1, 2) for a in self.arms])
+        return lim[:, 0].copy(), lim[:, 1].copy()
 
     # -- sizes and indexing -------------------------------------------------
     @property
@@ -335,7 +411,29 @@ class Scene:
 PAPER_SPHERE_RADII = ((0.146, 0.112, 0.135, 0.097), (0.146, 0.146, 0.097, 0.097))
 
 
-def paper_scene(base_separation: float = 3.0) -> Scene:
+def holding_torque_limits(arm: Arm, g0: float = 9.81, factor: float = 2.0, step: float = 10.0) -> tuple[float, ...]:
+    """Torque limits sized as for a motor: ``factor`` times each joint's worst static gravity
+    torque (``Arm.max_gravity_torque``: the arm stretched horizontally), rounded up to a whole
+    multiple of ``step`` [N m]. The presets' choice (``docs/limits.md``): twice the worst case
+    leaves as much again for acceleration, braking and the shield wherever the arm is."""
+    need = factor * arm.max_gravity_torque(g0)
+    return tuple(float(step * math.ceil(t / step)) for t in need)
+
+
+def preset_joint_limits(dof: int) -> tuple[tuple[float, float], ...]:
+    """The presets' joint travel [rad]: the first joint within 30 degrees of either side of its
+    mount's top (pi/6, 5 pi/6), so a first link never lies on what it stands on; every other
+    joint +-170 degrees, a usual hard-stop range for a revolute joint (links cannot fold onto
+    each other)."""
+    return ((math.pi / 6, 5 * math.pi / 6),) + ((-17 * math.pi / 18, 17 * math.pi / 18),) * (dof - 1)
+
+
+def _with_limits(arm: Arm, g0: float) -> Arm:
+    return dataclasses.replace(arm, torque_limits=holding_torque_limits(arm, g0),
+                               joint_limits=preset_joint_limits(arm.dof))
+
+
+def paper_scene(base_separation: float = 3.0, limits: bool = False) -> Scene:
     """The paper's Section IV-B scene (Table I), completed with our choices.
 
     The paper gives neither base positions nor initial configurations; these are
@@ -351,7 +449,9 @@ def paper_scene(base_separation: float = 3.0) -> Scene:
     eps = 0.02, delta = 8, q1d = [pi/2, -pi/2, -pi/2, pi/2], q2d = [pi/2, pi/2, pi/6, pi/2].
 
     base_separation: distance between the bases [m] (3.0 is the preset; 2.5 gives the
-    APF deadlock of DESIGN.md 2b).
+    APF deadlock of DESIGN.md 2b). limits: give the arms torque and joint limits
+    (``holding_torque_limits``: 180, 80, 50, 10 N m for arm 0 and 180, 80, 20, 10 N m for
+    arm 1; ``preset_joint_limits``); False (the default) is the paper's unlimited arm.
     """
     half = _positive("base_separation", base_separation) / 2
     pi = math.pi
@@ -360,6 +460,8 @@ def paper_scene(base_separation: float = 3.0) -> Scene:
     arm2 = Arm(base=(half, 0.5), lengths=(1.0, 1.0, 0.5, 0.5), widths=(0.15, 0.15, 0.1, 0.1),
                masses=(2.0, 2.0, 1.0, 1.0), mount=2, spheres=(4, 4, 3, 3))
     wall = Obstacle(center=(0.0, 0.0), angle=0.0, length=6.0, width=0.05)
+    if limits:
+        arm1, arm2 = _with_limits(arm1, 9.81), _with_limits(arm2, 9.81)
     pedestal_h = 0.5 - 0.025
     pedestals = tuple(
         Obstacle(center=(x, 0.025 + pedestal_h / 2), angle=pi / 2, length=pedestal_h, width=0.2, name=f"pedestal_{k}")
@@ -380,7 +482,7 @@ def paper_scene(base_separation: float = 3.0) -> Scene:
     )
 
 
-def arms8x6_scene() -> Scene:
+def arms8x6_scene(limits: bool = False) -> Scene:
     """Eight 6-link arms in a row on one floor, every arm within reach of its neighbours: the
     benchmark scene for scaling (8 x 6 = 48 links, 1,224 guarded pairs). Every base stands on
     the floor (its mount): a first link and the floor are in contact by construction, so that
@@ -393,7 +495,8 @@ def arms8x6_scene() -> Scene:
     goal leans the arm to the left, over its neighbour's starting position, so each arm must
     pass its neighbour's links on the way.
     Gains A = diag(8, 6, 5, 4, 3, 2), B = diag(6, 5, 4, 3, 2, 1.5); rho, eps, delta as the
-    paper's.
+    paper's. limits: torque and joint limits as ``paper_scene``'s (``holding_torque_limits``,
+    ``preset_joint_limits``).
     """
     pi = math.pi
     lengths = (0.4, 0.35, 0.3, 0.3, 0.25, 0.2)
@@ -401,6 +504,8 @@ def arms8x6_scene() -> Scene:
     masses = (0.8, 0.7, 0.6, 0.5, 0.4, 0.3)
     xs = [-3.5 + i for i in range(8)]
     arms = tuple(Arm(base=(x, 0.025), lengths=lengths, widths=widths, masses=masses, mount=0) for x in xs)
+    if limits:
+        arms = tuple(_with_limits(a, 9.81) for a in arms)
     floor = Obstacle(center=(0.0, 0.0), angle=0.0, length=9.0, width=0.05)
     walls = tuple(Obstacle(center=(x, 1.2), angle=pi / 2, length=2.4, width=0.05) for x in (-5.6, 5.6))
     lean = (0.6, 0.3, 0.2, 0.1, -0.2, -0.3)

@@ -1,0 +1,78 @@
+"""Torque and joint limits (issue 12): the scene's data, its checks, and what the simulator does with them."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from apf_envs.dynamics import gravity
+from apf_envs.scene import arms8x6_scene, holding_torque_limits, paper_scene
+
+
+def test_max_gravity_torque_is_the_supremum_over_configurations():
+    """Arm.max_gravity_torque bounds |g_j(q)| over 2e4 random q and is reached stretched horizontally."""
+    rng = np.random.default_rng(0)
+    for arm in paper_scene().arms + arms8x6_scene().arms[:1]:
+        bound = arm.max_gravity_torque(9.81)
+        q = rng.uniform(-math.pi, math.pi, size=(20000, arm.dof))
+        g = np.abs(gravity(arm, q, 9.81))
+        assert np.all(g <= bound * (1 + 1e-12))
+        flat = np.zeros(arm.dof)  # every link horizontal: the supremum
+        np.testing.assert_allclose(np.abs(gravity(arm, flat, 9.81)), bound, rtol=1e-12)
+
+
+def test_presets_with_limits():
+    scene = paper_scene(limits=True)
+    assert scene.has_limits and not paper_scene().has_limits
+    for arm in scene.arms:
+        assert np.all(np.asarray(arm.torque_limits) >= 2 * arm.max_gravity_torque(9.81))
+    assert scene.arms[0].torque_limits == holding_torque_limits(scene.arms[0])
+    lo, hi = scene.joint_limit_vectors()
+    for q in (np.concatenate(scene.initial), np.concatenate(scene.goals)):
+        assert np.all((lo < q) & (q < hi))
+    assert np.all(np.isinf(paper_scene().torque_limit_vector()))
+    assert arms8x6_scene(limits=True).has_limits
+
+
+@pytest.mark.parametrize("limits, message", [
+    ((10.0, 10.0, 10.0), "must have 4 entries"),
+    ((10.0, 0.0, 10.0, 10.0), "must be > 0"),
+    ((10.0, math.inf, 10.0, 10.0), "must be finite"),
+    ((10.0, -1.0, 10.0, 10.0), "must be > 0"),
+])
+def test_bad_torque_limits_are_refused(limits, message):
+    arm = paper_scene().arms[0]
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(arm, torque_limits=limits)
+
+
+@pytest.mark.parametrize("limits, message", [
+    (((0, 1),) * 3, r"4 pairs"),
+    (((0, 1), (1, 0), (0, 1), (0, 1)), r"joint_limits\[1\].*lower < upper"),
+    (((0, 1), (0, math.nan), (0, 1), (0, 1)), r"joint_limits\[1\].*finite"),
+    ("abc", "pairs"),
+])
+def test_bad_joint_limits_are_refused(limits, message):
+    arm = paper_scene().arms[0]
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(arm, joint_limits=limits)
+
+
+def test_limits_too_small_to_hold_the_goal_name_arm_and_joint():
+    scene = paper_scene(limits=True)
+    weak = dataclasses.replace(scene.arms[1], torque_limits=(180.0, 5.0, 20.0, 10.0))
+    with pytest.raises(ValueError, match=r"arm 1 joint 1: torque limit 5 N m cannot hold the goal"):
+        dataclasses.replace(scene, arms=(scene.arms[0], weak))
+
+
+def test_start_or_goal_outside_the_joint_limits_names_the_joint():
+    scene = paper_scene(limits=True)
+    narrow = dataclasses.replace(scene.arms[0], joint_limits=((0.6, 2.6), (-1.0, 1.0), (-3.0, 3.0), (-3.0, 3.0)))
+    with pytest.raises(ValueError, match=r"Scene.initial\[0\] \(arm 0\) joint 1 is 1.5708 rad, outside"):
+        dataclasses.replace(scene, arms=(narrow, scene.arms[1]))
+    goal_only = dataclasses.replace(scene, initial=None)
+    with pytest.raises(ValueError, match=r"Scene.goals\[0\] \(arm 0\) joint 1 is -1.5708 rad, outside"):
+        dataclasses.replace(goal_only, arms=(narrow, scene.arms[1]))
+    with pytest.raises(ValueError, match="rho_joint"):
+        dataclasses.replace(scene, rho_joint=0.0)
