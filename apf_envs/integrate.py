@@ -24,8 +24,11 @@ Integrators:
 Both are compiled (``apf_envs.kernel``) and batched: ``VecSimulator`` steps N states in
 one call, ``Simulator`` is its one-state view. With a shield, a step that puts a guarded
 pair at ``D <= r`` (at any stage) or yields a non-finite state is rejected and retried as
-two half steps, down to ``sim_dt / 2**max_halvings``; a step that cannot be made safe
-raises ``UnsafeStepError``, never returns an unsafe state. Near a stiff barrier that is
+two half steps, down to ``sim_dt / 2**max_halvings``. A control period that cannot be made
+safe that way is run again under the braking fallback (``VecSimulator.step``: the policy's
+action replaced by pure joint damping, under which L cannot rise, so the certificate's bound
+for the period still holds), and ``VecStepInfo.fallback`` says so; only a period that not
+even the brake can make safe raises ``UnsafeStepError``: never an unsafe state. Near a stiff barrier that is
 what makes either scheme take smaller steps only where it must. Pairs farther apart than
 a proven bound on their ``r + rho`` are culled (exactly: they contribute nothing).
 - ``"reference"``: scipy ``solve_ivp`` (Radau, rtol = atol = 1e-10 by default) over
@@ -72,6 +75,10 @@ def default_sim_dt(integrator: str) -> float:
     return RK4_SIM_DT if integrator == "rk4" else DEFAULT_SIM_DT
 
 
+# The braking fallback's joint damping [N m s/rad] for a scene without damping gains.
+FALLBACK_DAMPING = 5.0
+
+
 class UnsafeStepError(RuntimeError):
     """Raised when no step, however small, keeps every guarded pair outside its barrier."""
 
@@ -100,12 +107,14 @@ class StepInfo(NamedTuple):
 
 class VecStepInfo(NamedTuple):
     """``StepInfo`` for a batch: steps, rejected (N,) int; min_gap (N,) [m];
-    peak_shield_torque (N, n_arms) [N m]. Rows outside the step's mask are 0 / inf / 0."""
+    peak_shield_torque (N, n_arms) [N m]; fallback (N,) bool. Rows outside the step's mask are
+    0 / inf / 0 / False."""
 
     steps: np.ndarray
     rejected: np.ndarray
     min_gap: np.ndarray
     peak_shield_torque: np.ndarray
+    fallback: np.ndarray | None = None  # (N,) bool: the braking fallback ran the period (VecSimulator.step)
 
 
 def _check_rates(control, ctrl_dt, sim_dt, max_halvings, energy_tol) -> int:
@@ -179,6 +188,10 @@ class VecSimulator:
         self.gap, self.r = np.zeros((N, self.n_terms)), np.zeros((N, self.n_terms))
         self.scene_gap, self.scene_r = np.zeros((N, self.n_pairs)), np.zeros((N, self.n_pairs))
         self.shield_torque = np.zeros((N, nq))
+        # the last period's peak |motor torque| and peak |demanded - applied| per joint [N m]
+        # (computed with torque limits only: 0 without)
+        self.applied_torque = np.zeros((N, nq))
+        self.torque_excess = np.zeros((N, nq))
         self._out = np.zeros((N, 3))  # [KE, W, active]
         self._stats, self._peak = np.zeros((N, 4)), np.zeros((N, len(scene.arms)))
         self._status = np.zeros(N, dtype=np.int64)
@@ -187,6 +200,10 @@ class VecSimulator:
         self._cfg = kernel.Config(self._mode, self._scheme, self.substeps, self.sim_dt, max_halvings, self.energy_tol,
                                   self._max_dof, self.n_terms, self.n_pairs, self.culling, self._hdamp)
         self._step_kernel, self._report_kernel = kernel.bind("step"), kernel.bind("report")
+        # the braking fallback: impedance mode with A = 0 and B the scene's damping (or
+        # FALLBACK_DAMPING per joint for a scene without gains), the same shield and limits
+        brake_B = scene.gain_vectors()[1] if scene.damping is not None else np.full(nq, FALLBACK_DAMPING)
+        self._brake_model = kernel.pack(scene, self.shield, np.zeros(nq), brake_B)[0]
 
     def _state(self, Y, actions=None, growth=None) -> kernel.State:
         """The kernel's ``State`` over the simulator's arrays (Y: the states to advance)."""
@@ -194,7 +211,8 @@ class VecSimulator:
         actions = np.zeros((N, nq)) if actions is None else actions
         growth = np.zeros(N) if growth is None else growth
         return kernel.State(Y, actions, growth, self._buf, self._stack, self._stats, self._peak, self._status,
-                            self._out, self.gap, self.r, self.scene_gap, self.scene_r, self.shield_torque)
+                            self._out, self.gap, self.r, self.scene_gap, self.scene_r, self.shield_torque,
+                            self.applied_torque, self.torque_excess)
 
     def set_world(self, b: int, scene: Scene) -> None:
         """Put env b in another world: ``scene`` has this simulator's arms (joint counts, link
@@ -313,8 +331,16 @@ class VecSimulator:
         return self._batch(actions, f"action ({what})", self._mask(mask))
 
     def step(self, actions, mask=None) -> VecStepInfo:
-        """Advance the masked envs one control period each, actions (N, nq) held. If any masked
-        env cannot be stepped safely, UnsafeStepError names it and no env is advanced."""
+        """Advance the masked envs one control period each, actions (N, nq) held.
+
+        An env whose period cannot be made safe (no step down to sim_dt / 2**max_halvings keeps
+        every guarded pair outside its barrier and passes the energy check) is run again from
+        the same state under the braking fallback: tau_policy = -B dq (B the scene's damping;
+        ``FALLBACK_DAMPING`` without gains) in place of its action, gravity compensation, the
+        shield and the limits as always. Under it dL/dt = -dq^T B dq <= 0 with L = 1/2 dq^T M
+        dq + W, which is at most the L the action's own bound starts from, so the certificate
+        still holds; ``VecStepInfo.fallback`` marks those envs. If the brake fails too,
+        UnsafeStepError names the env and no env is advanced."""
         mask = self._mask(mask)
         if not self._ready[mask].all():
             raise RuntimeError("call reset() before step() (for every env that is stepped)")
@@ -323,6 +349,14 @@ class VecSimulator:
         stats, peak, status = self._stats, self._peak, self._status
         cfg = self._cfg if self._cfg.cull == self.culling else self._cfg._replace(cull=self.culling)
         self._step_kernel(mask, self._model, self._world, cfg, self._state(Y, actions, self._growth(actions)))
+        fallback = mask & (status != kernel.OK)
+        if fallback.any():
+            Y[fallback] = self._y[fallback]
+            self._buf[fallback, kernel.H_VALID] = 0.0  # the cache was the failed period's
+            brake = cfg._replace(mode=kernel.IMPEDANCE)
+            self._step_kernel(np.ascontiguousarray(fallback), self._brake_model, self._world, brake,
+                              self._state(Y, np.ascontiguousarray(self._y[:, :self.scene.nq]), np.zeros(self.num_envs)))
+            self._buf[fallback, kernel.H_VALID] = 0.0  # built with the brake's damping, not the model's
         failed = np.flatnonzero(mask & (status != kernel.OK))
         if len(failed):
             self._report(mask)  # the envs that did step wrote reports of states now discarded
@@ -340,7 +374,8 @@ class VecSimulator:
         self.evaluations[mask] += stats[mask, 3].astype(np.int64)
         steps = np.where(mask, stats[:, 0], 0).astype(np.int64)
         rejected = np.where(mask, stats[:, 1], 0).astype(np.int64)
-        return VecStepInfo(steps, rejected, np.where(mask, stats[:, 2], np.inf), np.where(mask[:, None], peak, 0.0))
+        return VecStepInfo(steps, rejected, np.where(mask, stats[:, 2], np.inf), np.where(mask[:, None], peak, 0.0),
+                           fallback)
 
     # -- the certificate ------------------------------------------------------
     def lyapunov(self, actions) -> np.ndarray:

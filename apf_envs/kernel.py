@@ -87,6 +87,12 @@ class Model(NamedTuple):
     rho: float  # avoidance range of eq. (7) [m]
     eps: float  # eq. (8)-(9)
     delta: float  # eq. (10)
+    q_lo: np.ndarray  # (nq,) lower joint limits [rad] (-inf: none); a shield guards them (``_joint_limits``)
+    q_hi: np.ndarray  # (nq,) upper joint limits [rad] (inf: none)
+    rho_joint: float  # avoidance range of a joint limit [rad]
+    tau_lim: np.ndarray  # (nq,) motor torque limits [N m] (inf: none): the plant receives at most these
+    limited: bool  # any finite torque limit (then the kernel computes g(q) and saturates)
+    g0: float  # gravity [m/s^2] along -y
 
 
 class World(NamedTuple):
@@ -137,6 +143,8 @@ class State(NamedTuple):
     SGAP: np.ndarray  # (N, P) D - r of eq. (10) for every scene pair
     SR: np.ndarray  # (N, P) its r
     TAU: np.ndarray  # (N, nq) tau_avoid [N m]
+    APPLIED: np.ndarray  # (N, nq) the period's peak |motor torque| per joint, after the limits [N m]
+    EXCESS: np.ndarray  # (N, nq) the period's peak of |demanded - applied| per joint (0: never saturated) [N m]
 
 
 class Kin(NamedTuple):
@@ -165,6 +173,9 @@ class Work(NamedTuple):
     rr: np.ndarray
     tau: np.ndarray  # (nq,) tau_avoid
     dd: np.ndarray  # (nq,) ddq
+    grav: np.ndarray  # (nq,) g(q) (computed only for a model with torque limits)
+    app: np.ndarray  # (nq,) peak |applied torque| and peak excess over one step attempt
+    exc: np.ndarray
     k1: np.ndarray  # (2 nq + 1,) the integrator's stages and states
     k2: np.ndarray
     k3: np.ndarray
@@ -590,6 +601,28 @@ def _centre_forces(dq, lo, hi, lengths, ux, uy, masses, coef, fx, fy):
 
 
 @njit(cache=True)
+def _joint_limits(q, model, tau, W, gmin, active):
+    """Every joint limit as a shield term: eq. (7) in joint space with r = 0, D the distance to
+    the limit, d = q_j - q_lo_j or q_hi_j - q_j [rad], and range rho_joint:
+    V = (rho_joint^2 / d^2 - 1)^2 for d < rho_joint (0 beyond), unbounded as d -> 0+, so it
+    joins W (and the certificate) like a pair of bodies; its torque -dV/dq_j is added to tau. A
+    crossed limit (d <= 0) makes the state unsafe: the returned min gap is then d (a negative
+    number, rejected like a pair at D - r <= 0). Returns (W, min gap, active terms)."""
+    rho = model.rho_joint
+    for j in range(q.shape[0]):
+        for side in range(2):
+            d = q[j] - model.q_lo[j] if side == 0 else model.q_hi[j] - q[j]
+            if d <= 0.0:
+                gmin = min(gmin, d)
+            elif d < rho:
+                V, dV, _ = _potential(d, 0.0, rho)
+                W += V
+                tau[j] += -dV if side == 0 else dV
+                active += 1
+    return W, gmin, active
+
+
+@njit(cache=True)
 def _mass_block(lo, hi, ox, oy, cx, cy, masses, inertias, M):
     """One arm's M of eq. (3) into rows lo..hi, columns 0..n of M: M = sum_j m_j J_j^T J_j +
     I_j G_j^T G_j, i.e. M_mk = sum_{j >= max(m, k)} m_j (p_j - o_m).(p_j - o_k) + I_j."""
@@ -629,6 +662,8 @@ def _state_terms(y, model, w, cull, hdamp, work):
     n_arms = arm_start.shape[0] - 1
     for i in range(n_arms):
         _wrench(arm_start[i], arm_start[i + 1], ox, oy, cx, cy, fx, fy, mz, tau_sh)
+    if model.kind != NO_SHIELD:
+        W, gmin, active = _joint_limits(y[:nq], model, tau_sh, W, gmin, active)
     # C(q, dq) dq = sum_j m_j J_j^T a_j with a_j the centre accelerations at ddq = 0
     # (``dynamics._centre_accelerations``); here as forces -m_j a_j. Arm i's block of M (+ hdamp
     # B) and then its Cholesky factor live in rows lo..hi of Lf.
@@ -636,6 +671,10 @@ def _state_terms(y, model, w, cull, hdamp, work):
     dq = y[nq:2 * nq]
     for i in range(n_arms):
         lo, hi = arm_start[i], arm_start[i + 1]
+        if model.limited:  # g(q) = J^T of the centre forces (0, m_j g0), for the saturation in _accel
+            mz[lo:hi] = 0.0
+            _centre_forces(dq, lo, hi, lengths, ux, uy, masses, (0.0, model.g0), fx, fy)
+            _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, work.grav)
         _centre_forces(dq, lo, hi, lengths, ux, uy, masses, (-1.0, 0.0), fx, fy)
         mz[lo:hi] = 0.0
         _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, rhs)
@@ -667,12 +706,19 @@ def _state_terms(y, model, w, cull, hdamp, work):
 def _accel(y, act, model, mode, work):
     """work.dd = ddq = (M + hdamp B)^-1 (rhs_state + tau_policy) with the factor
     ``_state_terms`` left in work.Lf; tau_policy = -A (q - act) - B dq (impedance) or act
-    (torque). Returns (power, PE): power = d(supplied)/dt = dq^T (tau_policy + A e)
-    (impedance; = -dq^T B dq) or dq^T tau_policy (torque); PE = 1/2 e^T A e (impedance) or 0."""
+    (torque). Returns (power, PE, excess): power = d(supplied)/dt = dq^T (tau_policy + A e)
+    (impedance; = -dq^T B dq) or dq^T tau_policy (torque); PE = 1/2 e^T A e (impedance) or 0.
+
+    With torque limits (model.limited) the motors receive the total torque the controller
+    demands, g + tau_avoid + tau_policy, clipped to +-tau_lim per joint; the clipped part
+    (demanded - applied) is taken off tau_policy, so M ddq = applied - g - C dq exactly, and
+    off the power (the energy balance stays exact). excess: the largest |demanded - applied|
+    over the joints (0: nothing saturated); work.app and work.exc keep each joint's peak
+    |applied| and |demanded - applied| over the evaluations since they were last zeroed."""
     arm_start, A, B = model.arm_start, model.A, model.B
     nq = arm_start[-1]
     rhs, Lf, ddq = work.rhs, work.Lf, work.dd
-    power, pe = 0.0, 0.0
+    power, pe, excess = 0.0, 0.0, 0.0
     for j in range(nq):
         qj, dqj = y[j], y[nq + j]
         if mode == IMPEDANCE:
@@ -683,6 +729,16 @@ def _accel(y, act, model, mode, work):
         else:
             pol = act[j]
             power += dqj * pol
+        if model.limited:
+            demand = work.grav[j] + work.tau[j] + pol
+            lim = model.tau_lim[j]
+            applied = min(max(demand, -lim), lim)
+            ex = demand - applied
+            pol -= ex
+            power -= dqj * ex
+            work.app[j] = max(work.app[j], abs(applied))
+            work.exc[j] = max(work.exc[j], abs(ex))
+            excess = max(excess, abs(ex))
         ddq[j] = rhs[j] + pol
     for i in range(arm_start.shape[0] - 1):
         lo, hi = arm_start[i], arm_start[i + 1]
@@ -697,7 +753,7 @@ def _accel(y, act, model, mode, work):
             for k in range(m + 1, n):
                 t -= Lf[lo + k, m] * ddq[lo + k]
             ddq[lo + m] = t / Lf[lo + m, m]
-    return power, pe
+    return power, pe, excess
 
 
 @njit(cache=True)
@@ -713,7 +769,7 @@ def _eval(y, act, model, w, mode, cull, hdamp, work):
     -B dq implicitly.
     """
     ke, W, gmin, active = _state_terms(y, model, w, cull, hdamp, work)
-    power, pe = _accel(y, act, model, mode, work)
+    power, pe, _ = _accel(y, act, model, mode, work)
     return ke + W + pe, power, gmin, ke, W, active
 
 
@@ -723,6 +779,13 @@ def _all_finite(v):
         if not math.isfinite(x):
             return False
     return True
+
+
+@njit(cache=True)
+def _merge_peaks(app, exc, applied, excess):
+    for j in range(app.shape[0]):
+        applied[j] = max(applied[j], app[j])
+        excess[j] = max(excess[j], exc[j])
 
 
 @njit(cache=True)
@@ -743,7 +806,7 @@ H_VALID, H_HDAMP, H_KE, H_W, H_GMIN, H_ACTIVE = range(6)  # the header's slots (
 def scratch_size(nq: int, max_dof: int, n_gap: int) -> int:
     """Length of one env's float scratch row (see ``_carve``)."""
     ny = 2 * nq + 1
-    return _HEAD + 13 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny
+    return _HEAD + 16 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny
 
 
 @njit(cache=True)
@@ -752,14 +815,15 @@ def _carve(buf, nq, max_dof, n_gap):
     ny = 2 * nq + 1
     g = max(n_gap, 1)
     v = _HEAD
-    o = v + 13 * nq
+    o = v + 16 * nq
     Lf = buf[o:o + nq * max_dof].reshape((nq, max_dof))
     o += nq * max_dof
     kin = Kin(buf[v:v + nq], buf[v + nq:v + 2 * nq], buf[v + 2 * nq:v + 3 * nq], buf[v + 3 * nq:v + 4 * nq],
               buf[v + 4 * nq:v + 5 * nq], buf[v + 5 * nq:v + 6 * nq], buf[v + 6 * nq:v + 7 * nq])
     return Work(buf[:_HEAD], kin, buf[v + 7 * nq:v + 8 * nq], buf[v + 8 * nq:v + 9 * nq], buf[v + 9 * nq:v + 10 * nq],
                 buf[v + 10 * nq:v + 11 * nq], Lf, buf[o:o + g], buf[o + g:o + 2 * g], buf[v + 11 * nq:v + 12 * nq],
-                buf[v + 12 * nq:v + 13 * nq], buf[o + 2 * g:o + 2 * g + ny], buf[o + 2 * g + ny:o + 2 * g + 2 * ny],
+                buf[v + 12 * nq:v + 13 * nq], buf[v + 13 * nq:v + 14 * nq], buf[v + 14 * nq:v + 15 * nq],
+                buf[v + 15 * nq:v + 16 * nq], buf[o + 2 * g:o + 2 * g + ny], buf[o + 2 * g + ny:o + 2 * g + 2 * ny],
                 buf[o + 2 * g + 2 * ny:o + 2 * g + 3 * ny], buf[o + 2 * g + 3 * ny:o + 2 * g + 4 * ny],
                 buf[o + 2 * g + 4 * ny:o + 2 * g + 5 * ny], buf[o + 2 * g + 5 * ny:o + 2 * g + 6 * ny],
                 buf[o + 2 * g + 6 * ny:o + 2 * g + 7 * ny])
@@ -823,7 +887,7 @@ def _fill_report(b, model, w, cfg, state, work):
 
 
 @njit(cache=True)
-def _period(y, act, growth, model, w, cfg, work, stack, stats, peak):
+def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
     """One control period with the action held, for one state y in env world w (modified in
     place only when the whole period succeeds). Returns OK, or UNSAFE with y untouched.
 
@@ -840,9 +904,17 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peak):
     period's start (with the new action), growth = |tau| / sqrt(2 lambda_min) in torque mode
     and 0 in impedance mode (dL/dt <= 0), up to energy_tol max(L_cap, 1).
 
+    With torque limits (``_accel``), a step whose derivative at its start saturates a joint is
+    taken by RK4 (the implicit step's (M + h B) treats a damping the clipped motor may not
+    deliver), and any step in which a joint saturates is held to the energy balance of the RK4
+    scheme (exact: the clipped torque is taken off the supplied power) instead of the
+    certificate's bound, which assumes unclipped torque; the period's ``EXCESS`` tells the
+    envs that the certificate's premise failed.
+
     A rejected step is retried as two half steps, down to sim_dt / 2**max_halvings.
-    stats: [accepted, rejected, min gap of accepted end states, evaluations]; peak: per-arm max
-    ||tau_avoid|| at the start and at accepted end states. The scratch row's header caches the
+    stats: [accepted, rejected, min gap of accepted end states, evaluations]; peaks: (peak,
+    applied, excess): per-arm max ||tau_avoid|| and per-joint max |applied torque| and
+    |demanded - applied|, at the start and over every evaluation of accepted steps. The scratch row's header caches the
     final state's terms (and the damping factor they were built with) for the next period.
     """
     arm_start = model.arm_start
@@ -861,7 +933,12 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peak):
         h_k1 = sim_dt if implicit else 0.0
         ke, W, _, _ = _state_terms(cur, model, w, cull, h_k1, work)
         stats[3] += 1
-    power, pe = _accel(cur, act, model, mode, work)
+    peak, applied, excess = peaks
+    app, exc = work.app, work.exc
+    app[:] = 0.0
+    exc[:] = 0.0
+    power, pe, sat1 = _accel(cur, act, model, mode, work)
+    _merge_peaks(app, exc, applied, excess)
     L = ke + W + pe
     L0 = max(L, 0.0)
     elapsed = 0.0
@@ -872,19 +949,22 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peak):
     substeps = cfg.substeps
     stack[:substeps] = 0
     top = substeps
-    ke_n, W_n, gm, act_n, Ln, pw = 0.0, 0.0, math.inf, 0, 0.0, 0.0
+    ke_n, W_n, gm, act_n, Ln, pw, sat_n = 0.0, 0.0, math.inf, 0, 0.0, 0.0, 0.0
     while top > 0:
         top -= 1
         depth = stack[top]
         h = sim_dt / 2.0 ** depth
-        rk4 = not implicit or depth > 0
+        rk4 = not implicit or depth > 0 or sat1 > 0.0
         need = 0.0 if rk4 else h
+        app[:] = 0.0
+        exc[:] = 0.0
         if h_k1 != need:  # the cached derivative was built for another damping factor
             _state_terms(cur, model, w, cull, need, work)
-            _accel(cur, act, model, mode, work)
+            _, _, sat1 = _accel(cur, act, model, mode, work)
             stats[3] += 1
             k1[nq:2 * nq] = dd
             h_k1 = need
+        sat = sat1
         ok = True
         if not rk4:
             for t in range(nq):
@@ -894,7 +974,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peak):
             ok = _all_finite(yn)
             if ok:
                 ke_n, W_n, gm, act_n = _state_terms(yn, model, w, cull, h, work)
-                pw, pe = _accel(yn, act, model, mode, work)
+                pw, pe, sat_n = _accel(yn, act, model, mode, work)
                 stats[3] += 1
                 Ln = ke_n + W_n + pe
                 yn[-1] = cur[-1] + h * pw
@@ -906,7 +986,8 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peak):
                 for t in range(ny):
                     ys[t] = cur[t] + c * h * kprev[t]
                 _, _, gs, _ = _state_terms(ys, model, w, cull, 0.0, work)
-                pws, _ = _accel(ys, act, model, mode, work)
+                pws, _, sat_s = _accel(ys, act, model, mode, work)
+                sat = max(sat, sat_s)
                 stats[3] += 1
                 kk = k2 if stage == 0 else (k3 if stage == 1 else k4)
                 kk[:nq] = ys[nq:2 * nq]
@@ -921,12 +1002,13 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peak):
                 ok = _all_finite(yn)
             if ok:
                 ke_n, W_n, gm, act_n = _state_terms(yn, model, w, cull, 0.0, work)
-                pw, pe = _accel(yn, act, model, mode, work)
+                pw, pe, sat_n = _accel(yn, act, model, mode, work)
                 stats[3] += 1
                 Ln = ke_n + W_n + pe
                 drift = (Ln - L) - (yn[-1] - cur[-1])
-                ok = gm > 0.0 and (implicit or abs(drift) <= energy_tol * max(abs(L), 1.0))
-        if ok and implicit:
+                sat = max(sat, sat_n)
+                ok = gm > 0.0 and ((implicit and sat == 0.0) or abs(drift) <= energy_tol * max(abs(L), 1.0))
+        if ok and implicit and sat == 0.0:
             root = math.sqrt(L0) + (elapsed + h) * growth
             cap = root * root
             ok = Ln <= cap + energy_tol * max(cap, 1.0)
@@ -934,6 +1016,8 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peak):
             stats[0] += 1
             stats[2] = min(stats[2], gm)
             _arm_norms(tau, arm_start, peak)
+            _merge_peaks(app, exc, applied, excess)
+            sat1 = sat_n
             cur[:] = yn
             L = Ln
             elapsed += h
@@ -960,10 +1044,12 @@ def _period_at(b, model, world, cfg, state):
     stats, peak = state.STATS[b], state.PEAK[b]
     stats[0], stats[1], stats[2], stats[3] = 0.0, 0.0, math.inf, 0.0
     peak[:] = 0.0
+    state.APPLIED[b, :] = 0.0
+    state.EXCESS[b, :] = 0.0
     w = _world_row(world, b)
     work = _carve(state.BUF[b], model.lengths.shape[0], cfg.max_dof, cfg.n_gap)
     state.STATUS[b] = _period(state.Y[b], state.ACT[b], state.GROWTH[b], model, w, cfg, work, state.STACK[b], stats,
-                              peak)
+                              (peak, state.APPLIED[b], state.EXCESS[b]))
     if state.STATUS[b] == OK:
         _fill_report(b, model, w, cfg, state, work)
 
@@ -1120,8 +1206,12 @@ def pack(scene: Scene, shield, A, B) -> tuple[Model, int, int]:
         raise ValueError(f"the compiled kernel knows the shield families 'apf' and 'spheres' and None, got "
                          f"{type(shield).__name__} (family {family!r})")
     # the avoidance range is the shield's own (its rho), the scene's without a shield
+    q_lo, q_hi = scene.joint_limit_vectors()
+    tau_lim = scene.torque_limit_vector().astype(f8)
     model = Model(arm_start, lengths, np.asarray(A, f8), np.asarray(B, f8), pairs, s_link, s_off, s_rad, lp, lp_start,
-                  lp_reach, ss, so, kind, float(data.get("rho", scene.rho)), float(scene.eps), float(scene.delta))
+                  lp_reach, ss, so, kind, float(data.get("rho", scene.rho)), float(scene.eps), float(scene.delta),
+                  q_lo.astype(f8), q_hi.astype(f8), float(scene.rho_joint), tau_lim, bool(np.isfinite(tau_lim).any()),
+                  float(scene.gravity))
     return model, n_gap, len(pairs)
 
 

@@ -76,3 +76,52 @@ def test_start_or_goal_outside_the_joint_limits_names_the_joint():
         dataclasses.replace(goal_only, arms=(narrow, scene.arms[1]))
     with pytest.raises(ValueError, match="rho_joint"):
         dataclasses.replace(scene, rho_joint=0.0)
+
+
+def _admissible_states(scene, shield, rng, n):
+    """n random (q, dq) of the scene within its joint limits (at least rho_joint inside them) with
+    every guarded pair of ``shield`` at D - r > 0."""
+    lo, hi = scene.joint_limit_vectors()
+    lo, hi = np.maximum(lo, -math.pi) + scene.rho_joint, np.minimum(hi, math.pi) - scene.rho_joint
+    out = []
+    while len(out) < n:
+        q = rng.uniform(lo, hi)
+        if np.all(shield(q).gap > 0):
+            out.append((q, rng.normal(0.0, 2.0, scene.nq)))
+    return out
+
+
+@pytest.mark.parametrize("control", ["torque", "impedance"])
+def test_the_plant_receives_the_clipped_total_torque(control):
+    """The compiled right-hand side equals M^-1 (clip(g + tau_avoid + tau_policy) - g - C dq), with
+    the numpy dynamics and shield, and its power takes off what the motors could not deliver."""
+    from apf_envs.dynamics import coriolis, mass_matrix
+    from apf_envs.integrate import Simulator
+    from apf_envs.shield import APFShield
+
+    scene = paper_scene(limits=True)
+    shield = APFShield(scene)
+    sim = Simulator(scene, shield="apf", control=control, integrator="reference")
+    lim = scene.torque_limit_vector()
+    A, B = scene.gain_vectors()
+    rng = np.random.default_rng(3)
+    clipped = 0
+    for q, dq in _admissible_states(scene, shield, rng, 40):
+        action = rng.uniform(-300, 300, scene.nq) if control == "torque" else q + rng.uniform(-3, 3, scene.nq)
+        y = np.concatenate([q, dq, [0.0]])
+        d, _ = sim._kernel_rhs(y, action)
+        pol = action if control == "torque" else -A * (q - action) - B * dq
+        tau_avoid = shield(q).torque
+        for arm, s in zip(scene.arms, scene.arm_slices):
+            g = gravity(arm, q[s], scene.gravity)
+            demand = g + tau_avoid[s] + pol[s]
+            applied = np.clip(demand, -lim[s], lim[s])
+            clipped += np.count_nonzero(applied != demand)
+            ddq = np.linalg.solve(mass_matrix(arm, q[s]), applied - g - coriolis(arm, q[s], dq[s]))
+            np.testing.assert_allclose(d[scene.nq:][s], ddq, rtol=1e-9, atol=1e-9)
+        supplied = pol + (A * (q - action) if control == "impedance" else 0.0)
+        demand_all = np.concatenate([gravity(a, q[s], scene.gravity) for a, s in zip(scene.arms, scene.arm_slices)])
+        demand_all = demand_all + tau_avoid + pol
+        excess_all = demand_all - np.clip(demand_all, -lim, lim)
+        np.testing.assert_allclose(d[-1], dq @ (supplied - excess_all), rtol=1e-9, atol=1e-9)
+    assert clipped > 20  # the case the test is about: many joints saturated

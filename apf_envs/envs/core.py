@@ -39,6 +39,8 @@ _SAMPLE_CHUNK = 32  # envs whose batches are checked in one call
 # Per-arm info keys and how an env-level info combines them over arms (Gymnasium envs).
 INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mount_clearance": "min",
                 "certified_floor": "min", "certificate_holds": "all", "shield_torque": "max", "shield_active": "any",
+                "applied_torque": "max", "torque_excess": "max", "torque_saturated": "any",
+                "joint_limit_clearance": "min",
                 "success": "all", "action_clipped": "any", "reward_error": "sum", "reward_effort": "sum",
                 "reward_success": "sum",
                 "reward_collision": "sum"}
@@ -54,6 +56,7 @@ class EnvConfig:
 
     scene: str | Scene = "paper"
     base_separation: float | None = None
+    limits: bool = False
     task: str = "paper"
     control: str = "impedance"
     shield: str | None = "apf"
@@ -101,6 +104,11 @@ class EnvConfig:
         if self.base_separation is not None and self.scene != "paper":
             raise ValueError("base_separation applies to scene='paper' only (it sets the preset's base distance)")
         number("base_separation", allow_none=True)
+        if not isinstance(self.limits, bool):
+            raise ValueError(f"limits must be True or False, got {self.limits!r}")
+        if self.limits and isinstance(self.scene, Scene):
+            raise ValueError("limits=True gives a preset scene its torque and joint limits; a Scene object carries "
+                             "its own (Arm.torque_limits, Arm.joint_limits)")
         if not (isinstance(self.task, str) and self.task in TASKS):
             raise ValueError(f"task must be one of {tuple(TASKS)} (apf_envs.tasks.register_task adds one), "
                              f"got {self.task!r}")
@@ -145,9 +153,9 @@ def _resolve_scene(config: EnvConfig) -> Scene:
     if isinstance(config.scene, Scene):
         scene = config.scene
     elif config.base_separation is not None:
-        scene = SCENES[config.scene](base_separation=config.base_separation)
+        scene = SCENES[config.scene](base_separation=config.base_separation, limits=config.limits)
     else:
-        scene = SCENES[config.scene]()
+        scene = SCENES[config.scene](limits=config.limits)
     if config.control == "impedance" and (scene.stiffness is None or scene.damping is None):
         raise ValueError("control='impedance' needs a scene with stiffness and damping gains "
                          "(Scene(stiffness=..., damping=...)); or use control='torque'")
@@ -179,6 +187,7 @@ class ArmsTask:
         self.agents = tuple(f"arm_{i}" for i in range(self.n_arms))
         self._slices = scene.arm_slices
         self._arm_starts = np.asarray([sl.start for sl in self._slices])
+        self._joint_limits = scene.joint_limit_vectors()
         self._audit = APFShield(scene)  # eq. (10) of the scene pairs (sampling, names), whatever shield acts
         # per env: (its eq. (10) audit, the acting shield's numpy form) in its own world (the
         # world's scene itself is sim.scenes[env]), for sampling starts and the exact audit
@@ -307,14 +316,16 @@ class ArmsTask:
     def _sample(self, rngs, envs, centre=None) -> np.ndarray:
         """An admissible configuration per env in ``envs``, each from its own generator: up to
         ``_SAMPLE_TRIES`` batches of ``_SAMPLE_BATCH`` draws, uniform in [-pi, pi] (``centre``
-        None) or in ``centre[j] +- goal_spread`` per joint (``centre``: (len(envs), nq)), the
-        first admissible one kept (the envs' batches are checked together, in chunks)."""
+        None) or in ``centre[j] +- goal_spread`` per joint (``centre``: (len(envs), nq)), cut to
+        the joint limits, the first admissible one kept (the envs' batches are checked together, in chunks)."""
         nq = self.scene.nq
         if centre is None:
             low, high = np.full((len(envs), 1, nq), -math.pi), np.full((len(envs), 1, nq), math.pi)
         else:
             spread = self.config.goal_spread
             low, high = centre[:, None] - spread, centre[:, None] + spread
+        lo, hi = self._joint_limits  # within the joint limits (-inf, inf where a joint is free)
+        low, high = np.maximum(low, lo), np.minimum(high, hi)
         out = np.zeros((len(envs), nq))
         pending = list(range(len(envs)))
         for _ in range(_SAMPLE_TRIES):
@@ -489,12 +500,18 @@ class ArmsTask:
             info["exact_clearance"] = out[..., K.EXACT]
             info["mount_clearance"] = out[..., K.MOUNT]
             cost = cost | (out[..., K.EXACT] <= 0)
+        lims = self._limits(step)
+        info.update(lims)
+        if "joint_limit_clearance" in lims:
+            cost = cost | (lims["joint_limit_clearance"] <= 0)
         info["cost"] = cost.astype(float)
         # no shield, one that certifies nothing, or no terms: nothing is certified, -inf (not NaN:
         # infos are compared with ==), and the certificate holds (it asserts nothing)
         floor = out[..., K.FLOOR]
         info["certified_floor"] = np.where(certified & (floor < np.inf), floor, -math.inf)
         info["certificate_holds"] = out[..., K.HOLDS] > 0.5
+        if "torque_saturated" in lims:  # the certificate's premise: the motors delivered every torque asked
+            info["certificate_holds"] &= ~lims["torque_saturated"].any(axis=1, keepdims=True)
         peak = step.peak_shield_torque if step is not None else out[..., K.SHIELD_TORQUE]
         info["shield_torque"] = peak
         info["shield_active"] = peak > 0
@@ -502,10 +519,32 @@ class ArmsTask:
         if step is not None:
             info["integrator_steps"] = step.steps
             info["rejected_steps"] = step.rejected
+            info["fallback"] = step.fallback
         info["t"] = sim.t
         return info
 
-    ENV_KEYS = ("integrator_steps", "rejected_steps", "t")
+    def _limits(self, step) -> dict:
+        """The limits' per-arm info (N, n_arms), present only for a scene with them: with torque
+        limits, ``applied_torque`` [N m] the step's peak |motor torque| over the arm's joints,
+        ``torque_excess`` [N m] the peak of what the motors could not deliver (demanded minus
+        applied), ``torque_saturated`` whether that was > 0; with joint limits,
+        ``joint_limit_clearance`` [rad] the smallest distance of a joint of the arm to its limit."""
+        out, sim, starts = {}, self.sim, self._arm_starts
+        if np.isfinite(self.scene.torque_limit_vector()).any():
+            if step is None:  # a reset: no period, nothing applied yet
+                zeros = np.zeros((self.num_envs, self.n_arms))
+                out["applied_torque"], out["torque_excess"] = zeros, zeros.copy()
+            else:
+                out["applied_torque"] = np.maximum.reduceat(sim.applied_torque, starts, axis=1)
+                out["torque_excess"] = np.maximum.reduceat(sim.torque_excess, starts, axis=1)
+            out["torque_saturated"] = out["torque_excess"] > 0
+        lo, hi = self._joint_limits
+        if np.isfinite(lo).any() or np.isfinite(hi).any():
+            q = sim.q
+            out["joint_limit_clearance"] = np.minimum.reduceat(np.minimum(q - lo, hi - q), starts, axis=1)
+        return out
+
+    ENV_KEYS = ("integrator_steps", "rejected_steps", "fallback", "t")
 
     def arm_infos(self, info: dict, env: int = 0) -> list[dict]:
         """One info dict per arm of env ``env`` (the manual's info keys, Python scalars)."""

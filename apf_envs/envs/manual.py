@@ -55,8 +55,9 @@ COMMON = r"""
     impedance mode, the impedance law. No two links and no link and wall ever collide with
     the shield on: a step that would put a guarded pair at ``D <= r`` is retried smaller
     (the implicit scheme also retries one that would raise the Lyapunov function above the
-    certificate's bound), and one that cannot be made safe raises
-    ``apf_envs.integrate.UnsafeStepError`` (never a silent penetration).
+    certificate's bound); a control period that cannot be made safe runs under the braking
+    fallback instead (``info["fallback"]``), and only one that not even the brake can make
+    safe raises ``apf_envs.integrate.UnsafeStepError`` (never a silent penetration).
 
     Action Space
     ------------
@@ -68,8 +69,11 @@ COMMON = r"""
       is the paper's PD law (eq. (6a)).
     - ``control="torque"``: policy torque ``tau = tau_max * a`` [N m], held over ``ctrl_dt``.
 
-    Gravity compensation and the shield torque come on top and are not bounded (the
-    certificate needs them whole; there are no actuator limits to bind). Actions must have
+    Gravity compensation and the shield torque come on top. Without limits (the default) they
+    are not bounded (the certificate needs them whole). With ``limits=True`` (or a scene whose
+    arms have ``torque_limits``) the motors receive the total torque (gravity, impedance or
+    policy, shield) clipped to each joint's limit, on every integrator step, and ``info`` says
+    when and by how much it was clipped (``docs/limits.md``). Actions must have
     the arm's shape, a real dtype and finite values, else ``ValueError``. Values outside
     ``[-1, 1]`` are clipped with ``out_of_range="clip"`` (the default; ``info["action_clipped"]``
     says when) and refused with ``ValueError`` under ``out_of_range="error"``. An arm whose
@@ -116,6 +120,14 @@ COMMON = r"""
       with ``exact_audit=False``. ``mount_clearance`` [m]: that first-link-to-mount distance
       alone (``inf`` for an arm on no mount): the one premise of a collision-free run that no
       shield enforces yet, reported on every step.
+    - With torque limits (``limits=True``): ``applied_torque`` [N m], the step's peak
+      ``|motor torque|`` over the arm's joints after the limits; ``torque_excess`` [N m], the
+      peak of what the motors could not deliver (demanded minus applied; 0 when nothing
+      saturated); ``torque_saturated``, whether it was > 0. A saturated step voids the
+      certificate's premise (unclipped torque), so ``certificate_holds`` is then False for every
+      arm. With joint limits: ``joint_limit_clearance`` [rad], the smallest distance of one of
+      the arm's joints to its limit; a shield guards each limit with a joint-space eq. (7) term
+      (range ``Scene.rho_joint``) inside ``W`` and the certificate; ``cost`` is 1.0 when it is <= 0.
     - ``certified_floor`` [m]: DESIGN.md section 3 for the episode so far. ``V_bar`` is the
       largest energy bound of any control period so far (impedance: ``L`` at its start with
       the new target, ``L = 1/2 dq^T M dq + 1/2 e^T A e + W``; torque:
@@ -129,6 +141,9 @@ COMMON = r"""
       states; ``shield_active``: whether it was > 0.
     - ``error`` [rad] ``||q_i - goal_i||``, ``success``, the three reward terms,
       ``action_clipped``, ``integrator_steps`` and ``rejected_steps`` of the step, and ``t`` [s].
+    - ``fallback``: whether the step ran under the braking fallback (the env's whole action
+      replaced by joint damping, ``apf_envs.integrate.VecSimulator.step``) because no
+      integrator step down to the smallest could keep every guarded pair apart.
 
     Starting State
     --------------
@@ -154,6 +169,8 @@ COMMON = r"""
     ``scene``              ``"paper"``      a preset, ``"paper"`` (2 x 4 links) or ``"arms8x6"``
                                             (8 x 6 links), or an ``apf_envs.Scene``
     ``base_separation``    ``None``         paper preset only: distance between the bases [m] (3.0)
+    ``limits``             ``False``        preset scenes: give the arms torque and joint limits
+                                            (``docs/limits.md``); a Scene carries its own
     ``task``               ``"paper"``      @TASK_NAMES@ (Starting State)
     ``control``            ``"impedance"``  ``"impedance"`` (joint targets) or ``"torque"``
     ``shield``             ``"apf"``        @SHIELD_NAMES@
