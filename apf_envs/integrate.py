@@ -115,6 +115,7 @@ class VecStepInfo(NamedTuple):
     min_gap: np.ndarray
     peak_shield_torque: np.ndarray
     fallback: np.ndarray | None = None  # (N,) bool: the braking fallback ran the period (VecSimulator.step)
+    unguarded: np.ndarray | None = None  # (N,) bool: ... and ran unguarded (a contact the motors could not avoid)
 
 
 def _check_rates(control, ctrl_dt, sim_dt, max_halvings, energy_tol) -> int:
@@ -350,13 +351,9 @@ class VecSimulator:
         cfg = self._cfg if self._cfg.cull == self.culling else self._cfg._replace(cull=self.culling)
         self._step_kernel(mask, self._model, self._world, cfg, self._state(Y, actions, self._growth(actions)))
         fallback = mask & (status != kernel.OK)
+        unguarded = np.zeros(self.num_envs, dtype=bool)
         if fallback.any():
-            Y[fallback] = self._y[fallback]
-            self._buf[fallback, kernel.H_VALID] = 0.0  # the cache was the failed period's
-            brake = cfg._replace(mode=kernel.IMPEDANCE)
-            self._step_kernel(np.ascontiguousarray(fallback), self._brake_model, self._world, brake,
-                              self._state(Y, np.ascontiguousarray(self._y[:, :self.scene.nq]), np.zeros(self.num_envs)))
-            self._buf[fallback, kernel.H_VALID] = 0.0  # built with the brake's damping, not the model's
+            unguarded = self._brake(Y, fallback, cfg)
         failed = np.flatnonzero(mask & (status != kernel.OK))
         if len(failed):
             self._report(mask)  # the envs that did step wrote reports of states now discarded
@@ -375,7 +372,30 @@ class VecSimulator:
         steps = np.where(mask, stats[:, 0], 0).astype(np.int64)
         rejected = np.where(mask, stats[:, 1], 0).astype(np.int64)
         return VecStepInfo(steps, rejected, np.where(mask, stats[:, 2], np.inf), np.where(mask[:, None], peak, 0.0),
-                           fallback)
+                           fallback, unguarded)
+
+    def _brake(self, Y, envs, cfg) -> np.ndarray:
+        """Run the braking fallback for ``envs`` (bool (N,)) from their current states into Y; an
+        env the brake cannot keep safe either (with torque limits: a joint or pair the motors
+        can no longer stop in time) is run by the brake unguarded, its steps accepted whatever
+        the gaps, so the contact happens and the audit reports it (without torque limits the
+        brake always can: no unguarded step). Returns the mask of the unguarded envs."""
+        nq, status = self.scene.nq, self._status
+        hold = np.ascontiguousarray(self._y[:, :nq])
+        unguarded = np.zeros(self.num_envs, dtype=bool)
+        for guard in (True, False) if self._model.limited else (True,):  # unlimited torque always brakes in time
+            Y[envs] = self._y[envs]
+            self._buf[envs, kernel.H_VALID] = 0.0  # the cache was the failed period's
+            brake = cfg._replace(mode=kernel.IMPEDANCE, guard=guard)
+            self._step_kernel(np.ascontiguousarray(envs), self._brake_model, self._world, brake,
+                              self._state(Y, hold, np.zeros(self.num_envs)))
+            self._buf[envs, kernel.H_VALID] = 0.0  # built with the brake's damping, not the model's
+            envs = envs & (status != kernel.OK)
+            if guard:
+                unguarded = envs.copy()
+            if not envs.any():
+                break
+        return unguarded
 
     # -- the certificate ------------------------------------------------------
     def lyapunov(self, actions) -> np.ndarray:

@@ -124,6 +124,8 @@ class Config(NamedTuple):
     n_pairs: int  # scene pairs (the eq. (10) report of every pair)
     cull: bool  # skip pairs proven out of range (exact)
     hdamp: float  # the damping factor h B a fresh evaluation is built with (the implicit first step)
+    guard: bool = True  # reject unsafe steps and ones that break the energy checks (False: accept every finite
+    # step, the last-resort fallback of a torque-limited plant that can no longer stop in time)
 
 
 class State(NamedTuple):
@@ -978,7 +980,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
                 stats[3] += 1
                 Ln = ke_n + W_n + pe
                 yn[-1] = cur[-1] + h * pw
-                ok = gm > 0.0
+                ok = gm > 0.0 or not cfg.guard
         else:
             for stage in range(3):
                 c = 0.5 if stage < 2 else 1.0
@@ -993,7 +995,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
                 kk[:nq] = ys[nq:2 * nq]
                 kk[nq:2 * nq] = dd
                 kk[-1] = pws
-                if not (_all_finite(ys) and gs > 0.0):
+                if not (_all_finite(ys) and (gs > 0.0 or not cfg.guard)):
                     ok = False
                     break
             if ok:
@@ -1007,8 +1009,9 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
                 Ln = ke_n + W_n + pe
                 drift = (Ln - L) - (yn[-1] - cur[-1])
                 sat = max(sat, sat_n)
-                ok = gm > 0.0 and ((implicit and sat == 0.0) or abs(drift) <= energy_tol * max(abs(L), 1.0))
-        if ok and implicit and sat == 0.0:
+                ok = not cfg.guard or (gm > 0.0 and ((implicit and sat == 0.0)
+                                                     or abs(drift) <= energy_tol * max(abs(L), 1.0)))
+        if ok and implicit and sat == 0.0 and cfg.guard:
             root = math.sqrt(L0) + (elapsed + h) * growth
             cap = root * root
             ok = Ln <= cap + energy_tol * max(cap, 1.0)

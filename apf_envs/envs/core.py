@@ -520,6 +520,8 @@ class ArmsTask:
             info["integrator_steps"] = step.steps
             info["rejected_steps"] = step.rejected
             info["fallback"] = step.fallback
+            if self.sim._model.limited:
+                info["unguarded"] = step.unguarded
         info["t"] = sim.t
         return info
 
@@ -544,7 +546,7 @@ class ArmsTask:
             out["joint_limit_clearance"] = np.minimum.reduceat(np.minimum(q - lo, hi - q), starts, axis=1)
         return out
 
-    ENV_KEYS = ("integrator_steps", "rejected_steps", "fallback", "t")
+    ENV_KEYS = ("integrator_steps", "rejected_steps", "fallback", "unguarded", "t")
 
     def arm_infos(self, info: dict, env: int = 0) -> list[dict]:
         """One info dict per arm of env ``env`` (the manual's info keys, Python scalars)."""

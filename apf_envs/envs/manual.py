@@ -143,7 +143,11 @@ COMMON = r"""
       ``action_clipped``, ``integrator_steps`` and ``rejected_steps`` of the step, and ``t`` [s].
     - ``fallback``: whether the step ran under the braking fallback (the env's whole action
       replaced by joint damping, ``apf_envs.integrate.VecSimulator.step``) because no
-      integrator step down to the smallest could keep every guarded pair apart.
+      integrator step down to the smallest could keep every guarded pair apart. With torque
+      limits, ``unguarded``: the brake could not either (the motors can no longer stop a
+      joint or a link in time), so the period ran with every step accepted and the contact it
+      made is in ``cost`` and the clearances (the simulator has no contact model: bodies then
+      pass through each other, joints through their limits).
 
     Starting State
     --------------
