@@ -22,6 +22,8 @@ from apf_envs.safe_distance import (  # noqa: E402
 )
 from apf_envs.safety import circle_rectangle_distance, pair_distance, rectangle_corners  # noqa: E402
 from apf_envs.shield import APFShield  # noqa: E402
+from tests.oracle import shield as oracle  # noqa: E402
+from tests.test_kernel import numpy_rhs  # noqa: E402
 
 N = 100_000 if os.environ.get("APF_ENVS_FAST_TESTS") != "1" else 20_000
 COLUMN = Obstacle.circle((1.0, 2.0), 0.15, name="column")
@@ -241,7 +243,7 @@ def test_kernel_equals_numpy_with_a_column(shield_name, control):
         kernel.eval_batch(vec._model, world, cfg, Y, act, buf, kernel.EvalOut(**out))
         near = 0
         for b in range(N):
-            d, terms = ref.rhs(Y[b], act[b])
+            d, terms = numpy_rhs(ref, Y[b], act[b])
             sh = terms.shield
             assert np.max(np.abs(out["DDQ"][b] - d[nq:2 * nq])) / (1 + np.max(np.abs(d[nq:2 * nq]))) < 1e-12
             assert np.max(np.abs(out["TAU"][b] - sh.torque)) / (1 + np.max(np.abs(sh.torque))) < 1e-12
@@ -286,6 +288,8 @@ def test_reports_and_exact_audit_with_a_column(shield_name):
     ref = Simulator(scene, shield_name, integrator="reference")
     for b in range(N):
         terms = ref.terms(vec.q[b], vec.dq[b])
+        if terms.shield is not None:
+            terms = terms._replace(shield=oracle.evaluate(ref.shield, oracle.kinematics(scene, vec.q[b])))
         gap, r = audit.clearance(terms.kins)
         np.testing.assert_allclose(vec.scene_gap[b], gap, rtol=0, atol=1e-12)
         np.testing.assert_allclose(vec.scene_r[b], r, rtol=0, atol=1e-12)

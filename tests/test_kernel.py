@@ -9,6 +9,7 @@ import pytest
 from apf_envs import Arm, Obstacle, Scene, kernel, paper_scene
 from apf_envs.integrate import Simulator, UnsafeStepError, VecSimulator
 from apf_envs.shield import APFShield
+from tests.oracle import shield as oracle
 
 
 def mixed_scene():
@@ -63,6 +64,16 @@ def kernel_eval(vec, Y, act, cull, hdamp=0.0):
     return out
 
 
+def numpy_rhs(ref, y, act):
+    """``ref.rhs(y, act)`` (a reference ``Simulator``) with the shield's terms from the numpy
+    oracle (``tests/oracle/shield.py``; ``shield.evaluate`` runs the kernel)."""
+    nq = ref.scene.nq
+    terms = ref.terms(y[:nq], y[nq: 2 * nq])
+    if terms.shield is not None:
+        terms = terms._replace(shield=oracle.evaluate(ref.shield, oracle.kinematics(ref.scene, y[:nq])))
+    return ref._deriv(y, act, terms), terms
+
+
 def rel(a, b):
     """Norm-wise relative difference (the barrier makes single entries of tau ~1e5 N m)."""
     a, b = np.asarray(a, float), np.asarray(b, float)
@@ -85,7 +96,7 @@ def test_kernel_equals_numpy_reference(scene_name, shield_name, control):
         for cull in (False, True):
             out = kernel_eval(vec, Y, act, cull, hdamp)
             for b in range(len(Y)):
-                d, terms = ref.rhs(Y[b], act[b])
+                d, terms = numpy_rhs(ref, Y[b], act[b])
                 nq = scene.nq
                 ddq_ref = d[nq: 2 * nq]
                 if hdamp:
@@ -299,6 +310,8 @@ def test_report_arrays_equal_numpy(shield_name):
         ref = Simulator(scene, shield_name, integrator="reference")
         for b in range(N):
             terms = ref.terms(vec.q[b], vec.dq[b])
+            if terms.shield is not None:
+                terms = terms._replace(shield=oracle.evaluate(ref.shield, oracle.kinematics(scene, vec.q[b])))
             gap, r = audit.clearance(terms.kins)
             np.testing.assert_allclose(vec.scene_gap[b], gap, rtol=0, atol=1e-12)
             np.testing.assert_allclose(vec.scene_r[b], r, rtol=0, atol=1e-12)

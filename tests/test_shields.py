@@ -1,9 +1,9 @@
 """Shields as a protocol and a registry (``apf_envs.shield``): a shield class defined outside the
 package, registered, runs in the Gymnasium env, the PettingZoo env and the native vector env,
-where the compiled torques and gaps equal its numpy ``evaluate`` and the certified floor uses
-its own rho; a shield that certifies nothing reports nothing certified; registration refuses a
-broken class, a taken name and a bad name; everything that lists shield names reads the
-registry, the manual lists the built-ins."""
+where the compiled torques and gaps equal the numpy oracle of its ``evaluate`` and the
+certified floor uses its own rho; a shield that certifies nothing reports nothing certified;
+registration refuses a broken class, a taken name and a bad name; everything that lists shield
+names reads the registry, the manual lists the built-ins."""
 
 import math
 
@@ -20,6 +20,7 @@ from apf_envs.safety import certified_floor
 from apf_envs.scene import paper_scene
 from apf_envs.shield import (BUILTIN_SHIELDS, FAMILIES, SHIELDS, APFShield, SphereShield, make_shield,
                              register_shield, shield_names, unregister_shield)
+from tests.oracle import shield as oracle
 from train.common import TaskArgs
 
 ID = "apf_envs/PlanarArms-v0"
@@ -69,11 +70,12 @@ def rel(a, b):
 
 
 def check_core(core, info=None):
-    """The compiled report of every env of ``core`` (an ``ArmsTask``) equals the shield's numpy
-    ``evaluate`` at the same states; the per-arm certified floor is ``shield.certified_floor``
-    of the terms' r and the env's V_bar. Returns the (N, n_terms) gaps."""
+    """The compiled report of every env of ``core`` (an ``ArmsTask``) equals the numpy oracle of
+    the shield's ``evaluate`` (``tests/oracle/shield.py``) at the same states; the per-arm
+    certified floor is ``shield.certified_floor`` of the terms' r and the env's V_bar. Returns
+    the (N, n_terms) gaps."""
     sim, shield = core.sim, core.sim.shield
-    ref = shield.evaluate(shield.kinematics(sim.q))
+    ref = oracle.evaluate(shield, oracle.kinematics(shield.scene, sim.q))
     np.testing.assert_allclose(sim.gap, ref.gap, rtol=0, atol=1e-12)
     np.testing.assert_allclose(sim.r, ref.r, rtol=0, atol=1e-12)
     for b in range(core.num_envs):
@@ -147,7 +149,7 @@ def test_a_subclass_sets_its_own_rho(shields):
 
 
 def test_the_compiled_kernel_runs_each_family_with_the_shields_rho(shields):
-    """VecSimulator (kernel.pack from family and kernel_data) equals the numpy evaluate,
+    """VecSimulator (kernel.pack from family and kernel_data) equals the numpy oracle of evaluate,
     after a reset and after steps, for both families with a rho of their own."""
     scene = paper_scene()
     rng = np.random.default_rng(4)
@@ -163,7 +165,7 @@ def test_the_compiled_kernel_runs_each_family_with_the_shields_rho(shields):
         for k in range(3):
             if k:
                 vec.step(vec.q + 0.2)
-            ref = shield.evaluate(shield.kinematics(vec.q))
+            ref = oracle.evaluate(shield, oracle.kinematics(scene, vec.q))
             np.testing.assert_allclose(vec.gap, ref.gap, rtol=0, atol=1e-12)
             np.testing.assert_allclose(vec.r, ref.r, rtol=0, atol=1e-12)
             for b in range(6):

@@ -14,6 +14,7 @@ from apf_envs.integrate import Simulator, VecSimulator
 from apf_envs.scene import arms8x6_scene, paper_scene
 from apf_envs.shield import APFShield
 from apf_envs.worlds import WorldRanges
+from tests.oracle import shield as oracle
 
 ID = "apf_envs/PlanarArms-v0"
 RANGES = dict(base_x=(-0.2, 0.2), obstacle_xy=(-0.05, 0.05), obstacle_angle=(-0.1, 0.1),
@@ -51,7 +52,7 @@ def test_each_env_steps_in_its_own_world_as_the_numpy_reference_does():
     goal = np.tile(scene.flat(scene.goals), (2, 1))
     for b, w in enumerate(worlds):
         shield = APFShield(w)
-        out = shield(q0)
+        out = oracle.evaluate(shield, oracle.kinematics(w, q0))
         np.testing.assert_allclose(vec.gap[b], out.gap, rtol=0, atol=1e-12)
         np.testing.assert_allclose(vec.shield_torque[b], out.torque, rtol=1e-12, atol=1e-12)
     assert not np.array_equal(vec.scene_gap[0], vec.scene_gap[1])
