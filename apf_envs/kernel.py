@@ -605,19 +605,16 @@ def _mass_block(lo, hi, ox, oy, cx, cy, masses, inertias, M):
 
 
 @njit(cache=True)
-def _state_terms(y, model, w, cull, hdamp, work):
-    """Everything at state y = (q, dq, supplied) that does not depend on the action, in env
-    world w: the kinematics; the shield's tau_avoid (work.tau) with its gaps and r (work.gap,
-    rr; NaN where culled); rhs_state = tau_avoid - C(q, dq) dq (work.rhs); and the Cholesky
-    factor of M + hdamp B (work.Lf). Returns (KE = 1/2 dq^T M dq, W, min gap over evaluated
-    terms, active terms)."""
-    arm_start, lengths, B = model.arm_start, model.lengths, model.B
-    masses, inertias = w.masses, w.inertias
-    nq = lengths.shape[0]
+def _avoidance(q, model, w, cull, work):
+    """The shield at configuration q in env world w: the kinematics (work.kin), the acting
+    family's link-centre forces and moments (work.fx, fy, mz: ``_apf`` or ``_spheres``; zero
+    without a shield) and tau_avoid = -dW/dq = J^T F + G^T T of eq. (6b), arm by arm
+    (``_wrench``), into work.tau; work.gap, rr: the terms' D - r and r (NaN where culled).
+    Returns (W, min gap over evaluated terms, active terms)."""
+    arm_start, lengths = model.arm_start, model.lengths
     kin = work.kin
-    ox, oy, cx, cy, ux, uy = kin.ox, kin.oy, kin.cx, kin.cy, kin.ux, kin.uy
-    fx, fy, mz, rhs, Lf, tau_sh = work.fx, work.fy, work.mz, work.rhs, work.Lf, work.tau
-    _kinematics(y[:nq], arm_start, lengths, w.bases, kin)
+    fx, fy, mz = work.fx, work.fy, work.mz
+    _kinematics(q, arm_start, lengths, w.bases, kin)
     fx[:] = 0.0
     fy[:] = 0.0
     mz[:] = 0.0
@@ -626,9 +623,26 @@ def _state_terms(y, model, w, cull, hdamp, work):
         W, gmin, active = _apf(model, w, work, cull)
     elif model.kind == SPHERES:
         W, gmin, active = _spheres(model, w, work, cull)
+    for i in range(arm_start.shape[0] - 1):
+        _wrench(arm_start[i], arm_start[i + 1], kin.ox, kin.oy, kin.cx, kin.cy, fx, fy, mz, work.tau)
+    return W, gmin, active
+
+
+@njit(cache=True)
+def _state_terms(y, model, w, cull, hdamp, work):
+    """Everything at state y = (q, dq, supplied) that does not depend on the action, in env
+    world w: the kinematics and the shield (``_avoidance``): tau_avoid (work.tau) with its gaps
+    and r (work.gap, rr; NaN where culled); rhs_state = tau_avoid - C(q, dq) dq (work.rhs); and the Cholesky
+    factor of M + hdamp B (work.Lf). Returns (KE = 1/2 dq^T M dq, W, min gap over evaluated
+    terms, active terms)."""
+    arm_start, lengths, B = model.arm_start, model.lengths, model.B
+    masses, inertias = w.masses, w.inertias
+    nq = lengths.shape[0]
+    kin = work.kin
+    ox, oy, cx, cy, ux, uy = kin.ox, kin.oy, kin.cx, kin.cy, kin.ux, kin.uy
+    fx, fy, mz, rhs, Lf, tau_sh = work.fx, work.fy, work.mz, work.rhs, work.Lf, work.tau
+    W, gmin, active = _avoidance(y[:nq], model, w, cull, work)
     n_arms = arm_start.shape[0] - 1
-    for i in range(n_arms):
-        _wrench(arm_start[i], arm_start[i + 1], ox, oy, cx, cy, fx, fy, mz, tau_sh)
     # C(q, dq) dq = sum_j m_j J_j^T a_j with a_j the centre accelerations at ddq = 0
     # (``dynamics._centre_accelerations``); here as forces -m_j a_j. Arm i's block of M (+ hdamp
     # B) and then its Cholesky factor live in rows lo..hi of Lf.
@@ -1081,6 +1095,41 @@ def eval_batch(model, world, cfg, Y, ACT, BUF, ev):
         ev.RR[b, :cfg.n_gap] = work.rr[:cfg.n_gap]
         out = ev.OUT[b]
         out[0], out[1], out[2], out[3], out[4], out[5] = L, pw, gm, ke, W, active
+
+
+class ShieldOut(NamedTuple):
+    """What ``shield_batch`` writes, N leading: W (N,) [J]; TAU (N, nq) tau_avoid [N m]; GAP, RR
+    (N, n_gap) every term's D - r and r [m]; ACTIVE (N,) int64, the terms with V > 0."""
+
+    W: np.ndarray
+    TAU: np.ndarray
+    GAP: np.ndarray
+    RR: np.ndarray
+    ACTIVE: np.ndarray
+
+
+@njit(cache=True)
+def shield_batch(model, world, Q, BUF, out):
+    """The shield alone, W = sum of eq. (7) over its terms and tau_avoid = -dW/dq of eq. (6b),
+    at every configuration of Q (N, nq) (``_avoidance`` with culling off: every term evaluated,
+    so GAP and RR hold no NaN); configuration b in world row b, or all of them in row 0 of a
+    one-row world. BUF: one scratch row (``scratch_size``); into out (a ``ShieldOut``). The
+    built-in shields' ``evaluate`` (``shield.APFShield``, ``shield.SphereShield``)."""
+    arm_start = model.arm_start
+    nq = model.lengths.shape[0]
+    n_gap = out.GAP.shape[1]
+    max_dof = 0
+    for i in range(arm_start.shape[0] - 1):
+        max_dof = max(max_dof, arm_start[i + 1] - arm_start[i])
+    work = _carve(BUF, nq, max_dof, n_gap)
+    one = world.bases.shape[0] == 1
+    for b in range(Q.shape[0]):
+        W, _, active = _avoidance(Q[b], model, _world_row(world, 0 if one else b), False, work)
+        out.W[b] = W
+        out.TAU[b, :] = work.tau
+        out.GAP[b, :] = work.gap[:n_gap]
+        out.RR[b, :] = work.rr[:n_gap]
+        out.ACTIVE[b] = active
 
 
 def pack(scene: Scene, shield, A, B) -> tuple[Model, int, int]:
