@@ -19,9 +19,10 @@ kinematics, the mass matrix, ``C(q, dq) dq``, the shield (eq. (7) over eq. (10) 
 over sphere pairs) with its torque ``tau_avoid = -dW/dq`` of eq. (6b), the policy torque,
 ``ddq``, the Lyapunov function and the guarded gaps ``D - r``. Each equation is written here
 once: the array API (``dynamics``, ``safe_distance``, ``safety``) runs these primitives over
-its batch, and the Radau reference integrator runs ``_eval``. The plain numpy implementation
-is the tests' oracle (``tests/oracle/``), and the numpy shields' ``evaluate`` assembles eq. (6b)
-from the same primitives; the tests hold the kernel to both at 1e-12.
+its batch, the built-in shields' ``evaluate`` runs the shield part of ``_eval``
+(``_avoidance``, eq. (6b), through :func:`shield_batch`), and the Radau reference integrator
+runs ``_eval``. The plain numpy implementation is the tests' oracle (``tests/oracle/``,
+the shields' eq. (6b) included); the tests hold the kernel to it at 1e-12.
 
 An obstacle is a rectangle or a circle (``World.obs[..., 6]``: 0 or 1, ``Scene.body_shapes``);
 a link against a circle takes the circle envelope (``safe_distance.circle_safe_distance``)

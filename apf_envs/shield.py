@@ -8,8 +8,11 @@ radii), one avoidance function per pair of spheres with r = r_a + r_b, and the e
 distance from a sphere centre to an obstacle (rectangle or circle).
 
 Both take per-arm ``Kinematics`` with any leading batch axes and return a
-``ShieldOutput``; both map body forces to joint torques with the same
-``wrench_to_torque`` (J^T F + G^T T of eq. (6b)).
+``ShieldOutput``. Their ``evaluate`` runs the compiled kernel's own code for their family
+(``kernel.shield_batch``: ``_apf`` or ``_spheres``, then J^T F + G^T T of eq. (6b) by
+``_wrench``, every term evaluated, none culled), the code the envs step with, so eq. (6b)
+is written once; the plain numpy implementation it replaced is the tests' oracle
+(``tests/oracle/shield.py``).
 
 The shield protocol
 -------------------
@@ -22,12 +25,14 @@ has:
   (in that order), or ``"spheres"``, eq. (7) over sphere pairs (every sphere of link a
   against every sphere of link b, a-major, for each link pair of ``Scene.pairs()`` in
   order, then every sphere of a link guarded against an obstacle). The compiled
-  evaluation must equal ``evaluate`` (the tests compare the two to 1e-12).
+  evaluation must equal ``evaluate`` (the built-ins' ``evaluate`` is the compiled one; the
+  tests hold it to the numpy oracle at 1e-12).
 - ``certifies`` (bool): whether ``certified_floor`` holds for it (True for potential
   fields whose W is a sum of eq. (7)); with False the envs report ``certified_floor``
   ``-inf`` and ``certificate_holds`` True (nothing certified, nothing broken).
 - ``__init__(scene)``: built from the ``Scene``.
-- ``evaluate(kins) -> ShieldOutput``: the numpy evaluation (the reference).
+- ``evaluate(kins) -> ShieldOutput``: the evaluation at per-arm ``Kinematics`` (the
+  built-ins': the kernel's, ``kernel.shield_batch``).
 - ``n_pairs`` (int), ``pair_name(k) -> str``, ``pair_bodies`` ((n_pairs, 2) global body
   indices): the guarded terms, in the order of ``ShieldOutput.gap``.
 - ``kernel_data() -> dict``: what the compiled family needs, plain arrays and floats
@@ -41,7 +46,7 @@ has:
   (``safety.certified_floor``): a shield that certifies must certify that one.
 
 The built-ins also have ``rho`` (default: the scene's ``rho``; a subclass may set its own
-as a class attribute), used by their numpy evaluation, ``kernel_data`` and
+as a class attribute), used by ``kernel_data`` (so by their evaluation) and
 ``certified_floor``, and ``description``, the short phrase the env manual lists.
 
 The registry
@@ -64,9 +69,9 @@ import numpy as np
 
 from . import kernel
 from ._registry import Registry
-from .dynamics import Kinematics, forward_kinematics, wrench_to_torque
-from .safe_distance import circle_safe_distance, circle_safe_distance_and_grad, safe_distance, safe_distance_and_grad
-from .safety import certified_floor, point_rectangle_distance
+from .dynamics import Kinematics, forward_kinematics
+from .safe_distance import circle_safe_distance, safe_distance
+from .safety import certified_floor
 from .scene import Scene
 
 __all__ = ["APFShield", "BUILTIN_SHIELDS", "FAMILIES", "KERNEL_DATA", "REQUIRED_ATTRIBUTES", "REQUIRED_METHODS",
@@ -104,8 +109,8 @@ def avoidance_potential(D, r, rho):
 class ShieldOutput(NamedTuple):
     """potential: (...) W [J]; torque: (..., nq) tau_avoid [N m], all arms concatenated;
     gap: (..., P) D - r of every guarded pair [m] (> 0 is safe); r: (..., P) the safe
-    distance r of every guarded pair [m]; active: (...) number of pairs inside their
-    avoidance range r + rho (APF terms that contribute)."""
+    distance r of every guarded pair [m]; active: (...) number of pairs with V > 0, the APF
+    terms that contribute (at D > r, every pair inside its avoidance range r + rho)."""
 
     potential: np.ndarray
     torque: np.ndarray
@@ -138,7 +143,6 @@ class Shield:
         n_obs = len(scene.obstacles)
         self._obs_centers = np.asarray([o.center for o in scene.obstacles], dtype=float).reshape(n_obs, 2)
         self._obs_angles = np.asarray([o.angle for o in scene.obstacles], dtype=float)
-        self._link_slices = scene.arm_slices  # link j of arm i is joint j of arm i
 
     def kinematics(self, q) -> list[Kinematics]:
         return [forward_kinematics(arm, qi) for arm, qi in zip(self.scene.arms, self.scene.split(q))]
@@ -151,15 +155,35 @@ class Shield:
         angles = [k.angles for k in kins] + [np.broadcast_to(self._obs_angles, batch + (n_obs,))]
         return np.concatenate(centers, axis=-2), np.concatenate(angles, axis=-1)
 
-    def _torques(self, kins, forces, moments) -> np.ndarray:
-        """Map link-centre forces (..., n_links, 2) and moments (..., n_links) to tau (..., nq)."""
-        return np.concatenate(
-            [
-                wrench_to_torque(arm, kin, forces[..., s, :], moments[..., s])
-                for arm, kin, s in zip(self.scene.arms, kins, self._link_slices)
-            ],
-            axis=-1,
-        )
+    def _compiled(self, kins: Sequence[Kinematics]) -> ShieldOutput:
+        """``evaluate`` by the kernel (``kernel.shield_batch``, this shield's family and
+        ``kernel_data()``), over the leading batch axes of kins. The kernel model is packed on
+        the first call; q is recovered from the link angles (q_1 = phi_1, q_j = phi_j - phi_{j-1}),
+        from which the kernel's kinematics gives back the same angles, bit for bit."""
+        packed = self.__dict__.get("_packed")
+        if packed is None:
+            scene = self.scene
+            model, n_gap, _ = kernel.pack(scene, self, np.zeros(scene.nq), np.zeros(scene.nq))
+            inner = np.setdiff1d(np.arange(scene.nq), model.arm_start[:-1])  # joints after each arm's first
+            packed = self._packed = (model, kernel.world_of(scene, model, 1), n_gap,
+                                     kernel.scratch_size(scene.nq, max(scene.dofs), n_gap), scene.dofs, inner)
+        model, world, n_gap, size, dofs, inner = packed
+        angles = [np.asarray(k.angles, dtype=float) for k in kins]
+        if [a.shape[-1:] for a in angles] != [(n,) for n in dofs]:
+            raise ValueError(f"evaluate needs one Kinematics per arm, of {dofs} links, got "
+                             f"{[a.shape[-1:] for a in angles]}")
+        batch = np.broadcast_shapes(*(a.shape[:-1] for a in angles))
+        phi = np.concatenate([a if a.shape[:-1] == batch else np.broadcast_to(a, batch + a.shape[-1:])
+                              for a in angles], axis=-1)
+        nq = phi.shape[-1]
+        Q = np.array(phi.reshape(-1, nq))
+        Q[:, inner] -= phi.reshape(-1, nq)[:, inner - 1]
+        N = Q.shape[0]
+        out = kernel.ShieldOut(np.empty(N), np.empty((N, nq)), np.empty((N, n_gap)), np.empty((N, n_gap)),
+                               np.empty(N, dtype=np.int64))
+        kernel.shield_batch(model, world, Q, np.empty(size), out)
+        return ShieldOutput(out.W.reshape(batch)[()], out.TAU.reshape(batch + (nq,)), out.GAP.reshape(batch + (n_gap,)),
+                            out.RR.reshape(batch + (n_gap,)), out.ACTIVE.reshape(batch)[()])
 
     def __call__(self, q) -> ShieldOutput:
         return self.evaluate(self.kinematics(np.asarray(q, dtype=float)))
@@ -195,13 +219,6 @@ class Shield:
 _Shield = Shield  # the former private name
 
 
-def _incidence(index: np.ndarray, n_rows: int) -> np.ndarray:
-    """(n_rows, len(index)) 0/1 matrix that sums per-pair values onto rows."""
-    S = np.zeros((n_rows, len(index)))
-    S[index, np.arange(len(index))] = 1.0
-    return S
-
-
 class APFShield(Shield):
     """The paper's shield: eq. (6b) summed as in (6a), with r of eq. (10), over every guarded
     body pair of the scene (``Scene.pairs``); a pair whose body b is a circular obstacle takes
@@ -220,10 +237,6 @@ class APFShield(Shield):
         # pairs whose body b is a circle (index into the pairs) and those circles' radii [m]
         self._circ = np.flatnonzero(scene.body_shapes()[b] == 1)
         self._circ_radius = 0.5 * sizes[b[self._circ], 0]
-        n_links = scene.n_links
-        # Obstacle sides of a pair get forces too; they are dropped by slicing [:n_links].
-        self._Sa = _incidence(a, scene.n_bodies)[:n_links]
-        self._Sb = _incidence(b, scene.n_bodies)[:n_links]
 
     @property
     def n_pairs(self) -> int:
@@ -250,30 +263,9 @@ class APFShield(Shield):
         return np.linalg.norm(pb - pa, axis=-1) - r, r
 
     def evaluate(self, kins: Sequence[Kinematics]) -> ShieldOutput:
-        centers, angles = self.body_poses(kins)
-        pa, pb = centers[..., self._a, :], centers[..., self._b, :]
-        phia, phib = angles[..., self._a], angles[..., self._b]
-        r, dr_dpa, dr_dphia, dr_dpb, dr_dphib = safe_distance_and_grad(
-            pa, phia, self._size_a, pb, phib, self._size_b, eps=self.scene.eps, delta=self.scene.delta
-        )
-        c = self._circ
-        if len(c):  # link-circle pairs: the circle envelope; the circle has no angle to turn
-            r[..., c], dr_dpa[..., c, :], dr_dphia[..., c], dr_dpb[..., c, :] = circle_safe_distance_and_grad(
-                pa[..., c, :], phia[..., c], self._size_a[c], pb[..., c, :], self._circ_radius, eps=self.scene.eps)
-            dr_dphib[..., c] = 0.0
-        d = pb - pa
-        D = np.sqrt(np.einsum("...c,...c->...", d, d))
-        V, dV_dD, dV_dr = avoidance_potential(D, r, self.rho)
-        unit = d / np.maximum(D, 1e-300)[..., None]
-        # dV/dp_a = dV/dD dD/dp_a + dV/dr dr/dp_a (and the same for b); force = -dV/dp.
-        Fa = -(-dV_dD[..., None] * unit + dV_dr[..., None] * dr_dpa)
-        Fb = -(dV_dD[..., None] * unit + dV_dr[..., None] * dr_dpb)
-        forces = self._Sa @ Fa + self._Sb @ Fb
-        moments = -(np.einsum("lp,...p->...l", self._Sa, dV_dr * dr_dphia)
-                    + np.einsum("lp,...p->...l", self._Sb, dV_dr * dr_dphib))
-        tau = self._torques(kins, forces, moments)
-        active = np.count_nonzero(D < r + self.rho, axis=-1)
-        return ShieldOutput(V.sum(axis=-1), tau, D - r, r, active)
+        """Eq. (6b) over the guarded pairs at kins (per-arm ``Kinematics``, any leading batch
+        axes), by the kernel (``kernel.shield_batch``; every pair evaluated, none culled)."""
+        return self._compiled(kins)
 
 
 def sphere_cover(length: float, width: float, count: int) -> tuple[np.ndarray, float]:
@@ -326,19 +318,6 @@ class SphereShield(Shield):
                 so_o += [b - n_links] * len(sa)
         self._ssa, self._ssb = np.asarray(ss_a, dtype=np.intp), np.asarray(ss_b, dtype=np.intp)
         self._sos, self._soo = np.asarray(so_s, dtype=np.intp), np.asarray(so_o, dtype=np.intp)
-        self._r_ss = self.sphere_radius[self._ssa] + self.sphere_radius[self._ssb]
-        self._r_so = self.sphere_radius[self._sos]
-        obs = scene.obstacles
-        self._obs_size = np.asarray([(o.length, o.width) for o in obs], dtype=float).reshape(-1, 2)
-        # sphere-obstacle terms against a circle (index into them) and its radius [m]
-        circle = np.asarray([o.shape == "circle" for o in obs], dtype=bool)
-        self._so_circ = np.flatnonzero(circle[self._soo]) if len(obs) else np.zeros(0, np.intp)
-        self._so_circ_radius = 0.5 * self._obs_size[self._soo[self._so_circ], 0]
-        n_s = len(link_of)
-        self._Sssa = _incidence(self._ssa, n_s)
-        self._Sssb = _incidence(self._ssb, n_s)
-        self._Ssos = _incidence(self._sos, n_s)
-        self._L = _incidence(self.sphere_link, n_links)  # sphere -> link
 
     @property
     def n_pairs(self) -> int:
@@ -379,39 +358,9 @@ class SphereShield(Shield):
         return centers[..., link, :] + self.sphere_offset[:, None] * axes[..., link, :]
 
     def evaluate(self, kins: Sequence[Kinematics]) -> ShieldOutput:
-        c = self.sphere_centers(kins)
-        d = c[..., self._ssb, :] - c[..., self._ssa, :]
-        D_ss = np.sqrt(np.einsum("...c,...c->...", d, d))
-        V_ss, dV_dD, _ = avoidance_potential(D_ss, self._r_ss, self.rho)
-        g = dV_dD[..., None] * d / np.maximum(D_ss, 1e-300)[..., None]  # dV/dc_b; dV/dc_a = -g
-        F = self._Sssa @ g - self._Sssb @ g
-        gaps, radii = [D_ss - self._r_ss], [np.broadcast_to(self._r_ss, D_ss.shape)]
-        V_total = V_ss.sum(axis=-1)
-        active = np.count_nonzero(D_ss < self._r_ss + self.rho, axis=-1)
-        if len(self._sos):
-            o = self._soo
-            D_so, grad = point_rectangle_distance(
-                c[..., self._sos, :], self._obs_centers[o], self._obs_angles[o], self._obs_size[o], return_grad=True
-            )
-            k = self._so_circ
-            if len(k):  # a circle: D = |c_s - c_o| - R_o, dD/dc_s the unit vector from c_o
-                rel = c[..., self._sos[k], :] - self._obs_centers[o[k]]
-                dist = np.sqrt(np.einsum("...c,...c->...", rel, rel))
-                D_so[..., k] = dist - self._so_circ_radius
-                grad[..., k, :] = rel / np.maximum(dist, 1e-300)[..., None]
-            V_so, dV_dD_so, _ = avoidance_potential(D_so, self._r_so, self.rho)
-            F = F - self._Ssos @ (dV_dD_so[..., None] * grad)
-            gaps.append(D_so - self._r_so)
-            radii.append(np.broadcast_to(self._r_so, D_so.shape))
-            V_total = V_total + V_so.sum(axis=-1)
-            active = active + np.count_nonzero(D_so < self._r_so + self.rho, axis=-1)
-        # A force F at offset s along link axis u is F at the centre plus the moment s (u x F).
-        axes = np.concatenate([k.axes for k in kins], axis=-2)[..., self.sphere_link, :]
-        moment = self.sphere_offset * (axes[..., 0] * F[..., 1] - axes[..., 1] * F[..., 0])
-        forces = self._L @ F
-        moments = np.einsum("ls,...s->...l", self._L, moment)
-        tau = self._torques(kins, forces, moments)
-        return ShieldOutput(V_total, tau, np.concatenate(gaps, axis=-1), np.concatenate(radii, axis=-1), active)
+        """Eq. (7) over the sphere terms at kins (per-arm ``Kinematics``, any leading batch
+        axes), tau_avoid of eq. (6b), by the kernel (``kernel.shield_batch``; no term culled)."""
+        return self._compiled(kins)
 
 
 BUILTIN_SHIELDS = {"apf": APFShield, "spheres": SphereShield}

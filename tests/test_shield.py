@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 from apf_envs.integrate import Simulator
-from apf_envs.scene import Arm, Obstacle, Scene
+from apf_envs.scene import Arm, Obstacle, Scene, paper_scene
 from apf_envs.safety import certified_floor
 from apf_envs.shield import APFShield, SphereShield, avoidance_potential, sphere_cover
+from tests.oracle import shield as oracle
 
 
 def mixed_scene():
@@ -58,6 +59,47 @@ def test_batch_evaluation_matches_single():
         single = shield(q)
         np.testing.assert_allclose(batch.torque.reshape(6, -1)[k], single.torque, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(batch.potential.reshape(6)[k], single.potential, rtol=1e-12)
+
+
+def column_scene():
+    """The paper's scene with a round column (radius 0.15 m at (1.0, 2.0), as tests/test_circle.py)."""
+    base = paper_scene()
+    return Scene(arms=base.arms, obstacles=base.obstacles + (Obstacle.circle((1.0, 2.0), 0.15),), goals=base.goals,
+                 initial=base.initial, stiffness=base.stiffness, damping=base.damping, name="paper_column")
+
+
+@pytest.mark.parametrize("scene_fn", [paper_scene, column_scene])
+@pytest.mark.parametrize("cls", [APFShield, SphereShield])
+def test_evaluate_equals_the_numpy_oracle(scene_fn, cls):
+    """``evaluate`` (the kernel's ``shield_batch``) equals the numpy eq. (6b) of
+    tests/oracle/shield.py over a (4, 50) batch: the same shapes and dtypes (one state too);
+    gap and r to 1e-12 at every state, penetrating ones included; W, tau_avoid (norm-wise
+    relative, 1e-12) and the active count where every term is at D - r >= 0.02 (the states an
+    integrator accepts). At D <= r the oracle counts a term as active, the kernel only terms
+    with V > 0."""
+    scene = scene_fn()
+    shield = cls(scene)
+    rng = np.random.default_rng(21)
+    q = np.empty((4, 50, scene.nq))
+    q[:2] = rng.uniform(-np.pi, np.pi, q[:2].shape)
+    q[2:] = scene.flat(scene.initial) + 0.4 * rng.standard_normal(q[2:].shape)
+    for qs in (q, q[2, 0]):
+        out, ref = shield.evaluate(shield.kinematics(qs)), oracle.evaluate(shield, oracle.kinematics(scene, qs))
+        assert [np.shape(x) for x in out] == [np.shape(x) for x in ref]
+        assert [np.asarray(x).dtype for x in out] == [np.asarray(x).dtype for x in ref]
+        assert [type(x) for x in out] == [type(x) for x in ref]
+    np.testing.assert_allclose(out.gap, ref.gap, rtol=0, atol=1e-12)
+    out, ref = shield.evaluate(shield.kinematics(q)), oracle.evaluate(shield, oracle.kinematics(scene, q))
+    np.testing.assert_allclose(out.gap, ref.gap, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out.r, ref.r, rtol=0, atol=1e-12)
+    safe = np.all(ref.gap >= 0.02, axis=-1)
+    assert safe.sum() >= 20 and np.any(ref.active[safe] > 0) and not safe.all()
+    for k in zip(*np.nonzero(safe)):
+        scale = 1.0 + np.max(np.abs(ref.torque[k]))
+        assert np.max(np.abs(out.torque[k] - ref.torque[k])) / scale < 1e-12
+        assert abs(out.potential[k] - ref.potential[k]) / (1.0 + ref.potential[k]) < 1e-12
+    np.testing.assert_array_equal(out.active[safe], ref.active[safe])
+    assert np.all(out.active <= ref.active)
 
 
 def test_avoidance_potential_shape_and_derivatives():
