@@ -31,8 +31,9 @@ a proven bound on their ``r + rho`` are culled (exactly: they contribute nothing
 - ``"reference"``: scipy ``solve_ivp`` (Radau, rtol = atol = 1e-10 by default) over
   each control period, with a terminal event at ``min(D - r) = 0``, on the same compiled
   right-hand side as the two schemes (``kernel._eval``), so a comparison with it measures
-  the integration alone; the kernel itself is checked against the numpy shields and the
-  oracles of ``tests/`` (Pinocchio, shapely, finite differences).
+  the integration alone; the kernel itself is checked against the numpy oracles of
+  ``tests/oracle/`` (the shields' eq. (6b) among them), Pinocchio, shapely and finite
+  differences.
 
 The state carries one more number than (q, dq): the energy the policy and damping
 have supplied, ``int dq^T (tau_policy + A e) dt`` in impedance mode (= -int dq^T B dq
@@ -388,7 +389,7 @@ class Simulator:
     ``"implicit"`` or ``"rk4"`` (a one-env ``VecSimulator``) or ``"reference"`` (scipy's Radau,
     rtol/atol, on the same compiled right-hand side as the fast schemes, ``kernel.eval_batch``;
     sim_dt unused; what it reports, ``terms``, ``torques``, ``lyapunov``, is computed by the
-    array API and the numpy shields).
+    array API and the shields' ``evaluate``).
     """
 
     def __init__(

@@ -6,8 +6,8 @@ Prints, on the paper scene:
   compiled kernel, with and without broadphase culling, and the shield's share of it (the
   evaluation less the same evaluation with no shield), at a mid-run configuration where the
   arms are close (states batched, so call overhead is amortized: per-state figures);
-- the plain numpy reference (``APFShield.evaluate``, ``SphereShield.evaluate``), one state
-  per call;
+- the shields' ``evaluate`` (``APFShield.evaluate``, ``SphereShield.evaluate``: the kernel's
+  ``shield_batch`` called from Python), one state per call;
 - Pinocchio's mass matrix plus bias forces (``crba`` + ``nonLinearEffects``) for a 4-link
   planar chain, one call each from Python (if ``pin`` is installed): the yardstick of the
   issue's target (one shield evaluation within 10x of it);
@@ -113,7 +113,7 @@ def main(argv=None):
             t = kernel_eval(scene, name, q, cull)
             print(f"  shield {name:8s} ({n_terms:3d} terms), culling {'on ' if cull else 'off'}: {t * 1e6:6.2f} us "
                   f"(shield share {max(t - none, 0.0) * 1e6:5.2f} us)")
-    print("\nthe shields' array-API evaluate (numpy assembly over the compiled primitives), one state per call:")
+    print("\nthe shields' evaluate (the compiled kernel.shield_batch, from Python), one state per call:")
     for cls in (APFShield, SphereShield):
         shield = cls(scene)
         kins = shield.kinematics(q)
