@@ -605,7 +605,7 @@ def _mass_block(lo, hi, ox, oy, cx, cy, masses, inertias, M):
             M[lo + k, m] = t
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # as a call, it cost the RK4 step about 6 % (measured)
 def _avoidance(q, model, w, cull, work):
     """The shield at configuration q in env world w: the kinematics (work.kin), the acting
     family's link-centre forces and moments (work.fx, fy, mz: ``_apf`` or ``_spheres``; zero
