@@ -91,6 +91,7 @@ class Model(NamedTuple):
     q_lo: np.ndarray  # (nq,) lower joint limits [rad] (-inf: none); a shield guards them (``_joint_limits``)
     q_hi: np.ndarray  # (nq,) upper joint limits [rad] (inf: none)
     rho_joint: float  # avoidance range of a joint limit [rad]
+    jointed: bool  # any finite joint limit
     tau_lim: np.ndarray  # (nq,) motor torque limits [N m] (inf: none): the plant receives at most these
     limited: bool  # any finite torque limit (then the kernel computes g(q) and saturates)
     g0: float  # gravity [m/s^2] along -y
@@ -662,7 +663,7 @@ def _avoidance(q, model, w, cull, work):
         W, gmin, active = _spheres(model, w, work, cull)
     for i in range(arm_start.shape[0] - 1):
         _wrench(arm_start[i], arm_start[i + 1], kin.ox, kin.oy, kin.cx, kin.cy, fx, fy, mz, work.tau)
-    if model.kind != NO_SHIELD:
+    if model.jointed and model.kind != NO_SHIELD:
         W, gmin, active = _joint_limits(q, model, work.tau, W, gmin, active)
     return W, gmin, active
 
@@ -1264,7 +1265,8 @@ def pack(scene: Scene, shield, A, B) -> tuple[Model, int, int]:
     tau_lim = scene.torque_limit_vector().astype(f8)
     model = Model(arm_start, lengths, np.asarray(A, f8), np.asarray(B, f8), pairs, s_link, s_off, s_rad, lp, lp_start,
                   lp_reach, ss, so, kind, float(data.get("rho", scene.rho)), float(scene.eps), float(scene.delta),
-                  q_lo.astype(f8), q_hi.astype(f8), float(scene.rho_joint), tau_lim, bool(np.isfinite(tau_lim).any()),
+                  q_lo.astype(f8), q_hi.astype(f8), float(scene.rho_joint),
+                  bool(np.isfinite(q_lo).any() or np.isfinite(q_hi).any()), tau_lim, bool(np.isfinite(tau_lim).any()),
                   float(scene.gravity))
     return model, n_gap, len(pairs)
 

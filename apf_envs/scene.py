@@ -421,11 +421,11 @@ def holding_torque_limits(arm: Arm, g0: float = 9.81, factor: float = 2.0, step:
 
 
 def preset_joint_limits(dof: int) -> tuple[tuple[float, float], ...]:
-    """The presets' joint travel [rad]: the first joint within 30 degrees of either side of its
-    mount's top (pi/6, 5 pi/6), so a first link never lies on what it stands on; every other
-    joint +-170 degrees, a usual hard-stop range for a revolute joint (links cannot fold onto
-    each other)."""
-    return ((math.pi / 6, 5 * math.pi / 6),) + ((-17 * math.pi / 18, 17 * math.pi / 18),) * (dof - 1)
+    """The presets' joint travel [rad]: the first joint within 39.6 degrees of the vertical,
+    (0.28 pi, 0.72 pi), so a first link stays clear of what it stands on (below 45 degrees its
+    lower edge meets the mount just past the joint housing); every other joint +-170 degrees,
+    a usual hard-stop range for a revolute joint (links cannot fold onto each other)."""
+    return ((0.28 * math.pi, 0.72 * math.pi),) + ((-17 * math.pi / 18, 17 * math.pi / 18),) * (dof - 1)
 
 
 def _with_limits(arm: Arm, g0: float) -> Arm:

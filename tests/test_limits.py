@@ -125,3 +125,67 @@ def test_the_plant_receives_the_clipped_total_torque(control):
         excess_all = demand_all - np.clip(demand_all, -lim, lim)
         np.testing.assert_allclose(d[-1], dq @ (supplied - excess_all), rtol=1e-9, atol=1e-9)
     assert clipped > 20  # the case the test is about: many joints saturated
+
+
+def _drive(env, steps, rng, num_envs):
+    """Step a vector env with blocks of uniform, bang-bang and constant-push actions; yield infos."""
+    shape = (num_envs,) + env.single_action_space.shape
+    push = rng.choice([-1.0, 1.0], size=shape)
+    env.reset(seed=1)
+    for k in range(steps):
+        kind = (k // 20) % 3
+        a = rng.uniform(-1, 1, shape) if kind == 0 else (rng.choice([-1.0, 1.0], size=shape) if kind == 1 else push)
+        yield env.step(a.astype(np.float32))[-1]
+
+
+@pytest.mark.parametrize("control", ["torque", "impedance"])
+def test_joint_limits_hold_inside_the_certificate(control):
+    """Joint limits without torque limits: random, bang-bang and full-push actions never take a joint to
+    its limit, the first links never reach their mounts, and the certificate (joint-limit terms
+    included in W) holds on every step."""
+    import gymnasium as gym
+
+    import apf_envs  # noqa: F401
+
+    base = paper_scene(limits=True)
+    scene = dataclasses.replace(base, arms=tuple(dataclasses.replace(a, torque_limits=None) for a in base.arms))
+    kw = dict(tau_max=100.0) if control == "torque" else {}
+    env = gym.make_vec("apf_envs/PlanarArms-v0", num_envs=8, vectorization_mode="vector_entry_point", scene=scene,
+                       task="random", control=control, **kw)
+    rng = np.random.default_rng(5)
+    lo = np.inf
+    for info in _drive(env, 150, rng, 8):
+        assert "applied_torque" not in info and "unguarded" not in info  # no torque limits: nothing to report
+        lo = min(lo, float(np.min(info["joint_limit_clearance"])))
+        assert np.all(info["joint_limit_clearance"] > 0)
+        assert np.all(info["mount_clearance"] > 0)
+        assert np.all(info["certificate_holds"])
+        assert np.all(info["cost"] == 0)
+    assert lo < base.rho_joint  # the joint-limit terms acted (a joint came within their range)
+
+
+@pytest.mark.parametrize("control", ["torque", "impedance"])
+def test_the_limited_env_never_raises_nor_exceeds_a_limit(control):
+    """limits=True at a policy torque scale above the motors': no exception, every joint's applied
+    torque within its limit on every accepted integrator evaluation, the saturation reported and the
+    certificate's premise marked failed where it was."""
+    import gymnasium as gym
+
+    import apf_envs  # noqa: F401
+
+    kw = dict(tau_max=200.0) if control == "torque" else {}
+    env = gym.make_vec("apf_envs/PlanarArms-v0", num_envs=8, vectorization_mode="vector_entry_point", task="random",
+                       control=control, limits=True, **kw)
+    sim = env.unwrapped._task.sim
+    lim = env.unwrapped.scene.torque_limit_vector()
+    rng = np.random.default_rng(6)
+    saturated = 0
+    for info in _drive(env, 150, rng, 8):
+        assert np.all(sim.applied_torque <= lim * (1 + 1e-12))
+        assert np.all(info["applied_torque"] <= lim.max())
+        sat = info["torque_saturated"]
+        np.testing.assert_array_equal(sat, info["torque_excess"] > 0)
+        assert not np.any(info["certificate_holds"][sat])  # env-level infos: (N,)
+        assert np.all(info["unguarded"] <= info["fallback"])
+        saturated += int(sat.sum())
+    assert saturated > 0
