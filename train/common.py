@@ -20,6 +20,8 @@ from dataclasses import dataclass
 from collections.abc import Mapping
 from pathlib import Path
 
+import numpy as np
+
 from apf_envs.shield import shield_names
 
 
@@ -71,6 +73,8 @@ class TaskArgs:
     """joint-target offset of a full action [rad]"""
     collision_penalty: float = 200.0
     """reward lost per arm on a collision (no shield): ending an episode early must not pay"""
+    limits: bool = False
+    """give the arms the preset's torque and joint limits (docs/limits.md)"""
 
     def env_kwargs(self) -> dict:
         """Keyword arguments of ``apf_envs/PlanarArms-v0`` and ``planar_arms_v0.parallel_env``.
@@ -81,7 +85,7 @@ class TaskArgs:
         return dict(scene="paper", task="crossing", base_separation=self.base_separation,
                     goal_spread=self.goal_spread, ctrl_dt=self.ctrl_dt, max_cycles=self.max_cycles,
                     target_range=self.target_range, collision_penalty=self.collision_penalty,
-                    shield=shield, arm_termination="together")
+                    shield=shield, arm_termination="together", limits=self.limits)
 
 
 @dataclass
@@ -132,7 +136,9 @@ class SafetyCounter:
     rectangles touching), ``overlaps`` entries with ``exact_clearance <= 0`` (the exact
     rectangle audit), ``mount_contacts`` entries with ``mount_clearance <= 0`` (a first link
     touching the body it stands on: the one pair no shield guards), ``shield_active`` entries
-    where the shield torque was nonzero.
+    where the shield torque was nonzero; with limits, ``saturated`` entries where a motor torque
+    was clipped (``torque_saturated``: the certificate's premise failed), ``fallbacks`` where
+    the braking fallback ran the step and ``unguarded`` where it ran unguarded.
     ``min_exact_clearance`` [m] is the smallest exact clearance seen. With ``dones``, entries
     that end count as ``episodes``, and those whose final info has ``success`` as ``successes``
     (``recent``: the outcomes of the last 100).
@@ -140,6 +146,7 @@ class SafetyCounter:
 
     def __init__(self):
         self.steps = self.collisions = self.overlaps = self.mount_contacts = self.shield_active = 0
+        self.saturated = self.fallbacks = self.unguarded = 0
         self.episodes = self.successes = 0
         self.recent = deque(maxlen=100)
         self.min_exact_clearance = math.inf
@@ -158,10 +165,14 @@ class SafetyCounter:
             self.mount_contacts += info.get("mount_clearance", math.inf) <= 0
             self.min_exact_clearance = min(self.min_exact_clearance, exact)
             self.shield_active += bool(info.get("shield_active", False))
+            self.saturated += bool(np.any(info.get("torque_saturated", False)))
+            self.fallbacks += bool(np.any(info.get("fallback", False)))
+            self.unguarded += bool(np.any(info.get("unguarded", False)))
 
     def summary(self) -> dict:
         return {"steps": self.steps, "collisions": int(self.collisions), "overlaps": int(self.overlaps),
-                "mount_contacts": int(self.mount_contacts),
+                "mount_contacts": int(self.mount_contacts), "saturated": int(self.saturated),
+                "fallbacks": int(self.fallbacks), "unguarded": int(self.unguarded),
                 "min_exact_clearance": float(self.min_exact_clearance),
                 "shield_active_fraction": self.shield_active / max(self.steps, 1),
                 "episodes": self.episodes, "successes": self.successes}

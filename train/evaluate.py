@@ -82,7 +82,8 @@ def run_episode(env, agent, seed: int) -> dict:
     obs, _ = env.reset(seed=seed)
     ep = {"seed": seed, "success": False, "time_to_goal_s": math.nan, "return": 0.0, "steps": 0,
           "collision_steps": 0, "overlap_steps": 0, "mount_contact_steps": 0, "min_exact_clearance_m": math.inf,
-          "shield_active_steps": 0, "shield_torque_sum": 0.0}
+          "shield_active_steps": 0, "shield_torque_sum": 0.0, "saturated_steps": 0, "fallback_steps": 0,
+          "peak_applied_torque": 0.0}
     while True:
         obs, reward, terminated, truncated, info = env.step(agent.action(obs, base))
         ep["return"] += float(reward)
@@ -95,6 +96,9 @@ def run_episode(env, agent, seed: int) -> dict:
         ep["min_exact_clearance_m"] = min(ep["min_exact_clearance_m"], exact)
         ep["shield_active_steps"] += bool(info["shield_active"])
         ep["shield_torque_sum"] += info["shield_torque"]
+        ep["saturated_steps"] += bool(info.get("torque_saturated", False))
+        ep["fallback_steps"] += bool(info.get("fallback", False))
+        ep["peak_applied_torque"] = max(ep["peak_applied_torque"], float(info.get("applied_torque", 0.0)))
         if terminated or truncated:
             ep["success"] = bool(terminated and info["success"])
             if ep["success"]:
@@ -117,7 +121,10 @@ def summarize(episodes: list[dict], label: str, shield) -> dict:
             "mount_contact_steps": int(sum(e["mount_contact_steps"] for e in episodes)),
             "min_exact_clearance_m": float(min(e["min_exact_clearance_m"] for e in episodes)),
             "shield_active_fraction": sum(e["shield_active_steps"] for e in episodes) / steps,
-            "mean_shield_torque_Nm": sum(e["shield_torque_sum"] for e in episodes) / steps}
+            "mean_shield_torque_Nm": sum(e["shield_torque_sum"] for e in episodes) / steps,
+            "saturated_steps": int(sum(e["saturated_steps"] for e in episodes)),
+            "fallback_steps": int(sum(e["fallback_steps"] for e in episodes)),
+            "peak_applied_torque_Nm": float(max(e["peak_applied_torque"] for e in episodes))}
 
 
 def markdown(rows: list[dict], columns=COLUMNS) -> str:
