@@ -61,12 +61,14 @@ def make_env_and_agent(args: Args):
     if args.model == "pd":
         kwargs, agent = args.env_kwargs(), None
         label = {"apf": "PD + APF", "none": "PD, no shield"}.get(args.shield, f"PD + {args.shield}")
+        label += ", limits" if args.limits else ""
     else:
         agent = SB3Agent(args.model, deterministic=args.deterministic)
         kwargs = dict(agent.env_kwargs)
         if args.shield_override is not None:
             kwargs["shield"] = shield_kwarg(args.shield_override)
         label = f"{agent.algo} ({agent.args['shield']}-trained, seed {agent.args['seed']})"
+        label += ", limits" if kwargs.get("limits") else ""
     env = gym.make("apf_envs/PlanarArms-v0", max_episode_steps=kwargs["max_cycles"], **kwargs)
     if agent is None:
         agent = PDAgent(env.unwrapped.scene, mode=env.unwrapped.config.control)

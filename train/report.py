@@ -3,7 +3,8 @@
     python -m train.report --results results
 
 First the PD law alone on the task at several base separations, with and without the APF
-shield (``pd_sweep/``; at the training task's separation, ``pd_apf/`` and ``pd_none/``). Then
+shield (``pd_sweep/``; at the training task's separation, ``pd_apf/`` and ``pd_none/``), and at
+that separation with torque and joint limits under each shield (``pd_<shield>_limits/``). Then
 every run directory in ``--results`` (each trained by a ``train/`` script: ``model.zip`` and
 ``args.json``) on its own env, and each run trained without a shield once more with the APF
 shield under it.
@@ -24,7 +25,7 @@ from train.common import TaskArgs
 
 SWEEP_COLUMNS = ("base_separation_m", "shield", "episodes", "success_rate", "mean_time_to_goal_s",
                  "collision_episodes", "min_exact_clearance_m")
-TRAIN_COLUMNS = ("run", "algo", "shield", "env_steps", "wall_min", "collision_steps", "overlap_steps",
+TRAIN_COLUMNS = ("run", "algo", "shield", "limits", "env_steps", "wall_min", "collision_steps", "overlap_steps",
                  "min_exact_clearance_m")
 
 
@@ -56,6 +57,9 @@ def main(args: Args) -> str:
             sweep.append({**row, "base_separation_m": sep})
             if here:
                 rows.append(row)
+    for shield in ("apf", "spheres", "none"):  # the PD law on the arm with torque and joint limits
+        rows.append(evaluate.main(evaluate.Args(model="pd", shield=shield, limits=True,
+                                                out=str(results / f"pd_{shield}_limits" / "eval"), **common)))
     train_rows = []
     for record_path in sorted(results.glob("*/args.json")):
         run = record_path.parent
@@ -66,6 +70,7 @@ def main(args: Args) -> str:
                                               **common))
             rows.append({**row, "agent": row["agent"] + ", deployed with APF"})
         train_rows.append({"run": run.name, "algo": record["algo"], "shield": record["args"]["shield"],
+                           "limits": bool(record["args"].get("limits", False)),
                            "env_steps": safety["total_timesteps"], "wall_min": safety["wall_s"] / 60,
                            "collision_steps": safety["collisions"], "overlap_steps": safety["overlaps"],
                            "min_exact_clearance_m": safety["min_exact_clearance"]})
