@@ -26,7 +26,7 @@ from train.common import TaskArgs
 SWEEP_COLUMNS = ("base_separation_m", "shield", "episodes", "success_rate", "mean_time_to_goal_s",
                  "collision_episodes", "min_exact_clearance_m")
 TRAIN_COLUMNS = ("run", "algo", "shield", "env_steps", "wall_min", "collision_steps", "overlap_steps",
-                 "min_exact_clearance_m")
+                 "min_exact_clearance_m", "limits")
 
 
 @dataclass
