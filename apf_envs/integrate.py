@@ -350,11 +350,21 @@ class VecSimulator:
         Y = self._y.copy()
         stats, peak, status = self._stats, self._peak, self._status
         cfg = self._cfg if self._cfg.cull == self.culling else self._cfg._replace(cull=self.culling)
-        self._step_kernel(mask, self._model, self._world, cfg, self._state(Y, actions, self._growth(actions)))
+        state = self._state(Y, actions, self._growth(actions))
+        # torque limits: an env already in contact (a term at D - r <= 0, a joint at or past its
+        # limit: an earlier unguarded period) has no safe step to find; its policy runs unguarded
+        inside = self._in_contact() & mask
+        if inside.any():
+            self._step_kernel(np.ascontiguousarray(inside), self._model, self._world, cfg._replace(guard=False),
+                              state)
+            mask_guarded = np.ascontiguousarray(mask & ~inside)
+        else:
+            mask_guarded = mask
+        self._step_kernel(mask_guarded, self._model, self._world, cfg, state)
         fallback = mask & (status != kernel.OK)
-        unguarded = np.zeros(self.num_envs, dtype=bool)
+        unguarded = inside.copy()
         if fallback.any():
-            unguarded = self._brake(Y, fallback, cfg)
+            unguarded |= self._brake(Y, fallback, cfg)
         failed = np.flatnonzero(mask & (status != kernel.OK))
         if len(failed):
             self._report(mask)  # the envs that did step wrote reports of states now discarded
@@ -374,6 +384,17 @@ class VecSimulator:
         rejected = np.where(mask, stats[:, 1], 0).astype(np.int64)
         return VecStepInfo(steps, rejected, np.where(mask, stats[:, 2], np.inf), np.where(mask[:, None], peak, 0.0),
                            fallback, unguarded)
+
+    def _in_contact(self) -> np.ndarray:
+        """(N,) bool: with torque limits, whether the current state has a term at D - r <= 0 or
+        a joint at or past a limit (False everywhere without torque limits)."""
+        if not self._model.limited:
+            return np.zeros(self.num_envs, dtype=bool)
+        q = self._y[:, :self.scene.nq]
+        out = (q <= self._model.q_lo).any(axis=1) | (q >= self._model.q_hi).any(axis=1)
+        if self.n_terms:
+            out |= np.min(self.gap, axis=1) <= 0
+        return out
 
     def _brake(self, Y, envs, cfg) -> np.ndarray:
         """Run the braking fallback for ``envs`` (bool (N,)) from their current states into Y; an
