@@ -116,7 +116,7 @@ class VecStepInfo(NamedTuple):
     min_gap: np.ndarray
     peak_shield_torque: np.ndarray
     fallback: np.ndarray | None = None  # (N,) bool: the braking fallback ran the period (VecSimulator.step)
-    unguarded: np.ndarray | None = None  # (N,) bool: ... and ran unguarded (a contact the motors could not avoid)
+    unguarded: np.ndarray | None = None  # (N,) bool: ran unguarded: the brake failed too, or already in contact
 
 
 def _check_rates(control, ctrl_dt, sim_dt, max_halvings, energy_tol) -> int:

@@ -179,13 +179,15 @@ def test_the_limited_env_never_raises_nor_exceeds_a_limit(control):
     sim = env.unwrapped._task.sim
     lim = env.unwrapped.scene.torque_limit_vector()
     rng = np.random.default_rng(6)
-    saturated = 0
+    saturated, contact = 0, np.zeros(8, dtype=bool)
     for info in _drive(env, 150, rng, 8):
         assert np.all(sim.applied_torque <= lim * (1 + 1e-12))
         assert np.all(info["applied_torque"] <= lim.max())
         sat = info["torque_saturated"]
         np.testing.assert_array_equal(sat, info["torque_excess"] > 0)
         assert not np.any(info["certificate_holds"][sat])  # env-level infos: (N,)
-        assert np.all(info["unguarded"] <= info["fallback"])
+        # unguarded: the brake failed too, or the env was already in contact (an earlier unguarded step)
+        assert np.all(info["unguarded"] <= (info["fallback"] | contact))
+        contact = info["cost"] > 0
         saturated += int(sat.sum())
     assert saturated > 0

@@ -145,8 +145,8 @@ COMMON = r"""
       replaced by joint damping, ``apf_envs.integrate.VecSimulator.step``) because no
       integrator step down to the smallest could keep every guarded pair apart. With torque
       limits, ``unguarded``: the brake could not either (the motors can no longer stop a
-      joint or a link in time), so the period ran with every step accepted and the contact it
-      made is in ``cost`` and the clearances (the simulator has no contact model: bodies then
+      joint or a link in time), or the env was already in contact, so the period ran with
+      every step accepted and the contact is in ``cost`` and the clearances (the simulator has no contact model: bodies then
       pass through each other, joints through their limits).
 
     Starting State
