@@ -145,6 +145,7 @@ from ._optional import require
 from .dynamics import bias_forces, forward_dynamics, forward_kinematics, gravity, link_jacobians, mass_matrix
 from .safe_distance import circle_safe_distance, circle_safe_distance_and_grad, safe_distance, safe_distance_and_grad
 from .scene import Scene
+from .shield import APFShield, Shield, ShieldOutput
 
 __all__ = ["CURVATURE_STEP", "SOLVERS", "STATUSES", "CBFQP", "FilterInfo", "Rollout", "rollout"]
 
@@ -552,3 +553,56 @@ def rollout(scene: Scene, reference, q0, dq0=None, duration: float = 3.0, ctrl_d
             dqs.append(dq)
     t = np.arange(len(qs)) * h
     return Rollout(t, np.array(qs), np.array(dqs), np.array(us).reshape(-1, nq), tuple(infos))
+
+
+STATUS_CODES = ("ok", "slack", "infeasible", "fallback")  # FilterInfo.status as the envs' info reports it
+
+
+class CBFShield(Shield):
+    """The CBF-QP as an env shield: ``EnvConfig(shield="cbf", control="torque")``.
+
+    A filter shield (``family = "filter"``) adds no torque inside the integrator. Once per
+    control period, at the period's start, the env hands it the torque the policy asks for:
+    ``u_ref = g(q) + tau_policy``. It gets back the filtered motor torque ``u`` (``CBFQP.filter``)
+    and holds ``u - g(q)`` over the period. The integrator adds gravity compensation at every
+    evaluation, as for every shield. The plant clips to the limits as always.
+
+    It certifies nothing (``certifies = False``): the CBF rows hold at the period's start, the
+    held torque only approximately holds them over the period, and ``status == "slack"`` means
+    the limits made them infeasible. The envs report ``info["filter_status"]`` (an index into
+    ``STATUS_CODES``) and ``info["filter_change"]`` (``|u - u_ref|`` [N m]).
+
+    Its terms (``pair_bodies``, ``evaluate``'s gap and r) are the scene pairs with eq. (10),
+    the CBF's pair barriers h = D - r."""
+
+    name = "cbf"
+    family = "filter"
+    certifies = False
+    description = "CBF-QP torque filter (control='torque')"
+
+    def __init__(self, scene: Scene, **qp_options):
+        super().__init__(scene)
+        self.qp = CBFQP(scene, **qp_options)
+        self._clearance = APFShield(scene)
+
+    @property
+    def n_pairs(self) -> int:
+        return len(self.body_pairs)
+
+    def pair_name(self, index: int) -> str:
+        return self.scene.pair_name(self.body_pairs[index])
+
+    @property
+    def pair_bodies(self) -> np.ndarray:
+        return self.body_pairs
+
+    def evaluate(self, kins) -> ShieldOutput:
+        """No potential, no torque: the barriers' gap D - r and r of every scene pair."""
+        gap, r = self._clearance.clearance(kins)
+        batch = gap.shape[:-1]
+        return ShieldOutput(np.zeros(batch)[()], np.zeros(batch + (self.scene.nq,)), gap, r,
+                            np.zeros(batch, dtype=np.int64)[()])
+
+    def filter(self, q, dq, u_ref) -> tuple[np.ndarray, FilterInfo]:
+        """``CBFQP.filter``: the motor torque u (nq,) [N m] closest to u_ref within the limits."""
+        return self.qp.filter(q, dq, u_ref)

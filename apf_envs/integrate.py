@@ -162,6 +162,10 @@ class VecSimulator:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         self.scene = scene
         self.shield = make_shield(scene, shield)
+        if getattr(self.shield, "family", None) == "filter":
+            raise ValueError(f"shield {self.shield.name!r} is a torque filter the envs apply once per control period "
+                             f"(EnvConfig(shield={self.shield.name!r}, control='torque')); a simulator runs the "
+                             f"compiled shields only: pass shield=None and filter the torque yourself")
         self.control = control
         self.ctrl_dt, self.sim_dt = float(ctrl_dt), float(sim_dt)
         self.max_halvings, self.energy_tol = max_halvings, float(energy_tol)

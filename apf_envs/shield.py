@@ -27,6 +27,9 @@ has:
   order, then every sphere of a link guarded against an obstacle). The compiled
   evaluation must equal ``evaluate`` (the built-ins' ``evaluate`` is the compiled one; the
   tests hold it to the numpy oracle at 1e-12).
+  Or ``"filter"``: no compiled evaluation; the kernel runs without a shield and the envs
+  call the shield's ``filter(q, dq, u_ref) -> (u, info)`` once per control period on the
+  motor torque the policy asks for (torque mode only; ``apf_envs.cbf.CBFShield``, ``"cbf"``).
 - ``certifies`` (bool): whether ``certified_floor`` holds for it (True for potential
   fields whose W is a sum of eq. (7)); with False the envs report ``certified_floor``
   ``-inf`` and ``certificate_holds`` True (nothing certified, nothing broken).
@@ -79,8 +82,8 @@ __all__ = ["APFShield", "BUILTIN_SHIELDS", "FAMILIES", "KERNEL_DATA", "REQUIRED_
            "register_shield", "shield_names", "sphere_cover", "unregister_shield"]
 
 # The compiled evaluations apf_envs.kernel has, and the kernel_data() keys each one reads.
-FAMILIES = ("apf", "spheres")
-KERNEL_DATA = {"apf": ("rho",),
+FAMILIES = ("apf", "spheres", "filter")
+KERNEL_DATA = {"apf": ("rho",), "filter": ("rho",),
                "spheres": ("rho", "sphere_link", "sphere_offset", "sphere_radius", "sphere_pairs",
                            "sphere_obstacle_pairs")}
 REQUIRED_ATTRIBUTES = {"name": str, "family": str, "certifies": bool}
@@ -458,3 +461,8 @@ def make_shield(scene: Scene, shield) -> Shield | None:
 
 for _name, _cls in BUILTIN_SHIELDS.items():
     _SHIELDS.register(_name, _cls, builtin=True)
+
+from .cbf import CBFShield  # noqa: E402  (it subclasses Shield; a filter, not a compiled family)
+
+BUILTIN_SHIELDS["cbf"] = CBFShield
+_SHIELDS.register("cbf", CBFShield, builtin=True)

@@ -260,3 +260,33 @@ def test_bad_filter_input_is_refused(cbf, which, value, message):
     args[which] = value
     with pytest.raises(ValueError, match=message):
         cbf.filter(**args)
+
+
+def test_cbf_is_a_registered_filter_shield_of_the_envs():
+    """shield="cbf" runs the CBF-QP on the policy's torque once per control period: under bang-bang
+    torques above the motors' limits no body pair or joint limit is crossed in 60 steps of 4 envs,
+    the status and change are reported, and the impedance mode and a simulator are refused."""
+    import gymnasium as gym
+
+    import apf_envs  # noqa: F401
+    from apf_envs.cbf import STATUS_CODES, CBFShield
+    from apf_envs.integrate import VecSimulator
+    from apf_envs.shield import SHIELDS
+
+    assert SHIELDS["cbf"] is CBFShield and CBFShield.family == "filter"
+    env = gym.make_vec("apf_envs/PlanarArms-v0", num_envs=4, vectorization_mode="vector_entry_point", task="random",
+                       control="torque", limits=True, shield="cbf", tau_max=200.0)
+    env.reset(seed=2)
+    rng = np.random.default_rng(2)
+    changed = 0.0
+    for _ in range(60):
+        info = env.step(rng.choice([-1.0, 1.0], size=(4, 8)).astype(np.float32))[-1]
+        assert np.all(info["exact_clearance"] > 0) and np.all(info["joint_limit_clearance"] > 0)
+        assert np.all(info["filter_status"] < len(STATUS_CODES))
+        assert np.all(np.isinf(info["certified_floor"]))  # a filter certifies nothing
+        changed = max(changed, float(np.max(info["filter_change"])))
+    assert changed > 10.0  # it did move the policy's torque
+    with pytest.raises(ValueError, match="needs control='torque'"):
+        gym.make("apf_envs/PlanarArms-v0", shield="cbf", limits=True)
+    with pytest.raises(ValueError, match="torque filter"):
+        VecSimulator(paper_scene(limits=True), shield="cbf", control="torque")

@@ -17,6 +17,7 @@ import numpy as np
 from gymnasium import spaces
 
 from .. import kernel
+from ..dynamics import gravity
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator
 from ..safety import pair_distance
 from ..scene import Scene, arms8x6_scene, paper_scene
@@ -179,8 +180,17 @@ class ArmsTask:
         self.scene = _resolve_scene(config)
         scene = self.scene
         self.task = make_task(config.task, scene, config)  # refuses a scene the task cannot use
-        self.sim = VecSimulator(scene, shield=config.shield, control=config.control, ctrl_dt=config.ctrl_dt,
-                                sim_dt=config.sim_dt, num_envs=num_envs, scheme=config.integrator)
+        # a filter shield (``family == "filter"``: the CBF-QP) acts on the policy's torque once per
+        # control period; the simulator then runs without a compiled shield
+        self.filter = None
+        if isinstance(config.shield, str) and SHIELDS[config.shield].family == "filter":
+            if config.control != "torque":
+                raise ValueError(f"shield={config.shield!r} filters the motor torque once per control period: it needs "
+                                 f"control='torque' (the impedance law runs at the integrator rate, where no QP runs)")
+            self.filter = make_shield(scene, config.shield)
+        self.sim = VecSimulator(scene, shield=None if self.filter is not None else config.shield,
+                                control=config.control, ctrl_dt=config.ctrl_dt, sim_dt=config.sim_dt,
+                                num_envs=num_envs, scheme=config.integrator)
         self.num_envs = N = self.sim.num_envs
         self.max_cycles = config.max_cycles
         self.n_arms = len(scene.arms)
@@ -191,7 +201,7 @@ class ArmsTask:
         self._audit = APFShield(scene)  # eq. (10) of the scene pairs (sampling, names), whatever shield acts
         # per env: (its eq. (10) audit, the acting shield's numpy form) in its own world (the
         # world's scene itself is sim.scenes[env]), for sampling starts and the exact audit
-        self._audits = [(self._audit, self.sim.shield)] * self.num_envs
+        self._audits = [(self._audit, self.filter or self.sim.shield)] * self.num_envs
         pairs = scene.pairs()
         owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
         self._pairs = pairs
@@ -434,12 +444,15 @@ class ArmsTask:
         live = ~self.done & mask[:, None]
         a, clipped = self.check_actions(a, live)
         cmd = self.command(a)
+        filtered = self._filter(cmd, mask) if self.filter is not None else None
         if self.sim.shield is not None:
             self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim.energy_bound(cmd)), self.V_bar)
         step = self.sim.step(cmd, mask)
         self._feat = None
         self.cycles[mask] += 1
         info = self._info(mask, clipped, step)
+        if filtered is not None:
+            info["filter_status"], info["filter_change"] = filtered
         success, collided = info["success"], info["cost"] > 0
         if self.config.arm_termination == "together":  # one team episode: all succeed, or any collision ends it
             terminated = np.repeat((success.all(axis=1) | collided.any(axis=1))[:, None], self.n_arms, axis=1)
@@ -456,6 +469,22 @@ class ArmsTask:
             info[key] = np.asarray(terms[key], dtype=float)
         rewards = info["reward_error"] + info["reward_effort"] + info["reward_success"] + info["reward_collision"]
         return np.where(live, rewards, 0.0), terminated, truncated, info
+
+    def _filter(self, cmd, mask) -> tuple[np.ndarray, np.ndarray]:
+        """Filter the masked envs' policy torques ``cmd`` (N, nq) in place through the filter
+        shield of each env's world: u = filter(q, dq, g(q) + cmd), held as u - g(q). Returns
+        (status (N,) int64, index into ``cbf.STATUS_CODES``; change (N,) |u - u_ref| [N m])."""
+        from ..cbf import STATUS_CODES
+
+        status, change = np.zeros(self.num_envs, dtype=np.int64), np.zeros(self.num_envs)
+        q, dq = self.sim.q, self.sim.dq
+        for b in np.flatnonzero(mask):
+            scene = self.sim.scenes[b]
+            g = np.concatenate([gravity(arm, q[b, s], scene.gravity) for arm, s in zip(scene.arms, self._slices)])
+            u, finfo = self._audits[b][1].filter(q[b], dq[b], g + cmd[b])
+            cmd[b] = u - g
+            status[b], change[b] = STATUS_CODES.index(finfo.status), finfo.change
+        return status, change
 
     # -- observation, state, info -----------------------------------------------
     def _observations(self):
@@ -546,7 +575,7 @@ class ArmsTask:
             out["joint_limit_clearance"] = np.minimum.reduceat(np.minimum(q - lo, hi - q), starts, axis=1)
         return out
 
-    ENV_KEYS = ("integrator_steps", "rejected_steps", "fallback", "unguarded", "t")
+    ENV_KEYS = ("integrator_steps", "rejected_steps", "fallback", "unguarded", "filter_status", "filter_change", "t")
 
     def arm_infos(self, info: dict, env: int = 0) -> list[dict]:
         """One info dict per arm of env ``env`` (the manual's info keys, Python scalars)."""

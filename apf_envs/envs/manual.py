@@ -141,13 +141,18 @@ COMMON = r"""
       states; ``shield_active``: whether it was > 0.
     - ``error`` [rad] ``||q_i - goal_i||``, ``success``, the three reward terms,
       ``action_clipped``, ``integrator_steps`` and ``rejected_steps`` of the step, and ``t`` [s].
+    - ``shield="cbf"`` (the CBF-QP filter, ``control="torque"`` only): ``filter_status``, an
+      index into ``apf_envs.cbf.STATUS_CODES`` (0 ok, 1 slack: the limits made the barrier
+      conditions infeasible, 2 infeasible, 3 fallback), and ``filter_change`` [N m],
+      ``|u - u_ref|``, how far the filter moved the policy's motor torque.
     - ``fallback``: whether the step ran under the braking fallback (the env's whole action
       replaced by joint damping, ``apf_envs.integrate.VecSimulator.step``) because no
       integrator step down to the smallest could keep every guarded pair apart. With torque
       limits, ``unguarded``: the brake could not either (the motors can no longer stop a
       joint or a link in time), or the env was already in contact, so the period ran with
-      every step accepted and the contact is in ``cost`` and the clearances (the simulator has no contact model: bodies then
-      pass through each other, joints through their limits).
+      every step accepted and the contact is in ``cost`` and the clearances (the simulator
+      has no contact model: bodies then pass through each other, joints through their
+      limits).
 
     Starting State
     --------------
