@@ -390,9 +390,9 @@ class VecSimulator:
                            fallback, unguarded)
 
     def _in_contact(self) -> np.ndarray:
-        """(N,) bool: with torque limits, whether the current state has a term at D - r <= 0 or
-        a joint at or past a limit (False everywhere without torque limits)."""
-        if not self._model.limited:
+        """(N,) bool: with torque limits and a shield, whether the current state has a term at
+        D - r <= 0 or a joint at or past a limit (False everywhere otherwise)."""
+        if not self._model.limited or self.shield is None:  # without a shield nothing is guarded
             return np.zeros(self.num_envs, dtype=bool)
         q = self._y[:, :self.scene.nq]
         out = (q <= self._model.q_lo).any(axis=1) | (q >= self._model.q_hi).any(axis=1)

@@ -20,7 +20,7 @@ Every shield class (``Shield`` is a base to subclass; any class with these membe
 has:
 
 - ``name`` (str): the name it is registered under (``EnvConfig(shield=name)``).
-- ``family`` (str, one of ``FAMILIES``): which compiled evaluation ``apf_envs.kernel``
+- ``family`` (str, one of ``FAMILIES``, or ``FILTER``): which compiled evaluation ``apf_envs.kernel``
   runs for it: ``"apf"``, eq. (7) over the eq. (10) body pairs of ``Scene.pairs()``
   (in that order), or ``"spheres"``, eq. (7) over sphere pairs (every sphere of link a
   against every sphere of link b, a-major, for each link pair of ``Scene.pairs()`` in
@@ -77,13 +77,14 @@ from .safe_distance import circle_safe_distance, safe_distance
 from .safety import certified_floor
 from .scene import Scene
 
-__all__ = ["APFShield", "BUILTIN_SHIELDS", "FAMILIES", "KERNEL_DATA", "REQUIRED_ATTRIBUTES", "REQUIRED_METHODS",
-           "SHIELDS", "Shield", "ShieldOutput", "SphereShield", "avoidance_potential", "make_shield",
-           "register_shield", "shield_names", "sphere_cover", "unregister_shield"]
+__all__ = ["APFShield", "BUILTIN_SHIELDS", "FAMILIES", "FILTER", "KERNEL_DATA", "REQUIRED_ATTRIBUTES",
+           "REQUIRED_METHODS", "SHIELDS", "Shield", "ShieldOutput", "SphereShield", "avoidance_potential",
+           "make_shield", "register_shield", "shield_names", "sphere_cover", "unregister_shield"]
 
 # The compiled evaluations apf_envs.kernel has, and the kernel_data() keys each one reads.
-FAMILIES = ("apf", "spheres", "filter")
-KERNEL_DATA = {"apf": ("rho",), "filter": ("rho",),
+FAMILIES = ("apf", "spheres")
+FILTER = "filter"  # the family of a shield that filters the policy's torque instead (module docstring)
+KERNEL_DATA = {"apf": ("rho",), FILTER: ("rho",),
                "spheres": ("rho", "sphere_link", "sphere_offset", "sphere_radius", "sphere_pairs",
                            "sphere_obstacle_pairs")}
 REQUIRED_ATTRIBUTES = {"name": str, "family": str, "certifies": bool}
@@ -384,14 +385,22 @@ def _missing(cls) -> list[str]:
     return missing
 
 
+def _check_family(what: str, cls: type) -> None:
+    """A compiled family (``FAMILIES``), or ``FILTER`` with a ``filter`` method."""
+    if cls.family == FILTER:
+        if not callable(getattr(cls, "filter", None)):
+            raise ValueError(f"{what} has family {FILTER!r} but lacks method filter(q, dq, u_ref)")
+    elif cls.family not in FAMILIES:
+        raise ValueError(f"{what} has family {cls.family!r}; the compiled kernel has {FAMILIES} (or {FILTER!r}: a "
+                         f"torque filter)")
+
+
 def _check_shield(name: str, cls: type) -> None:
     missing = _missing(cls)
     if missing:
         raise ValueError(f"shield {name!r} ({cls.__qualname__}) lacks {', '.join(missing)}; see the protocol "
                          f"in apf_envs.shield (subclass apf_envs.shield.APFShield or SphereShield)")
-    if cls.family not in FAMILIES:
-        raise ValueError(f"shield {name!r} ({cls.__qualname__}) has family {cls.family!r}; the compiled kernel "
-                         f"has {FAMILIES}")
+    _check_family(f"shield {name!r} ({cls.__qualname__})", cls)
     if cls.name != name:
         raise ValueError(f"shield {name!r} ({cls.__qualname__}) has name {cls.name!r}; a shield's name attribute "
                          f"must be the name it is registered under")
@@ -429,8 +438,7 @@ def _checked(shield):
     missing = [m for m in _missing(cls) if m != "__init__(scene)"]
     if missing:
         raise ValueError(f"a shield object ({cls.__qualname__}) lacks {', '.join(missing)}; see apf_envs.shield")
-    if shield.family not in FAMILIES:
-        raise ValueError(f"shield {shield.name!r} has family {shield.family!r}; the compiled kernel has {FAMILIES}")
+    _check_family(f"shield {shield.name!r}", cls)
     data = shield.kernel_data()
     absent = [k for k in KERNEL_DATA[shield.family] if k not in data]
     if absent:
@@ -464,5 +472,4 @@ for _name, _cls in BUILTIN_SHIELDS.items():
 
 from .cbf import CBFShield  # noqa: E402  (it subclasses Shield; a filter, not a compiled family)
 
-BUILTIN_SHIELDS["cbf"] = CBFShield
 _SHIELDS.register("cbf", CBFShield, builtin=True)

@@ -1,14 +1,15 @@
 """Stress of the torque- and joint-limited envs (issue 12; a benchmark, not a test).
 
-Run ``python benchmarks/limits_stress.py`` (the defaults: 10^6 env steps per case, a few
-minutes a case on 2 cores) or ``--steps 20000`` for a smoke run. Every case is the native
-vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``, ``limits=True``)
-on the paper preset's scene with one task (``random``, ``crossing``), one control mode
-(``torque`` at ``tau_max`` [N m], ``impedance`` at its full target range) and one shield
-(``apf``, ``spheres``, ``none``), driven in blocks of 200 steps cycling through three action
-kinds: uniform in the action box, bang-bang (each entry -1 or +1 at random every step) and a
-constant push (one random corner of the box per env, held for the block). Episodes end and
-reset as the env does (autoreset).
+Run ``python benchmarks/limits_stress.py`` (the defaults: 10^6 env steps per case; under full
+push the limited APF runs at a few hundred env steps per second on 2 cores, so budget hours)
+or ``--steps 20000`` for a smoke run. Every case is the native vector env
+(``gym.make_vec(..., vectorization_mode="vector_entry_point")``, ``limits=True``) on the paper
+preset's scene with one task (``random``, ``crossing``), one control mode (``torque`` at
+``tau_max`` [N m], ``impedance`` at its full target range) and one shield (``apf``,
+``spheres``, ``cbf``, the CBF-QP filter, torque mode only, and ``none``), driven in blocks of
+200 steps cycling through three action kinds: uniform in the action box, bang-bang (each
+entry -1 or +1 at random every step) and a constant push (one random corner of the box per
+env, held for the block). Episodes end and reset as the env does (autoreset).
 
 Per case it prints one markdown row: env steps; overlaps (env steps where any pair of bodies
 that can meet has an exact distance <= 0: ``exact_clearance <= 0`` of some arm, which
@@ -18,8 +19,8 @@ torque exceeds that joint's limit, from each joint's peak over the period's acce
 integrator evaluations, ``VecSimulator.applied_torque``: impossible by construction, counted
 to show it); env steps with a saturated joint (``torque_saturated``, the certificate's premise
 failed); fallbacks and unguarded fallbacks (``info["fallback"]``, ``info["unguarded"]``);
-exceptions; the peak applied torque; env steps per second and shield evaluations (integrator
-evaluations) per second. ``--json PATH`` also writes the rows.
+exceptions; the peak applied torque; env steps per second and accepted integrator steps per
+second; for ``cbf``, the filter's slack and fallback steps. ``--json PATH`` also writes the rows.
 """
 
 from __future__ import annotations
@@ -78,6 +79,9 @@ def run_case(task: str, control: str, shield: str, steps: int, num_envs: int, ta
         row["fallbacks"] += int(np.count_nonzero(info["fallback"]))
         row["unguarded"] += int(np.count_nonzero(info["unguarded"]))
         row["evaluations"] += int(np.sum(info["integrator_steps"]))
+        if "filter_status" in info:
+            row["filter_slack"] = row.get("filter_slack", 0) + int(np.count_nonzero(info["filter_status"] == 1))
+            row["filter_fallback"] = row.get("filter_fallback", 0) + int(np.count_nonzero(info["filter_status"] >= 2))
         applied = env.unwrapped._task.sim.applied_torque  # (N, nq) each joint's peak over the period
         row["limit_violations"] += int(np.count_nonzero(applied > lim * (1 + 1e-12)))
         row["peak_applied"] = max(row["peak_applied"], float(np.max(info["applied_torque"])))
@@ -93,23 +97,27 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--tau-max", type=float, default=200.0, help="torque mode's policy torque scale [N m]")
     p.add_argument("--tasks", default="random,crossing")
     p.add_argument("--controls", default="torque,impedance")
-    p.add_argument("--shields", default="apf,spheres,none")
+    p.add_argument("--shields", default="apf,spheres,cbf,none")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     rows = []
     print("| task | control | shield | env steps | overlaps | joint crossings | limit violations | saturated | "
-          "fallbacks | unguarded | exceptions | peak applied [N m] | env steps/s | integrator steps/s |")
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "fallbacks | unguarded | exceptions | peak applied [N m] | env steps/s | integrator steps/s | "
+          "filter slack / fallback |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for task in args.tasks.split(","):
         for control in args.controls.split(","):
             for shield in args.shields.split(","):
+                if shield == "cbf" and control != "torque":
+                    continue  # a torque filter: the impedance law runs at the integrator rate
                 r = run_case(task, control, shield, args.steps, args.num_envs, args.tau_max, args.seed)
                 rows.append(r)
                 print(f"| {task} | {control} | {shield} | {r['env_steps']:,} | {r['overlaps']:,} | "
                       f"{r['joint_crossings']:,} | {r['limit_violations']} | {r['saturated']:,} | {r['fallbacks']:,} | "
                       f"{r['unguarded']:,} | {r['exceptions']} | {r['peak_applied']:.1f} | "
-                      f"{r['env_steps'] / r['seconds']:,.0f} | {r['evaluations'] / r['seconds']:,.0f} |", flush=True)
+                      f"{r['env_steps'] / r['seconds']:,.0f} | {r['evaluations'] / r['seconds']:,.0f} | "
+                      f"{r.get('filter_slack', '-')} / {r.get('filter_fallback', '-')} |", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(dict(args=vars(args), rows=rows), f, indent=1)
