@@ -39,13 +39,15 @@ KINDS = ("uniform", "bang-bang", "push")
 BLOCK = 200
 
 
-def run_case(task: str, control: str, shield: str, steps: int, num_envs: int, tau_max: float, seed: int) -> dict:
-    kwargs = dict(task=task, control=control, shield=None if shield == "none" else shield, limits=True)
+def run_case(task: str, control: str, shield: str, steps: int, num_envs: int, tau_max: float, seed: int,
+             limits: bool = True) -> dict:
+    kwargs = dict(task=task, control=control, shield=None if shield == "none" else shield, limits=limits)
     if control == "torque":
         kwargs["tau_max"] = tau_max
     env = gym.make_vec("apf_envs/PlanarArms-v0", num_envs=num_envs, vectorization_mode="vector_entry_point",
                        **kwargs)
     lim = env.unwrapped.scene.torque_limit_vector()
+    limited = bool(np.isfinite(lim).any())
     rng = np.random.default_rng(seed)
     shape = (num_envs,) + env.single_action_space.shape
     row = dict(task=task, control=control, shield=shield, env_steps=0, overlaps=0, joint_crossings=0,
@@ -74,17 +76,19 @@ def run_case(task: str, control: str, shield: str, steps: int, num_envs: int, ta
         row["env_steps"] += num_envs
         if "exact_clearance" in info:
             row["overlaps"] += int(np.count_nonzero(info["exact_clearance"] <= 0))
-        row["joint_crossings"] += int(np.count_nonzero(info["joint_limit_clearance"] <= 0))
-        row["saturated"] += int(np.count_nonzero(info["torque_saturated"]))
         row["fallbacks"] += int(np.count_nonzero(info["fallback"]))
-        row["unguarded"] += int(np.count_nonzero(info["unguarded"]))
+        if limited:
+            row["joint_crossings"] += int(np.count_nonzero(info["joint_limit_clearance"] <= 0))
+            row["saturated"] += int(np.count_nonzero(info["torque_saturated"]))
+            row["unguarded"] += int(np.count_nonzero(info["unguarded"]))
         row["evaluations"] += int(np.sum(info["integrator_steps"]))
         if "filter_status" in info:
             row["filter_slack"] = row.get("filter_slack", 0) + int(np.count_nonzero(info["filter_status"] == 1))
             row["filter_fallback"] = row.get("filter_fallback", 0) + int(np.count_nonzero(info["filter_status"] >= 2))
-        applied = env.unwrapped._task.sim.applied_torque  # (N, nq) each joint's peak over the period
-        row["limit_violations"] += int(np.count_nonzero(applied > lim * (1 + 1e-12)))
-        row["peak_applied"] = max(row["peak_applied"], float(np.max(info["applied_torque"])))
+        if limited:
+            applied = env.unwrapped._task.sim.applied_torque  # (N, nq) each joint's peak over the period
+            row["limit_violations"] += int(np.count_nonzero(applied > lim * (1 + 1e-12)))
+            row["peak_applied"] = max(row["peak_applied"], float(np.max(info["applied_torque"])))
     row["seconds"] = time.perf_counter() - t0
     env.close()
     return row
@@ -99,6 +103,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--controls", default="torque,impedance")
     p.add_argument("--shields", default="apf,spheres,cbf,none")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-limits", action="store_true", help="the unlimited arm (the default env): fallbacks and "
+                   "exceptions only")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     rows = []
@@ -111,7 +117,8 @@ def main(argv=None) -> list[dict]:
             for shield in args.shields.split(","):
                 if shield == "cbf" and control != "torque":
                     continue  # a torque filter: the impedance law runs at the integrator rate
-                r = run_case(task, control, shield, args.steps, args.num_envs, args.tau_max, args.seed)
+                r = run_case(task, control, shield, args.steps, args.num_envs, args.tau_max, args.seed,
+                             limits=not args.no_limits)
                 rows.append(r)
                 print(f"| {task} | {control} | {shield} | {r['env_steps']:,} | {r['overlaps']:,} | "
                       f"{r['joint_crossings']:,} | {r['limit_violations']} | {r['saturated']:,} | {r['fallbacks']:,} | "

@@ -561,7 +561,7 @@ class ArmsTask:
         applied), ``torque_saturated`` whether that was > 0; with joint limits,
         ``joint_limit_clearance`` [rad] the smallest distance of a joint of the arm to its limit."""
         out, sim, starts = {}, self.sim, self._arm_starts
-        if np.isfinite(self.scene.torque_limit_vector()).any():
+        if sim._model.limited:
             if step is None:  # a reset: no period, nothing applied yet
                 zeros = np.zeros((self.num_envs, self.n_arms))
                 out["applied_torque"], out["torque_excess"] = zeros, zeros.copy()
@@ -569,8 +569,8 @@ class ArmsTask:
                 out["applied_torque"] = np.maximum.reduceat(sim.applied_torque, starts, axis=1)
                 out["torque_excess"] = np.maximum.reduceat(sim.torque_excess, starts, axis=1)
             out["torque_saturated"] = out["torque_excess"] > 0
-        lo, hi = self._joint_limits
-        if np.isfinite(lo).any() or np.isfinite(hi).any():
+        if sim._model.jointed:
+            lo, hi = self._joint_limits
             q = sim.q
             out["joint_limit_clearance"] = np.minimum.reduceat(np.minimum(q - lo, hi - q), starts, axis=1)
         return out
