@@ -13,7 +13,9 @@ env, held for the block). Episodes end and reset as the env does (autoreset).
 
 Per case it prints one markdown row: env steps; overlaps (env steps where any pair of bodies
 that can meet has an exact distance <= 0: ``exact_clearance <= 0`` of some arm, which
-includes the first links against their mounts); joint-limit crossings
+includes the first links against their mounts), of them mount contacts (``mount_clearance
+<= 0``: a first link on what it stands on, the pair no shield guards without joint limits)
+and other overlaps (the env's deepest overlap is not its mount contact); joint-limit crossings
 (``joint_limit_clearance <= 0``); limit violations (an integrator evaluation whose applied
 torque exceeds that joint's limit, from each joint's peak over the period's accepted
 integrator evaluations, ``VecSimulator.applied_torque``: impossible by construction, counted
@@ -50,7 +52,8 @@ def run_case(task: str, control: str, shield: str, steps: int, num_envs: int, ta
     limited = bool(np.isfinite(lim).any())
     rng = np.random.default_rng(seed)
     shape = (num_envs,) + env.single_action_space.shape
-    row = dict(task=task, control=control, shield=shield, env_steps=0, overlaps=0, joint_crossings=0,
+    row = dict(task=task, control=control, shield=shield, env_steps=0, overlaps=0, mount_contacts=0,
+               other_overlaps=0, joint_crossings=0,
                limit_violations=0, saturated=0, fallbacks=0, unguarded=0, exceptions=0, peak_applied=0.0,
                evaluations=0, seconds=0.0)
     env.reset(seed=seed)
@@ -75,7 +78,12 @@ def run_case(task: str, control: str, shield: str, steps: int, num_envs: int, ta
             continue
         row["env_steps"] += num_envs
         if "exact_clearance" in info:
-            row["overlaps"] += int(np.count_nonzero(info["exact_clearance"] <= 0))
+            exact, mount = info["exact_clearance"], info["mount_clearance"]
+            row["overlaps"] += int(np.count_nonzero(exact <= 0))
+            row["mount_contacts"] += int(np.count_nonzero(mount <= 0))
+            # the deepest overlap of the env is not a first link on its mount (the env-level info holds the
+            # smallest of each over the arms, so an overlap shallower than a mount contact is not seen here)
+            row["other_overlaps"] += int(np.count_nonzero((exact <= 0) & (mount > exact)))
         row["fallbacks"] += int(np.count_nonzero(info["fallback"]))
         if limited:
             row["joint_crossings"] += int(np.count_nonzero(info["joint_limit_clearance"] <= 0))
@@ -108,10 +116,11 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     rows = []
-    print("| task | control | shield | env steps | overlaps | joint crossings | limit violations | saturated | "
+    print("| task | control | shield | env steps | overlaps | mount contacts | other overlaps | joint crossings | "
+          "limit violations | saturated | "
           "fallbacks | unguarded | exceptions | peak applied [N m] | env steps/s | integrator steps/s | "
           "filter slack / fallback |")
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for task in args.tasks.split(","):
         for control in args.controls.split(","):
             for shield in args.shields.split(","):
@@ -121,6 +130,7 @@ def main(argv=None) -> list[dict]:
                              limits=not args.no_limits)
                 rows.append(r)
                 print(f"| {task} | {control} | {shield} | {r['env_steps']:,} | {r['overlaps']:,} | "
+                      f"{r['mount_contacts']:,} | {r['other_overlaps']:,} | "
                       f"{r['joint_crossings']:,} | {r['limit_violations']} | {r['saturated']:,} | {r['fallbacks']:,} | "
                       f"{r['unguarded']:,} | {r['exceptions']} | {r['peak_applied']:.1f} | "
                       f"{r['env_steps'] / r['seconds']:,.0f} | {r['evaluations'] / r['seconds']:,.0f} | "
