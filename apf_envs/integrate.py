@@ -355,18 +355,18 @@ class VecSimulator:
         stats, peak, status = self._stats, self._peak, self._status
         cfg = self._cfg if self._cfg.cull == self.culling else self._cfg._replace(cull=self.culling)
         state = self._state(Y, actions, self._growth(actions))
-        # torque limits: an env already in contact (a term at D - r <= 0, a joint at or past its
-        # limit: an earlier unguarded period) has no safe step to find; its policy runs unguarded
-        inside = self._in_contact() & mask
-        if inside.any():
-            self._step_kernel(np.ascontiguousarray(inside), self._model, self._world, cfg._replace(guard=False),
-                              state)
-            mask_guarded = np.ascontiguousarray(mask & ~inside)
-        else:
-            mask_guarded = mask
-        self._step_kernel(mask_guarded, self._model, self._world, cfg, state)
+        unguarded = np.zeros(self.num_envs, dtype=bool)
+        guarded = mask
+        if self._model.limited and self.shield is not None:
+            # an env already in contact (a term at D - r <= 0, a joint at or past its limit: an
+            # earlier unguarded period) has no safe step to find: its policy runs unguarded
+            unguarded = self._in_contact() & mask
+            if unguarded.any():
+                self._step_kernel(np.ascontiguousarray(unguarded), self._model, self._world,
+                                  cfg._replace(guard=False), state)
+                guarded = np.ascontiguousarray(mask & ~unguarded)
+        self._step_kernel(guarded, self._model, self._world, cfg, state)
         fallback = mask & (status != kernel.OK)
-        unguarded = inside.copy()
         if fallback.any():
             unguarded |= self._brake(Y, fallback, cfg)
         failed = np.flatnonzero(mask & (status != kernel.OK))
@@ -390,10 +390,8 @@ class VecSimulator:
                            fallback, unguarded)
 
     def _in_contact(self) -> np.ndarray:
-        """(N,) bool: with torque limits and a shield, whether the current state has a term at
-        D - r <= 0 or a joint at or past a limit (False everywhere otherwise)."""
-        if not self._model.limited or self.shield is None:  # without a shield nothing is guarded
-            return np.zeros(self.num_envs, dtype=bool)
+        """(N,) bool: whether the current state has a guarded term at D - r <= 0 or a joint at or
+        past a limit."""
         q = self._y[:, :self.scene.nq]
         out = (q <= self._model.q_lo).any(axis=1) | (q >= self._model.q_hi).any(axis=1)
         if self.n_terms:

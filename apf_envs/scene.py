@@ -12,6 +12,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -289,15 +290,15 @@ class Scene:
         return lim[:, 0].copy(), lim[:, 1].copy()
 
     # -- sizes and indexing -------------------------------------------------
-    @property
+    @cached_property  # a frozen scene: computed once (the envs read these every step)
     def dofs(self) -> tuple[int, ...]:
         return tuple(a.dof for a in self.arms)
 
-    @property
+    @cached_property  # a frozen scene: computed once (the envs read these every step)
     def nq(self) -> int:
         return sum(self.dofs)
 
-    @property
+    @cached_property  # a frozen scene: computed once (the envs read these every step)
     def arm_slices(self) -> tuple[slice, ...]:
         """Slices of the flat joint vector (all arms concatenated) belonging to each arm."""
         starts = np.cumsum((0,) + self.dofs)

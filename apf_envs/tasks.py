@@ -64,7 +64,7 @@ class Task:
         ``terminated`` (N, n_arms) the arms whose episode this step ends."""
         c = self.config
         success, collided = info["success"], info["cost"] > 0
-        effort = np.stack([np.sum(action[:, s] ** 2, axis=1) for s in self.scene.arm_slices], 1)
+        effort = np.add.reduceat(action * action, core._arm_starts, axis=1)
         return {
             "reward_error": -c.error_weight * info["error"],
             "reward_effort": -c.effort_weight * effort,
