@@ -393,7 +393,8 @@ class VecSimulator:
         """(N,) bool: whether the current state has a guarded term at D - r <= 0 or a joint at or
         past a limit."""
         q = self._y[:, :self.scene.nq]
-        out = (q <= self._model.q_lo).any(axis=1) | (q >= self._model.q_hi).any(axis=1)
+        lo, hi = self._model.limits[0], self._model.limits[1]
+        out = (q <= lo).any(axis=1) | (q >= hi).any(axis=1)
         if self.n_terms:
             out |= np.min(self.gap, axis=1) <= 0
         return out

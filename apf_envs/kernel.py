@@ -88,11 +88,10 @@ class Model(NamedTuple):
     rho: float  # avoidance range of eq. (7) [m]
     eps: float  # eq. (8)-(9)
     delta: float  # eq. (10)
-    q_lo: np.ndarray  # (nq,) lower joint limits [rad] (-inf: none); a shield guards them (``_joint_limits``)
-    q_hi: np.ndarray  # (nq,) upper joint limits [rad] (inf: none)
+    limits: np.ndarray  # (3, nq): lower and upper joint limits [rad] (-inf, inf: none; a shield guards them,
+    # ``_joint_limits``) and motor torque limits [N m] (inf: none; the plant receives at most these)
     rho_joint: float  # avoidance range of a joint limit [rad]
     jointed: bool  # any finite joint limit
-    tau_lim: np.ndarray  # (nq,) motor torque limits [N m] (inf: none): the plant receives at most these
     limited: bool  # any finite torque limit (then the kernel computes g(q) and saturates)
     g0: float  # gravity [m/s^2] along -y
 
@@ -177,9 +176,8 @@ class Work(NamedTuple):
     rr: np.ndarray
     tau: np.ndarray  # (nq,) tau_avoid
     dd: np.ndarray  # (nq,) ddq
-    grav: np.ndarray  # (nq,) g(q) (computed only for a model with torque limits)
-    app: np.ndarray  # (nq,) peak |applied torque| and peak excess over one step attempt
-    exc: np.ndarray
+    lim: np.ndarray  # (3, nq): g(q) (computed only for a model with torque limits), and the peak |applied
+    # torque| and peak |demanded - applied| over one step attempt
     k1: np.ndarray  # (2 nq + 1,) the integrator's stages and states
     k2: np.ndarray
     k3: np.ndarray
@@ -615,7 +613,7 @@ def _joint_limits(q, model, tau, W, gmin, active):
     rho = model.rho_joint
     for j in range(q.shape[0]):
         for side in range(2):
-            d = q[j] - model.q_lo[j] if side == 0 else model.q_hi[j] - q[j]
+            d = q[j] - model.limits[0, j] if side == 0 else model.limits[1, j] - q[j]
             if d <= 0.0:
                 gmin = min(gmin, d)
             elif d < rho:
@@ -661,9 +659,12 @@ def _avoidance(q, model, w, cull, work):
         W, gmin, active = _apf(model, w, work, cull)
     elif model.kind == SPHERES:
         W, gmin, active = _spheres(model, w, work, cull)
+    if model.kind == NO_SHIELD:  # no forces: tau_avoid = 0 without the J^T F pass
+        work.tau[:] = 0.0
+        return W, gmin, active
     for i in range(arm_start.shape[0] - 1):
         _wrench(arm_start[i], arm_start[i + 1], kin.ox, kin.oy, kin.cx, kin.cy, fx, fy, mz, work.tau)
-    if model.jointed and model.kind != NO_SHIELD:
+    if model.jointed:
         W, gmin, active = _joint_limits(q, model, work.tau, W, gmin, active)
     return W, gmin, active
 
@@ -693,7 +694,7 @@ def _state_terms(y, model, w, cull, hdamp, work):
         if model.limited:  # g(q) = J^T of the centre forces (0, m_j g0), for the saturation in _accel
             mz[lo:hi] = 0.0
             _centre_forces(dq, lo, hi, lengths, ux, uy, masses, (0.0, model.g0), fx, fy)
-            _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, work.grav)
+            _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, work.lim[0])
         _centre_forces(dq, lo, hi, lengths, ux, uy, masses, (-1.0, 0.0), fx, fy)
         mz[lo:hi] = 0.0
         _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, rhs)
@@ -732,7 +733,7 @@ def _accel(y, act, model, mode, work):
     demands, g + tau_avoid + tau_policy, clipped to +-tau_lim per joint; the clipped part
     (demanded - applied) is taken off tau_policy, so M ddq = applied - g - C dq exactly, and
     off the power (the energy balance stays exact). excess: the largest |demanded - applied|
-    over the joints (0: nothing saturated); work.app and work.exc keep each joint's peak
+    over the joints (0: nothing saturated); work.lim[1] and work.lim[2] keep each joint's peak
     |applied| and |demanded - applied| over the evaluations since they were last zeroed."""
     arm_start, A, B = model.arm_start, model.A, model.B
     nq = arm_start[-1]
@@ -749,14 +750,14 @@ def _accel(y, act, model, mode, work):
             pol = act[j]
             power += dqj * pol
         if model.limited:
-            demand = work.grav[j] + work.tau[j] + pol
-            lim = model.tau_lim[j]
+            demand = work.lim[0, j] + work.tau[j] + pol
+            lim = model.limits[2, j]
             applied = min(max(demand, -lim), lim)
             ex = demand - applied
             pol -= ex
             power -= dqj * ex
-            work.app[j] = max(work.app[j], abs(applied))
-            work.exc[j] = max(work.exc[j], abs(ex))
+            work.lim[1, j] = max(work.lim[1, j], abs(applied))
+            work.lim[2, j] = max(work.lim[2, j], abs(ex))
             excess = max(excess, abs(ex))
         ddq[j] = rhs[j] + pol
     for i in range(arm_start.shape[0] - 1):
@@ -841,8 +842,8 @@ def _carve(buf, nq, max_dof, n_gap):
               buf[v + 4 * nq:v + 5 * nq], buf[v + 5 * nq:v + 6 * nq], buf[v + 6 * nq:v + 7 * nq])
     return Work(buf[:_HEAD], kin, buf[v + 7 * nq:v + 8 * nq], buf[v + 8 * nq:v + 9 * nq], buf[v + 9 * nq:v + 10 * nq],
                 buf[v + 10 * nq:v + 11 * nq], Lf, buf[o:o + g], buf[o + g:o + 2 * g], buf[v + 11 * nq:v + 12 * nq],
-                buf[v + 12 * nq:v + 13 * nq], buf[v + 13 * nq:v + 14 * nq], buf[v + 14 * nq:v + 15 * nq],
-                buf[v + 15 * nq:v + 16 * nq], buf[o + 2 * g:o + 2 * g + ny], buf[o + 2 * g + ny:o + 2 * g + 2 * ny],
+                buf[v + 12 * nq:v + 13 * nq], buf[v + 13 * nq:v + 16 * nq].reshape((3, nq)),
+                buf[o + 2 * g:o + 2 * g + ny], buf[o + 2 * g + ny:o + 2 * g + 2 * ny],
                 buf[o + 2 * g + 2 * ny:o + 2 * g + 3 * ny], buf[o + 2 * g + 3 * ny:o + 2 * g + 4 * ny],
                 buf[o + 2 * g + 4 * ny:o + 2 * g + 5 * ny], buf[o + 2 * g + 5 * ny:o + 2 * g + 6 * ny],
                 buf[o + 2 * g + 6 * ny:o + 2 * g + 7 * ny])
@@ -953,7 +954,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
         ke, W, _, _ = _state_terms(cur, model, w, cull, h_k1, work)
         stats[3] += 1
     peak, applied, excess = peaks
-    app, exc = work.app, work.exc
+    app, exc = work.lim[1], work.lim[2]
     app[:] = 0.0
     exc[:] = 0.0
     power, pe, sat1 = _accel(cur, act, model, mode, work)
@@ -1262,11 +1263,11 @@ def pack(scene: Scene, shield, A, B) -> tuple[Model, int, int]:
                          f"{type(shield).__name__} (family {family!r})")
     # the avoidance range is the shield's own (its rho), the scene's without a shield
     q_lo, q_hi = scene.joint_limit_vectors()
-    tau_lim = scene.torque_limit_vector().astype(f8)
+    tau_lim = scene.torque_limit_vector()
     model = Model(arm_start, lengths, np.asarray(A, f8), np.asarray(B, f8), pairs, s_link, s_off, s_rad, lp, lp_start,
                   lp_reach, ss, so, kind, float(data.get("rho", scene.rho)), float(scene.eps), float(scene.delta),
-                  q_lo.astype(f8), q_hi.astype(f8), float(scene.rho_joint),
-                  bool(np.isfinite(q_lo).any() or np.isfinite(q_hi).any()), tau_lim, bool(np.isfinite(tau_lim).any()),
+                  np.ascontiguousarray(np.stack([q_lo, q_hi, tau_lim]), dtype=f8), float(scene.rho_joint),
+                  bool(np.isfinite(q_lo).any() or np.isfinite(q_hi).any()), bool(np.isfinite(tau_lim).any()),
                   float(scene.gravity))
     return model, n_gap, len(pairs)
 
