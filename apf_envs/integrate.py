@@ -345,8 +345,11 @@ class VecSimulator:
         ``FALLBACK_DAMPING`` without gains) in place of its action, gravity compensation, the
         shield and the limits as always. Under it dL/dt = -dq^T B dq <= 0 with L = 1/2 dq^T M
         dq + W, which is at most the L the action's own bound starts from, so the certificate
-        still holds; ``VecStepInfo.fallback`` marks those envs. If the brake fails too,
-        UnsafeStepError names the env and no env is advanced."""
+        still holds; ``VecStepInfo.fallback`` marks those envs. With torque limits, an env the
+        brake cannot keep safe either, or one already in contact, runs unguarded
+        (``VecStepInfo.unguarded``: every finite step accepted, the contact reported by the
+        audit). Without torque limits, if the brake fails too, UnsafeStepError names the env
+        and no env is advanced."""
         mask = self._mask(mask)
         if not self._ready[mask].all():
             raise RuntimeError("call reset() before step() (for every env that is stepped)")
