@@ -517,3 +517,15 @@ def test_crossing_task_needs_goals_and_collision_penalty_is_paid_once():
     arms = info["arms"].values()
     assert info["cost"] == 1.0 and info["reward_collision"] == -50.0 * sum(a["cost"] for a in arms)
     assert reward == pytest.approx(sum(a["reward_error"] + a["reward_effort"] + a["reward_collision"] for a in arms))
+
+
+def test_every_env_has_dt():
+    """``dt`` (simulated seconds per env step, as MuJoCo envs have it) is ctrl_dt on every env."""
+    import gymnasium as gym
+
+    import apf_envs
+
+    assert gym.make("apf_envs/PlanarArms-v0", ctrl_dt=0.05).unwrapped.dt == 0.05
+    assert apf_envs.planar_arms_v0.parallel_env(ctrl_dt=0.02).dt == 0.02
+    vec = gym.make_vec("apf_envs/PlanarArms-v0", num_envs=2, vectorization_mode="vector_entry_point", ctrl_dt=0.04)
+    assert vec.unwrapped.dt == 0.04

@@ -191,3 +191,4 @@ def test_the_limited_env_never_raises_nor_exceeds_a_limit(control):
         contact = info["cost"] > 0
         saturated += int(sat.sum())
     assert saturated > 0
+

@@ -32,6 +32,11 @@ class _ArmsEnvMixin:
         """Every keyword argument in effect (frozen)."""
         return self._config
 
+    @property
+    def dt(self) -> float:
+        """Simulated seconds per env step [s]: ``ctrl_dt`` (as MuJoCo envs' ``dt``)."""
+        return self._config.ctrl_dt
+
     def joint_angles(self):
         """One (n_i,) array of joint angles [rad] per arm, in arm order (copies)."""
         return self._task.joint_angles()

@@ -183,7 +183,7 @@ COMMON = r"""
     ``task``               ``"paper"``      @TASK_NAMES@ (Starting State)
     ``control``            ``"impedance"``  ``"impedance"`` (joint targets) or ``"torque"``
     ``shield``             ``"apf"``        @SHIELD_NAMES@
-    ``ctrl_dt``            ``0.01``         control period [s]; ``render_fps = 1 / ctrl_dt``
+    ``ctrl_dt``            ``0.01``         control period [s]; ``render_fps = 1 / ctrl_dt``, ``env.dt``
     ``sim_dt``             ``None``         integrator step [s] (None: 0.01 implicit, 0.005 rk4)
     ``integrator``         ``"implicit"``   ``"implicit"`` or ``"rk4"`` (``apf_envs.integrate``)
     ``max_cycles``         ``1500``         control periods before truncation (15 s at 0.01 s)

@@ -150,6 +150,11 @@ class PlanarArmsVectorEnv(VectorEnv):
         return self._config
 
     @property
+    def dt(self) -> float:
+        """Simulated seconds per env step of each env [s]: ``ctrl_dt``."""
+        return self._config.ctrl_dt
+
+    @property
     def autoreset_mode(self) -> AutoresetMode:
         return self.metadata["autoreset_mode"]
 
