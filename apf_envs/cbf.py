@@ -144,7 +144,7 @@ import numpy as np
 from ._optional import require
 from .dynamics import bias_forces, forward_dynamics, forward_kinematics, gravity, link_jacobians, mass_matrix
 from .safe_distance import circle_safe_distance, circle_safe_distance_and_grad, safe_distance, safe_distance_and_grad
-from .scene import Scene
+from .scene import Scene, _positive
 from .shield import APFShield, Shield, ShieldOutput
 
 __all__ = ["CURVATURE_STEP", "SOLVERS", "STATUSES", "CBFQP", "FilterInfo", "Rollout", "rollout"]
@@ -188,18 +188,6 @@ def _vector(name: str, value, n: int) -> np.ndarray:
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name} must be finite, got {a.tolist()}")
     return a
-
-
-def _positive(name: str, value) -> float:
-    if isinstance(value, (bool, np.bool_)):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-    return v
 
 
 class CBFQP:

@@ -41,6 +41,9 @@ def _floats(name: str, values, *, length: int | None = None, positive: bool = Fa
 
 
 def _positive(name: str, value) -> float:
+    """A finite number > 0 (not a bool), as a float; else ValueError naming ``name``."""
+    if isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     try:
         v = float(value)
     except (TypeError, ValueError):
