@@ -26,8 +26,8 @@ from a to b) mapped to joint space by the same chain rule as ``APFShield.evaluat
 not move). ``J, G`` are ``dynamics.link_jacobians``.
 
 The CBF condition (relative degree 2: an exponential / high-order CBF)
----------------------------------------------------------------------
-With ``hdot = dh/dq . dq`` and ``hddot = dh/dq . ddq + dq^T (d^2h/dq^2) dq``, every row imposes
+----------------------------------------------------------------------
+With ``hdot = dh/dq . dq`` and ``hddot = dh/dq . ddq + dq^T (d^2h/dq^2) dq``, every row imposes::
 
     hddot + (a1 + a2) hdot + a1 a2 (h - margin) >= -s_k,   s_k >= 0,
 
@@ -44,7 +44,7 @@ barriers are linear: their curvature is 0.
 
 The QP (one per state)
 ----------------------
-Variables ``x = (u, s)``, ``u`` (nq,) [N m], one slack per row:
+Variables ``x = (u, s)``, ``u`` (nq,) [N m], one slack per row::
 
     minimize    1/2 |u - u_ref|^2 + w_s sum_k s_k + 1/2 sum_k s_k^2
     subject to  n_k . u + s_k >= b_k     (the CBF rows, each divided by |dh/dq M^-1|)
@@ -107,9 +107,9 @@ infeasible), ``filter`` never raises: it returns the braking torque ``clip(g(q) 
 the light distal links) with ``status`` ``"infeasible"`` or ``"fallback"``.
 
 Limits of the method (what the tests see and what they cannot)
--------------------------------------------------------------
-- Eq. (10) is smooth but not gentle: ``s(x) = sqrt(eps^2 + x^2)`` in eq. (8) rounds |cos dphi|
-  and |sin dphi| over ~eps rad, so ``d^2 r / dphi^2`` reaches ~(L/2) / eps (25 m/rad^2 for a 1 m
+--------------------------------------------------------------
+- Eq. (10) is smooth but not gentle: ``s(x) = sqrt(eps^2 + x^2)`` in eq. (8) rounds ``|cos dphi|``
+  and ``|sin dphi|`` over ~eps rad, so ``d^2 r / dphi^2`` reaches ~(L/2) / eps (25 m/rad^2 for a 1 m
   link, 150 for the 6 m wall) wherever two bodies pass through parallel or perpendicular. A
   link turning at omega through such an angle gives ``dq^T (d^2h/dq^2) dq`` ~ (L/2) omega^2 / eps
   for a few milliseconds (hundreds of m/s^2, seen at h = 4 m), and hdot jumps by ~L omega: a
@@ -167,7 +167,7 @@ class FilterInfo(NamedTuple):
     n_rows: the number of CBF rows in the QP (after the row selection of the module docstring).
     min_h: the smallest barrier value over all barriers (pairs [m], joint limits [rad]).
     solve_time: wall time of the solver call [s] (0 when the clipped reference is the answer).
-    change: |u - u_ref| [N m].
+    change: ``|u - u_ref|`` [N m].
     """
 
     status: str

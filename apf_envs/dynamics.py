@@ -120,7 +120,7 @@ def mass_matrix_lower_bound(arm: Arm) -> float:
     M(q) = sum_j m_j J_j^T J_j + M_rot with M_rot = sum_j I_j G_j^T G_j constant (G_j has
     ones in columns 0..j) and positive definite (the G_j are linearly independent); the
     first sum is positive semidefinite, so lambda_min(M(q)) >= lambda_min(M_rot) for every q.
-    The torque-mode certificate (DESIGN.md 3) needs it: |dq| <= sqrt(2 KE / lambda_min).
+    The torque-mode certificate (DESIGN.md 3) needs it: ``|dq| <= sqrt(2 KE / lambda_min)``.
     """
     G = np.tril(np.ones((arm.dof, arm.dof)))  # row j: G_j
     M_rot = np.einsum("j,jm,jk->mk", np.asarray(arm.inertias), G, G)

@@ -31,6 +31,7 @@ for the period still holds), and ``VecStepInfo.fallback`` says so; only a period
 even the brake can make safe raises ``UnsafeStepError``: never an unsafe state. Near a stiff barrier that is
 what makes either scheme take smaller steps only where it must. Pairs farther apart than
 a proven bound on their ``r + rho`` are culled (exactly: they contribute nothing).
+
 - ``"reference"``: scipy ``solve_ivp`` (Radau, rtol = atol = 1e-10 by default) over
   each control period, with a terminal event at ``min(D - r) = 0``, on the same compiled
   right-hand side as the two schemes (``kernel._eval``), so a comparison with it measures
@@ -439,9 +440,9 @@ class VecSimulator:
         period with ``actions`` held from the current states (DESIGN.md 3) [J].
 
         impedance: dL/dt = -dq^T B dq <= 0 for a fixed target, so L stays below its value now,
-        computed with the new target. torque: dL/dt = dq^T tau <= |dq| |tau| and
-        |dq| <= sqrt(2 L / lambda_min), lambda_min from ``mass_matrix_lower_bound``, so
-        sqrt(L) grows by at most ctrl_dt |tau| / sqrt(2 lambda_min). The implicit scheme
+        computed with the new target. torque: ``dL/dt = dq^T tau <= |dq| |tau|`` and
+        ``|dq| <= sqrt(2 L / lambda_min)``, lambda_min from ``mass_matrix_lower_bound``, so
+        sqrt(L) grows by at most ``ctrl_dt |tau| / sqrt(2 lambda_min)``. The implicit scheme
         rejects any step that breaks this bound (with energy_tol of slack, included here), so
         it holds for the discrete trajectory; the rk4 scheme holds it to its balance check.
         """
@@ -453,7 +454,7 @@ class VecSimulator:
         return bound
 
     def _growth(self, actions) -> np.ndarray:
-        """(N,) the rate bound d sqrt(L)/dt <= |tau| / sqrt(2 lambda_min) (torque mode; 0 in
+        """(N,) the rate bound ``d sqrt(L)/dt <= |tau| / sqrt(2 lambda_min)`` (torque mode; 0 in
         impedance mode, where dL/dt <= 0 for a held target)."""
         if self.control == "impedance":
             return np.zeros(self.num_envs)

@@ -125,7 +125,7 @@ class Arm:
         return len(self.lengths)
 
     def max_gravity_torque(self, g0: float = 9.81) -> np.ndarray:
-        """(n,) the largest static gravity torque |g_j(q)| over every configuration [N m]: the
+        """(n,) the largest static gravity torque ``|g_j(q)|`` over every configuration [N m]: the
         arm stretched horizontally, g0 sum_{k >= j} m_k (distance from joint j to link k's centre)."""
         reach = np.cumsum((0.0,) + self.lengths)  # joint j sits at reach[j] along a straight arm
         centres = reach[:-1] + 0.5 * np.asarray(self.lengths)
@@ -342,7 +342,7 @@ class Scene:
         """(P, 2) global body indices of every guarded pair, a < b.
 
         Pair rules (eq. (5) plus obstacles): all link pairs between different arms;
-        non-adjacent links of one arm (|j - l| >= 2); every link with every obstacle
+        non-adjacent links of one arm (``|j - l| >= 2``); every link with every obstacle
         except an arm's first link with the obstacle it is mounted on.
         """
         out = []

@@ -49,3 +49,20 @@ def test_ruff_passes_with_the_line_length_enforced():
     assert ruff, "ruff is in the dev extra"
     out = subprocess.run([ruff, "check", "--quiet", str(ROOT)], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_the_site_builds_with_no_warnings(tmp_path):
+    """The documentation site (Sphinx + MyST, docs/conf.py) builds from scratch with warnings
+    as errors: every page, every resolved link, every docstring of the API reference (the
+    ``docs`` extra, part of ``dev``)."""
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-m", "sphinx", "-E", "-W", "--keep-going", "-q", "-b", "html",
+                          str(ROOT / "docs"), str(tmp_path / "site")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-4000:]
+    home = (tmp_path / "site" / "index.html").read_text(encoding="utf-8")
+    assert "Two commands on a fresh machine" in home  # the README is the home page
+    assert 'href="envs.html"' in home  # its docs/ links point at the site's pages
+    manual = (tmp_path / "site" / "api" / "envs.html").read_text(encoding="utf-8")
+    assert "Observation Space" in manual and "clearance[pair]" in manual  # the manual, built at import
