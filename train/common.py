@@ -144,6 +144,9 @@ class SafetyCounter:
     (``recent``: the outcomes of the last 100).
     """
 
+    TALLIES = ("steps", "collisions", "overlaps", "mount_contacts", "shield_active", "saturated", "fallbacks",
+               "unguarded", "episodes", "successes")
+
     def __init__(self):
         self.steps = self.collisions = self.overlaps = self.mount_contacts = self.shield_active = 0
         self.saturated = self.fallbacks = self.unguarded = 0
@@ -168,6 +171,18 @@ class SafetyCounter:
             self.saturated += bool(np.any(info.get("torque_saturated", False)))
             self.fallbacks += bool(np.any(info.get("fallback", False)))
             self.unguarded += bool(np.any(info.get("unguarded", False)))
+
+    def counts(self) -> dict:
+        """The raw tallies (what ``merge`` adds): the counters and ``min_exact_clearance``."""
+        return {key: int(getattr(self, key)) for key in self.TALLIES} | {
+            "min_exact_clearance": float(self.min_exact_clearance)}
+
+    def merge(self, counts: Mapping) -> None:
+        """Add another counter's ``counts()`` (a parallel sampler's, or a checkpoint's): tallies add,
+        the minimum clearance is the smaller."""
+        for key in self.TALLIES:
+            setattr(self, key, getattr(self, key) + int(counts[key]))
+        self.min_exact_clearance = min(self.min_exact_clearance, float(counts["min_exact_clearance"]))
 
     def summary(self) -> dict:
         return {"steps": self.steps, "collisions": int(self.collisions), "overlaps": int(self.overlaps),

@@ -34,7 +34,8 @@ COLUMNS = ("agent", "shield", "episodes", "success_rate", "mean_time_to_goal_s",
 @dataclass
 class Args(TaskArgs):
     model: str = "pd"
-    """'pd' (the paper's law with the shield) or a run directory / model.zip of train/"""
+    """'pd' (the paper's law with the shield), or a run directory / model.zip of train/ (SB3), or a run directory /
+    checkpoint of train/rllib.py"""
     episodes: int = 100
     """seeded episodes to run"""
     seed: int = 10_000
@@ -55,7 +56,7 @@ class Args(TaskArgs):
 def make_env_and_agent(args: Args):
     """(env, agent, env kwargs, label): the PD agent on the TaskArgs flags' env, or a saved
     policy on the env it was trained on."""
-    from agents import SB3Agent
+    from agents import load_agent
     from apf_envs.pd import PDAgent
 
     if args.model == "pd":
@@ -63,7 +64,7 @@ def make_env_and_agent(args: Args):
         label = {"apf": "PD + APF", "none": "PD, no shield"}.get(args.shield, f"PD + {args.shield}")
         label += ", limits" if args.limits else ""
     else:
-        agent = SB3Agent(args.model, deterministic=args.deterministic)
+        agent = load_agent(args.model, deterministic=args.deterministic)
         kwargs = dict(agent.env_kwargs)
         if args.shield_override is not None:
             kwargs["shield"] = shield_kwarg(args.shield_override)
