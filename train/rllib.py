@@ -47,10 +47,11 @@ from train.common import SafetyCounter, TaskArgs
 ALGO = "rllib_ppo"
 ENV_NAME = "apf_envs_planar_arms_v0"
 _FOLDS = {"max": max, "min": min, "all": all, "any": any, "sum": sum}
-PROGRESS_COLUMNS = ("iteration", "env_steps", "agent_steps", "wall_s", "env_steps_per_s", "episode_return_mean",
+PROGRESS_COLUMNS = ("iteration", "env_steps", "wall_s", "env_steps_per_s", "episode_return_mean",
                     "episode_len_mean", "episodes", "success_rate", "collisions", "overlaps", "min_exact_clearance",
                     "shield_active_fraction", "total_collisions", "total_overlaps", "total_min_exact_clearance",
-                    "rllib_env_steps_sampled", "policy_loss", "vf_loss", "entropy", "mean_kl")
+                    "rllib_env_steps_sampled", "rllib_agent_steps_sampled", "policy_loss", "vf_loss", "entropy",
+                    "mean_kl")
 
 
 @dataclass
@@ -176,16 +177,11 @@ def parse_address(address: str) -> tuple[str, int]:
 
 
 def init_ray(args: Args):
-    """Start a local Ray (no dashboard) or join the cluster at ``args.address``; reuse one already
-    initialized in this process (tests share a session)."""
+    """Start a local Ray (no dashboard) or join the cluster at ``args.address`` (its port checked first, within
+    ``connect_timeout_s``); reuse a Ray already initialized in this process (tests share one session)."""
     ray = require("ray", "rllib", "RLlib training")
     require("ray.rllib", "rllib", "RLlib training")
-    if ray.is_initialized():
-        return ray
-    if args.address is None:
-        ray.init(num_cpus=args.num_cpus, include_dashboard=False, configure_logging=False, log_to_driver=False)
-        return ray
-    if args.address != "auto":
+    if args.address not in (None, "auto"):
         host, port = parse_address(args.address)
         try:
             socket.create_connection((host, port), timeout=args.connect_timeout_s).close()
@@ -194,6 +190,11 @@ def init_ray(args: Args):
                 f"cannot reach a Ray cluster at {args.address} within {args.connect_timeout_s:g} s ({err}). Start its "
                 f"head there with `ray start --head --port={port}` (workers: `ray start --address={host}:{port}`), "
                 "or drop --address to train on a local Ray") from None
+    if ray.is_initialized():
+        return ray
+    if args.address is None:
+        ray.init(num_cpus=args.num_cpus, include_dashboard=False, configure_logging=False, log_to_driver=False)
+        return ray
     try:
         ray.init(address=args.address, include_dashboard=False, log_to_driver=False)
     except (ConnectionError, RuntimeError) as err:
@@ -340,7 +341,7 @@ def truncate_progress(path: Path, iteration: int) -> None:
     with open(path, newline="") as f:
         rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= iteration]
     with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=PROGRESS_COLUMNS)
+        writer = csv.DictWriter(f, fieldnames=PROGRESS_COLUMNS, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
 
@@ -354,16 +355,17 @@ def _get(d: dict, *keys, default=math.nan):
 
 
 def progress_row(result: dict, iteration: int, counts: dict, totals: SafetyCounter, wall_s: float, dt: float) -> dict:
-    """One ``progress.csv`` row of one iteration's RLlib result and safety counts."""
+    """One ``progress.csv`` row of one iteration's RLlib result and safety counts: ``env_steps`` and the
+    ``total_*`` columns are the run's totals so far, the others this iteration's (``rllib_*_sampled``:
+    what RLlib counted, a check on the counter's ``steps``)."""
     runners = result.get("env_runners", {})
     learners = result.get("learners", {})
     losses = {k: [v[k] for m, v in learners.items() if m != "__all_modules__" and isinstance(v, dict) and k in v]
               for k in ("policy_loss", "vf_loss", "entropy", "mean_kl_loss")}
     total = totals.summary()
-    return {"iteration": iteration, "env_steps": total["steps"], "agent_steps": _get(runners, "num_agent_steps_sampled",
-            default=math.nan) if not isinstance(runners.get("num_agent_steps_sampled"), dict) else
-            sum(runners["num_agent_steps_sampled"].values()),
-            "wall_s": round(wall_s, 2), "env_steps_per_s": round(counts["steps"] / dt, 1) if dt > 0 else math.nan,
+    agent_steps = runners.get("num_agent_steps_sampled", math.nan)  # {agent: steps} in a multi-agent result
+    return {"iteration": iteration, "env_steps": total["steps"], "wall_s": round(wall_s, 2),
+            "env_steps_per_s": round(counts["steps"] / dt, 1) if dt > 0 else math.nan,
             "episode_return_mean": _get(runners, "episode_return_mean"),
             "episode_len_mean": _get(runners, "episode_len_mean"), "episodes": counts["episodes"],
             "success_rate": counts["successes"] / counts["episodes"] if counts["episodes"] else math.nan,
@@ -373,6 +375,7 @@ def progress_row(result: dict, iteration: int, counts: dict, totals: SafetyCount
             "total_collisions": total["collisions"], "total_overlaps": total["overlaps"],
             "total_min_exact_clearance": total["min_exact_clearance"],
             "rllib_env_steps_sampled": _get(runners, "num_env_steps_sampled"),
+            "rllib_agent_steps_sampled": sum(agent_steps.values()) if isinstance(agent_steps, dict) else agent_steps,
             **{("mean_kl" if k == "mean_kl_loss" else k): (sum(v) / len(v) if v else math.nan)
                for k, v in losses.items()}}
 
