@@ -411,8 +411,8 @@ def main(args: Args) -> dict:
         args, run_dir, ckpt, state = load_resume(args)
     else:
         run_dir = args.resolved_run_dir()
-        if complete_checkpoints(run_dir / "checkpoints") or (run_dir / "safety.json").exists():
-            raise RLlibError(f"{run_dir} already holds a run (checkpoints or safety.json): continue it with "
+        if (run_dir / "args.json").exists() or complete_checkpoints(run_dir / "checkpoints"):
+            raise RLlibError(f"{run_dir} already holds a run (args.json or checkpoints): continue it with "
                              f"--resume {run_dir}, or pick another --run-dir")
     torch.set_num_threads(args.torch_threads)
     agents = list(make_env(args.env_kwargs()).possible_agents)

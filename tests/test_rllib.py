@@ -1,0 +1,232 @@
+"""``train/rllib.py`` end to end on a local Ray with tiny budgets: the safety counter on the env runners,
+checkpoints, a killed run resumed, the bad inputs, and ``agents.RLlibAgent`` through ``train.evaluate``.
+One Ray session (2 CPUs) serves every test of the module that needs one."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+pytest.importorskip("ray.rllib")
+
+from agents import RLlibAgent, load_agent  # noqa: E402
+from agents.rllib import COMPLETE_MARK, complete_checkpoints  # noqa: E402
+from apf_envs._optional import MissingExtraError  # noqa: E402
+from train import evaluate, rllib  # noqa: E402
+from train.common import SafetyCounter  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SB3_SAFETY_KEYS = {"steps", "collisions", "overlaps", "mount_contacts", "saturated", "fallbacks", "unguarded",
+                   "min_exact_clearance", "shield_active_fraction", "episodes", "successes", "total_timesteps",
+                   "wall_s"}
+# 2 iterations of 256 env steps (2 envs of 100 steps: some episodes end in each), one epoch of 2 minibatches
+TINY = dict(total_timesteps=512, train_batch_size=256, minibatch_size=256, num_epochs=1, num_envs_per_env_runner=2,
+            max_cycles=100, checkpoint_every=1)
+TINY_FLAGS = ["--total-timesteps", "512", "--train-batch-size", "256", "--minibatch-size", "256", "--num-epochs", "1",
+              "--num-envs-per-env-runner", "2", "--max-cycles", "100"]
+
+
+def _progress(run_dir: Path) -> list[dict]:
+    with open(run_dir / "progress.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _snapshot(path: Path) -> dict:
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    import ray
+
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=2, include_dashboard=False, configure_logging=False, log_to_driver=False)
+    yield ray
+    if started:
+        ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def tiny_run(ray_session, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("rllib") / "run"
+    summary = rllib.main(rllib.Args(run_dir=str(run_dir), **TINY))
+    return run_dir, summary
+
+
+def test_tiny_shielded_run_counts_every_env_step_and_no_collision(tiny_run):
+    run_dir, summary = tiny_run
+    assert {"args.json", "safety.json", "progress.csv", "checkpoints", "rl_module"} <= {p.name for p in
+                                                                                      run_dir.iterdir()}
+    saved = json.loads((run_dir / "safety.json").read_text())
+    assert saved == summary and set(saved) == SB3_SAFETY_KEYS  # the SB3 scripts' safety.json
+    assert summary["collisions"] == summary["overlaps"] == 0 and summary["min_exact_clearance"] > 0
+    assert summary["shield_active_fraction"] > 0 and summary["episodes"] >= 4  # the shield acted; episodes ended
+    rows = _progress(run_dir)
+    assert [int(r["iteration"]) for r in rows] == [1, 2]
+    # the counter saw exactly the env steps RLlib sampled, each one step of both arms
+    assert summary["steps"] == summary["total_timesteps"] == sum(int(float(r["rllib_env_steps_sampled"])) for r in rows)
+    assert 512 <= summary["steps"] < 512 + 2 * 2  # the budget, overshot by less than a vector step per iteration
+    assert sum(int(float(r["rllib_agent_steps_sampled"])) for r in rows) == 2 * summary["steps"]
+    assert int(rows[-1]["env_steps"]) == summary["steps"] and sum(int(r["episodes"]) for r in rows) == summary[
+        "episodes"]
+    record = json.loads((run_dir / "args.json").read_text())
+    assert record["framework"] == "rllib" and record["form"] == "shared" and record["env_kwargs"]["task"] == "crossing"
+    assert [p.name for p in complete_checkpoints(run_dir / "checkpoints")] == ["checkpoint_000001",
+                                                                               "checkpoint_000002"]
+
+
+def test_rllib_agent_evaluates_through_train_evaluate(tiny_run, tmp_path):
+    run_dir, _ = tiny_run
+    agent = load_agent(run_dir)
+    assert isinstance(agent, RLlibAgent) and agent.form == "shared" and list(agent.modules) == ["shared"]
+    row = evaluate.main(evaluate.Args(model=str(run_dir), episodes=1, out=str(tmp_path), video=False))
+    assert row["agent"] == "rllib_ppo (apf-trained, seed 0)" and row["collision_steps"] == 0
+    again = evaluate.main(evaluate.Args(model=str(run_dir / "checkpoints" / "checkpoint_000002"), episodes=1,
+                                        out=str(tmp_path / "ckpt"), video=False))
+    assert again["mean_return"] == row["mean_return"]  # deterministic; the export is the last checkpoint's modules
+    env = gym.make("apf_envs/PlanarArms-v0", **agent.env_kwargs)
+    obs, _ = env.reset(seed=3)
+    action = agent.action(obs, env.unwrapped)
+    assert action.shape == env.action_space.shape and np.all(np.abs(action) <= 1)
+    np.testing.assert_array_equal(action, agent.action(obs, env.unwrapped))
+
+
+def test_per_arm_policy_trains_one_module_per_arm(ray_session, tmp_path):
+    summary = rllib.main(rllib.Args(run_dir=str(tmp_path), policy="per-arm", **{**TINY, "total_timesteps": 256}))
+    assert summary["steps"] == 256
+    agent = RLlibAgent(tmp_path)
+    assert agent.form == "per-arm" and sorted(agent.modules) == ["arm_0", "arm_1"]
+    state = [m.state_dict() for m in agent.modules.values()]
+    assert any(not np.allclose(state[0][k].numpy(), state[1][k].numpy()) for k in state[0])  # two policies
+
+
+def test_a_killed_run_resumes_from_its_last_checkpoint(ray_session, tmp_path):
+    """Kill a run (SIGKILL) once its first checkpoint is complete, resume it: the iterations continue
+    after the checkpoint (at most checkpoint_every lost), the totals are the sums of the iterations'."""
+    run_dir = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    flags = [*TINY_FLAGS, "--total-timesteps", "1536", "--checkpoint-every", "2", "--num-cpus", "1"]
+    proc = subprocess.Popen([sys.executable, "-m", "train.rllib", "--run-dir", str(run_dir), *flags], cwd=tmp_path,
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.monotonic() + 240
+    try:
+        while not complete_checkpoints(run_dir / "checkpoints"):
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            assert time.monotonic() < deadline, "no checkpoint within 240 s"
+            time.sleep(0.2)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the run and its Ray workers
+        proc.wait()
+    killed_rows = len(_progress(run_dir))
+    assert 2 <= killed_rows < 6  # the kill came before the end
+    ckpt_iteration = json.loads((complete_checkpoints(run_dir / "checkpoints")[-1] / COMPLETE_MARK).read_text())[
+        "iteration"]
+    assert killed_rows - ckpt_iteration <= 2
+    summary = rllib.main(rllib.Args(resume=str(run_dir), total_timesteps=1))  # the saved arguments win
+    rows = _progress(run_dir)
+    assert [int(r["iteration"]) for r in rows] == list(range(1, 7))  # none twice, none missing
+    assert summary["steps"] == sum(int(float(r["rllib_env_steps_sampled"])) for r in rows) >= 1536
+    assert summary["episodes"] == sum(int(r["episodes"]) for r in rows)
+    assert summary["collisions"] == sum(int(r["collisions"]) for r in rows) == int(rows[-1]["total_collisions"])
+    assert math.isclose(summary["min_exact_clearance"], min(float(r["min_exact_clearance"]) for r in rows))
+
+
+def test_safety_counts_merge_as_one_counter():
+    infos = [{"cost": 0.0, "exact_clearance": 0.2, "success": False}, {"cost": 1.0, "exact_clearance": -0.01},
+             {"cost": 0.0, "exact_clearance": 0.05, "success": True}]
+    whole, a, b = SafetyCounter(), SafetyCounter(), SafetyCounter()
+    whole.update(infos, [False, False, True])
+    a.update(infos[:1], [False])
+    b.update(infos[1:], [False, True])
+    merged = SafetyCounter()
+    merged.merge(a.counts())
+    merged.merge(b.counts())
+    assert merged.summary() == whole.summary() and json.loads(json.dumps(merged.counts())) == merged.counts()
+
+
+def test_env_info_folds_the_arms_as_the_gymnasium_env():
+    arms = {"arm_0": {"cost": 0.0, "exact_clearance": 0.1, "success": True, "shield_active": False},
+            "arm_1": {"cost": 1.0, "exact_clearance": -0.2, "success": False, "shield_active": True}}
+    assert rllib.env_info(arms) == {"cost": 1.0, "exact_clearance": -0.2, "success": False, "shield_active": True}
+
+
+def test_bad_inputs_get_clear_errors(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        rllib.cli(["--no-such-option", "3"])
+    assert exc.value.code != 0 and "no-such-option" in capsys.readouterr().err
+    with pytest.raises(rllib.RLlibError, match=r"cannot reach a Ray cluster at 127\.0\.0\.1:9 .*ray start --head"):
+        rllib.init_ray(rllib.Args(address="127.0.0.1:9", connect_timeout_s=1.0))
+    with pytest.raises(ValueError, match="HOST:PORT"):
+        rllib.main(rllib.Args(address="localhost"))
+    with pytest.raises(ValueError, match="checkpoint-every"):
+        rllib.main(rllib.Args(checkpoint_every=0))
+    with pytest.raises(SystemExit) as exc:  # the command line prints the error, no traceback
+        rllib.cli(["--resume", str(tmp_path / "nothing")])
+    assert exc.value.code == 2 and "no such directory" in capsys.readouterr().err
+
+
+def test_a_failed_resume_leaves_the_run_dir_as_it_was(tiny_run, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run[0], run_dir)
+    (run_dir / "args.json").write_text("{not json")
+    before = _snapshot(run_dir)
+    with pytest.raises(rllib.RLlibError, match="args.json is missing or not"):
+        rllib.main(rllib.Args(resume=str(run_dir)))
+    assert _snapshot(run_dir) == before
+    shutil.copy(tiny_run[0] / "args.json", run_dir / "args.json")
+    last, first = complete_checkpoints(run_dir / "checkpoints")[::-1]
+    (last / COMPLETE_MARK).write_text("garbage")
+    before = _snapshot(run_dir)
+    with pytest.raises(rllib.RLlibError, match="checkpoint_000002.*corrupted"):
+        rllib.main(rllib.Args(resume=str(run_dir)))
+    assert _snapshot(run_dir) == before
+    shutil.rmtree(run_dir / "checkpoints")
+    with pytest.raises(rllib.RLlibError, match="no complete checkpoint"):
+        rllib.main(rllib.Args(resume=str(run_dir)))
+    with pytest.raises(rllib.RLlibError, match="already holds a run"):  # and a new run would not overwrite it
+        rllib.main(rllib.Args(run_dir=str(run_dir), **TINY))
+
+
+def test_a_corrupted_checkpoint_is_reported_not_restored(tiny_run, ray_session, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run[0], run_dir)
+    last = complete_checkpoints(run_dir / "checkpoints")[-1]
+    for p in (last / "learner_group").rglob("*.pkl"):
+        p.write_bytes(b"not a pickle")
+    before = _snapshot(run_dir)
+    with pytest.raises(rllib.RLlibError, match="checkpoint_000002 is corrupted or incomplete"):
+        rllib.main(rllib.Args(resume=str(run_dir)))
+    assert _snapshot(run_dir) == before
+
+
+def test_a_missing_rllib_extra_names_the_extra(monkeypatch):
+    for name in [m for m in sys.modules if m == "ray" or m.startswith("ray.")]:
+        monkeypatch.setitem(sys.modules, name, None)
+    with pytest.raises(MissingExtraError, match=r"apf-envs\[rllib\]"):
+        rllib.main(rllib.Args())
+    with pytest.raises(MissingExtraError, match=r"apf-envs\[rllib\]"):
+        RLlibAgent("anything")
+
+
+def test_args_round_trip_through_args_json(tiny_run):
+    record = json.loads((tiny_run[0] / "args.json").read_text())
+    resumed, *_ = rllib.load_resume(rllib.Args(resume=str(tiny_run[0])))
+    assert dataclasses.asdict(resumed) == {**record["args"], "resume": None, "run_dir": str(tiny_run[0]),
+                                           "hiddens": tuple(record["args"]["hiddens"])}
