@@ -230,3 +230,24 @@ def test_args_round_trip_through_args_json(tiny_run):
     resumed, *_ = rllib.load_resume(rllib.Args(resume=str(tiny_run[0])))
     assert dataclasses.asdict(resumed) == {**record["args"], "resume": None, "run_dir": str(tiny_run[0]),
                                            "hiddens": tuple(record["args"]["hiddens"])}
+
+
+def test_report_appends_an_rllib_run_to_the_table(tiny_run, tmp_path):
+    """``train.report --append``: the run's rows at the end of both tables, every other row kept in order."""
+    import shutil
+
+    from train import report
+
+    shutil.copy(ROOT / "results" / "table.md", tmp_path / "table.md")
+    shutil.copytree(tiny_run[0], tmp_path / "rllib_tiny", ignore=shutil.ignore_patterns("eval*", "checkpoints"))
+    before = (tmp_path / "table.md").read_text()
+    text = report.main(report.Args(results=str(tmp_path), episodes=1, video=False,
+                                   append=(str(tmp_path / "rllib_tiny"),)))
+    assert (tmp_path / "table.md").read_text() == text
+    head, tail = text.split(report.TRAIN_HEADING)
+    old_head, old_tail = before.split(report.TRAIN_HEADING)
+    assert head.startswith(old_head)
+    assert head[len(old_head):].startswith("| rllib_ppo (apf-trained, seed 0) | apf | 1 |")
+    assert tail.startswith(old_tail) and tail[len(old_tail):].startswith("| rllib_tiny | rllib_ppo | apf | ")
+    with pytest.raises(ValueError, match="already in"):
+        report.main(report.Args(results=str(tmp_path), episodes=1, video=False, append=(str(tmp_path / "rllib_tiny"),)))

@@ -1,6 +1,7 @@
 """The results table: every committed run and the PD baselines on the same held-out episodes.
 
     python -m train.report --results results
+    python -m train.report --results results --append results/rllib_apf   # add one run's rows
 
 First the PD law alone on the task at several base separations, with and without the APF
 shield (``pd_sweep/``; at the training task's separation, ``pd_apf/`` and ``pd_none/``), and at
@@ -41,9 +42,57 @@ class Args:
     """write each row's video.mp4 (episode 0)"""
     separations: tuple[float, ...] = (2.25, 2.5, 2.75, 3.0)
     """base separations [m] of the PD sweep; the training task's (2.5) gives the table's PD rows"""
+    append: tuple[str, ...] = ()
+    """run directories to evaluate and add at the end of the existing table.md's evaluation and training tables,
+    leaving its other rows as they are (nothing else is rerun)"""
+
+
+def run_rows(run: Path, common: dict) -> tuple[list[dict], dict]:
+    """(evaluation rows, training row) of one run directory: the run on its own env (and, trained
+    without a shield, once more with the APF shield under it), and what its safety.json counted."""
+    record, safety = json.loads((run / "args.json").read_text()), json.loads((run / "safety.json").read_text())
+    rows = [evaluate.main(evaluate.Args(model=str(run), out=str(run / "eval"), **common))]
+    if record["args"]["shield"] == "none":
+        row = evaluate.main(evaluate.Args(model=str(run), out=str(run / "eval_apf"), shield_override="apf", **common))
+        rows.append({**row, "agent": row["agent"] + ", deployed with APF"})
+    train_row = {"run": run.name, "algo": record["algo"], "shield": record["args"]["shield"],
+                 "limits": bool(record["args"].get("limits", False)),
+                 "env_steps": safety["total_timesteps"], "wall_min": safety["wall_s"] / 60,
+                 "collision_steps": safety["collisions"], "overlap_steps": safety["overlaps"],
+                 "min_exact_clearance_m": safety["min_exact_clearance"]}
+    return rows, train_row
+
+
+TRAIN_HEADING = "\nTraining (what the safety counter saw on every training step):\n"
+
+
+def append_runs(args: Args) -> str:
+    """Evaluate ``args.append``'s run directories and add their rows to the end of the evaluation and
+    the training tables of the existing ``<results>/table.md``; every other row stays as it is (the
+    PD rows and the other runs are not rerun)."""
+    table = Path(args.results) / "table.md"
+    if not table.is_file():
+        raise ValueError(f"--append needs an existing {table}; run the full report first")
+    text = table.read_text()
+    if TRAIN_HEADING not in text:
+        raise ValueError(f"{table} has no training table ({TRAIN_HEADING.strip()!r}); rerun the full report")
+    common = dict(episodes=args.episodes, seed=args.seed, video=args.video)
+    for run in map(Path, args.append):
+        if f"\n| {run.name} |" in text.split(TRAIN_HEADING)[1]:
+            raise ValueError(f"{run.name} is already in {table}; rerun the full report to redo its rows")
+        eval_rows, train_row = run_rows(run, common)
+        head, tail = text.split(TRAIN_HEADING)
+        new_eval = "".join(line + "\n" for line in evaluate.markdown(eval_rows).splitlines()[2:])
+        new_train = "".join(line + "\n" for line in evaluate.markdown([train_row], TRAIN_COLUMNS).splitlines()[2:])
+        text = head + new_eval + TRAIN_HEADING + tail + new_train
+    table.write_text(text)
+    print(text)
+    return text
 
 
 def main(args: Args) -> str:
+    if args.append:
+        return append_runs(args)
     results = Path(args.results)
     common = dict(episodes=args.episodes, seed=args.seed, video=args.video)
     task_separation = TaskArgs().base_separation
@@ -62,23 +111,13 @@ def main(args: Args) -> str:
                                                 out=str(results / f"pd_{shield}_limits" / "eval"), **common)))
     train_rows = []
     for record_path in sorted(results.glob("*/args.json")):
-        run = record_path.parent
-        record, safety = json.loads(record_path.read_text()), json.loads((run / "safety.json").read_text())
-        rows.append(evaluate.main(evaluate.Args(model=str(run), out=str(run / "eval"), **common)))
-        if record["args"]["shield"] == "none":
-            row = evaluate.main(evaluate.Args(model=str(run), out=str(run / "eval_apf"), shield_override="apf",
-                                              **common))
-            rows.append({**row, "agent": row["agent"] + ", deployed with APF"})
-        train_rows.append({"run": run.name, "algo": record["algo"], "shield": record["args"]["shield"],
-                           "limits": bool(record["args"].get("limits", False)),
-                           "env_steps": safety["total_timesteps"], "wall_min": safety["wall_s"] / 60,
-                           "collision_steps": safety["collisions"], "overlap_steps": safety["overlaps"],
-                           "min_exact_clearance_m": safety["min_exact_clearance"]})
+        eval_rows, train_row = run_rows(record_path.parent, common)
+        rows += eval_rows
+        train_rows.append(train_row)
     text = (f"Evaluation: {args.episodes} held-out episodes (seeds {args.seed}..{args.seed + args.episodes - 1}), "
             "deterministic policies.\n\nThe PD law alone across base separations:\n\n"
             + evaluate.markdown(sweep, SWEEP_COLUMNS) + f"\nOn the training task ({task_separation:g} m):\n\n"
-            + evaluate.markdown(rows) + "\nTraining (what the safety counter saw on every training step):\n\n"
-            + evaluate.markdown(train_rows, TRAIN_COLUMNS))
+            + evaluate.markdown(rows) + TRAIN_HEADING + "\n" + evaluate.markdown(train_rows, TRAIN_COLUMNS))
     (results / "table.md").write_text(text)
     print(text)
     return text
