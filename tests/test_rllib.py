@@ -104,9 +104,13 @@ def test_rllib_agent_evaluates_through_train_evaluate(tiny_run, tmp_path):
     np.testing.assert_array_equal(action, agent.action(obs, env.unwrapped))
 
 
-def test_per_arm_policy_trains_one_module_per_arm(ray_session, tmp_path):
-    summary = rllib.main(rllib.Args(run_dir=str(tmp_path), policy="per-arm", **{**TINY, "total_timesteps": 256}))
-    assert summary["steps"] == 256
+def test_per_arm_policy_on_a_remote_env_runner(ray_session, tmp_path):
+    """One module per arm, sampled by a remote env runner (an actor), whose counts reach the driver's
+    totals. (Two runners' counts add as RLlib's metrics add them; an actor costs seconds to start.)"""
+    summary = rllib.main(rllib.Args(run_dir=str(tmp_path), policy="per-arm", num_env_runners=1,
+                                    **{**TINY, "total_timesteps": 256}))
+    rows = _progress(tmp_path)
+    assert len(rows) == 1 and summary["steps"] == int(float(rows[0]["rllib_env_steps_sampled"])) >= 256
     agent = RLlibAgent(tmp_path)
     assert agent.form == "per-arm" and sorted(agent.modules) == ["arm_0", "arm_1"]
     state = [m.state_dict() for m in agent.modules.values()]
@@ -251,3 +255,22 @@ def test_report_appends_an_rllib_run_to_the_table(tiny_run, tmp_path):
     assert tail.startswith(old_tail) and tail[len(old_tail):].startswith("| rllib_tiny | rllib_ppo | apf | ")
     with pytest.raises(ValueError, match="already in"):
         report.main(report.Args(results=str(tmp_path), episodes=1, video=False, append=(str(tmp_path / "rllib_tiny"),)))
+
+
+def test_export_writes_a_checkpoints_results_without_ray(tiny_run, tmp_path, monkeypatch):
+    """``--resume RUN --export``: safety.json and rl_module/ of the last complete checkpoint (a stopped run)."""
+    import shutil
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run[0], run_dir)
+    (run_dir / "safety.json").unlink()
+    shutil.rmtree(run_dir / "rl_module")
+    shutil.rmtree(complete_checkpoints(run_dir / "checkpoints")[-1])  # stopped after its first checkpoint
+    with pytest.raises(ValueError, match="--export needs --resume"):
+        rllib.main(rllib.Args(export=True))
+    monkeypatch.setattr(rllib, "init_ray", None)  # no Ray
+    summary = rllib.main(rllib.Args(resume=str(run_dir), export=True))
+    rows = _progress(run_dir)
+    assert summary == json.loads((run_dir / "safety.json").read_text())
+    assert summary["steps"] == int(rows[0]["env_steps"]) < tiny_run[1]["steps"]  # the first iteration's
+    assert RLlibAgent(run_dir).form == "shared"

@@ -5,6 +5,7 @@ Ray cluster: ``apf_envs.planar_arms_v0.parallel_env`` through RLlib's ``Parallel
     python -m train.rllib --policy per-arm                                       # one module per arm
     python -m train.rllib --address HEAD:6379 --num-env-runners 8 --num-learners 2   # a cluster
     python -m train.rllib --resume runs/rllib_shared_apf_s0                      # continue a killed run
+    python -m train.rllib --resume runs/rllib_shared_apf_s0 --export             # its last checkpoint, to evaluate
 
 ``--policy shared`` (default) trains one RLModule that every arm plays with its own observation
 (parameter sharing, as train/ppo_shared.py); ``--policy per-arm`` one module per agent. The task is
@@ -75,6 +76,9 @@ class Args(TaskArgs):
     default: start a local Ray on this machine"""
     num_cpus: int | None = None
     """local Ray only: CPUs Ray may use (default: all of this machine's)"""
+    export: bool = False
+    """with --resume: write safety.json and rl_module/ from the last complete checkpoint and stop, without Ray
+    (to evaluate a run that is still going or was stopped before its budget)"""
     connect_timeout_s: float = 10.0
     """--address only: how long to wait for the head's port to answer [s]"""
     num_env_runners: int = 0
@@ -290,8 +294,9 @@ def load_resume(args: Args) -> tuple[Args, Path, Path, dict]:
         record = json.loads(record_path.read_text())
         saved = {f.name: record["args"][f.name] for f in dataclasses.fields(Args) if f.name in record["args"]}
         saved["hiddens"] = tuple(saved["hiddens"])
-        resumed = dataclasses.replace(Args(**saved), resume=None, run_dir=str(run_dir), address=args.address,
-                                      num_cpus=args.num_cpus, connect_timeout_s=args.connect_timeout_s)
+        resumed = dataclasses.replace(Args(**saved), resume=None, export=False, run_dir=str(run_dir),
+                                      address=args.address, num_cpus=args.num_cpus,
+                                      connect_timeout_s=args.connect_timeout_s)
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise RLlibError(f"--resume {run_dir}: {record_path} is missing or not a train/rllib.py args.json "
                          f"({type(err).__name__}: {err})") from None
@@ -399,10 +404,38 @@ def write_summary(run_dir: Path, totals: SafetyCounter, wall_s: float) -> dict:
     return summary
 
 
+def export_modules(run_dir: Path, ckpt: Path) -> Path:
+    """Copy the modules the learner saved into ``ckpt`` to ``run_dir/rl_module`` (what ``agents.RLlibAgent``
+    loads)."""
+    module_dir = run_dir / MODULE_DIR
+    tmp = run_dir / f".tmp_{MODULE_DIR}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(ckpt / "learner_group" / "learner" / "rl_module", tmp)
+    shutil.rmtree(module_dir, ignore_errors=True)
+    tmp.rename(module_dir)
+    return module_dir
+
+
+def export(args: Args) -> dict:
+    """``--resume RUN_DIR --export``: ``safety.json`` (the totals at the last complete checkpoint, its wall
+    time) and ``rl_module/`` (its modules), no training and no Ray; returns the summary."""
+    _, run_dir, ckpt, state = load_resume(args)
+    totals = SafetyCounter()
+    totals.merge(state["counts"])
+    export_modules(run_dir, ckpt)
+    summary = write_summary(run_dir, totals, float(state.get("wall_s", 0.0)))
+    print(f"[{ALGO}] exported {ckpt.name} of {run_dir} (iteration {state['iteration']}): {json.dumps(summary)}")
+    return summary
+
+
 def main(args: Args) -> dict:
     """Train (or resume), checkpointing; write ``args.json``, ``progress.csv``, ``safety.json``,
     ``rl_module/`` (the final modules) in the run dir; returns the safety summary."""
     check_args(args)
+    if args.export:
+        if args.resume is None:
+            raise ValueError("--export needs --resume RUN_DIR (the run to export)")
+        return export(args)
     require("ray.rllib", "rllib", "RLlib training")
     import torch
 
@@ -457,10 +490,7 @@ def main(args: Args) -> dict:
                 if iteration % args.checkpoint_every == 0 or totals.steps >= args.total_timesteps:
                     save_checkpoint(algo, run_dir, iteration, totals, wall)
         wall = time.perf_counter() - start
-        # the final modules, as the learner saved them into the last checkpoint (what agents.RLlibAgent loads)
-        module_dir = run_dir / MODULE_DIR
-        shutil.rmtree(module_dir, ignore_errors=True)
-        shutil.copytree(last_complete(run_dir / "checkpoints") / "learner_group" / "learner" / "rl_module", module_dir)
+        export_modules(run_dir, last_complete(run_dir / "checkpoints"))  # the final modules
         summary = write_summary(run_dir, totals, wall)
     finally:
         algo.stop()
