@@ -102,7 +102,8 @@ class RLlibAgent:
         if missing:
             raise ValueError(f"{modules_dir} lacks the modules {missing} (has "
                              f"{sorted(p.name for p in modules_dir.glob('*') if p.is_dir())})")
-        self.modules = {m: RLModule.from_checkpoint(modules_dir / m) for m in ids}
+        # absolute: RLlib reads a relative path as a URI without a scheme
+        self.modules = {m: RLModule.from_checkpoint(str((modules_dir / m).resolve())) for m in ids}
         for module in self.modules.values():
             module.eval()
         self._torch = torch

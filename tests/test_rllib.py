@@ -88,9 +88,10 @@ def test_tiny_shielded_run_counts_every_env_step_and_no_collision(tiny_run):
                                                                                "checkpoint_000002"]
 
 
-def test_rllib_agent_evaluates_through_train_evaluate(tiny_run, tmp_path):
+def test_rllib_agent_evaluates_through_train_evaluate(tiny_run, tmp_path, monkeypatch):
     run_dir, _ = tiny_run
-    agent = load_agent(run_dir)
+    monkeypatch.chdir(run_dir.parent)
+    agent = load_agent(run_dir.name)  # a relative path, as on the command line
     assert isinstance(agent, RLlibAgent) and agent.form == "shared" and list(agent.modules) == ["shared"]
     row = evaluate.main(evaluate.Args(model=str(run_dir), episodes=1, out=str(tmp_path), video=False))
     assert row["agent"] == "rllib_ppo (apf-trained, seed 0)" and row["collision_steps"] == 0
