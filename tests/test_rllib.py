@@ -275,3 +275,15 @@ def test_export_writes_a_checkpoints_results_without_ray(tiny_run, tmp_path, mon
     assert summary == json.loads((run_dir / "safety.json").read_text())
     assert summary["steps"] == int(rows[0]["env_steps"]) < tiny_run[1]["steps"]  # the first iteration's
     assert RLlibAgent(run_dir).form == "shared"
+
+
+def test_a_cluster_token_at_hand_turns_token_auth_on(tmp_path):
+    environ = {}
+    assert not rllib.use_cluster_token(environ, home=tmp_path) and environ == {}
+    (tmp_path / ".ray").mkdir()
+    (tmp_path / ".ray" / "auth_token").write_text("t" * 32)
+    assert rllib.use_cluster_token(environ, home=tmp_path) and environ == {"RAY_AUTH_MODE": "token"}
+    environ = {"RAY_AUTH_MODE": "disabled"}  # set by the user: left alone
+    assert not rllib.use_cluster_token(environ, home=tmp_path) and environ == {"RAY_AUTH_MODE": "disabled"}
+    environ = {"RAY_AUTH_TOKEN": "t" * 32}
+    assert rllib.use_cluster_token(environ, home=tmp_path / "nowhere") and environ["RAY_AUTH_MODE"] == "token"

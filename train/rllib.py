@@ -30,6 +30,7 @@ import csv
 import dataclasses
 import json
 import math
+import os
 import shutil
 import socket
 import sys
@@ -180,6 +181,21 @@ def parse_address(address: str) -> tuple[str, int]:
     return host, int(port)
 
 
+def use_cluster_token(environ=os.environ, home: Path | None = None) -> bool:
+    """Set ``RAY_AUTH_MODE=token`` in ``environ`` where it is unset and a Ray auth token is at hand
+    (``RAY_AUTH_TOKEN``, ``RAY_AUTH_TOKEN_PATH`` or ``~/.ray/auth_token``); returns whether it did.
+
+    Ray 2.60 clusters started by ``ray start --head`` require token authentication by default,
+    but a driver joining one with ``ray.init(address=...)`` sends the token only in token mode."""
+    if "RAY_AUTH_MODE" in environ:
+        return False
+    home = Path.home() if home is None else home
+    if "RAY_AUTH_TOKEN" in environ or "RAY_AUTH_TOKEN_PATH" in environ or (home / ".ray" / "auth_token").is_file():
+        environ["RAY_AUTH_MODE"] = "token"
+        return True
+    return False
+
+
 def init_ray(args: Args):
     """Start a local Ray (no dashboard) or join the cluster at ``args.address`` (its port checked first, within
     ``connect_timeout_s``); reuse a Ray already initialized in this process (tests share one session)."""
@@ -199,10 +215,16 @@ def init_ray(args: Args):
     if args.address is None:
         ray.init(num_cpus=args.num_cpus, include_dashboard=False, configure_logging=False, log_to_driver=False)
         return ray
+    if use_cluster_token():
+        from ray._raylet import Config  # as Ray's own _enable_token_auth: make this process see token mode
+
+        Config.initialize("")
     try:
         ray.init(address=args.address, include_dashboard=False, log_to_driver=False)
     except (ConnectionError, RuntimeError) as err:
-        raise RLlibError(f"cannot join the Ray cluster at {args.address}: {err}") from None
+        raise RLlibError(f"cannot join the Ray cluster at {args.address}: {err}. A cluster with token authentication "
+                         "(Ray's default) needs the head's token here: its ~/.ray/auth_token copied to this machine, "
+                         "or RAY_AUTH_TOKEN set to it") from None
     return ray
 
 
