@@ -211,6 +211,8 @@ class VecSimulator:
         # FALLBACK_DAMPING per joint for a scene without gains), the same shield and limits
         brake_B = scene.gain_vectors()[1] if scene.damping is not None else np.full(nq, FALLBACK_DAMPING)
         self._brake_model = kernel.pack(scene, self.shield, np.zeros(nq), brake_B)[0]
+        # the braking governor's brake: no shield, no joint-limit barrier, no gains (kernel.BRAKE)
+        self._governor_model = self._brake_model._replace(kind=kernel.NO_SHIELD, jointed=False, B=np.zeros(nq))
 
     def _state(self, Y, actions=None, growth=None) -> kernel.State:
         """The kernel's ``State`` over the simulator's arrays (Y: the states to advance)."""
@@ -392,6 +394,41 @@ class VecSimulator:
         rejected = np.where(mask, stats[:, 1], 0).astype(np.int64)
         return VecStepInfo(steps, rejected, np.where(mask, stats[:, 2], np.inf), np.where(mask[:, None], peak, 0.0),
                            fallback, unguarded)
+
+    def brake(self, envs, brake_action) -> None:
+        """Run one control period of the braking governor's brake (``apf_envs.braking``,
+        ``kernel.BRAKE``: tau = g - k M dq, no shield, RK4 at sim_dt, every finite step accepted:
+        its safety is the governor's theorem, not the guard's) for ``envs`` (bool (N,)) from their
+        current states; ``brake_action`` (2,): kappa, k_max. Counts as the same period (t does not
+        advance again); ``applied_torque`` and ``torque_excess`` are the brake's."""
+        envs = np.ascontiguousarray(self._mask(envs))
+        if not envs.any():
+            return
+        act = np.zeros((self.num_envs, self.scene.nq))
+        act[:, :2] = brake_action
+        Y = self._y.copy()
+        self._buf[envs, kernel.H_VALID] = 0.0
+        cfg = self._cfg._replace(mode=kernel.BRAKE, scheme=kernel.RK4, guard=False, cull=self.culling)
+        self._step_kernel(envs, self._governor_model, self._world, cfg, self._state(Y, act, np.zeros(self.num_envs)))
+        if (self._status[envs] != kernel.OK).any():
+            b = int(np.flatnonzero(envs & (self._status != kernel.OK))[0])
+            raise UnsafeStepError(f"{self._where(b)}the braking governor's brake produced a non-finite state")
+        self._y[envs] = Y[envs]
+        self.evaluations[envs] += self._stats[envs, 3].astype(np.int64)
+        self._buf[envs, kernel.H_VALID] = 0.0
+        self._report(envs)  # the shield's gaps and the cache of the braked states, with the real model
+
+    def restore(self, Y, envs) -> None:
+        """Put ``envs`` (bool (N,)) back to the states ``Y`` (a copy of ``state_array`` taken before
+        a step), keeping their period count: the governor re-runs that period."""
+        envs = self._mask(envs)
+        self._y[envs] = Y[envs]
+        self._buf[envs, kernel.H_VALID] = 0.0
+
+    @property
+    def state_array(self) -> np.ndarray:
+        """(N, 2 nq + 1) a copy of every env's (q, dq, supplied energy)."""
+        return self._y.copy()
 
     def _in_contact(self) -> np.ndarray:
         """(N,) bool: whether the current state has a guarded term at D - r <= 0 or a joint at or

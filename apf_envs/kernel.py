@@ -59,7 +59,7 @@ from .scene import Scene
 
 # Shield kinds and control modes as the kernel sees them.
 NO_SHIELD, APF, SPHERES = 0, 1, 2
-IMPEDANCE, TORQUE = 0, 1
+IMPEDANCE, TORQUE, BRAKE = 0, 1, 2  # BRAKE: the braking governor's law (``_accel``; apf_envs.braking)
 RK4, IMPLICIT = 0, 1
 # Status codes of one environment's control period.
 OK, UNSAFE = 0, 1
@@ -114,7 +114,7 @@ class World(NamedTuple):
 class Config(NamedTuple):
     """The integrator's scalars (``VecSimulator`` builds it)."""
 
-    mode: int  # IMPEDANCE or TORQUE
+    mode: int  # IMPEDANCE, TORQUE or BRAKE
     scheme: int  # RK4 or IMPLICIT
     substeps: int  # sim_dt steps per control period
     sim_dt: float  # [s]
@@ -734,11 +734,34 @@ def _accel(y, act, model, mode, work):
     (demanded - applied) is taken off tau_policy, so M ddq = applied - g - C dq exactly, and
     off the power (the energy balance stays exact). excess: the largest |demanded - applied|
     over the joints (0: nothing saturated); work.lim[1] and work.lim[2] keep each joint's peak
-    |applied| and |demanded - applied| over the evaluations since they were last zeroed."""
+    |applied| and |demanded - applied| over the evaluations since they were last zeroed.
+
+    BRAKE (``apf_envs.braking``, the governor's brake): tau_policy = -k M(q) dq with
+    k = min(kappa / sqrt(2 KE), k_max), act[0] = kappa, act[1] = k_max, KE = 1/2 dq^T M dq; M dq
+    from the factor in work.Lf (the brake's model has B = 0, so the factor is M's)."""
     arm_start, A, B = model.arm_start, model.A, model.B
     nq = arm_start[-1]
     rhs, Lf, ddq = work.rhs, work.Lf, work.dd
     power, pe, excess = 0.0, 0.0, 0.0
+    kb = 0.0
+    if mode == BRAKE:  # work.fx (free once _state_terms is done) <- M dq = L (L^T dq), arm by arm
+        mdq = work.fx
+        ke = 0.0
+        for i in range(arm_start.shape[0] - 1):
+            lo, hi = arm_start[i], arm_start[i + 1]
+            for m in range(hi - lo):
+                t = 0.0
+                for r in range(m, hi - lo):
+                    t += Lf[lo + r, m] * y[nq + lo + r]
+                ddq[lo + m] = t
+            for m in range(hi - lo - 1, -1, -1):
+                t = 0.0
+                for k in range(m + 1):
+                    t += Lf[lo + m, k] * ddq[lo + k]
+                mdq[lo + m] = t
+        for j in range(nq):
+            ke += 0.5 * y[nq + j] * mdq[j]
+        kb = act[1] if ke <= 0.0 else min(act[0] / math.sqrt(2.0 * ke), act[1])
     for j in range(nq):
         qj, dqj = y[j], y[nq + j]
         if mode == IMPEDANCE:
@@ -746,6 +769,9 @@ def _accel(y, act, model, mode, work):
             pol = -A[j] * e - B[j] * dqj
             power += dqj * (pol + A[j] * e)
             pe += 0.5 * A[j] * e * e
+        elif mode == BRAKE:
+            pol = -kb * work.fx[j]
+            power += dqj * pol
         else:
             pol = act[j]
             power += dqj * pol
@@ -1484,8 +1510,8 @@ def rect_distance(pose_a, pose_b, corners_a, corners_b):
 
 
 # Columns of the per-arm audit (``arm_report``'s OUT[..., column]).
-ERROR, SPEED, CLEARANCE, EXACT, FLOOR, HOLDS, SHIELD_TORQUE, MOUNT = range(8)
-REPORT_COLUMNS = ("error", "speed", "clearance", "exact", "floor", "holds", "shield_torque", "mount")
+ERROR, SPEED, CLEARANCE, EXACT, FLOOR, HOLDS, SHIELD_TORQUE, MOUNT, GUARDED = range(9)
+REPORT_COLUMNS = ("error", "speed", "clearance", "exact", "floor", "holds", "shield_torque", "mount", "guarded")
 
 
 @njit(cache=True)
@@ -1496,7 +1522,8 @@ def _arm_report(b, model, world, audit, data):
     exact rectangle-circle distance, ``_point_rectangle`` less the radius), floor (the certified floor,
     min over its terms, DESIGN.md 3), holds (1/0: every term at or above its floor),
     shield_torque ||tau_avoid||, mount (exact distance of its first link, joint housing
-    excluded, to its mount: the one audited pair no shield guards); IDX (n_arms,) the arm's
+    excluded, to its mount: the one audited pair no shield guards), guarded (exact over the
+    audited pairs less the mount: what the braking governor's separation bound reads); IDX (n_arms,) the arm's
     closest term (-1: none). Empty minima are inf. audit: an ``Audit``; data: an
     ``AuditData`` (OUT, IDX: env b's rows written)."""
     arm_start, lengths = model.arm_start, model.lengths
@@ -1518,7 +1545,7 @@ def _arm_report(b, model, world, audit, data):
             t2 += TAU[b, j] * TAU[b, j]
         out[i, ERROR], out[i, SPEED], out[i, SHIELD_TORQUE] = math.sqrt(e2), math.sqrt(v2), math.sqrt(t2)
         out[i, CLEARANCE], out[i, EXACT], out[i, FLOOR], out[i, HOLDS] = math.inf, math.inf, math.inf, 1.0
-        out[i, MOUNT] = math.inf
+        out[i, MOUNT], out[i, GUARDED] = math.inf, math.inf
         idx[i] = -1
     gap, rr = data.GAP[b], data.RR[b]
     root = math.sqrt(data.VBAR[b])
@@ -1546,10 +1573,11 @@ def _arm_report(b, model, world, audit, data):
         # distance; each centre is inside its rectangle; a circle's half diagonal is its radius:
         # every point of the disc is within R of its centre), so an arm's minimum is at most its
         # smallest D (ub), and a pair whose lower bound exceeds ub for each of its arms, or is
-        # at least the minimum found so far, cannot be the minimum and is skipped. Mount pairs
-        # (p >= n_guarded) are always measured: their distance is reported on its own.
+        # at least the minimum found so far, cannot be the minimum and is skipped (both over the
+        # guarded pairs). Mount pairs (p >= n_guarded) are always measured: their distance is
+        # reported on its own, and exact is the smaller of the two.
         ub = np.full(n_arms, math.inf)
-        for p in range(pairs.shape[0]):
+        for p in range(n_guarded):
             a, o = pairs[p, 0], pairs[p, 1]
             bx, by = (cx[o], cy[o]) if o < nq else (obs[o - nq, 0], obs[o - nq, 1])
             ax, ay = cx[a] + 0.5 * trim[p] * cs[a], cy[a] + 0.5 * trim[p] * sn[a]
@@ -1573,7 +1601,7 @@ def _arm_report(b, model, world, audit, data):
             useful = p >= n_guarded
             for side in range(2):
                 i = pair_arms[p, side]
-                if i >= 0 and lower <= ub[i] and lower < out[i, EXACT]:
+                if i >= 0 and lower <= ub[i] and lower < out[i, GUARDED]:
                     useful = True
             if not useful:
                 continue
@@ -1588,6 +1616,8 @@ def _arm_report(b, model, world, audit, data):
                     out[i, EXACT] = min(out[i, EXACT], d)
                     if p >= n_guarded:
                         out[i, MOUNT] = d
+                    else:
+                        out[i, GUARDED] = min(out[i, GUARDED], d)
 
 
 @njit(cache=True)

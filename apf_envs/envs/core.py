@@ -17,6 +17,7 @@ import numpy as np
 from gymnasium import spaces
 
 from .. import kernel
+from ..braking import BrakingGovernor
 from ..dynamics import gravity
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator
 from ..safety import pair_distance
@@ -41,10 +42,13 @@ _SAMPLE_CHUNK = 32  # envs whose batches are checked in one call
 INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mount_clearance": "min",
                 "certified_floor": "min", "certificate_holds": "all", "shield_torque": "max", "shield_active": "any",
                 "applied_torque": "max", "torque_excess": "max", "torque_saturated": "any",
-                "joint_limit_clearance": "min",
+                "joint_limit_clearance": "min", "braking_margin": "min", "joint_braking_margin": "min",
                 "success": "all", "action_clipped": "any", "reward_error": "sum", "reward_effort": "sum",
                 "reward_success": "sum",
                 "reward_collision": "sum"}
+# The braking governor (apf_envs.braking): the policy's period is kept only if it ends where the
+# brake can still stop in the free space; otherwise the period is braked.
+GOVERNORS = ("braking",)
 _FOLDS = {"max": np.max, "min": np.min, "all": np.all, "any": np.any, "sum": np.sum}
 
 
@@ -58,6 +62,7 @@ class EnvConfig:
     scene: str | Scene = "paper"
     base_separation: float | None = None
     limits: bool = False
+    governor: str | None = None
     task: str = "paper"
     control: str = "impedance"
     shield: str | None = "apf"
@@ -114,6 +119,9 @@ class EnvConfig:
             raise ValueError(f"task must be one of {tuple(TASKS)} (apf_envs.tasks.register_task adds one), "
                              f"got {self.task!r}")
         choice("control", CONTROL_MODES)
+        choice("governor", GOVERNORS + (None,))
+        if self.governor is not None and not self.exact_audit:
+            raise ValueError("governor='braking' reads the exact clearances: it needs exact_audit=True")
         if not (self.shield is None or (isinstance(self.shield, str) and self.shield in SHIELDS)):
             raise ValueError(f"shield must be one of {shield_names() + (None,)} "
                              f"(apf_envs.shield.register_shield adds one), got {self.shield!r}")
@@ -198,6 +206,10 @@ class ArmsTask:
         self._slices = scene.arm_slices
         self._arm_starts = np.asarray([sl.start for sl in self._slices])
         self._joint_limits = scene.joint_limit_vectors()
+        self.governor = None
+        if config.governor == "braking":
+            self.governor = BrakingGovernor(scene, self.sim.sim_dt)  # refuses a scene without torque limits
+            self._governors = [self.governor] * N
         self._audit = APFShield(scene)  # eq. (10) of the scene pairs (sampling, names), whatever shield acts
         # per env: (its eq. (10) audit, the acting shield's numpy form) in its own world (the
         # world's scene itself is sim.scenes[env]), for sampling starts and the exact audit
@@ -305,6 +317,8 @@ class ArmsTask:
             world = ranges.draw(self.scene, rngs[b])
             self.sim.set_world(int(b), world)
             self._audits[b] = (APFShield(world), make_shield(world, self.config.shield))
+            if self.governor is not None:  # its constants depend on the world's masses
+                self._governors[b] = BrakingGovernor(world, self.sim.sim_dt)
 
     def _check_start(self, q0, goal):
         """Refuse a task whose start (or goal) is unsafe, naming the pair."""
@@ -447,7 +461,10 @@ class ArmsTask:
         filtered = self._filter(cmd, mask) if self.filter is not None else None
         if self.sim.shield is not None:
             self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim.energy_bound(cmd)), self.V_bar)
+        start = self.sim.state_array if self.governor is not None else None
         step = self.sim.step(cmd, mask)
+        if self.governor is not None:
+            self._govern(start, mask, step)
         self._feat = None
         self.cycles[mask] += 1
         info = self._info(mask, clipped, step)
@@ -513,14 +530,9 @@ class ArmsTask:
         """Per-env, per-arm info arrays (N, n_arms) (and (N,) for the env-wide keys), from the
         compiled audit (``kernel.arm_report``) of the current states."""
         c, sim, N = self.config, self.sim, self.num_envs
-        shielded = sim.shield is not None
         certified = self._certified
         K = kernel
-        out = np.full((N, self.n_arms, len(K.REPORT_COLUMNS)), np.nan)
-        closest = np.full((N, self.n_arms), -1, dtype=np.int64)
-        gap, r = (sim.gap, sim.r) if shielded else (sim.scene_gap, sim.scene_r)
-        data = K.AuditData(sim._y, self.goal, gap, r, sim.shield_torque, self.V_bar, out, closest)
-        self._audit_kernel(np.ascontiguousarray(mask), sim._model, sim._world, self._audit_pairs, data)
+        out, closest = self._report(mask)
         error, speed = out[..., K.ERROR], out[..., K.SPEED]
         info = {"error": error, "success": np.asarray(self.task.success(self, error, speed), bool),
                 "clearance": out[..., K.CLEARANCE], "closest_term": closest}
@@ -539,7 +551,15 @@ class ArmsTask:
         floor = out[..., K.FLOOR]
         info["certified_floor"] = np.where(certified & (floor < np.inf), floor, -math.inf)
         info["certificate_holds"] = out[..., K.HOLDS] > 0.5
-        if "torque_saturated" in lims:  # the certificate's premise: the motors delivered every torque asked
+        if self.governor is not None:
+            # the braking certificate (apf_envs.braking): the state is in the safe set, and a braked
+            # period's brake was never clipped; the policy's own periods may saturate
+            pair, joint = self._braking_margins(out)
+            braked = self._braked if step is not None else np.zeros(N, dtype=bool)
+            info["braking_margin"], info["joint_braking_margin"] = pair, joint
+            info["certificate_holds"] = (pair >= 0) & (joint >= 0) & ~(
+                braked[:, None] & lims["torque_saturated"].any(axis=1, keepdims=True))
+        elif "torque_saturated" in lims:  # the certificate's premise: the motors delivered every torque asked
             info["certificate_holds"] &= ~lims["torque_saturated"].any(axis=1, keepdims=True)
         peak = step.peak_shield_torque if step is not None else out[..., K.SHIELD_TORQUE]
         info["shield_torque"] = peak
@@ -549,10 +569,54 @@ class ArmsTask:
             info["integrator_steps"] = step.steps
             info["rejected_steps"] = step.rejected
             info["fallback"] = step.fallback
+            if self.governor is not None:
+                info["braked"] = self._braked
             if self.sim._model.limited:
                 info["unguarded"] = step.unguarded
         info["t"] = sim.t
         return info
+
+    def _report(self, mask) -> tuple[np.ndarray, np.ndarray]:
+        """The compiled per-arm audit (``kernel.arm_report``) of the masked envs' current states:
+        (out (N, n_arms, columns ``kernel.REPORT_COLUMNS``; NaN outside the mask), closest (N, n_arms))."""
+        sim = self.sim
+        out = np.full((self.num_envs, self.n_arms, len(kernel.REPORT_COLUMNS)), np.nan)
+        closest = np.full((self.num_envs, self.n_arms), -1, dtype=np.int64)
+        gap, r = (sim.gap, sim.r) if sim.shield is not None else (sim.scene_gap, sim.scene_r)
+        data = kernel.AuditData(sim._y, self.goal, gap, r, sim.shield_torque, self.V_bar, out, closest)
+        self._audit_kernel(np.ascontiguousarray(mask), sim._model, sim._world, self._audit_pairs, data)
+        return out, closest
+
+    def _braking_margins(self, out) -> tuple[np.ndarray, np.ndarray]:
+        """The braking certificate's slack (``BrakingGovernor.margins``) of the current states,
+        from an audit ``out``: (pair [m], joint [rad]), (N, n_arms) each."""
+        guarded, q, ke = out[..., kernel.GUARDED], self.sim.q, self.sim.kinetic
+        if all(g is self.governor for g in self._governors):
+            return self.governor.margins(guarded, q, ke)
+        pair, joint = np.empty_like(guarded), np.empty_like(guarded)
+        for b, gov in enumerate(self._governors):
+            pair[b:b + 1], joint[b:b + 1] = gov.margins(guarded[b:b + 1], q[b:b + 1], ke[b:b + 1])
+        return pair, joint
+
+    def _govern(self, start, mask, step) -> None:
+        """The braking governor: every masked env whose period ended outside the safe set (a
+        negative braking margin; NaN counts as outside), or that the integrator had to run under
+        its fallback, runs the period again from ``start`` under the brake (``VecSimulator.brake``)."""
+        pair, joint = self._braking_margins(self._report(mask)[0])
+        inside = np.all((pair >= 0) & (joint >= 0), axis=1)
+        braked = mask & ~inside
+        if step.fallback is not None:
+            braked |= mask & step.fallback
+        if braked.any():
+            self.sim.restore(start, braked)
+            if all(g is self.governor for g in self._governors):
+                self.sim.brake(braked, self.governor.brake_action)
+            else:
+                for b in np.flatnonzero(braked):
+                    one = np.zeros(self.num_envs, dtype=bool)
+                    one[b] = True
+                    self.sim.brake(one, self._governors[b].brake_action)
+        self._braked = braked
 
     def _limits(self, step) -> dict:
         """The limits' per-arm info (N, n_arms), present only for a scene with them: with torque
@@ -575,7 +639,8 @@ class ArmsTask:
             out["joint_limit_clearance"] = np.minimum.reduceat(np.minimum(q - lo, hi - q), starts, axis=1)
         return out
 
-    ENV_KEYS = ("integrator_steps", "rejected_steps", "fallback", "unguarded", "filter_status", "filter_change", "t")
+    ENV_KEYS = ("integrator_steps", "rejected_steps", "fallback", "unguarded", "braked", "filter_status",
+                "filter_change", "t")
 
     def arm_infos(self, info: dict, env: int = 0) -> list[dict]:
         """One info dict per arm of env ``env`` (the manual's info keys, Python scalars)."""

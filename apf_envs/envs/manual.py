@@ -120,6 +120,12 @@ COMMON = r"""
       with ``exact_audit=False``. ``mount_clearance`` [m]: that first-link-to-mount distance
       alone (``inf`` for an arm on no mount): the one premise of a collision-free run that no
       shield enforces yet, reported on every step.
+    - With ``governor="braking"``: ``braking_margin`` [m] and ``joint_braking_margin`` [rad],
+      the braking certificate's slack (``apf_envs.braking``: the exact clearance, or a joint's
+      room to its limit, less what the brake needs to stop; >= 0: the state is in the safe
+      set), and ``braked`` (env-wide, at steps), whether the period was run under the brake;
+      ``certificate_holds`` is then that certificate's (both margins >= 0, and a braked
+      period's brake never clipped).
     - With torque limits (``limits=True``): ``applied_torque`` [N m], the step's peak
       ``|motor torque|`` over the arm's joints after the limits; ``torque_excess`` [N m], the
       peak of what the motors could not deliver (demanded minus applied; 0 when nothing
@@ -180,6 +186,10 @@ COMMON = r"""
     ``base_separation``    ``None``         paper preset only: distance between the bases [m] (3.0)
     ``limits``             ``False``        preset scenes: give the arms torque and joint limits
                                             (``docs/limits.md``); a Scene carries its own
+    ``governor``           ``None``         ``"braking"``: keep a period only if it ends where the
+                                            brake can stop within the torque limits and the free
+                                            space, else brake it (``apf_envs.braking``); needs
+                                            torque limits
     ``task``               ``"paper"``      @TASK_NAMES@ (Starting State)
     ``control``            ``"impedance"``  ``"impedance"`` (joint targets) or ``"torque"``
     ``shield``             ``"apf"``        @SHIELD_NAMES@

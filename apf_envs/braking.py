@@ -1,0 +1,145 @@
+"""The braking governor: a speed-and-separation certificate that holds under torque limits.
+
+The energy certificate of the APF shield (DESIGN.md 3) assumes the motors deliver every torque
+the shield asks for; with torque limits they may not (``docs/limits.md``). The governor
+replaces that premise by one a real arm meets: a brake that never needs more torque than the
+motors have, and a state that is never farther from stopping than the free space allows.
+It is speed and separation monitoring (ISO/TS 15066; the SARA shield's "a braking trajectory
+must always exist") with the braking distance proven rather than simulated.
+
+The brake (``kernel.BRAKE``)
+----------------------------
+tau = g(q) - k M(q) dq with k = min(kappa / sqrt(2 KE), k_max), KE = 1/2 dq^T M dq (every arm).
+With eq. (3) and the skew symmetry of dM/dt - 2C, dKE/dt = -k dq^T M dq = -2 k KE, so
+
+- while k = kappa / sqrt(2 KE): d sqrt(KE)/dt = -kappa / sqrt(2) (sqrt(KE) falls linearly);
+- while k = k_max (KE <= KE_s = (kappa / k_max)^2 / 2): sqrt(KE) decays as exp(-k_max t);
+
+and the arm comes to rest. k_max = 0.5 / sim_dt keeps the integrated brake accurate.
+
+Torque premise. For arm A and joint j, (M dq)_j = sum_{l >= j} (m_l v_l . (z x (c_l - o_j)) +
+I_l w_l), so by Cauchy-Schwarz |(M dq)_j| <= gamma_j sqrt(2 KE_A), gamma_j^2 = sum_{l >= j}
+(m_l d_lj^2 + I_l), d_lj = L_j + ... + L_{l-1} + L_l / 2 (a bound on the distance from joint j
+to link l's centre). So the brake's motor torque obeys |tau_j| <= max_q |g_j(q)| + k gamma_j
+sqrt(2 KE) <= gmax_j + kappa gamma_j, which is within the limit when
+kappa = min_j (tau_lim_j - gmax_j) / gamma_j (``kappa``). Nothing is clipped, so the energy
+identity above is exact.
+
+Speeds. Link l's kinetic energy is at most KE: 1/2 m_l |v_l|^2 + 1/2 I_l w_l^2 <= KE, so every
+point of it (at most rho_l, its half diagonal, from its centre) moves at most
+|v_l| + rho_l |w_l| <= alpha_l sqrt(2 KE), alpha_l = sqrt(1 / m_l + rho_l^2 / I_l); and joint
+j turns at |w_j - w_{j-1}| <= sigma_j sqrt(2 KE), sigma_j = sqrt(1 / I_j + 1 / I_{j-1})
+(sigma_0 = sqrt(1 / I_0)).
+
+The certificate
+---------------
+Along the brake from kinetic energy KE, every point of link l travels at most alpha_l S(KE),
+S(KE) = int_0^inf sqrt(2 KE(t)) dt = sqrt(2) [(KE - KE_s) / (sqrt(2) kappa) + sqrt(KE_s) / k_max]
+for KE >= KE_s and sqrt(2 KE) / k_max below (``stopping``). Let c_A(q) be the smallest exact
+distance between a link of arm A and any body it can meet (``kernel.arm_report``'s
+``guarded`` column), and m_j(q) the distance of joint j to its nearer limit. The safe set is
+
+    S = {x : c_A(q) >= margin + (alpha_A + alpha_max) S(KE) for every arm A,
+             m_j(q) >= joint_margin + sigma_j S(KE) for every limited joint j}
+
+(alpha_A: the largest alpha_l of arm A; alpha_max: of the scene, the other body of any pair;
+obstacles do not move). **Theorem.** Under the brake, every such constraint is non-decreasing:
+the exact distance between two bodies changes no faster than the sum of their points' speeds,
+at most (alpha_A + alpha_max) sqrt(2 KE), while S(KE(t)) = int_t^inf sqrt(2 KE) falls at exactly
+that rate; joints likewise. So S is forward invariant under the brake, which stays within the
+torque limits and stops the arm; on S every pair is at least ``margin`` apart and every joint
+``joint_margin`` inside its limits. **The governor**: each control period the policy's own
+period (policy, shield, limits as always) is computed; if it ends outside S, or the shield's
+integrator had to fall back, the period is run again from its start (a state in S) under the
+brake, which ends in S by the theorem. Induction from a start at rest (KE = 0), with the pairs
+apart and the joints inside their limits, keeps every period's end in S.
+
+Premises, each checked at run time and reported per step (``info``): the state is in S
+(``braking_margin`` >= 0, ``joint_braking_margin`` >= 0); the brake's torque was never clipped
+(``torque_excess`` 0 on braked steps); the model is exact (the plant is the simulator's own:
+the robustness issue relaxes this). The theorem is about continuous time; the integrated brake
+(RK4 at sim_dt) follows it to the integration error, and the margins measure what it did.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .scene import Scene
+
+
+class BrakingGovernor:
+    """The constants of the braking certificate for one scene (module docstring), and the
+    margins of states against it.
+
+    ``margin`` [m] and ``joint_margin`` [rad] are the separations kept at rest; ``sim_dt`` [s]
+    sets ``k_max = 0.5 / sim_dt``.
+    """
+
+    def __init__(self, scene: Scene, sim_dt: float, margin: float = 0.005, joint_margin: float = 0.01):
+        if not isinstance(scene, Scene):
+            raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
+        for name, v in (("sim_dt", sim_dt), ("margin", margin), ("joint_margin", joint_margin)):
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        self.scene, self.margin, self.joint_margin = scene, float(margin), float(joint_margin)
+        self.k_max = 0.5 / float(sim_dt)
+        kappa, alpha, sigma, lo, hi = math.inf, [], [], [], []
+        for i, arm in enumerate(scene.arms):
+            if arm.torque_limits is None:
+                raise ValueError(f"the braking governor needs torque limits on every arm (limits=True, or "
+                                 f"Arm.torque_limits); arm {i} has none")
+            m, inertia = np.asarray(arm.masses, float), np.asarray(arm.inertias, float)
+            length, width = np.asarray(arm.lengths, float), np.asarray(arm.widths, float)
+            spare = np.asarray(arm.torque_limits, float) - arm.max_gravity_torque(scene.gravity)
+            n = len(m)
+            reach = np.concatenate([[0.0], np.cumsum(length)])
+            for j in range(n):
+                if spare[j] <= 0:
+                    raise ValueError(f"arm {i} joint {j}: torque limit {arm.torque_limits[j]:.6g} N m leaves no "
+                                     f"torque to brake with beyond the worst gravity torque "
+                                     f"{arm.max_gravity_torque(scene.gravity)[j]:.6g} N m")
+                d = reach[j:n] - reach[j] + 0.5 * length[j:n]
+                gamma = math.sqrt(float(np.sum(m[j:] * d * d + inertia[j:])))
+                kappa = min(kappa, spare[j] / gamma)
+            alpha.append(float(np.max(np.sqrt(1.0 / m + (0.25 * (length ** 2 + width ** 2)) / inertia))))
+            inv = 1.0 / inertia
+            sigma.extend(np.sqrt(inv + np.concatenate([[0.0], inv[:-1]])))
+            jl = arm.joint_limits
+            lo.extend([-math.inf] * n if jl is None else [a for a, _ in jl])
+            hi.extend([math.inf] * n if jl is None else [b for _, b in jl])
+        self.kappa = float(kappa)  # [N m / (kg^1/2 m)]: the brake gain's scale, k = kappa / sqrt(2 KE)
+        self.alpha = np.asarray(alpha)  # (n_arms,) [kg^-1/2]: a point's speed per sqrt(2 KE)
+        self.pair_alpha = self.alpha + self.alpha.max()  # (n_arms,): the two bodies of an arm's pair
+        self.sigma = np.asarray(sigma)  # (nq,) joint rate per sqrt(2 KE)
+        self.lower, self.upper = np.asarray(lo), np.asarray(hi)
+        self.ke_switch = 0.5 * (self.kappa / self.k_max) ** 2  # [J]
+        self.arm_of_joint = np.repeat(np.arange(len(scene.arms)), scene.dofs)
+
+    @property
+    def brake_action(self) -> np.ndarray:
+        """(2,) what ``kernel.BRAKE`` reads from the held action: kappa, k_max."""
+        return np.array([self.kappa, self.k_max])
+
+    def stopping(self, ke) -> np.ndarray:
+        """S(KE) = int sqrt(2 KE(t)) dt along the brake from kinetic energy ``ke`` [J] (any shape):
+        a link point's travel until rest is at most alpha times this."""
+        ke = np.maximum(np.asarray(ke, float), 0.0)
+        ks, kappa, kmax = self.ke_switch, self.kappa, self.k_max
+        return np.where(ke >= ks, (ke - ks) / kappa + math.sqrt(2 * ks) / kmax, np.sqrt(2 * ke) / kmax)
+
+    def margins(self, guarded, q, ke) -> tuple[np.ndarray, np.ndarray]:
+        """The certificate's slack at states: ``guarded`` (N, n_arms) exact clearances c_A [m],
+        ``q`` (N, nq), ``ke`` (N,) [J]. Returns (pair (N, n_arms) [m], joint (N, n_arms) [rad]):
+        c_A - margin - (alpha_A + alpha_max) S(KE), and per arm the smallest m_j - joint_margin -
+        sigma_j S(KE) over its limited joints (inf: none). The state is in S iff all are >= 0."""
+        s = self.stopping(ke)[:, None]
+        pair = np.asarray(guarded) - self.margin - self.pair_alpha[None, :] * s
+        room = np.minimum(np.asarray(q) - self.lower, self.upper - np.asarray(q))
+        joint = room - self.joint_margin - self.sigma[None, :] * s
+        per_arm = np.full(pair.shape, math.inf)
+        for i in range(pair.shape[1]):
+            per_arm[:, i] = joint[:, self.arm_of_joint == i].min(axis=1)
+        return pair, per_arm
