@@ -11,6 +11,9 @@ preset's scene with one task (``random``, ``crossing``), one control mode (``tor
 entry -1 or +1 at random every step) and a constant push (one random corner of the box per
 env, held for the block). Episodes end and reset as the env does (autoreset).
 
+With ``--governor braking`` every case runs under the braking governor and the row adds its braked
+steps, premise failures (``certificate_holds`` False) and smallest braking margins.
+
 Per case it prints one markdown row: env steps; overlaps (env steps where any pair of bodies
 that can meet has an exact distance <= 0: ``exact_clearance <= 0`` of some arm, which
 includes the first links against their mounts), of them mount contacts (``mount_clearance
@@ -42,8 +45,9 @@ BLOCK = 200
 
 
 def run_case(task: str, control: str, shield: str, steps: int, num_envs: int, tau_max: float, seed: int,
-             limits: bool = True) -> dict:
-    kwargs = dict(task=task, control=control, shield=None if shield == "none" else shield, limits=limits)
+             limits: bool = True, governor: str | None = None) -> dict:
+    kwargs = dict(task=task, control=control, shield=None if shield == "none" else shield, limits=limits,
+                  governor=governor)
     if control == "torque":
         kwargs["tau_max"] = tau_max
     env = gym.make_vec("apf_envs/PlanarArms-v0", num_envs=num_envs, vectorization_mode="vector_entry_point",
@@ -55,7 +59,8 @@ def run_case(task: str, control: str, shield: str, steps: int, num_envs: int, ta
     row = dict(task=task, control=control, shield=shield, env_steps=0, overlaps=0, mount_contacts=0,
                other_overlaps=0, joint_crossings=0,
                limit_violations=0, saturated=0, fallbacks=0, unguarded=0, exceptions=0, peak_applied=0.0,
-               evaluations=0, seconds=0.0)
+               evaluations=0, seconds=0.0, braked=0, premise_failures=0, min_braking_margin=float("inf"),
+               min_joint_braking_margin=float("inf"))
     env.reset(seed=seed)
     push = np.zeros(shape)
     t0 = time.perf_counter()
@@ -90,6 +95,12 @@ def run_case(task: str, control: str, shield: str, steps: int, num_envs: int, ta
             row["saturated"] += int(np.count_nonzero(info["torque_saturated"]))
             row["unguarded"] += int(np.count_nonzero(info["unguarded"]))
         row["evaluations"] += int(np.sum(info["integrator_steps"]))
+        if governor is not None:
+            row["braked"] += int(np.count_nonzero(info["braked"]))
+            row["premise_failures"] += int(np.count_nonzero(~info["certificate_holds"]))
+            row["min_braking_margin"] = min(row["min_braking_margin"], float(np.min(info["braking_margin"])))
+            row["min_joint_braking_margin"] = min(row["min_joint_braking_margin"],
+                                                  float(np.min(info["joint_braking_margin"])))
         if "filter_status" in info:
             row["filter_slack"] = row.get("filter_slack", 0) + int(np.count_nonzero(info["filter_status"] == 1))
             row["filter_fallback"] = row.get("filter_fallback", 0) + int(np.count_nonzero(info["filter_status"] >= 2))
@@ -113,6 +124,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-limits", action="store_true", help="the unlimited arm (the default env): fallbacks and "
                    "exceptions only")
+    p.add_argument("--governor", default=None, choices=["braking"], help="EnvConfig.governor (apf_envs.braking): "
+                   "adds braked steps, premise failures and the smallest braking margins")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     rows = []
@@ -127,14 +140,17 @@ def main(argv=None) -> list[dict]:
                 if shield == "cbf" and control != "torque":
                     continue  # a torque filter: the impedance law runs at the integrator rate
                 r = run_case(task, control, shield, args.steps, args.num_envs, args.tau_max, args.seed,
-                             limits=not args.no_limits)
+                             limits=not args.no_limits, governor=args.governor)
                 rows.append(r)
                 print(f"| {task} | {control} | {shield} | {r['env_steps']:,} | {r['overlaps']:,} | "
                       f"{r['mount_contacts']:,} | {r['other_overlaps']:,} | "
                       f"{r['joint_crossings']:,} | {r['limit_violations']} | {r['saturated']:,} | {r['fallbacks']:,} | "
                       f"{r['unguarded']:,} | {r['exceptions']} | {r['peak_applied']:.1f} | "
                       f"{r['env_steps'] / r['seconds']:,.0f} | {r['evaluations'] / r['seconds']:,.0f} | "
-                      f"{r.get('filter_slack', '-')} / {r.get('filter_fallback', '-')} |", flush=True)
+                      f"{r.get('filter_slack', '-')} / {r.get('filter_fallback', '-')} |"
+                      + (f" braked {r['braked']:,}, premise failures {r['premise_failures']}, min margins "
+                         f"{r['min_braking_margin']:.4f} m / {r['min_joint_braking_margin']:.4f} rad"
+                         if args.governor else ""), flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(dict(args=vars(args), rows=rows), f, indent=1)

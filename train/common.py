@@ -75,6 +75,8 @@ class TaskArgs:
     """reward lost per arm on a collision (no shield): ending an episode early must not pay"""
     limits: bool = False
     """give the arms the preset's torque and joint limits (docs/limits.md)"""
+    governor: str | None = None
+    """"braking": the braking governor over the limited arm (apf_envs.braking; needs --limits)"""
 
     def env_kwargs(self) -> dict:
         """Keyword arguments of ``apf_envs/PlanarArms-v0`` and ``planar_arms_v0.parallel_env``.
@@ -85,7 +87,8 @@ class TaskArgs:
         return dict(scene="paper", task="crossing", base_separation=self.base_separation,
                     goal_spread=self.goal_spread, ctrl_dt=self.ctrl_dt, max_cycles=self.max_cycles,
                     target_range=self.target_range, collision_penalty=self.collision_penalty,
-                    shield=shield, arm_termination="together", limits=self.limits)
+                    shield=shield, arm_termination="together", limits=self.limits,
+                    **({"governor": self.governor} if self.governor is not None else {}))
 
 
 @dataclass

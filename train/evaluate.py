@@ -62,6 +62,7 @@ def make_env_and_agent(args: Args):
         kwargs, agent = args.env_kwargs(), None
         label = {"apf": "PD + APF", "none": "PD, no shield"}.get(args.shield, f"PD + {args.shield}")
         label += ", limits" if args.limits else ""
+        label += ", braking governor" if args.governor else ""
     else:
         agent = SB3Agent(args.model, deterministic=args.deterministic)
         kwargs = dict(agent.env_kwargs)
@@ -69,6 +70,7 @@ def make_env_and_agent(args: Args):
             kwargs["shield"] = shield_kwarg(args.shield_override)
         label = f"{agent.algo} ({agent.args['shield']}-trained, seed {agent.args['seed']})"
         label += ", limits" if kwargs.get("limits") else ""
+        label += ", braking governor" if kwargs.get("governor") else ""
     env = gym.make("apf_envs/PlanarArms-v0", max_episode_steps=kwargs["max_cycles"], **kwargs)
     if agent is None:
         agent = PDAgent(env.unwrapped.scene, mode=env.unwrapped.config.control)

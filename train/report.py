@@ -60,6 +60,9 @@ def main(args: Args) -> str:
     for shield in ("apf", "spheres", "none"):  # the PD law on the arm with torque and joint limits
         rows.append(evaluate.main(evaluate.Args(model="pd", shield=shield, limits=True,
                                                 out=str(results / f"pd_{shield}_limits" / "eval"), **common)))
+    for shield in ("apf", "none"):  # and under the braking governor (apf_envs.braking)
+        rows.append(evaluate.main(evaluate.Args(model="pd", shield=shield, limits=True, governor="braking",
+                                                out=str(results / f"pd_{shield}_governor" / "eval"), **common)))
     train_rows = []
     for record_path in sorted(results.glob("*/args.json")):
         run = record_path.parent
