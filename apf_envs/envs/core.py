@@ -341,7 +341,8 @@ class ArmsTask:
         """An admissible configuration per env in ``envs``, each from its own generator: up to
         ``_SAMPLE_TRIES`` batches of ``_SAMPLE_BATCH`` draws, uniform in [-pi, pi] (``centre``
         None) or in ``centre[j] +- goal_spread`` per joint (``centre``: (len(envs), nq)), cut to
-        the joint limits, the first admissible one kept (the envs' batches are checked together, in chunks)."""
+        the joint limits (less the braking governor's joint_margin, with one), the first admissible one kept (the
+        envs' batches are checked together, in chunks)."""
         nq = self.scene.nq
         if centre is None:
             low, high = np.full((len(envs), 1, nq), -math.pi), np.full((len(envs), 1, nq), math.pi)
@@ -349,6 +350,8 @@ class ArmsTask:
             spread = self.config.goal_spread
             low, high = centre[:, None] - spread, centre[:, None] + spread
         lo, hi = self._joint_limits  # within the joint limits (-inf, inf where a joint is free)
+        if self.governor is not None:  # and inside the governor's safe set at rest
+            lo, hi = lo + self.governor.joint_margin, hi - self.governor.joint_margin
         low, high = np.maximum(low, lo), np.minimum(high, hi)
         out = np.zeros((len(envs), nq))
         pending = list(range(len(envs)))
