@@ -118,6 +118,7 @@ class VecStepInfo(NamedTuple):
     peak_shield_torque: np.ndarray
     fallback: np.ndarray | None = None  # (N,) bool: the braking fallback ran the period (VecSimulator.step)
     unguarded: np.ndarray | None = None  # (N,) bool: ran unguarded: the brake failed too, or already in contact
+    failed: np.ndarray | None = None  # (N,) bool: step(fallback=False) only: no safe step, the state not advanced
 
 
 def _check_rates(control, ctrl_dt, sim_dt, max_halvings, energy_tol) -> int:
@@ -339,7 +340,7 @@ class VecSimulator:
         what = "joint target q_target" if self.control == "impedance" else "policy torque"
         return self._batch(actions, f"action ({what})", self._mask(mask))
 
-    def step(self, actions, mask=None) -> VecStepInfo:
+    def step(self, actions, mask=None, fallback: bool = True) -> VecStepInfo:
         """Advance the masked envs one control period each, actions (N, nq) held.
 
         An env whose period cannot be made safe (no step down to sim_dt / 2**max_halvings keeps
@@ -352,7 +353,9 @@ class VecSimulator:
         brake cannot keep safe either, or one already in contact, runs unguarded
         (``VecStepInfo.unguarded``: every finite step accepted, the contact reported by the
         audit). Without torque limits, if the brake fails too, UnsafeStepError names the env
-        and no env is advanced."""
+        and no env is advanced. With ``fallback=False`` (the braking governor, which brakes such
+        a period itself) none of that runs: those envs stay at their start states, marked in
+        ``VecStepInfo.failed``."""
         mask = self._mask(mask)
         if not self._ready[mask].all():
             raise RuntimeError("call reset() before step() (for every env that is stepped)")
@@ -372,10 +375,12 @@ class VecSimulator:
                                   cfg._replace(guard=False), state)
                 guarded = np.ascontiguousarray(mask & ~unguarded)
         self._step_kernel(guarded, self._model, self._world, cfg, state)
-        fallback = mask & (status != kernel.OK)
-        if fallback.any():
-            unguarded |= self._brake(Y, fallback, cfg)
-        failed = np.flatnonzero(mask & (status != kernel.OK))
+        failing = mask & (status != kernel.OK)
+        if not fallback:
+            Y[failing] = self._y[failing]
+        elif failing.any():
+            unguarded |= self._brake(Y, failing, cfg)
+        failed = np.flatnonzero(mask & (status != kernel.OK)) if fallback else ()
         if len(failed):
             self._report(mask)  # the envs that did step wrote reports of states now discarded
             b = int(failed[0])
@@ -393,7 +398,8 @@ class VecSimulator:
         steps = np.where(mask, stats[:, 0], 0).astype(np.int64)
         rejected = np.where(mask, stats[:, 1], 0).astype(np.int64)
         return VecStepInfo(steps, rejected, np.where(mask, stats[:, 2], np.inf), np.where(mask[:, None], peak, 0.0),
-                           fallback, unguarded)
+                           failing if fallback else np.zeros(self.num_envs, dtype=bool), unguarded,
+                           None if fallback else failing)
 
     def brake(self, envs, brake_action) -> None:
         """Run one control period of the braking governor's brake (``apf_envs.braking``,

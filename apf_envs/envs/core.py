@@ -465,7 +465,7 @@ class ArmsTask:
         if self.sim.shield is not None:
             self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim.energy_bound(cmd)), self.V_bar)
         start = self.sim.state_array if self.governor is not None else None
-        step = self.sim.step(cmd, mask)
+        step = self.sim.step(cmd, mask, fallback=self.governor is None)
         if self.governor is not None:
             self._govern(start, mask, step)
         self._feat = None
@@ -603,13 +603,13 @@ class ArmsTask:
 
     def _govern(self, start, mask, step) -> None:
         """The braking governor: every masked env whose period ended outside the safe set (a
-        negative braking margin; NaN counts as outside), or that the integrator had to run under
-        its fallback, runs the period again from ``start`` under the brake (``VecSimulator.brake``)."""
+        negative braking margin; NaN counts as outside), or whose period the integrator could not
+        make safe (``VecStepInfo.failed``: the governor's brake is then the fallback), runs the
+        period again from ``start`` under the brake (``VecSimulator.brake``)."""
         pair, joint = self._braking_margins(self._report(mask)[0])
         inside = np.all((pair >= 0) & (joint >= 0), axis=1)
         braked = mask & ~inside
-        if step.fallback is not None:
-            braked |= mask & step.fallback
+        braked |= mask & step.failed
         if braked.any():
             self.sim.restore(start, braked)
             if all(g is self.governor for g in self._governors):
