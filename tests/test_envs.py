@@ -244,9 +244,10 @@ def test_supersuit_parameter_sharing_vec_env_runs_whole_episodes():
         obs, rewards, dones, infos = venv.step(np.zeros((2, 4)))
         if dones.any():
             break
-    # SuperSuit merges the auto-reset's info into the step's, so t and success read the new episode
+    # the success bonus is in the step's rewards; SuperSuit merges the auto-reset's info over the
+    # step's, and a reset info has every step key, so the infos read the new episode's first state
     assert dones.all() and 600 < k < 1000 and np.all(rewards > EnvConfig.success_bonus - 1)
-    assert all(i["reward_success"] == EnvConfig.success_bonus for i in infos)
+    assert all(i["t"] == 0.0 and i["reward_success"] == 0.0 and not i["success"] for i in infos)
     assert obs.shape == (2, 82) and all("terminal_observation" in i for i in infos)
     venv.close()
 
@@ -461,7 +462,7 @@ def test_manual_arguments_table_matches_the_config():
         assert value == fields[name], (name, text, fields[name])
     for cls in (PlanarArmsParallelEnv, PlanarArmsEnv):
         for section in ("Description", "Action Space", "Observation Space", "Rewards", "Costs and info",
-                        "Starting State", "Episode End", "Arguments", "Version History"):
+                        "Safety constraint", "Starting State", "Episode End", "Arguments", "Version History"):
             assert section in cls.__doc__
 
 

@@ -88,7 +88,9 @@ def test_sync_vector_env_same_step_layout():
     assert info["final_obs"].dtype == object and info["final_obs"].shape == (2,)
     assert info["_final_obs"].dtype == bool and info["_final_obs"].all()
     assert isinstance(info["final_info"], dict) and info["_final_info"].all()
-    assert "reward_error" in info["final_info"] and "reward_error" not in info  # top: reset info
+    # top: the reset info (no period ran), final_info: the ended episode's last step
+    assert np.all(info["integrator_steps"] == 0) and np.all(info["final_info"]["integrator_steps"] > 0)
+    assert np.all(info["final_info"]["t"] > 0) and "reward_error" in info["final_info"]
     assert info["final_info"]["_reward_error"].all()
     np.testing.assert_array_equal(info["t"], 0.0)
     venv.close()

@@ -81,7 +81,7 @@ def test_next_step_autoreset_as_documented():
     assert trunc.all() and not term.any()
     obs, rew, term, trunc, info = vec.step(a)  # the autoreset step: actions ignored
     assert not (term | trunc).any() and np.all(rew == 0.0)
-    assert np.all(info["t"] == 0.0) and "integrator_steps" not in info
+    assert np.all(info["t"] == 0.0) and np.all(info["integrator_steps"] == 0)  # the reset info: no period ran
     single = gym.make(ID, task="random", max_cycles=3)
     single.reset(seed=1)
     for _ in range(3):

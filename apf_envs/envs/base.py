@@ -19,7 +19,8 @@ class _ArmsEnvMixin:
 
     def _set_metadata(self):
         # render_fps follows ctrl_dt, so videos play in real time.
-        self.metadata = {**type(self).metadata, "render_fps": 1.0 / self._config.ctrl_dt}
+        self.metadata = {**type(self).metadata, "render_fps": 1.0 / self._config.ctrl_dt,
+                         "cost_budget": self._task.constraint.cost_budget}
         self.render_mode = self._config.render_mode
 
     @property
@@ -36,6 +37,28 @@ class _ArmsEnvMixin:
     def dt(self) -> float:
         """Simulated seconds per env step [s]: ``ctrl_dt`` (as MuJoCo envs' ``dt``)."""
         return self._config.ctrl_dt
+
+    @property
+    def pair_names(self) -> tuple[str, ...]:
+        """The names of the acting shield's terms (``"arm_0.link_3 / arm_1.link_3"``, ...),
+        indexed by ``info["closest_pair_index"]``."""
+        return self._task.pair_names
+
+    def pair_name(self, index) -> str:
+        """The name of term ``index``, an ``info["closest_pair_index"]`` (``""`` for -1: no term)."""
+        return self._task.pair_name(index)
+
+    @property
+    def constraint(self):
+        """The safety constraint this env declares for constrained-RL code
+        (``apf_envs.envs.core.SafetyConstraint``: cost key, budget, margins, shield)."""
+        return self._task.constraint
+
+    @property
+    def cost_budget(self) -> float:
+        """The default per-episode budget on the summed ``cost`` (per agent in the PettingZoo
+        env): 0, no contact (also ``metadata["cost_budget"]``)."""
+        return self._task.constraint.cost_budget
 
     def joint_angles(self):
         """One (n_i,) array of joint angles [rad] per arm, in arm order (copies)."""

@@ -26,7 +26,7 @@ from ..worlds import world_ranges
 from .observation import DQ_OBS_MAX, ERR_OBS_MAX, arm_program, state_program
 from ..tasks import REWARD_TERMS, TASKS, make_task
 
-__all__ = ["DQ_OBS_MAX", "ERR_OBS_MAX", "EnvConfig", "ArmsTask", "INFO_COMBINE", "make_config"]
+__all__ = ["DQ_OBS_MAX", "ERR_OBS_MAX", "EnvConfig", "ArmsTask", "INFO_COMBINE", "SafetyConstraint", "make_config"]
 
 SCENES = {"paper": paper_scene, "arms8x6": arms8x6_scene}
 # TASKS (imported from ..tasks): the read-only registry of task names -> task classes
@@ -46,6 +46,35 @@ INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mo
                 "reward_success": "sum",
                 "reward_collision": "sum"}
 _FOLDS = {"max": np.max, "min": np.min, "all": np.all, "any": np.any, "sum": np.sum}
+
+
+@dataclass(frozen=True)
+class SafetyConstraint:
+    """The safety constraint an env declares, for constrained-RL code (``env.unwrapped.constraint``).
+
+    The constrained MDP of Altman (1999) as safety-gymnasium and OmniSafe state it: maximize the
+    return subject to ``J_C = E[sum_t info[cost_key]_t] <= cost_budget`` over an episode.
+
+    - ``cost_key``: the info key of the cost, a per-step indicator (1.0 or 0.0), per agent in
+      the PettingZoo env and per env (the max over arms) in the Gymnasium envs.
+    - ``cost_budget``: the default budget ``d`` on the episode's summed cost (per agent in the
+      PettingZoo env). 0 for every env, shielded or not: the constraint is "no contact"; a
+      cost ends the arm's episode, so an arm's episode cost is 0 or 1 and ``J_C`` is its
+      probability of a collision; a chance constraint is a budget in (0, 1).
+    - ``margin_keys``: the info keys of the signed constraint margins, with
+      ``cost == 1`` if and only if some margin is ``<= 0`` (every margin > 0: safe):
+      ``clearance`` [m] (``D - r`` of the guarded terms), ``exact_clearance`` [m] (exact
+      rectangle distance, with ``exact_audit``), ``joint_limit_clearance`` [rad] (a scene with
+      joint limits).
+    - ``shield``: the shield that enforces it (None: nothing does, the policy must);
+      ``certified``: whether that shield certifies a clearance floor (``certified_floor``).
+    """
+
+    cost_key: str
+    cost_budget: float
+    margin_keys: tuple[str, ...]
+    shield: str | None
+    certified: bool
 
 
 @dataclass(frozen=True)
@@ -215,8 +244,8 @@ class ArmsTask:
         self._rho = float(shield.kernel_data()["rho"]) if shield is not None else float(scene.rho)
         terms = shield.pair_bodies if shield is not None else pairs
         self._term_names = shield.pair_name if shield is not None else scene.pair_name
-        # names of the terms, indexable by the kernel's closest-term index (-1: the last, "")
-        self._names = np.array([self._term_names(k) for k in range(len(terms))] + [""], dtype=object)
+        # names of the terms, indexed by info["closest_pair_index"] (-1: no term)
+        self.pair_names = tuple(self._term_names(k) for k in range(len(terms)))
         # what kernel.arm_report covers: the acting shield's terms, and every pair that can
         # physically meet (the guarded ones and each first link with its mount)
         self._audit_pairs = kernel.audit_of(scene, terms, config.exact_audit, self._certified, self._rho)
@@ -230,6 +259,10 @@ class ArmsTask:
         self._mount_pairs = self._audit_pairs.pairs[len(pairs):]
         self._mount_trim = self._audit_pairs.trim[len(pairs):]
         self._build_spaces()
+        margins = ("clearance",) + (("exact_clearance",) if config.exact_audit else ()) + (
+            ("joint_limit_clearance",) if self.sim._model.jointed else ())
+        self.constraint = SafetyConstraint(cost_key="cost", cost_budget=0.0, margin_keys=margins,
+                                           shield=config.shield, certified=self._certified)
         self.task.check(self)  # the paper task: refuse an unsafe start or goal
         self.goal = np.zeros((N, scene.nq))
         self.done = np.ones((N, self.n_arms), dtype=bool)
@@ -271,6 +304,15 @@ class ArmsTask:
         """(name, length) blocks of the global state, in order: each arm's own blocks (named
         ``arm_<i>.<block>``), then every scene pair's clearance (``envs.observation``)."""
         return list(self._state_layout)
+
+    def pair_name(self, index) -> str:
+        """The name of term ``index`` of ``pair_names`` (``info["closest_pair_index"]``); ``""``
+        for -1 (an arm with no term)."""
+        if not (isinstance(index, (int, np.integer)) and not isinstance(index, bool)
+                and -1 <= index < len(self.pair_names)):
+            raise ValueError(f"a pair index must be an integer in [-1, {len(self.pair_names)}) "
+                             f"(info['closest_pair_index']), got {index!r}")
+        return self.pair_names[index] if index >= 0 else ""
 
     # -- reset ----------------------------------------------------------------
     def _exact(self, q, pairs, trim=None, env: int = 0) -> np.ndarray:
@@ -450,9 +492,7 @@ class ArmsTask:
         step = self.sim.step(cmd, mask)
         self._feat = None
         self.cycles[mask] += 1
-        info = self._info(mask, clipped, step)
-        if filtered is not None:
-            info["filter_status"], info["filter_change"] = filtered
+        info = self._info(mask, clipped, step, filtered)
         success, collided = info["success"], info["cost"] > 0
         if self.config.arm_termination == "together":  # one team episode: all succeed, or any collision ends it
             terminated = np.repeat((success.all(axis=1) | collided.any(axis=1))[:, None], self.n_arms, axis=1)
@@ -509,9 +549,12 @@ class ArmsTask:
         pair's clearance."""
         return self._observations()[1]
 
-    def _info(self, mask, clipped, step) -> dict:
+    def _info(self, mask, clipped, step, filtered=None) -> dict:
         """Per-env, per-arm info arrays (N, n_arms) (and (N,) for the env-wide keys), from the
-        compiled audit (``kernel.arm_report``) of the current states."""
+        compiled audit (``kernel.arm_report``) of the current states. A reset (``step`` None)
+        has the same keys, dtypes and order as a step: what only a control period produces
+        (integrator counts, fallback, filter, reward terms) takes its no-period value, 0 / False
+        (``step`` appends the reward terms after this)."""
         c, sim, N = self.config, self.sim, self.num_envs
         shielded = sim.shield is not None
         certified = self._certified
@@ -523,7 +566,7 @@ class ArmsTask:
         self._audit_kernel(np.ascontiguousarray(mask), sim._model, sim._world, self._audit_pairs, data)
         error, speed = out[..., K.ERROR], out[..., K.SPEED]
         info = {"error": error, "success": np.asarray(self.task.success(self, error, speed), bool),
-                "clearance": out[..., K.CLEARANCE], "closest_term": closest}
+                "clearance": out[..., K.CLEARANCE], "closest_pair_index": closest}
         cost = out[..., K.CLEARANCE] <= 0
         if c.exact_audit:
             info["exact_clearance"] = out[..., K.EXACT]
@@ -551,7 +594,19 @@ class ArmsTask:
             info["fallback"] = step.fallback
             if self.sim._model.limited:
                 info["unguarded"] = step.unguarded
+        else:  # a reset: no period ran
+            info["integrator_steps"] = np.zeros(N, dtype=np.int64)
+            info["rejected_steps"] = np.zeros(N, dtype=np.int64)
+            info["fallback"] = np.zeros(N, dtype=bool)
+            if self.sim._model.limited:
+                info["unguarded"] = np.zeros(N, dtype=bool)
         info["t"] = sim.t
+        if self.filter is not None:  # a reset: status 0 ("ok"), nothing filtered
+            status, change = filtered if filtered is not None else (np.zeros(N, dtype=np.int64), np.zeros(N))
+            info["filter_status"], info["filter_change"] = status, change
+        if step is None:
+            for key in REWARD_TERMS:
+                info[key] = np.zeros((N, self.n_arms))
         return info
 
     def _limits(self, step) -> dict:
@@ -583,9 +638,7 @@ class ArmsTask:
         for i in range(self.n_arms):
             d = {}
             for key, v in info.items():
-                if key == "closest_term":
-                    d["closest_pair"] = self._names[v[env, i]]
-                elif key in self.ENV_KEYS:
+                if key in self.ENV_KEYS:
                     d[key] = v[env].item()
                 else:
                     d[key] = v[env, i].item()
@@ -594,13 +647,13 @@ class ArmsTask:
 
     def combined_info(self, info: dict) -> dict:
         """Env-level info arrays (N,): every per-arm key folded over arms (``INFO_COMBINE``),
-        the env-wide keys, and ``closest_pair`` of the arm with the smallest clearance."""
+        the env-wide keys, and ``closest_pair_index`` of the arm with the smallest clearance."""
         out = {key: _FOLDS[fold](info[key], axis=1) for key, fold in INFO_COMBINE.items() if key in info}
         for key in self.ENV_KEYS:
             if key in info:
                 out[key] = info[key]
         arm = np.argmin(info["clearance"], axis=1)
-        out["closest_pair"] = self._names[info["closest_term"][np.arange(self.num_envs), arm]]
+        out["closest_pair_index"] = info["closest_pair_index"][np.arange(self.num_envs), arm]
         return out
 
     # -- read-only views ----------------------------------------------------------

@@ -45,7 +45,7 @@ class PlanarArmsEnv(_ArmsEnvMixin, gym.Env):
         for key in self._task.ENV_KEYS:
             if key in arms[0]:
                 out[key] = arms[0][key]
-        out["closest_pair"] = min(arms, key=lambda a: a["clearance"])["closest_pair"]
+        out["closest_pair_index"] = min(arms, key=lambda a: a["clearance"])["closest_pair_index"]
         out["arms"] = dict(zip(self._task.agents, arms))
         return out
 

@@ -102,7 +102,11 @@ COMMON = r"""
 
     Costs and info
     --------------
-    ``info`` per arm (each key a float, bool or str):
+    ``info`` per arm, every value a Python float, int or bool (numeric, so TorchRL's
+    ``PettingZooWrapper`` and BenchMARL stack them into tensors), and the same keys with the same
+    types at reset as at step (a reset reports the start state's audit, and 0 or False for what
+    only a control period produces: ``integrator_steps``, ``rejected_steps``, ``fallback``,
+    ``unguarded``, ``filter_status``, ``filter_change``, ``action_clipped`` and the reward terms):
 
     - ``cost``: 1.0 when any guarded term with a link of this arm is at ``D <= r`` or (exact
       audit on) any pair of its bodies that can physically meet touches or overlaps, else 0.0
@@ -112,7 +116,10 @@ COMMON = r"""
       does not guard it; joint limits are what will keep it off).
     - ``clearance`` [m]: the smallest ``D - r`` over the acting shield's terms with this arm
       (the sphere pairs for ``shield="spheres"``; the eq. (10) pairs without a shield), and
-      ``closest_pair``, that term's name.
+      ``closest_pair_index``, that term's index into the env's ``pair_names`` (a tuple of names
+      such as ``"arm_0.link_3 / arm_1.link_3"``; ``env.pair_name(index)`` gives the name, ``""``
+      for -1, an arm with no term). Before, the info held the name itself, ``closest_pair`` (a
+      str, which TorchRL cannot stack).
     - ``exact_clearance`` [m]: the smallest exact rectangle distance over every pair with a
       link of this arm that can physically meet (negative: penetration depth): the guarded
       pairs and its first link against its mount, with the link's joint housing (its first
@@ -153,6 +160,27 @@ COMMON = r"""
       every step accepted and the contact is in ``cost`` and the clearances (the simulator
       has no contact model: bodies then pass through each other, joints through their
       limits).
+
+    Safety constraint
+    -----------------
+    ``env.constraint`` (``apf_envs.envs.core.SafetyConstraint``) declares the constrained MDP
+    for constrained-RL code (safety-gymnasium's and OmniSafe's convention: maximize the return
+    subject to ``J_C = E[sum_t cost_t] <= d`` per episode):
+
+    - ``constraint.cost_key == "cost"``: the cost, a per-step indicator (1.0 or 0.0), per agent
+      in the PettingZoo env, per env (max over arms) in the Gymnasium envs.
+    - ``env.cost_budget`` (also ``constraint.cost_budget`` and ``metadata["cost_budget"]``):
+      the default budget ``d`` on an episode's summed cost (per agent in the PettingZoo env),
+      0.0 for every env, shielded or not: the constraint is "no contact", the one the shield
+      enforces. A cost ends the arm's episode, so an arm's episode cost is 0 or 1 and ``J_C``
+      is the probability that it collides; a budget in (0, 1) is a chance constraint.
+    - ``constraint.margin_keys``: the signed constraint margins, ``clearance`` [m] (``D - r``
+      of the acting shield's terms), ``exact_clearance`` [m] (with ``exact_audit``) and, with
+      joint limits, ``joint_limit_clearance`` [rad]; ``cost == 1`` exactly when one of them is
+      ``<= 0`` (every margin > 0: safe), so a margin is the constraint's slack for a
+      Lagrangian or CBF method.
+    - ``constraint.shield``: the shield that enforces it (``None``: only the policy does);
+      ``constraint.certified``: whether it certifies a floor (``certified_floor``).
 
     Starting State
     --------------
@@ -228,7 +256,9 @@ COMMON = r"""
 
     Version History
     ---------------
-    - v0: initial release (apf-envs 0.1).
+    - v0: initial release (apf-envs 0.1). Since: ``info["closest_pair"]`` (a str) is
+      ``closest_pair_index`` (an int into ``pair_names``); a reset's info has every step key;
+      ``dt``, ``constraint`` and ``cost_budget`` on every env.
 """
 COMMON = (COMMON.replace("@STARTING_STATE@", starting_state(TASKS)).replace("@TASK_NAMES@", task_names_text(TASKS))
           .replace("@SHIELD_NAMES@", shield_names_text(SHIELDS)).replace("@OBSERVATION_TABLE@", manual_table()))

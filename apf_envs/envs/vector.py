@@ -112,6 +112,7 @@ class PlanarArmsVectorEnv(VectorEnv):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100.0, "autoreset_mode": AutoresetMode.NEXT_STEP}
+    _renderer = None  # also for an env whose __init__ refused its arguments (close() runs on it)
 
     def __init__(self, num_envs: int = 1, autoreset_mode=AutoresetMode.NEXT_STEP, max_episode_steps: int | None = None,
                  **kwargs):
@@ -128,7 +129,8 @@ class PlanarArmsVectorEnv(VectorEnv):
         self.num_envs = task.num_envs
         self.max_episode_steps = max_episode_steps
         mode = _autoreset_mode(autoreset_mode)
-        self.metadata = {**type(self).metadata, "autoreset_mode": mode, "render_fps": 1.0 / self._config.ctrl_dt}
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode, "render_fps": 1.0 / self._config.ctrl_dt,
+                         "cost_budget": task.constraint.cost_budget}
         self.render_mode = self._config.render_mode
         nq = task.scene.nq
         self.single_observation_space = task.state_space
@@ -155,6 +157,25 @@ class PlanarArmsVectorEnv(VectorEnv):
         return self._config.ctrl_dt
 
     @property
+    def pair_names(self) -> tuple[str, ...]:
+        """The names of the acting shield's terms, indexed by ``info["closest_pair_index"]``."""
+        return self._task.pair_names
+
+    def pair_name(self, index) -> str:
+        """The name of term ``index`` (an entry of ``info["closest_pair_index"]``; ``""`` for -1)."""
+        return self._task.pair_name(index)
+
+    @property
+    def constraint(self):
+        """The safety constraint each env declares (``apf_envs.envs.core.SafetyConstraint``)."""
+        return self._task.constraint
+
+    @property
+    def cost_budget(self) -> float:
+        """The default per-episode budget on each env's summed ``cost`` (0: no contact)."""
+        return self._task.constraint.cost_budget
+
+    @property
     def autoreset_mode(self) -> AutoresetMode:
         return self.metadata["autoreset_mode"]
 
@@ -166,9 +187,7 @@ class PlanarArmsVectorEnv(VectorEnv):
         for i, agent in enumerate(task.agents):
             arm = {}
             for key, v in info.items():
-                if key == "closest_term":
-                    arm["closest_pair"] = task._names[v[:, i]]
-                elif key in task.ENV_KEYS:
+                if key in task.ENV_KEYS:
                     arm[key] = v
                 else:
                     arm[key] = v[:, i]
