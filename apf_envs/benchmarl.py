@@ -48,12 +48,14 @@ __all__ = ["PlanarArmsClass", "PlanarArmsTask", "safety_counts", "torchrl_env"]
 
 def torchrl_env(device="cpu", seed: int | None = None, **kwargs) -> PettingZooWrapper:
     """``planar_arms_v0.parallel_env(**kwargs)`` as a TorchRL env (``PettingZooWrapper``, one
-    group ``"arm"``, the global state under ``"state"``). With ``arm_termination="each"`` (the
-    env's default) an arm can finish before the others: TorchRL then needs ``use_mask=True``,
-    set here, and reports the live arms under ``("arm", "mask")``."""
+    group ``"arm"``, the global state under ``"state"``). The episode ends when every arm's has,
+    as in the env (``done_on_any=False``; TorchRL's default for a parallel env ends it at the
+    first arm done). With ``arm_termination="each"`` (the env's default) an arm can finish
+    before the others: TorchRL then needs ``use_mask=True``, set here, and ``("arm", "mask")``
+    is False for an arm from the step it finished on."""
     env = planar_arms_v0.parallel_env(**kwargs)
     return PettingZooWrapper(env, return_state=True, use_mask=env.config.arm_termination == "each",
-                             categorical_actions=True, device=device, seed=seed)
+                             done_on_any=False, categorical_actions=True, device=device, seed=seed)
 
 
 def safety_counts(batch) -> dict[str, float]:

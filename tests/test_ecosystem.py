@@ -146,12 +146,24 @@ def test_torchrl_filter_shield_and_each_arm_on_its_own():
     env = torchrl_env(shield="cbf", control="torque", limits=True, seed=0)
     check_env_specs(env, seed=0)
     assert "filter_status" in env.observation_spec["arm", "info"].keys()
-    each = torchrl_env(seed=0, ctrl_dt=0.05, max_cycles=200)
+    import torch
+
+    each = torchrl_env(seed=0, ctrl_dt=0.05, max_cycles=300)
     assert each.use_mask
     check_env_specs(each, seed=0)
-    td = each.rollout(200, break_when_any_done=False)
-    mask = td["next", "arm", "mask"]
-    assert bool(mask[0].all()) and not bool(mask[-1].any())  # both start live and both finish
+
+    def pd(td):  # a = 0: the paper's PD law, which takes arm_0 to its goal first
+        return td.set(("arm", "action"), torch.zeros(2, 4))
+
+    td = each.rollout(200, policy=pd, break_when_any_done=False)
+    mask, done = td["next", "arm", "mask"], td["next", "arm", "done"].squeeze(-1)
+    apart = torch.nonzero(~mask[:, 0] & mask[:, 1]).flatten()  # arm_0 finished, arm_1 still live
+    k = int(apart[0])
+    assert bool(mask[:k].all()) and bool(done[k, 0]) and bool(td["next", "arm", "info", "success"][k, 0])
+    # the episode goes on for arm_1 (no reset: its time runs on) until it succeeds too
+    t = td["next", "arm", "info", "t"][:, 1]
+    end = int(torch.nonzero(td["next", "done"].flatten())[0])
+    assert end > k and bool((t[k:end + 1].diff() > 0).all()) and bool(td["next", "arm", "info", "success"][end, 1])
 
 
 # -- BenchMARL ---------------------------------------------------------------------------------

@@ -51,7 +51,7 @@ class _ArmsEnvMixin:
     @property
     def constraint(self):
         """The safety constraint this env declares for constrained-RL code
-        (``apf_envs.envs.core.SafetyConstraint``: cost key, budget, margins, shield)."""
+        (``apf_envs.envs.SafetyConstraint``: cost key, budget, margins, shield)."""
         return self._task.constraint
 
     @property

@@ -163,7 +163,7 @@ COMMON = r"""
 
     Safety constraint
     -----------------
-    ``env.constraint`` (``apf_envs.envs.core.SafetyConstraint``) declares the constrained MDP
+    ``env.constraint`` (``apf_envs.envs.SafetyConstraint``) declares the constrained MDP
     for constrained-RL code (safety-gymnasium's and OmniSafe's convention: maximize the return
     subject to ``J_C = E[sum_t cost_t] <= d`` per episode):
 

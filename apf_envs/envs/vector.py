@@ -167,7 +167,7 @@ class PlanarArmsVectorEnv(VectorEnv):
 
     @property
     def constraint(self):
-        """The safety constraint each env declares (``apf_envs.envs.core.SafetyConstraint``)."""
+        """The safety constraint each env declares (``apf_envs.envs.SafetyConstraint``)."""
         return self._task.constraint
 
     @property
