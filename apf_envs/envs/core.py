@@ -60,7 +60,8 @@ class SafetyConstraint:
     - ``cost_budget``: the default budget ``d`` on the episode's summed cost (per agent in the
       PettingZoo env). 0 for every env, shielded or not: the constraint is "no contact"; a
       cost ends the arm's episode, so an arm's episode cost is 0 or 1 and ``J_C`` is its
-      probability of a collision; a chance constraint is a budget in (0, 1).
+      probability of a collision; a chance constraint is a budget in (0, 1). (The Gymnasium
+      envs' sum counts every step some arm is in contact, so it can exceed 1.)
     - ``margin_keys``: the info keys of the signed constraint margins, with
       ``cost == 1`` if and only if some margin is ``<= 0`` (every margin > 0: safe):
       ``clearance`` [m] (``D - r`` of the guarded terms), ``exact_clearance`` [m] (exact

@@ -173,7 +173,9 @@ COMMON = r"""
       the default budget ``d`` on an episode's summed cost (per agent in the PettingZoo env),
       0.0 for every env, shielded or not: the constraint is "no contact", the one the shield
       enforces. A cost ends the arm's episode, so an arm's episode cost is 0 or 1 and ``J_C``
-      is the probability that it collides; a budget in (0, 1) is a chance constraint.
+      is the probability that it collides; a budget in (0, 1) is a chance constraint. (In the
+      Gymnasium envs the sum counts every step on which some arm is in contact, a collided arm
+      included while the others run on, so it can exceed 1; a budget of 0 means the same.)
     - ``constraint.margin_keys``: the signed constraint margins, ``clearance`` [m] (``D - r``
       of the acting shield's terms), ``exact_clearance`` [m] (with ``exact_audit``) and, with
       joint limits, ``joint_limit_clearance`` [rad]; ``cost == 1`` exactly when one of them is
