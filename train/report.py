@@ -49,15 +49,19 @@ class Args:
 
 def run_rows(run: Path, common: dict) -> tuple[list[dict], dict]:
     """(evaluation rows, training row) of one run directory: the run on its own env (and, trained
-    without a shield, once more with the APF shield under it), and what its safety.json counted."""
+    without a shield, once more with the APF shield under it), and what its safety.json counted.
+    A BenchMARL run (``train/benchmarl.py``) has its training row only: ``train.evaluate`` cannot
+    load its policy."""
     record, safety = json.loads((run / "args.json").read_text()), json.loads((run / "safety.json").read_text())
-    rows = [evaluate.main(evaluate.Args(model=str(run), out=str(run / "eval"), **common))]
-    if record["args"]["shield"] == "none":
+    evaluated = not record["algo"].startswith("benchmarl")  # train.evaluate cannot load a BenchMARL policy
+    rows = [evaluate.main(evaluate.Args(model=str(run), out=str(run / "eval"), **common))] if evaluated else []
+    if evaluated and record["args"]["shield"] == "none":
         row = evaluate.main(evaluate.Args(model=str(run), out=str(run / "eval_apf"), shield_override="apf", **common))
         rows.append({**row, "agent": row["agent"] + ", deployed with APF"})
     train_row = {"run": run.name, "algo": record["algo"], "shield": record["args"]["shield"],
                  "limits": bool(record["args"].get("limits", False)),
-                 "env_steps": safety["total_timesteps"], "wall_min": safety["wall_s"] / 60,
+                 "env_steps": safety["total_timesteps"] if "total_timesteps" in safety else safety["frames"],
+                 "wall_min": safety["wall_s"] / 60,
                  "collision_steps": safety["collisions"], "overlap_steps": safety["overlaps"],
                  "min_exact_clearance_m": safety["min_exact_clearance"]}
     return rows, train_row
