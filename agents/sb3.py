@@ -22,7 +22,9 @@ class SB3Agent:
     flat observation (the global state) to every arm's action; ``"shared"`` ones (parameter
     sharing, ``train.ppo_shared``) map each arm's own observation to that arm's action.
     ``env_kwargs`` is the env the policy was trained on. deterministic: the policy's mean
-    action (else sampled from the policy, with SB3's own random state).
+    action (else sampled from the policy, with SB3's own random state). A class stable_baselines3
+    lacks (a subclass defined in ``train/``, such as ``train.ppo_lag.PPOLag``) is not imported:
+    its policy alone is loaded (``model`` is then the SB3 policy, with the same ``predict``).
     """
 
     def __init__(self, path, deterministic: bool = True, device: str = "cpu"):
@@ -39,9 +41,8 @@ class SB3Agent:
         if self.form not in FORMS:
             raise ValueError(f"args.json form must be one of {FORMS}, got {self.form!r}")
         cls = getattr(sb3, record["sb3_class"], None)
-        if cls is None:
-            raise ValueError(f"args.json names SB3 class {record['sb3_class']!r}, which stable_baselines3 lacks")
-        self.model = cls.load(model_path, device=device)
+        self.model = cls.load(model_path, device=device) if cls is not None else _load_policy(model_path, record,
+                                                                                               device)
         self.algo, self.env_kwargs, self.args = record["algo"], record["env_kwargs"], record["args"]
         self.deterministic = deterministic
         self.path = run_dir
@@ -55,3 +56,20 @@ class SB3Agent:
             return action.reshape(-1)
         action, _ = self.model.predict(obs, deterministic=self.deterministic)
         return action
+
+
+def _load_policy(model_path: Path, record: dict, device: str):
+    """The SB3 policy saved in ``model_path`` (its class, spaces, kwargs and weights), without the
+    algorithm class that trained it (which may live in ``train/``): all that acting needs."""
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    data, params, _ = load_from_zip_file(model_path, device=device)
+    if not data or "policy_class" not in data or "policy" not in params:
+        raise ValueError(f"args.json names SB3 class {record['sb3_class']!r}, which stable_baselines3 lacks, and "
+                         f"{model_path} holds no SB3 policy to load without it")
+    policy = data["policy_class"](data["observation_space"], data["action_space"], lambda _: 0.0,
+                                  **data.get("policy_kwargs", {}))
+    policy.load_state_dict(params["policy"])
+    policy.to(device)
+    policy.set_training_mode(False)
+    return policy

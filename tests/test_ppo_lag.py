@@ -1,0 +1,158 @@
+"""PPO-Lagrangian (train/ppo_lag.py): the multiplier against the budget, the cost GAE, the
+saved multiplier and the bad settings."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from agents import SB3Agent  # noqa: E402
+from train import ppo_lag  # noqa: E402
+from train.common import SafetyCounter, safety_callback  # noqa: E402
+
+# unshielded: the untrained policy (the PD law plus noise) collides in every episode (~60 steps)
+TINY = dict(shield="none", num_envs=4, n_steps=128, batch_size=128, n_epochs=1, progress_bar=False,
+            tensorboard=False)
+ROLLOUT = 4 * 128
+
+
+def _rows(run_dir):
+    with open(run_dir / "progress.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_multiplier_rises_over_budget_and_is_logged_and_saved(tmp_path):
+    """Budget 0 and every episode colliding (cost 1 each): each rollout's Adam step on
+    ``-lambda (J_c - 0)`` has a constant gradient -1, so it is ``lambda_lr`` up (Adam's steps
+    are ``lr g / |g|`` while ``g`` is constant): lambda = 0.001 + 0.035 k after k rollouts."""
+    args = ppo_lag.Args(total_timesteps=2 * ROLLOUT, cost_budget=0.0, run_dir=str(tmp_path), **TINY)
+    summary = ppo_lag.main(args)
+    rows = _rows(tmp_path)
+    assert len(rows) == 2 and summary["collisions"] >= summary["episodes"] > 0
+    for k, row in enumerate(rows, start=1):
+        assert float(row["lagrange/ep_cost_mean"]) == 1.0
+        assert math.isclose(float(row["lagrange/multiplier"]), 0.001 + 0.035 * k, rel_tol=1e-5)
+    model = ppo_lag.PPOLag.load(tmp_path / "model.zip")
+    assert math.isclose(model.lagrangian_multiplier, float(rows[-1]["lagrange/multiplier"]), rel_tol=1e-6)
+    assert model.cost_budget == 0.0 and model.lambda_lr == 0.035 and len(model.ep_cost_buffer) > 0
+    record = json.loads((tmp_path / "args.json").read_text())
+    assert record["algo"] == "ppo_lag" and record["env_kwargs"]["shield"] is None
+    assert record["args"]["cost_budget"] == 0.0 and record["env_kwargs"]["collision_penalty"] == 200.0
+    # deployment loads the policy alone (agents/ does not import train/) and acts as the model
+    import gymnasium as gym
+
+    agent = SB3Agent(tmp_path)
+    env = gym.make("apf_envs/PlanarArms-v0", **agent.env_kwargs)
+    obs, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(agent.action(obs, env.unwrapped), model.predict(obs, deterministic=True)[0])
+
+
+def _model(**over):
+    args = ppo_lag.Args(**{**TINY, **over})
+    env = ppo_lag.ppo.make_env(args)
+    return ppo_lag.build_model(env, args), env
+
+
+def test_multiplier_stays_at_its_clamp_under_budget_and_costs_are_the_envs(tmp_path):
+    """A budget no episode can exceed: the first step (0.001 - 0.035) is clamped to 0, and the
+    multiplier stays there. The per-step costs the cost GAE saw are the colliding steps the
+    safety counter saw."""
+    model, env = _model(cost_budget=1e6)
+    try:
+        counter = SafetyCounter()
+        model.learn(ROLLOUT, callback=safety_callback(counter))
+        assert model.lagrangian_multiplier == 0.0
+        assert counter.collisions > 0 and model._step_costs.sum() == counter.collisions
+        model.learn(ROLLOUT, reset_num_timesteps=False)
+        assert model.lagrangian_multiplier == 0.0
+        model.lagrange.value.data.fill_(0.25)  # the round trip keeps what was saved, not the init
+        model.save(tmp_path / "m.zip")
+    finally:
+        env.close()
+    loaded = ppo_lag.PPOLag.load(tmp_path / "m.zip")
+    assert loaded.lagrangian_multiplier == 0.25 and loaded.cost_budget == 1e6
+    for name, tensor in model.cost_critic.state_dict().items():
+        assert th_equal(loaded.cost_critic.state_dict()[name], tensor), name
+    assert loaded.lagrange.optimizer.state_dict()["state"][0]["step"] == 2
+
+
+def th_equal(a, b) -> bool:
+    return bool((a == b).all())
+
+
+def test_cost_gae_by_hand():
+    """gamma = lam = 0.5, costs (0, 1, 0), V_c = (0.2, 0.4, 0.1), a new episode at step 2, last
+    value 0.3 (not done): delta_2 = 0 + 0.5 * 0.3 - 0.1 = 0.05; delta_1 = 1 - 0.4 = 0.6 (the
+    episode ends); A_0 = (0 + 0.5 * 0.4 - 0.2) + 0.25 * 0.6 = 0.15."""
+    adv, ret = ppo_lag.gae([[0.0], [1.0], [0.0]], [[0.2], [0.4], [0.1]], [[1.0], [0.0], [1.0]], [0.3], [False],
+                           gamma=0.5, lam=0.5)
+    np.testing.assert_allclose(adv[:, 0], [0.15, 0.6, 0.05], rtol=1e-6)
+    np.testing.assert_allclose(ret[:, 0], [0.35, 1.0, 0.15], rtol=1e-6)
+    # the last step done: nothing bootstrapped from last_values
+    adv, _ = ppo_lag.gae([[0.0], [1.0], [0.0]], [[0.2], [0.4], [0.1]], [[1.0], [0.0], [1.0]], [0.3], [True],
+                         gamma=0.5, lam=0.5)
+    assert math.isclose(adv[2, 0], -0.1, rel_tol=1e-6)
+
+
+def test_cost_gae_is_sb3s_reward_gae():
+    """The same recursion as SB3's RolloutBuffer on a random rollout with episode ends."""
+    from gymnasium import spaces
+    from stable_baselines3.common.buffers import RolloutBuffer
+
+    rng = np.random.default_rng(0)
+    n, envs = 7, 3
+    buf = RolloutBuffer(n, spaces.Box(-1, 1, (2,)), spaces.Box(-1, 1, (1,)), n_envs=envs, gamma=0.9,
+                        gae_lambda=0.8)
+    costs, values, starts = rng.random((n, envs)), rng.random((n, envs)), rng.random((n, envs)) < 0.3
+    for t in range(n):
+        buf.add(np.zeros((envs, 2)), np.zeros((envs, 1)), costs[t], starts[t], _t(values[t]), _t(np.zeros(envs)))
+    last, dones = rng.random(envs), np.array([True, False, True])
+    buf.compute_returns_and_advantage(_t(last), dones)
+    adv, ret = ppo_lag.gae(costs, values, starts, last, dones, gamma=0.9, lam=0.8)
+    np.testing.assert_allclose(adv, buf.advantages, rtol=1e-5)
+    np.testing.assert_allclose(ret, buf.returns, rtol=1e-5)
+
+
+def _t(x):
+    import torch
+
+    return torch.as_tensor(x, dtype=torch.float32)
+
+
+def test_combined_advantage_is_omnisafes():
+    adv_r, adv_c = np.array([1.0, 2.0, 3.0]), np.array([0.0, 0.0, 3.0])
+    got = ppo_lag.combined_advantage(adv_r, adv_c, 0.5)
+    std_r = (adv_r - 2.0) / (np.std(adv_r) + 1e-8)
+    np.testing.assert_allclose(got, (std_r - 0.5 * (adv_c - 1.0)) / 1.5, rtol=1e-6)
+    np.testing.assert_allclose(ppo_lag.combined_advantage(adv_r, adv_c, 0.0), std_r, rtol=1e-6)
+
+
+@pytest.mark.parametrize("setting, value, match", [
+    ("cost_budget", -1.0, "cost_budget must be a finite number >= 0"),
+    ("cost_budget", math.nan, "cost_budget must be a finite number >= 0"),
+    ("cost_budget", math.inf, "cost_budget must be a finite number >= 0"),
+    ("lambda_lr", 0.0, "lambda_lr must be a finite number > 0"),
+    ("lambda_lr", math.nan, "lambda_lr must be a finite number > 0"),
+    ("lambda_init", -0.1, "lambda_init must be a finite number >= 0"),
+    ("cost_window", 0, "cost_window must be an integer >= 1"),
+])
+def test_bad_lagrange_settings_are_refused(setting, value, match, tmp_path):
+    with pytest.raises(ValueError, match=match):
+        ppo_lag.main(ppo_lag.Args(**{**TINY, setting: value, "run_dir": str(tmp_path / "never")}))
+    assert not (tmp_path / "never").exists()  # refused before anything is built or written
+
+
+def test_cli_refuses_a_negative_budget(tmp_path):
+    import subprocess
+    import sys
+
+    bad = subprocess.run([sys.executable, "-m", "train.ppo_lag", "--cost-budget", "-2", "--run-dir", "run"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "cost_budget must be a finite number >= 0, got -2.0" in bad.stderr
+    assert not (tmp_path / "run").exists()
