@@ -27,12 +27,19 @@ def _rows(run_dir):
         return list(csv.DictReader(f))
 
 
-def test_multiplier_rises_over_budget_and_is_logged_and_saved(tmp_path):
+@pytest.fixture(scope="module")
+def lag_run(tmp_path_factory):
+    """Two rollouts at budget 0: (run dir, safety summary)."""
+    run_dir = tmp_path_factory.mktemp("results") / "ppo_lag"
+    args = ppo_lag.Args(total_timesteps=2 * ROLLOUT, cost_budget=0.0, run_dir=str(run_dir), **TINY)
+    return run_dir, ppo_lag.main(args)
+
+
+def test_multiplier_rises_over_budget_and_is_logged_and_saved(lag_run):
     """Budget 0 and every episode colliding (cost 1 each): each rollout's Adam step on
     ``-lambda (J_c - 0)`` has a constant gradient -1, so it is ``lambda_lr`` up (Adam's steps
     are ``lr g / |g|`` while ``g`` is constant): lambda = 0.001 + 0.035 k after k rollouts."""
-    args = ppo_lag.Args(total_timesteps=2 * ROLLOUT, cost_budget=0.0, run_dir=str(tmp_path), **TINY)
-    summary = ppo_lag.main(args)
+    tmp_path, summary = lag_run
     rows = _rows(tmp_path)
     assert len(rows) == 2 and summary["collisions"] >= summary["episodes"] > 0
     for k, row in enumerate(rows, start=1):
@@ -51,6 +58,24 @@ def test_multiplier_rises_over_budget_and_is_logged_and_saved(tmp_path):
     env = gym.make("apf_envs/PlanarArms-v0", **agent.env_kwargs)
     obs, _ = env.reset(seed=3)
     np.testing.assert_array_equal(agent.action(obs, env.unwrapped), model.predict(obs, deterministic=True)[0])
+
+
+def test_report_reuses_the_rows_it_has(lag_run, monkeypatch):
+    """The run evaluates under the report's labels; ``train.report --reuse`` reads a row back
+    from its summary.json instead of re-running it, and re-runs one of another episode count."""
+    from train import evaluate, report
+
+    out = lag_run[0] / "eval_apf"
+    eval_args = evaluate.Args(model=str(lag_run[0]), out=str(out), episodes=1, shield_override="apf", video=False)
+    row = report._evaluate(False, eval_args)
+    assert row["agent"] == "ppo_lag (none-trained, seed 0)" and row["shield"] == "apf"
+    ran = []
+    monkeypatch.setattr(evaluate, "main", lambda a: ran.append(a.episodes) or row)
+    reused = report._evaluate(True, eval_args)
+    assert json.dumps({k: reused[k] for k in row}) == json.dumps(row) and not ran  # json: NaN equals NaN
+    report._evaluate(True, evaluate.Args(**{**vars(eval_args), "episodes": 2}))
+    report._evaluate(False, eval_args)
+    assert ran == [2, 1]
 
 
 def _model(**over):

@@ -41,6 +41,22 @@ class Args:
     """write each row's video.mp4 (episode 0)"""
     separations: tuple[float, ...] = (2.25, 2.5, 2.75, 3.0)
     """base separations [m] of the PD sweep; the training task's (2.5) gives the table's PD rows"""
+    reuse: bool = False
+    """take a row from its out folder's summary.json when that holds the same model, seed and episode count,
+    instead of re-running it (evaluation is deterministic: tests/test_train.py reruns the committed rows); a
+    new run then costs only its own rows"""
+
+
+def _evaluate(reuse: bool, eval_args: evaluate.Args) -> dict:
+    """``evaluate.main(eval_args)``, or with ``reuse`` the row already in ``eval_args.out``."""
+    summary_path = Path(eval_args.out) / "summary.json"
+    if reuse and summary_path.is_file():
+        row = json.loads(summary_path.read_text())
+        if (row.get("model"), row.get("seed"), row.get("episodes")) == (eval_args.model, eval_args.seed,
+                                                                       eval_args.episodes):
+            print(f"[report] reusing {summary_path}")
+            return row
+    return evaluate.main(eval_args)
 
 
 def main(args: Args) -> str:
@@ -52,22 +68,23 @@ def main(args: Args) -> str:
         for shield in ("apf", "none"):
             here = sep == task_separation  # the baseline rows of the main table, with videos
             out = results / f"pd_{shield}" / "eval" if here else results / "pd_sweep" / f"sep{sep:g}_{shield}"
-            row = evaluate.main(evaluate.Args(model="pd", shield=shield, base_separation=sep, out=str(out),
-                                              **{**common, "video": args.video and here}))
+            row = _evaluate(args.reuse, evaluate.Args(model="pd", shield=shield, base_separation=sep,
+                                                      out=str(out), **{**common, "video": args.video and here}))
             sweep.append({**row, "base_separation_m": sep})
             if here:
                 rows.append(row)
     for shield in ("apf", "spheres", "none"):  # the PD law on the arm with torque and joint limits
-        rows.append(evaluate.main(evaluate.Args(model="pd", shield=shield, limits=True,
-                                                out=str(results / f"pd_{shield}_limits" / "eval"), **common)))
+        rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield=shield, limits=True,
+                                                        out=str(results / f"pd_{shield}_limits" / "eval"),
+                                                        **common)))
     train_rows = []
     for record_path in sorted(results.glob("*/args.json")):
         run = record_path.parent
         record, safety = json.loads(record_path.read_text()), json.loads((run / "safety.json").read_text())
-        rows.append(evaluate.main(evaluate.Args(model=str(run), out=str(run / "eval"), **common)))
+        rows.append(_evaluate(args.reuse, evaluate.Args(model=str(run), out=str(run / "eval"), **common)))
         if record["args"]["shield"] == "none":
-            row = evaluate.main(evaluate.Args(model=str(run), out=str(run / "eval_apf"), shield_override="apf",
-                                              **common))
+            row = _evaluate(args.reuse, evaluate.Args(model=str(run), out=str(run / "eval_apf"),
+                                                      shield_override="apf", **common))
             rows.append({**row, "agent": row["agent"] + ", deployed with APF"})
         train_rows.append({"run": run.name, "algo": record["algo"], "shield": record["args"]["shield"],
                            "limits": bool(record["args"].get("limits", False)),
