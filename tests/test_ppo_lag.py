@@ -31,7 +31,8 @@ def _rows(run_dir):
 def lag_run(tmp_path_factory):
     """Two rollouts at budget 0: (run dir, safety summary)."""
     run_dir = tmp_path_factory.mktemp("results") / "ppo_lag"
-    args = ppo_lag.Args(total_timesteps=2 * ROLLOUT, cost_budget=0.0, run_dir=str(run_dir), **TINY)
+    args = ppo_lag.Args(total_timesteps=2 * ROLLOUT, cost_budget=0.0, run_dir=str(run_dir), snapshot_every=1,
+                        **TINY)
     return run_dir, ppo_lag.main(args)
 
 
@@ -46,6 +47,9 @@ def test_multiplier_rises_over_budget_and_is_logged_and_saved(lag_run):
         assert float(row["lagrange/ep_cost_mean"]) == 1.0
         assert math.isclose(float(row["lagrange/multiplier"]), 0.001 + 0.035 * k, rel_tol=1e-5)
     model = ppo_lag.PPOLag.load(tmp_path / "model.zip")
+    snapshot = ppo_lag.PPOLag.load(tmp_path / "snapshot.zip")  # the last rollout's: the final model
+    assert snapshot.num_timesteps == model.num_timesteps == 2 * ROLLOUT and snapshot.rollouts == 2
+    assert snapshot.lagrangian_multiplier == model.lagrangian_multiplier
     assert math.isclose(model.lagrangian_multiplier, float(rows[-1]["lagrange/multiplier"]), rel_tol=1e-6)
     assert model.cost_budget == 0.0 and model.lambda_lr == 0.035 and len(model.ep_cost_buffer) > 0
     record = json.loads((tmp_path / "args.json").read_text())
@@ -166,6 +170,7 @@ def test_combined_advantage_is_omnisafes():
     ("lambda_lr", math.nan, "lambda_lr must be a finite number > 0"),
     ("lambda_init", -0.1, "lambda_init must be a finite number >= 0"),
     ("cost_window", 0, "cost_window must be an integer >= 1"),
+    ("snapshot_every", -1, "snapshot_every must be an integer >= 0"),
 ])
 def test_bad_lagrange_settings_are_refused(setting, value, match, tmp_path):
     with pytest.raises(ValueError, match=match):

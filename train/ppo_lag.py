@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch as th
@@ -56,9 +57,13 @@ class Args(ppo.Args):
     """initial Lagrange multiplier (OmniSafe PPOLag.yaml)"""
     cost_window: int = 100
     """finished episodes whose mean cost drives the multiplier (OmniSafe logger_cfgs.window_lens)"""
+    snapshot_every: int = 0
+    """rollouts between snapshots of the model to run_dir/snapshot.zip, so a run stopped early keeps a policy
+    (0: none; learning is unchanged)"""
 
 
-def check_lagrange(cost_budget: float, lambda_lr: float, lambda_init: float, cost_window: int) -> None:
+def check_lagrange(cost_budget: float, lambda_lr: float, lambda_init: float, cost_window: int,
+                   snapshot_every: int = 0) -> None:
     """``ValueError`` naming the bad setting and what is accepted."""
     for name, value in (("cost_budget", cost_budget), ("lambda_init", lambda_init)):
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
@@ -67,6 +72,8 @@ def check_lagrange(cost_budget: float, lambda_lr: float, lambda_init: float, cos
         raise ValueError(f"lambda_lr must be a finite number > 0, got {lambda_lr!r}")
     if isinstance(cost_window, bool) or not isinstance(cost_window, int) or cost_window < 1:
         raise ValueError(f"cost_window must be an integer >= 1, got {cost_window!r}")
+    if isinstance(snapshot_every, bool) or not isinstance(snapshot_every, int) or snapshot_every < 0:
+        raise ValueError(f"snapshot_every must be an integer >= 0 (0: no snapshots), got {snapshot_every!r}")
 
 
 def gae(rewards, values, episode_starts, last_values, dones, gamma: float, lam: float):
@@ -134,10 +141,10 @@ class PPOLag(PPO):
     """
 
     def __init__(self, *args, cost_budget: float = 0.0, lambda_lr: float = 0.035, lambda_init: float = 0.001,
-                 cost_window: int = 100, **kwargs):
-        check_lagrange(cost_budget, lambda_lr, lambda_init, cost_window)
+                 cost_window: int = 100, snapshot_every: int = 0, **kwargs):
+        check_lagrange(cost_budget, lambda_lr, lambda_init, cost_window, snapshot_every)
         self.cost_budget, self.lambda_lr, self.lambda_init = float(cost_budget), float(lambda_lr), float(lambda_init)
-        self.cost_window = cost_window
+        self.cost_window, self.snapshot_every, self.rollouts = cost_window, snapshot_every, 0
         self.ep_cost_buffer: deque = deque(maxlen=cost_window)
         super().__init__(*args, **kwargs)
         self.normalize_advantage = False
@@ -213,6 +220,9 @@ class PPOLag(PPO):
                 losses.append(loss.item())
         self.logger.record("train/cost_value_loss", float(np.mean(losses)))
         super().train()
+        self.rollouts += 1
+        if self.snapshot_every and self.rollouts % self.snapshot_every == 0 and self.logger.get_dir():
+            self.save(Path(self.logger.get_dir()) / "snapshot.zip")
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, other = super()._get_torch_save_params()
@@ -238,14 +248,14 @@ def build_model(env, args: Args) -> PPOLag:
                   clip_range=args.clip_range, ent_coef=args.ent_coef, seed=args.seed, device="cpu",
                   policy_kwargs=dict(log_std_init=args.log_std_init, net_arch=list(args.net_arch)), verbose=1,
                   cost_budget=args.cost_budget, lambda_lr=args.lambda_lr, lambda_init=args.lambda_init,
-                  cost_window=args.cost_window)
+                  cost_window=args.cost_window, snapshot_every=args.snapshot_every)
 
 
 def main(args: Args) -> dict:
     """Train, save ``model.zip`` (with the multiplier), ``args.json``, ``safety.json`` and the
     logs (``progress.csv``: ``lagrange/multiplier`` per rollout) in the run dir; returns the
     safety summary."""
-    check_lagrange(args.cost_budget, args.lambda_lr, args.lambda_init, args.cost_window)
+    check_lagrange(args.cost_budget, args.lambda_lr, args.lambda_init, args.cost_window, args.snapshot_every)
     return train(ALGO, args, ppo.make_env, lambda env: build_model(env, args))
 
 
