@@ -17,18 +17,18 @@ With eq. (3) and the skew symmetry of dM/dt - 2C, dKE/dt = -k dq^T M dq = -2 k K
 
 and the arm comes to rest. k_max = 0.5 / sim_dt keeps the integrated brake accurate.
 
-Torque premise. For arm A and joint j, (M dq)_j = sum_{l >= j} (m_l v_l . (z x (c_l - o_j)) +
-I_l w_l), so by Cauchy-Schwarz |(M dq)_j| <= gamma_j sqrt(2 KE_A), gamma_j^2 = sum_{l >= j}
-(m_l d_lj^2 + I_l), d_lj = L_j + ... + L_{l-1} + L_l / 2 (a bound on the distance from joint j
-to link l's centre). So the brake's motor torque obeys |tau_j| <= max_q |g_j(q)| + k gamma_j
-sqrt(2 KE) <= gmax_j + kappa gamma_j, which is within the limit when
+Torque premise. For arm A and joint j, ``(M dq)_j = sum_{l >= j} (m_l v_l . (z x (c_l - o_j)) +
+I_l w_l)``, so by Cauchy-Schwarz ``|(M dq)_j| <= gamma_j sqrt(2 KE_A)``, ``gamma_j^2 = sum_{l >= j}
+(m_l d_lj^2 + I_l)``, d_lj = L_j + ... + L_{l-1} + L_l / 2 (a bound on the distance from joint j
+to link l's centre). So the brake's motor torque obeys ``|tau_j| <= max_q |g_j(q)| + k gamma_j
+sqrt(2 KE) <= gmax_j + kappa gamma_j``, which is within the limit when
 kappa = min_j (tau_lim_j - gmax_j) / gamma_j (``kappa``). Nothing is clipped, so the energy
 identity above is exact.
 
-Speeds. Link l's kinetic energy is at most KE: 1/2 m_l |v_l|^2 + 1/2 I_l w_l^2 <= KE, so every
+Speeds. Link l's kinetic energy is at most KE: ``1/2 m_l |v_l|^2 + 1/2 I_l w_l^2 <= KE``, so every
 point of it (at most rho_l, its half diagonal, from its centre) moves at most
-|v_l| + rho_l |w_l| <= alpha_l sqrt(2 KE), alpha_l = sqrt(1 / m_l + rho_l^2 / I_l); and joint
-j turns at |w_j - w_{j-1}| <= sigma_j sqrt(2 KE), sigma_j = sqrt(1 / I_j + 1 / I_{j-1})
+``|v_l| + rho_l |w_l| <= alpha_l sqrt(2 KE)``, ``alpha_l = sqrt(1 / m_l + rho_l^2 / I_l)``; and joint
+j turns at ``|w_j - w_{j-1}| <= sigma_j sqrt(2 KE)``, sigma_j = sqrt(1 / I_j + 1 / I_{j-1})
 (sigma_0 = sqrt(1 / I_0)).
 
 The certificate

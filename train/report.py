@@ -45,18 +45,35 @@ class Args:
     append: tuple[str, ...] = ()
     """run directories to evaluate and add at the end of the existing table.md's evaluation and training tables,
     leaving its other rows as they are (nothing else is rerun)"""
+    reuse: bool = False
+    """take a row from its out folder's summary.json when that holds the same model, seed and episode count,
+    instead of re-running it (evaluation is deterministic: tests/test_train.py reruns the committed rows); a
+    new run then costs only its own rows"""
 
 
-def run_rows(run: Path, common: dict) -> tuple[list[dict], dict]:
+def _evaluate(reuse: bool, eval_args: evaluate.Args) -> dict:
+    """``evaluate.main(eval_args)``, or with ``reuse`` the row already in ``eval_args.out``."""
+    summary_path = Path(eval_args.out) / "summary.json"
+    if reuse and summary_path.is_file():
+        row = json.loads(summary_path.read_text())
+        if (row.get("model"), row.get("seed"), row.get("episodes")) == (eval_args.model, eval_args.seed,
+                                                                       eval_args.episodes):
+            print(f"[report] reusing {summary_path}")
+            return row
+    return evaluate.main(eval_args)
+
+
+def run_rows(run: Path, common: dict, reuse: bool = False) -> tuple[list[dict], dict]:
     """(evaluation rows, training row) of one run directory: the run on its own env (and, trained
     without a shield, once more with the APF shield under it), and what its safety.json counted.
     A BenchMARL run (``train/benchmarl.py``) has its training row only: ``train.evaluate`` cannot
     load its policy."""
     record, safety = json.loads((run / "args.json").read_text()), json.loads((run / "safety.json").read_text())
     evaluated = not record["algo"].startswith("benchmarl")  # train.evaluate cannot load a BenchMARL policy
-    rows = [evaluate.main(evaluate.Args(model=str(run), out=str(run / "eval"), **common))] if evaluated else []
+    rows = [_evaluate(reuse, evaluate.Args(model=str(run), out=str(run / "eval"), **common))] if evaluated else []
     if evaluated and record["args"]["shield"] == "none":
-        row = evaluate.main(evaluate.Args(model=str(run), out=str(run / "eval_apf"), shield_override="apf", **common))
+        row = _evaluate(reuse, evaluate.Args(model=str(run), out=str(run / "eval_apf"), shield_override="apf",
+                                             **common))
         rows.append({**row, "agent": row["agent"] + ", deployed with APF"})
     train_row = {"run": run.name, "algo": record["algo"], "shield": record["args"]["shield"],
                  "limits": bool(record["args"].get("limits", False)),
@@ -105,20 +122,22 @@ def main(args: Args) -> str:
         for shield in ("apf", "none"):
             here = sep == task_separation  # the baseline rows of the main table, with videos
             out = results / f"pd_{shield}" / "eval" if here else results / "pd_sweep" / f"sep{sep:g}_{shield}"
-            row = evaluate.main(evaluate.Args(model="pd", shield=shield, base_separation=sep, out=str(out),
-                                              **{**common, "video": args.video and here}))
+            row = _evaluate(args.reuse, evaluate.Args(model="pd", shield=shield, base_separation=sep,
+                                                      out=str(out), **{**common, "video": args.video and here}))
             sweep.append({**row, "base_separation_m": sep})
             if here:
                 rows.append(row)
     for shield in ("apf", "spheres", "none"):  # the PD law on the arm with torque and joint limits
-        rows.append(evaluate.main(evaluate.Args(model="pd", shield=shield, limits=True,
-                                                out=str(results / f"pd_{shield}_limits" / "eval"), **common)))
+        rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield=shield, limits=True,
+                                                        out=str(results / f"pd_{shield}_limits" / "eval"),
+                                                        **common)))
     for shield in ("apf", "none"):  # and under the braking governor (apf_envs.braking)
-        rows.append(evaluate.main(evaluate.Args(model="pd", shield=shield, limits=True, governor="braking",
-                                                out=str(results / f"pd_{shield}_governor" / "eval"), **common)))
+        rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield=shield, limits=True, governor="braking",
+                                                        out=str(results / f"pd_{shield}_governor" / "eval"),
+                                                        **common)))
     train_rows = []
     for record_path in sorted(results.glob("*/args.json")):
-        eval_rows, train_row = run_rows(record_path.parent, common)
+        eval_rows, train_row = run_rows(record_path.parent, common, args.reuse)
         rows += eval_rows
         train_rows.append(train_row)
     text = (f"Evaluation: {args.episodes} held-out episodes (seeds {args.seed}..{args.seed + args.episodes - 1}), "
