@@ -183,7 +183,9 @@ def test_pd_evaluation_is_the_pd_law_under_the_shield(tmp_path):
     assert row["success_rate"] == np.mean([e["success"] == "True" for e in eps])
 
 
-COMMITTED = sorted(p.parent.name for p in RESULTS.glob("*/args.json"))
+# every committed run train.evaluate can load (a BenchMARL run has no eval/: its policy is BenchMARL's own)
+COMMITTED = sorted(p.parent.name for p in RESULTS.glob("*/args.json")
+                   if not json.loads(p.read_text())["algo"].startswith("benchmarl"))
 
 
 def test_results_are_committed():
