@@ -405,7 +405,7 @@ class VecSimulator:
         """Run one control period of the braking governor's brake (``apf_envs.braking``,
         ``kernel.BRAKE``: tau = g - k M dq, no shield, RK4 at sim_dt, every finite step accepted:
         its safety is the governor's theorem, not the guard's) for ``envs`` (bool (N,)) from their
-        current states; ``brake_action`` (2,): kappa, k_max. Counts as the same period (t does not
+        current states; ``brake_action`` (2,) or per env (N, 2): kappa, k_max. Counts as the same period (t does not
         advance again); ``applied_torque`` and ``torque_excess`` are the brake's."""
         envs = np.ascontiguousarray(self._mask(envs))
         if not envs.any():

@@ -105,3 +105,23 @@ def test_governed_env_under_violent_actions(control):
         if term or trunc:
             obs, info = env.reset()
     assert braked > 0  # the test exercised the brake
+
+
+def test_per_env_worlds_get_their_own_constants():
+    """With randomized masses every env's governor is built from its own world's masses, and the
+    batch still stays in the safe set under full push."""
+    from apf_envs.envs import PlanarArmsVectorEnv
+
+    env = PlanarArmsVectorEnv(num_envs=4, task="random", limits=True, governor="braking", control="torque",
+                              tau_max=200.0, randomize=dict(mass_scale=(0.7, 1.3)))
+    env.reset(seed=3)
+    core = env._task
+    kappas = {g.kappa for g in core._governors}
+    assert len(kappas) > 1  # the worlds' masses differ, so do their brakes
+    for b, g in enumerate(core._governors):
+        ref = BrakingGovernor(core.world_scene(b), core.sim.sim_dt)
+        assert g.kappa == ref.kappa and np.array_equal(g.alpha, ref.alpha)
+    for _ in range(60):
+        _, _, term, trunc, info = env.step(np.ones(env.action_space.shape, np.float32))
+        assert np.all(info["braking_margin"] >= 0) and np.all(info["joint_braking_margin"] >= 0)
+        assert np.all(info["exact_clearance"] > 0)

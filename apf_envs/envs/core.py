@@ -670,13 +670,7 @@ class ArmsTask:
         braked |= mask & step.failed
         if braked.any():
             self.sim.restore(start, braked)
-            if all(g is self.governor for g in self._governors):
-                self.sim.brake(braked, self.governor.brake_action)
-            else:
-                for b in np.flatnonzero(braked):
-                    one = np.zeros(self.num_envs, dtype=bool)
-                    one[b] = True
-                    self.sim.brake(one, self._governors[b].brake_action)
+            self.sim.brake(braked, np.array([g.brake_action for g in self._governors]))
         self._braked = braked
 
     def _limits(self, step) -> dict:
