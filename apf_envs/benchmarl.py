@@ -62,11 +62,12 @@ def safety_counts(batch) -> dict[str, float]:
     """The safety counters of a TorchRL batch of the env, over every agent step in it (every
     ``("next", group, "info")``; the counts of ``train.common.SafetyCounter``, per arm):
     ``steps``, ``collisions`` (``cost > 0``), ``overlaps`` (``exact_clearance <= 0``),
-    ``mount_contacts`` (``mount_clearance <= 0``), ``shield_active`` steps, ``episodes`` (agent
-    steps that end an episode) and ``successes`` (those with ``success``), and
-    ``min_exact_clearance`` [m] (inf without the exact audit)."""
-    out = dict.fromkeys(("steps", "collisions", "overlaps", "mount_contacts", "shield_active", "episodes",
-                         "successes"), 0.0)
+    ``mount_contacts`` (``mount_clearance <= 0``), ``shield_active`` steps, with limits
+    ``saturated`` (``torque_saturated``), ``fallbacks`` and ``unguarded`` steps (0 where the env has
+    no such key), ``episodes`` (agent steps that end an episode) and ``successes`` (those with
+    ``success``), and ``min_exact_clearance`` [m] (inf without the exact audit)."""
+    out = dict.fromkeys(("steps", "collisions", "overlaps", "mount_contacts", "shield_active", "saturated",
+                         "fallbacks", "unguarded", "episodes", "successes"), 0.0)
     out["min_exact_clearance"] = math.inf
     nxt = batch.get("next")
     for group in nxt.keys():
@@ -84,6 +85,9 @@ def safety_counts(batch) -> dict[str, float]:
         for key, name in (("exact_clearance", "overlaps"), ("mount_clearance", "mount_contacts")):
             if key in info.keys():
                 out[name] += float((info.get(key) <= 0).sum())
+        for key, name in (("torque_saturated", "saturated"), ("fallback", "fallbacks"), ("unguarded", "unguarded")):
+            if key in info.keys():
+                out[name] += float((info.get(key) > 0).sum())
         if "exact_clearance" in info.keys() and cost.numel():
             out["min_exact_clearance"] = min(out["min_exact_clearance"], float(info.get("exact_clearance").min()))
     return out

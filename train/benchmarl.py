@@ -29,9 +29,7 @@ from benchmarl.algorithms import IppoConfig, MappoConfig
 from benchmarl.experiment import Experiment, ExperimentConfig
 from benchmarl.experiment.callback import Callback
 from benchmarl.models.mlp import MlpConfig
-from train.common import TaskArgs
-
-COUNTS = ("steps", "collisions", "overlaps", "mount_contacts", "shield_active", "episodes", "successes")
+from train.common import SafetyCounter, TaskArgs
 
 
 @dataclass
@@ -95,20 +93,21 @@ def check_args(args: Args) -> None:
 
 
 class SafetyCallback(Callback):
-    """Sums ``safety_counts`` over every collected batch, and keeps the last evaluation's."""
+    """Adds ``safety_counts`` of every collected batch to a ``train.common.SafetyCounter`` (the SB3
+    and RLlib scripts' counter), and keeps the last evaluation's in another."""
 
     def __init__(self):
         super().__init__()
-        self.train = dict.fromkeys(COUNTS, 0.0) | {"min_exact_clearance": math.inf}
+        self.train = SafetyCounter()
         self.evaluation = None
 
     def on_batch_collected(self, batch):
-        _add(self.train, safety_counts(batch))
+        self.train.merge(safety_counts(batch))
 
     def on_evaluation_end(self, rollouts):
-        self.evaluation = dict.fromkeys(COUNTS, 0.0) | {"min_exact_clearance": math.inf}
+        self.evaluation = SafetyCounter()
         for rollout in rollouts:
-            _add(self.evaluation, safety_counts(rollout))
+            self.evaluation.merge(safety_counts(rollout))
 
 
 def build_experiment(args: Args, run_dir: Path):
@@ -141,21 +140,6 @@ def build_experiment(args: Args, run_dir: Path):
     return experiment, callback
 
 
-def _add(total: dict, counts: dict) -> None:
-    for key in COUNTS:
-        total[key] += counts[key]
-    total["min_exact_clearance"] = min(total["min_exact_clearance"], counts["min_exact_clearance"])
-
-
-def _summary(counts: dict | None) -> dict | None:
-    if counts is None:
-        return None
-    out = {key: int(counts[key]) for key in COUNTS if key != "shield_active"}
-    out["min_exact_clearance"] = float(counts["min_exact_clearance"])
-    out["shield_active_fraction"] = counts["shield_active"] / max(counts["steps"], 1)
-    return out
-
-
 def main(args: Args) -> dict:
     """Train; write BenchMARL's run folder, ``args.json`` and ``safety.json`` into the run dir;
     returns the safety summary (``steps`` and the counts are agent steps, one per arm)."""
@@ -171,9 +155,9 @@ def main(args: Args) -> dict:
     (run_dir / "args.json").write_text(json.dumps(record, indent=2) + "\n")
     start = time.perf_counter()
     experiment.run()
-    summary = {**_summary(callback.train), "frames": int(experiment.total_frames),
+    summary = {**callback.train.summary(), "frames": int(experiment.total_frames),
                "iterations": int(experiment.n_iters_performed), "wall_s": round(time.perf_counter() - start, 1),
-               "evaluation": _summary(callback.evaluation)}
+               "evaluation": callback.evaluation.summary() if callback.evaluation is not None else None}
     (run_dir / "safety.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
