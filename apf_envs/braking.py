@@ -63,6 +63,7 @@ the robustness issue relaxes this). The theorem is about continuous time; the in
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -116,19 +117,30 @@ class BrakingGovernor:
         self.sigma = np.asarray(sigma)  # (nq,) joint rate per sqrt(2 KE)
         self.lower, self.upper = np.asarray(lo), np.asarray(hi)
         self.ke_switch = 0.5 * (self.kappa / self.k_max) ** 2  # [J]
-        self.arm_of_joint = np.repeat(np.arange(len(scene.arms)), scene.dofs)
+        self._arm_starts = np.cumsum((0,) + scene.dofs[:-1])
+
+    @classmethod
+    def batch(cls, governors) -> BrakingGovernor:
+        """One governor for N envs whose worlds differ (randomized masses): ``kappa``,
+        ``ke_switch`` (N,), ``alpha``, ``pair_alpha`` (N, n_arms) and ``sigma`` (N, nq) get a
+        leading env axis, so ``margins`` and ``brake_action`` take each env's own constants. The
+        governors share a scene's arms, joint limits, margins and sim_dt."""
+        out = copy.copy(governors[0])
+        for name in ("kappa", "ke_switch", "alpha", "pair_alpha", "sigma"):
+            setattr(out, name, np.array([getattr(g, name) for g in governors]))
+        return out
 
     @property
     def brake_action(self) -> np.ndarray:
-        """(2,) what ``kernel.BRAKE`` reads from the held action: kappa, k_max."""
-        return np.array([self.kappa, self.k_max])
+        """What ``kernel.BRAKE`` reads from the held action: (kappa, k_max), (2,) or (N, 2) (``batch``)."""
+        return np.stack(np.broadcast_arrays(self.kappa, self.k_max), axis=-1)
 
     def stopping(self, ke) -> np.ndarray:
         """S(KE) = int sqrt(2 KE(t)) dt along the brake from kinetic energy ``ke`` [J] (any shape):
         a link point's travel until rest is at most alpha times this."""
         ke = np.maximum(np.asarray(ke, float), 0.0)
         ks, kappa, kmax = self.ke_switch, self.kappa, self.k_max
-        return np.where(ke >= ks, (ke - ks) / kappa + math.sqrt(2 * ks) / kmax, np.sqrt(2 * ke) / kmax)
+        return np.where(ke >= ks, (ke - ks) / kappa + np.sqrt(2 * ks) / kmax, np.sqrt(2 * ke) / kmax)
 
     def margins(self, guarded, q, ke) -> tuple[np.ndarray, np.ndarray]:
         """The certificate's slack at states: ``guarded`` (N, n_arms) exact clearances c_A [m],
@@ -136,10 +148,7 @@ class BrakingGovernor:
         c_A - margin - (alpha_A + alpha_max) S(KE), and per arm the smallest m_j - joint_margin -
         sigma_j S(KE) over its limited joints (inf: none). The state is in S iff all are >= 0."""
         s = self.stopping(ke)[:, None]
-        pair = np.asarray(guarded) - self.margin - self.pair_alpha[None, :] * s
+        pair = np.asarray(guarded) - self.margin - self.pair_alpha * s
         room = np.minimum(np.asarray(q) - self.lower, self.upper - np.asarray(q))
-        joint = room - self.joint_margin - self.sigma[None, :] * s
-        per_arm = np.full(pair.shape, math.inf)
-        for i in range(pair.shape[1]):
-            per_arm[:, i] = joint[:, self.arm_of_joint == i].min(axis=1)
-        return pair, per_arm
+        joint = room - self.joint_margin - self.sigma * s
+        return pair, np.minimum.reduceat(joint, self._arm_starts, axis=1)

@@ -375,10 +375,8 @@ class VecSimulator:
                                   cfg._replace(guard=False), state)
                 guarded = np.ascontiguousarray(mask & ~unguarded)
         self._step_kernel(guarded, self._model, self._world, cfg, state)
-        failing = mask & (status != kernel.OK)
-        if not fallback:
-            Y[failing] = self._y[failing]
-        elif failing.any():
+        failing = mask & (status != kernel.OK)  # their rows of Y are untouched (kernel._period)
+        if fallback and failing.any():
             unguarded |= self._brake(Y, failing, cfg)
         failed = np.flatnonzero(mask & (status != kernel.OK)) if fallback else ()
         if len(failed):

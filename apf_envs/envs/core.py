@@ -240,6 +240,7 @@ class ArmsTask:
         if config.governor == "braking":
             self.governor = BrakingGovernor(scene, self.sim.sim_dt)  # refuses a scene without torque limits
             self._governors = [self.governor] * N
+            self._governing = self.governor  # all envs' constants (BrakingGovernor.batch once worlds differ)
         self._audit = APFShield(scene)  # eq. (10) of the scene pairs (sampling, names), whatever shield acts
         # per env: (its eq. (10) audit, the acting shield's numpy form) in its own world (the
         # world's scene itself is sim.scenes[env]), for sampling starts and the exact audit
@@ -362,6 +363,8 @@ class ArmsTask:
             self._audits[b] = (APFShield(world), make_shield(world, self.config.shield))
             if self.governor is not None:  # its constants depend on the world's masses
                 self._governors[b] = BrakingGovernor(world, self.sim.sim_dt)
+        if self.governor is not None and len(idx):
+            self._governing = BrakingGovernor.batch(self._governors)
 
     def _check_start(self, q0, goal):
         """Refuse a task whose start (or goal) is unsafe, naming the pair."""
@@ -509,11 +512,10 @@ class ArmsTask:
             self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim.energy_bound(cmd)), self.V_bar)
         start = self.sim.state_array if self.governor is not None else None
         step = self.sim.step(cmd, mask, fallback=self.governor is None)
-        if self.governor is not None:
-            self._govern(start, mask, step)
+        report = self._govern(start, mask, step) if self.governor is not None else None
         self._feat = None
         self.cycles[mask] += 1
-        info = self._info(mask, clipped, step, filtered)
+        info = self._info(mask, clipped, step, filtered, report)
         success, collided = info["success"], info["cost"] > 0
         if self.config.arm_termination == "together":  # one team episode: all succeed, or any collision ends it
             terminated = np.repeat((success.all(axis=1) | collided.any(axis=1))[:, None], self.n_arms, axis=1)
@@ -570,16 +572,17 @@ class ArmsTask:
         pair's clearance."""
         return self._observations()[1]
 
-    def _info(self, mask, clipped, step, filtered=None) -> dict:
+    def _info(self, mask, clipped, step, filtered=None, report=None) -> dict:
         """Per-env, per-arm info arrays (N, n_arms) (and (N,) for the env-wide keys), from the
         compiled audit (``kernel.arm_report``) of the current states. A reset (``step`` None)
         has the same keys, dtypes and order as a step: what only a control period produces
         (integrator counts, fallback, filter, reward terms) takes its no-period value, 0 / False
-        (``step`` appends the reward terms after this)."""
+        (``step`` appends the reward terms after this). ``report``: the audit of the current
+        states if the caller already has it (``_govern``)."""
         c, sim, N = self.config, self.sim, self.num_envs
         certified = self._certified
         K = kernel
-        out, closest = self._report(mask)
+        out, closest = self._report(mask) if report is None else report
         error, speed = out[..., K.ERROR], out[..., K.SPEED]
         info = {"error": error, "success": np.asarray(self.task.success(self, error, speed), bool),
                 "clearance": out[..., K.CLEARANCE], "closest_pair_index": closest}
@@ -649,29 +652,27 @@ class ArmsTask:
         return out, closest
 
     def _braking_margins(self, out) -> tuple[np.ndarray, np.ndarray]:
-        """The braking certificate's slack (``BrakingGovernor.margins``) of the current states,
-        from an audit ``out``: (pair [m], joint [rad]), (N, n_arms) each."""
-        guarded, q, ke = out[..., kernel.GUARDED], self.sim.q, self.sim.kinetic
-        if all(g is self.governor for g in self._governors):
-            return self.governor.margins(guarded, q, ke)
-        pair, joint = np.empty_like(guarded), np.empty_like(guarded)
-        for b, gov in enumerate(self._governors):
-            pair[b:b + 1], joint[b:b + 1] = gov.margins(guarded[b:b + 1], q[b:b + 1], ke[b:b + 1])
-        return pair, joint
+        """The braking certificate's slack (``BrakingGovernor.margins``, each env with its own
+        world's constants) of the current states, from an audit ``out``: (pair [m], joint
+        [rad]), (N, n_arms) each."""
+        return self._governing.margins(out[..., kernel.GUARDED], self.sim.q, self.sim.kinetic)
 
-    def _govern(self, start, mask, step) -> None:
+    def _govern(self, start, mask, step) -> tuple[np.ndarray, np.ndarray]:
         """The braking governor: every masked env whose period ended outside the safe set (a
         negative braking margin; NaN counts as outside), or whose period the integrator could not
         make safe (``VecStepInfo.failed``: the governor's brake is then the fallback), runs the
-        period again from ``start`` under the brake (``VecSimulator.brake``)."""
-        pair, joint = self._braking_margins(self._report(mask)[0])
-        inside = np.all((pair >= 0) & (joint >= 0), axis=1)
-        braked = mask & ~inside
-        braked |= mask & step.failed
+        period again from ``start`` under the brake (``VecSimulator.brake``). Returns the audit
+        of the states it leaves (``_report``): only the braked envs are audited again."""
+        out, closest = self._report(mask)
+        pair, joint = self._braking_margins(out)
+        braked = mask & (~np.all((pair >= 0) & (joint >= 0), axis=1) | step.failed)
         if braked.any():
             self.sim.restore(start, braked)
-            self.sim.brake(braked, np.array([g.brake_action for g in self._governors]))
+            self.sim.brake(braked, self._governing.brake_action)
+            again, near = self._report(braked)
+            out[braked], closest[braked] = again[braked], near[braked]
         self._braked = braked
+        return out, closest
 
     def _limits(self, step) -> dict:
         """The limits' per-arm info (N, n_arms), present only for a scene with them: with torque
