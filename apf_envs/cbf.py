@@ -573,17 +573,6 @@ class CBFShield(Shield):
         self.qp = CBFQP(scene, **qp_options)
         self._clearance = APFShield(scene)
 
-    @property
-    def n_pairs(self) -> int:
-        return len(self.body_pairs)
-
-    def pair_name(self, index: int) -> str:
-        return self.scene.pair_name(self.body_pairs[index])
-
-    @property
-    def pair_bodies(self) -> np.ndarray:
-        return self.body_pairs
-
     def evaluate(self, kins) -> ShieldOutput:
         """No potential, no torque: the barriers' gap D - r and r of every scene pair."""
         gap, r = self._clearance.clearance(kins)

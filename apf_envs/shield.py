@@ -37,7 +37,8 @@ has:
 - ``evaluate(kins) -> ShieldOutput``: the evaluation at per-arm ``Kinematics`` (the
   built-ins': the kernel's, ``kernel.shield_batch``).
 - ``n_pairs`` (int), ``pair_name(k) -> str``, ``pair_bodies`` ((n_pairs, 2) global body
-  indices): the guarded terms, in the order of ``ShieldOutput.gap``.
+  indices): the guarded terms, in the order of ``ShieldOutput.gap`` (``Shield``'s: the scene
+  pairs, ``Scene.pairs()``).
 - ``kernel_data() -> dict``: what the compiled family needs, plain arrays and floats
   (keys ``KERNEL_DATA[family]``): ``rho``, the avoidance range [m], for both families;
   for ``"spheres"`` also ``sphere_link`` (S,) int, ``sphere_offset`` (S,) [m] along the
@@ -195,19 +196,21 @@ class Shield:
     def evaluate(self, kins: Sequence[Kinematics]) -> ShieldOutput:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    # The terms: by default the scene's guarded body pairs (``Scene.pairs``), as the APF and the
+    # CBF-QP shields have them; a shield with other terms (the sphere cover) overrides all three.
     @property
     def n_pairs(self) -> int:
         """Number of guarded pairs (avoidance functions) this shield evaluates."""
-        raise NotImplementedError  # pragma: no cover
+        return len(self.body_pairs)
 
     def pair_name(self, index: int) -> str:
-        raise NotImplementedError  # pragma: no cover
+        return self.scene.pair_name(self.body_pairs[index])
 
     @property
     def pair_bodies(self) -> np.ndarray:
         """(n_pairs, 2) global body indices (``Scene.body_names``) of the two sides of every
         guarded term, in the order of ``ShieldOutput.gap``."""
-        raise NotImplementedError  # pragma: no cover
+        return self.body_pairs
 
     def kernel_data(self) -> dict:
         """What the compiled family needs (``KERNEL_DATA[self.family]``): here ``rho`` [m]."""
@@ -241,17 +244,6 @@ class APFShield(Shield):
         # pairs whose body b is a circle (index into the pairs) and those circles' radii [m]
         self._circ = np.flatnonzero(scene.body_shapes()[b] == 1)
         self._circ_radius = 0.5 * sizes[b[self._circ], 0]
-
-    @property
-    def n_pairs(self) -> int:
-        return len(self._a)
-
-    def pair_name(self, index: int) -> str:
-        return self.scene.pair_name(self.body_pairs[index])
-
-    @property
-    def pair_bodies(self) -> np.ndarray:
-        return self.body_pairs
 
     def clearance(self, kins: Sequence[Kinematics]) -> tuple[np.ndarray, np.ndarray]:
         """(D - r, r) of every guarded pair, (..., P) [m], with r of eq. (10): the audit an
