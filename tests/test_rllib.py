@@ -118,9 +118,10 @@ def test_per_arm_policy_on_a_remote_env_runner(ray_session, tmp_path):
     assert any(not np.allclose(state[0][k].numpy(), state[1][k].numpy()) for k in state[0])  # two policies
 
 
-def test_a_killed_run_resumes_from_its_last_checkpoint(ray_session, tmp_path):
-    """Kill a run (SIGKILL) once its first checkpoint is complete, resume it: the iterations continue
-    after the checkpoint (at most checkpoint_every lost), the totals are the sums of the iterations'."""
+def test_a_killed_run_resumes_from_its_last_checkpoint(ray_session, tmp_path, monkeypatch):
+    """Kill a run (SIGKILL) once its first checkpoint is complete, resume it by a relative path (as the
+    README's command does): the iterations continue after the checkpoint (at most checkpoint_every
+    lost), the totals are the sums of the iterations'."""
     run_dir = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
     flags = [*TINY_FLAGS, "--total-timesteps", "1536", "--checkpoint-every", "2", "--num-cpus", "1"]
@@ -140,7 +141,8 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(ray_session, tmp_path):
     ckpt_iteration = json.loads((complete_checkpoints(run_dir / "checkpoints")[-1] / COMPLETE_MARK).read_text())[
         "iteration"]
     assert killed_rows - ckpt_iteration <= 2
-    summary = rllib.main(rllib.Args(resume=str(run_dir), total_timesteps=1))  # the saved arguments win
+    monkeypatch.chdir(tmp_path)
+    summary = rllib.main(rllib.Args(resume="run", total_timesteps=1))  # the saved arguments win
     rows = _progress(run_dir)
     assert [int(r["iteration"]) for r in rows] == list(range(1, 7))  # none twice, none missing
     assert summary["steps"] == sum(int(float(r["rllib_env_steps_sampled"])) for r in rows) >= 1536

@@ -338,7 +338,7 @@ def load_resume(args: Args) -> tuple[Args, Path, Path, dict]:
 def restore(algo, ckpt: Path) -> None:
     """``algo.restore_from_path(ckpt)``, a corrupted checkpoint reported as ``RLlibError``."""
     try:
-        algo.restore_from_path(str(ckpt))
+        algo.restore_from_path(str(Path(ckpt).resolve()))  # pyarrow reads a relative path as a URI with no scheme
     except Exception as err:  # RLlib raises many kinds (pickle, torch, FileNotFound) for a broken checkpoint
         raise RLlibError(f"--resume: checkpoint {ckpt} is corrupted or incomplete ({type(err).__name__}: {err}); "
                          f"delete it to resume from the checkpoint before it") from None
