@@ -65,6 +65,8 @@ RK4, IMPLICIT = 0, 1
 OK, UNSAFE = 0, 1
 # Batches at least this large run over threads (prange); smaller ones run serially.
 PARALLEL_MIN_BATCH = 16
+# Coulomb friction is c tanh(dq / COULOMB_SPEED) [rad/s]: smooth, so the integrators' steps stay valid
+COULOMB_SPEED = 0.05
 
 
 class Model(NamedTuple):
@@ -94,6 +96,11 @@ class Model(NamedTuple):
     jointed: bool  # any finite joint limit
     limited: bool  # any finite torque limit (then the kernel computes g(q) and saturates)
     g0: float  # gravity [m/s^2] along -y
+    margin: float = 0.0  # robust margin [m] added to every shield term's r (the shield keeps D >= r + margin;
+    # the scene pairs' report and the cost keep eq. (10)'s own r)
+    plant: bool = False  # the plant differs from the controller's model (World.com, nominal, friction)
+    disturbed: bool = False  # an external joint torque acts (World.ext)
+    estimated: bool = False  # the shield sees q + World.est (a state-estimation error)
 
 
 class World(NamedTuple):
@@ -109,6 +116,15 @@ class World(NamedTuple):
     bound: np.ndarray  # (N, P) upper bound on r of every scene pair (culling, safe_distance_bound or, a link
     # against a circle, circle_safe_distance_bound) [m]
     so_reach: np.ndarray  # (N, n_so) sphere radius plus the obstacle's half diagonal or radius (culling) [m]
+    # The plant and what acts on it (apf_envs.robust; read only where a Model flag says so):
+    com: np.ndarray  # (N, nq) the plant's centre of mass along each link, a fraction of its length (0.5: the
+    # link centre, the controller's model) (Model.plant)
+    nominal: np.ndarray  # (N, 2, nq) the controller's model, which its gravity compensation uses: link masses
+    # [kg] (= masses unless the plant is mismatched) and centres of mass, fractions of the link lengths (0.5:
+    # the controller's model puts them at the link centres)
+    friction: np.ndarray  # (N, 2, nq) the plant's viscous [N m s/rad] and Coulomb [N m] joint friction
+    ext: np.ndarray  # (N, nq) the external joint torque over the current control period [N m] (Model.disturbed)
+    est: np.ndarray  # (N, nq) the shield's error in q over the current control period [rad] (Model.estimated)
 
 
 class Config(NamedTuple):
@@ -185,13 +201,17 @@ class Work(NamedTuple):
     ys: np.ndarray
     yn: np.ndarray
     cur: np.ndarray
+    res: np.ndarray  # (nq,) the plant's residual joint torque (g_nominal - g_plant - friction + ext; _state_terms)
+    px: np.ndarray  # (nq,) the plant's link centres of mass (Model.plant)
+    py: np.ndarray
+    qe: np.ndarray  # (nq,) the configuration the shield sees (Model.estimated)
 
 
 @njit(cache=True)
 def _world_row(world, b):
     """Env b's world (the same fields without the leading axis)."""
     return World(world.bases[b], world.obs[b], world.sizes[b], world.masses[b], world.inertias[b], world.bound[b],
-                 world.so_reach[b])
+                 world.so_reach[b], world.com[b], world.nominal[b], world.friction[b], world.ext[b], world.est[b])
 
 
 @njit(cache=True)
@@ -437,7 +457,7 @@ def _apf(model, w, work, cull):
     cx, cy, ux, uy = work.kin.cx, work.kin.cy, work.kin.ux, work.kin.uy
     fx, fy, mz, gap, rr = work.fx, work.fy, work.mz, work.gap, work.rr
     pairs, sizes, obs, bound = model.pairs, w.sizes, w.obs, w.bound
-    rho, eps, delta = model.rho, model.eps, model.delta
+    rho, eps, delta, margin = model.rho, model.eps, model.delta, model.margin
     nq = model.lengths.shape[0]
     W, gmin, active = 0.0, math.inf, 0
     for p in range(pairs.shape[0]):
@@ -446,7 +466,7 @@ def _apf(model, w, work, cull):
         pbx, pby, cB, sB = _body(b, nq, cx, cy, ux, uy, obs)
         if cull:
             ddx, ddy = pbx - pax, pby - pay
-            lim = bound[p] + rho
+            lim = bound[p] + margin + rho
             if ddx * ddx + ddy * ddy >= lim * lim:
                 gap[p] = math.nan
                 rr[p] = math.nan
@@ -459,6 +479,7 @@ def _apf(model, w, work, cull):
             r, D = _circle_safe_distance(pose_a, pbx, pby, 0.5 * sizes[b, 0], eps)
         else:
             r, D = _safe_distance(pose_a, pose_b, eps, delta)
+        r += margin
         gmin = _note(gap, rr, p, D, r, gmin)
         if D >= r + rho:
             continue
@@ -467,6 +488,7 @@ def _apf(model, w, work, cull):
             dphib = 0.0
         else:
             r, D, gbx, gby, dphia, dphib = _safe_distance_grad(pose_a, pose_b, eps, delta)
+        r += margin
         V, dV_dD, dV_dr = _potential(D, r, rho)
         if not V > 0.0:
             if V != 0.0:
@@ -501,13 +523,14 @@ def _spheres(model, w, work, cull):
     fx, fy, mz, gap, rr = work.fx, work.fy, work.mz, work.gap, work.rr
     s_link, s_off, s_rad, ss, so = model.s_link, model.s_off, model.s_rad, model.ss, model.so
     lp, lp_start, lp_reach, obs, so_reach, rho = model.lp, model.lp_start, model.lp_reach, w.obs, w.so_reach, model.rho
+    margin = model.margin
     W, gmin, active = 0.0, math.inf, 0
     n_ss = ss.shape[0]
     for k in range(lp.shape[0]):
         la, lb = lp[k, 0], lp[k, 1]
         if cull:
             ddx, ddy = cx[lb] - cx[la], cy[lb] - cy[la]
-            lim = lp_reach[k] + rho
+            lim = lp_reach[k] + margin + rho
             if ddx * ddx + ddy * ddy >= lim * lim:
                 for p in range(lp_start[k], lp_start[k + 1]):
                     gap[p] = math.nan
@@ -521,7 +544,7 @@ def _spheres(model, w, work, cull):
             by = cy[lb] + s_off[sb] * uy[lb]
             dx, dy = bx - ax, by - ay
             D = math.sqrt(dx * dx + dy * dy)
-            r = s_rad[sa] + s_rad[sb]
+            r = s_rad[sa] + s_rad[sb] + margin
             gmin = _note(gap, rr, p, D, r, gmin)
             if cull and D >= r + rho:
                 continue
@@ -548,14 +571,14 @@ def _spheres(model, w, work, cull):
         p = n_ss + k
         if cull:
             ddx, ddy = px - obs[o, 0], py - obs[o, 1]
-            lim = so_reach[k] + rho
+            lim = so_reach[k] + margin + rho
             if ddx * ddx + ddy * ddy >= lim * lim:
                 gap[p] = math.nan
                 rr[p] = math.nan
                 continue
         D, gx, gy = _sphere_obstacle(px, py, obs, o)
-        gmin = _note(gap, rr, p, D, s_rad[s], gmin)
-        V, dV_dD, _ = _potential(D, s_rad[s], rho)
+        gmin = _note(gap, rr, p, D, s_rad[s] + margin, gmin)
+        V, dV_dD, _ = _potential(D, s_rad[s] + margin, rho)
         if not V > 0.0:
             if V != 0.0:
                 gmin = -math.inf
@@ -582,20 +605,21 @@ def _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, out):
 
 
 @njit(cache=True)
-def _centre_forces(dq, lo, hi, lengths, ux, uy, masses, coef, fx, fy):
-    """Forces on the link centres of one arm [lo, hi) for its bias torques (eq. (3)): sign m_j
-    a_j with a_j the centre accelerations at ddq = 0 (``dynamics._centre_accelerations``:
-    Omega_k = dq_1 + ... + dq_k, a_j = -sum_{k<j} l_k Omega_k^2 u_k - (l_j / 2) Omega_j^2 u_j),
-    plus (0, m_j g0), with coef = (sign, g0); J^T of them (``_wrench``) is sign C(q, dq) dq +
-    g(q)."""
+def _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, coef, fx, fy):
+    """Forces on the links' centres of mass of one arm [lo, hi) for its bias torques (eq. (3)):
+    sign m_j a_j with a_j the accelerations of the centres of mass at ddq = 0
+    (``dynamics._centre_accelerations``: Omega_k = dq_1 + ... + dq_k, a_j = -sum_{k<j} l_k
+    Omega_k^2 u_k - c_j l_j Omega_j^2 u_j, c_j = com[j], 1/2 at the link centre), plus (0, m_j
+    g0), with coef = (sign, g0); J^T of them at the centres of mass (``_wrench``) is sign C(q, dq)
+    dq + g(q)."""
     sign, g0 = coef
     om, ax, ay = 0.0, 0.0, 0.0
     for j in range(lo, hi):
         om += dq[j]
         w2 = om * om * lengths[j]
         sx, sy = -w2 * ux[j], -w2 * uy[j]
-        fx[j] = sign * masses[j] * (ax + 0.5 * sx)
-        fy[j] = sign * masses[j] * (ay + 0.5 * sy)
+        fx[j] = sign * masses[j] * (ax + com[j] * sx)
+        fy[j] = sign * masses[j] * (ay + com[j] * sy)
         if g0 != 0.0:
             fy[j] += masses[j] * g0
         ax += sx
@@ -675,33 +699,70 @@ def _state_terms(y, model, w, cull, hdamp, work):
     world w: the kinematics and the shield (``_avoidance``): tau_avoid (work.tau) with its gaps
     and r (work.gap, rr; NaN where culled); rhs_state = tau_avoid - C(q, dq) dq (work.rhs); and the Cholesky
     factor of M + hdamp B (work.Lf). Returns (KE = 1/2 dq^T M dq, W, min gap over evaluated
-    terms, active terms)."""
+    terms, active terms).
+
+    The plant (``apf_envs.robust``): with ``model.estimated`` the shield acts at q + w.est (its
+    estimate), the dynamics at q. With ``model.plant`` M, C dq and g are the plant's (masses
+    w.masses at w.com along each link) while the controller compensates the nominal g (w.nominal
+    at w.nominal's centres of mass, the link centres): work.res = g_nominal - g_plant - (viscous dq + Coulomb tanh(dq /
+    COULOMB_SPEED)) (+ w.ext with ``model.disturbed``) joins rhs_state; ``_accel`` adds its
+    power to the supplied energy, so the Lyapunov balance stays exact."""
     arm_start, lengths, B = model.arm_start, model.lengths, model.B
     masses, inertias = w.masses, w.inertias
     nq = lengths.shape[0]
     kin = work.kin
     ox, oy, cx, cy, ux, uy = kin.ox, kin.oy, kin.cx, kin.cy, kin.ux, kin.uy
-    fx, fy, mz, rhs, Lf, tau_sh = work.fx, work.fy, work.mz, work.rhs, work.Lf, work.tau
-    W, gmin, active = _avoidance(y[:nq], model, w, cull, work)
+    fx, fy, mz, rhs, Lf, tau_sh, res = work.fx, work.fy, work.mz, work.rhs, work.Lf, work.tau, work.res
+    if model.estimated:  # the shield at its estimate; then the kinematics of the true q for the dynamics
+        for j in range(nq):
+            work.qe[j] = y[j] + w.est[j]
+        W, gmin, active = _avoidance(work.qe, model, w, cull, work)
+        _kinematics(y[:nq], arm_start, lengths, w.bases, kin)
+    else:
+        W, gmin, active = _avoidance(y[:nq], model, w, cull, work)
     n_arms = arm_start.shape[0] - 1
+    px, py = cx, cy  # the centres of mass: the link centres, unless the plant's differ
+    if model.plant:
+        px, py = work.px, work.py
+        for j in range(nq):
+            c = w.com[j] * lengths[j]
+            px[j] = ox[j] + c * ux[j]
+            py[j] = oy[j] + c * uy[j]
     # C(q, dq) dq = sum_j m_j J_j^T a_j with a_j the centre accelerations at ddq = 0
     # (``dynamics._centre_accelerations``); here as forces -m_j a_j. Arm i's block of M (+ hdamp
     # B) and then its Cholesky factor live in rows lo..hi of Lf.
     ke = 0.0
     dq = y[nq:2 * nq]
+    com = w.com
     for i in range(n_arms):
         lo, hi = arm_start[i], arm_start[i + 1]
-        if model.limited:  # g(q) = J^T of the centre forces (0, m_j g0), for the saturation in _accel
+        if model.limited or model.plant:  # the controller's g(q) = J^T of the forces (0, m_j g0) at the link
+            # centres, nominal masses: the saturation in _accel, and the plant's residual
             mz[lo:hi] = 0.0
-            _centre_forces(dq, lo, hi, lengths, ux, uy, masses, (0.0, model.g0), fx, fy)
+            _centre_forces(dq, lo, hi, lengths, w.nominal[1], ux, uy, w.nominal[0], (0.0, model.g0), fx, fy)
             _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, work.lim[0])
-        _centre_forces(dq, lo, hi, lengths, ux, uy, masses, (-1.0, 0.0), fx, fy)
+        if model.plant:  # res = g_nominal - g_plant - friction
+            _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, (0.0, model.g0), fx, fy)
+            _wrench(lo, hi, ox, oy, px, py, fx, fy, mz, res)
+            for j in range(lo, hi):
+                v = y[nq + j]
+                res[j] = work.lim[0, j] - res[j] - w.friction[0, j] * v - w.friction[1, j] * math.tanh(
+                    v / COULOMB_SPEED)
+        elif model.disturbed:
+            res[lo:hi] = 0.0
+        if model.disturbed:
+            for j in range(lo, hi):
+                res[j] += w.ext[j]
+        _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, (-1.0, 0.0), fx, fy)
         mz[lo:hi] = 0.0
-        _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, rhs)
+        _wrench(lo, hi, ox, oy, px, py, fx, fy, mz, rhs)
         for j in range(lo, hi):
             rhs[j] += tau_sh[j]
+        if model.plant or model.disturbed:
+            for j in range(lo, hi):
+                rhs[j] += res[j]
         n = hi - lo
-        _mass_block(lo, hi, ox, oy, cx, cy, masses, inertias, Lf)
+        _mass_block(lo, hi, ox, oy, px, py, masses, inertias, Lf)
         for m in range(n):
             for k in range(n):
                 ke += 0.5 * y[nq + lo + m] * Lf[lo + m, k] * y[nq + lo + k]
@@ -775,6 +836,8 @@ def _accel(y, act, model, mode, work):
         else:
             pol = act[j]
             power += dqj * pol
+        if model.plant or model.disturbed:  # the plant's residual torque, already in rhs (_state_terms)
+            power += dqj * work.res[j]
         if model.limited:
             demand = work.lim[0, j] + work.tau[j] + pol
             lim = model.limits[2, j]
@@ -852,7 +915,7 @@ H_VALID, H_HDAMP, H_KE, H_W, H_GMIN, H_ACTIVE = range(6)  # the header's slots (
 def scratch_size(nq: int, max_dof: int, n_gap: int) -> int:
     """Length of one env's float scratch row (see ``_carve``)."""
     ny = 2 * nq + 1
-    return _HEAD + 16 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny
+    return _HEAD + 20 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny
 
 
 @njit(cache=True)
@@ -861,7 +924,7 @@ def _carve(buf, nq, max_dof, n_gap):
     ny = 2 * nq + 1
     g = max(n_gap, 1)
     v = _HEAD
-    o = v + 16 * nq
+    o = v + 20 * nq
     Lf = buf[o:o + nq * max_dof].reshape((nq, max_dof))
     o += nq * max_dof
     kin = Kin(buf[v:v + nq], buf[v + nq:v + 2 * nq], buf[v + 2 * nq:v + 3 * nq], buf[v + 3 * nq:v + 4 * nq],
@@ -872,7 +935,8 @@ def _carve(buf, nq, max_dof, n_gap):
                 buf[o + 2 * g:o + 2 * g + ny], buf[o + 2 * g + ny:o + 2 * g + 2 * ny],
                 buf[o + 2 * g + 2 * ny:o + 2 * g + 3 * ny], buf[o + 2 * g + 3 * ny:o + 2 * g + 4 * ny],
                 buf[o + 2 * g + 4 * ny:o + 2 * g + 5 * ny], buf[o + 2 * g + 5 * ny:o + 2 * g + 6 * ny],
-                buf[o + 2 * g + 6 * ny:o + 2 * g + 7 * ny])
+                buf[o + 2 * g + 6 * ny:o + 2 * g + 7 * ny], buf[v + 16 * nq:v + 17 * nq], buf[v + 17 * nq:v + 18 * nq],
+                buf[v + 18 * nq:v + 19 * nq], buf[v + 19 * nq:v + 20 * nq])
 
 
 @njit(cache=True)
@@ -900,7 +964,7 @@ def _fill_report(b, model, w, cfg, state, work):
                 ay = cy[la] + s_off[sa] * uy[la]
                 dx = cx[lb] + s_off[sb] * ux[lb] - ax
                 dy = cy[lb] + s_off[sb] * uy[lb] - ay
-                rr[p] = s_rad[sa] + s_rad[sb]
+                rr[p] = s_rad[sa] + s_rad[sb] + model.margin
                 gap[p] = math.sqrt(dx * dx + dy * dy) - rr[p]
         for k in range(so.shape[0]):
             p = n_ss + k
@@ -909,11 +973,14 @@ def _fill_report(b, model, w, cfg, state, work):
             s, o = so[k, 0], so[k, 1]
             l = s_link[s]
             D, _, _ = _sphere_obstacle(cx[l] + s_off[s] * ux[l], cy[l] + s_off[s] * uy[l], obs, o)
-            rr[p] = s_rad[s]
+            rr[p] = s_rad[s] + model.margin
             gap[p] = D - rr[p]
     pairs = model.pairs
+    # the apf terms are the scene pairs: their gaps are the report's, unless the shield's differ from eq. (10)'s
+    # at the true state (a robust margin, an estimated state)
+    same = model.kind == APF and model.margin == 0.0 and not model.estimated
     for p in range(cfg.n_pairs):
-        if model.kind == APF and gap[p] == gap[p]:
+        if same and gap[p] == gap[p]:
             SGAP[p], SR[p] = gap[p], rr[p]
             continue
         a, c = pairs[p, 0], pairs[p, 1]
@@ -924,9 +991,14 @@ def _fill_report(b, model, w, cfg, state, work):
         else:
             r, D = _safe_distance(pose_a, (pbx, pby, cB, sB, sizes[c, 0], sizes[c, 1]), model.eps, model.delta)
         SGAP[p], SR[p] = D - r, r
-    if model.kind == APF:
+    if same:
         GAP[:] = SGAP
         RR[:] = SR
+    elif model.kind == APF:  # the shield's own where it evaluated them, eq. (10)'s plus the margin where culled
+        for p in range(cfg.n_pairs):
+            evaluated = gap[p] == gap[p]
+            GAP[p] = gap[p] if evaluated else SGAP[p] - model.margin
+            RR[p] = rr[p] if evaluated else SR[p] + model.margin
     else:
         GAP[:] = gap[:cfg.n_gap]
         RR[:] = rr[:cfg.n_gap]
@@ -1251,11 +1323,11 @@ def shield_batch(model, world, Q, BUF, out):
         out.ACTIVE[b] = active
 
 
-def pack(scene: Scene, shield, A, B) -> tuple[Model, int, int]:
+def pack(scene: Scene, shield, A, B, margin: float = 0.0) -> tuple[Model, int, int]:
     """The kernel's model of a scene under a shield: (``Model``, number of shield terms, number
     of scene pairs). shield: None or a shield of a compiled family (``shield.family``, and what
     the family needs from ``shield.kernel_data()``: ``apf_envs.shield``); A, B: (nq,) gains
-    (zeros in torque mode)."""
+    (zeros in torque mode); margin: the robust margin added to every shield term's r [m]."""
     f8 = np.float64
     nq = scene.nq
     arm_start = np.cumsum((0,) + scene.dofs).astype(np.int64)
@@ -1294,7 +1366,7 @@ def pack(scene: Scene, shield, A, B) -> tuple[Model, int, int]:
                   lp_reach, ss, so, kind, float(data.get("rho", scene.rho)), float(scene.eps), float(scene.delta),
                   np.ascontiguousarray(np.stack([q_lo, q_hi, tau_lim]), dtype=f8), float(scene.rho_joint),
                   bool(np.isfinite(q_lo).any() or np.isfinite(q_hi).any()), bool(np.isfinite(tau_lim).any()),
-                  float(scene.gravity))
+                  float(scene.gravity), float(margin))
     return model, n_gap, len(pairs)
 
 
@@ -1317,7 +1389,10 @@ def _world_fields(scene: Scene, model: Model) -> tuple:
                                                    eps=model.eps)
     half_diag = np.where(obs[:, 6] == 1.0, 0.5 * obs[:, 4], 0.5 * np.hypot(obs[:, 4], obs[:, 5]))
     so_reach = (model.s_rad[model.so[:, 0]] + half_diag[model.so[:, 1]]).astype(f8)
-    return bases, obs, sizes, masses, inertias, bound, so_reach
+    nq = len(masses)  # the plant is the controller's model, nothing disturbs it (VecSimulator.set_plant, disturb)
+    com = np.full(nq, 0.5)
+    return (bases, obs, sizes, masses, inertias, bound, so_reach, com, np.stack([masses, com]), np.zeros((2, nq)),
+            np.zeros(nq), np.zeros(nq))
 
 
 def world_of(scene: Scene, model: Model, num_envs: int) -> World:
@@ -1435,10 +1510,10 @@ def chain_bias(J0, C, A, X, DQ, lengths, masses, g0, OUT):
     """C(q, dq) dq + g(q) of eq. (3) (``_centre_forces`` with sign +1, then ``_wrench``) of one
     arm at B states: DQ (B, n) [rad/s], g0 [m/s^2]; into OUT (B, n) [N m]."""
     n = C.shape[1]
-    fx, fy, mz = np.empty(n), np.empty(n), np.zeros(n)
+    fx, fy, mz, half = np.empty(n), np.empty(n), np.zeros(n), np.full(n, 0.5)
     for b in range(C.shape[0]):
         kin = _arm_kin(J0, C, A, X, b)
-        _centre_forces(DQ[b], 0, n, lengths, kin.ux, kin.uy, masses, (1.0, g0), fx, fy)
+        _centre_forces(DQ[b], 0, n, lengths, half, kin.ux, kin.uy, masses, (1.0, g0), fx, fy)
         _wrench(0, n, kin.ox, kin.oy, kin.cx, kin.cy, fx, fy, mz, OUT[b])
 
 
