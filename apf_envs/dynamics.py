@@ -114,16 +114,18 @@ def mass_matrix(arm: Arm, q, kin: Kinematics | None = None) -> np.ndarray:
     return M.reshape(batch + (n, n))
 
 
-def mass_matrix_lower_bound(arm: Arm) -> float:
+def mass_matrix_lower_bound(arm: Arm, inertias=None) -> float:
     """A configuration-independent lower bound on lambda_min(M(q)) [kg m^2].
 
     M(q) = sum_j m_j J_j^T J_j + M_rot with M_rot = sum_j I_j G_j^T G_j constant (G_j has
     ones in columns 0..j) and positive definite (the G_j are linearly independent); the
     first sum is positive semidefinite, so lambda_min(M(q)) >= lambda_min(M_rot) for every q.
     The torque-mode certificate (DESIGN.md 3) needs it: ``|dq| <= sqrt(2 KE / lambda_min)``.
+    It holds wherever the centres of mass lie; ``inertias`` (n,) [kg m^2]: a plant's own
+    (``apf_envs.robust``), default the arm's.
     """
     G = np.tril(np.ones((arm.dof, arm.dof)))  # row j: G_j
-    M_rot = np.einsum("j,jm,jk->mk", np.asarray(arm.inertias), G, G)
+    M_rot = np.einsum("j,jm,jk->mk", np.asarray(arm.inertias if inertias is None else inertias), G, G)
     return float(np.linalg.eigvalsh(M_rot)[0])
 
 

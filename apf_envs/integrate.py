@@ -153,7 +153,8 @@ class VecSimulator:
 
     def __init__(self, scene: Scene, shield="apf", control: str = "impedance", ctrl_dt: float = DEFAULT_CTRL_DT,
                  sim_dt: float | None = None, num_envs: int = 1, max_halvings: int = 16,
-                 energy_tol: float = 1e-6, culling: bool = True, scheme: str = DEFAULT_INTEGRATOR):
+                 energy_tol: float = 1e-6, culling: bool = True, scheme: str = DEFAULT_INTEGRATOR,
+                 margin: float = 0.0):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
         if scheme not in SCHEMES:
@@ -181,11 +182,19 @@ class VecSimulator:
         self._mode = kernel.IMPEDANCE if control == "impedance" else kernel.TORQUE
         self.scheme = scheme
         self._scheme = kernel.RK4 if scheme == "rk4" else kernel.IMPLICIT
-        self._model, self.n_terms, self.n_pairs = kernel.pack(scene, self.shield, self.A, self.B)
+        if not (isinstance(margin, (int, float, np.integer, np.floating)) and math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin (the robust margin on every shield term's r) must be a finite number >= 0 [m], "
+                             f"got {margin!r}")
+        self.margin = float(margin)
+        self._model, self.n_terms, self.n_pairs = kernel.pack(scene, self.shield, self.A, self.B, self.margin)
         # per-env worlds (kernel.World): every env starts in the scene's own; set_world changes one
         self._world = kernel.world_of(scene, self._model, N)
         self.scenes = [scene] * N
         self._lambda_min = np.full(N, min(mass_matrix_lower_bound(arm) for arm in scene.arms))
+        # the plant's residual torque (apf_envs.robust): a bound on |g_nominal - g_plant| and the current
+        # external torque's |.|, per env [N m] (2-norms over all joints), for the integrator's energy cap
+        self._gravity_residual = np.zeros(N)
+        self._ext_norm = np.zeros(N)
         self._max_dof = max(scene.dofs)
         self._buf = np.zeros((N, kernel.scratch_size(nq, self._max_dof, self.n_terms)))
         self._stack = np.zeros((N, self.substeps + max_halvings + 2), dtype=np.int64)
@@ -211,7 +220,7 @@ class VecSimulator:
         # the braking fallback: impedance mode with A = 0 and B the scene's damping (or
         # FALLBACK_DAMPING per joint for a scene without gains), the same shield and limits
         brake_B = scene.gain_vectors()[1] if scene.damping is not None else np.full(nq, FALLBACK_DAMPING)
-        self._brake_model = kernel.pack(scene, self.shield, np.zeros(nq), brake_B)[0]
+        self._brake_model = kernel.pack(scene, self.shield, np.zeros(nq), brake_B, self.margin)[0]
         # the braking governor's brake: no shield, no joint-limit barrier, no gains (kernel.BRAKE)
         self._governor_model = self._brake_model._replace(kind=kernel.NO_SHIELD, jointed=False, B=np.zeros(nq))
 
@@ -239,10 +248,72 @@ class VecSimulator:
                              "masses may differ")
         if not 0 <= b < self.num_envs:
             raise ValueError(f"env index must be in [0, {self.num_envs}), got {b}")
-        kernel.set_world(self._world, b, scene, self._model)
+        kernel.set_world(self._world, b, scene, self._model)  # the plant: the scene's own (set_plant)
         self.scenes[b] = scene
         self._lambda_min[b] = min(mass_matrix_lower_bound(arm) for arm in scene.arms)
+        self._gravity_residual[b] = 0.0
         self._ready[b] = False
+
+    # -- the plant (apf_envs.robust) ----------------------------------------------
+    def enable_effects(self, **flags) -> None:
+        """Turn on kernel.Model flags (``plant``, ``disturbed``, ``estimated``: True) in every model the
+        simulator runs (``set_plant``, ``disturb`` and ``estimate_error`` turn on their own)."""
+        flags = {k: True for k, v in flags.items() if v}
+        if all(getattr(self._model, k) for k in flags):
+            return
+        self._model, self._brake_model, self._governor_model = (
+            m._replace(**flags) for m in (self._model, self._brake_model, self._governor_model))
+        self._buf[:, kernel.H_VALID] = 0.0
+
+    def set_plant(self, b: int, masses, inertias, com, friction) -> None:
+        """Make env b's plant differ from the model its controller uses (model mismatch): link
+        ``masses`` [kg], ``inertias`` about the centres of mass [kg m^2], ``com`` (the centre of
+        mass along each link as a fraction of its length; 0.5 is the link centre), each (nq,), and
+        joint ``friction`` (2, nq): viscous [N m s/rad] and Coulomb [N m] (``kernel.COULOMB_SPEED``).
+        The controller keeps the world's own (``set_world``) for its gravity compensation. Call
+        after ``set_world``, before ``reset`` of env b."""
+        nq = self.scene.nq
+        arrays = {"masses": masses, "inertias": inertias, "com": com}
+        values = {k: np.asarray(v, dtype=float).reshape(-1) for k, v in arrays.items()}
+        friction = np.asarray(friction, dtype=float)
+        for k, v in values.items():
+            if v.shape != (nq,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"set_plant: {k} must be {nq} finite numbers, got shape {v.shape}")
+        if np.any(values["masses"] <= 0) or np.any(values["inertias"] <= 0):
+            raise ValueError("set_plant: masses and inertias must be > 0")
+        if np.any(values["com"] < 0) or np.any(values["com"] > 1):
+            raise ValueError("set_plant: com is a fraction of each link's length: it must lie in [0, 1]")
+        if friction.shape != (2, nq) or not np.all(np.isfinite(friction)) or np.any(friction < 0):
+            raise ValueError(f"set_plant: friction must be (2, {nq}) finite numbers >= 0 (viscous, Coulomb)")
+        w = self._world
+        w.masses[b], w.inertias[b], w.com[b] = values["masses"], values["inertias"], values["com"]
+        w.friction[b] = friction
+        self.enable_effects(plant=True)
+        self._lambda_min[b] = min(mass_matrix_lower_bound(arm, values["inertias"][sl])
+                                  for arm, sl in zip(self.scene.arms, self.scene.arm_slices))
+        self._gravity_residual[b] = gravity_residual_bound(self.scene, w.nominal[b, 0], values["masses"],
+                                                           values["com"])
+        self._ready[b] = False
+
+    def disturb(self, ext, mask=None) -> None:
+        """The external joint torque (N, nq) [N m] on the masked envs' plants over their next
+        control period (held; ``apf_envs.robust.Disturbance`` draws it). Its power counts as
+        supplied energy, and its norm raises the integrator's energy cap (``energy_bound``)."""
+        mask = self._mask(mask)
+        ext = self._batch(ext, "external torque", mask)
+        self.enable_effects(disturbed=True)
+        self._world.ext[mask] = ext[mask]
+        self._ext_norm[mask] = np.linalg.norm(ext[mask], axis=-1)
+        self._buf[mask, kernel.H_VALID] = 0.0  # the cached derivative had the last period's torque
+
+    def estimate_error(self, err, mask=None) -> None:
+        """The error (N, nq) [rad] in the configuration the shield sees, over the masked envs'
+        next control period: the shield acts at q + err (state-estimation noise), the plant at q."""
+        mask = self._mask(mask)
+        err = self._batch(err, "estimate error", mask)
+        self.enable_effects(estimated=True)
+        self._world.est[mask] = err[mask]
+        self._buf[mask, kernel.H_VALID] = 0.0
 
     @property
     def kinetic(self) -> np.ndarray:
@@ -340,8 +411,10 @@ class VecSimulator:
         what = "joint target q_target" if self.control == "impedance" else "policy torque"
         return self._batch(actions, f"action ({what})", self._mask(mask))
 
-    def step(self, actions, mask=None, fallback: bool = True) -> VecStepInfo:
-        """Advance the masked envs one control period each, actions (N, nq) held.
+    def step(self, actions, mask=None, fallback: bool = True, first=None, split: int = 0) -> VecStepInfo:
+        """Advance the masked envs one control period each, actions (N, nq) held (with ``split`` s >
+        0, an actuation delay: ``first`` (N, nq) is held over the period's first s integrator steps,
+        ``actions`` over the rest; the report, peaks and counts are the whole period's).
 
         An env whose period cannot be made safe (no step down to sim_dt / 2**max_halvings keeps
         every guarded pair outside its barrier and passes the energy check) is run again from
@@ -352,10 +425,28 @@ class VecSimulator:
         still holds; ``VecStepInfo.fallback`` marks those envs. With torque limits, an env the
         brake cannot keep safe either, or one already in contact, runs unguarded
         (``VecStepInfo.unguarded``: every finite step accepted, the contact reported by the
-        audit). Without torque limits, if the brake fails too, UnsafeStepError names the env
+        audit); so does one whose plant the controller does not know exactly (``apf_envs.robust``:
+        a disturbance, model mismatch, an estimated state). Otherwise, if the brake fails too,
+        UnsafeStepError names the env
         and no env is advanced. With ``fallback=False`` (the braking governor, which brakes such
         a period itself) none of that runs: those envs stay at their start states, marked in
         ``VecStepInfo.failed``."""
+        if not split:
+            return self._advance(actions, mask, fallback, self.substeps, True)
+        if not (isinstance(split, (int, np.integer)) and 0 < split < self.substeps):
+            raise ValueError(f"split must be a whole number of integrator steps in [0, {self.substeps}), got {split!r}")
+        a = self._advance(first, mask, fallback, int(split), False)
+        applied, excess = self.applied_torque.copy(), self.torque_excess.copy()
+        b = self._advance(actions, mask, fallback, self.substeps - int(split), True)
+        np.maximum(self.applied_torque, applied, out=self.applied_torque)
+        np.maximum(self.torque_excess, excess, out=self.torque_excess)
+        return VecStepInfo(a.steps + b.steps, a.rejected + b.rejected, np.minimum(a.min_gap, b.min_gap),
+                           np.maximum(a.peak_shield_torque, b.peak_shield_torque), a.fallback | b.fallback,
+                           a.unguarded | b.unguarded, None if fallback else a.failed | b.failed)
+
+    def _advance(self, actions, mask, fallback: bool, substeps: int, whole: bool) -> VecStepInfo:
+        """``step``'s work over ``substeps`` integrator steps; ``whole``: the period's last part (t
+        advances)."""
         mask = self._mask(mask)
         if not self._ready[mask].all():
             raise RuntimeError("call reset() before step() (for every env that is stepped)")
@@ -363,10 +454,12 @@ class VecSimulator:
         Y = self._y.copy()
         stats, peak, status = self._stats, self._peak, self._status
         cfg = self._cfg if self._cfg.cull == self.culling else self._cfg._replace(cull=self.culling)
+        if substeps != cfg.substeps:
+            cfg = cfg._replace(substeps=substeps)
         state = self._state(Y, actions, self._growth(actions))
         unguarded = np.zeros(self.num_envs, dtype=bool)
         guarded = mask
-        if self._model.limited and self.shield is not None:
+        if self._can_collide and self.shield is not None:
             # an env already in contact (a term at D - r <= 0, a joint at or past its limit: an
             # earlier unguarded period) has no safe step to find: its policy runs unguarded
             unguarded = self._in_contact() & mask
@@ -391,7 +484,8 @@ class VecSimulator:
                 f"{self.shield.pair_name(k) if self.shield else '-'} at D - r = "
                 f"{self.gap[b, k] if self.n_terms else math.nan:.3g} m); the state was not advanced")
         self._y = Y
-        self._k[mask] += 1
+        if whole:
+            self._k[mask] += 1
         self.evaluations[mask] += stats[mask, 3].astype(np.int64)
         steps = np.where(mask, stats[:, 0], 0).astype(np.int64)
         rejected = np.where(mask, stats[:, 1], 0).astype(np.int64)
@@ -434,6 +528,14 @@ class VecSimulator:
         """(N, 2 nq + 1) a copy of every env's (q, dq, supplied energy)."""
         return self._y.copy()
 
+    @property
+    def _can_collide(self) -> bool:
+        """Whether a period may have no safe step at all: torque limits the motors cannot exceed, or a
+        plant the controller does not know exactly (a residual torque, an estimated state): then an
+        env the brake cannot keep safe runs unguarded and the audit reports the contact."""
+        m = self._model
+        return m.limited or m.plant or m.disturbed or m.estimated
+
     def _in_contact(self) -> np.ndarray:
         """(N,) bool: whether the current state has a guarded term at D - r <= 0 or a joint at or
         past a limit."""
@@ -453,12 +555,12 @@ class VecSimulator:
         nq, status = self.scene.nq, self._status
         hold = np.ascontiguousarray(self._y[:, :nq])
         unguarded = np.zeros(self.num_envs, dtype=bool)
-        for guard in (True, False) if self._model.limited else (True,):  # unlimited torque always brakes in time
+        for guard in (True, False) if self._can_collide else (True,):  # unlimited torque always brakes in time
             Y[envs] = self._y[envs]
             self._buf[envs, kernel.H_VALID] = 0.0  # the cache was the failed period's
             brake = cfg._replace(mode=kernel.IMPEDANCE, guard=guard)
             self._step_kernel(np.ascontiguousarray(envs), self._brake_model, self._world, brake,
-                              self._state(Y, hold, np.zeros(self.num_envs)))
+                              self._state(Y, hold, self._residual() / np.sqrt(2 * self._lambda_min)))
             self._buf[envs, kernel.H_VALID] = 0.0  # built with the brake's damping, not the model's
             envs = envs & (status != kernel.OK)
             if guard:
@@ -476,7 +578,7 @@ class VecSimulator:
         e = self._y[:, : self.scene.nq] - actions if self.control == "impedance" else 0.0
         return self.kinetic + self.potential + 0.5 * np.sum(self.A * e * e, axis=-1)
 
-    def energy_bound(self, actions) -> np.ndarray:
+    def energy_bound(self, actions, residual=None) -> np.ndarray:
         """(N,) an upper bound on L, hence on every avoidance function V, over the next control
         period with ``actions`` held from the current states (DESIGN.md 3) [J].
 
@@ -486,20 +588,52 @@ class VecSimulator:
         sqrt(L) grows by at most ``ctrl_dt |tau| / sqrt(2 lambda_min)``. The implicit scheme
         rejects any step that breaks this bound (with energy_tol of slack, included here), so
         it holds for the discrete trajectory; the rk4 scheme holds it to its balance check.
+
+        A residual torque d on the plant (``apf_envs.robust``: a disturbance, the gravity of a
+        mismatched model) adds ``dq^T d <= |dq| |d|``: the rate grows by ``|d| / sqrt(2
+        lambda_min)`` (``residual``: (N,) a bound on |d| [N m]; default the simulator's own).
         """
         actions = self.check_actions(actions)
-        root = np.sqrt(np.maximum(self._lyapunov(actions), 0.0)) + self.ctrl_dt * self._growth(actions)
+        growth = self._growth(actions, residual)
+        root = np.sqrt(np.maximum(self._lyapunov(actions), 0.0)) + self.ctrl_dt * growth
         bound = root * root
         if self.scheme == "implicit":  # the kernel enforces L <= bound + energy_tol max(bound, 1) on every step
             bound = bound + self.energy_tol * np.maximum(bound, 1.0)
         return bound
 
-    def _growth(self, actions) -> np.ndarray:
-        """(N,) the rate bound ``d sqrt(L)/dt <= |tau| / sqrt(2 lambda_min)`` (torque mode; 0 in
-        impedance mode, where dL/dt <= 0 for a held target)."""
+    def _growth(self, actions, residual=None) -> np.ndarray:
+        """(N,) the rate bound ``d sqrt(L)/dt <= (|tau| + |d|) / sqrt(2 lambda_min)`` (|tau| in torque
+        mode; 0 in impedance mode, where dL/dt <= 0 for a held target); |d|: ``residual`` (N,) [N m],
+        a bound on the plant's residual torque (default the simulator's own: the current external
+        torque's norm plus the gravity mismatch bound; friction only dissipates)."""
+        residual = self._residual() if residual is None else residual
         if self.control == "impedance":
-            return np.zeros(self.num_envs)
-        return np.linalg.norm(actions, axis=-1) / np.sqrt(2 * self._lambda_min)  # actions already checked
+            return residual / np.sqrt(2 * self._lambda_min)
+        return (np.linalg.norm(actions, axis=-1) + residual) / np.sqrt(2 * self._lambda_min)  # actions checked
+
+    def _residual(self) -> np.ndarray:
+        """(N,) the bound on |g_nominal - g_plant + ext| the integrator's energy cap allows [N m]."""
+        return self._ext_norm + self._gravity_residual
+
+
+def gravity_residual_bound(scene: Scene, nominal, masses, com) -> float:
+    """A bound on |g_nominal(q) - g_plant(q)| over every q [N m] (2-norm over the scene's joints):
+    the controller compensates gravity with link masses ``nominal`` at the link centres, the
+    plant has ``masses`` at ``com`` (fractions of the link lengths), each (nq,).
+
+    Per arm, g_j = g0 sum_{i >= j} l_i cos(phi_i) (c_i m_i + m_{i+1} + ... + m_n), so the
+    residual is g0 sum_{i >= j} a_i cos(phi_i) with a_i = l_i (m_n,i / 2 - c_i m_p,i + sum_{k > i}
+    (m_n,k - m_p,k)), and |residual_j| <= g0 sum_{i >= j} |a_i| (attained with every cos phi_i =
+    +-1)."""
+    total = 0.0
+    for arm, sl in zip(scene.arms, scene.arm_slices):
+        l = np.asarray(arm.lengths, dtype=float)
+        mn, mp, c = (np.asarray(v, dtype=float)[sl] for v in (nominal, masses, com))
+        beyond = np.concatenate([np.cumsum((mn - mp)[::-1])[::-1][1:], [0.0]])  # sum_{k > i} (m_n,k - m_p,k)
+        a = np.abs(l * (0.5 * mn - c * mp + beyond))
+        per_joint = scene.gravity * np.cumsum(a[::-1])[::-1]
+        total += float(np.sum(per_joint ** 2))
+    return math.sqrt(total)
 
 
 class Simulator:

@@ -20,6 +20,7 @@ from .. import kernel
 from ..braking import BrakingGovernor
 from ..dynamics import gravity
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator
+from ..robust import DELAY_UNITS, Plant, disturbance_of, mismatch_of, noise_of
 from ..safety import pair_distance
 from ..scene import Scene, arms8x6_scene, paper_scene
 from ..shield import SHIELDS, APFShield, make_shield, shield_names
@@ -118,6 +119,12 @@ class EnvConfig:
     render_width: int = 720
     render_height: int = 480
     randomize: object = None
+    disturbance: object = None
+    mismatch: object = None
+    noise: object = None
+    action_delay: int = 0
+    delay_unit: str = "period"
+    shield_margin: float = 0.0
 
     def __post_init__(self):
         def choice(name, options):
@@ -173,6 +180,20 @@ class EnvConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         object.__setattr__(self, "randomize", world_ranges(self.randomize))  # a dict becomes WorldRanges
+        object.__setattr__(self, "disturbance", disturbance_of(self.disturbance))  # dicts become apf_envs.robust's
+        object.__setattr__(self, "mismatch", mismatch_of(self.mismatch))
+        object.__setattr__(self, "noise", noise_of(self.noise))
+        v = self.action_delay
+        if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 0):
+            raise ValueError(f"action_delay must be a whole number >= 0 of delay_unit ({DELAY_UNITS}), got {v!r}")
+        choice("delay_unit", DELAY_UNITS)
+        number("shield_margin", strict=False)
+        filtered = isinstance(self.shield, str) and self.shield in SHIELDS and SHIELDS[self.shield].family == "filter"
+        if filtered and (self.shield_margin > 0 or (self.noise is not None and self.noise.est_q > 0)
+                         or (self.action_delay and self.delay_unit == "step")):
+            raise ValueError(f"shield={self.shield!r} filters the torque once per control period on the exact state: "
+                             "shield_margin, noise.est_q and a delay in integrator steps apply to the compiled "
+                             "shields (apf, spheres)")
         if self.randomize is not None and self.task == "paper":
             raise ValueError("randomize draws a new world per episode: it applies to tasks that draw their starts "
                              "(task='random' or 'crossing'), not to task='paper' (the scene's fixed start)")
@@ -228,8 +249,18 @@ class ArmsTask:
             self.filter = make_shield(scene, config.shield)
         self.sim = VecSimulator(scene, shield=None if self.filter is not None else config.shield,
                                 control=config.control, ctrl_dt=config.ctrl_dt, sim_dt=config.sim_dt,
-                                num_envs=num_envs, scheme=config.integrator)
+                                num_envs=num_envs, scheme=config.integrator, margin=config.shield_margin)
         self.num_envs = N = self.sim.num_envs
+        # the plant the controller does not know exactly (apf_envs.robust); None: every option off
+        self.plant = None
+        noise = config.noise
+        if (config.disturbance, config.mismatch, noise) != (None, None, None) or config.action_delay:
+            self.plant = Plant(scene.nq, N, self.sim.ctrl_dt, self.sim.substeps, config.disturbance, config.mismatch,
+                               noise, config.action_delay, config.delay_unit)
+            self.sim.enable_effects(plant=config.mismatch is not None, disturbed=config.disturbance is not None,
+                                    estimated=noise is not None and noise.est_q > 0)
+            self._obs_noise = np.zeros((N, 2 * scene.nq))
+            self._ext_peak = np.zeros(N)
         self.max_cycles = config.max_cycles
         self.n_arms = len(scene.arms)
         self.agents = tuple(f"arm_{i}" for i in range(self.n_arms))
@@ -442,6 +473,15 @@ class ArmsTask:
                 raise ValueError(f"task {self.config.task!r}: reset must return finite (start, goal) arrays of "
                                  f"shape {(len(idx), scene.nq)}; the {what} has shape {np.shape(arr)}")
         q0[idx], self.goal[idx] = start, goal
+        if self.plant is not None:
+            self.plant.reset(rngs, idx, self.command(np.zeros((N, scene.nq)))[idx])
+            if self.config.mismatch is not None:
+                for b in idx:
+                    world = self.sim.scenes[b]
+                    masses = np.concatenate([arm.masses for arm in world.arms])
+                    inertias = np.concatenate([arm.inertias for arm in world.arms])
+                    self.sim.set_plant(int(b), *self.plant.draw_plant(int(b), masses, inertias))
+            self._noisy(mask)
         self.sim.reset(q0, mask=mask)
         self.done[idx] = False
         self.cycles[idx] = 0
@@ -507,14 +547,21 @@ class ArmsTask:
         live = ~self.done & mask[:, None]
         a, clipped = self.check_actions(a, live)
         cmd = self.command(a)
+        first, split, residual = cmd, 0, None
+        if self.plant is not None:
+            cmd, first, split, residual = self._perturb(cmd, mask)
         filtered = self._filter(cmd, mask) if self.filter is not None else None
         if self.sim.shield is not None:
-            self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim.energy_bound(cmd)), self.V_bar)
+            self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim.energy_bound(cmd, residual)), self.V_bar)
+            if split:  # the period's first steps hold the command before
+                self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim.energy_bound(first, residual)), self.V_bar)
         start = self.sim.state_array if self.governor is not None else None
-        step = self.sim.step(cmd, mask, fallback=self.governor is None)
+        step = self.sim.step(cmd, mask, fallback=self.governor is None, first=first, split=split)
         report = self._govern(start, mask, step) if self.governor is not None else None
         self._feat = None
         self.cycles[mask] += 1
+        if self.plant is not None:
+            self._noisy(mask)
         info = self._info(mask, clipped, step, filtered, report)
         success, collided = info["success"], info["cost"] > 0
         if self.config.arm_termination == "together":  # one team episode: all succeed, or any collision ends it
@@ -532,6 +579,31 @@ class ArmsTask:
             info[key] = np.asarray(terms[key], dtype=float)
         rewards = info["reward_error"] + info["reward_effort"] + info["reward_success"] + info["reward_collision"]
         return np.where(live, rewards, 0.0), terminated, truncated, info
+
+    def _perturb(self, cmd, mask):
+        """The options of ``apf_envs.robust`` for one control period of the masked envs: the delayed
+        commands, the period's disturbance and the shield's estimate error given to the simulator.
+        Returns (the command, the command of the period's first ``split`` integrator steps, split, the
+        disturbance bound the certificate assumes (N,) [N m] or None)."""
+        plant, sim, c = self.plant, self.sim, self.config
+        now, first = plant.commands(cmd, mask)
+        residual = None
+        if c.disturbance is not None:
+            ext = plant.external(self.cycles * sim.ctrl_dt, sim.dq, mask)
+            sim.disturb(ext, mask)
+            self._ext_peak = np.where(mask, np.max(np.abs(ext), axis=1), 0.0)
+            residual = np.full(self.num_envs, c.disturbance.bound * math.sqrt(self.scene.nq))
+        if c.noise is not None and c.noise.est_q > 0:
+            sim.estimate_error(plant.gaussian(c.noise.est_q, mask, self.scene.nq), mask)
+        return now, first, plant.split, residual
+
+    def _noisy(self, mask) -> None:
+        """Draw the masked envs' observation noise on (q, dq) (``noise.obs_q``, ``obs_dq``)."""
+        noise, nq = self.config.noise, self.scene.nq
+        if noise is None or (noise.obs_q == 0 and noise.obs_dq == 0):
+            return
+        self._obs_noise[mask, :nq] = self.plant.gaussian(noise.obs_q, mask, nq)[mask]
+        self._obs_noise[mask, nq:] = self.plant.gaussian(noise.obs_dq, mask, nq)[mask]
 
     def _filter(self, cmd, mask) -> tuple[np.ndarray, np.ndarray]:
         """Filter the masked envs' policy torques ``cmd`` (N, nq) in place through the filter
@@ -558,8 +630,12 @@ class ArmsTask:
             obs, state = np.empty((N, self._obs_ptr[-1]), np.float32), np.empty((N, self.state_space.shape[0]),
                                                                                  np.float32)
             sim = self.sim
+            y = sim._y
+            if self.plant is not None and self.config.noise is not None:  # what the policy sees
+                y = y.copy()
+                y[:, :-1] += self._obs_noise
             self._observe_kernel(np.ones(N, dtype=bool), sim._model, sim._world, self._obs_index,
-                                 kernel.ObsData(sim._y, self.goal, sim.scene_gap, obs, state))
+                                 kernel.ObsData(y, self.goal, sim.scene_gap, obs, state))
             self._feat = obs, state
         return self._feat
 
@@ -611,6 +687,8 @@ class ArmsTask:
                 braked[:, None] & lims["torque_saturated"].any(axis=1, keepdims=True))
         elif "torque_saturated" in lims:  # the certificate's premise: the motors delivered every torque asked
             info["certificate_holds"] &= ~lims["torque_saturated"].any(axis=1, keepdims=True)
+        if self.plant is not None:
+            self._plant_info(info, step)
         peak = step.peak_shield_torque if step is not None else out[..., K.SHIELD_TORQUE]
         info["shield_torque"] = peak
         info["shield_active"] = peak > 0
@@ -621,7 +699,7 @@ class ArmsTask:
             info["fallback"] = step.fallback
             if self.governor is not None:
                 info["braked"] = self._braked
-            if self.sim._model.limited:
+            if self.sim._can_collide:
                 info["unguarded"] = step.unguarded
         else:  # a reset: no period ran
             info["integrator_steps"] = np.zeros(N, dtype=np.int64)
@@ -629,7 +707,7 @@ class ArmsTask:
             info["fallback"] = np.zeros(N, dtype=bool)
             if self.governor is not None:
                 info["braked"] = np.zeros(N, dtype=bool)
-            if self.sim._model.limited:
+            if self.sim._can_collide:
                 info["unguarded"] = np.zeros(N, dtype=bool)
         info["t"] = sim.t
         if self.filter is not None:  # a reset: status 0 ("ok"), nothing filtered
@@ -639,6 +717,21 @@ class ArmsTask:
             for key in REWARD_TERMS:
                 info[key] = np.zeros((N, self.n_arms))
         return info
+
+    def _plant_info(self, info, step) -> None:
+        """The certificate's premises under ``apf_envs.robust``'s options: a disturbance within the
+        bound the certificate assumes (``disturbance_torque``: the period's largest |d_j| [N m], an
+        env key), and a controller that knows the plant and its state (no mismatch, no estimation
+        noise); ``certificate_holds`` is False where one failed."""
+        c, N = self.config, self.num_envs
+        premise = np.ones(N, dtype=bool)
+        if c.disturbance is not None:
+            peak = self._ext_peak if step is not None else np.zeros(N)
+            info["disturbance_torque"] = peak.copy()
+            premise &= peak <= c.disturbance.bound
+        if c.mismatch is not None or (c.noise is not None and c.noise.est_q > 0):
+            premise[:] = False
+        info["certificate_holds"] = info["certificate_holds"] & premise[:, None]
 
     def _report(self, mask) -> tuple[np.ndarray, np.ndarray]:
         """The compiled per-arm audit (``kernel.arm_report``) of the masked envs' current states:
@@ -696,7 +789,7 @@ class ArmsTask:
         return out
 
     ENV_KEYS = ("integrator_steps", "rejected_steps", "fallback", "unguarded", "braked", "filter_status",
-                "filter_change", "t")
+                "filter_change", "disturbance_torque", "t")
 
     def arm_infos(self, info: dict, env: int = 0) -> list[dict]:
         """One info dict per arm of env ``env`` (the manual's info keys, Python scalars)."""

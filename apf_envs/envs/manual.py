@@ -161,7 +161,8 @@ COMMON = r"""
     - ``fallback``: whether the step ran under the braking fallback (the env's whole action
       replaced by joint damping, ``apf_envs.integrate.VecSimulator.step``) because no
       integrator step down to the smallest could keep every guarded pair apart. With torque
-      limits, ``unguarded``: the brake could not either (the motors can no longer stop a
+      limits, or a plant the controller does not know exactly (Robustness), ``unguarded``: the
+      brake could not either (the motors can no longer stop a
       joint or a link in time), or the env was already in contact, so the period ran with
       every step accepted and the contact is in ``cost`` and the clearances (the simulator
       has no contact model: bodies then pass through each other, joints through their
@@ -246,6 +247,14 @@ COMMON = r"""
     ``render_height``      ``480``          frame height [px]
     ``randomize``          ``None``         random and crossing tasks: a new world per episode
                                             (Starting State); ``None`` is the scene's own
+    ``disturbance``        ``None``         an external joint torque on the plant (Robustness)
+    ``mismatch``           ``None``         the plant's masses, centres of mass, inertias, friction
+                                            drawn per episode; the controller keeps the model's
+    ``noise``              ``None``         Gaussian noise on what the policy and the shield see
+    ``action_delay``       ``0``            the command reaches the motors this many ``delay_unit``
+                                            later (a whole number)
+    ``delay_unit``         ``"period"``     ``"period"`` (control periods) or ``"step"`` (integrator steps)
+    ``shield_margin``      ``0.0``          robust margin [m] added to every shield term's ``r``
     =====================  ===============  ==========================================================
 
     Unknown keyword arguments raise ``TypeError`` listing the accepted ones; invalid values
@@ -265,6 +274,48 @@ COMMON = r"""
     observation bounds grow by the largest shift the ranges allow. An inverted, non-finite
     or non-positive-factor range is a ``ValueError`` naming it; a world with no admissible
     start in the sampling budget is a ``RuntimeError`` that names the ranges.
+
+    Robustness
+    ----------
+    The plant the controller does not know exactly (``apf_envs.robust``; every option off by
+    default, and off nothing is drawn: the env runs bit for bit as without it). Each env draws
+    from a generator of its own, seeded at every reset from the env's (one draw, after the start
+    and goal), so the starts do not depend on the options.
+
+    - ``disturbance`` (a ``Disturbance`` or a dict of its fields): an external joint torque on
+      every joint [N m], held over each control period and evaluated at its start time t:
+      ``kind`` one of ``"impulse"`` (``magnitude`` times a random sign per joint for
+      ``start <= t < start + duration``), ``"step"`` (from ``start`` on), ``"uniform"``
+      (in [-magnitude, magnitude] per period), ``"white_noise"`` (N(0, ``std``^2), default std
+      magnitude / 3, clipped to +-magnitude), ``"brownian"`` (a random walk, ``std`` [N m /
+      sqrt(s)], default magnitude, clipped), ``"periodic"`` (``magnitude sin(2 pi frequency t +
+      phase)``, a random phase per joint), ``"state_dependent"`` (``magnitude tanh(dq /
+      speed)``: it pushes along the motion). Defaults: start 1.0 s, duration 0.25 s, frequency
+      1.0 Hz, speed 1.0 rad/s. ``info["disturbance_torque"]`` (env-wide) is the period's largest
+      ``|d_j|``. The certificate assumes ``|d_j| <= bound`` (default the magnitude): its energy
+      bound grows by ``ctrl_dt sqrt(nq) bound / sqrt(2 lambda_min)`` per period (in both control
+      modes), and ``certificate_holds`` is False in a period whose disturbance exceeded it.
+    - ``mismatch`` (a ``Mismatch`` or a dict of its ranges): per episode, per link, the plant's
+      mass and inertia scaled by factors drawn from ``mass_scale`` and ``inertia_scale``, its
+      centre of mass at a fraction of the link drawn from ``com`` (the model's is 0.5), and joint
+      friction ``viscous dq + coulomb tanh(dq / 0.05)`` drawn from ``viscous`` [N m s/rad] and
+      ``coulomb`` [N m]; the controller's gravity compensation, the shield and the certificate
+      keep the nominal model. Defaults: the identity.
+    - ``noise`` (a ``Noise`` or a dict): standard deviations ``obs_q`` [rad] and ``obs_dq``
+      [rad/s] of Gaussian noise on the q and dq the observations and ``state()`` are computed
+      from (drawn per step; the clearance features, rewards and infos use the true state), and
+      ``est_q`` [rad] on the q the shield evaluates (drawn per control period, held over it).
+    - ``action_delay`` of k ``delay_unit``: the motors apply each command k periods (or k
+      integrator steps: the period then switches command part way) after the policy sent it;
+      before the first command arrives they apply the hold command (``a = 0``).
+    - ``shield_margin`` [m]: the shield keeps every term at ``D > r + margin`` instead of
+      ``D > r`` (its barrier and the integrator's guard move out by the margin; ``cost`` and
+      the clearances keep eq. (10)'s own ``r``), the robust option against mismatch and noise.
+
+    With model mismatch or estimation noise the controller no longer evaluates ``L`` with the
+    plant's own model and state, so ``certificate_holds`` is False (nothing is certified); with
+    any option on, an env may run ``unguarded`` (see ``fallback``). ``docs/robustness.md`` has
+    the derivation and the measured margins.
 
     Version History
     ---------------

@@ -1,0 +1,280 @@
+"""The plant the controller does not know exactly (``apf_envs.robust``): disturbances, model
+mismatch, estimation and observation noise, actuation delay, the robust margin; each checked
+against what it says it does (Pinocchio for the mismatched dynamics), and every option off
+checked bit for bit against the env without it."""
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from apf_envs import kernel
+from apf_envs.dynamics import gravity
+from apf_envs.integrate import VecSimulator, gravity_residual_bound
+from apf_envs.scene import Arm, Scene
+
+G0 = 9.81
+
+
+def _pin_plant(arm, masses, com, inertias):
+    """Pinocchio's planar chain with the plant's masses, centres of mass (fractions) and inertias."""
+    model = pin.Model()
+    parent = 0
+    for j, l in enumerate(arm.lengths):
+        at = np.array([arm.base[0], arm.base[1], 0.0]) if j == 0 else np.array([arm.lengths[j - 1], 0.0, 0.0])
+        parent = model.addJoint(parent, pin.JointModelRZ(), pin.SE3(np.eye(3), at), f"joint_{j}")
+        I = inertias[j]
+        model.appendBodyToJoint(parent, pin.Inertia(masses[j], np.array([com[j] * l, 0.0, 0.0]), np.diag([I, I, I])),
+                                pin.SE3.Identity())
+    model.gravity = pin.Motion(np.array([0.0, -G0, 0.0]), np.zeros(3))
+    return model
+
+
+def _one_arm(n=3):
+    arm = Arm(base=(0.0, 0.0), lengths=(1.0, 0.8, 0.6)[:n], widths=(0.1,) * n, masses=(3.0, 2.0, 1.0)[:n])
+    return Scene(arms=(arm,), obstacles=())
+
+
+def _eval(sim, q, dq, tau):
+    """The kernel's ddq and supplied power at (q, dq) under policy torque tau (torque mode)."""
+    nq = sim.scene.nq
+    cfg = sim._cfg._replace(hdamp=0.0)
+    ev = kernel.EvalOut(np.zeros((1, nq)), np.zeros((1, nq)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 6)))
+    buf = np.zeros((1, kernel.scratch_size(nq, cfg.max_dof, sim.n_terms)))
+    y = np.concatenate([q, dq, [0.0]])[None]
+    kernel.eval_batch(sim._model, sim._world, cfg, y, np.asarray(tau, float)[None], buf, ev)
+    return ev.DDQ[0].copy(), ev.OUT[0, 1]
+
+
+def test_a_mismatched_disturbed_plant_moves_as_pinocchio_says():
+    """Plant masses, centres of mass, inertias and friction differ from the controller's model,
+    and an external torque acts: the kernel's ddq is Pinocchio's ABA of the plant under the torque
+    the controller sends (its nominal gravity compensation plus the policy's) plus the external
+    torque minus the friction; the supplied power is dq . (tau + residual)."""
+    rng = np.random.default_rng(0)
+    scene = _one_arm()
+    arm = scene.arms[0]
+    sim = VecSimulator(scene, shield=None, control="torque", num_envs=1)
+    masses = np.asarray(arm.masses) * rng.uniform(0.7, 1.3, 3)
+    com = rng.uniform(0.3, 0.7, 3)
+    inertias = np.asarray(arm.inertias) * rng.uniform(0.7, 1.3, 3)
+    friction = np.stack([rng.uniform(0, 2, 3), rng.uniform(0, 1, 3)])
+    sim.set_plant(0, masses, inertias, com, friction)
+    ext = rng.uniform(-5, 5, 3)
+    sim.disturb(ext[None])
+    model = _pin_plant(arm, masses, com, inertias)
+    data = model.createData()
+    for _ in range(20):
+        q, dq, tau = rng.uniform(-np.pi, np.pi, 3), rng.uniform(-3, 3, 3), rng.uniform(-20, 20, 3)
+        fr = friction[0] * dq + friction[1] * np.tanh(dq / kernel.COULOMB_SPEED)
+        applied = gravity(arm, q, G0) + tau + ext - fr  # nominal gravity compensation, the controller's
+        ddq, power = _eval(sim, q, dq, tau)
+        np.testing.assert_allclose(ddq, pin.aba(model, data, q, dq, applied), atol=1e-9, rtol=1e-9)
+        residual = applied - tau - pin.computeGeneralizedGravity(model, data, q)
+        assert math.isclose(power, dq @ (tau + residual), rel_tol=1e-12, abs_tol=1e-9)
+
+
+def test_the_gravity_residual_bound_holds_and_is_not_loose_by_much():
+    rng = np.random.default_rng(1)
+    scene = _one_arm()
+    arm = scene.arms[0]
+    masses = np.asarray(arm.masses) * rng.uniform(0.7, 1.3, 3)
+    com = rng.uniform(0.3, 0.7, 3)
+    bound = gravity_residual_bound(scene, arm.masses, masses, com)
+    model = _pin_plant(arm, masses, com, np.asarray(arm.inertias))
+    data = model.createData()
+    q = rng.uniform(-np.pi, np.pi, (20000, 3))
+    worst = max(np.linalg.norm(gravity(arm, qk, G0) - pin.computeGeneralizedGravity(model, data, qk)) for qk in q)
+    assert worst <= bound <= 1.2 * worst
+
+
+# -- the env options -------------------------------------------------------------------------------
+import gymnasium as gym  # noqa: E402
+
+from apf_envs.robust import DISTURBANCE_KINDS, Disturbance  # noqa: E402
+
+GYM_ID = "apf_envs/PlanarArms-v0"
+
+
+def _rollout(steps=40, seed=0, actions=None, **kwargs):
+    env = gym.make(GYM_ID, task="crossing", control="torque", max_cycles=1000, **kwargs)
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    qs = []
+    for k in range(steps):
+        a = rng.uniform(-1, 1, env.action_space.shape) if actions is None else actions[k]
+        env.step(a.astype(np.float32))
+        qs.append(env.unwrapped._task.sim.state_array[0].copy())
+    return np.array(qs), env
+
+
+def test_every_option_at_its_identity_runs_as_the_env_without_it():
+    """A disturbance of magnitude 0, an identity mismatch range, zero noise, a delay of 0 and a margin
+    of 0 switch the plant's code paths on with nothing to do: the trajectory is the plain env's."""
+    plain, _ = _rollout()
+    same, env = _rollout(disturbance=dict(kind="uniform", magnitude=0.0), mismatch={}, noise={}, action_delay=0,
+                         shield_margin=0.0)
+    m = env.unwrapped._task.sim._model
+    assert m.plant and m.disturbed and not m.estimated
+    np.testing.assert_allclose(same, plain, rtol=0, atol=1e-12)
+
+
+def test_a_step_disturbance_shows_up_in_the_dynamics():
+    """With no shield, exact gravity compensation and a zero policy torque, the arms move only under
+    the disturbance: nothing moves before its start, and one period after it the state is the
+    solution of M ddq + C dq = d (scipy's Radau on the numpy dynamics, the env on RK4)."""
+    from scipy.integrate import solve_ivp
+
+    from apf_envs.dynamics import forward_dynamics
+
+    env = gym.make(GYM_ID, task="crossing", control="torque", shield=None, max_cycles=100, ctrl_dt=0.05,
+                   integrator="rk4", disturbance=dict(kind="step", magnitude=2.0, start=0.1))
+    env.reset(seed=1)
+    u = env.unwrapped._task
+    sim, scene = u.sim, u.scene
+    zero = np.zeros(env.action_space.shape, np.float32)
+    for _ in range(2):  # t = 0, 0.05: before the start
+        _, _, _, _, info = env.step(zero)
+        assert info["disturbance_torque"] == 0.0 and np.all(sim.dq == 0)
+    q0 = sim.q[0].copy()
+    d = u.plant.sign[0] * 2.0
+    _, _, _, _, info = env.step(zero)
+    assert info["disturbance_torque"] == 2.0
+
+    def rhs(_, y):
+        q, dq = y[:8], y[8:]
+        return np.concatenate([dq] + [forward_dynamics(arm, q[s], dq[s], d[s] + gravity(arm, q[s], G0), G0)
+                                      for arm, s in zip(scene.arms, scene.arm_slices)])
+
+    ref = solve_ivp(rhs, (0, 0.05), np.concatenate([q0, np.zeros(8)]), method="Radau", rtol=1e-11, atol=1e-11).y[:, -1]
+    np.testing.assert_allclose(np.concatenate([sim.q[0], sim.dq[0]]), ref, rtol=0, atol=1e-6)
+    assert np.abs(ref[8:]).max() > 0.1  # it moved
+
+
+@pytest.mark.parametrize("kind", DISTURBANCE_KINDS)
+def test_each_disturbance_keeps_to_its_magnitude_and_the_certificate_holds(kind):
+    """Every kind stays within +-magnitude on every joint, and the certificate computed with its bound
+    holds against exact geometry at every step (the shielded torque-mode env, a random policy)."""
+    mag = 8.0
+    env = gym.make(GYM_ID, task="crossing", control="torque", max_cycles=60,
+                   disturbance=dict(kind=kind, magnitude=mag, start=0.5, duration=0.5))
+    env.reset(seed=2)
+    rng = np.random.default_rng(2)
+    seen = []
+    for _ in range(120):
+        _, _, term, trunc, info = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        ext = env.unwrapped._task.sim._world.ext[0]
+        assert np.all(np.abs(ext) <= mag + 1e-12) and info["disturbance_torque"] == np.max(np.abs(ext))
+        seen.append(info["disturbance_torque"])
+        assert info["certificate_holds"]
+        assert info["clearance"] >= info["certified_floor"] - 1e-9
+        assert info["clearance"] > 0  # the guarded terms (a first link may still swing into its own pedestal,
+        # which no shield guards: mount_clearance reports it)
+        if term or trunc:
+            env.reset()
+    assert max(seen) > 0.3 * mag  # it acted
+
+
+def test_noise_has_the_stated_statistics():
+    """Observation noise: the observed angles (atan2 of the sin and cos blocks) and velocities differ
+    from the true ones by N(0, obs_q^2) and N(0, obs_dq^2); the shield's estimate error is N(0,
+    est_q^2), drawn once per period."""
+    env = gym.make(GYM_ID, task="crossing", control="torque", max_cycles=2000,
+                   noise=dict(obs_q=0.02, obs_dq=0.1, est_q=0.005))
+    env.reset(seed=3)
+    u = env.unwrapped._task
+    layout = dict(env.unwrapped.observation_layout())
+    names = [n for n, _ in env.unwrapped.observation_layout()]
+    start = np.cumsum([0] + [k for _, k in env.unwrapped.observation_layout()])
+    sl = {n: slice(start[i], start[i + 1]) for i, n in enumerate(names)}
+    assert layout["arm_0.dq"] == 4
+    eq, edq, est = [], [], []
+    for _ in range(400):
+        obs, _, term, trunc, _ = env.step(np.zeros(env.action_space.shape, np.float32))
+        q, dq = u.sim.q[0, :4], u.sim.dq[0, :4]
+        seen = np.arctan2(obs[sl["arm_0.sin_q"]], obs[sl["arm_0.cos_q"]])
+        eq.append((seen - q + np.pi) % (2 * np.pi) - np.pi)
+        edq.append(obs[sl["arm_0.dq"]] - dq)
+        est.append(u.sim._world.est[0].copy())
+        assert not (term or trunc)
+    for err, std in ((eq, 0.02), (edq, 0.1), (est, 0.005)):
+        err = np.concatenate(err)
+        assert abs(np.mean(err)) < 4 * std / math.sqrt(len(err))
+        assert abs(np.std(err) / std - 1) < 0.08
+
+
+def test_a_delay_of_k_periods_shifts_the_applied_torque_by_k_periods():
+    rng = np.random.default_rng(4)
+    actions = rng.uniform(-1, 1, (30, 8)).astype(np.float32)
+    delayed, _ = _rollout(30, actions=actions, action_delay=3)
+    shifted, _ = _rollout(30, actions=np.concatenate([np.zeros((3, 8), np.float32), actions[:-3]]))
+    np.testing.assert_array_equal(delayed, shifted)
+
+
+def test_a_delay_of_s_integrator_steps_switches_the_command_s_steps_into_the_period():
+    """VecSimulator.step(first=a0, split=s) over a 5-step period is the simulator with one step per
+    period that holds a0 for s periods and a1 for the rest; in the env, a delay of 7 steps is 1 period
+    and 2 steps."""
+    from apf_envs.scene import paper_scene
+
+    scene = paper_scene()
+    rng = np.random.default_rng(5)
+    q0 = np.array([1.2, -0.4, 0.3, 0.2, 1.9, 0.4, -0.3, -0.2])
+    a0, a1 = rng.uniform(-5, 5, 8), rng.uniform(-5, 5, 8)
+    coarse = VecSimulator(scene, control="torque", ctrl_dt=0.05, sim_dt=0.01)
+    fine = VecSimulator(scene, control="torque", ctrl_dt=0.01, sim_dt=0.01)
+    for sim in (coarse, fine):
+        sim.reset(q0)
+    coarse.step(a1[None], first=a0[None], split=2)
+    for a in (a0, a0, a1, a1, a1):
+        fine.step(a[None])
+    np.testing.assert_allclose(coarse.state_array, fine.state_array, rtol=0, atol=1e-12)
+    env = gym.make(GYM_ID, control="torque", ctrl_dt=0.05, action_delay=7, delay_unit="step")
+    p = env.unwrapped._task.plant
+    assert (p.delay_periods, p.split) == (1, 2)
+
+
+def test_the_robust_margin_keeps_the_shield_that_much_farther_off():
+    """With shield_margin m the shield's terms are at r + m: the guarded clearance stays > 0 while eq.
+    (10)'s own, which the cost reads, stays > m (a crossing run with bang-bang torques)."""
+    env = gym.make(GYM_ID, task="crossing", control="torque", max_cycles=200, shield_margin=0.03)
+    env.reset(seed=6)
+    rng = np.random.default_rng(6)
+    u = env.unwrapped._task
+    low = math.inf
+    for _ in range(200):
+        _, _, term, trunc, info = env.step(rng.choice([-1.0, 1.0], env.action_space.shape).astype(np.float32))
+        assert np.nanmin(u.sim.gap) > 0
+        low = min(low, np.min(u.sim.scene_gap))
+        if term or trunc:
+            env.reset()
+    assert 0.03 < low < 0.2
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(disturbance=dict(kind="gust", magnitude=1.0)), "disturbance.kind must be one of"),
+    (dict(disturbance=dict(kind="step", magnitude=-1.0)), "disturbance.magnitude must be a finite number >= 0"),
+    (dict(disturbance=dict(kind="step", magnitude=math.inf)), "disturbance.magnitude must be a finite number"),
+    (dict(disturbance=dict(kind="periodic", magnitude=1.0, frequency=0.0)), "disturbance.frequency must be"),
+    (dict(disturbance=dict(kind="step", magnitude=1.0, size=2)), "disturbance has unknown field"),
+    (dict(mismatch=dict(mass_scale=(1.2, 0.8))), "mismatch.mass_scale is inverted"),
+    (dict(mismatch=dict(mass_scale=(0.0, 1.0))), "mismatch.mass_scale must lie in"),
+    (dict(mismatch=dict(com=(0.4, 1.5))), "mismatch.com must lie in"),
+    (dict(mismatch=dict(viscous=(-1.0, 1.0))), "mismatch.viscous must lie in"),
+    (dict(mismatch=dict(coulomb=(0.0, math.nan))), "mismatch.coulomb must be finite"),
+    (dict(noise=dict(obs_q=-0.1)), "noise.obs_q must be a finite number >= 0"),
+    (dict(action_delay=1.5), "action_delay must be a whole number >= 0"),
+    (dict(action_delay=-1), "action_delay must be a whole number >= 0"),
+    (dict(delay_unit="seconds"), "delay_unit must be one of"),
+    (dict(shield_margin=-0.01), "shield_margin must be a finite number >= 0"),
+    (dict(shield="cbf", control="torque", shield_margin=0.01), "apply to the compiled shields"),
+])
+def test_bad_options_get_a_clear_error(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        gym.make(GYM_ID, **kwargs)
+
+
+def test_a_disturbance_object_fills_its_defaults():
+    d = Disturbance("white_noise", 3.0)
+    assert d.std == 1.0 and d.bound == 3.0
