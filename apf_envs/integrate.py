@@ -591,7 +591,7 @@ class VecSimulator:
 
         A residual torque d on the plant (``apf_envs.robust``: a disturbance, the gravity of a
         mismatched model) adds ``dq^T d <= |dq| |d|``: the rate grows by ``|d| / sqrt(2
-        lambda_min)`` (``residual``: (N,) a bound on |d| [N m]; default the simulator's own).
+        lambda_min)`` (``residual``: (N,) a bound on ``|d|`` [N m]; default the simulator's own).
         """
         actions = self.check_actions(actions)
         growth = self._growth(actions, residual)
@@ -602,8 +602,8 @@ class VecSimulator:
         return bound
 
     def _growth(self, actions, residual=None) -> np.ndarray:
-        """(N,) the rate bound ``d sqrt(L)/dt <= (|tau| + |d|) / sqrt(2 lambda_min)`` (|tau| in torque
-        mode; 0 in impedance mode, where dL/dt <= 0 for a held target); |d|: ``residual`` (N,) [N m],
+        """(N,) the rate bound ``d sqrt(L)/dt <= (|tau| + |d|) / sqrt(2 lambda_min)`` (``|tau|`` in torque
+        mode; 0 in impedance mode, where dL/dt <= 0 for a held target); ``|d|``: ``residual`` (N,) [N m],
         a bound on the plant's residual torque (default the simulator's own: the current external
         torque's norm plus the gravity mismatch bound; friction only dissipates)."""
         residual = self._residual() if residual is None else residual
@@ -612,19 +612,19 @@ class VecSimulator:
         return (np.linalg.norm(actions, axis=-1) + residual) / np.sqrt(2 * self._lambda_min)  # actions checked
 
     def _residual(self) -> np.ndarray:
-        """(N,) the bound on |g_nominal - g_plant + ext| the integrator's energy cap allows [N m]."""
+        """(N,) the bound on ``|g_nominal - g_plant + ext|`` the integrator's energy cap allows [N m]."""
         return self._ext_norm + self._gravity_residual
 
 
 def gravity_residual_bound(scene: Scene, nominal, masses, com) -> float:
-    """A bound on |g_nominal(q) - g_plant(q)| over every q [N m] (2-norm over the scene's joints):
+    """A bound on ``|g_nominal(q) - g_plant(q)|`` over every q [N m] (2-norm over the scene's joints):
     the controller compensates gravity with link masses ``nominal`` at the link centres, the
     plant has ``masses`` at ``com`` (fractions of the link lengths), each (nq,).
 
     Per arm, g_j = g0 sum_{i >= j} l_i cos(phi_i) (c_i m_i + m_{i+1} + ... + m_n), so the
-    residual is g0 sum_{i >= j} a_i cos(phi_i) with a_i = l_i (m_n,i / 2 - c_i m_p,i + sum_{k > i}
-    (m_n,k - m_p,k)), and |residual_j| <= g0 sum_{i >= j} |a_i| (attained with every cos phi_i =
-    +-1)."""
+    residual is ``g0 sum_{i >= j} a_i cos(phi_i)`` with ``a_i = l_i (m_n,i / 2 - c_i m_p,i + sum_{k > i}
+    (m_n,k - m_p,k))``, and ``|residual_j| <= g0 sum_{i >= j} |a_i|`` (attained with every
+    ``cos phi_i = +-1``)."""
     total = 0.0
     for arm, sl in zip(scene.arms, scene.arm_slices):
         l = np.asarray(arm.lengths, dtype=float)

@@ -278,3 +278,31 @@ def test_bad_options_get_a_clear_error(kwargs, match):
 def test_a_disturbance_object_fills_its_defaults():
     d = Disturbance("white_noise", 3.0)
     assert d.std == 1.0 and d.bound == 3.0
+
+
+def test_with_every_option_on_the_vector_env_equals_sync_vector_env():
+    """Each env draws its disturbances, plant and noise from its own generator, seeded at its reset:
+    the native vector env equals Gymnasium's SyncVectorEnv of single envs bit for bit, across
+    autoresets."""
+    from gymnasium.vector import AutoresetMode
+
+    from tests.test_vector import assert_info_equal
+
+    kw = dict(task="crossing", control="torque", max_cycles=6, ctrl_dt=0.05, action_delay=7, delay_unit="step",
+              disturbance=dict(kind="white_noise", magnitude=4.0), noise=dict(obs_q=0.01, obs_dq=0.05, est_q=0.003),
+              mismatch=dict(mass_scale=(0.9, 1.1), com=(0.45, 0.55), viscous=(0.0, 0.5), coulomb=(0.0, 0.2)),
+              randomize=dict(base_x=(-0.05, 0.05)), shield_margin=0.01)
+    mode = AutoresetMode.NEXT_STEP
+    vec = gym.make_vec(GYM_ID, num_envs=3, vectorization_mode="vector_entry_point", autoreset_mode=mode, **kw)
+    ref = gym.make_vec(GYM_ID, num_envs=3, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode}, **kw)
+    obs, info = vec.reset(seed=7)
+    obs_ref, info_ref = ref.reset(seed=7)
+    np.testing.assert_array_equal(obs, obs_ref)
+    assert_info_equal(info, info_ref)
+    rng = np.random.default_rng(8)
+    for _ in range(14):
+        a = rng.uniform(-1, 1, (3, 8)).astype(np.float32)
+        out, out_ref = vec.step(a), ref.step(a)
+        for x, y in zip(out[:4], out_ref[:4]):
+            np.testing.assert_array_equal(x, y)
+        assert_info_equal(out[4], out_ref[4])

@@ -54,6 +54,18 @@ def shield_kwarg(name: str) -> str | None:
     return SHIELDS[name]
 
 
+DOMAIN_RANDOMIZATION = dict(
+    # the world (apf_envs.worlds): each base +-0.1 m along x (its pedestal with it), the wall +-0.05 m and
+    # +-0.1 rad, the links' masses (and the model's with them) +-20 %
+    randomize=dict(base_x=(-0.1, 0.1), obstacle_xy=(-0.05, 0.05), obstacle_angle=(-0.1, 0.1), mass_scale=(0.8, 1.2)),
+    # the plant against that model (apf_envs.robust): masses and inertias +-20 %, centres of mass 0.45..0.55 of
+    # the link, viscous friction up to 0.5 N m s/rad and Coulomb friction up to 0.2 N m per joint
+    mismatch=dict(mass_scale=(0.8, 1.2), inertia_scale=(0.8, 1.2), com=(0.45, 0.55), viscous=(0.0, 0.5),
+                  coulomb=(0.0, 0.2)))
+"""The worlds and plants ``--domain-randomization`` trains on and evaluates on (held-out seeds, so held-out
+worlds)."""
+
+
 @dataclass
 class TaskArgs:
     """The env every script trains on, and ``train/evaluate.py`` evaluates on."""
@@ -77,6 +89,9 @@ class TaskArgs:
     """give the arms the preset's torque and joint limits (docs/limits.md)"""
     governor: str | None = None
     """"braking": the braking governor over the limited arm (apf_envs.braking; needs --limits)"""
+    domain_randomization: bool = False
+    """draw a new world and a mismatched plant every episode (train.common.DOMAIN_RANDOMIZATION: bases, the
+    wall, masses; the plant's masses, centres of mass, inertias and friction, which the controller does not know)"""
 
     def env_kwargs(self) -> dict:
         """Keyword arguments of ``apf_envs/PlanarArms-v0`` and ``planar_arms_v0.parallel_env``.
@@ -88,7 +103,8 @@ class TaskArgs:
                     goal_spread=self.goal_spread, ctrl_dt=self.ctrl_dt, max_cycles=self.max_cycles,
                     target_range=self.target_range, collision_penalty=self.collision_penalty,
                     shield=shield, arm_termination="together", limits=self.limits,
-                    **({"governor": self.governor} if self.governor is not None else {}))
+                    **({"governor": self.governor} if self.governor is not None else {}),
+                    **(DOMAIN_RANDOMIZATION if self.domain_randomization else {}))
 
 
 @dataclass

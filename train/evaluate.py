@@ -24,7 +24,7 @@ import numpy as np
 import tyro
 
 import apf_envs  # noqa: F401 - registers the env ids
-from train.common import TaskArgs, shield_kwarg
+from train.common import DOMAIN_RANDOMIZATION, TaskArgs, shield_kwarg
 
 COLUMNS = ("agent", "shield", "episodes", "success_rate", "mean_time_to_goal_s", "mean_return",
            "collision_episodes", "collision_steps", "overlap_steps", "mount_contact_steps", "min_exact_clearance_m",
@@ -35,7 +35,8 @@ COLUMNS = ("agent", "shield", "episodes", "success_rate", "mean_time_to_goal_s",
 class Args(TaskArgs):
     model: str = "pd"
     """'pd' (the paper's law with the shield), or a run directory / model.zip of train/ (SB3), or a run directory /
-    checkpoint of train/rllib.py"""
+    checkpoint of train/rllib.py (with --domain-randomization: evaluated on randomized worlds and plants whatever it
+    trained on)"""
     episodes: int = 100
     """seeded episodes to run"""
     seed: int = 10_000
@@ -64,14 +65,19 @@ def make_env_and_agent(args: Args):
         label = {"apf": "PD + APF", "none": "PD, no shield"}.get(args.shield, f"PD + {args.shield}")
         label += ", limits" if args.limits else ""
         label += ", braking governor" if args.governor else ""
+        label += ", randomized worlds" if args.domain_randomization else ""
     else:
         agent = load_agent(args.model, deterministic=args.deterministic)
         kwargs = dict(agent.env_kwargs)
         if args.shield_override is not None:
             kwargs["shield"] = shield_kwarg(args.shield_override)
-        label = f"{agent.algo} ({agent.args['shield']}-trained, seed {agent.args['seed']})"
+        trained = "randomized-trained" if kwargs.get("mismatch") else "trained"
+        if args.domain_randomization:  # a policy trained on the nominal world, evaluated on randomized ones
+            kwargs.update(DOMAIN_RANDOMIZATION)
+        label = f"{agent.algo} ({agent.args['shield']}-{trained}, seed {agent.args['seed']})"
         label += ", limits" if kwargs.get("limits") else ""
         label += ", braking governor" if kwargs.get("governor") else ""
+        label += ", randomized worlds" if kwargs.get("mismatch") else ""
     env = gym.make("apf_envs/PlanarArms-v0", max_episode_steps=kwargs["max_cycles"], **kwargs)
     if agent is None:
         agent = PDAgent(env.unwrapped.scene, mode=env.unwrapped.config.control)
