@@ -75,6 +75,12 @@ def run_rows(run: Path, common: dict, reuse: bool = False) -> tuple[list[dict], 
         row = _evaluate(reuse, evaluate.Args(model=str(run), out=str(run / "eval_apf"), shield_override="apf",
                                              **common))
         rows.append({**row, "agent": row["agent"] + ", deployed with APF"})
+    if evaluated and record["args"].get("domain_randomization"):  # a randomized-trained run: the nominal-trained
+        # PPO of the same shield on the same held-out randomized worlds, its peer (results/ppo_<shield>)
+        peer = run.parent / f"ppo_{record['args']['shield']}"
+        if (peer / "args.json").is_file():
+            rows.append(_evaluate(reuse, evaluate.Args(model=str(peer), out=str(peer / "eval_randomized"),
+                                                       domain_randomization=True, **common)))
     train_row = {"run": run.name, "algo": record["algo"], "shield": record["args"]["shield"],
                  "limits": bool(record["args"].get("limits", False)),
                  "env_steps": safety["total_timesteps"] if "total_timesteps" in safety else safety["frames"],
@@ -131,6 +137,9 @@ def main(args: Args) -> str:
         rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield=shield, limits=True,
                                                         out=str(results / f"pd_{shield}_limits" / "eval"),
                                                         **common)))
+    # the PD law on randomized worlds and mismatched plants (train.common.DOMAIN_RANDOMIZATION)
+    rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield="apf", domain_randomization=True,
+                                                    out=str(results / "pd_apf_randomized" / "eval"), **common)))
     for shield in ("apf", "none"):  # and under the braking governor (apf_envs.braking)
         rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield=shield, limits=True, governor="braking",
                                                         out=str(results / f"pd_{shield}_governor" / "eval"),
