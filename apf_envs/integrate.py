@@ -223,6 +223,8 @@ class VecSimulator:
         self._brake_model = kernel.pack(scene, self.shield, np.zeros(nq), brake_B, self.margin)[0]
         # the braking governor's brake: no shield, no joint-limit barrier, no gains (kernel.BRAKE)
         self._governor_model = self._brake_model._replace(kind=kernel.NO_SHIELD, jointed=False, B=np.zeros(nq))
+        # the last resort of a plant with robustness options (_brake): damping alone, no shield
+        self._bare_brake_model = self._brake_model._replace(kind=kernel.NO_SHIELD, jointed=False)
 
     def _state(self, Y, actions=None, growth=None) -> kernel.State:
         """The kernel's ``State`` over the simulator's arrays (Y: the states to advance)."""
@@ -261,8 +263,9 @@ class VecSimulator:
         flags = {k: True for k, v in flags.items() if v}
         if all(getattr(self._model, k) for k in flags):
             return
-        self._model, self._brake_model, self._governor_model = (
-            m._replace(**flags) for m in (self._model, self._brake_model, self._governor_model))
+        self._model, self._brake_model, self._governor_model, self._bare_brake_model = (
+            m._replace(**flags) for m in (self._model, self._brake_model, self._governor_model,
+                                          self._bare_brake_model))
         self._buf[:, kernel.H_VALID] = 0.0
 
     def set_plant(self, b: int, masses, inertias, com, friction) -> None:
@@ -426,7 +429,9 @@ class VecSimulator:
         brake cannot keep safe either, or one already in contact, runs unguarded
         (``VecStepInfo.unguarded``: every finite step accepted, the contact reported by the
         audit); so does one whose plant the controller does not know exactly (``apf_envs.robust``:
-        a disturbance, model mismatch, an estimated state). Otherwise, if the brake fails too,
+        a disturbance, model mismatch, an estimated state), which without torque limits runs
+        without its shield (damping alone in the brake: unclipped, a crossed barrier's torque is
+        unbounded; an estimated state can jump inside it). Otherwise, if the brake fails too,
         UnsafeStepError names the env
         and no env is advanced. With ``fallback=False`` (the braking governor, which brakes such
         a period itself) none of that runs: those envs stay at their start states, marked in
@@ -463,9 +468,14 @@ class VecSimulator:
             # an env already in contact (a term at D - r <= 0, a joint at or past its limit: an
             # earlier unguarded period) has no safe step to find: its policy runs unguarded
             unguarded = self._in_contact() & mask
-            if unguarded.any():
-                self._step_kernel(np.ascontiguousarray(unguarded), self._model, self._world,
-                                  cfg._replace(guard=False), state)
+            if unguarded.any():  # (unclipped, a crossed barrier's torque is unbounded: without torque limits the
+                # period runs without the shield)
+                model = self._model if self._model.limited else self._model._replace(kind=kernel.NO_SHIELD,
+                                                                                      jointed=False)
+                self._step_kernel(np.ascontiguousarray(unguarded), model, self._world, cfg._replace(guard=False),
+                                  state)
+                if not self._model.limited:
+                    self._buf[unguarded, kernel.H_VALID] = 0.0
                 guarded = np.ascontiguousarray(mask & ~unguarded)
         self._step_kernel(guarded, self._model, self._world, cfg, state)
         failing = mask & (status != kernel.OK)  # their rows of Y are untouched (kernel._period)
@@ -555,7 +565,7 @@ class VecSimulator:
         nq, status = self.scene.nq, self._status
         hold = np.ascontiguousarray(self._y[:, :nq])
         unguarded = np.zeros(self.num_envs, dtype=bool)
-        for guard in (True, False) if self._can_collide else (True,):  # unlimited torque always brakes in time
+        for guard in (True, False) if self._model.limited else (True,):  # unlimited torque always brakes in time
             Y[envs] = self._y[envs]
             self._buf[envs, kernel.H_VALID] = 0.0  # the cache was the failed period's
             brake = cfg._replace(mode=kernel.IMPEDANCE, guard=guard)
@@ -567,6 +577,18 @@ class VecSimulator:
                 unguarded = envs.copy()
             if not envs.any():
                 break
+        if envs.any() and self._can_collide:
+            # a plant the controller does not know exactly, whose brake failed: with torque limits not even
+            # unguarded (the shield's terms blew up along the way); without them the shield's unclipped
+            # barrier torque would, once it is crossed (the estimated state it acts on can jump inside).
+            # The drive faults its shield and brakes on damping alone; the audit reports what happens.
+            Y[envs] = self._y[envs]
+            self._buf[envs, kernel.H_VALID] = 0.0
+            bare = cfg._replace(mode=kernel.IMPEDANCE, guard=False)
+            self._step_kernel(np.ascontiguousarray(envs), self._bare_brake_model, self._world, bare,
+                              self._state(Y, hold, np.zeros(self.num_envs)))
+            self._buf[envs, kernel.H_VALID] = 0.0
+            unguarded |= envs
         return unguarded
 
     # -- the certificate ------------------------------------------------------

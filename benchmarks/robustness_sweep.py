@@ -100,20 +100,20 @@ def run_cell(kwargs: dict, policy, steps: int, num_envs: int, seed: int) -> dict
     return row
 
 
-def headline(rows: list[dict]) -> list[dict]:
+def headline(rows: list[dict], key: str = "guarded_overlaps") -> list[dict]:
     """Per option and margin: the largest level (of a prefix in increasing order) with zero
     overlaps of the guarded pairs (``clearance <= 0``; exact geometry cannot overlap where the
     conservative clearance is positive) and no exception under both policies, and the first
     level that had some. A first link on its own pedestal (``mount_contacts``) is the pair no
-    shield guards without joint limits: counted in the rows, not here."""
+    shield guards without joint limits: counted in the rows, not here. key="overlaps" counts
+    every pair (with joint limits, which keep the first links off their mounts)."""
     out = {}
     for r in rows:
         if r["option"] == "none":
             continue
-        key = (r["option"], r["margin_m"])
-        cell = out.setdefault(key, {"option": r["option"], "margin_m": r["margin_m"], "levels": {}})
+        cell = out.setdefault((r["option"], r["margin_m"]), {"option": r["option"], "margin_m": r["margin_m"], "levels": {}})
         cell["levels"].setdefault(r["level"], 0)
-        cell["levels"][r["level"]] += r["guarded_overlaps"] + r["exceptions"]
+        cell["levels"][r["level"]] += r[key] + r["exceptions"]
     result = []
     for cell in out.values():
         counts = list(cell["levels"].items())  # in increasing order
@@ -122,6 +122,33 @@ def headline(rows: list[dict]) -> list[dict]:
                        "largest_with_zero_overlaps": counts[first - 1][0] if first else "none",
                        "first_with_overlaps": counts[first][0] if first < len(counts) else "-"})
     return result
+
+
+def markdown(rows: list[dict], key: str = "guarded_overlaps") -> tuple[str, str]:
+    """(the headline table, the per-cell table) in markdown."""
+    what = "guarded overlaps" if key == "guarded_overlaps" else "overlaps"
+    head = [f"| option | largest level with 0 {what} (plain) | first level with some (plain) | "
+            "largest (margin) | first (margin) |", "|---|---|---|---|---|"]
+    lines = {}
+    for h in headline(rows, key):
+        lines.setdefault(h["option"], {})[h["margin_m"] > 0] = h
+    for option, pair in lines.items():
+        plain, robust = pair[False], pair.get(True, {"largest_with_zero_overlaps": "-", "first_with_overlaps": "-"})
+        head.append(f"| {option} | {plain['largest_with_zero_overlaps']} | {plain['first_with_overlaps']} | "
+                    f"{robust['largest_with_zero_overlaps']} | {robust['first_with_overlaps']} |")
+    cells = ["| option | level | margin [m] | success PD / PPO | guarded overlap steps PD / PPO | mount contact "
+             "steps PD / PPO | min exact clearance PD / PPO [m] | unguarded steps | exceptions |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    index = {(r["option"], r["level"], r["margin_m"], r["policy"]): r for r in rows}
+    for (option, level, margin, policy), r in index.items():
+        if policy != "pd":
+            continue
+        o = index.get((option, level, margin, "ppo"), {k: math.nan for k in r})
+        cells.append(f"| {option} | {level} | {margin:g} | {r['success_rate']:.2f} / {o['success_rate']:.2f} | "
+                     f"{r['guarded_overlaps']} / {o['guarded_overlaps']} | {r['mount_contacts']} / "
+                     f"{o['mount_contacts']} | {r['min_exact_clearance']:.3g} / {o['min_exact_clearance']:.3g} | "
+                     f"{r['unguarded'] + o['unguarded']} | {r['exceptions'] + o['exceptions']} |")
+    return "\n".join(head) + "\n", "\n".join(cells) + "\n"
 
 
 def figure(rows: list[dict], path: str) -> None:
@@ -155,7 +182,9 @@ def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=100_000, help="env steps per policy per cell")
     p.add_argument("--num-envs", type=int, default=250)
-    p.add_argument("--margin", type=float, default=0.02, help="the robust shield_margin [m]")
+    p.add_argument("--margin", type=float, default=0.02, help="the robust shield_margin [m] (0: the plain cells only)")
+    p.add_argument("--options", default=None, help="comma-separated option prefixes to sweep (default all), e.g. "
+                                                   "'disturbance'; the baseline always runs")
     p.add_argument("--policy", default="results/ppo_apf", help="the shielded PPO run ('' for PD only)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="the first cells only")
@@ -163,7 +192,20 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--governor", default=None, choices=["braking"], help="with --limits: the braking governor")
     p.add_argument("--json", default=None)
     p.add_argument("--figure", default=None)
+    p.add_argument("--from-json", default=None, help="only print the tables (and --figure) of a saved --json")
     args = p.parse_args(argv)
+    if args.from_json:
+        with open(args.from_json) as f:
+            saved = json.load(f)
+        rows, key = saved["rows"], "overlaps" if saved["env"].get("limits") else "guarded_overlaps"
+        for table in markdown(rows, key):
+            print(table)
+        saved["headline"] = headline(rows, key)  # recomputed: the saved one may be an older script's
+        with open(args.from_json, "w") as f:
+            json.dump(saved, f, indent=1)
+        if args.figure:
+            figure(rows, args.figure)
+        return rows
     ENV.update(limits=args.limits, governor=args.governor)
     policies = [("pd", None)]
     if args.policy:
@@ -175,8 +217,11 @@ def main(argv=None) -> list[dict]:
           "contacts | joint crossings | limit violations | saturated | unguarded | premise held | exceptions | "
           "min exact clearance [m] | env steps/s |")
     print("|" + "---|" * 17)
-    for option, level, kwargs in levels(args.quick):
-        for margin in (0.0, args.margin):
+    chosen = levels(args.quick)
+    if args.options:
+        chosen = [c for c in chosen if c[0] == "none" or c[0].startswith(tuple(args.options.split(",")))]
+    for option, level, kwargs in chosen:
+        for margin in (0.0, args.margin) if args.margin > 0 else (0.0,):
             for name, policy in policies:
                 row = run_cell({**kwargs, "shield_margin": margin}, policy, args.steps, args.num_envs, args.seed)
                 row.update(option=option, level=level, margin_m=margin, policy=name)
@@ -188,8 +233,8 @@ def main(argv=None) -> list[dict]:
                       f"{row['min_exact_clearance']:.4g} | {row['env_steps'] / row['wall_s']:.0f} |", flush=True)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"env": ENV, "steps_per_policy": args.steps, "rows": rows, "headline": headline(rows)}, f,
-                      indent=1)
+            json.dump({"env": ENV, "steps_per_policy": args.steps, "rows": rows,
+                       "headline": headline(rows, "overlaps" if args.limits else "guarded_overlaps")}, f, indent=1)
     if args.figure:
         figure(rows, args.figure)
     return rows

@@ -306,3 +306,20 @@ def test_with_every_option_on_the_vector_env_equals_sync_vector_env():
         for x, y in zip(out[:4], out_ref[:4]):
             np.testing.assert_array_equal(x, y)
         assert_info_equal(out[4], out_ref[4])
+
+
+def test_an_estimate_that_jumps_into_the_barrier_never_raises():
+    """Estimation noise can put the configuration the shield sees inside its barrier while the true
+    one is not (eq. (7) has no finite value there): the period runs, unguarded (the shield faulted,
+    damping alone in the brake), and the audit reports the true clearances. Found by the sweep:
+    est_q = 0.01 rad raised UnsafeStepError within 5 periods of 250 PD envs."""
+    env = gym.make_vec(GYM_ID, num_envs=250, vectorization_mode="vector_entry_point", task="crossing",
+                       base_separation=2.5, ctrl_dt=0.05, max_cycles=300, target_range=1.0,
+                       noise=dict(est_q=0.01))
+    env.reset(seed=0)
+    unguarded = 0
+    for _ in range(8):
+        _, _, _, _, info = env.step(np.zeros((250, 8), np.float32))
+        unguarded += int(np.sum(info["unguarded"]))
+        assert np.all(np.isfinite(env.unwrapped._task.sim.state_array))
+    assert unguarded > 0
