@@ -65,6 +65,8 @@ RK4, IMPLICIT = 0, 1
 OK, UNSAFE = 0, 1
 # Batches at least this large run over threads (prange); smaller ones run serially.
 PARALLEL_MIN_BATCH = 16
+# the certificate check's allowance for rounding [m] (``_arm_report``)
+FLOOR_ROUNDING = 1e-12
 # Coulomb friction is c tanh(dq / COULOMB_SPEED) [rad/s]: smooth, so the integrators' steps stay valid
 COULOMB_SPEED = 0.05
 
@@ -1595,7 +1597,9 @@ def _arm_report(b, model, world, audit, data):
     ||q - goal||, speed ||dq||, clearance (min D - r over the arm's terms), exact (min exact
     distance over the arm's audited pairs, ``rect_distance``, or against a circular obstacle the
     exact rectangle-circle distance, ``_point_rectangle`` less the radius), floor (the certified floor,
-    min over its terms, DESIGN.md 3), holds (1/0: every term at or above its floor),
+    min over its terms, DESIGN.md 3), holds (1/0: every term at or above its floor, less
+    FLOOR_ROUNDING: a term alone in its range at a reset, where V_bar = W = its V, sits on its floor
+    exactly and rounding may put it an ulp below),
     shield_torque ||tau_avoid||, mount (exact distance of its first link, joint housing
     excluded, to its mount: the one audited pair no shield guards), guarded (exact over the
     audited pairs less the mount: what the braking governor's separation bound reads); IDX (n_arms,) the arm's
@@ -1637,7 +1641,7 @@ def _arm_report(b, model, world, audit, data):
                 out[i, CLEARANCE], idx[i] = g, t
             if shielded:
                 out[i, FLOOR] = min(out[i, FLOOR], floor)
-                if g < floor:
+                if g < floor - FLOOR_ROUNDING:
                     out[i, HOLDS] = 0.0
     if exact_on:
         kin = _new_kin(nq)

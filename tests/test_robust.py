@@ -317,9 +317,14 @@ def test_an_estimate_that_jumps_into_the_barrier_never_raises():
                        base_separation=2.5, ctrl_dt=0.05, max_cycles=300, target_range=1.0,
                        noise=dict(est_q=0.01))
     env.reset(seed=0)
+    sim = env.unwrapped._task.sim
     unguarded = 0
     for _ in range(8):
         _, _, _, _, info = env.step(np.zeros((250, 8), np.float32))
         unguarded += int(np.sum(info["unguarded"]))
-        assert np.all(np.isfinite(env.unwrapped._task.sim.state_array))
+        assert np.all(np.isfinite(sim.state_array))
     assert unguarded > 0
+    # a reset starts the estimator at the sampled start (an old period's error would put it in contact)
+    sim.estimate_error(np.full((250, 8), 0.3))
+    env.reset(seed=1)
+    assert np.all(sim._world.est == 0) and np.all(sim.gap[np.isfinite(sim.gap)] > 0)

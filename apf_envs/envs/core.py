@@ -482,6 +482,8 @@ class ArmsTask:
                     inertias = np.concatenate([arm.inertias for arm in world.arms])
                     self.sim.set_plant(int(b), *self.plant.draw_plant(int(b), masses, inertias))
             self._noisy(mask)
+            if self.sim._model.estimated:  # the estimator starts at the known start: the shield sees it exactly
+                self.sim.estimate_error(np.zeros((N, scene.nq)), mask)
         self.sim.reset(q0, mask=mask)
         self.done[idx] = False
         self.cycles[idx] = 0
