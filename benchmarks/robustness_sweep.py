@@ -7,7 +7,7 @@ cores) or ``--steps 3000`` for a smoke run. Every cell is the native vector env 
 task of the trained PPO (``results/ppo_apf``: base separation 2.5 m, ctrl_dt 0.05 s, 300
 cycles), the APF shield (unlimited torque, as the paper's; ``--limits`` adds the preset's torque
 and joint limits, ``--governor braking`` the braking governor), one option at one level, and
-``shield_margin`` 0 (plain) or ``--margin`` (robust). Two policies
+``shield_margin`` at each of ``--margins`` (default 0, plain, and 0.02 m, robust). Two policies
 drive it, each for ``--steps`` env steps (episodes reset as the env does):
 
 - ``pd``: the paper's PD law (a = 0: the joint target is the goal);
@@ -111,7 +111,8 @@ def headline(rows: list[dict], key: str = "guarded_overlaps") -> list[dict]:
     for r in rows:
         if r["option"] == "none":
             continue
-        cell = out.setdefault((r["option"], r["margin_m"]), {"option": r["option"], "margin_m": r["margin_m"], "levels": {}})
+        cell = out.setdefault((r["option"], r["margin_m"]),
+                              {"option": r["option"], "margin_m": r["margin_m"], "levels": {}})
         cell["levels"].setdefault(r["level"], 0)
         cell["levels"][r["level"]] += r[key] + r["exceptions"]
     result = []
@@ -151,29 +152,35 @@ def markdown(rows: list[dict], key: str = "guarded_overlaps") -> tuple[str, str]
     return "\n".join(head) + "\n", "\n".join(cells) + "\n"
 
 
-def figure(rows: list[dict], path: str) -> None:
+def figure(rows: list[dict], path: str, limits: bool = False) -> None:
+    """Per cell (one option at one level), per policy and margin: guarded-pair overlap steps, mount
+    contact steps (fractions of the env steps) and the success rate."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cells = [(r["option"], r["level"]) for r in rows if r["policy"] == "pd" and r["margin_m"] == 0]
+    combos = sorted({(r["policy"], r["margin_m"]) for r in rows})
+    first = combos[0]
+    cells = [(r["option"], r["level"]) for r in rows if (r["policy"], r["margin_m"]) == first]
     labels = [f"{o.split(':')[-1]} {lv}" for o, lv in cells]
-    fig, axes = plt.subplots(2, 1, figsize=(14, 7), sharex=True)
+    panels = (("guarded_overlaps", "guarded-pair overlap\nsteps / env steps"),
+              ("mount_contacts", "mount contact\nsteps / env steps"), ("success_rate", "success rate"))
+    fig, axes = plt.subplots(len(panels), 1, figsize=(14, 9), sharex=True)
     x = np.arange(len(cells))
-    for k, (policy, margin) in enumerate(sorted({(r["policy"], r["margin_m"]) for r in rows})):
-        pick = {(r["option"], r["level"]): r for r in rows if r["policy"] == policy and r["margin_m"] == margin}
-        over = [pick[c]["overlaps"] / max(pick[c]["env_steps"], 1) for c in cells]
-        succ = [pick[c]["success_rate"] for c in cells]
-        w = 0.2
-        label = f"{policy}, margin {margin:g} m"
-        axes[0].bar(x + (k - 1.5) * w, over, w, label=label)
-        axes[1].bar(x + (k - 1.5) * w, succ, w, label=label)
-    axes[0].set_ylabel("overlap steps / env steps")
-    axes[1].set_ylabel("success rate")
-    axes[1].set_xticks(x, labels, rotation=75, ha="right", fontsize=7)
+    w = 0.8 / len(combos)
+    for k, (policy, margin) in enumerate(combos):
+        pick = {(r["option"], r["level"]): r for r in rows if (r["policy"], r["margin_m"]) == (policy, margin)}
+        for ax, (key, _) in zip(axes, panels):
+            v = [pick[c][key] if key == "success_rate" else pick[c][key] / max(pick[c]["env_steps"], 1)
+                 for c in cells]
+            ax.bar(x + (k - (len(combos) - 1) / 2) * w, v, w, label=f"{policy}, margin {margin:g} m")
+    for ax, (_, ylabel) in zip(axes, panels):
+        ax.set_ylabel(ylabel)
+    axes[-1].set_xticks(x, labels, rotation=75, ha="right", fontsize=7)
     axes[0].legend(fontsize=8)
-    axes[0].set_title("APF shield with torque and joint limits, crossing task: one option per column")
+    torque = "torque and joint limits" if limits else "unlimited torque"
+    axes[0].set_title(f"APF shield, crossing task, {torque}: one option per column, 10^5 env steps per bar")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -182,7 +189,7 @@ def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=100_000, help="env steps per policy per cell")
     p.add_argument("--num-envs", type=int, default=250)
-    p.add_argument("--margin", type=float, default=0.02, help="the robust shield_margin [m] (0: the plain cells only)")
+    p.add_argument("--margins", default="0,0.02", help="comma-separated shield_margin values [m] of each cell")
     p.add_argument("--options", default=None, help="comma-separated option prefixes to sweep (default all), e.g. "
                                                    "'disturbance'; the baseline always runs")
     p.add_argument("--policy", default="results/ppo_apf", help="the shielded PPO run ('' for PD only)")
@@ -204,7 +211,7 @@ def main(argv=None) -> list[dict]:
         with open(args.from_json, "w") as f:
             json.dump(saved, f, indent=1)
         if args.figure:
-            figure(rows, args.figure)
+            figure(rows, args.figure, bool(saved["env"].get("limits")))
         return rows
     ENV.update(limits=args.limits, governor=args.governor)
     policies = [("pd", None)]
@@ -221,7 +228,7 @@ def main(argv=None) -> list[dict]:
     if args.options:
         chosen = [c for c in chosen if c[0] == "none" or c[0].startswith(tuple(args.options.split(",")))]
     for option, level, kwargs in chosen:
-        for margin in (0.0, args.margin) if args.margin > 0 else (0.0,):
+        for margin in (float(m) for m in args.margins.split(",")):
             for name, policy in policies:
                 row = run_cell({**kwargs, "shield_margin": margin}, policy, args.steps, args.num_envs, args.seed)
                 row.update(option=option, level=level, margin_m=margin, policy=name)
@@ -236,7 +243,7 @@ def main(argv=None) -> list[dict]:
             json.dump({"env": ENV, "steps_per_policy": args.steps, "rows": rows,
                        "headline": headline(rows, "overlaps" if args.limits else "guarded_overlaps")}, f, indent=1)
     if args.figure:
-        figure(rows, args.figure)
+        figure(rows, args.figure, args.limits)
     return rows
 
 

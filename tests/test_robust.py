@@ -250,6 +250,10 @@ def test_the_robust_margin_keeps_the_shield_that_much_farther_off():
         if term or trunc:
             env.reset()
     assert 0.03 < low < 0.2
+    # the starts are drawn outside the margin too (start_margin beyond r + shield_margin)
+    vec = gym.make_vec(GYM_ID, num_envs=64, vectorization_mode="vector_entry_point", task="crossing", shield_margin=0.1)
+    vec.reset(seed=0)
+    assert np.nanmin(vec.unwrapped._task.sim.gap) >= 0.05
 
 
 @pytest.mark.parametrize("kwargs, match", [

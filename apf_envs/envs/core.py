@@ -369,10 +369,11 @@ class ArmsTask:
 
     def _admissible(self, q, env: int = 0) -> np.ndarray:
         """(...,) whether configurations q (..., nq) keep every guarded term at D - r >=
-        start_margin and every mounted first link off its mount, in env ``env``'s world."""
+        start_margin (+ shield_margin) and every mounted first link off its mount, in env ``env``'s world."""
         audit, shield = self._audits[env]
         kins = audit.kinematics(q)
-        margin = self.config.start_margin
+        # with a robust margin the shield's terms are at r + shield_margin (kernel.Model.margin)
+        margin = self.config.start_margin + (self.config.shield_margin if shield is not None else 0.0)
         ok = np.all(audit.clearance(kins)[0] >= margin, axis=-1)
         if shield is not None and shield.family != "apf":  # "apf": the terms are the audit's
             ok &= np.all(shield.evaluate(kins).gap >= margin, axis=-1)
