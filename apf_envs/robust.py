@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .worlds import dataclass_of
+
 __all__ = ["DISTURBANCE_KINDS", "DELAY_UNITS", "Disturbance", "Mismatch", "Noise", "Plant", "disturbance_of",
            "mismatch_of", "noise_of"]
 
@@ -149,31 +151,19 @@ class Noise:
             object.__setattr__(self, f.name, _number("noise", f.name, getattr(self, f.name)))
 
 
-def _of(cls, name: str, value):
-    if value is None or isinstance(value, cls):
-        return value
-    if isinstance(value, dict):
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(value) - set(names))
-        if unknown:
-            raise ValueError(f"{name} has unknown field(s) {unknown}; accepted: {names}")
-        return cls(**value)
-    raise ValueError(f"{name} must be None, a {cls.__name__} or a dict of its fields, got {value!r}")
-
-
 def disturbance_of(value) -> Disturbance | None:
     """``disturbance`` as the envs accept it: None (off), a ``Disturbance`` or a dict of its fields."""
-    return _of(Disturbance, "disturbance", value)
+    return dataclass_of(Disturbance, "disturbance", value)
 
 
 def mismatch_of(value) -> Mismatch | None:
     """``mismatch`` as the envs accept it: None (off), a ``Mismatch`` or a dict of its ranges."""
-    return _of(Mismatch, "mismatch", value)
+    return dataclass_of(Mismatch, "mismatch", value, "range")
 
 
 def noise_of(value) -> Noise | None:
     """``noise`` as the envs accept it: None (off), a ``Noise`` or a dict of its fields."""
-    return _of(Noise, "noise", value)
+    return dataclass_of(Noise, "noise", value)
 
 
 class Plant:

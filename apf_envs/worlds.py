@@ -98,15 +98,21 @@ class WorldRanges:
         return dataclasses.replace(scene, arms=arms, obstacles=tuple(obstacles))
 
 
+def dataclass_of(cls, name: str, value, what: str = "field"):
+    """An env option given as None (off), a ``cls`` or a dict of its ``what``s (an unknown key is an
+    error listing the accepted ones)."""
+    if value is None or isinstance(value, cls):
+        return value
+    if isinstance(value, dict):
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(value) - set(names))
+        if unknown:
+            raise ValueError(f"{name} has unknown {what}(s) {unknown}; accepted: {names}")
+        return cls(**value)
+    raise ValueError(f"{name} must be None, a {cls.__name__} or a dict of its {what}s, got {value!r}")
+
+
 def world_ranges(value) -> WorldRanges | None:
     """``randomize`` as the envs accept it: None (off), a ``WorldRanges``, or a dict of its
     fields (an unknown key is an error listing the accepted ones)."""
-    if value is None or isinstance(value, WorldRanges):
-        return value
-    if isinstance(value, dict):
-        names = [f.name for f in dataclasses.fields(WorldRanges)]
-        unknown = sorted(set(value) - set(names))
-        if unknown:
-            raise ValueError(f"randomize has unknown range(s) {unknown}; accepted: {names}")
-        return WorldRanges(**value)
-    raise ValueError(f"randomize must be None, a WorldRanges or a dict of its ranges, got {value!r}")
+    return dataclass_of(WorldRanges, "randomize", value, "range")
