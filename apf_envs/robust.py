@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .worlds import dataclass_of
+from .worlds import check_range, dataclass_of
 
 __all__ = ["DISTURBANCE_KINDS", "DELAY_UNITS", "Disturbance", "Mismatch", "Noise", "Plant", "disturbance_of",
            "mismatch_of", "noise_of"]
@@ -47,21 +47,6 @@ def _number(owner: str, name: str, value, low: float = 0.0, strict: bool = False
     if not ok:
         raise ValueError(f"{owner}.{name} must be a finite number {'>' if strict else '>='} {low:g}, got {value!r}")
     return float(value)
-
-
-def _range(owner: str, name: str, value, low: float = 0.0, high: float = math.inf, strict: bool = False):
-    try:
-        lo, hi = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{owner}.{name} must be a (low, high) pair of numbers, got {value!r}") from None
-    if not (math.isfinite(lo) and math.isfinite(hi)):
-        raise ValueError(f"{owner}.{name} must be finite, got {value!r}")
-    if lo > hi:
-        raise ValueError(f"{owner}.{name} is inverted: low {lo:g} > high {hi:g}")
-    if (lo <= low if strict else lo < low) or hi > high:
-        side = f"> {low:g}" if strict else f">= {low:g}"
-        raise ValueError(f"{owner}.{name} must lie in [{low:g}, {high:g}] ({side}), got {value!r}")
-    return lo, hi
 
 
 @dataclass(frozen=True)
@@ -129,10 +114,10 @@ class Mismatch:
 
     def __post_init__(self):
         for name in ("mass_scale", "inertia_scale"):
-            object.__setattr__(self, name, _range("mismatch", name, getattr(self, name), strict=True))
-        object.__setattr__(self, "com", _range("mismatch", "com", self.com, 0.0, 1.0))
+            object.__setattr__(self, name, check_range("mismatch", name, getattr(self, name), scale=True))
+        object.__setattr__(self, "com", check_range("mismatch", "com", self.com, 0.0, 1.0))
         for name in ("viscous", "coulomb"):
-            object.__setattr__(self, name, _range("mismatch", name, getattr(self, name)))
+            object.__setattr__(self, name, check_range("mismatch", name, getattr(self, name), 0.0))
 
 
 @dataclass(frozen=True)

@@ -21,17 +21,22 @@ from .scene import Scene
 __all__ = ["WorldRanges", "world_ranges"]
 
 
-def _range(name: str, value, positive: bool = False) -> tuple[float, float]:
+def check_range(owner: str, name: str, value, low: float = -math.inf, high: float = math.inf,
+                scale: bool = False) -> tuple[float, float]:
+    """An env option's (low, high) range as floats, or a ValueError naming ``owner.name`` and what is
+    accepted: finite, not inverted, inside [low, high], and > 0 for a ``scale`` factor."""
     try:
         lo, hi = (float(v) for v in value)
     except (TypeError, ValueError):
-        raise ValueError(f"randomize.{name} must be a (low, high) pair of numbers, got {value!r}") from None
+        raise ValueError(f"{owner}.{name} must be a (low, high) pair of numbers, got {value!r}") from None
     if not (math.isfinite(lo) and math.isfinite(hi)):
-        raise ValueError(f"randomize.{name} must be finite, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be finite, got {value!r}")
     if lo > hi:
-        raise ValueError(f"randomize.{name} is inverted: low {lo:g} > high {hi:g}")
-    if positive and lo <= 0:
-        raise ValueError(f"randomize.{name} is a scale factor: it must be > 0, got {value!r}")
+        raise ValueError(f"{owner}.{name} is inverted: low {lo:g} > high {hi:g}")
+    if scale and lo <= 0:
+        raise ValueError(f"{owner}.{name} is a scale factor: it must be > 0, got {value!r}")
+    if lo < low or hi > high:
+        raise ValueError(f"{owner}.{name} must lie in [{low:g}, {high:g}], got {value!r}")
     return lo, hi
 
 
@@ -59,7 +64,7 @@ class WorldRanges:
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
-            value = _range(f.name, getattr(self, f.name), positive=f.name.endswith("scale"))
+            value = check_range("randomize", f.name, getattr(self, f.name), scale=f.name.endswith("scale"))
             object.__setattr__(self, f.name, value)
 
     def centre_shift(self) -> float:

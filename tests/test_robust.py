@@ -263,7 +263,7 @@ def test_the_robust_margin_keeps_the_shield_that_much_farther_off():
     (dict(disturbance=dict(kind="periodic", magnitude=1.0, frequency=0.0)), "disturbance.frequency must be"),
     (dict(disturbance=dict(kind="step", magnitude=1.0, size=2)), "disturbance has unknown field"),
     (dict(mismatch=dict(mass_scale=(1.2, 0.8))), "mismatch.mass_scale is inverted"),
-    (dict(mismatch=dict(mass_scale=(0.0, 1.0))), "mismatch.mass_scale must lie in"),
+    (dict(mismatch=dict(mass_scale=(0.0, 1.0))), "mismatch.mass_scale is a scale factor: it must be > 0"),
     (dict(mismatch=dict(com=(0.4, 1.5))), "mismatch.com must lie in"),
     (dict(mismatch=dict(viscous=(-1.0, 1.0))), "mismatch.viscous must lie in"),
     (dict(mismatch=dict(coulomb=(0.0, math.nan))), "mismatch.coulomb must be finite"),
