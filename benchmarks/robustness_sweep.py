@@ -40,11 +40,11 @@ ENV = dict(task="crossing", control="impedance", base_separation=2.5, goal_sprea
            max_cycles=300, target_range=1.0, collision_penalty=200.0, shield="apf")
 
 
-def levels(quick: bool = False) -> list[tuple[str, str, dict]]:
+def levels(quick: bool = False, magnitudes=(3.0, 10.0, 30.0)) -> list[tuple[str, str, dict]]:
     """(option, level label, env kwargs) of every cell, the baseline first."""
     out = [("none", "-", {})]
     for kind in DISTURBANCE_KINDS:
-        for mag in (3.0, 10.0, 30.0):
+        for mag in magnitudes:
             out.append((f"disturbance:{kind}", f"{mag:g} N m", dict(disturbance=dict(kind=kind, magnitude=mag))))
     for spread in (0.1, 0.25, 0.5):
         out.append(("mismatch", f"+-{spread:.0%}", dict(mismatch=dict(
@@ -195,6 +195,7 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--policy", default="results/ppo_apf", help="the shielded PPO run ('' for PD only)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="the first cells only")
+    p.add_argument("--magnitudes", default="3,10,30", help="the disturbance magnitudes [N m]")
     p.add_argument("--limits", action="store_true", help="the preset's torque and joint limits (limits=True)")
     p.add_argument("--governor", default=None, choices=["braking"], help="with --limits: the braking governor")
     p.add_argument("--json", default=None)
@@ -224,7 +225,7 @@ def main(argv=None) -> list[dict]:
           "contacts | joint crossings | limit violations | saturated | unguarded | premise held | exceptions | "
           "min exact clearance [m] | env steps/s |")
     print("|" + "---|" * 17)
-    chosen = levels(args.quick)
+    chosen = levels(args.quick, tuple(float(m) for m in args.magnitudes.split(",")))
     if args.options:
         chosen = [c for c in chosen if c[0] == "none" or c[0].startswith(tuple(args.options.split(",")))]
     for option, level, kwargs in chosen:
