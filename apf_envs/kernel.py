@@ -715,13 +715,14 @@ def _state_terms(y, model, w, cull, hdamp, work):
     kin = work.kin
     ox, oy, cx, cy, ux, uy = kin.ox, kin.oy, kin.cx, kin.cy, kin.ux, kin.uy
     fx, fy, mz, rhs, Lf, tau_sh, res = work.fx, work.fy, work.mz, work.rhs, work.Lf, work.tau, work.res
-    if model.estimated:  # the shield at its estimate; then the kinematics of the true q for the dynamics
+    q = y[:nq]
+    if model.estimated:  # the shield at its estimate (one inlined _avoidance: two would double the compile)
         for j in range(nq):
             work.qe[j] = y[j] + w.est[j]
-        W, gmin, active = _avoidance(work.qe, model, w, cull, work)
+        q = work.qe
+    W, gmin, active = _avoidance(q, model, w, cull, work)
+    if model.estimated:  # the kinematics of the true q for the dynamics
         _kinematics(y[:nq], arm_start, lengths, w.bases, kin)
-    else:
-        W, gmin, active = _avoidance(y[:nq], model, w, cull, work)
     n_arms = arm_start.shape[0] - 1
     px, py = cx, cy  # the centres of mass: the link centres, unless the plant's differ
     if model.plant:
