@@ -332,3 +332,17 @@ def test_an_estimate_that_jumps_into_the_barrier_never_raises():
     sim.estimate_error(np.full((250, 8), 0.3))
     env.reset(seed=1)
     assert np.all(sim._world.est == 0) and np.all(sim.gap[np.isfinite(sim.gap)] > 0)
+
+
+def test_a_disturbance_above_the_certificates_bound_voids_it():
+    """The certificate assumes |d_j| <= bound: a period whose disturbance exceeds it reports
+    certificate_holds False, one within it True."""
+    env = gym.make(GYM_ID, task="crossing", control="torque", max_cycles=100,
+                   disturbance=dict(kind="uniform", magnitude=5.0, bound=4.0))
+    env.reset(seed=9)
+    seen = set()
+    for _ in range(40):
+        _, _, _, _, info = env.step(np.zeros(env.action_space.shape, np.float32))
+        assert info["certificate_holds"] == (info["disturbance_torque"] <= 4.0)
+        seen.add(bool(info["certificate_holds"]))
+    assert seen == {True, False}
