@@ -39,20 +39,24 @@ link pair, the bounding radii of the two covers), has ``V = 0``, zero gradient a
 rejection rules of ``integrate`` (``_period``: the implicit scheme and RK4), then writes each
 env's report; :func:`arm_report` is the per-arm audit of the envs (exact rectangle distance
 by the separating-axis theorem, ``rect_distance``, checked against ``safety``), and
-:func:`observe_batch` their observations. Batches of ``PARALLEL_MIN_BATCH`` envs or more run
-over threads (numba ``prange``). Each batched kernel is a per-env body and a serial and a
-threaded loop over it; the loops are written out because numba caches neither closures nor
-functions that take other compiled functions as arguments (measured: both recompile in
-every process), and a compile in every process is what ``cache=True`` is here to avoid.
+:func:`observe_batch` their observations. Each batched kernel is a per-env body, inlined
+into one compiled loop over a range of envs that releases the GIL; batches of
+``PARALLEL_MIN_BATCH`` envs or more run that loop over Python threads, one range each
+(``_run``). Threads rather than numba's ``prange``: a ``prange`` loop compiles its whole call
+tree a second time, which doubled a fresh process's compile time (measured: 65 s for the
+first single env, 52 s more for the first vector env), and gave no faster steps.
 """
 
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange, vectorize
+from numba import config as numba_config
+from numba import njit, vectorize
 
 from . import safe_distance as _sd  # a module (not names): safe_distance's array API runs this kernel
 from .scene import Scene
@@ -63,7 +67,7 @@ IMPEDANCE, TORQUE, BRAKE = 0, 1, 2  # BRAKE: the braking governor's law (``_acce
 RK4, IMPLICIT = 0, 1
 # Status codes of one environment's control period.
 OK, UNSAFE = 0, 1
-# Batches at least this large run over threads (prange); smaller ones run serially.
+# Batches with at least this many envs stepped run over threads (``_run``); smaller ones run serially.
 PARALLEL_MIN_BATCH = 16
 # the certificate check's allowance for rounding [m] (``_arm_report``)
 FLOOR_ROUNDING = 1e-12
@@ -207,6 +211,14 @@ class Work(NamedTuple):
     px: np.ndarray  # (nq,) the plant's link centres of mass (Model.plant)
     py: np.ndarray
     qe: np.ndarray  # (nq,) the configuration the shield sees (Model.estimated)
+
+
+@njit(cache=True, inline="always")
+def _copy(dst, src):
+    """``dst[:] = src`` element by element: a slice assignment from an array compiles numba's
+    shape-error message (string formatting), 2.8 s of a fresh process's compile (measured)."""
+    for i in range(dst.shape[0]):
+        dst[i] = src[i]
 
 
 @njit(cache=True)
@@ -953,7 +965,7 @@ def _fill_report(b, model, w, cfg, state, work):
                                                   model.ss, model.so)
     nq = model.lengths.shape[0]
     cx, cy, ux, uy = kin.cx, kin.cy, kin.ux, kin.uy
-    state.TAU[b, :] = work.tau
+    _copy(state.TAU[b], work.tau)
     OUT[0], OUT[1], OUT[2] = head[H_KE], head[H_W], head[H_ACTIVE]
     if model.kind == SPHERES:
         n_ss = ss.shape[0]
@@ -995,16 +1007,16 @@ def _fill_report(b, model, w, cfg, state, work):
             r, D = _safe_distance(pose_a, (pbx, pby, cB, sB, sizes[c, 0], sizes[c, 1]), model.eps, model.delta)
         SGAP[p], SR[p] = D - r, r
     if same:
-        GAP[:] = SGAP
-        RR[:] = SR
+        _copy(GAP, SGAP)
+        _copy(RR, SR)
     elif model.kind == APF:  # the shield's own where it evaluated them, eq. (10)'s plus the margin where culled
         for p in range(cfg.n_pairs):
             evaluated = gap[p] == gap[p]
             GAP[p] = gap[p] if evaluated else SGAP[p] - model.margin
             RR[p] = rr[p] if evaluated else SR[p] + model.margin
     else:
-        GAP[:] = gap[:cfg.n_gap]
-        RR[:] = rr[:cfg.n_gap]
+        _copy(GAP, gap[:cfg.n_gap])
+        _copy(RR, rr[:cfg.n_gap])
 
 
 @njit(cache=True)
@@ -1044,7 +1056,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
     mode, cull, sim_dt, energy_tol = cfg.mode, cfg.cull, cfg.sim_dt, cfg.energy_tol
     head, tau, dd, k1, k2, k3, k4 = work.head, work.tau, work.dd, work.k1, work.k2, work.k3, work.k4
     ys, yn, cur = work.ys, work.yn, work.cur
-    cur[:] = y
+    _copy(cur, y)
     implicit = cfg.scheme == IMPLICIT
     valid = head[H_VALID] == 1.0
     head[H_VALID] = 0.0
@@ -1063,8 +1075,8 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
     L = ke + W + pe
     L0 = max(L, 0.0)
     elapsed = 0.0
-    k1[:nq] = cur[nq:2 * nq]
-    k1[nq:2 * nq] = dd
+    _copy(k1[:nq], cur[nq:2 * nq])
+    _copy(k1[nq:2 * nq], dd)
     k1[-1] = power
     _arm_norms(tau, arm_start, peak)
     substeps = cfg.substeps
@@ -1083,7 +1095,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
             _state_terms(cur, model, w, cull, need, work)
             _, _, sat1 = _accel(cur, act, model, mode, work)
             stats[3] += 1
-            k1[nq:2 * nq] = dd
+            _copy(k1[nq:2 * nq], dd)
             h_k1 = need
         sat = sat1
         ok = True
@@ -1111,8 +1123,8 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
                 sat = max(sat, sat_s)
                 stats[3] += 1
                 kk = k2 if stage == 0 else (k3 if stage == 1 else k4)
-                kk[:nq] = ys[nq:2 * nq]
-                kk[nq:2 * nq] = dd
+                _copy(kk[:nq], ys[nq:2 * nq])
+                _copy(kk[nq:2 * nq], dd)
                 kk[-1] = pws
                 if not (_all_finite(ys) and (gs > 0.0 or not cfg.guard)):
                     ok = False
@@ -1140,12 +1152,12 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
             _arm_norms(tau, arm_start, peak)
             _merge_peaks(app, exc, applied, excess)
             sat1 = sat_n
-            cur[:] = yn
+            _copy(cur, yn)
             L = Ln
             elapsed += h
             h_k1 = 0.0 if rk4 else h
-            k1[:nq] = yn[nq:2 * nq]
-            k1[nq:2 * nq] = dd
+            _copy(k1[:nq], yn[nq:2 * nq])
+            _copy(k1[nq:2 * nq], dd)
             k1[-1] = pw
             continue
         stats[1] += 1
@@ -1154,13 +1166,13 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
         stack[top] = depth + 1
         stack[top + 1] = depth + 1
         top += 2
-    y[:] = cur
+    _copy(y, cur)
     # The last evaluation was the accepted final state's: cache its terms.
     head[H_VALID], head[H_HDAMP], head[H_KE], head[H_W], head[H_GMIN], head[H_ACTIVE] = 1.0, h_k1, ke_n, W_n, gm, act_n
     return OK
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # one loop calls it: no module of its own (compile time)
 def _period_at(b, model, world, cfg, state):
     """Env b's control period (``_period``) and, if it succeeded, its report (``_fill_report``)."""
     stats, peak = state.STATS[b], state.PEAK[b]
@@ -1176,27 +1188,57 @@ def _period_at(b, model, world, cfg, state):
         _fill_report(b, model, w, cfg, state, work)
 
 
-@njit(cache=True)
-def _step_serial(mask, model, world, cfg, state):
-    for b in range(mask.shape[0]):
+@njit(cache=True, nogil=True)
+def _step_serial(mask, lo, hi, model, world, cfg, state):
+    for b in range(lo, hi):
         if mask[b]:
             _period_at(b, model, world, cfg, state)
 
 
-@njit(cache=True, parallel=True)
-def _step_parallel(mask, model, world, cfg, state):
-    for b in prange(mask.shape[0]):
-        if mask[b]:
-            _period_at(b, model, world, cfg, state)
+def _thread_count() -> int:
+    """Threads a large batch runs over: ``NUMBA_NUM_THREADS`` (numba's setting; default the usable cores)."""
+    return max(1, int(numba_config.NUMBA_NUM_THREADS))
 
 
-def _threads(mask) -> bool:
-    return int(np.count_nonzero(mask)) >= PARALLEL_MIN_BATCH
+_POOL: list = [None, None]  # (the process that made it, a ThreadPoolExecutor)
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """The worker threads of this process (made afresh after a fork: a child has none of its parent's)."""
+    if _POOL[0] != os.getpid() or _POOL[1]._max_workers < workers:
+        _POOL[0], _POOL[1] = os.getpid(), ThreadPoolExecutor(workers, thread_name_prefix="apf_envs")
+    return _POOL[1]
+
+
+def _chunks(mask) -> list[tuple[int, int]]:
+    """[lo, hi) ranges of the batch, one per thread, with equal numbers of masked envs; one range
+    (the whole batch) below ``PARALLEL_MIN_BATCH`` masked envs or with one thread."""
+    n = mask.shape[0]
+    threads = _thread_count()
+    idx = np.flatnonzero(mask) if threads > 1 else ()
+    if len(idx) < PARALLEL_MIN_BATCH:
+        return [(0, n)]
+    cuts = [0] + [int(idx[len(idx) * t // threads]) for t in range(1, threads)] + [n]
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
+def _run(loop, mask, args) -> None:
+    """``loop(mask, lo, hi, *args)`` over the batch: serially, or one [lo, hi) range per thread (the
+    loops release the GIL; each env's rows are written by one thread only)."""
+    chunks = _chunks(mask)
+    if len(chunks) == 1:
+        loop(mask, 0, mask.shape[0], *args)
+        return
+    futures = [_pool(len(chunks) - 1).submit(loop, mask, lo, hi, *args) for lo, hi in chunks[1:]]
+    lo, hi = chunks[0]
+    loop(mask, lo, hi, *args)
+    for f in futures:
+        f.result()
 
 
 class Bound:
-    """A batched kernel (its serial and threaded loops) called through the compiled entry
-    points, each bound to the argument types of its first call.
+    """A batched kernel's loop called through its compiled entry point, bound to the argument
+    types of its first call, over threads for large batches (``_run``).
 
     numba's dispatcher types every argument on every call: for these NamedTuple arguments
     that costs about 11 us a call (docs/speed.md), a twentieth of a single env's step. An
@@ -1204,55 +1246,47 @@ class Bound:
     the same types on every call, its own arrays; the module-level ``step_batch`` and its
     peers go through the dispatcher and take any types."""
 
-    __slots__ = ("name", "_loops", "_entries")
+    __slots__ = ("name", "_loop", "_entry")
 
-    def __init__(self, name, serial, parallel):
+    def __init__(self, name, loop):
         self.name = name
-        self._loops = (serial, parallel)
-        self._entries = [None, None]
+        self._loop = loop
+        self._entry = None
 
     def __reduce__(self):  # pickle and copy by name; the copy binds afresh
         return bind, (self.name,)
 
     def __call__(self, mask, *args):
-        k = int(_threads(mask))
-        entry = self._entries[k]
+        entry = self._entry
         if entry is None:
-            fn = self._loops[k]
-            types = tuple(fn.typeof_pyval(a) for a in (mask,) + args)
+            fn = self._loop
+            types = tuple(fn.typeof_pyval(a) for a in (mask, 0, 0) + args)
             fn.compile(types)
-            entry = self._entries[k] = fn.overloads[types].entry_point
-        entry(mask, *args)
+            entry = self._entry = fn.overloads[types].entry_point
+        _run(entry, mask, args)
 
 
 def step_batch(mask, model, world, cfg, state):
     """Advance the masked envs' states (state.Y, in place) by one control period each with
     state.ACT held (``_period``) and write each stepped env's report (``_fill_report``: OUT,
     GAP, RR, SGAP, SR, TAU); STATS, PEAK, STATUS per env. Over threads for large batches."""
-    (_step_parallel if _threads(mask) else _step_serial)(mask, model, world, cfg, state)
+    _run(_step_serial, mask, (model, world, cfg, state))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # one loop calls it: no module of its own (compile time)
 def _reset_at(b, model, world, cfg, state):
     w = _world_row(world, b)
     work = _carve(state.BUF[b], model.lengths.shape[0], cfg.max_dof, cfg.n_gap)
-    ke, W, gm, active = _state_terms(state.Y[b], model, w, True, cfg.hdamp, work)
+    ke, W, gm, active = _state_terms(state.Y[b], model, w, cfg.cull, cfg.hdamp, work)
     head = work.head
     head[H_VALID], head[H_HDAMP], head[H_KE] = 1.0, cfg.hdamp, ke
     head[H_W], head[H_GMIN], head[H_ACTIVE] = W, gm, active
     _fill_report(b, model, w, cfg, state, work)
 
 
-@njit(cache=True)
-def _report_serial(mask, model, world, cfg, state):
-    for b in range(mask.shape[0]):
-        if mask[b]:
-            _reset_at(b, model, world, cfg, state)
-
-
-@njit(cache=True, parallel=True)
-def _report_parallel(mask, model, world, cfg, state):
-    for b in prange(mask.shape[0]):
+@njit(cache=True, nogil=True)
+def _report_serial(mask, lo, hi, model, world, cfg, state):
+    for b in range(lo, hi):
         if mask[b]:
             _reset_at(b, model, world, cfg, state)
 
@@ -1260,7 +1294,7 @@ def _report_parallel(mask, model, world, cfg, state):
 def report_batch(mask, model, world, cfg, state):
     """Evaluate the masked envs' states afresh (after a reset or a new world): the scratch
     cache (with the factor of M + cfg.hdamp B) and the report arrays of ``step_batch``."""
-    (_report_parallel if _threads(mask) else _report_serial)(mask, model, world, cfg, state)
+    _run(_report_serial, mask, (model, world, cfg, state))
 
 
 class EvalOut(NamedTuple):
@@ -1283,10 +1317,10 @@ def eval_batch(model, world, cfg, Y, ACT, BUF, ev):
         work = _carve(BUF[b], nq, cfg.max_dof, cfg.n_gap)
         L, pw, gm, ke, W, active = _eval(Y[b], ACT[b], model, _world_row(world, b), cfg.mode, cfg.cull, cfg.hdamp,
                                          work)
-        ev.DDQ[b, :] = work.dd
-        ev.TAU[b, :] = work.tau
-        ev.GAP[b, :cfg.n_gap] = work.gap[:cfg.n_gap]
-        ev.RR[b, :cfg.n_gap] = work.rr[:cfg.n_gap]
+        _copy(ev.DDQ[b], work.dd)
+        _copy(ev.TAU[b], work.tau)
+        _copy(ev.GAP[b, :cfg.n_gap], work.gap[:cfg.n_gap])
+        _copy(ev.RR[b, :cfg.n_gap], work.rr[:cfg.n_gap])
         out = ev.OUT[b]
         out[0], out[1], out[2], out[3], out[4], out[5] = L, pw, gm, ke, W, active
 
@@ -1320,9 +1354,9 @@ def shield_batch(model, world, Q, BUF, out):
     for b in range(Q.shape[0]):
         W, _, active = _avoidance(Q[b], model, _world_row(world, 0 if one else b), False, work)
         out.W[b] = W
-        out.TAU[b, :] = work.tau
-        out.GAP[b, :] = work.gap[:n_gap]
-        out.RR[b, :] = work.rr[:n_gap]
+        _copy(out.TAU[b], work.tau)
+        _copy(out.GAP[b], work.gap[:n_gap])
+        _copy(out.RR[b], work.rr[:n_gap])
         out.ACTIVE[b] = active
 
 
@@ -1592,7 +1626,7 @@ ERROR, SPEED, CLEARANCE, EXACT, FLOOR, HOLDS, SHIELD_TORQUE, MOUNT, GUARDED = ra
 REPORT_COLUMNS = ("error", "speed", "clearance", "exact", "floor", "holds", "shield_torque", "mount", "guarded")
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # one loop calls it: no module of its own (compile time)
 def _arm_report(b, model, world, audit, data):
     """One env's per-arm audit into OUT (n_arms, 8), columns ``REPORT_COLUMNS``: error
     ||q - goal||, speed ||dq||, clearance (min D - r over the arm's terms), exact (min exact
@@ -1700,16 +1734,9 @@ def _arm_report(b, model, world, audit, data):
                         out[i, GUARDED] = min(out[i, GUARDED], d)
 
 
-@njit(cache=True)
-def _arm_report_serial(mask, model, world, audit, data):
-    for b in range(mask.shape[0]):
-        if mask[b]:
-            _arm_report(b, model, world, audit, data)
-
-
-@njit(cache=True, parallel=True)
-def _arm_report_parallel(mask, model, world, audit, data):
-    for b in prange(mask.shape[0]):
+@njit(cache=True, nogil=True)
+def _arm_report_serial(mask, lo, hi, model, world, audit, data):
+    for b in range(lo, hi):
         if mask[b]:
             _arm_report(b, model, world, audit, data)
 
@@ -1762,7 +1789,7 @@ def audit_of(scene: Scene, term_bodies=None, exact_on: bool = True, shielded: bo
 
 def arm_report(mask, model, world, audit, data):
     """``_arm_report`` for the masked envs (into data.OUT, data.IDX)."""
-    (_arm_report_parallel if _threads(mask) else _arm_report_serial)(mask, model, world, audit, data)
+    _run(_arm_report_serial, mask, (model, world, audit, data))
 
 
 # Observation features (``envs.observation``): one number per program row (feature, index, arm).
@@ -1810,7 +1837,7 @@ def _fill(prog, out, y, goal, sgap, kin, bases, obs, index, rho):
         out[m] = v
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # one loop calls it: no module of its own (compile time)
 def _observe(b, model, world, index, data):
     """Env b's observations (every arm's, concatenated along OBS[b]) and global state from the
     programs of ``envs.observation`` (index: an ``ObsIndex``; data: an ``ObsData``)."""
@@ -1823,16 +1850,9 @@ def _observe(b, model, world, index, data):
     _fill(index.state_prog, data.STATE[b], y, goal, sgap, kin, bases, obs, index, model.rho)
 
 
-@njit(cache=True, parallel=True)
-def _observe_parallel(mask, model, world, index, data):
-    for b in prange(mask.shape[0]):
-        if mask[b]:
-            _observe(b, model, world, index, data)
-
-
-@njit(cache=True)
-def _observe_serial(mask, model, world, index, data):
-    for b in range(mask.shape[0]):
+@njit(cache=True, nogil=True)
+def _observe_serial(mask, lo, hi, model, world, index, data):
+    for b in range(lo, hi):
         if mask[b]:
             _observe(b, model, world, index, data)
 
@@ -1861,15 +1881,14 @@ class ObsData(NamedTuple):
 
 def observe_batch(mask, model, world, index, data):
     """``_observe`` for the masked envs (into data.OBS, data.STATE)."""
-    (_observe_parallel if _threads(mask) else _observe_serial)(mask, model, world, index, data)
+    _run(_observe_serial, mask, (model, world, index, data))
 
 
 def bind(name: str) -> Bound:
     """A ``Bound`` of a batched kernel: ``"step"`` (``step_batch``), ``"report"``
     (``report_batch``), ``"arm_report"`` or ``"observe"`` (``observe_batch``)."""
-    loops = {"step": (_step_serial, _step_parallel), "report": (_report_serial, _report_parallel),
-             "arm_report": (_arm_report_serial, _arm_report_parallel),
-             "observe": (_observe_serial, _observe_parallel)}
+    loops = {"step": _step_serial, "report": _report_serial, "arm_report": _arm_report_serial,
+             "observe": _observe_serial}
     if name not in loops:
         raise ValueError(f"no batched kernel {name!r}; accepted: {sorted(loops)}")
-    return Bound(name, *loops[name])
+    return Bound(name, loops[name])
