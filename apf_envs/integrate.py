@@ -414,7 +414,8 @@ class VecSimulator:
         what = "joint target q_target" if self.control == "impedance" else "policy torque"
         return self._batch(actions, f"action ({what})", self._mask(mask))
 
-    def step(self, actions, mask=None, fallback: bool = True, first=None, split: int = 0) -> VecStepInfo:
+    def step(self, actions, mask=None, fallback: bool = True, first=None, split: int = 0,
+             checked: bool = False) -> VecStepInfo:
         """Advance the masked envs one control period each, actions (N, nq) held (with ``split`` s >
         0, an actuation delay: ``first`` (N, nq) is held over the period's first s integrator steps,
         ``actions`` over the rest; the report, peaks and counts are the whole period's).
@@ -435,27 +436,32 @@ class VecSimulator:
         UnsafeStepError names the env
         and no env is advanced. With ``fallback=False`` (the braking governor, which brakes such
         a period itself) none of that runs: those envs stay at their start states, marked in
-        ``VecStepInfo.failed``."""
+        ``VecStepInfo.failed``. ``checked``: the caller has validated ``actions`` (and ``first``): float
+        arrays of shape (N, nq), finite in the masked envs, and ``mask``, a bool (N,) array (the envs do):
+        those checks are skipped."""
         if not split:
-            return self._advance(actions, mask, fallback, self.substeps, True)
+            return self._advance(actions, mask, fallback, self.substeps, True, checked)
         if not (isinstance(split, (int, np.integer)) and 0 < split < self.substeps):
             raise ValueError(f"split must be a whole number of integrator steps in [0, {self.substeps}), got {split!r}")
-        a = self._advance(first, mask, fallback, int(split), False)
+        a = self._advance(first, mask, fallback, int(split), False, checked)
         applied, excess = self.applied_torque.copy(), self.torque_excess.copy()
-        b = self._advance(actions, mask, fallback, self.substeps - int(split), True)
+        b = self._advance(actions, mask, fallback, self.substeps - int(split), True, checked)
         np.maximum(self.applied_torque, applied, out=self.applied_torque)
         np.maximum(self.torque_excess, excess, out=self.torque_excess)
         return VecStepInfo(a.steps + b.steps, a.rejected + b.rejected, np.minimum(a.min_gap, b.min_gap),
                            np.maximum(a.peak_shield_torque, b.peak_shield_torque), a.fallback | b.fallback,
                            a.unguarded | b.unguarded, None if fallback else a.failed | b.failed)
 
-    def _advance(self, actions, mask, fallback: bool, substeps: int, whole: bool) -> VecStepInfo:
+    def _advance(self, actions, mask, fallback: bool, substeps: int, whole: bool, checked: bool) -> VecStepInfo:
         """``step``'s work over ``substeps`` integrator steps; ``whole``: the period's last part (t
         advances)."""
-        mask = self._mask(mask)
+        if checked:
+            mask, actions = np.ascontiguousarray(mask), np.ascontiguousarray(actions, dtype=float)
+        else:
+            mask = self._mask(mask)
+            actions = np.ascontiguousarray(self.check_actions(actions, mask))
         if not self._ready[mask].all():
             raise RuntimeError("call reset() before step() (for every env that is stepped)")
-        actions = np.ascontiguousarray(self.check_actions(actions, mask))
         Y = self._y.copy()
         stats, peak, status = self._stats, self._peak, self._status
         cfg = self._cfg if self._cfg.cull == self.culling else self._cfg._replace(cull=self.culling)
@@ -615,7 +621,10 @@ class VecSimulator:
         mismatched model) adds ``dq^T d <= |dq| |d|``: the rate grows by ``|d| / sqrt(2
         lambda_min)`` (``residual``: (N,) a bound on ``|d|`` [N m]; default the simulator's own).
         """
-        actions = self.check_actions(actions)
+        return self._energy_bound(self.check_actions(actions), residual)
+
+    def _energy_bound(self, actions, residual=None) -> np.ndarray:
+        """``energy_bound`` of actions already checked (float (N, nq))."""
         growth = self._growth(actions, residual)
         root = np.sqrt(np.maximum(self._lyapunov(actions), 0.0)) + self.ctrl_dt * growth
         bound = root * root

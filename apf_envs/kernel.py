@@ -1215,7 +1215,9 @@ def _chunks(mask) -> list[tuple[int, int]]:
     (the whole batch) below ``PARALLEL_MIN_BATCH`` masked envs or with one thread."""
     n = mask.shape[0]
     threads = _thread_count()
-    idx = np.flatnonzero(mask) if threads > 1 else ()
+    if threads == 1 or n < PARALLEL_MIN_BATCH:
+        return [(0, n)]
+    idx = np.flatnonzero(mask)
     if len(idx) < PARALLEL_MIN_BATCH:
         return [(0, n)]
     cuts = [0] + [int(idx[len(idx) * t // threads]) for t in range(1, threads)] + [n]

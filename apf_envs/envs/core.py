@@ -520,7 +520,7 @@ class ArmsTask:
                 b, i = (int(v[0]) for v in np.nonzero(flags))
                 where = f" (env {b})" if self.num_envs > 1 else ""
                 raise ValueError(f"action of {self.agents[i]}{where} must {what}, got {a[b, self._slices[i]].tolist()}")
-        a = np.where(np.repeat(live, self.scene.dofs, axis=1), np.clip(a, -1.0, 1.0), 0.0)
+        a = np.where(np.repeat(live, self.scene.dofs, axis=1), np.minimum(np.maximum(a, -1.0), 1.0), 0.0)  # np.clip: 10x slower here
         return a, outside
 
     def command(self, a: np.ndarray) -> np.ndarray:
@@ -555,11 +555,11 @@ class ArmsTask:
             cmd, first, split, residual = self._perturb(cmd, mask)
         filtered = self._filter(cmd, mask) if self.filter is not None else None
         if self.sim.shield is not None:
-            self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim.energy_bound(cmd, residual)), self.V_bar)
+            self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim._energy_bound(cmd, residual)), self.V_bar)
             if split:  # the period's first steps hold the command before
-                self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim.energy_bound(first, residual)), self.V_bar)
+                self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim._energy_bound(first, residual)), self.V_bar)
         start = self.sim.state_array if self.governor is not None else None
-        step = self.sim.step(cmd, mask, fallback=self.governor is None, first=first, split=split)
+        step = self.sim.step(cmd, mask, fallback=self.governor is None, first=first, split=split, checked=True)
         report = self._govern(start, mask, step) if self.governor is not None else None
         self._feat = None
         self.cycles[mask] += 1
@@ -794,17 +794,23 @@ class ArmsTask:
     ENV_KEYS = ("integrator_steps", "rejected_steps", "fallback", "unguarded", "braked", "filter_status",
                 "filter_change", "disturbance_torque", "t")
 
-    def arm_infos(self, info: dict, env: int = 0) -> list[dict]:
-        """One info dict per arm of env ``env`` (the manual's info keys, Python scalars)."""
-        out = []
-        for i in range(self.n_arms):
-            d = {}
-            for key, v in info.items():
-                if key in self.ENV_KEYS:
-                    d[key] = v[env].item()
-                else:
-                    d[key] = v[env, i].item()
-            out.append(d)
+    def arm_columns(self, info: dict, env: int = 0) -> dict:
+        """Env ``env``'s info as Python values: a per-arm key as a list over arms, an env-wide key
+        (``ENV_KEYS``) as one scalar (one ``tolist`` per key)."""
+        return {key: v[env].tolist() for key, v in info.items()}
+
+    def arm_infos(self, info: dict, env: int = 0, columns: dict | None = None) -> list[dict]:
+        """One info dict per arm of env ``env`` (the manual's info keys, Python scalars); ``columns``:
+        ``arm_columns(info, env)`` if the caller has it."""
+        cols = self.arm_columns(info, env) if columns is None else columns
+        out = [{} for _ in range(self.n_arms)]
+        for key, v in cols.items():
+            if key in self.ENV_KEYS:
+                for d in out:
+                    d[key] = v
+            else:
+                for d, x in zip(out, v):
+                    d[key] = x
         return out
 
     def combined_info(self, info: dict) -> dict:

@@ -38,15 +38,17 @@ class PlanarArmsEnv(_ArmsEnvMixin, gym.Env):
         return {a: self._task.observe(i)[0].copy() for i, a in enumerate(self._task.agents)}
 
     def _combine(self, info: dict) -> dict:
-        """``ArmsTask.combined_info`` of the one env, folded in Python over the per-arm dicts
+        """``ArmsTask.combined_info`` of the one env, folded in Python over the per-arm values
         (the same folds, ``INFO_COMBINE``; cheaper than numpy on two numbers)."""
-        arms = self._task.arm_infos(info, 0)
-        out = {key: _FOLDS[fold](a[key] for a in arms) for key, fold in INFO_COMBINE.items() if key in arms[0]}
-        for key in self._task.ENV_KEYS:
-            if key in arms[0]:
-                out[key] = arms[0][key]
-        out["closest_pair_index"] = min(arms, key=lambda a: a["clearance"])["closest_pair_index"]
-        out["arms"] = dict(zip(self._task.agents, arms))
+        task = self._task
+        cols = task.arm_columns(info, 0)
+        out = {key: _FOLDS[fold](cols[key]) for key, fold in INFO_COMBINE.items() if key in cols}
+        for key in task.ENV_KEYS:
+            if key in cols:
+                out[key] = cols[key]
+        clearance = cols["clearance"]
+        out["closest_pair_index"] = cols["closest_pair_index"][clearance.index(min(clearance))]
+        out["arms"] = dict(zip(task.agents, task.arm_infos(info, 0, cols)))
         return out
 
     def reset(self, *, seed=None, options=None):

@@ -52,6 +52,16 @@ def _scalar(value: Any) -> Any:
     return value
 
 
+def _per_env(value: Any, n: int) -> list | None:
+    """A batched info value's n entries (``_scalar`` of each: a 1-d array in one ``tolist``), or
+    None if it is not batched (not an array, list or tuple of length n)."""
+    if isinstance(value, np.ndarray) and value.ndim >= 1 and len(value) == n:
+        return value.tolist() if value.ndim == 1 and value.dtype != object else [_scalar(v) for v in value]
+    if isinstance(value, (list, tuple)) and len(value) == n:
+        return [_scalar(v) for v in value]
+    return None
+
+
 def _unbatch_info(info: dict, n: int) -> list[dict]:
     """Gymnasium's batched info (arrays over envs, ``_key`` masks, nested dicts) as n dicts.
 
@@ -63,18 +73,23 @@ def _unbatch_info(info: dict, n: int) -> list[dict]:
         if isinstance(key, str) and key.startswith("_") and key[1:] in info:
             continue  # a mask
         mask = info.get(f"_{key}") if isinstance(key, str) else None
+        keep = [bool(m) for m in mask] if mask is not None else None
         if isinstance(value, dict):
             per_env = _unbatch_info(value, n)
             for i in range(n):
-                if mask[i] if mask is not None else per_env[i]:
+                if keep[i] if keep is not None else per_env[i]:
                     out[i][key] = per_env[i]
             continue
-        indexable = isinstance(value, (np.ndarray, list, tuple)) and len(value) == n
-        for i in range(n):
-            if mask is None:
-                out[i][key] = _scalar(value[i]) if indexable else value
-            elif mask[i]:
-                out[i][key] = _scalar(value[i])
+        entries = _per_env(value, n)
+        if entries is None:  # not batched: every env gets it (a masked one: only where its mask is set)
+            if keep is not None:
+                raise ValueError(f"info[{key!r}] has a mask info['_{key}'] but is not an array of length {n}")
+            for d in out:
+                d[key] = value
+            continue
+        for i, (d, v) in enumerate(zip(out, entries)):
+            if keep is None or keep[i]:
+                d[key] = v
     return out
 
 
