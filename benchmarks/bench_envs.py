@@ -27,6 +27,22 @@ Reacher row each row is compared with), and memory per env. Cases:
 A case that cannot run (MuJoCo or mpe2 missing, a scene preset or the vector entry point not
 there yet) prints a note under the table instead of a row.
 
+Two more measurements follow the table (``--no-cold`` and ``--no-train`` skip them):
+
+* Cold start: a fresh process with an empty numba cache (``NUMBA_CACHE_DIR`` a new temporary
+  directory) times ``import apf_envs`` + the first ``gym.make`` + reset + step, and another
+  the first ``gym.make_vec`` (N = 64) + reset + step; then each again in a fresh process on
+  the cache the first left (the cached path).
+* Training throughput: SB3 PPO (``train.ppo``'s defaults: 16 envs on the native vector env,
+  2 rollouts of 256 steps each, 10 epochs; the crossing task, the APF shield, the safety
+  counter on every step), timed for env steps per second of ``learn``, the share of that wall
+  time spent in the env (the SB3 adapter's ``step_wait``) and the adapter's info unbatching.
+
+Last, the speed issue's five targets, each with its measured ratio: single env against
+Reacher-v5 and the PettingZoo env against the Gymnasium env; the vector env at N = 1024
+against Reacher-v5's sync vector env and in us per env step; the 8 x 6 scene's cost per env
+step against the paper scene's; training throughput; cold start.
+
 Timing: each case runs in a fresh subprocess (this script re-invoked with ``--child``). It
 creates the env, warms up outside the timing (reset + 20 steps, so a numba kernel's JIT
 compilation is not timed), pre-samples random actions from the action space into a numpy
@@ -329,16 +345,78 @@ def run_child(case: dict, seconds: float, min_steps: int, heap: bool) -> dict:
     return out
 
 
+def run_cold(kind: str) -> dict:
+    """Seconds from before ``import apf_envs`` to after the first step of a ``kind`` env
+    ("single": gym.make; "vector": gym.make_vec N = 64), in this (fresh) process."""
+    start = time.perf_counter()
+    import apf_envs  # noqa: F401
+
+    if kind == "single":
+        env = gym.make(OURS_ID)
+    else:
+        env = gym.make_vec(OURS_ID, num_envs=64, vectorization_mode="vector_entry_point")
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    wall = time.perf_counter() - start
+    env.close()
+    return {"cold_s": wall}
+
+
+def run_train(rollouts: int) -> dict:
+    """SB3 PPO with ``train.ppo``'s defaults for ``rollouts`` rollouts: env steps/s of ``learn``, the
+    share of its wall time in the env (``SB3VecEnv.step_wait``) and in the info unbatching."""
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo's train/
+    from train.common import SafetyCounter, safety_callback
+    from train.ppo import Args, build_model, make_env
+
+    from apf_envs.envs import sb3
+
+    args = Args(total_timesteps=0, progress_bar=False, tensorboard=False)  # the crossing task (TaskArgs)
+    clocks = {"env": 0.0, "unbatch": 0.0}
+
+    def timed(fn, key):
+        def run(*a, **k):
+            t = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                clocks[key] += time.perf_counter() - t
+        return run
+
+    step_wait, unbatch = sb3.SB3VecEnv.step_wait, sb3._unbatch_info
+    sb3.SB3VecEnv.step_wait, sb3._unbatch_info = timed(step_wait, "env"), timed(unbatch, "unbatch")
+    try:
+        import torch
+
+        torch.set_num_threads(args.torch_threads)
+        env = make_env(args)
+        model = build_model(env, args)
+        model.verbose = 0
+        steps = rollouts * args.num_envs * args.n_steps
+        model.learn(args.num_envs * 8, callback=safety_callback(SafetyCounter()))  # warm-up: compiles, torch init
+        clocks.update(env=0.0, unbatch=0.0)
+        start = time.perf_counter()
+        model.learn(steps, callback=safety_callback(SafetyCounter()), reset_num_timesteps=True)
+        wall = time.perf_counter() - start
+        env.close()
+    finally:
+        sb3.SB3VecEnv.step_wait, sb3._unbatch_info = step_wait, unbatch
+    # the unbatching is nested in step_wait (twice when an episode ends: final_info too)
+    return {"train_steps": steps, "train_wall_s": wall, "train_steps_per_s": steps / wall,
+            "env_share": clocks["env"] / wall, "unbatch_share": clocks["unbatch"] / wall,
+            "env_us_per_step": clocks["env"] / steps * 1e6, "unbatch_us_per_step": clocks["unbatch"] / steps * 1e6}
+
+
 # ---------------------------------------------------------------------------------------
 # Parent side: one subprocess per case (and one more for the heap figure), then the table.
 
 
-def spawn(case: dict, args, heap: bool) -> dict:
+def spawn(case: dict, args, heap: bool, extra_env: dict | None = None) -> dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--child", json.dumps(case),
            "--seconds", repr(args.seconds), "--min-steps", str(args.min_steps)]
     if heap:
         cmd.append("--heap")
-    env = {**os.environ, "PYGAME_HIDE_SUPPORT_PROMPT": "1"}
+    env = {**os.environ, "PYGAME_HIDE_SUPPORT_PROMPT": "1", **(extra_env or {})}
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout, env=env)
     except subprocess.TimeoutExpired:
@@ -437,6 +515,9 @@ def main(argv=None):
                         help="exact_audit for our envs (default on, the env default)")
     parser.add_argument("--no-heap", action="store_true", help="skip the tracemalloc subprocess of each case")
     parser.add_argument("--timeout", type=float, default=900.0, help="seconds before a case's subprocess is killed")
+    parser.add_argument("--no-cold", action="store_true", help="skip the cold-start measurement")
+    parser.add_argument("--no-train", action="store_true", help="skip the SB3 PPO training-throughput measurement")
+    parser.add_argument("--rollouts", type=int, default=2, help="PPO rollouts timed for the training throughput")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     parser.add_argument("--heap", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -445,7 +526,13 @@ def main(argv=None):
 
     if args.child:
         try:
-            result = run_child(json.loads(args.child), args.seconds, args.min_steps, args.heap)
+            case = json.loads(args.child)
+            if case["family"] == "cold":
+                result = run_cold(case["api"])
+            elif case["family"] == "train":
+                result = run_train(case["rollouts"])
+            else:
+                result = run_child(case, args.seconds, args.min_steps, args.heap)
         except Exception as err:
             result = {"error": f"{type(err).__name__}: {err}"}
         print(RESULT_TAG + json.dumps(result), flush=True)
@@ -475,8 +562,102 @@ def main(argv=None):
             else "the same difference under tracemalloc, in its own subprocess")
     print(f"\nMemory per env: RSS growth from before importing the env's package to after the warm-up, "
           f"divided by N (library loads included: N = 1 figures are upper bounds); Python heap: "
-          f"{heap}.\nTotal wall time of this run: {time.perf_counter() - start:.0f} s.")
-    return results
+          f"{heap}.")
+    extra = {}
+    if not args.no_cold:
+        extra["cold"] = cold_start(args)
+    if not args.no_train:
+        print("running sb3-ppo training throughput ...", file=sys.stderr, flush=True)
+        extra["train"] = spawn({"name": "sb3-ppo", "family": "train", "rollouts": args.rollouts}, args, heap=False)
+    print("\n".join(extra_lines(extra)))
+    print("\n".join(target_lines(results, extra)))
+    print(f"\nTotal wall time of this run: {time.perf_counter() - start:.0f} s.")
+    return results, extra
+
+
+def cold_start(args) -> dict:
+    """{kind: (cold seconds, cached seconds)} for the single and the vector env, each in fresh
+    processes: first on an empty numba cache, then on the cache that run left."""
+    import tempfile
+
+    out = {}
+    for kind in ("single", "vector"):
+        print(f"running cold start ({kind}) ...", file=sys.stderr, flush=True)
+        with tempfile.TemporaryDirectory(prefix="apf_envs_cold_") as cache:
+            case = {"name": f"cold-{kind}", "family": "cold", "api": kind}
+            cold = spawn(case, args, heap=False, extra_env={"NUMBA_CACHE_DIR": cache})
+            warm = spawn(case, args, heap=False, extra_env={"NUMBA_CACHE_DIR": cache})
+        out[kind] = (cold, warm)
+    return out
+
+
+def extra_lines(extra: dict) -> list[str]:
+    lines = []
+    if "cold" in extra:
+        lines += ["", "Cold start (a fresh process: import apf_envs + the first make + reset + step):", ""]
+        for kind, (cold, warm) in extra["cold"].items():
+            what = "gym.make" if kind == "single" else "gym.make_vec, N = 64"
+            if "cold_s" in cold and "cold_s" in warm:
+                lines.append(f"- {what}: {cold['cold_s']:.1f} s on an empty numba cache, {warm['cold_s']:.2f} s cached")
+            else:
+                lines.append(f"- {what}: {cold.get('error') or warm.get('error')}")
+    if "train" in extra:
+        t = extra["train"]
+        if "train_steps_per_s" in t:
+            lines += ["", f"Training throughput (SB3 PPO, train.ppo defaults, {t['train_steps']} env steps timed): "
+                      f"{t['train_steps_per_s']:,.0f} env steps/s; the env (SB3VecEnv.step_wait) "
+                      f"{100 * t['env_share']:.0f} % of the wall time ({t['env_us_per_step']:.1f} us per env step), "
+                      f"of which the info unbatching {100 * t['unbatch_share']:.1f} % ({t['unbatch_us_per_step']:.2f} us)."]
+        else:
+            lines += ["", f"Training throughput: {t.get('error') or t.get('skip')}"]
+    return lines
+
+
+def target_lines(results: list[tuple[dict, dict]], extra: dict) -> list[str]:
+    """The speed issue's five targets against this run's figures."""
+    by = {c["name"]: r for c, r in results if "sim_per_wall" in r}
+
+    def get(name):
+        return by.get(name) or by.get(name + "-audit-on")
+
+    rows = []
+
+    def row(target, measured, ok):
+        rows.append(f"| {target} | {measured} | {'met' if ok else 'missed'} |")
+
+    reacher, sync = by.get("reacher"), [by[k] for k in ("reacher-sync-64", "reacher-sync-8") if k in by]
+    gym1, par1 = get("paper-gym"), get("paper-parallel")
+    if reacher and gym1:
+        x = gym1["sim_per_wall"] / reacher["sim_per_wall"]
+        row("1a. single env (gym.make) >= Reacher-v5, simulated s per wall s",
+            f"{gym1['sim_per_wall']:.1f} against {reacher['sim_per_wall']:.0f}: {x:.3g}x", x >= 1)
+    if gym1 and par1:
+        x = gym1["steps_per_s"] / par1["steps_per_s"]
+        row("1b. PettingZoo parallel env's cost per step <= 1.2x the Gymnasium env's", f"{x:.2f}x", x <= 1.2)
+    v = get("paper-vec-1024")
+    if v and sync:
+        x = v["sim_per_wall"] / sync[0]["sim_per_wall"]
+        us = 1e6 / v["steps_per_s"]
+        row("2. vector env N = 1024 >= 10x Reacher-v5 sync vector env (largest N), <= 2 us per env step",
+            f"{x:.2f}x, {us:.1f} us", x >= 10 and us <= 2)
+    for n in ("1024", "1"):
+        big, small = get(f"arms8x6-vec-{n}"), get(f"paper-vec-{n}")
+        if big and small:
+            x = small["steps_per_s"] / big["steps_per_s"]
+            row(f"3. 8 x 6 scene's cost per env step <= 6x the paper scene's (vector env, N = {n})", f"{x:.1f}x", x <= 6)
+    t = extra.get("train", {})
+    if "train_steps_per_s" in t:
+        row("4. training throughput (SB3 PPO): info unbatching not the largest Python cost of the env step",
+            f"{t['train_steps_per_s']:,.0f} env steps/s, env {100 * t['env_share']:.0f} % of wall, unbatching "
+            f"{t['unbatch_us_per_step']:.2f} of {t['env_us_per_step']:.1f} us per env step",
+            t["unbatch_us_per_step"] < 0.5 * t["env_us_per_step"])
+    for kind, (cold, warm) in extra.get("cold", {}).items():
+        if "cold_s" in cold and "cold_s" in warm:
+            row(f"5. cold start <= 10 s ({'gym.make' if kind == 'single' else 'gym.make_vec'})",
+                f"{cold['cold_s']:.1f} s (cached {warm['cold_s']:.2f} s)", cold["cold_s"] <= 10)
+    if not rows:
+        return []
+    return ["", "Targets (this run):", "", "| target | measured | |", "|---|---|---|"] + rows
 
 
 if __name__ == "__main__":

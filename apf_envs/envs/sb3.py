@@ -67,28 +67,42 @@ def _unbatch_info(info: dict, n: int) -> list[dict]:
 
     Env i gets ``key`` where ``info["_key"][i]`` is True; a key without a mask goes to every
     env (indexed when it is an array of length n). Nested dicts are unbatched the same way.
+    Keys every env gets are transposed in one ``zip`` (the native vector env's usual case).
     """
     out: list[dict] = [{} for _ in range(n)]
+    keys, columns, partial = [], [], []  # keys for every env, their per-env values; (key, values, keep)
     for key, value in info.items():
         if isinstance(key, str) and key.startswith("_") and key[1:] in info:
             continue  # a mask
         mask = info.get(f"_{key}") if isinstance(key, str) else None
-        keep = [bool(m) for m in mask] if mask is not None else None
+        keep = None
+        if mask is not None:  # (tolist then all: a fifth of ndarray.all's cost on 16 entries)
+            keep = [bool(m) for m in (mask.tolist() if isinstance(mask, np.ndarray) else mask)]
+            keep = None if all(keep) else keep
+        if keep is None and type(value) is np.ndarray and value.ndim == 1 and len(value) == n and value.dtype != object:
+            keys.append(key)  # the usual case, first
+            columns.append(value.tolist())
+            continue
         if isinstance(value, dict):
-            per_env = _unbatch_info(value, n)
-            for i in range(n):
-                if keep[i] if keep is not None else per_env[i]:
-                    out[i][key] = per_env[i]
-            continue
-        entries = _per_env(value, n)
-        if entries is None:  # not batched: every env gets it (a masked one: only where its mask is set)
-            if keep is not None:
-                raise ValueError(f"info[{key!r}] has a mask info['_{key}'] but is not an array of length {n}")
-            for d in out:
-                d[key] = value
-            continue
-        for i, (d, v) in enumerate(zip(out, entries)):
-            if keep is None or keep[i]:
+            entries = _unbatch_info(value, n)
+            keep = keep if keep is not None else [bool(e) for e in entries]
+        else:
+            entries = _per_env(value, n)
+            if entries is None:  # not batched: every env gets it
+                if keep is not None:
+                    raise ValueError(f"info[{key!r}] has a mask info['_{key}'] but is not an array of length {n}")
+                entries = [value] * n
+        if keep is None or all(keep):
+            keys.append(key)
+            columns.append(entries)
+        else:
+            partial.append((key, entries, keep))
+    if keys:
+        for d, row in zip(out, zip(*columns)):
+            d.update(zip(keys, row))
+    for key, entries, keep in partial:
+        for d, v, k in zip(out, entries, keep):
+            if k:
                 d[key] = v
     return out
 
