@@ -369,22 +369,29 @@ def run_train(rollouts: int) -> dict:
     from train.common import SafetyCounter, safety_callback
     from train.ppo import Args, build_model, make_env
 
+    from apf_envs import kernel
     from apf_envs.envs import sb3
 
     args = Args(total_timesteps=0, progress_bar=False, tensorboard=False)  # the crossing task (TaskArgs)
-    clocks = {"env": 0.0, "unbatch": 0.0}
+    clocks = {"env": 0.0, "unbatch": 0.0, "kernel": 0.0}
 
-    def timed(fn, key):
+    depth = {"env": 0, "unbatch": 0, "kernel": 0}
+
+    def timed(fn, key):  # the outermost call only (the unbatching recurses into nested dicts)
         def run(*a, **k):
+            depth[key] += 1
             t = time.perf_counter()
             try:
                 return fn(*a, **k)
             finally:
-                clocks[key] += time.perf_counter() - t
+                depth[key] -= 1
+                if not depth[key]:
+                    clocks[key] += time.perf_counter() - t
         return run
 
-    step_wait, unbatch = sb3.SB3VecEnv.step_wait, sb3._unbatch_info
+    step_wait, unbatch, call = sb3.SB3VecEnv.step_wait, sb3._unbatch_info, kernel.Bound.__call__
     sb3.SB3VecEnv.step_wait, sb3._unbatch_info = timed(step_wait, "env"), timed(unbatch, "unbatch")
+    kernel.Bound.__call__ = timed(call, "kernel")  # the compiled calls (a reset's included)
     try:
         import torch
 
@@ -394,17 +401,20 @@ def run_train(rollouts: int) -> dict:
         model.verbose = 0
         steps = rollouts * args.num_envs * args.n_steps
         model.learn(args.num_envs * 8, callback=safety_callback(SafetyCounter()))  # warm-up: compiles, torch init
-        clocks.update(env=0.0, unbatch=0.0)
+        clocks.update(env=0.0, unbatch=0.0, kernel=0.0)
         start = time.perf_counter()
         model.learn(steps, callback=safety_callback(SafetyCounter()), reset_num_timesteps=True)
         wall = time.perf_counter() - start
         env.close()
     finally:
-        sb3.SB3VecEnv.step_wait, sb3._unbatch_info = step_wait, unbatch
-    # the unbatching is nested in step_wait (twice when an episode ends: final_info too)
+        sb3.SB3VecEnv.step_wait, sb3._unbatch_info, kernel.Bound.__call__ = step_wait, unbatch, call
+    # the unbatching and the compiled calls are nested in step_wait (unbatching twice when an episode
+    # ends: final_info too); the rest of step_wait is the env's and the adapter's other Python
+    other = clocks["env"] - clocks["unbatch"] - clocks["kernel"]
     return {"train_steps": steps, "train_wall_s": wall, "train_steps_per_s": steps / wall,
             "env_share": clocks["env"] / wall, "unbatch_share": clocks["unbatch"] / wall,
-            "env_us_per_step": clocks["env"] / steps * 1e6, "unbatch_us_per_step": clocks["unbatch"] / steps * 1e6}
+            "env_us_per_step": clocks["env"] / steps * 1e6, "unbatch_us_per_step": clocks["unbatch"] / steps * 1e6,
+            "kernel_us_per_step": clocks["kernel"] / steps * 1e6, "other_us_per_step": other / steps * 1e6}
 
 
 # ---------------------------------------------------------------------------------------
@@ -607,7 +617,9 @@ def extra_lines(extra: dict) -> list[str]:
             lines += ["", f"Training throughput (SB3 PPO, train.ppo defaults, {t['train_steps']} env steps timed): "
                       f"{t['train_steps_per_s']:,.0f} env steps/s; the env (SB3VecEnv.step_wait) "
                       f"{100 * t['env_share']:.0f} % of the wall time ({t['env_us_per_step']:.1f} us per env step), "
-                      f"of which the info unbatching {100 * t['unbatch_share']:.1f} % ({t['unbatch_us_per_step']:.2f} us)."]
+                      f"of which the compiled kernels {t['kernel_us_per_step']:.1f} us, the info unbatching "
+                      f"{t['unbatch_us_per_step']:.1f} us ({100 * t['unbatch_share']:.1f} % of the wall time) and "
+                      f"the other Python (the env's and the adapter's) {t['other_us_per_step']:.1f} us."]
         else:
             lines += ["", f"Training throughput: {t.get('error') or t.get('skip')}"]
     return lines
@@ -640,17 +652,16 @@ def target_lines(results: list[tuple[dict, dict]], extra: dict) -> list[str]:
         us = 1e6 / v["steps_per_s"]
         row("2. vector env N = 1024 >= 10x Reacher-v5 sync vector env (largest N), <= 2 us per env step",
             f"{x:.2f}x, {us:.1f} us", x >= 10 and us <= 2)
-    for n in ("1024", "1"):
-        big, small = get(f"arms8x6-vec-{n}"), get(f"paper-vec-{n}")
-        if big and small:
-            x = small["steps_per_s"] / big["steps_per_s"]
-            row(f"3. 8 x 6 scene's cost per env step <= 6x the paper scene's (vector env, N = {n})", f"{x:.1f}x", x <= 6)
+    big, small = get("arms8x6-vec-1024"), get("paper-vec-1024")  # N = 1024: the compiled work, not Python
+    if big and small:
+        x = small["steps_per_s"] / big["steps_per_s"]
+        row("3. 8 x 6 scene's cost per env step <= 6x the paper scene's (vector env, N = 1024)", f"{x:.1f}x", x <= 6)
     t = extra.get("train", {})
     if "train_steps_per_s" in t:
-        row("4. training throughput (SB3 PPO): info unbatching not the largest Python cost of the env step",
-            f"{t['train_steps_per_s']:,.0f} env steps/s, env {100 * t['env_share']:.0f} % of wall, unbatching "
-            f"{t['unbatch_us_per_step']:.2f} of {t['env_us_per_step']:.1f} us per env step",
-            t["unbatch_us_per_step"] < 0.5 * t["env_us_per_step"])
+        row("4. training throughput (SB3 PPO): the info unbatching not the largest Python cost of an env step",
+            f"{t['train_steps_per_s']:,.0f} env steps/s, env {100 * t['env_share']:.0f} % of wall; per env step "
+            f"unbatching {t['unbatch_us_per_step']:.1f} us, other Python {t['other_us_per_step']:.1f} us, "
+            f"kernels {t['kernel_us_per_step']:.1f} us", t["unbatch_us_per_step"] < t["other_us_per_step"])
     for kind, (cold, warm) in extra.get("cold", {}).items():
         if "cold_s" in cold and "cold_s" in warm:
             row(f"5. cold start <= 10 s ({'gym.make' if kind == 'single' else 'gym.make_vec'})",

@@ -37,6 +37,7 @@ OUT_OF_RANGE = ("clip", "error")
 ARM_TERMINATION = ("each", "together")
 RENDER_MODES = ("human", "rgb_array")
 _SAMPLE_BATCH = 256
+_SAMPLE_PREFIX = 8  # draws of a batch checked before the rest
 _SAMPLE_TRIES = 40  # batches
 _SAMPLE_CHUNK = 32  # envs whose batches are checked in one call
 # Per-arm info keys and how an env-level info combines them over arms (Gymnasium envs).
@@ -438,10 +439,20 @@ class ArmsTask:
             for lo in range(0, len(pending), _SAMPLE_CHUNK):
                 chunk = pending[lo:lo + _SAMPLE_CHUNK]
                 q = np.stack([rngs[envs[j]].uniform(low[j], high[j], size=(_SAMPLE_BATCH, nq)) for j in chunk])
-                if self.config.randomize is None:  # one world: the chunk's batches checked in one call
-                    ok = self._admissible(q.reshape(-1, nq)).reshape(len(chunk), _SAMPLE_BATCH)
-                else:
-                    ok = np.stack([self._admissible(q[row], int(envs[j])) for row, j in enumerate(chunk)])
+                # the first _SAMPLE_PREFIX draws of each batch are checked first, the rest only where none of
+                # those is admissible: the same draw is kept, at a fraction of the checks where starts are easy
+                ok = np.zeros((len(chunk), _SAMPLE_BATCH), dtype=bool)
+                rows = np.arange(len(chunk))
+                for part in (slice(0, _SAMPLE_PREFIX), slice(_SAMPLE_PREFIX, _SAMPLE_BATCH)):
+                    if self.config.randomize is None:  # one world: the rows' draws checked in one call
+                        sub = q[rows, part]
+                        ok[rows, part] = self._admissible(sub.reshape(-1, nq)).reshape(sub.shape[:2])
+                    else:
+                        for row in rows:
+                            ok[row, part] = self._admissible(q[row, part], int(envs[chunk[row]]))
+                    rows = rows[~ok[rows].any(axis=1)]
+                    if not len(rows):
+                        break
                 for row, j in enumerate(chunk):
                     good = np.flatnonzero(ok[row])
                     if len(good):
