@@ -1265,7 +1265,10 @@ class Bound:
             types = tuple(fn.typeof_pyval(a) for a in (mask, 0, 0) + args)
             fn.compile(types)
             entry = self._entry = fn.overloads[types].entry_point
-        _run(entry, mask, args)
+        if mask.shape[0] < PARALLEL_MIN_BATCH:  # serial whatever the mask (_chunks): skip its bookkeeping
+            entry(mask, 0, mask.shape[0], *args)
+        else:
+            _run(entry, mask, args)
 
 
 def step_batch(mask, model, world, cfg, state):

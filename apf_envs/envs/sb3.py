@@ -77,7 +77,7 @@ def _unbatch_info(info: dict, n: int) -> list[dict]:
         mask = info.get(f"_{key}") if isinstance(key, str) else None
         keep = None
         if mask is not None:  # (tolist then all: a fifth of ndarray.all's cost on 16 entries)
-            keep = [bool(m) for m in (mask.tolist() if isinstance(mask, np.ndarray) else mask)]
+            keep = [bool(m) for m in mask] if not isinstance(mask, np.ndarray) else mask.astype(bool).tolist()
             keep = None if all(keep) else keep
         if keep is None and type(value) is np.ndarray and value.ndim == 1 and len(value) == n and value.dtype != object:
             keys.append(key)  # the usual case, first
