@@ -531,7 +531,8 @@ class ArmsTask:
                 b, i = (int(v[0]) for v in np.nonzero(flags))
                 where = f" (env {b})" if self.num_envs > 1 else ""
                 raise ValueError(f"action of {self.agents[i]}{where} must {what}, got {a[b, self._slices[i]].tolist()}")
-        a = np.where(np.repeat(live, self.scene.dofs, axis=1), np.minimum(np.maximum(a, -1.0), 1.0), 0.0)  # np.clip: 10x slower here
+        # np.minimum(np.maximum()): np.clip costs 10x more on these small arrays
+        a = np.where(np.repeat(live, self.scene.dofs, axis=1), np.minimum(np.maximum(a, -1.0), 1.0), 0.0)
         return a, outside
 
     def command(self, a: np.ndarray) -> np.ndarray:
