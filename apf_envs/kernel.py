@@ -48,9 +48,7 @@ threaded loop compiles the bodies a second time, and its code is faster: 6.2 aga
 per env for the paper scene's step at N = 1024, 12.5 against 17.1 us on one thread (measured;
 numba's parallel lowering marks the loop's array arguments ``noalias``, the one difference
 found, not isolated further), so a vector env of 16 envs or more pays that compile once for
-its speed. Every function uses
-numpy's error model (a division by zero gives inf or NaN, which the finiteness checks
-reject, instead of raising), which also took 4 s off a fresh process's compile.
+its speed. Every function is compiled with numpy's error model (``_jit``).
 """
 
 from __future__ import annotations
@@ -76,6 +74,14 @@ PARALLEL_MIN_BATCH = 16
 FLOOR_ROUNDING = 1e-12
 # Coulomb friction is c tanh(dq / COULOMB_SPEED) [rad/s]: smooth, so the integrators' steps stay valid
 COULOMB_SPEED = 0.05
+
+
+def _jit(fn=None, **options):
+    """``numba.njit`` with this module's options: cached, numpy's error model (a division by zero
+    gives inf or NaN, which the finiteness checks reject, instead of raising; and 4 s less of a
+    fresh process's compile, measured), plus ``options``."""
+    jit = njit(cache=True, error_model="numpy", **options)
+    return jit if fn is None else jit(fn)
 
 
 class Model(NamedTuple):
@@ -216,7 +222,7 @@ class Work(NamedTuple):
     qe: np.ndarray  # (nq,) the configuration the shield sees (Model.estimated)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@_jit(inline="always")
 def _copy(dst, src):
     """``dst[:] = src`` element by element: a slice assignment from an array compiles numba's
     shape-error message (string formatting), 2.8 s of a fresh process's compile (measured)."""
@@ -224,14 +230,14 @@ def _copy(dst, src):
         dst[i] = src[i]
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _world_row(world, b):
     """Env b's world (the same fields without the leading axis)."""
     return World(world.bases[b], world.obs[b], world.sizes[b], world.masses[b], world.inertias[b], world.bound[b],
                  world.so_reach[b], world.com[b], world.nominal[b], world.friction[b], world.ext[b], world.est[b])
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _kinematics(q, arm_start, lengths, bases, kin):
     """phi_j = q_1 + ... + q_j; o_j = o_{j-1} + l_j u_j; p_j = o_{j-1} + l_j u_j / 2 (DESIGN.md
     2, ``dynamics.forward_kinematics``) into kin (a ``Kin``): arms arm_start[i]:arm_start[i + 1]
@@ -250,12 +256,12 @@ def _kinematics(q, arm_start, lengths, bases, kin):
             phi[j], ux[j], uy[j] = ang, c, s
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _new_kin(nq):
     return Kin(np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq))
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _pow(x, p):
     """x ** p, by repeated squaring when p is a small whole number (eq. (10) with delta = 8)."""
     if p == math.floor(p) and 0.0 < p <= 64.0:
@@ -270,7 +276,7 @@ def _pow(x, p):
     return x ** p
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _direction(dx, dy):
     """(D, unit vector) of the offset (dx, dy): the direction psi of eq. (9); (1, 0) at D = 0
     (atan2(0, 0) = 0)."""
@@ -280,7 +286,7 @@ def _direction(dx, dy):
     return D, 1.0, 0.0
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _safe_distance(pose_a, pose_b, eps, delta):
     """r of eq. (10) alone (``safe_distance.safe_distance``, one pair) and D. A pose is a tuple
     (x, y, cos phi, sin phi, length, width) of a rectangle [m, -, -, m, m]."""
@@ -303,7 +309,7 @@ def _safe_distance(pose_a, pose_b, eps, delta):
     return m * (2.0 / (1.0 + _pow(m / M, delta))) ** (1.0 / delta), D
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _varrho_only(beta, gamma, ca, sa, eps, e2):
     u = gamma * ca + beta * sa
     v = gamma * ca - beta * sa
@@ -312,7 +318,7 @@ def _varrho_only(beta, gamma, ca, sa, eps, e2):
     return 2.0 * beta * gamma / (u * u / (zeta + eps) + v * v / (eta + eps))
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _varrho(beta, gamma, ca, sa, eps, e2):
     """Eq. (9a)-(9c) and d/dbeta, d/dgamma, d/da (``safe_distance._varrho``)."""
     u = gamma * ca + beta * sa
@@ -332,7 +338,7 @@ def _varrho(beta, gamma, ca, sa, eps, e2):
     return rho, d_beta, d_gamma, d_a
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _safe_distance_grad(pose_a, pose_b, eps, delta):
     """r of eq. (10) (eqs. (8)-(10)) and dr/dp_b (= -dr/dp_a), dr/dphi_a, dr/dphi_b
     (``safe_distance._core`` with grad, one pair)."""
@@ -376,7 +382,7 @@ def _safe_distance_grad(pose_a, pose_b, eps, delta):
     return r, D, -dy * k, dx * k, dr_ddphi - ta, -dr_ddphi - tb
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _circle_safe_distance(pose_a, ccx, ccy, R, eps):
     """r of the circle envelope (``safe_distance.circle_safe_distance``, one pair: link a against
     the circle of radius R at (ccx, ccy)): eq. (9) with beta = la/2 + R, gamma = wa/2 + R; and D."""
@@ -387,7 +393,7 @@ def _circle_safe_distance(pose_a, ccx, ccy, R, eps):
     return _varrho_only(0.5 * la + R, 0.5 * wa + R, ux * cA + uy * sA, uy * cA - ux * sA, eps, eps * eps), D
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _circle_safe_distance_grad(pose_a, ccx, ccy, R, eps):
     """The circle envelope r, D, dr/dc (= -dr/dp_a) and dr/dphi_a
     (``safe_distance.circle_safe_distance_and_grad``, one pair)."""
@@ -400,7 +406,7 @@ def _circle_safe_distance_grad(pose_a, ccx, ccy, R, eps):
     return r, D, -dy * k, dx * k, -d_a
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _sphere_obstacle(px, py, obs, o):
     """Exact distance from the point (px, py) [m] to obstacle o (a row of ``World.obs``) and its
     gradient w.r.t. the point: ``_point_rectangle`` for a rectangle, ``|p - c_o| - R`` for a circle."""
@@ -412,7 +418,7 @@ def _sphere_obstacle(px, py, obs, o):
     return _point_rectangle(px, py, obs[o, 0], obs[o, 1], obs[o, 2], obs[o, 3], obs[o, 4], obs[o, 5])
 
 
-@njit(cache=True, error_model="numpy")  # D = r exactly: inf, as in numpy (a state never accepted), not a raise
+@_jit  # D = r exactly: inf, as in numpy (a state never accepted), not a raise
 def _potential(D, r, rho):
     """Eq. (7): V, dV/dD, dV/dr (``shield.avoidance_potential``)."""
     x = D * D
@@ -423,7 +429,7 @@ def _potential(D, r, rho):
     return f * f, two_f_over_den * (R * R - r * r) / den * 2.0 * D, two_f_over_den * (-2.0 * R + 2.0 * r * f)
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _point_rectangle(px, py, ocx, ocy, oc, os, olen, owid):
     """Exact signed distance from a point to a rectangle and its gradient
     (``safety.point_rectangle_distance``)."""
@@ -447,7 +453,7 @@ def _point_rectangle(px, py, ocx, ocy, oc, os, olen, owid):
     return dist, g1 * oc - g2 * os, g1 * os + g2 * oc
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _body(k, nq, cx, cy, ux, uy, obs):
     """Centre and axis (cos, sin) of body k: link k < nq, else obstacle k - nq. (Arrays, not a
     ``Kin``: a NamedTuple of arrays passed in a hot loop costs a reference count per array.)"""
@@ -457,7 +463,7 @@ def _body(k, nq, cx, cy, ux, uy, obs):
     return obs[o, 0], obs[o, 1], obs[o, 2], obs[o, 3]
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _note(gap, rr, p, D, r, gmin):
     """Record term p's D - r and r; return the running min gap (-inf once a gap is NaN)."""
     gap[p] = D - r
@@ -465,7 +471,7 @@ def _note(gap, rr, p, D, r, gmin):
     return min(gmin, D - r) if D - r == D - r else -math.inf
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _apf(model, w, work, cull):
     """Eq. (6b) summed over eq. (10) pairs: accumulates link forces and moments (work.fx, fy,
     mz) and returns (W, min D - r over evaluated pairs, number of active pairs). work.gap, rr:
@@ -528,7 +534,7 @@ def _apf(model, w, work, cull):
     return W, gmin, active
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _spheres(model, w, work, cull):
     """The sphere shield (``shield.SphereShield.evaluate``): eq. (7) over sphere pairs (r = r_a +
     r_b) grouped by link pair (model.lp, lp_start), and sphere-obstacle pairs (model.so) with
@@ -609,7 +615,7 @@ def _spheres(model, w, work, cull):
     return W, gmin, active
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, out):
     """tau_m = sum_{j >= m} (p_j - o_m) x F_j + T_j over one arm's links [lo, hi)
     (``dynamics.wrench_to_torque``): o the joints, p the link centres (the primitives take
@@ -621,7 +627,7 @@ def _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, out):
         out[m] = t
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, coef, fx, fy):
     """Forces on the links' centres of mass of one arm [lo, hi) for its bias torques (eq. (3)):
     sign m_j a_j with a_j the accelerations of the centres of mass at ddq = 0
@@ -643,7 +649,7 @@ def _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, coef, fx, fy):
         ay += sy
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _joint_limits(q, model, tau, W, gmin, active):
     """Every joint limit as a shield term: eq. (7) in joint space with r = 0, D the distance to
     the limit, d = q_j - q_lo_j or q_hi_j - q_j [rad], and range rho_joint:
@@ -665,7 +671,7 @@ def _joint_limits(q, model, tau, W, gmin, active):
     return W, gmin, active
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _mass_block(lo, hi, ox, oy, cx, cy, masses, inertias, M):
     """One arm's M of eq. (3) into rows lo..hi, columns 0..n of M: M = sum_j m_j J_j^T J_j +
     I_j G_j^T G_j, i.e. M_mk = sum_{j >= max(m, k)} m_j (p_j - o_m).(p_j - o_k) + I_j."""
@@ -680,7 +686,7 @@ def _mass_block(lo, hi, ox, oy, cx, cy, masses, inertias, M):
             M[lo + k, m] = t
 
 
-@njit(cache=True, error_model="numpy", inline="always")  # as a call, it cost the RK4 step about 6 % (measured)
+@_jit(inline="always")  # as a call, it cost the RK4 step about 6 % (measured)
 def _avoidance(q, model, w, cull, work):
     """The shield at configuration q in env world w: the kinematics (work.kin), the acting
     family's link-centre forces and moments (work.fx, fy, mz: ``_apf`` or ``_spheres``; zero
@@ -710,7 +716,7 @@ def _avoidance(q, model, w, cull, work):
     return W, gmin, active
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _state_terms(y, model, w, cull, hdamp, work):
     """Everything at state y = (q, dq, supplied) that does not depend on the action, in env
     world w: the kinematics and the shield (``_avoidance``): tau_avoid (work.tau) with its gaps
@@ -801,7 +807,7 @@ def _state_terms(y, model, w, cull, hdamp, work):
     return ke, W, gmin, active
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _accel(y, act, model, mode, work):
     """work.dd = ddq = (M + hdamp B)^-1 (rhs_state + tau_policy) with the factor
     ``_state_terms`` left in work.Lf; tau_policy = -A (q - act) - B dq (impedance) or act
@@ -883,7 +889,7 @@ def _accel(y, act, model, mode, work):
     return power, pe, excess
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _eval(y, act, model, w, mode, cull, hdamp, work):
     """Everything at state y = (q, dq, supplied) under action act, in env world w: fills
     work.dd (ddq), work.tau (tau_avoid), work.gap, work.rr (the shield's terms); returns
@@ -900,7 +906,7 @@ def _eval(y, act, model, w, mode, cull, hdamp, work):
     return ke + W + pe, power, gmin, ke, W, active
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _all_finite(v):
     for x in v:
         if not math.isfinite(x):
@@ -908,14 +914,14 @@ def _all_finite(v):
     return True
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _merge_peaks(app, exc, applied, excess):
     for j in range(app.shape[0]):
         applied[j] = max(applied[j], app[j])
         excess[j] = max(excess[j], exc[j])
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _arm_norms(tau, arm_start, out):
     for i in range(arm_start.shape[0] - 1):
         s = 0.0
@@ -936,7 +942,7 @@ def scratch_size(nq: int, max_dof: int, n_gap: int) -> int:
     return _HEAD + 20 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _carve(buf, nq, max_dof, n_gap):
     """One env's ``Work``: views into its scratch row (after the ``_HEAD`` header)."""
     ny = 2 * nq + 1
@@ -957,7 +963,7 @@ def _carve(buf, nq, max_dof, n_gap):
                 buf[v + 18 * nq:v + 19 * nq], buf[v + 19 * nq:v + 20 * nq])
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _fill_report(b, model, w, cfg, state, work):
     """Env b's report of the state whose terms are in its scratch row: tau_avoid, KE, W,
     active, and every term's gap and r exactly (culled entries recomputed, r alone), plus the
@@ -1022,7 +1028,7 @@ def _fill_report(b, model, w, cfg, state, work):
         _copy(RR, rr[:cfg.n_gap])
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
     """One control period with the action held, for one state y in env world w (modified in
     place only when the whole period succeeds). Returns OK, or UNSAFE with y untouched.
@@ -1175,7 +1181,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
     return OK
 
 
-@njit(cache=True, error_model="numpy", inline="always")  # one loop calls it: no module of its own (compile time)
+@_jit(inline="always")  # inlined into its two loops: no module of its own (compile time)
 def _period_at(b, model, world, cfg, state):
     """Env b's control period (``_period``) and, if it succeeded, its report (``_fill_report``)."""
     stats, peak = state.STATS[b], state.PEAK[b]
@@ -1191,14 +1197,14 @@ def _period_at(b, model, world, cfg, state):
         _fill_report(b, model, w, cfg, state, work)
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _step_serial(mask, model, world, cfg, state):
     for b in range(mask.shape[0]):
         if mask[b]:
             _period_at(b, model, world, cfg, state)
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@_jit(parallel=True)
 def _step_parallel(mask, model, world, cfg, state):
     for b in prange(mask.shape[0]):
         if mask[b]:
@@ -1247,7 +1253,7 @@ def step_batch(mask, model, world, cfg, state):
     (_step_parallel if _threads(mask) else _step_serial)(mask, model, world, cfg, state)
 
 
-@njit(cache=True, error_model="numpy", inline="always")  # one loop calls it: no module of its own (compile time)
+@_jit(inline="always")  # inlined into its two loops: no module of its own (compile time)
 def _reset_at(b, model, world, cfg, state):
     w = _world_row(world, b)
     work = _carve(state.BUF[b], model.lengths.shape[0], cfg.max_dof, cfg.n_gap)
@@ -1258,14 +1264,14 @@ def _reset_at(b, model, world, cfg, state):
     _fill_report(b, model, w, cfg, state, work)
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _report_serial(mask, model, world, cfg, state):
     for b in range(mask.shape[0]):
         if mask[b]:
             _reset_at(b, model, world, cfg, state)
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@_jit(parallel=True)
 def _report_parallel(mask, model, world, cfg, state):
     for b in prange(mask.shape[0]):
         if mask[b]:
@@ -1289,7 +1295,7 @@ class EvalOut(NamedTuple):
     OUT: np.ndarray
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def eval_batch(model, world, cfg, Y, ACT, BUF, ev):
     """``_eval`` at every state of Y (env b in world b) with cfg.mode, cfg.cull, cfg.hdamp into
     ev (an ``EvalOut``). For the tests and benchmarks (the kernel against the numpy reference)."""
@@ -1317,7 +1323,7 @@ class ShieldOut(NamedTuple):
     ACTIVE: np.ndarray
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def shield_batch(model, world, Q, BUF, out):
     """The shield alone, W = sum of eq. (7) over its terms and tau_avoid = -dW/dq of eq. (6b),
     at every configuration of Q (N, nq) (``_avoidance`` with culling off: every term evaluated,
@@ -1425,7 +1431,7 @@ def set_world(world: World, b: int, scene: Scene, model: Model) -> None:
         field[b] = value
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _certified_floor(r, rho, root):
     """The clearance a bound V <= V_bar certifies (DESIGN.md 3), root = sqrt(V_bar):
     D - r >= sqrt(r^2 + X) - r, X = ((r + rho)^2 - r^2) / (1 + root) (eq. (7) solved for D)."""
@@ -1439,7 +1445,7 @@ def certified_floor_ufunc(r, rho, V_bar):
 
 
 # -- the public array API's loops (``safe_distance``, ``safety``, ``shield``) ----------------
-@njit(cache=True, error_model="numpy")
+@_jit
 def safe_distance_batch(PA, PHA, SA, PB, PHB, SB, eps, delta, grad, OUT):
     """Eq. (10) at B pairs (``_safe_distance``, with ``grad`` ``_safe_distance_grad``): centres
     PA, PB (B, 2) [m], angles PHA, PHB (B,) [rad], sizes SA, SB (B, 2) [m]; into OUT (B, 6) =
@@ -1454,7 +1460,7 @@ def safe_distance_batch(PA, PHA, SA, PB, PHB, SB, eps, delta, grad, OUT):
             OUT[k, 0], OUT[k, 1] = _safe_distance(pose_a, pose_b, eps, delta)
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def circle_safe_distance_batch(PA, PHA, SA, C, R, eps, grad, OUT):
     """The circle envelope at B pairs (``_circle_safe_distance``, with ``grad``
     ``_circle_safe_distance_grad``): link centres PA (B, 2), angles PHA (B,), sizes SA (B, 2);
@@ -1468,7 +1474,7 @@ def circle_safe_distance_batch(PA, PHA, SA, C, R, eps, grad, OUT):
             OUT[k, 0], OUT[k, 1] = _circle_safe_distance(pose_a, C[k, 0], C[k, 1], R[k], eps)
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def rectangle_distance_batch(CA, AA, SA, CB, AB, SB, OUT):
     """``rect_distance`` at B pairs: centres CA, CB (B, 2), angles AA, AB (B,), sizes SA, SB
     (B, 2); into OUT (B,) [m]."""
@@ -1478,7 +1484,7 @@ def rectangle_distance_batch(CA, AA, SA, CB, AB, SB, OUT):
                                (CB[k, 0], CB[k, 1], math.cos(AB[k]), math.sin(AB[k]), SB[k, 0], SB[k, 1]), ca, cb)
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def point_rectangle_batch(P, C, A, S, OUT):
     """``_point_rectangle`` at B points P (B, 2) and rectangles (centres C (B, 2), angles A
     (B,), sizes S (B, 2)); into OUT (B, 3) = [distance, gradient x, y]."""
@@ -1487,7 +1493,7 @@ def point_rectangle_batch(P, C, A, S, OUT):
                                                            math.sin(A[k]), S[k, 0], S[k, 1])
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def potential_batch(D, R, RHO, OUT):
     """Eq. (7) (``_potential``) at B points: D, R, RHO (B,); into OUT (B, 3) = [V, dV/dD, dV/dr]."""
     for k in range(D.shape[0]):
@@ -1495,14 +1501,14 @@ def potential_batch(D, R, RHO, OUT):
 
 
 # -- the public array API's loops (``dynamics``): one arm at B states ------------------------
-@njit(cache=True, error_model="numpy")
+@_jit
 def _arm_kin(J0, C, A, X, b):
     """State b's ``Kin`` as views of ``dynamics.Kinematics`` arrays flattened to (B, ...)."""
     n = C.shape[1]
     return Kin(J0[b, :n, 0], J0[b, :n, 1], C[b, :, 0], C[b, :, 1], A[b], X[b, :, 0], X[b, :, 1])
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def chain_kinematics(Q, lengths, base, J0, C, A, X):
     """``dynamics.forward_kinematics`` (``_kinematics``) of one arm at the states Q (B, n):
     base (1, 2); into joints J0 (B, n + 1, 2), centres C (B, n, 2), angles A (B, n), axes X
@@ -1515,7 +1521,7 @@ def chain_kinematics(Q, lengths, base, J0, C, A, X):
         J0[b, n, 1] = J0[b, n - 1, 1] + lengths[n - 1] * X[b, n - 1, 1]
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def chain_mass_matrix(J0, C, A, X, masses, inertias, M):
     """``_mass_block`` of one arm at B states (flattened ``Kinematics``) into M (B, n, n)."""
     for b in range(C.shape[0]):
@@ -1523,7 +1529,7 @@ def chain_mass_matrix(J0, C, A, X, masses, inertias, M):
         _mass_block(0, C.shape[1], k.ox, k.oy, k.cx, k.cy, masses, inertias, M[b])
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def chain_bias(J0, C, A, X, DQ, lengths, masses, g0, OUT):
     """C(q, dq) dq + g(q) of eq. (3) (``_centre_forces`` with sign +1, then ``_wrench``) of one
     arm at B states: DQ (B, n) [rad/s], g0 [m/s^2]; into OUT (B, n) [N m]."""
@@ -1535,7 +1541,7 @@ def chain_bias(J0, C, A, X, DQ, lengths, masses, g0, OUT):
         _wrench(0, n, kin.ox, kin.oy, kin.cx, kin.cy, fx, fy, mz, OUT[b])
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def chain_wrench(J0, C, A, X, F, T, OUT):
     """J^T F + G^T T (``_wrench``) of one arm at B states: F (B, n, 2) [N] at the link centres,
     T (B, n) [N m]; into OUT (B, n) [N m]."""
@@ -1549,7 +1555,7 @@ def chain_wrench(J0, C, A, X, F, T, OUT):
 _SIGNS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _corners(cx, cy, c, s, l, w, out):
     for k in range(4):
         hx = 0.5 * l * _SIGNS[k, 0]
@@ -1558,7 +1564,7 @@ def _corners(cx, cy, c, s, l, w, out):
         out[k, 1] = cy + hx * s + hy * c
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _segment_d2(px, py, sx, sy, ex, ey):
     dx, dy = px - sx, py - sy
     t = min(max((dx * ex + dy * ey) / (ex * ex + ey * ey), 0.0), 1.0)
@@ -1566,7 +1572,7 @@ def _segment_d2(px, py, sx, sy, ex, ey):
     return rx * rx + ry * ry
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def rect_distance(pose_a, pose_b, corners_a, corners_b):
     """Exact signed distance between two rectangles (``safety.rectangle_distance``, one pair):
     the Euclidean distance when disjoint, minus the penetration depth (separating-axis theorem
@@ -1607,7 +1613,7 @@ ERROR, SPEED, CLEARANCE, EXACT, FLOOR, HOLDS, SHIELD_TORQUE, MOUNT, GUARDED = ra
 REPORT_COLUMNS = ("error", "speed", "clearance", "exact", "floor", "holds", "shield_torque", "mount", "guarded")
 
 
-@njit(cache=True, error_model="numpy", inline="always")  # one loop calls it: no module of its own (compile time)
+@_jit(inline="always")  # inlined into its two loops: no module of its own (compile time)
 def _arm_report(b, model, world, audit, data):
     """One env's per-arm audit into OUT (n_arms, 8), columns ``REPORT_COLUMNS``: error
     ||q - goal||, speed ||dq||, clearance (min D - r over the arm's terms), exact (min exact
@@ -1715,14 +1721,14 @@ def _arm_report(b, model, world, audit, data):
                         out[i, GUARDED] = min(out[i, GUARDED], d)
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _arm_report_serial(mask, model, world, audit, data):
     for b in range(mask.shape[0]):
         if mask[b]:
             _arm_report(b, model, world, audit, data)
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@_jit(parallel=True)
 def _arm_report_parallel(mask, model, world, audit, data):
     for b in prange(mask.shape[0]):
         if mask[b]:
@@ -1784,7 +1790,7 @@ def arm_report(mask, model, world, audit, data):
 F_SIN_Q, F_COS_Q, F_DQ, F_SIN_GOAL, F_COS_GOAL, F_ERROR, F_X, F_Y, F_SIN_PHI, F_COS_PHI, F_CLEARANCE = range(11)
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _fill(prog, out, y, goal, sgap, kin, bases, obs, index, rho):
     """One observation vector ``out`` from its program (M, 3) rows (feature, index, arm):
     joint features of joint ``index`` (sin, cos of q and of the goal; dq and q - goal clipped
@@ -1825,7 +1831,7 @@ def _fill(prog, out, y, goal, sgap, kin, bases, obs, index, rho):
         out[m] = v
 
 
-@njit(cache=True, error_model="numpy", inline="always")  # one loop calls it: no module of its own (compile time)
+@_jit(inline="always")  # inlined into its two loops: no module of its own (compile time)
 def _observe(b, model, world, index, data):
     """Env b's observations (every arm's, concatenated along OBS[b]) and global state from the
     programs of ``envs.observation`` (index: an ``ObsIndex``; data: an ``ObsData``)."""
@@ -1838,14 +1844,14 @@ def _observe(b, model, world, index, data):
     _fill(index.state_prog, data.STATE[b], y, goal, sgap, kin, bases, obs, index, model.rho)
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _observe_serial(mask, model, world, index, data):
     for b in range(mask.shape[0]):
         if mask[b]:
             _observe(b, model, world, index, data)
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@_jit(parallel=True)
 def _observe_parallel(mask, model, world, index, data):
     for b in prange(mask.shape[0]):
         if mask[b]:

@@ -76,16 +76,12 @@ def _unbatch_info(info: dict, n: int) -> list[dict]:
             continue  # a mask
         mask = info.get(f"_{key}") if isinstance(key, str) else None
         keep = None
-        if mask is not None:  # (tolist then all: a fifth of ndarray.all's cost on 16 entries)
-            keep = [bool(m) for m in mask] if not isinstance(mask, np.ndarray) else mask.astype(bool).tolist()
+        if mask is not None:  # (tolist, then all: a fifth of ndarray.all's cost on 16 entries)
+            keep = np.asarray(mask, dtype=bool).tolist()
             keep = None if all(keep) else keep
-        if keep is None and type(value) is np.ndarray and value.ndim == 1 and len(value) == n and value.dtype != object:
-            keys.append(key)  # the usual case, first
-            columns.append(value.tolist())
-            continue
         if isinstance(value, dict):
             entries = _unbatch_info(value, n)
-            keep = keep if keep is not None else [bool(e) for e in entries]
+            keep = keep if keep is not None else [bool(e) for e in entries]  # unmasked: where it is not empty
         else:
             entries = _per_env(value, n)
             if entries is None:  # not batched: every env gets it
