@@ -15,8 +15,8 @@ Reacher row each row is compared with), and memory per env. Cases:
 
 * Gymnasium ``Reacher-v5`` (MuJoCo; ``env.unwrapped.dt`` = 0.02 s per step): ``gym.make``
   and ``gym.make_vec(..., vectorization_mode="sync")`` at N = 8 and 64.
-* PettingZoo MPE ``simple_spread_v3`` from ``mpe2`` (parallel API, its default discrete
-  actions; ``env.unwrapped.world.dt`` = 0.1 s per step).
+* PettingZoo MPE ``simple_spread_v3`` from ``mpe2`` (``simple_spread_v4`` from mpe2 1.2; the
+  parallel API, its default discrete actions; ``env.unwrapped.world.dt`` = 0.1 s per step).
 * Ours, ``apf_envs/PlanarArms-v0`` with uniform random actions on ``scene="paper"`` (2 arms
   x 4 links, ``task="random"``) and ``scene="arms8x6"`` (8 arms x 6 links, its preset start
   and goals, ``task="paper"``: uniform joint sampling finds no collision-free configuration
@@ -133,7 +133,7 @@ def env_label(case: dict) -> str:
     if case["family"] == "reacher":
         return "Reacher-v5 (MuJoCo)"
     if case["family"] == "mpe":
-        return "MPE simple_spread_v3 (mpe2)"
+        return "MPE simple_spread (mpe2)"
     return f"PlanarArms-v0 `{case['scene']}` ({SCENES[case['scene']]}), audit {'on' if case['audit'] else 'off'}"
 
 
@@ -228,11 +228,17 @@ def make_reacher(case):
 
 
 def make_mpe(case):
-    try:
-        from mpe2 import simple_spread_v3
-    except ImportError as err:
-        raise Skip(f"mpe2 not installed (`pip install mpe2`): {err}") from err
-    env = simple_spread_v3.parallel_env()
+    import importlib
+
+    for name in ("mpe2.simple_spread_v3", "mpe2.simple_spread_v4"):  # mpe2 1.2 has v4 only
+        try:
+            spread = importlib.import_module(name)
+            break
+        except ImportError as err:
+            why = err
+    else:
+        raise Skip(f"mpe2 not installed (`pip install mpe2`), or without simple_spread: {why}")
+    env = spread.parallel_env()
     return _parallel_runner(env, env.unwrapped.world.dt)
 
 
