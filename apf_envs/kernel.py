@@ -48,7 +48,7 @@ threaded loop compiles the bodies a second time, and its code is faster: 6.2 aga
 per env for the paper scene's step at N = 1024, 12.5 against 17.1 us on one thread (measured;
 numba's parallel lowering marks the loop's array arguments ``noalias``, the one difference
 found, not isolated further), so a vector env of 16 envs or more pays that compile once for
-its speed. Every function is compiled with numpy's error model (``_jit``).
+its speed. Every njit function is compiled with numpy's error model (``_jit``).
 """
 
 from __future__ import annotations
