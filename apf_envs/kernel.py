@@ -76,10 +76,21 @@ FLOOR_ROUNDING = 1e-12
 COULOMB_SPEED = 0.05
 
 
-def _jit(fn=None, **options):
+def _jit(fn=None, *, borrow=False, **options):
     """``numba.njit`` with this module's options: cached, numpy's error model (a division by zero
     gives inf or NaN, which the finiteness checks reject, instead of raising; and 4 s less of a
-    fresh process's compile, measured), plus ``options``."""
+    fresh process's compile, measured), plus ``options``.
+
+    borrow: compile without numba's reference counting (NRT). Each array the function binds,
+    each field it reads of a ``NamedTuple`` of arrays and each view it takes costs an atomic
+    increment and decrement otherwise: measured, that was most of an evaluation with no shield
+    (``_accel``: 1.07 against 0.16 us; ``_state_terms``: 3.5 against 1.2 us). A borrowing
+    function borrows every array from its caller, which keeps them alive for the call, so it
+    must neither allocate an array nor return one (or a view of one), nor call a function that
+    does (``_carve``, ``_world_row``, ``_new_kin``): the array-returning ones and the batch loops
+    that call them count references as usual."""
+    if borrow:
+        options["_nrt"] = False
     jit = njit(cache=True, error_model="numpy", **options)
     return jit if fn is None else jit(fn)
 
@@ -237,7 +248,7 @@ def _world_row(world, b):
                  world.so_reach[b], world.com[b], world.nominal[b], world.friction[b], world.ext[b], world.est[b])
 
 
-@_jit
+@_jit(borrow=True)
 def _kinematics(q, arm_start, lengths, bases, kin):
     """phi_j = q_1 + ... + q_j; o_j = o_{j-1} + l_j u_j; p_j = o_{j-1} + l_j u_j / 2 (DESIGN.md
     2, ``dynamics.forward_kinematics``) into kin (a ``Kin``): arms arm_start[i]:arm_start[i + 1]
@@ -286,7 +297,7 @@ def _direction(dx, dy):
     return D, 1.0, 0.0
 
 
-@_jit
+@_jit(borrow=True)
 def _safe_distance(pose_a, pose_b, eps, delta):
     """r of eq. (10) alone (``safe_distance.safe_distance``, one pair) and D. A pose is a tuple
     (x, y, cos phi, sin phi, length, width) of a rectangle [m, -, -, m, m]."""
@@ -338,7 +349,7 @@ def _varrho(beta, gamma, ca, sa, eps, e2):
     return rho, d_beta, d_gamma, d_a
 
 
-@_jit
+@_jit(borrow=True)
 def _safe_distance_grad(pose_a, pose_b, eps, delta):
     """r of eq. (10) (eqs. (8)-(10)) and dr/dp_b (= -dr/dp_a), dr/dphi_a, dr/dphi_b
     (``safe_distance._core`` with grad, one pair)."""
@@ -382,7 +393,7 @@ def _safe_distance_grad(pose_a, pose_b, eps, delta):
     return r, D, -dy * k, dx * k, dr_ddphi - ta, -dr_ddphi - tb
 
 
-@_jit
+@_jit(borrow=True)
 def _circle_safe_distance(pose_a, ccx, ccy, R, eps):
     """r of the circle envelope (``safe_distance.circle_safe_distance``, one pair: link a against
     the circle of radius R at (ccx, ccy)): eq. (9) with beta = la/2 + R, gamma = wa/2 + R; and D."""
@@ -393,7 +404,7 @@ def _circle_safe_distance(pose_a, ccx, ccy, R, eps):
     return _varrho_only(0.5 * la + R, 0.5 * wa + R, ux * cA + uy * sA, uy * cA - ux * sA, eps, eps * eps), D
 
 
-@_jit
+@_jit(borrow=True)
 def _circle_safe_distance_grad(pose_a, ccx, ccy, R, eps):
     """The circle envelope r, D, dr/dc (= -dr/dp_a) and dr/dphi_a
     (``safe_distance.circle_safe_distance_and_grad``, one pair)."""
@@ -406,7 +417,7 @@ def _circle_safe_distance_grad(pose_a, ccx, ccy, R, eps):
     return r, D, -dy * k, dx * k, -d_a
 
 
-@_jit
+@_jit(borrow=True)
 def _sphere_obstacle(px, py, obs, o):
     """Exact distance from the point (px, py) [m] to obstacle o (a row of ``World.obs``) and its
     gradient w.r.t. the point: ``_point_rectangle`` for a rectangle, ``|p - c_o| - R`` for a circle."""
@@ -429,7 +440,7 @@ def _potential(D, r, rho):
     return f * f, two_f_over_den * (R * R - r * r) / den * 2.0 * D, two_f_over_den * (-2.0 * R + 2.0 * r * f)
 
 
-@_jit
+@_jit(borrow=True)
 def _point_rectangle(px, py, ocx, ocy, oc, os, olen, owid):
     """Exact signed distance from a point to a rectangle and its gradient
     (``safety.point_rectangle_distance``)."""
@@ -453,7 +464,7 @@ def _point_rectangle(px, py, ocx, ocy, oc, os, olen, owid):
     return dist, g1 * oc - g2 * os, g1 * os + g2 * oc
 
 
-@_jit
+@_jit(borrow=True)
 def _body(k, nq, cx, cy, ux, uy, obs):
     """Centre and axis (cos, sin) of body k: link k < nq, else obstacle k - nq. (Arrays, not a
     ``Kin``: a NamedTuple of arrays passed in a hot loop costs a reference count per array.)"""
@@ -463,7 +474,7 @@ def _body(k, nq, cx, cy, ux, uy, obs):
     return obs[o, 0], obs[o, 1], obs[o, 2], obs[o, 3]
 
 
-@_jit
+@_jit(borrow=True)
 def _note(gap, rr, p, D, r, gmin):
     """Record term p's D - r and r; return the running min gap (-inf once a gap is NaN)."""
     gap[p] = D - r
@@ -471,7 +482,7 @@ def _note(gap, rr, p, D, r, gmin):
     return min(gmin, D - r) if D - r == D - r else -math.inf
 
 
-@_jit
+@_jit(borrow=True)
 def _apf(model, w, work, cull):
     """Eq. (6b) summed over eq. (10) pairs: accumulates link forces and moments (work.fx, fy,
     mz) and returns (W, min D - r over evaluated pairs, number of active pairs). work.gap, rr:
@@ -534,7 +545,7 @@ def _apf(model, w, work, cull):
     return W, gmin, active
 
 
-@_jit
+@_jit(borrow=True)
 def _spheres(model, w, work, cull):
     """The sphere shield (``shield.SphereShield.evaluate``): eq. (7) over sphere pairs (r = r_a +
     r_b) grouped by link pair (model.lp, lp_start), and sphere-obstacle pairs (model.so) with
@@ -615,7 +626,7 @@ def _spheres(model, w, work, cull):
     return W, gmin, active
 
 
-@_jit
+@_jit(borrow=True)
 def _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, out):
     """tau_m = sum_{j >= m} (p_j - o_m) x F_j + T_j over one arm's links [lo, hi)
     (``dynamics.wrench_to_torque``): o the joints, p the link centres (the primitives take
@@ -627,7 +638,7 @@ def _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, out):
         out[m] = t
 
 
-@_jit
+@_jit(borrow=True)
 def _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, coef, fx, fy):
     """Forces on the links' centres of mass of one arm [lo, hi) for its bias torques (eq. (3)):
     sign m_j a_j with a_j the accelerations of the centres of mass at ddq = 0
@@ -649,7 +660,7 @@ def _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, coef, fx, fy):
         ay += sy
 
 
-@_jit
+@_jit(borrow=True)
 def _joint_limits(q, model, tau, W, gmin, active):
     """Every joint limit as a shield term: eq. (7) in joint space with r = 0, D the distance to
     the limit, d = q_j - q_lo_j or q_hi_j - q_j [rad], and range rho_joint:
@@ -671,7 +682,7 @@ def _joint_limits(q, model, tau, W, gmin, active):
     return W, gmin, active
 
 
-@_jit
+@_jit(borrow=True)
 def _mass_block(lo, hi, ox, oy, cx, cy, masses, inertias, M):
     """One arm's M of eq. (3) into rows lo..hi, columns 0..n of M: M = sum_j m_j J_j^T J_j +
     I_j G_j^T G_j, i.e. M_mk = sum_{j >= max(m, k)} m_j (p_j - o_m).(p_j - o_k) + I_j."""
@@ -716,7 +727,7 @@ def _avoidance(q, model, w, cull, work):
     return W, gmin, active
 
 
-@_jit
+@_jit(borrow=True)
 def _state_terms(y, model, w, cull, hdamp, work):
     """Everything at state y = (q, dq, supplied) that does not depend on the action, in env
     world w: the kinematics and the shield (``_avoidance``): tau_avoid (work.tau) with its gaps
@@ -807,7 +818,7 @@ def _state_terms(y, model, w, cull, hdamp, work):
     return ke, W, gmin, active
 
 
-@_jit
+@_jit(borrow=True)
 def _accel(y, act, model, mode, work):
     """work.dd = ddq = (M + hdamp B)^-1 (rhs_state + tau_policy) with the factor
     ``_state_terms`` left in work.Lf; tau_policy = -A (q - act) - B dq (impedance) or act
@@ -889,7 +900,7 @@ def _accel(y, act, model, mode, work):
     return power, pe, excess
 
 
-@_jit
+@_jit(borrow=True)
 def _eval(y, act, model, w, mode, cull, hdamp, work):
     """Everything at state y = (q, dq, supplied) under action act, in env world w: fills
     work.dd (ddq), work.tau (tau_avoid), work.gap, work.rr (the shield's terms); returns
@@ -906,7 +917,7 @@ def _eval(y, act, model, w, mode, cull, hdamp, work):
     return ke + W + pe, power, gmin, ke, W, active
 
 
-@_jit
+@_jit(borrow=True)
 def _all_finite(v):
     for x in v:
         if not math.isfinite(x):
@@ -914,14 +925,14 @@ def _all_finite(v):
     return True
 
 
-@_jit
+@_jit(borrow=True)
 def _merge_peaks(app, exc, applied, excess):
     for j in range(app.shape[0]):
         applied[j] = max(applied[j], app[j])
         excess[j] = max(excess[j], exc[j])
 
 
-@_jit
+@_jit(borrow=True)
 def _arm_norms(tau, arm_start, out):
     for i in range(arm_start.shape[0] - 1):
         s = 0.0
@@ -963,7 +974,7 @@ def _carve(buf, nq, max_dof, n_gap):
                 buf[v + 18 * nq:v + 19 * nq], buf[v + 19 * nq:v + 20 * nq])
 
 
-@_jit
+@_jit(borrow=True)
 def _fill_report(b, model, w, cfg, state, work):
     """Env b's report of the state whose terms are in its scratch row: tau_avoid, KE, W,
     active, and every term's gap and r exactly (culled entries recomputed, r alone), plus the
@@ -1028,7 +1039,7 @@ def _fill_report(b, model, w, cfg, state, work):
         _copy(RR, rr[:cfg.n_gap])
 
 
-@_jit
+@_jit(borrow=True)
 def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
     """One control period with the action held, for one state y in env world w (modified in
     place only when the whole period succeeds). Returns OK, or UNSAFE with y untouched.
@@ -1555,7 +1566,7 @@ def chain_wrench(J0, C, A, X, F, T, OUT):
 _SIGNS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
 
 
-@_jit
+@_jit(borrow=True)
 def _corners(cx, cy, c, s, l, w, out):
     for k in range(4):
         hx = 0.5 * l * _SIGNS[k, 0]
@@ -1564,7 +1575,7 @@ def _corners(cx, cy, c, s, l, w, out):
         out[k, 1] = cy + hx * s + hy * c
 
 
-@_jit
+@_jit(borrow=True)
 def _segment_d2(px, py, sx, sy, ex, ey):
     dx, dy = px - sx, py - sy
     t = min(max((dx * ex + dy * ey) / (ex * ex + ey * ey), 0.0), 1.0)
@@ -1572,7 +1583,7 @@ def _segment_d2(px, py, sx, sy, ex, ey):
     return rx * rx + ry * ry
 
 
-@_jit
+@_jit(borrow=True)
 def rect_distance(pose_a, pose_b, corners_a, corners_b):
     """Exact signed distance between two rectangles (``safety.rectangle_distance``, one pair):
     the Euclidean distance when disjoint, minus the penetration depth (separating-axis theorem
@@ -1790,7 +1801,7 @@ def arm_report(mask, model, world, audit, data):
 F_SIN_Q, F_COS_Q, F_DQ, F_SIN_GOAL, F_COS_GOAL, F_ERROR, F_X, F_Y, F_SIN_PHI, F_COS_PHI, F_CLEARANCE = range(11)
 
 
-@_jit
+@_jit(borrow=True)
 def _fill(prog, out, y, goal, sgap, kin, bases, obs, index, rho):
     """One observation vector ``out`` from its program (M, 3) rows (feature, index, arm):
     joint features of joint ``index`` (sin, cos of q and of the goal; dq and q - goal clipped
