@@ -44,11 +44,13 @@ over threads (numba ``prange``). Each batched kernel is a per-env body (inlined)
 and a threaded loop over it; the loops are written out because numba caches neither closures
 nor functions that take other compiled functions as arguments (measured: both recompile in
 every process), and a compile in every process is what ``cache=True`` is here to avoid. The
-threaded loop compiles the bodies a second time, and its code is faster: 6.2 against 8.6 us
-per env for the paper scene's step at N = 1024, 12.5 against 17.1 us on one thread (measured;
-numba's parallel lowering marks the loop's array arguments ``noalias``, the one difference
-found, not isolated further), so a vector env of 16 envs or more pays that compile once for
-its speed. Every njit function is compiled with numpy's error model (``_jit``).
+threaded loop compiles the bodies a second time, and its code is faster: 4.4 against 9.6 us
+per env for the paper scene's step at N = 1024 on the 2 cores, 8.7 against 9.7 us on one
+thread (measured; numba's parallel lowering marks the loop's array arguments ``noalias``, the
+one difference found, not isolated further), so a vector env of 16 envs or more pays that
+compile once for its speed. Every njit function is compiled with numpy's error model
+(``_jit``); the functions that take arrays and return none borrow them (``_jit(borrow=True)``:
+no reference counting, which had cost more than the arithmetic of an evaluation).
 """
 
 from __future__ import annotations
