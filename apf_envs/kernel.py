@@ -74,6 +74,9 @@ OK, UNSAFE = 0, 1
 PARALLEL_MIN_BATCH = 16
 # the certificate check's allowance for rounding [m] (``_arm_report``)
 FLOOR_ROUNDING = 1e-12
+# the audit's branch and bound lowers every pair's lower bound by this much [m] (``_arm_report``), so
+# that rounding in the bounds (far coarser than this) never skips the pair that attains a minimum
+AUDIT_SLACK = 1e-9
 # Coulomb friction is c tanh(dq / COULOMB_SPEED) [rad/s]: smooth, so the integrators' steps stay valid
 COULOMB_SPEED = 0.05
 
@@ -1689,13 +1692,16 @@ def _arm_report(b, model, world, audit, data):
         # smallest D (ub), and a pair whose lower bound exceeds ub for each of its arms, or is
         # at least the minimum found so far, cannot be the minimum and is skipped (both over the
         # guarded pairs). Mount pairs (p >= n_guarded) are always measured: their distance is
-        # reported on its own, and exact is the smaller of the two.
+        # reported on its own, and exact is the smaller of the two. The bounds take sqrt, not
+        # hypot (a libm call, most of the audit's time), and AUDIT_SLACK covers their rounding:
+        # the distances themselves are rect_distance's, whichever pairs the bounds let through.
         ub = np.full(n_arms, math.inf)
         for p in range(n_guarded):
             a, o = pairs[p, 0], pairs[p, 1]
             bx, by = (cx[o], cy[o]) if o < nq else (obs[o - nq, 0], obs[o - nq, 1])
             ax, ay = cx[a] + 0.5 * trim[p] * cs[a], cy[a] + 0.5 * trim[p] * sn[a]
-            D = math.hypot(bx - ax, by - ay)
+            dx, dy = bx - ax, by - ay
+            D = math.sqrt(dx * dx + dy * dy)
             for side in range(2):
                 i = pair_arms[p, side]
                 if i >= 0:
@@ -1710,8 +1716,10 @@ def _arm_report(b, model, world, audit, data):
             la = sizes[a, 0] - trim[p]
             ax, ay = cx[a] + 0.5 * trim[p] * cs[a], cy[a] + 0.5 * trim[p] * sn[a]
             circle = o >= nq and obs[o - nq, 6] == 1.0
-            reach_o = 0.5 * sizes[o, 0] if circle else 0.5 * math.hypot(sizes[o, 0], sizes[o, 1])
-            lower = math.hypot(bx - ax, by - ay) - (0.5 * math.hypot(la, sizes[a, 1]) + reach_o)
+            lo, wo, wa = sizes[o, 0], sizes[o, 1], sizes[a, 1]
+            reach_o = 0.5 * lo if circle else 0.5 * math.sqrt(lo * lo + wo * wo)
+            dx, dy = bx - ax, by - ay
+            lower = math.sqrt(dx * dx + dy * dy) - (0.5 * math.sqrt(la * la + wa * wa) + reach_o) - AUDIT_SLACK
             useful = p >= n_guarded
             for side in range(2):
                 i = pair_arms[p, side]
@@ -1828,19 +1836,15 @@ def _fill(prog, out, y, goal, sgap, kin, bases, obs, index, rho):
             v = min(max(y[k] - goal[k], -err_max), err_max)
         elif f == F_CLEARANCE:
             v = min(max(sgap[k] / rho, -1.0), 1.0)
+        elif f == F_X:
+            v = (kin.cx[k] if k < nq else obs[k - nq, 0]) - bases[i, 0]
+        elif f == F_Y:
+            v = (kin.cy[k] if k < nq else obs[k - nq, 1]) - bases[i, 1]
+        elif k < nq:  # a link's sin, cos phi: _kinematics's, the same libm calls on the same angle
+            v = kin.uy[k] if f == F_SIN_PHI else kin.ux[k]
         else:
-            if k < nq:
-                bx, by, bp = kin.cx[k], kin.cy[k], kin.phi[k]
-            else:
-                bx, by, bp = obs[k - nq, 0], obs[k - nq, 1], math.atan2(obs[k - nq, 3], obs[k - nq, 2])
-            if f == F_X:
-                v = bx - bases[i, 0]
-            elif f == F_Y:
-                v = by - bases[i, 1]
-            elif f == F_SIN_PHI:
-                v = math.sin(bp)
-            else:
-                v = math.cos(bp)
+            bp = math.atan2(obs[k - nq, 3], obs[k - nq, 2])
+            v = math.sin(bp) if f == F_SIN_PHI else math.cos(bp)
         out[m] = v
 
 
