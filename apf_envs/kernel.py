@@ -246,7 +246,7 @@ def _copy(dst, src):
         dst[i] = src[i]
 
 
-@_jit
+@_jit(inline="always")  # inlined into borrowing loops: its views then count no references
 def _world_row(world, b):
     """Env b's world (the same fields without the leading axis)."""
     return World(world.bases[b], world.obs[b], world.sizes[b], world.masses[b], world.inertias[b], world.bound[b],
@@ -958,7 +958,7 @@ def scratch_size(nq: int, max_dof: int, n_gap: int) -> int:
     return _HEAD + 20 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny
 
 
-@_jit
+@_jit(inline="always")  # inlined into borrowing loops: its views then count no references
 def _carve(buf, nq, max_dof, n_gap):
     """One env's ``Work``: views into its scratch row (after the ``_HEAD`` header)."""
     ny = 2 * nq + 1
@@ -1213,14 +1213,14 @@ def _period_at(b, model, world, cfg, state):
         _fill_report(b, model, w, cfg, state, work)
 
 
-@_jit
+@_jit(borrow=True)
 def _step_serial(mask, model, world, cfg, state):
     for b in range(mask.shape[0]):
         if mask[b]:
             _period_at(b, model, world, cfg, state)
 
 
-@_jit(parallel=True)
+@_jit(parallel=True, borrow=True)
 def _step_parallel(mask, model, world, cfg, state):
     for b in prange(mask.shape[0]):
         if mask[b]:
@@ -1280,14 +1280,14 @@ def _reset_at(b, model, world, cfg, state):
     _fill_report(b, model, w, cfg, state, work)
 
 
-@_jit
+@_jit(borrow=True)
 def _report_serial(mask, model, world, cfg, state):
     for b in range(mask.shape[0]):
         if mask[b]:
             _reset_at(b, model, world, cfg, state)
 
 
-@_jit(parallel=True)
+@_jit(parallel=True, borrow=True)
 def _report_parallel(mask, model, world, cfg, state):
     for b in prange(mask.shape[0]):
         if mask[b]:
@@ -1311,7 +1311,7 @@ class EvalOut(NamedTuple):
     OUT: np.ndarray
 
 
-@_jit
+@_jit(borrow=True)
 def eval_batch(model, world, cfg, Y, ACT, BUF, ev):
     """``_eval`` at every state of Y (env b in world b) with cfg.mode, cfg.cull, cfg.hdamp into
     ev (an ``EvalOut``). For the tests and benchmarks (the kernel against the numpy reference)."""
@@ -1339,7 +1339,7 @@ class ShieldOut(NamedTuple):
     ACTIVE: np.ndarray
 
 
-@_jit
+@_jit(borrow=True)
 def shield_batch(model, world, Q, BUF, out):
     """The shield alone, W = sum of eq. (7) over its terms and tau_avoid = -dW/dq of eq. (6b),
     at every configuration of Q (N, nq) (``_avoidance`` with culling off: every term evaluated,
