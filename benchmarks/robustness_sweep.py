@@ -144,11 +144,13 @@ def markdown(rows: list[dict], key: str = "guarded_overlaps") -> tuple[str, str]
     for (option, level, margin, policy), r in index.items():
         if policy != "pd":
             continue
-        o = index.get((option, level, margin, "ppo"), {k: math.nan for k in r})
+        ppo = index.get((option, level, margin, "ppo"))
+        o = ppo or {k: math.nan for k in r}  # a PD-only sweep: PPO's columns nan, its counts 0 in the sums
+        total = {k: r[k] + (ppo[k] if ppo else 0) for k in ("unguarded", "exceptions")}
         cells.append(f"| {option} | {level} | {margin:g} | {r['success_rate']:.2f} / {o['success_rate']:.2f} | "
                      f"{r['guarded_overlaps']} / {o['guarded_overlaps']} | {r['mount_contacts']} / "
                      f"{o['mount_contacts']} | {r['min_exact_clearance']:.3g} / {o['min_exact_clearance']:.3g} | "
-                     f"{r['unguarded'] + o['unguarded']} | {r['exceptions'] + o['exceptions']} |")
+                     f"{total['unguarded']} | {total['exceptions']} |")
     return "\n".join(head) + "\n", "\n".join(cells) + "\n"
 
 
@@ -239,10 +241,14 @@ def main(argv=None) -> list[dict]:
                       f"{row['joint_crossings']} | {row['limit_violations']} | {row['saturated']} | "
                       f"{row['unguarded']} | {row['premise_held']} | {row['exceptions']} | "
                       f"{row['min_exact_clearance']:.4g} | {row['env_steps'] / row['wall_s']:.0f} |", flush=True)
+    key = "overlaps" if args.limits else "guarded_overlaps"
+    print()
+    for table in markdown(rows, key):  # the same summary tables as --from-json
+        print(table)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"env": ENV, "steps_per_policy": args.steps, "rows": rows,
-                       "headline": headline(rows, "overlaps" if args.limits else "guarded_overlaps")}, f, indent=1)
+            json.dump({"env": ENV, "steps_per_policy": args.steps, "rows": rows, "headline": headline(rows, key)}, f,
+                      indent=1)
     if args.figure:
         figure(rows, args.figure, args.limits)
     return rows
