@@ -44,11 +44,11 @@ over threads (numba ``prange``). Each batched kernel is a per-env body (inlined)
 and a threaded loop over it; the loops are written out because numba caches neither closures
 nor functions that take other compiled functions as arguments (measured: both recompile in
 every process), and a compile in every process is what ``cache=True`` is here to avoid. The
-threaded loop compiles the bodies a second time, and its code is faster: 4.4 against 9.6 us
-per env for the paper scene's step at N = 1024 on the 2 cores, 8.7 against 9.7 us on one
-thread (measured; numba's parallel lowering marks the loop's array arguments ``noalias``, the
-one difference found, not isolated further), so a vector env of 16 envs or more pays that
-compile once for its speed. Every njit function is compiled with numpy's error model
+threaded loop compiles the bodies a second time. On one thread its code runs as fast as the
+serial loop's (8.2 us per env for the paper scene's step at N = 1024), on the 2 cores in 4.1
+us. Python threads over the serial loop would save that compile, but they cost more to start
+than ``prange``: 16.3 against 11.4 us per env at N = 16 (SB3's training batch), 7.2 against
+5.8 at N = 64 (measured). Every njit function is compiled with numpy's error model
 (``_jit``); the functions that take arrays and return none borrow them (``_jit(borrow=True)``:
 no reference counting, which had cost more than the arithmetic of an evaluation).
 """
