@@ -91,9 +91,11 @@ def _jit(fn=None, *, borrow=False, **options):
     increment and decrement otherwise: measured, that was most of an evaluation with no shield
     (``_accel``: 1.07 against 0.16 us; ``_state_terms``: 3.5 against 1.2 us). A borrowing
     function borrows every array from its caller, which keeps them alive for the call, so it
-    must neither allocate an array nor return one (or a view of one), nor call a function that
-    does (``_carve``, ``_world_row``, ``_new_kin``): the array-returning ones and the batch loops
-    that call them count references as usual."""
+    must neither allocate an array nor return one (or a view of one), nor call a non-inlined
+    function that does (``_new_kin``). ``_carve`` and ``_world_row`` return views but are
+    inlined (``inline="always"``): inside the borrowing step and report loops their views count
+    no references either. The audit's and the observation's loops allocate, and count references
+    as usual."""
     if borrow:
         options["_nrt"] = False
     jit = njit(cache=True, error_model="numpy", **options)
