@@ -474,7 +474,8 @@ def _point_rectangle(px, py, ocx, ocy, oc, os, olen, owid):
 @_jit(borrow=True)
 def _body(k, nq, cx, cy, ux, uy, obs):
     """Centre and axis (cos, sin) of body k: link k < nq, else obstacle k - nq. (Arrays, not a
-    ``Kin``: a NamedTuple of arrays passed in a hot loop costs a reference count per array.)"""
+    ``Kin``: from a caller that counts references, a NamedTuple of arrays passed in a hot loop
+    costs a reference count per array; the callers here borrow, ``_jit``.)"""
     if k < nq:
         return cx[k], cy[k], ux[k], uy[k]
     o = k - nq
