@@ -95,7 +95,9 @@ def _jit(fn=None, *, borrow=False, **options):
     function that does (``_new_kin``). ``_carve`` and ``_world_row`` return views but are
     inlined (``inline="always"``): inside the borrowing step and report loops their views count
     no references either. The audit's and the observation's loops allocate, and count references
-    as usual."""
+    as usual. numba holds the rule at compile time (an allocation, or a returned view, in a
+    function compiled without reference counting is a TypingError), and a test checks that a
+    step frees every numba allocation it makes."""
     if borrow:
         options["_nrt"] = False
     jit = njit(cache=True, error_model="numpy", **options)

@@ -192,6 +192,46 @@ def test_vector_simulator_equals_single_simulators(scheme, control):
             np.testing.assert_array_equal(vec.dq[b], s.dq)
 
 
+def test_stepping_leaves_no_numba_memory_behind():
+    """The kernel's functions borrow their arrays (``kernel._jit(borrow=True)``: no reference
+    counting) inside loops that count references: every numba allocation a step, an audit, an
+    observation or a reset makes (the arrays it wraps, the scratch it allocates) is freed by
+    the time it returns, over the serial loops (one env) and the threaded ones (32)."""
+    import gc
+
+    import gymnasium as gym
+    from numba.core.runtime import _nrt_python, rtsys
+
+    import apf_envs  # noqa: F401  (registers the gym ids)
+
+    envs = [gym.make("apf_envs/PlanarArms-v0", task="random"),
+            gym.make_vec("apf_envs/PlanarArms-v0", num_envs=32, vectorization_mode="vector_entry_point",
+                         task="random")]
+    for env in envs:  # compile, and reach the steady state, outside the count
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+
+    def alive():
+        gc.collect()
+        stats = rtsys.get_allocation_stats()
+        return stats.mi_alloc - stats.mi_free, stats.mi_alloc
+
+    was = _nrt_python.memsys_stats_enabled()
+    _nrt_python.memsys_enable_stats()
+    try:
+        before = alive()
+        for env in envs:
+            for _ in range(20):
+                env.step(env.action_space.sample())
+            env.reset(seed=1)
+        after = alive()
+    finally:
+        if not was:
+            _nrt_python.memsys_disable_stats()
+    assert after[1] > before[1] + 1000  # the count ran: numba allocated on these calls
+    assert after[0] == before[0]  # and freed all of it
+
+
 def test_vector_reset_refuses_an_unsafe_env_and_changes_nothing():
     scene = paper_scene()
     vec = VecSimulator(scene, "apf", num_envs=3)
