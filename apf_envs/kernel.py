@@ -40,17 +40,20 @@ rejection rules of ``integrate`` (``_period``: the implicit scheme and RK4), the
 env's report; :func:`arm_report` is the per-arm audit of the envs (exact rectangle distance
 by the separating-axis theorem, ``rect_distance``, checked against ``safety``), and
 :func:`observe_batch` their observations. Batches of ``PARALLEL_MIN_BATCH`` envs or more run
-over threads (numba ``prange``). Each batched kernel is a per-env body (inlined) and a serial
-and a threaded loop over it; the loops are written out because numba caches neither closures
-nor functions that take other compiled functions as arguments (measured: both recompile in
-every process), and a compile in every process is what ``cache=True`` is here to avoid. The
-threaded loop compiles the bodies a second time. On one thread its code runs as fast as the
-serial loop's (8.2 us per env for the paper scene's step at N = 1024), on the 2 cores in 4.1
-us. Python threads over the serial loop would save that compile, but they cost more to start
-than ``prange``: 16.3 against 11.4 us per env at N = 16 (SB3's training batch), 7.2 against
-5.8 at N = 64 (measured). Every njit function is compiled with numpy's error model
-(``_jit``); the functions that take arrays and return none borrow them (``_jit(borrow=True)``:
-no reference counting, which had cost more than the arithmetic of an evaluation).
+over threads (numba ``prange``). Each batched kernel is a per-env body (a compiled function of
+its own) and a serial and a threaded loop that call it; the loops are written out because numba
+caches neither closures nor functions that take other compiled functions as arguments (measured:
+both recompile in every process), and a compile in every process is what ``cache=True`` is here
+to avoid. The bodies are not inlined into the loops: inlined into a ``prange`` body, the step's
+came back with every failed period's status OK (numba 0.68; its state not advanced, its report
+a discarded trial's), which the serial loop and ``SyncVectorEnv`` do not (tests/test_vector.py).
+On one thread the threaded loop ran as fast as the serial loop (8.2 us per env for the paper
+scene's step at N = 1024), on the 2 cores in 4.1 us. Python threads over the serial loop would
+save the threaded loop's compile, but they cost more to start than ``prange``: 16.3 against
+11.4 us per env at N = 16 (SB3's training batch), 7.2 against 5.8 at N = 64 (measured). Every
+njit function is compiled with numpy's error model (``_jit``); the functions that take arrays
+and return none borrow them (``_jit(borrow=True)``: no reference counting, which had cost more
+than the arithmetic of an evaluation).
 """
 
 from __future__ import annotations
@@ -1202,7 +1205,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
     return OK
 
 
-@_jit(inline="always")  # inlined into its two loops: no module of its own (compile time)
+@_jit(borrow=True)  # a function of its own, called by both loops: inlined into a prange body it miscompiled (issue 23)
 def _period_at(b, model, world, cfg, state):
     """Env b's control period (``_period``) and, if it succeeded, its report (``_fill_report``)."""
     stats, peak = state.STATS[b], state.PEAK[b]
@@ -1274,7 +1277,7 @@ def step_batch(mask, model, world, cfg, state):
     (_step_parallel if _threads(mask) else _step_serial)(mask, model, world, cfg, state)
 
 
-@_jit(inline="always")  # inlined into its two loops: no module of its own (compile time)
+@_jit(borrow=True)  # a function of its own, called by both loops: inlined into a prange body it miscompiled (issue 23)
 def _reset_at(b, model, world, cfg, state):
     w = _world_row(world, b)
     work = _carve(state.BUF[b], model.lengths.shape[0], cfg.max_dof, cfg.n_gap)
@@ -1634,7 +1637,7 @@ ERROR, SPEED, CLEARANCE, EXACT, FLOOR, HOLDS, SHIELD_TORQUE, MOUNT, GUARDED = ra
 REPORT_COLUMNS = ("error", "speed", "clearance", "exact", "floor", "holds", "shield_torque", "mount", "guarded")
 
 
-@_jit(inline="always")  # inlined into its two loops: no module of its own (compile time)
+@_jit  # a function of its own, called by both loops: inlined into a prange body it miscompiled (issue 23)
 def _arm_report(b, model, world, audit, data):
     """One env's per-arm audit into OUT (n_arms, 8), columns ``REPORT_COLUMNS``: error
     ||q - goal||, speed ||dq||, clearance (min D - r over the arm's terms), exact (min exact
@@ -1853,7 +1856,7 @@ def _fill(prog, out, y, goal, sgap, kin, bases, obs, index, rho):
         out[m] = v
 
 
-@_jit(inline="always")  # inlined into its two loops: no module of its own (compile time)
+@_jit  # a function of its own, called by both loops: inlined into a prange body it miscompiled (issue 23)
 def _observe(b, model, world, index, data):
     """Env b's observations (every arm's, concatenated along OBS[b]) and global state from the
     programs of ``envs.observation`` (index: an ``ObsIndex``; data: an ``ObsData``)."""

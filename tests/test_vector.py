@@ -194,3 +194,53 @@ def test_sb3_ppo_trains_on_the_vector_env_with_zero_collisions():
     assert model.num_timesteps >= 4096 and audit.steps >= 4096
     assert audit.cost == 0 and audit.overlaps == 0
     assert audit.mount < 0.2 * audit.steps  # measured: 301 of 4,096 (random targets up to pi from the goal)
+
+
+def _full_push(n, steps, dim, seed=0):
+    """Bang-bang actions at the action space's bounds: torques far above the motors' limits."""
+    rng = np.random.default_rng(seed)
+    return [np.sign(rng.standard_normal((n, dim))).astype(np.float32) for _ in range(steps)]
+
+
+LIMITED = dict(task="random", limits=True, control="torque", max_cycles=400)
+
+
+def test_threaded_and_serial_vector_envs_agree_in_failing_periods():
+    """N = 16 runs the threaded kernel loop (``kernel.PARALLEL_MIN_BATCH``), N = 15 the serial one:
+    under torque limits and full push, where periods fail, fall back and run unguarded, the first
+    15 envs give the same results bit for bit (issue 23: the threaded loop returned every failed
+    period as OK, its state frozen and its report a discarded trial's)."""
+    from apf_envs import kernel
+
+    assert kernel.PARALLEL_MIN_BATCH == 16
+    small, large = native(15, **LIMITED), native(16, **LIMITED)
+    small.reset(seed=3)
+    large.reset(seed=3)
+    events = 0
+    for a in _full_push(16, 25, small.single_action_space.shape[0]):
+        out, big = small.step(a[:15]), large.step(a)
+        for x, y in zip(out[:4], big[:4]):
+            np.testing.assert_array_equal(x, y[:15])
+        for key in ("fallback", "unguarded", "cost", "exact_clearance", "applied_torque", "torque_excess",
+                    "integrator_steps", "rejected_steps", "t"):
+            np.testing.assert_array_equal(out[4][key], big[4][key][:15], err_msg=key)
+        events += int(out[4]["fallback"].sum() + out[4]["unguarded"].sum())
+    assert events > 0, "the run must reach periods that fall back or run unguarded"
+
+
+def test_threaded_vector_env_equals_sync_vector_env_in_failing_periods():
+    """N = 1024 (the threaded loop) against Gymnasium's SyncVectorEnv of single envs, under torque
+    limits and full push: every output and info key equal, bit for bit, in periods that fail."""
+    n = 1024
+    vec, ref = native(n, **LIMITED), sync(n, **LIMITED)
+    obs, _ = vec.reset(seed=0)
+    obs_ref, _ = ref.reset(seed=0)
+    np.testing.assert_array_equal(obs, obs_ref)
+    events = 0
+    for a in _full_push(n, 6, vec.single_action_space.shape[0], seed=1):
+        out, out_ref = vec.step(a), ref.step(a)
+        for x, y in zip(out[:4], out_ref[:4]):
+            np.testing.assert_array_equal(x, y)
+        assert_info_equal(out[4], out_ref[4])
+        events += int(out[4]["fallback"].sum() + out[4]["unguarded"].sum())
+    assert events > 0, "the run must reach periods that fall back or run unguarded"
