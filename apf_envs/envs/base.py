@@ -3,10 +3,23 @@
 from __future__ import annotations
 
 import gymnasium
+import numpy as np
 
 from .core import ArmsTask, EnvConfig
 
 RENDER_MODES = ["human", "rgb_array"]
+SEED_ACCEPTED = "None or an int >= 0 (a Python or numpy integer; a bool is not a seed)"
+
+
+def check_seed(seed, name: str = "seed"):
+    """A reset's ``seed`` as the envs take it: None, or a whole number >= 0 given as a Python or
+    numpy integer (returned as a Python int: ``np.int64(3)`` seeds as ``3`` does). A bool, a
+    float, a str or a negative number is a ``ValueError`` naming ``name``."""
+    if seed is None:
+        return None
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"{name} must be {SEED_ACCEPTED}, got {seed!r}")
+    return int(seed)
 
 
 class _ArmsEnvMixin:

@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 
 from . import manual
-from .base import RENDER_MODES, _ArmsEnvMixin
+from .base import RENDER_MODES, _ArmsEnvMixin, check_seed
 from .core import INFO_COMBINE, ArmsTask, make_config
 
 _FOLDS = {"max": max, "min": min, "all": all, "any": any, "sum": sum}
@@ -52,8 +52,9 @@ class PlanarArmsEnv(_ArmsEnvMixin, gym.Env):
         return out
 
     def reset(self, *, seed=None, options=None):
-        """Start an episode; ``seed`` seeds the random task. ``options`` is not used."""
-        super().reset(seed=seed)
+        """Start an episode; ``seed`` (None or an int >= 0, numpy integers too) seeds the random
+        task. ``options`` is not used."""
+        super().reset(seed=check_seed(seed))
         info = self._task.reset([self.np_random])
         if self.render_mode == "human":
             self.render()

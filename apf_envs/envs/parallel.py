@@ -7,7 +7,7 @@ from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 from . import manual
-from .base import RENDER_MODES, _ArmsEnvMixin
+from .base import RENDER_MODES, _ArmsEnvMixin, check_seed
 from .core import ArmsTask, make_config
 
 
@@ -61,8 +61,10 @@ class PlanarArmsParallelEnv(_ArmsEnvMixin, ParallelEnv):
 
     # -- API --------------------------------------------------------------------
     def reset(self, seed=None, options=None):
-        """Start an episode. ``seed`` seeds the random task (and re-seeds on every call where it
-        is given); ``options`` is accepted for API compatibility and not used."""
+        """Start an episode. ``seed`` (None or an int >= 0, numpy integers too) seeds the random
+        task (and re-seeds on every call where it is given); ``options`` is accepted for API
+        compatibility and not used."""
+        seed = check_seed(seed)
         if seed is not None or self._rng is None:
             self._rng, _ = seeding.np_random(seed)
         task = self._task

@@ -9,6 +9,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from .base import SEED_ACCEPTED, check_seed
 from .core import ArmsTask, make_config
 
 _MODES = {m.value: m for m in AutoresetMode}
@@ -105,7 +106,9 @@ class PlanarArmsVectorEnv(VectorEnv):
       the envs in ``mask``, and stepping an env whose episode has ended raises.
 
     Seeding follows ``SyncVectorEnv``: ``reset(seed=s)`` seeds env i with ``s + i``, a list
-    seeds each env, None keeps each env's generator (fresh entropy the first time). Render
+    seeds each env, None keeps each env's generator (fresh entropy the first time); a seed is
+    an int >= 0 (a numpy integer too, not a bool), and a list is checked whole before any env
+    is seeded. Render
     mode ``"rgb_array"`` returns a tuple of N frames. Arguments: those of ``PlanarArmsEnv``
     (its manual), plus ``num_envs``, ``autoreset_mode`` and ``max_episode_steps`` (the
     registered time limit, 1500; None: only ``max_cycles``).
@@ -196,16 +199,34 @@ class PlanarArmsVectorEnv(VectorEnv):
         return _fields(values, mask)
 
     # -- API ----------------------------------------------------------------------
-    def _seed(self, seed, mask):
+    def _seeds(self, seed) -> list:
+        """``reset``'s seed as one seed (None or an int) per env, every entry checked before any
+        env is seeded: None, an int s >= 0 (env i gets s + i; numpy integers too, not a bool),
+        or a list (tuple, array) of ``num_envs`` entries, each None or an int >= 0."""
         N = self.num_envs
+        accepted = (f"seed must be None, an int >= 0 (env i gets seed + i) or a list of {N} entries (one per env), "
+                    "each None or an int >= 0")
         if seed is None:
-            seeds = [None] * N
-        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
-            seeds = [int(seed) + i for i in range(N)]
-        else:
-            seeds = list(seed)
-            if len(seeds) != N:
-                raise ValueError(f"seed must be None, an int or a list of {N} seeds (one per env), got {seed!r}")
+            return [None] * N
+        if isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
+            if seed < 0:
+                raise ValueError(f"{accepted}; got {seed!r}, a negative number")
+            return [int(seed) + i for i in range(N)]
+        if not isinstance(seed, (list, tuple, np.ndarray)):
+            raise ValueError(f"{accepted}; got {seed!r} ({type(seed).__name__})")
+        seeds = list(np.asarray(seed, dtype=object).reshape(-1)) if isinstance(seed, np.ndarray) else list(seed)
+        if len(seeds) != N or (isinstance(seed, np.ndarray) and seed.ndim != 1):
+            raise ValueError(f"{accepted}; got {len(seeds)} entries: {seed!r}")
+        for i, s in enumerate(seeds):
+            try:
+                seeds[i] = check_seed(s, f"seed[{i}]")
+            except ValueError:
+                raise ValueError(f"{accepted}; seed[{i}] must be {SEED_ACCEPTED}, got {s!r} (no env was "
+                                 "re-seeded)") from None
+        return seeds
+
+    def _seed(self, seed, mask):
+        seeds = self._seeds(seed)  # the whole list checked first: a bad entry changes nothing
         for b in np.flatnonzero(mask):
             if seeds[b] is not None or self._rngs[b] is None:
                 self._rngs[b], _ = seeding.np_random(seeds[b])
