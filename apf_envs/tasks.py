@@ -12,25 +12,33 @@ through one small interface (batch axis first: N envs, ``n_arms`` arms, ``nq`` j
 - ``success(core, error, speed) -> (N, n_arms) bool``: from each arm's ``||q_i - goal_i||``
   and ``||dq_i||``.
 - ``reward(core, action, info, terminated) -> dict``: the four terms ``REWARD_TERMS``, each
-  (N, n_arms); the env's reward is their sum.
+  (N, n_arms); the env's reward is their sum. It reads the step's info, so it runs after the
+  physics step; the core therefore calls it once more, on an env's first reset (the reset's
+  info, which has every step key; hold actions, nothing terminated), and refuses a result
+  that lacks a term or has the wrong shape there, before any step. It must not keep state.
 - ``description``: the task's paragraph of the env manual's Starting State section.
 
 ``Task`` holds the default formulas (the manual's Rewards and Episode End sections); the
 built-in tasks ``"paper"``, ``"random"`` and ``"crossing"`` subclass it and differ only in
-``reset`` (and ``check``). ``register_task(name, cls)`` adds a task; ``TASKS`` is a read-only,
-live view of the registry (name -> class), and ``EnvConfig(task=name)`` accepts any name in it.
+``reset`` (and ``check``). ``register_task(name, cls)`` adds a task, refusing a class that lacks
+a method (or inherits ``Task.reset``, which only raises) or whose methods cannot be called as
+the core calls them (``SIGNATURES``); ``TASKS`` is a read-only, live view of the registry
+(name -> class), and ``EnvConfig(task=name)`` accepts any name in it.
 The registry is per process: register a task before making envs (in every worker process of
 an async vector env).
 """
 
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 
 from ._registry import Registry
 
-__all__ = ["BUILTIN_TASKS", "REQUIRED_ATTRIBUTES", "REQUIRED_METHODS", "REWARD_TERMS", "TASKS", "CrossingTask",
-           "PaperTask", "RandomTask", "Task", "make_task", "register_task", "task_names", "unregister_task"]
+__all__ = ["BUILTIN_TASKS", "REQUIRED_ATTRIBUTES", "REQUIRED_METHODS", "REWARD_TERMS", "SIGNATURES", "TASKS",
+           "CrossingTask", "PaperTask", "RandomTask", "Task", "make_task", "register_task", "reward_terms_problem",
+           "task_names", "unregister_task"]
 
 REWARD_TERMS = ("reward_error", "reward_effort", "reward_success", "reward_collision")
 REQUIRED_METHODS = ("check", "reset", "success", "reward")
@@ -100,11 +108,15 @@ class PaperTask(Task):
 
 
 class RandomTask(Task):
-    """Start, then goal, drawn uniformly and kept only if admissible."""
+    """Start, then goal, drawn uniformly and kept only if admissible (arm by arm in a scene of
+    more than two arms: ``apf_envs.sampling``)."""
 
     description = ("start and goal drawn uniformly from ``[-pi, pi]`` per joint with the env's seed, each "
                    "kept only if every guarded term is at ``D - r >= start_margin`` and no mounted first link "
-                   "overlaps its mount.")
+                   "overlaps its mount; in a scene of more than two arms (``arms8x6``, where almost no uniform "
+                   "draw of every joint is admissible) the arms are placed one after another, each drawn "
+                   "uniformly and kept only if clear of itself, the obstacles, its mount and the arms placed "
+                   "before it (``apf_envs.sampling``).")
 
     def reset(self, core, rngs, idx):
         q0 = core._sample(rngs, idx)
@@ -133,10 +145,36 @@ class CrossingTask(Task):
 
 
 BUILTIN_TASKS = {"paper": PaperTask, "random": RandomTask, "crossing": CrossingTask}
+# How the core calls each method (after self): the arguments a registered class's methods must take.
+SIGNATURES = {"__init__": ("scene", "config"), "check": ("core",), "reset": ("core", "rngs", "idx"),
+              "success": ("core", "error", "speed"), "reward": ("core", "action", "info", "terminated")}
+
+
 def _missing(cls) -> list[str]:
     missing = [f"method {m}()" for m in REQUIRED_METHODS if not callable(getattr(cls, m, None))]
+    if issubclass(cls, Task) and cls.reset is Task.reset:  # Task's own only raises NotImplementedError
+        missing.append("method reset() (it inherits Task.reset, which only raises NotImplementedError)")
     missing += [f"attribute {a}" for a in REQUIRED_ATTRIBUTES if not isinstance(getattr(cls, a, None), str)]
     return missing
+
+
+def _bad_signatures(cls) -> list[str]:
+    """The methods of cls that cannot be called as the core calls them (``SIGNATURES``)."""
+    bad = []
+    for method, args in SIGNATURES.items():
+        fn = getattr(cls, method, None)
+        if not callable(fn) or (method == "__init__" and fn is object.__init__):
+            continue
+        try:
+            sig = inspect.signature(fn)
+        except (TypeError, ValueError):  # a builtin or C method: nothing to check
+            continue
+        bound = isinstance(inspect.getattr_static(cls, method, None), (staticmethod, classmethod))
+        try:
+            sig.bind(*args) if bound else sig.bind(None, *args)  # self, then the arguments
+        except TypeError:
+            bad.append(f"{method}{sig} (called as {method}(self, {', '.join(args)}))")
+    return bad
 
 
 def _check_task(name: str, cls: type) -> None:
@@ -144,6 +182,24 @@ def _check_task(name: str, cls: type) -> None:
     if missing:
         raise ValueError(f"task {name!r} ({cls.__qualname__}) lacks {', '.join(missing)}; a task needs methods "
                          f"{REQUIRED_METHODS} and a str description (subclass apf_envs.tasks.Task)")
+    bad = _bad_signatures(cls)
+    if bad:
+        raise ValueError(f"task {name!r} ({cls.__qualname__}) has methods the env cannot call: {'; '.join(bad)}")
+
+
+def reward_terms_problem(terms, shape) -> str | None:
+    """What is wrong with a ``reward()`` result for envs of info shape ``shape`` (N, n_arms):
+    None if it is a dict of exactly ``REWARD_TERMS``, each of that shape."""
+    if not isinstance(terms, dict):
+        return f"got {type(terms).__name__}, not a dict"
+    missing = [k for k in REWARD_TERMS if k not in terms]
+    extra = [k for k in terms if k not in REWARD_TERMS]
+    wrong = {k: np.shape(terms[k]) for k in REWARD_TERMS if k in terms and np.shape(terms[k]) != tuple(shape)}
+    if not (missing or extra or wrong):
+        return None
+    parts = ([f"missing {missing}"] if missing else []) + ([f"unknown {extra}"] if extra else []) + (
+        [f"shapes {wrong}"] if wrong else [])
+    return "; ".join(parts)
 
 
 _TASKS = Registry("task", "cls(scene, config)", _check_task)
@@ -153,7 +209,10 @@ TASKS = _TASKS.view  # read-only, live: name -> task class
 def register_task(name: str, cls: type) -> type:
     """Register task class ``cls`` as ``EnvConfig(task=name)``; returns ``cls``. Refuses
     (``ValueError``) a name already taken or a class lacking part of the interface (methods
-    ``REQUIRED_METHODS``, a str ``description``), naming what is missing."""
+    ``REQUIRED_METHODS``, ``reset`` its own rather than ``Task``'s, a str ``description``) or
+    with a method that cannot take the core's arguments (``SIGNATURES``), naming the task and
+    what is missing. The reward terms are checked at an env's first reset (``reward`` needs an
+    info)."""
     return _TASKS.register(name, cls)
 
 

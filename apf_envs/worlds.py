@@ -40,6 +40,27 @@ def check_range(owner: str, name: str, value, low: float = -math.inf, high: floa
     return lo, hi
 
 
+_PATTERNS = {"low": "at its low end", "high": "at its high end", "alternating": "alternating low, high, ...",
+             "alternating_high": "alternating high, low, ..."}
+
+
+class _Corner:
+    """A stand-in for a Generator whose ``uniform(low, high, size)`` returns range ends: every
+    value low, every value high, or alternating (counted over all the values it returns)."""
+
+    def __init__(self, pattern: str):
+        self.pattern, self.count = pattern, 0
+
+    def uniform(self, low, high, size=None):
+        n = 1 if size is None else int(np.prod(size))
+        k = self.count + np.arange(n)
+        self.count += n
+        at_high = {"low": np.zeros(n, bool), "high": np.ones(n, bool), "alternating": k % 2 == 1,
+                   "alternating_high": k % 2 == 0}[self.pattern]
+        v = np.where(at_high, float(high), float(low))
+        return float(v[0]) if size is None else v.reshape(size)
+
+
 @dataclass(frozen=True)
 class WorldRanges:
     """Uniform ranges a reset draws each env's world from (each draw from that env's generator).
@@ -73,6 +94,30 @@ class WorldRanges:
         bx = max(abs(v) for v in self.base_x)
         ox = max(abs(v) for v in self.obstacle_xy)
         return 2.0 * bx + math.hypot(ox, ox)
+
+    def corners(self, scene: Scene) -> list[tuple[str, str | None, object]]:
+        """The extreme worlds of these ranges for ``scene``, which the envs try at construction
+        (``ArmsTask._check_worlds``): (label, key, make) with ``make()`` building the world (a
+        ``Scene``; it may raise ``ValueError``). First the nominal world (key None); then, for
+        each range that is not the identity, the worlds with that range alone drawn (key: its
+        name); then, with more than one such range, all of them drawn (key ``"*"``). Each with
+        every draw at its range's low end, at its high end, or alternating (low, high, ... and
+        high, low, ...: two neighbouring arms' bases, an obstacle's x and y); a range of one
+        value gives one world. The corners bound the drawn worlds' geometry for the monotone
+        ranges (offsets, scales, masses), not for every angle in between: ``ArmsTask.reset``
+        draws a world again where it finds no admissible start."""
+        out = [("the nominal world", None, lambda: scene)]
+        identity = {f.name: f.default for f in dataclasses.fields(self)}
+        varied = [name for name in identity if getattr(self, name) != identity[name]]
+        groups = [(name, WorldRanges(**{**identity, name: getattr(self, name)})) for name in varied]
+        if len(varied) > 1:
+            groups.append(("*", self))
+        for key, ranges in groups:
+            single = all(getattr(ranges, name)[0] == getattr(ranges, name)[1] for name in identity)
+            for pattern in ("low",) if single else _PATTERNS:  # a range of one value: one world
+                out.append((f"every draw {'at its one value' if single else _PATTERNS[pattern]}", key,
+                            lambda r=ranges, p=pattern: r.draw(scene, _Corner(p))))
+        return out
 
     def draw(self, scene: Scene, rng: np.random.Generator) -> Scene:
         """A new world for ``scene``: the same topology, drawn bases, obstacles and masses."""

@@ -148,10 +148,12 @@ def test_a_reset_or_reward_of_the_wrong_shape_is_refused():
     try:
         with pytest.raises(ValueError, match="reset must return finite"):
             ArmsTask(make_config(task="flat_for_tests"), num_envs=2).reset([np.random.default_rng(0)] * 2)
+        # a reward missing a term is refused at the first reset, before a step has moved anything
         core = ArmsTask(make_config(task="partial_for_tests"), num_envs=2)
-        core.reset([np.random.default_rng(s) for s in range(2)])
-        with pytest.raises(ValueError, match="reward must return the terms"):
-            core.step(np.zeros((2, core.scene.nq)))
+        with pytest.raises(ValueError, match=r"'partial_for_tests': reward must return the terms .*missing "
+                                             r"\['reward_effort', 'reward_success', 'reward_collision'\]"):
+            core.reset([np.random.default_rng(s) for s in range(2)])
+        assert not core._started.any() or np.all(core.cycles == 0)
     finally:
         unregister_task("flat_for_tests")
         unregister_task("partial_for_tests")

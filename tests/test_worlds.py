@@ -166,7 +166,8 @@ def test_bad_ranges_are_refused_naming_the_range():
         gym.make(ID, task="random", randomize=[(0, 1)])
     with pytest.raises(ValueError, match="not to task='paper'"):
         gym.make(ID, task="paper", randomize=RANGES)
-    # a world with no admissible start: the wall lifted into the bases
-    env = gym.make(ID, task="random", randomize=dict(obstacle_xy=(0.5, 0.5)))
-    with pytest.raises(RuntimeError, match="narrow the randomize ranges"):
-        env.reset(seed=0)
+    # a world with no admissible start, the wall lifted into the bases: refused at construction
+    # (its corner worlds are tried), not at a reset inside step (tests/test_bad_input.py)
+    with pytest.raises(ValueError, match=r"randomize.obstacle_xy = \(0.5, 0.5\) can draw a world with no admissible "
+                                         "start"):
+        gym.make(ID, task="random", randomize=dict(obstacle_xy=(0.5, 0.5)))

@@ -9,24 +9,27 @@ arrays to their API, and nothing here is re-typed there.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from dataclasses import dataclass
 
+import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from .. import kernel
+from .. import kernel, sampling
 from ..braking import BrakingGovernor
 from ..dynamics import gravity
-from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator
+from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator, default_sim_dt
 from ..robust import DELAY_UNITS, Plant, disturbance_of, mismatch_of, noise_of
+from ..sampling import NoAdmissibleStart
 from ..safety import pair_distance
 from ..scene import Scene, arms8x6_scene, paper_scene
 from ..shield import SHIELDS, APFShield, make_shield, shield_names
 from ..worlds import world_ranges
 from .observation import DQ_OBS_MAX, ERR_OBS_MAX, arm_program, state_program
-from ..tasks import REWARD_TERMS, TASKS, make_task
+from ..tasks import REWARD_TERMS, TASKS, make_task, reward_terms_problem
 
 __all__ = ["DQ_OBS_MAX", "ERR_OBS_MAX", "EnvConfig", "ArmsTask", "INFO_COMBINE", "SafetyConstraint", "make_config"]
 
@@ -40,6 +43,7 @@ _SAMPLE_BATCH = 256
 _SAMPLE_PREFIX = 8  # draws of a batch checked before the rest
 _SAMPLE_TRIES = 40  # batches
 _SAMPLE_CHUNK = 32  # envs whose batches are checked in one call
+_WORLD_TRIES = 32  # randomize: worlds drawn for an env before it falls back to the nominal world
 # Per-arm info keys and how an env-level info combines them over arms (Gymnasium envs).
 INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mount_clearance": "min",
                 "certified_floor": "min", "certificate_holds": "all", "shield_torque": "max", "shield_active": "any",
@@ -51,6 +55,10 @@ INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mo
 # The braking governor (apf_envs.braking): the policy's period is kept only if it ends where the
 # brake can still stop in the free space; otherwise the period is braked.
 GOVERNORS = ("braking",)
+# The largest tau_max accepted [N m]: two orders of magnitude above the largest joint torques of
+# industrial arms (~1e4 N m), far from where the policy torque's square (the shield's energy
+# bound) loses precision; a larger scale is no arm (1e300 overflowed to inf in the step).
+TAU_MAX_LIMIT = 1e6
 _FOLDS = {"max": np.max, "min": np.min, "all": np.all, "any": np.any, "sum": np.sum}
 
 
@@ -170,6 +178,9 @@ class EnvConfig:
         number("sim_dt", allow_none=True)
         for name in ("ctrl_dt", "target_range", "tau_max", "success_tol", "success_vel_tol"):
             number(name)
+        if self.tau_max > TAU_MAX_LIMIT:
+            raise ValueError(f"tau_max must be a finite number in (0, {TAU_MAX_LIMIT:g}] N m (TAU_MAX_LIMIT: no arm's "
+                             f"joint torque is larger), got {self.tau_max!r}")
         for name in ("error_weight", "effort_weight", "success_bonus", "collision_penalty", "start_margin",
                      "goal_spread"):
             number(name, strict=False)
@@ -188,7 +199,23 @@ class EnvConfig:
         if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 0):
             raise ValueError(f"action_delay must be a whole number >= 0 of delay_unit ({DELAY_UNITS}), got {v!r}")
         choice("delay_unit", DELAY_UNITS)
+        # a command delayed by the episode's length never reaches the motors (and its queue, that
+        # many periods long, is memory for nothing): the delay must end inside the episode
+        if self.delay_unit == "step":
+            sim_dt = self.sim_dt if self.sim_dt is not None else default_sim_dt(self.integrator)
+            length, unit = self.max_cycles * max(1, round(self.ctrl_dt / sim_dt)), "integrator steps"
+        else:
+            length, unit = self.max_cycles, "control periods"
+        if v >= length:
+            raise ValueError(f"action_delay must be less than the episode's length, {length} {unit} (max_cycles = "
+                             f"{self.max_cycles}{' times ctrl_dt / sim_dt' if self.delay_unit == 'step' else ''}), "
+                             f"or no command would ever reach the motors: accepted 0 to {length - 1}, got {v!r}")
         number("shield_margin", strict=False)
+        rho = self.scene.rho if isinstance(self.scene, Scene) else SCENES[self.scene]().rho
+        if self.shield_margin >= rho:
+            raise ValueError(f"shield_margin must be a finite number in [0, {rho:g}) m, below the scene's avoidance "
+                             f"range rho (Scene.rho, eq. (7)): a robust margin covers estimation and model errors, "
+                             f"not the whole range the shield acts in; got {self.shield_margin!r}")
         filtered = isinstance(self.shield, str) and self.shield in SHIELDS and SHIELDS[self.shield].family == "filter"
         if filtered and (self.shield_margin > 0 or (self.noise is not None and self.noise.est_q > 0)
                          or (self.action_delay and self.delay_unit == "step")):
@@ -310,6 +337,8 @@ class ArmsTask:
         self.constraint = SafetyConstraint(cost_key="cost", cost_budget=0.0, margin_keys=margins,
                                            shield=config.shield, certified=self._certified)
         self.task.check(self)  # the paper task: refuse an unsafe start or goal
+        if config.randomize is not None:
+            self._check_worlds()  # refuse ranges that can draw a world with no start
         self.goal = np.zeros((N, scene.nq))
         self.done = np.ones((N, self.n_arms), dtype=bool)
         self.cycles = np.zeros(N, dtype=np.int64)
@@ -391,13 +420,86 @@ class ArmsTask:
         start and goal are drawn."""
         ranges = self.config.randomize
         for b in idx:
-            world = ranges.draw(self.scene, rngs[b])
-            self.sim.set_world(int(b), world)
-            self._audits[b] = (APFShield(world), make_shield(world, self.config.shield))
-            if self.governor is not None:  # its constants depend on the world's masses
-                self._governors[b] = BrakingGovernor(world, self.sim.sim_dt)
+            self._set_world(int(b), ranges.draw(self.scene, rngs[b]))
         if self.governor is not None and len(idx):
             self._governing = BrakingGovernor.batch(self._governors)
+
+    def _set_world(self, b: int, world: Scene) -> None:
+        """Put env b in ``world`` (the simulator, the audit, the shield and the governor)."""
+        self.sim.set_world(b, world)
+        self._audits[b] = (APFShield(world), make_shield(world, self.config.shield))
+        if self.governor is not None:  # its constants depend on the world's masses
+            self._governors[b] = BrakingGovernor(world, self.sim.sim_dt)
+
+    def _check_worlds(self) -> None:
+        """Refuse ``randomize`` ranges that can draw a world in which no start and goal can be
+        drawn, or which the scene or the governor refuses: the task's reset is tried (from a
+        fixed generator) in env 0 in the nominal world and in every corner world of the ranges
+        (``WorldRanges.corners``: each range, then all together, with every draw at its low end,
+        its high end or alternating). Env 0 is put back in the nominal world afterwards."""
+        ranges = self.config.randomize
+        saved = (self._audits[0], self._governors[0] if self.governor is not None else None)
+        try:
+            for label, key, make in ranges.corners(self.scene):
+                what = (f"randomize = {ranges}" if key in (None, "*") else f"randomize.{key} = {getattr(ranges, key)}")
+                try:
+                    self._set_world(0, make())
+                except ValueError as err:
+                    raise ValueError(f"{what} can draw a world that is refused ({label}): {err}; narrow the "
+                                     "range") from None
+                try:
+                    self.task.reset(self, [np.random.default_rng(0)], np.array([0]))
+                except NoAdmissibleStart:
+                    if key is None:  # the scene itself
+                        raise
+                    raise ValueError(f"{what} can draw a world with no admissible start ({label}; start_margin "
+                                     f"= {self.config.start_margin} m): narrow the range") from None
+        finally:
+            self.sim.set_world(0, self.scene)
+            self._audits[0] = saved[0]
+            if self.governor is not None:
+                self._governors[0] = saved[1]
+
+    def _draw_episodes(self, rngs, idx) -> tuple[np.ndarray, np.ndarray]:
+        """(start, goal) of envs idx from the task (``Task.reset``), after their worlds
+        (``randomize``). A drawn world in which the task finds no admissible start
+        (``NoAdmissibleStart``) is drawn again, up to ``_WORLD_TRIES`` times, then the env falls
+        back to the nominal world (which ``_check_worlds`` tried at construction), with a
+        warning: an autoreset never raises for ranges the env accepted. Then every env is drawn
+        alone from its generator's state before the first world, so that its episode is the one
+        it draws alone (a vector env's envs as single envs)."""
+        if self.config.randomize is None:
+            return self.task.reset(self, rngs, idx)
+        states = [copy.deepcopy(rngs[b].bit_generator.state) for b in idx]
+        self._draw_worlds(rngs, idx)
+        try:
+            return self.task.reset(self, rngs, idx)
+        except NoAdmissibleStart:
+            pass
+        alone = len(idx) == 1  # the one env's first world was drawn and failed alone: go on from there
+        if not alone:
+            for b, state in zip(idx, states):
+                rngs[b].bit_generator.state = state
+        nq = self.scene.nq
+        start, goal = np.zeros((len(idx), nq)), np.zeros((len(idx), nq))
+        for k, b in enumerate(idx):
+            one = np.array([b])
+            for _ in range(_WORLD_TRIES - 1 if alone else _WORLD_TRIES):
+                self._draw_worlds(rngs, one)
+                try:
+                    s, g = self.task.reset(self, rngs, one)
+                    break
+                except NoAdmissibleStart:
+                    continue
+            else:
+                gymnasium.logger.warn(f"env {b}: {_WORLD_TRIES} worlds drawn from randomize = {self.config.randomize} "
+                                      "had no admissible start; this episode runs in the nominal world")
+                self._set_world(int(b), self.scene)
+                if self.governor is not None:
+                    self._governing = BrakingGovernor.batch(self._governors)
+                s, g = self.task.reset(self, rngs, one)
+            start[k], goal[k] = np.asarray(s)[0], np.asarray(g)[0]
+        return start, goal
 
     def _check_start(self, q0, goal):
         """Refuse a task whose start (or goal) is unsafe, naming the pair."""
@@ -407,6 +509,17 @@ class ArmsTask:
                 k = int(np.argmin(gap))
                 raise ValueError(f"the {what} configuration is unsafe: pair {self.scene.pair_name(k)} has "
                                  f"D - r = {gap[k]:.6g} m (eq. (10)); it must be > 0 for every pair")
+        margin, shield = self.config.shield_margin, self.sim.shield
+        if margin > 0 and shield is not None:  # the shield keeps its terms at D - r > shield_margin
+            least = []
+            for what, q in (("initial", q0), ("goal", goal)):
+                gap = np.asarray(shield.evaluate(shield.kinematics(q)).gap)
+                least.append((float(np.min(gap)), what, int(np.argmin(gap))) if gap.size else (math.inf, what, -1))
+            floor, what, k = min(least)
+            if not floor > margin:
+                raise ValueError(f"shield_margin = {margin:g} m leaves the {what} configuration unsafe: the shield's "
+                                 f"term {shield.pair_name(k)} starts at D - r = {floor:.6g} m, within the margin; "
+                                 f"shield_margin must be in [0, {floor:.6g}) m for this scene's start and goal")
         self.sim.reset(q0)  # raises ValueError naming the pair if a term of the acting shield has D - r <= 0
 
     def mirror(self, q) -> np.ndarray:
@@ -421,7 +534,11 @@ class ArmsTask:
         ``_SAMPLE_TRIES`` batches of ``_SAMPLE_BATCH`` draws, uniform in [-pi, pi] (``centre``
         None) or in ``centre[j] +- goal_spread`` per joint (``centre``: (len(envs), nq)), cut to
         the joint limits (less the braking governor's joint_margin, with one), the first admissible one kept (the
-        envs' batches are checked together, in chunks)."""
+        envs' batches are checked together, in chunks). A uniform draw in a scene of more than
+        ``sampling.UNIFORM_MAX_ARMS`` arms (``arms8x6``, where no uniform draw of every joint is
+        admissible) places the arms one by one instead (``apf_envs.sampling.armwise``). Raises
+        ``sampling.NoAdmissibleStart`` (a ``RuntimeError``) naming what to change when the budget
+        runs out."""
         nq = self.scene.nq
         if centre is None:
             low, high = np.full((len(envs), 1, nq), -math.pi), np.full((len(envs), 1, nq), math.pi)
@@ -432,6 +549,8 @@ class ArmsTask:
         if self.governor is not None:  # and inside the governor's safe set at rest
             lo, hi = lo + self.governor.joint_margin, hi - self.governor.joint_margin
         low, high = np.maximum(low, lo), np.minimum(high, hi)
+        if centre is None and self.n_arms > sampling.UNIFORM_MAX_ARMS:  # arms8x6: uniform draws are never clear
+            return self._sample_armwise(rngs, envs, low[:, 0], high[:, 0])
         out = np.zeros((len(envs), nq))
         pending = list(range(len(envs)))
         for _ in range(_SAMPLE_TRIES):
@@ -462,12 +581,49 @@ class ArmsTask:
             pending = still
             if not pending:
                 return out
-        hint = ("; or narrow the randomize ranges, which drew this world: "
-                f"{self.config.randomize}") if self.config.randomize is not None else ""
-        raise RuntimeError(
+        raise NoAdmissibleStart(
             f"no admissible configuration in {_SAMPLE_TRIES * _SAMPLE_BATCH} uniform samples "
-            f"(start_margin = {self.config.start_margin} m): the scene is too crowded; "
-            f"spread the bases (base_separation), lower start_margin or (task='crossing') widen goal_spread{hint}")
+            f"(start_margin = {self.config.start_margin} m): {self._crowded_hint(centre is not None)}",
+            [int(envs[j]) for j in pending])
+
+    def _crowded_hint(self, crossing: bool) -> str:
+        """What to change when no admissible configuration was found, naming only arguments this
+        env's scene and task take."""
+        c = self.config
+        fixes = []
+        if isinstance(c.scene, str) and c.scene == "paper":
+            fixes.append("spread the bases (base_separation)")
+        elif isinstance(c.scene, Scene):
+            fixes.append("spread the arms' bases (Arm.base)")
+        fixes.append("lower start_margin" + (" or shield_margin" if c.shield_margin > 0 else ""))
+        if crossing:
+            fixes.append("widen goal_spread")
+        text = "the scene is too crowded; " + ", ".join(fixes[:-1]) + (" or " if len(fixes) > 1 else "") + fixes[-1]
+        if c.randomize is not None:
+            text += f"; or narrow the randomize ranges, which drew this world: {c.randomize}"
+        return text
+
+    def _sample_armwise(self, rngs, envs, low, high) -> np.ndarray:
+        """``_sample``'s uniform draw for a scene of more than ``sampling.UNIFORM_MAX_ARMS`` arms:
+        each env's configuration placed arm by arm (``apf_envs.sampling.armwise``), in [low,
+        high] (each (len(envs), nq))."""
+        out = np.zeros((len(envs), self.scene.nq))
+        failed = []
+        for j, b in enumerate(envs):
+            world = self.sim.scenes[b]
+            plan = self.__dict__.get("_armwise_plan")  # the last world's (the only one without randomize)
+            if plan is None or plan.world is not world:
+                plan = self._armwise_plan = sampling.ArmwisePlan(world, self._mount_pairs, self._mount_trim)
+            q, _ = sampling.armwise(self, rngs[b], low[j], high[j], int(b), plan)
+            if q is None:
+                failed.append(int(b))
+            else:
+                out[j] = q
+        if failed:
+            raise NoAdmissibleStart(
+                f"no admissible configuration in {sampling.RESTARTS} arm-by-arm draws (start_margin = "
+                f"{self.config.start_margin} m): {self._crowded_hint(False)}", failed)
+        return out
 
     def reset(self, rngs, mask=None) -> dict:
         """Start new episodes in the masked envs (default all); ``rngs``: one Generator per env
@@ -477,9 +633,7 @@ class ArmsTask:
         mask = np.ones(N, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         idx = np.flatnonzero(mask)
         q0 = np.zeros((N, scene.nq))
-        if self.config.randomize is not None:
-            self._draw_worlds(rngs, idx)
-        start, goal = self.task.reset(self, rngs, idx)
+        start, goal = self._draw_episodes(rngs, idx)
         for what, arr in (("start", start), ("goal", goal)):
             if np.shape(arr) != (len(idx), scene.nq) or not np.all(np.isfinite(arr)):
                 raise ValueError(f"task {self.config.task!r}: reset must return finite (start, goal) arrays of "
@@ -503,7 +657,22 @@ class ArmsTask:
         self.V_bar[idx] = self.sim.potential[idx] if self.sim.shield is not None else 0.0
         self._started[idx] = True
         self._feat = None
-        return self._info(mask, np.zeros((N, self.n_arms), dtype=bool), None)
+        info = self._info(mask, np.zeros((N, self.n_arms), dtype=bool), None)
+        if not self.__dict__.get("_reward_checked"):
+            self._check_reward(info)
+        return info
+
+    def _check_reward(self, info) -> None:
+        """The task's ``reward`` once, on a reset's info (every key a step has; hold actions,
+        nothing terminated), so that a result missing a term or of the wrong shape is refused
+        before the first step rather than after its physics (``step`` checks it again)."""
+        N = self.num_envs
+        terms = self.task.reward(self, np.zeros((N, self.scene.nq)), dict(info), np.zeros((N, self.n_arms), bool))
+        problem = reward_terms_problem(terms, (N, self.n_arms))
+        if problem is not None:
+            raise ValueError(f"task {self.config.task!r}: reward must return the terms {REWARD_TERMS}, each of "
+                             f"shape {(N, self.n_arms)}: {problem} (checked at the first reset, before any step)")
+        self._reward_checked = True
 
     # -- actions ----------------------------------------------------------------
     def check_arm_action(self, i: int, action, env: int | None = None) -> np.ndarray:

@@ -230,7 +230,8 @@ COMMON = r"""
     ``max_cycles``         ``1500``         control periods before truncation (15 s at 0.01 s)
     ``render_mode``        ``None``         ``None``, ``"human"`` or ``"rgb_array"``
     ``target_range``       ``pi``           impedance: target offset of a full action [rad]
-    ``tau_max``            ``10.0``         torque: policy torque of a full action [N m]
+    ``tau_max``            ``10.0``         torque: policy torque of a full action [N m], in
+                                            (0, 1e6] (``core.TAU_MAX_LIMIT``)
     ``out_of_range``       ``"clip"``       ``"clip"`` or ``"error"`` for actions outside [-1, 1]
     ``error_weight``       ``1.0``          weight of ``reward_error`` [1/rad]
     ``effort_weight``      ``0.01``         weight of ``reward_effort``
@@ -252,9 +253,11 @@ COMMON = r"""
                                             drawn per episode; the controller keeps the model's
     ``noise``              ``None``         Gaussian noise on what the policy and the shield see
     ``action_delay``       ``0``            the command reaches the motors this many ``delay_unit``
-                                            later (a whole number)
+                                            later (a whole number below the episode's length:
+                                            ``max_cycles`` periods, or that many periods' steps)
     ``delay_unit``         ``"period"``     ``"period"`` (control periods) or ``"step"`` (integrator steps)
-    ``shield_margin``      ``0.0``          robust margin [m] added to every shield term's ``r``
+    ``shield_margin``      ``0.0``          robust margin [m] added to every shield term's ``r``,
+                                            in [0, ``Scene.rho``) and below the fixed start's ``D - r``
     =====================  ===============  ==========================================================
 
     Unknown keyword arguments raise ``TypeError`` listing the accepted ones; invalid values
@@ -272,8 +275,12 @@ COMMON = r"""
     offsets, (1, 1) for factors. The shield, the certificate, the audit, the observations
     (poses relative to the env's own bases) and ``render`` all use the env's world; the
     observation bounds grow by the largest shift the ranges allow. An inverted, non-finite
-    or non-positive-factor range is a ``ValueError`` naming it; a world with no admissible
-    start in the sampling budget is a ``RuntimeError`` that names the ranges.
+    or non-positive-factor range is a ``ValueError`` naming it, and so is a range whose corner
+    worlds (every draw at its low end, its high end, or alternating; ``WorldRanges.corners``)
+    include one with no admissible start or one the scene refuses (a torque limit below the
+    drawn links' gravity torque). A drawn world with no admissible start is drawn again at the
+    reset (up to 32 worlds, then the nominal world, with a warning), so an autoreset never
+    raises; typical ranges draw one world per reset.
 
     Robustness
     ----------
