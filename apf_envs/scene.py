@@ -432,12 +432,13 @@ def preset_joint_limits(dof: int) -> tuple[tuple[float, float], ...]:
     return ((0.28 * math.pi, 0.72 * math.pi),) + ((-17 * math.pi / 18, 17 * math.pi / 18),) * (dof - 1)
 
 
-def _with_limits(arm: Arm, g0: float) -> Arm:
-    return dataclasses.replace(arm, torque_limits=holding_torque_limits(arm, g0),
-                               joint_limits=preset_joint_limits(arm.dof))
+def _with_limits(arm: Arm, g0: float, torque: bool, joints: bool) -> Arm:
+    """The presets' arm with torque limits (``torque``) and joint limits (``joints``)."""
+    return dataclasses.replace(arm, torque_limits=holding_torque_limits(arm, g0) if torque else None,
+                               joint_limits=preset_joint_limits(arm.dof) if joints else None)
 
 
-def paper_scene(base_separation: float = 3.0, limits: bool = False) -> Scene:
+def paper_scene(base_separation: float = 3.0, limits: bool = False, joint_limits: bool = True) -> Scene:
     """The paper's Section IV-B scene (Table I), completed with our choices.
 
     The paper gives neither base positions nor initial configurations; these are
@@ -453,9 +454,13 @@ def paper_scene(base_separation: float = 3.0, limits: bool = False) -> Scene:
     eps = 0.02, delta = 8, q1d = [pi/2, -pi/2, -pi/2, pi/2], q2d = [pi/2, pi/2, pi/6, pi/2].
 
     base_separation: distance between the bases [m] (3.0 is the preset; 2.5 gives the
-    APF deadlock of DESIGN.md 2b). limits: give the arms torque and joint limits
+    APF deadlock of DESIGN.md 2b). limits: give the arms torque limits
     (``holding_torque_limits``: 180, 80, 50, 10 N m for arm 0 and 180, 80, 20, 10 N m for
-    arm 1; ``preset_joint_limits``); False (the default) is the paper's unlimited arm.
+    arm 1); False (the default) is the paper's unlimited torque. joint_limits: the joints'
+    travel of ``preset_joint_limits`` (True, the default: a real arm's hard stops, the first
+    joint's keeping each first link off its pedestal, so that pair is guarded like every other,
+    ``certificate.mount_guard``); False is the paper's free joints, where nothing keeps a first
+    link off its pedestal (issue 23).
     """
     half = _positive("base_separation", base_separation) / 2
     pi = math.pi
@@ -464,8 +469,8 @@ def paper_scene(base_separation: float = 3.0, limits: bool = False) -> Scene:
     arm2 = Arm(base=(half, 0.5), lengths=(1.0, 1.0, 0.5, 0.5), widths=(0.15, 0.15, 0.1, 0.1),
                masses=(2.0, 2.0, 1.0, 1.0), mount=2, spheres=(4, 4, 3, 3))
     wall = Obstacle(center=(0.0, 0.0), angle=0.0, length=6.0, width=0.05)
-    if limits:
-        arm1, arm2 = _with_limits(arm1, 9.81), _with_limits(arm2, 9.81)
+    if limits or joint_limits:
+        arm1, arm2 = (_with_limits(a, 9.81, limits, joint_limits) for a in (arm1, arm2))
     pedestal_h = 0.5 - 0.025
     pedestals = tuple(
         Obstacle(center=(x, 0.025 + pedestal_h / 2), angle=pi / 2, length=pedestal_h, width=0.2, name=f"pedestal_{k}")
@@ -486,12 +491,12 @@ def paper_scene(base_separation: float = 3.0, limits: bool = False) -> Scene:
     )
 
 
-def arms8x6_scene(limits: bool = False) -> Scene:
+def arms8x6_scene(limits: bool = False, joint_limits: bool = True) -> Scene:
     """Eight 6-link arms in a row on one floor, every arm within reach of its neighbours: the
     benchmark scene for scaling (8 x 6 = 48 links, 1,224 guarded pairs). Every base stands on
     the floor (its mount): a first link and the floor are in contact by construction, so that
-    pair is audited (joint housing excluded) but not guarded; nothing but joint limits, which
-    this scene does not have yet, keeps a first link from swinging into the floor.
+    pair is audited (joint housing excluded), and the first joint's limits keep the link off the
+    floor (``joint_limits``, the default).
 
     Our design, not the paper's: bases 1 m apart on the floor (a 9 m x 0.05 m wall at y = 0,
     the arms' mount), side walls at x = +-5.6 m; links 0.4, 0.35, 0.3, 0.3, 0.25, 0.2 m long
@@ -499,8 +504,8 @@ def arms8x6_scene(limits: bool = False) -> Scene:
     goal leans the arm to the left, over its neighbour's starting position, so each arm must
     pass its neighbour's links on the way.
     Gains A = diag(8, 6, 5, 4, 3, 2), B = diag(6, 5, 4, 3, 2, 1.5); rho, eps, delta as the
-    paper's. limits: torque and joint limits as ``paper_scene``'s (``holding_torque_limits``,
-    ``preset_joint_limits``).
+    paper's. limits, joint_limits: torque and joint limits as ``paper_scene``'s
+    (``holding_torque_limits``, ``preset_joint_limits``).
     """
     pi = math.pi
     lengths = (0.4, 0.35, 0.3, 0.3, 0.25, 0.2)
@@ -508,8 +513,8 @@ def arms8x6_scene(limits: bool = False) -> Scene:
     masses = (0.8, 0.7, 0.6, 0.5, 0.4, 0.3)
     xs = [-3.5 + i for i in range(8)]
     arms = tuple(Arm(base=(x, 0.025), lengths=lengths, widths=widths, masses=masses, mount=0) for x in xs)
-    if limits:
-        arms = tuple(_with_limits(a, 9.81) for a in arms)
+    if limits or joint_limits:
+        arms = tuple(_with_limits(a, 9.81, limits, joint_limits) for a in arms)
     floor = Obstacle(center=(0.0, 0.0), angle=0.0, length=9.0, width=0.05)
     walls = tuple(Obstacle(center=(x, 1.2), angle=pi / 2, length=2.4, width=0.05) for x in (-5.6, 5.6))
     lean = (0.6, 0.3, 0.2, 0.1, -0.2, -0.3)

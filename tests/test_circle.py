@@ -31,7 +31,7 @@ COLUMN = Obstacle.circle((1.0, 2.0), 0.15, name="column")
 
 def column_scene():
     """The paper's scene with a round column (radius 0.15 m at (1.0, 2.0)), in both arms' reach."""
-    base = paper_scene()
+    base = paper_scene(joint_limits=False)  # free joints: the tests draw configurations anywhere
     return Scene(arms=base.arms, obstacles=base.obstacles + (COLUMN,), goals=base.goals, initial=base.initial,
                  stiffness=base.stiffness, damping=base.damping, name="paper_column")
 

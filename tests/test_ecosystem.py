@@ -90,9 +90,9 @@ def test_every_env_declares_its_constraint():
         assert c.cost_key == "cost" and c.shield == env.unwrapped.config.shield
         assert c.certified == (c.shield in ("apf", "spheres"))
         audit = env.unwrapped.config.exact_audit
-        limits = env.unwrapped.config.limits
+        jointed = any(arm.joint_limits is not None for arm in env.unwrapped.scene.arms)  # every preset (issue 23)
         assert c.margin_keys == ("clearance",) + (("exact_clearance",) if audit else ()) + (
-            ("joint_limit_clearance",) if limits else ())
+            ("joint_limit_clearance",) if jointed else ())
 
 
 @pytest.mark.parametrize("limits", [False, True])

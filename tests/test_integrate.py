@@ -9,7 +9,7 @@ from apf_envs.scene import paper_scene
 
 
 def test_unsafe_initial_configuration_is_refused_with_the_pair():
-    scene = paper_scene()
+    scene = paper_scene(joint_limits=False)  # free joints: the presets' would refuse q[0] = 0.2 first
     q = scene.flat(scene.initial)
     q[4:8] = [np.pi / 2 + 0.0, 0, 0, 0]  # arm 1 straight up: fine
     sim = Simulator(scene)

@@ -232,8 +232,20 @@ def test_stepping_leaves_no_numba_memory_behind():
     assert after[0] == before[0]  # and freed all of it
 
 
+def test_vector_reset_refuses_a_joint_past_its_limit_and_changes_nothing():
+    scene = paper_scene()  # the presets' joint limits: joint 0 in (0.28 pi, 0.72 pi)
+    vec = VecSimulator(scene, "apf", num_envs=2)
+    q = np.tile(scene.flat(scene.initial), (2, 1))
+    vec.reset(q)
+    bad = q.copy()
+    bad[1, 0] = 0.2
+    with pytest.raises(ValueError, match=r"env 1: initial configuration is outside the joint limits: joint 0 at 0.2"):
+        vec.reset(bad)
+    np.testing.assert_array_equal(vec.q, q)
+
+
 def test_vector_reset_refuses_an_unsafe_env_and_changes_nothing():
-    scene = paper_scene()
+    scene = paper_scene(joint_limits=False)  # free joints: the arm can be put across the other's base
     vec = VecSimulator(scene, "apf", num_envs=3)
     q = np.tile(scene.flat(scene.initial), (3, 1))
     vec.reset(q)

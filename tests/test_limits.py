@@ -24,7 +24,11 @@ def test_max_gravity_torque_is_the_supremum_over_configurations():
 
 def test_presets_with_limits():
     scene = paper_scene(limits=True)
-    assert scene.has_limits and not paper_scene().has_limits
+    # issue 23: the presets carry joint limits by default (the first joint's keep each first link off
+    # its pedestal); joint_limits=False is the paper's free arm
+    assert scene.has_limits and not paper_scene(joint_limits=False).has_limits
+    assert paper_scene().has_limits and paper_scene().arms[0].torque_limits is None
+    assert paper_scene().arms[0].joint_limits == scene.arms[0].joint_limits
     for arm in scene.arms:
         assert np.all(np.asarray(arm.torque_limits) >= 2 * arm.max_gravity_torque(9.81))
     assert scene.arms[0].torque_limits == holding_torque_limits(scene.arms[0])

@@ -1,10 +1,10 @@
 """The plain numpy shields, kept as the tests' oracle: eq. (7) (``avoidance_potential``, which
 ``apf_envs.shield.avoidance_potential`` replaced with the kernel's ``_potential``) and the
 built-in shields' evaluation of eq. (6b), tau_avoid = -dW/dq (``apf_evaluate``,
-``spheres_evaluate``), which ``APFShield.evaluate`` and ``SphereShield.evaluate`` replaced with
-the kernel's ``shield_batch``. They read the shield only for its topology (scene, pairs,
-sphere cover, ``rho``) and compute with the other oracles (``tests/oracle/``), never with the
-kernel."""
+``spheres_evaluate``, each with the joint-limit terms of a scene with joint limits), which
+``APFShield.evaluate`` and ``SphereShield.evaluate`` replaced with the kernel's
+``shield_batch``. They read the shield only for its topology (scene, pairs, sphere cover,
+``rho``) and compute with the other oracles (``tests/oracle/``), never with the kernel."""
 
 from __future__ import annotations
 
@@ -48,6 +48,27 @@ def kinematics(scene, q):
 def evaluate(shield, kins):
     """The oracle of ``shield.evaluate(kins)`` for a shield of family "apf" or "spheres"."""
     return {"apf": apf_evaluate, "spheres": spheres_evaluate}[shield.family](shield, kins)
+
+
+def _joint_terms(scene, kins):
+    """Every joint limit as a term of W (the kernel's ``_joint_limits``): eq. (7) in joint space with
+    r = 0 and D the distance d to the limit (q - lower or upper - q), range ``scene.rho_joint``.
+    q is read back from the link angles (q_j = phi_j - phi_{j-1}). Returns (V (...), tau (..., nq),
+    active (...)): V = 0 and nothing active in a scene without joint limits."""
+    q = np.concatenate([np.diff(k.angles, axis=-1, prepend=0.0) for k in kins], axis=-1)
+    lo, hi = scene.joint_limit_vectors()
+    V = np.zeros(q.shape[:-1])
+    tau = np.zeros(q.shape)
+    active = np.zeros(q.shape[:-1], dtype=np.int64)
+    if np.all(np.isinf(lo)) and np.all(np.isinf(hi)):
+        return V, tau, active
+    for d, sign in ((q - lo, -1.0), (hi - q, 1.0)):
+        near = (d > 0) & (d < scene.rho_joint)
+        Vd, dV, _ = avoidance_potential(np.where(near, d, 1.0), 0.0, scene.rho_joint)
+        V = V + np.where(near, Vd, 0.0).sum(axis=-1)
+        tau = tau + sign * np.where(near, dV, 0.0)
+        active = active + np.count_nonzero(near, axis=-1)
+    return V, tau, active
 
 
 def _incidence(index, n_rows):
@@ -114,7 +135,8 @@ def apf_evaluate(shield, kins) -> ShieldOutput:
     moments = -(np.einsum("lp,...p->...l", Sa, dV_dr * dr_dphia) + np.einsum("lp,...p->...l", Sb, dV_dr * dr_dphib))
     tau = _torques(scene, kins, forces, moments)
     active = np.count_nonzero(D < r + shield.rho, axis=-1)
-    return ShieldOutput(V.sum(axis=-1), tau, D - r, r, active)
+    Vj, tauj, activej = _joint_terms(scene, kins)
+    return ShieldOutput(V.sum(axis=-1) + Vj, tau + tauj, D - r, r, active + activej)
 
 
 def spheres_evaluate(shield, kins) -> ShieldOutput:
@@ -162,4 +184,6 @@ def spheres_evaluate(shield, kins) -> ShieldOutput:
     moment = offset * (axes[..., 0] * F[..., 1] - axes[..., 1] * F[..., 0])
     L = _incidence(link, scene.n_links)  # sphere -> link
     tau = _torques(scene, kins, L @ F, np.einsum("ls,...s->...l", L, moment))
-    return ShieldOutput(V_total, tau, np.concatenate(gaps, axis=-1), np.concatenate(radii, axis=-1), active)
+    Vj, tauj, activej = _joint_terms(scene, kins)
+    return ShieldOutput(V_total + Vj, tau + tauj, np.concatenate(gaps, axis=-1), np.concatenate(radii, axis=-1),
+                        active + activej)
