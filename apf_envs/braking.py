@@ -22,8 +22,9 @@ I_l w_l)``, so by Cauchy-Schwarz ``|(M dq)_j| <= gamma_j sqrt(2 KE_A)``, ``gamma
 (m_l d_lj^2 + I_l)``, d_lj = L_j + ... + L_{l-1} + L_l / 2 (a bound on the distance from joint j
 to link l's centre). So the brake's motor torque obeys ``|tau_j| <= max_q |g_j(q)| + k gamma_j
 sqrt(2 KE) <= gmax_j + kappa gamma_j``, which is within the limit when
-kappa = min_j (tau_lim_j - gmax_j) / gamma_j (``kappa``). Nothing is clipped, so the energy
-identity above is exact.
+kappa = min_j ((1 - h) tau_lim_j - gmax_j) / gamma_j (``kappa``), h the declared torque headroom
+(``TORQUE_HEADROOM``, 5 %): the brake never asks for more than 95 % of a limit, so nothing is
+clipped (the energy identity above is exact) and a model error below the headroom still is not.
 
 Speeds. Link l's kinetic energy is at most KE: ``1/2 m_l |v_l|^2 + 1/2 I_l w_l^2 <= KE``, so every
 point of it (at most rho_l, its half diagonal, from its centre) moves at most
@@ -56,9 +57,13 @@ apart and the joints inside their limits, keeps every period's end in S.
 
 Premises, each checked at run time and reported per step (``info``): the state is in S
 (``braking_margin`` >= 0, ``joint_braking_margin`` >= 0); the brake's torque was never clipped
-(``torque_excess`` 0 on braked steps); the model is exact (the plant is the simulator's own:
-the robustness issue relaxes this). The theorem is about continuous time; the integrated brake
-(RK4 at sim_dt) follows it to the integration error, and the margins measure what it did.
+(``torque_excess`` 0 on braked steps); the model is exact (no ``mismatch``, no estimation noise;
+``info["certificate"]`` is "void" with the ``model`` premise otherwise); no disturbance acts (the
+theorem has no disturbance term: the envs refuse ``governor="braking"`` with a ``disturbance``).
+Every mounted first link is held off its mount by its joint-0 limits, proven at construction
+(``certificate.mount_guard``): a scene where it is not is refused, naming the arm. The theorem
+is about continuous time; the integrated brake (RK4 at sim_dt) follows it to the integration
+error, and the margins measure what it did.
 """
 
 from __future__ import annotations
@@ -68,7 +73,12 @@ import math
 
 import numpy as np
 
+from .certificate import mount_guard
 from .scene import Scene
+
+# The fraction of every torque limit the brake leaves unused: its demand is at most (1 - this) of
+# the limit, so a model error smaller than that never clips it (``docs/limits.md``).
+TORQUE_HEADROOM = 0.05
 
 
 class BrakingGovernor:
@@ -79,32 +89,50 @@ class BrakingGovernor:
     sets ``k_max = 0.5 / sim_dt``.
     """
 
-    def __init__(self, scene: Scene, sim_dt: float, margin: float = 0.005, joint_margin: float = 0.01):
+    def __init__(self, scene: Scene, sim_dt: float, margin: float = 0.005, joint_margin: float = 0.01,
+                 torque_headroom: float = TORQUE_HEADROOM):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
         for name, v in (("sim_dt", sim_dt), ("margin", margin), ("joint_margin", joint_margin)):
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        if not (isinstance(torque_headroom, (int, float)) and not isinstance(torque_headroom, bool)
+                and 0 <= torque_headroom < 1):
+            raise ValueError(f"torque_headroom must be a fraction in [0, 1) of each torque limit, got "
+                             f"{torque_headroom!r}")
         self.scene, self.margin, self.joint_margin = scene, float(margin), float(joint_margin)
+        self.torque_headroom = float(torque_headroom)
         self.k_max = 0.5 / float(sim_dt)
-        kappa, alpha, sigma, lo, hi = math.inf, [], [], [], []
+        guard = mount_guard(scene)
+        for i, arm in enumerate(scene.arms):
+            if guard[i] <= 0:
+                what = ("its joint 0 has no joint limit" if arm.joint_limits is None else
+                        f"its joint 0 travel ({arm.joint_limits[0][0]:.6g}, {arm.joint_limits[0][1]:.6g}) rad lets "
+                        f"it come within {guard[i]:.3g} m of it (proven bound)")
+                raise ValueError(f"the braking governor cannot certify arm {i}: its first link can reach its mount "
+                                 f"(obstacle {arm.mount}) and {what}; give joint 0 limits that keep it clear "
+                                 f"(scene.preset_joint_limits)")
+        kappa, alpha, sigma, lo, hi, gammas, gmax = math.inf, [], [], [], [], [], []
         for i, arm in enumerate(scene.arms):
             if arm.torque_limits is None:
                 raise ValueError(f"the braking governor needs torque limits on every arm (limits=True, or "
                                  f"Arm.torque_limits); arm {i} has none")
             m, inertia = np.asarray(arm.masses, float), np.asarray(arm.inertias, float)
             length, width = np.asarray(arm.lengths, float), np.asarray(arm.widths, float)
-            spare = np.asarray(arm.torque_limits, float) - arm.max_gravity_torque(scene.gravity)
+            usable = (1.0 - self.torque_headroom) * np.asarray(arm.torque_limits, float)
+            spare = usable - arm.max_gravity_torque(scene.gravity)
             n = len(m)
             reach = np.concatenate([[0.0], np.cumsum(length)])
             for j in range(n):
                 if spare[j] <= 0:
-                    raise ValueError(f"arm {i} joint {j}: torque limit {arm.torque_limits[j]:.6g} N m leaves no "
-                                     f"torque to brake with beyond the worst gravity torque "
-                                     f"{arm.max_gravity_torque(scene.gravity)[j]:.6g} N m")
+                    raise ValueError(f"arm {i} joint {j}: torque limit {arm.torque_limits[j]:.6g} N m, less the "
+                                     f"{self.torque_headroom:.0%} headroom, leaves no torque to brake with beyond "
+                                     f"the worst gravity torque {arm.max_gravity_torque(scene.gravity)[j]:.6g} N m")
                 d = reach[j:n] - reach[j] + 0.5 * length[j:n]
                 gamma = math.sqrt(float(np.sum(m[j:] * d * d + inertia[j:])))
+                gammas.append(gamma)
                 kappa = min(kappa, spare[j] / gamma)
+            gmax.extend(arm.max_gravity_torque(scene.gravity))
             alpha.append(float(np.max(np.sqrt(1.0 / m + (0.25 * (length ** 2 + width ** 2)) / inertia))))
             inv = 1.0 / inertia
             sigma.extend(np.sqrt(inv + np.concatenate([[0.0], inv[:-1]])))
@@ -112,6 +140,8 @@ class BrakingGovernor:
             lo.extend([-math.inf] * n if jl is None else [a for a, _ in jl])
             hi.extend([math.inf] * n if jl is None else [b for _, b in jl])
         self.kappa = float(kappa)  # [N m / (kg^1/2 m)]: the brake gain's scale, k = kappa / sqrt(2 KE)
+        self.gamma = np.asarray(gammas)  # (nq,) [kg^1/2 m]: |(M dq)_j| <= gamma_j sqrt(2 KE)
+        self.gravity_bound = np.asarray(gmax)  # (nq,) [N m]: max_q |g_j(q)|
         self.alpha = np.asarray(alpha)  # (n_arms,) [kg^-1/2]: a point's speed per sqrt(2 KE)
         self.pair_alpha = self.alpha + self.alpha.max()  # (n_arms,): the two bodies of an arm's pair
         self.sigma = np.asarray(sigma)  # (nq,) joint rate per sqrt(2 KE)

@@ -79,6 +79,7 @@ def default_sim_dt(integrator: str) -> float:
 
 # The braking fallback's joint damping [N m s/rad] for a scene without damping gains.
 FALLBACK_DAMPING = 5.0
+FAULTS = ("raise", "brake")  # VecSimulator(fault=): a period no guard nor brake can make safe
 
 
 class UnsafeStepError(RuntimeError):
@@ -142,7 +143,11 @@ class VecSimulator:
 
     scene, shield, control, ctrl_dt, sim_dt, max_halvings, energy_tol: as ``Simulator``;
     num_envs: N; culling: skip pairs beyond their proven ``r + rho`` bound (exact; off only
-    to check that it changes nothing); scheme: ``"implicit"`` or ``"rk4"``.
+    to check that it changes nothing); scheme: ``"implicit"`` or ``"rk4"``. fault: what
+    ``step`` does with an env whose period cannot be made safe and whose braking fallback fails
+    too (``step``): ``"raise"`` (UnsafeStepError, no env advanced) or ``"brake"`` (the envs'
+    choice: the drive faults its shield and brakes on damping alone, the period ``unguarded``,
+    so an admissible action never raises).
 
     After every ``reset`` and ``step`` these hold the current states (N leading): ``gap``,
     ``r`` (N, n_terms): D - r and r of the acting shield's terms; ``scene_gap``,
@@ -154,9 +159,12 @@ class VecSimulator:
     def __init__(self, scene: Scene, shield="apf", control: str = "impedance", ctrl_dt: float = DEFAULT_CTRL_DT,
                  sim_dt: float | None = None, num_envs: int = 1, max_halvings: int = 16,
                  energy_tol: float = 1e-6, culling: bool = True, scheme: str = DEFAULT_INTEGRATOR,
-                 margin: float = 0.0):
+                 margin: float = 0.0, fault: str = "raise"):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
+        if fault not in FAULTS:
+            raise ValueError(f"fault must be one of {FAULTS}, got {fault!r}")
+        self.fault = fault
         if scheme not in SCHEMES:
             raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
         sim_dt = default_sim_dt(scheme) if sim_dt is None else sim_dt
@@ -201,6 +209,8 @@ class VecSimulator:
         self._y = np.zeros((N, 2 * nq + 1))
         self._k = np.zeros(N, dtype=np.int64)
         self._ready = np.zeros(N, dtype=bool)
+        # envs that ran a period unguarded since their reset (``_brake``): they may be in contact
+        self._ran_unguarded = np.zeros(N, dtype=bool)
         self.evaluations = np.zeros(N, dtype=np.int64)  # integrator evaluations since reset
         self.gap, self.r = np.zeros((N, self.n_terms)), np.zeros((N, self.n_terms))
         self.scene_gap, self.scene_r = np.zeros((N, self.n_pairs)), np.zeros((N, self.n_pairs))
@@ -386,13 +396,19 @@ class VecSimulator:
 
     def reset(self, q, dq=None, mask=None) -> None:
         """Set the masked envs' states to (q, dq) ((N, nq) or (nq,); dq default 0), at t = 0;
-        refuse (ValueError naming the env and pair, no state changed) any with a guarded pair
-        at D - r <= 0."""
+        refuse (ValueError naming the env and pair or joint, no state changed) any with a guarded
+        pair at D - r <= 0 or a joint at or past one of its limits."""
         mask = self._mask(mask)
         q = self._batch(q, "q", mask)
         dq = np.zeros_like(q) if dq is None else self._batch(dq, "dq", mask)
         nq = self.scene.nq
         old = self._y.copy(), self._ready.copy()
+        lo, hi = self._model.limits[0], self._model.limits[1]
+        outside = mask[:, None] & ((q <= lo) | (q >= hi))
+        if outside.any():
+            b, j = (int(v[0]) for v in np.nonzero(outside))
+            raise ValueError(f"{self._where(b)}initial configuration is outside the joint limits: joint {j} at "
+                             f"{q[b, j]:.6g} rad, limits ({lo[j]:.6g}, {hi[j]:.6g}) rad (strictly inside is accepted)")
         self._y[mask, :nq], self._y[mask, nq: 2 * nq], self._y[mask, -1] = q[mask], dq[mask], 0.0
         self._report(mask)
         if self.n_terms:
@@ -407,6 +423,7 @@ class VecSimulator:
                 raise ValueError(message)
         self._k[mask] = 0
         self.evaluations[mask] = 0
+        self._ran_unguarded[mask] = False
         self._ready |= mask
 
     def check_actions(self, actions, mask=None) -> np.ndarray:
@@ -433,12 +450,13 @@ class VecSimulator:
         a disturbance, model mismatch, an estimated state), which without torque limits runs
         without its shield (damping alone in the brake: unclipped, a crossed barrier's torque is
         unbounded; an estimated state can jump inside it). Otherwise, if the brake fails too,
-        UnsafeStepError names the env
-        and no env is advanced. With ``fallback=False`` (the braking governor, which brakes such
-        a period itself) none of that runs: those envs stay at their start states, marked in
-        ``VecStepInfo.failed``. ``checked``: the caller has validated ``actions`` (and ``first``): float
-        arrays of shape (N, nq), finite in the masked envs, and ``mask``, a bool (N,) array (the envs do):
-        those checks are skipped."""
+        UnsafeStepError names the env and no env is advanced, or with ``fault="brake"`` (the
+        envs') the env brakes on damping alone, its shield faulted, and runs ``unguarded``. With
+        ``fallback=False`` (the braking governor, which brakes such a period itself) none of that
+        runs: those envs stay at their start states, marked in ``VecStepInfo.failed``.
+        ``checked``: the caller has validated ``actions`` (and ``first``): float arrays of shape (N,
+        nq), finite in the masked envs, and ``mask``, a bool (N,) array (the envs do): those checks
+        are skipped."""
         if not split:
             return self._advance(actions, mask, fallback, self.substeps, True, checked)
         if not (isinstance(split, (int, np.integer)) and 0 < split < self.substeps):
@@ -470,7 +488,7 @@ class VecSimulator:
         state = self._state(Y, actions, self._growth(actions))
         unguarded = np.zeros(self.num_envs, dtype=bool)
         guarded = mask
-        if self._can_collide and self.shield is not None:
+        if self.shield is not None and (self._can_collide or self._ran_unguarded[mask].any()):
             # an env already in contact (a term at D - r <= 0, a joint at or past its limit: an
             # earlier unguarded period) has no safe step to find: its policy runs unguarded
             unguarded = self._in_contact() & mask
@@ -487,6 +505,7 @@ class VecSimulator:
         failing = mask & (status != kernel.OK)  # their rows of Y are untouched (kernel._period)
         if fallback and failing.any():
             unguarded |= self._brake(Y, failing, cfg)
+        self._ran_unguarded |= unguarded
         failed = np.flatnonzero(mask & (status != kernel.OK)) if fallback else ()
         if len(failed):
             self._report(mask)  # the envs that did step wrote reports of states now discarded
@@ -566,8 +585,10 @@ class VecSimulator:
         """Run the braking fallback for ``envs`` (bool (N,)) from their current states into Y; an
         env the brake cannot keep safe either (with torque limits: a joint or pair the motors
         can no longer stop in time) is run by the brake unguarded, its steps accepted whatever
-        the gaps, so the contact happens and the audit reports it (without torque limits the
-        brake always can: no unguarded step). Returns the mask of the unguarded envs."""
+        the gaps, so the contact happens and the audit reports it; an env whose brake fails even
+        so (or, without torque limits, whose guarded brake finds no step: the theorem says the
+        brake always can, the integrator may not) brakes on damping alone, its shield faulted.
+        Returns the mask of the unguarded envs."""
         nq, status = self.scene.nq, self._status
         hold = np.ascontiguousarray(self._y[:, :nq])
         unguarded = np.zeros(self.num_envs, dtype=bool)
@@ -583,11 +604,15 @@ class VecSimulator:
                 unguarded = envs.copy()
             if not envs.any():
                 break
-        if envs.any() and self._can_collide:
-            # a plant the controller does not know exactly, whose brake failed: with torque limits not even
-            # unguarded (the shield's terms blew up along the way); without them the shield's unclipped
-            # barrier torque would, once it is crossed (the estimated state it acts on can jump inside).
-            # The drive faults its shield and brakes on damping alone; the audit reports what happens.
+        if envs.any() and (self._can_collide or self.fault == "brake"):
+            # a brake that failed: with torque limits not even unguarded (the shield's terms blew up
+            # along the way); without them the shield's unclipped barrier torque would, once it is
+            # crossed (the estimated state it acts on can jump inside), and with an exact plant and
+            # unlimited torque the integrator found no step down to its smallest that passes the
+            # energy check (a stiff barrier: arms8x6, bang-bang at 200 N m, issue 23). The drive
+            # faults its shield and brakes on damping alone, the period is ``unguarded`` (the
+            # certificate "void") and the audit reports what happens: an admissible action never
+            # raises.
             Y[envs] = self._y[envs]
             self._buf[envs, kernel.H_VALID] = 0.0
             bare = cfg._replace(mode=kernel.IMPEDANCE, guard=False)

@@ -7,14 +7,16 @@ import math
 import gymnasium as gym
 
 import apf_envs  # noqa: F401  (registers the gym ids)
+from apf_envs import certificate as cert
 from apf_envs import planar_arms_v0
 from apf_envs.scene import arms8x6_scene, paper_scene
 
 
 def _lying_first_link_scene():
     """arms8x6 with arm 0's first link swung down to 0.3 rad above the floor (its mount), the
-    rest of the arm pointing up: no guarded pair is close, but the link lies in the floor."""
-    scene = arms8x6_scene()
+    rest of the arm pointing up: no guarded pair is close, but the link lies in the floor. Free
+    joints (``joint_limits=False``): the presets' first-joint limits would refuse this start."""
+    scene = arms8x6_scene(joint_limits=False)
     initial = list(scene.initial)
     initial[0] = (0.3, math.pi / 2 - 0.3, 0.0, 0.0, 0.0, 0.0)
     return dataclasses.replace(scene, initial=tuple(initial))
@@ -28,6 +30,9 @@ def test_first_link_in_its_mount_is_a_cost_and_a_negative_exact_clearance():
     assert info["clearance"] > 0
     # ... but the exact audit covers it, joint housing excluded, so the overlap is reported
     assert info["exact_clearance"] < 0 and info["cost"] == 1.0
+    # and the certificate says so: void, the unguarded pair and the audit's contact named
+    assert info["certificate"] == cert.VOID and not info["certificate_holds"]
+    assert {"guarded", "audit"} <= set(cert.premise_names(info["arms"]["arm_0"]["certificate_premises"]))
     par = planar_arms_v0.parallel_env(scene=scene, task="paper", shield="apf")
     _, infos = par.reset(seed=0)
     assert infos["arm_0"]["exact_clearance"] < 0 and infos["arm_0"]["cost"] == 1.0

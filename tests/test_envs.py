@@ -353,23 +353,18 @@ def test_shield_keeps_cost_zero_under_random_and_extreme_actions(shield, control
     """Cost 0, exact clearance > 0, and every measured clearance above its certified floor,
     on a run that collides when the shield is off."""
     assert any(info["cost"] == 1.0 for info in _stress(None, control))
-    active = mount_hits = 0
+    active = 0
     for info in _stress(shield, control):
-        # the shield guards every pair but a first link against its mount (in contact at the
-        # joint by construction; joint limits are what keep it off): a cost may only come
-        # from there, and the audit must say so (issue 11)
-        if info["mount_clearance"] <= 0:
-            mount_hits += 1
-            assert info["cost"] == 1.0 and info["exact_clearance"] <= info["mount_clearance"]
-            break  # the episode ends at a collision
+        # the shield guards every pair, a first link against its mount included: the presets'
+        # first-joint limits keep it off and their terms are in W (issue 23; before, full-push
+        # torques laid a first link flat on its pedestal in torque mode)
+        assert info["mount_clearance"] > 0
         assert info["cost"] == 0.0
         assert info["exact_clearance"] > 0 and info["clearance"] > 0
         assert info["certificate_holds"] and info["clearance"] >= info["certified_floor"] > 0
+        assert info["certificate"] == 2 and info["certificate_premises"] == 0
         active += info["shield_active"]
     assert active > 10  # the shield acted (16 steps measured, impedance + apf)
-    # measured: full-push torques lay a first link flat on its pedestal (torque mode); the PD
-    # targets of the impedance run never do
-    assert mount_hits == (control == "torque")
 
 
 # -- bad input ------------------------------------------------------------------------
@@ -428,7 +423,7 @@ def test_unknown_and_invalid_kwargs():
 
 
 def test_unsafe_initial_scene_is_refused_with_the_pair_named():
-    scene = paper_scene()
+    scene = paper_scene(joint_limits=False)  # free joints: the presets' would refuse the fold first
     # arm_0's end links folded onto each other
     unsafe = dataclasses.replace(scene, initial=((math.pi / 2, 0.0, math.pi, 0.0), scene.initial[1]))
     for shield in ("apf", "spheres", None):

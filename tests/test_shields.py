@@ -133,7 +133,7 @@ def test_the_protocol_of_the_builtins():
 
 
 def test_a_subclass_sets_its_own_rho(shields):
-    scene = paper_scene()
+    scene = paper_scene(joint_limits=False)  # pair terms only: the joint-limit terms have their own range
     wide = make_shield(scene, "apf_wide")
     assert isinstance(wide, WideAPF) and wide.rho == WIDE_RHO and wide.kernel_data()["rho"] == WIDE_RHO
     r = np.linspace(0.05, 0.5, 7)
@@ -225,12 +225,18 @@ def test_registered_shield_in_the_native_vector_env(shields):
 
 
 def test_a_shield_that_certifies_nothing_reports_nothing_certified(shields):
+    """Its certificate is "none" (issue 23: ``certificate_holds`` is True only when certified; it
+    was True here before, "it asserts nothing")."""
+    from apf_envs import certificate as cert
+
     env = gym.make(ID, shield="apf_uncertified")
     _, info = env.reset(seed=0)
     for _ in range(3):
-        assert info["certified_floor"] == -math.inf and info["certificate_holds"]
+        assert info["certified_floor"] == -math.inf and not info["certificate_holds"]
+        assert info["certificate"] == cert.NONE
         for a in info["arms"].values():
-            assert a["certified_floor"] == -math.inf and a["certificate_holds"] is True
+            assert a["certified_floor"] == -math.inf and a["certificate_holds"] is False
+            assert a["certificate"] == cert.NONE and a["certificate_premises"] == 0
         _, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
     core = env.unwrapped._task
     check_core(core)  # it still acts: the compiled torques are its numpy ones

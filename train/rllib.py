@@ -43,12 +43,12 @@ import tyro
 
 from agents.rllib import COMPLETE_MARK, MODULE_DIR, SHARED_POLICY, complete_checkpoints, last_complete
 from apf_envs._optional import require
-from apf_envs.envs.core import INFO_COMBINE
+from apf_envs.envs.core import INFO_COMBINE, PY_FOLDS
 from train.common import SafetyCounter, TaskArgs
 
 ALGO = "rllib_ppo"
 ENV_NAME = "apf_envs_planar_arms_v0"
-_FOLDS = {"max": max, "min": min, "all": all, "any": any, "sum": sum}
+_FOLDS = PY_FOLDS
 PROGRESS_COLUMNS = ("iteration", "env_steps", "wall_s", "env_steps_per_s", "episode_return_mean",
                     "episode_len_mean", "episodes", "success_rate", "collisions", "overlaps", "min_exact_clearance",
                     "shield_active_fraction", "total_collisions", "total_overlaps", "total_min_exact_clearance",

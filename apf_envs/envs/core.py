@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import math
+import operator
 from dataclasses import dataclass
 
 import gymnasium
@@ -19,6 +21,7 @@ import numpy as np
 from gymnasium import spaces
 
 from .. import kernel, sampling
+from .. import certificate as cert
 from ..braking import BrakingGovernor
 from ..dynamics import gravity
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator, default_sim_dt
@@ -46,7 +49,8 @@ _SAMPLE_CHUNK = 32  # envs whose batches are checked in one call
 _WORLD_TRIES = 32  # randomize: worlds drawn for an env before it falls back to the nominal world
 # Per-arm info keys and how an env-level info combines them over arms (Gymnasium envs).
 INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mount_clearance": "min",
-                "certified_floor": "min", "certificate_holds": "all", "shield_torque": "max", "shield_active": "any",
+                "certified_floor": "min", "certificate_holds": "all", "certificate": "min",
+                "certificate_premises": "or", "shield_torque": "max", "shield_active": "any",
                 "applied_torque": "max", "torque_excess": "max", "torque_saturated": "any",
                 "joint_limit_clearance": "min", "braking_margin": "min", "joint_braking_margin": "min",
                 "success": "all", "action_clipped": "any", "reward_error": "sum", "reward_effort": "sum",
@@ -59,7 +63,10 @@ GOVERNORS = ("braking",)
 # industrial arms (~1e4 N m), far from where the policy torque's square (the shield's energy
 # bound) loses precision; a larger scale is no arm (1e300 overflowed to inf in the step).
 TAU_MAX_LIMIT = 1e6
-_FOLDS = {"max": np.max, "min": np.min, "all": np.all, "any": np.any, "sum": np.sum}
+_FOLDS = {"max": np.max, "min": np.min, "all": np.all, "any": np.any, "sum": np.sum, "or": np.bitwise_or.reduce}
+# the same folds in plain Python, over an iterable of per-arm scalars (cheaper than numpy on a few numbers)
+PY_FOLDS = {"max": max, "min": min, "all": all, "any": any, "sum": sum,
+            "or": lambda xs: functools.reduce(operator.or_, xs, 0)}
 
 
 @dataclass(frozen=True)
@@ -277,7 +284,8 @@ class ArmsTask:
             self.filter = make_shield(scene, config.shield)
         self.sim = VecSimulator(scene, shield=None if self.filter is not None else config.shield,
                                 control=config.control, ctrl_dt=config.ctrl_dt, sim_dt=config.sim_dt,
-                                num_envs=num_envs, scheme=config.integrator, margin=config.shield_margin)
+                                num_envs=num_envs, scheme=config.integrator, margin=config.shield_margin,
+                                fault="brake")  # an admissible action never raises
         self.num_envs = N = self.sim.num_envs
         # the plant the controller does not know exactly (apf_envs.robust); None: every option off
         self.plant = None
@@ -297,6 +305,9 @@ class ArmsTask:
         self._joint_limits = scene.joint_limit_vectors()
         self.governor = None
         if config.governor == "braking":
+            if config.disturbance is not None:
+                raise ValueError("governor='braking' cannot certify a disturbance: its theorem has no disturbance "
+                                 f"term (apf_envs.braking), got disturbance={config.disturbance!r}; drop one of them")
             self.governor = BrakingGovernor(scene, self.sim.sim_dt)  # refuses a scene without torque limits
             self._governors = [self.governor] * N
             self._governing = self.governor  # all envs' constants (BrakingGovernor.batch once worlds differ)
@@ -314,6 +325,12 @@ class ArmsTask:
         # the certified floor (DESIGN.md 3) is eq. (7)'s with the acting shield's rho (the one its
         # compiled evaluation runs with), reported only for a shield that ``certifies``
         self._certified = shield is not None and bool(shield.certifies)
+        # the theorem the certificate states (apf_envs.certificate): "braking" under the governor,
+        # "energy" under a shield that certifies, None (nothing certified) otherwise
+        self._theorem = "braking" if self.governor is not None else "energy" if self._certified else None
+        # premises fixed by the scene: a mounted first link that its joint-0 limits do not keep off
+        # its mount is an unguarded pair (the governor refuses such a scene)
+        self._static_premises = np.where(cert.mount_guard(scene) > 0, 0, cert.GUARDED).astype(np.int64)
         self._rho = float(shield.kernel_data()["rho"]) if shield is not None else float(scene.rho)
         terms = shield.pair_bodies if shield is not None else pairs
         self._term_names = shield.pair_name if shield is not None else scene.pair_name
@@ -857,22 +874,34 @@ class ArmsTask:
             cost = cost | (lims["joint_limit_clearance"] <= 0)
         info["cost"] = cost.astype(float)
         # no shield, one that certifies nothing, or no terms: nothing is certified, -inf (not NaN:
-        # infos are compared with ==), and the certificate holds (it asserts nothing)
+        # infos are compared with ==)
         floor = out[..., K.FLOOR]
         info["certified_floor"] = np.where(certified & (floor < np.inf), floor, -math.inf)
-        info["certificate_holds"] = out[..., K.HOLDS] > 0.5
+        # the certificate (apf_envs.certificate): the failed premises of the theorem that applies
+        failed = np.broadcast_to(self._static_premises, (N, self.n_arms)).copy()
+        saturated = lims["torque_saturated"].any(axis=1, keepdims=True) if "torque_saturated" in lims else False
         if self.governor is not None:
             # the braking certificate (apf_envs.braking): the state is in the safe set, and a braked
             # period's brake was never clipped; the policy's own periods may saturate
             pair, joint = self._braking_margins(out)
             braked = self._braked if step is not None else np.zeros(N, dtype=bool)
             info["braking_margin"], info["joint_braking_margin"] = pair, joint
-            info["certificate_holds"] = (pair >= 0) & (joint >= 0) & ~(
-                braked[:, None] & lims["torque_saturated"].any(axis=1, keepdims=True))
-        elif "torque_saturated" in lims:  # the certificate's premise: the motors delivered every torque asked
-            info["certificate_holds"] &= ~lims["torque_saturated"].any(axis=1, keepdims=True)
+            failed |= np.where((pair >= 0) & (joint >= 0), 0, cert.IN_SET)
+            failed |= np.where(braked[:, None] & saturated, cert.TORQUE, 0)
+        else:  # the energy certificate: every term at or above its floor, every torque delivered
+            failed |= np.where(out[..., K.HOLDS] > 0.5, 0, cert.IN_SET)
+            failed |= np.where(saturated, cert.TORQUE, 0)
         if self.plant is not None:
-            self._plant_info(info, step)
+            failed |= self._plant_info(info, step)
+        if step is not None:
+            failed |= np.where(step.unguarded[:, None], cert.PERIOD, 0)
+        contact = (out[..., K.EXACT] <= 0) if c.exact_audit else (out[..., K.CLEARANCE] <= 0)
+        if "joint_limit_clearance" in lims:
+            contact = contact | (lims["joint_limit_clearance"] <= 0)
+        failed |= np.where(contact, cert.AUDIT, 0)
+        info["certificate"] = cert.certificate_codes(self._theorem is not None, failed)
+        info["certificate_premises"] = failed
+        info["certificate_holds"] = info["certificate"] == cert.CERTIFIED
         peak = step.peak_shield_torque if step is not None else out[..., K.SHIELD_TORQUE]
         info["shield_torque"] = peak
         info["shield_active"] = peak > 0
@@ -902,20 +931,20 @@ class ArmsTask:
                 info[key] = np.zeros((N, self.n_arms))
         return info
 
-    def _plant_info(self, info, step) -> None:
+    def _plant_info(self, info, step) -> np.ndarray:
         """The certificate's premises under ``apf_envs.robust``'s options: a disturbance within the
         bound the certificate assumes (``disturbance_torque``: the period's largest |d_j| [N m], an
         env key), and a controller that knows the plant and its state (no mismatch, no estimation
-        noise); ``certificate_holds`` is False where one failed."""
+        noise). Returns the failed premises (N, 1) (``certificate.DISTURBANCE``, ``MODEL``)."""
         c, N = self.config, self.num_envs
-        premise = np.ones(N, dtype=bool)
+        failed = np.zeros((N, 1), dtype=np.int64)
         if c.disturbance is not None:
             peak = self._ext_peak if step is not None else np.zeros(N)
             info["disturbance_torque"] = peak.copy()
-            premise &= peak <= c.disturbance.bound
+            failed |= np.where(peak <= c.disturbance.bound, 0, cert.DISTURBANCE)[:, None]
         if c.mismatch is not None or (c.noise is not None and c.noise.est_q > 0):
-            premise[:] = False
-        info["certificate_holds"] = info["certificate_holds"] & premise[:, None]
+            failed |= cert.MODEL
+        return failed
 
     def _report(self, mask) -> tuple[np.ndarray, np.ndarray]:
         """The compiled per-arm audit (``kernel.arm_report``) of the masked envs' current states:

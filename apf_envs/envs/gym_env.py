@@ -7,9 +7,9 @@ import numpy as np
 
 from . import manual
 from .base import RENDER_MODES, _ArmsEnvMixin, check_seed
-from .core import INFO_COMBINE, ArmsTask, make_config
+from .core import INFO_COMBINE, PY_FOLDS, ArmsTask, make_config
 
-_FOLDS = {"max": max, "min": min, "all": all, "any": any, "sum": sum}
+_FOLDS = PY_FOLDS
 
 
 

@@ -125,20 +125,22 @@ COMMON = r"""
       pairs and its first link against its mount, with the link's joint housing (its first
       ``w/2`` of length) left out (``Scene.audit_pairs``); computed on every step, absent
       with ``exact_audit=False``. ``mount_clearance`` [m]: that first-link-to-mount distance
-      alone (``inf`` for an arm on no mount): the one premise of a collision-free run that no
-      shield enforces yet, reported on every step.
+      alone (``inf`` for an arm on no mount). The presets' first-joint limits keep it > 0 (their
+      joint-limit terms are in ``W``, and ``certificate.mount_guard`` proves the joint's travel
+      keeps the link off its mount); a scene without them leaves that pair unguarded, and the
+      certificate says so (``certificate_premises``, ``guarded``).
     - With ``governor="braking"``: ``braking_margin`` [m] and ``joint_braking_margin`` [rad],
       the braking certificate's slack (``apf_envs.braking``: the exact clearance, or a joint's
       room to its limit, less what the brake needs to stop; >= 0: the state is in the safe
       set), and ``braked`` (env-wide, at steps), whether the period was run under the brake;
-      ``certificate_holds`` is then that certificate's (both margins >= 0, and a braked
-      period's brake never clipped).
+      the certificate is then that theorem's (both margins >= 0, and a braked period's brake
+      never clipped).
     - With torque limits (``limits=True``): ``applied_torque`` [N m], the step's peak
       ``|motor torque|`` over the arm's joints after the limits; ``torque_excess`` [N m], the
       peak of what the motors could not deliver (demanded minus applied; 0 when nothing
-      saturated); ``torque_saturated``, whether it was > 0. A saturated step voids the
-      certificate's premise (unclipped torque), so ``certificate_holds`` is then False for every
-      arm. With joint limits: ``joint_limit_clearance`` [rad], the smallest distance of one of
+      saturated); ``torque_saturated``, whether it was > 0. A saturated step fails the energy
+      certificate's premise (unclipped torque), so ``certificate`` is then "void" for every arm
+      (premise ``torque``). With joint limits: ``joint_limit_clearance`` [rad], the smallest distance of one of
       the arm's joints to its limit; a shield guards each limit with a joint-space eq. (7) term
       (range ``Scene.rho_joint``) inside ``W`` and the certificate; ``cost`` is 1.0 when it is <= 0.
     - ``certified_floor`` [m]: DESIGN.md section 3 for the episode so far. ``V_bar`` is the
@@ -148,8 +150,19 @@ COMMON = r"""
       ``D - r >= sqrt(r^2 + X) - r``, ``X = ((r + rho)^2 - r^2) / (1 + sqrt(V_bar))``. The
       value is the smallest floor over this arm's terms (``-inf`` without a shield, or with a
       shield whose ``certifies`` is False: ``apf_envs.shield``), with the acting shield's
-      ``rho``, and ``certificate_holds`` says whether every term's measured clearance is above
-      its own floor (a False is a bug; True when nothing is certified).
+      ``rho``.
+    - ``certificate`` (int): the step's certificate for this arm (``apf_envs.certificate``):
+      2 ``CERTIFIED``, every premise of the theorem the configuration runs under was checked
+      and holds (the ``"energy"`` theorem of a shield that certifies: every term at or above its
+      floor, every torque delivered, model and state exact, the disturbance within its bound;
+      the ``"braking"`` theorem under ``governor="braking"``); 0 ``VOID``, a premise failed;
+      1 ``NONE``, the configuration proves nothing (no shield, a shield whose ``certifies`` is
+      False, the CBF-QP filter). ``certificate.CODES[code]`` names it; the Gymnasium envs'
+      env-level value is the minimum over arms. ``certificate_premises`` (int): the failed
+      premises, a bit mask over ``certificate.PREMISES`` (``in_set`` 1, ``torque`` 2,
+      ``disturbance`` 4, ``model`` 8, ``guarded`` 16, ``period`` 32, ``audit`` 64: the exact
+      audit found a contact; ``certificate.premise_names`` spells a mask out; env level: OR
+      over arms). ``certificate_holds``: ``certificate == CERTIFIED``.
     - ``shield_torque`` [N m]: the largest ``||tau_avoid_i||`` over the step's integrator
       states; ``shield_active``: whether it was > 0.
     - ``error`` [rad] ``||q_i - goal_i||``, ``success``, the three reward terms,
@@ -301,7 +314,9 @@ COMMON = r"""
       1.0 Hz, speed 1.0 rad/s. ``info["disturbance_torque"]`` (env-wide) is the period's largest
       ``|d_j|``. The certificate assumes ``|d_j| <= bound`` (default the magnitude): its energy
       bound grows by ``ctrl_dt sqrt(nq) bound / sqrt(2 lambda_min)`` per period (in both control
-      modes), and ``certificate_holds`` is False in a period whose disturbance exceeded it.
+      modes), and the certificate is "void" (premise ``disturbance``) in a period whose
+      disturbance exceeded it. ``governor="braking"`` refuses a disturbance: its theorem has
+      none.
     - ``mismatch`` (a ``Mismatch`` or a dict of its ranges): per episode, per link, the plant's
       mass and inertia scaled by factors drawn from ``mass_scale`` and ``inertia_scale``, its
       centre of mass at a fraction of the link drawn from ``com`` (the model's is 0.5), and joint
@@ -320,7 +335,7 @@ COMMON = r"""
       the clearances keep eq. (10)'s own ``r``), the robust option against mismatch and noise.
 
     With model mismatch or estimation noise the controller no longer evaluates ``L`` with the
-    plant's own model and state, so ``certificate_holds`` is False (nothing is certified); with
+    plant's own model and state, so the certificate is "void" (premise ``model``); with
     any option on, an env may run ``unguarded`` (see ``fallback``). ``docs/robustness.md`` has
     the derivation and the measured margins.
 

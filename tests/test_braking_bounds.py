@@ -1,0 +1,155 @@
+"""Every constant of the braking certificate against Pinocchio, at sampled and at worst-case
+configurations: each bound must hold (a bound too small fails) and the tight ones must be
+attained (a bound too large fails too). Issue 23: ``test_braking.py`` still passed with kappa
+x 1.5, alpha x 0.25 or sigma x 0.1; these tests do not (the mutants are run in the last test)."""
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from apf_envs.braking import TORQUE_HEADROOM, BrakingGovernor
+from apf_envs.scene import arms8x6_scene, paper_scene
+from tests.test_dynamics import pinocchio_model
+
+SCENES = {"paper": lambda: paper_scene(limits=True), "arms8x6": lambda: arms8x6_scene(limits=True)}
+
+
+def _arm_terms(arm, q):
+    """Pinocchio's M(q), g(q) and the link frames' joint origins of one arm at q (n,)."""
+    model = pinocchio_model(arm)
+    data = model.createData()
+    M = pin.crba(model, data, q)
+    M = np.triu(M) + np.triu(M, 1).T
+    g = pin.computeGeneralizedGravity(model, data, q)
+    pin.forwardKinematics(model, data, q)
+    origins = np.array([data.oMi[j + 1].translation[:2] for j in range(arm.dof)])
+    return M, g, origins
+
+
+def _point_speed_gain(arm, q, M, origins, link, point):
+    """max over dq of |v_point| / sqrt(dq^T M dq) for a point of ``link``: sqrt(lambda_max(J M^-1 J^T))."""
+    J = np.zeros((2, arm.dof))
+    for k in range(link + 1):
+        r = point - origins[k]
+        J[:, k] = (-r[1], r[0])  # z x r
+    return math.sqrt(max(np.linalg.eigvalsh(J @ np.linalg.solve(M, J.T))))
+
+
+def _corners(arm, q, origins, link):
+    phi = float(np.sum(q[:link + 1]))
+    u, n = np.array([math.cos(phi), math.sin(phi)]), np.array([-math.sin(phi), math.cos(phi)])
+    o, length, w = origins[link], arm.lengths[link], arm.widths[link]
+    return [o + a * length * u + b * 0.5 * w * n for a in (0.0, 1.0) for b in (-1.0, 1.0)]
+
+
+def _samples(arm, rng, k=60):
+    lo, hi = np.array(arm.joint_limits).T
+    qs = rng.uniform(lo, hi, (k, arm.dof))
+    straight = np.zeros(arm.dof)
+    return np.vstack([qs, straight[None], np.r_[math.pi / 2, np.zeros(arm.dof - 1)][None]])
+
+
+@pytest.mark.parametrize("name", sorted(SCENES))
+def test_gamma_and_gravity_bounds_hold_and_are_attained(name):
+    scene = SCENES[name]()
+    gov = BrakingGovernor(scene, 0.01)
+    rng = np.random.default_rng(0)
+    start = 0
+    for arm in scene.arms[:2]:
+        n = arm.dof
+        gamma, gmax = gov.gamma[start:start + n], gov.gravity_bound[start:start + n]
+        worst_m, worst_g = np.zeros(n), np.zeros(n)
+        for q in _samples(arm, rng):
+            M, g, _ = _arm_terms(arm, q)
+            worst_m = np.maximum(worst_m, np.sqrt(np.diag(M)))
+            worst_g = np.maximum(worst_g, np.abs(g))
+        assert np.all(worst_m <= gamma * (1 + 1e-12)), "gamma_j^2 must bound M_jj(q)"
+        assert np.all(worst_g <= gmax * (1 + 1e-12)), "gmax_j must bound |g_j(q)|"
+        # attained: M_jj is largest with the links beyond j straight, |g_j| with them horizontal
+        M, g, _ = _arm_terms(arm, np.zeros(n))
+        np.testing.assert_allclose(np.sqrt(np.diag(M)), gamma, rtol=1e-12)
+        np.testing.assert_allclose(np.abs(g), gmax, rtol=1e-12)
+        start += n
+
+
+@pytest.mark.parametrize("name", sorted(SCENES))
+def test_the_brake_demands_at_most_the_usable_torque_and_reaches_it(name):
+    """The brake's motor torque before any clipping, g(q) - k M(q) dq with k = min(kappa /
+    sqrt(2 KE), k_max), over sampled states and the worst one (q stretched horizontal, dq = e_j,
+    which makes |(M dq)_j| = sqrt(M_jj) sqrt(2 KE)): within (1 - headroom) of every limit,
+    and equal to it at the joint that sets kappa."""
+    scene = SCENES[name]()
+    gov = BrakingGovernor(scene, 0.01)
+    rng = np.random.default_rng(1)
+    lim = scene.torque_limit_vector()
+    usable = (1 - TORQUE_HEADROOM) * lim
+    peak = np.zeros(scene.nq)
+    start = 0
+    for arm in scene.arms[:2]:
+        n = arm.dof
+        sl = slice(start, start + n)
+        for q in _samples(arm, rng, 40):
+            M, g, _ = _arm_terms(arm, q)
+            for dq in list(rng.standard_normal((20, n))) + list(np.eye(n)):
+                for scale in (1e-3, 1.0, 30.0):
+                    v = scale * dq
+                    s = math.sqrt(float(v @ M @ v))
+                    for sign in (1.0, -1.0):
+                        k = min(gov.kappa / s, gov.k_max)
+                        tau = g - k * M @ (sign * v)
+                        peak[sl] = np.maximum(peak[sl], np.abs(tau))
+        start += n
+    checked = slice(0, start)
+    assert np.all(peak[checked] <= usable[checked] * (1 + 1e-9)), (peak[checked], usable[checked])
+    binding = int(np.argmin((usable - gov.gravity_bound) / gov.gamma)[()])
+    if binding < start:
+        assert peak[binding] >= usable[binding] * (1 - 1e-9), "kappa leaves torque unused at its binding joint"
+
+
+@pytest.mark.parametrize("name", sorted(SCENES))
+def test_point_speed_and_joint_rate_bounds_hold(name):
+    """Every corner of every link moves at most alpha_A sqrt(2 KE), every joint turns at most
+    sigma_j sqrt(2 KE): max over dq of |v| / sqrt(dq^T M dq) from Pinocchio's M, at sampled q."""
+    scene = SCENES[name]()
+    gov = BrakingGovernor(scene, 0.01)
+    rng = np.random.default_rng(2)
+    start, ratio = 0, []
+    for i, arm in enumerate(scene.arms[:2]):
+        n = arm.dof
+        sigma = gov.sigma[start:start + n]
+        for q in _samples(arm, rng, 30):
+            M, _, origins = _arm_terms(arm, q)
+            rate = np.sqrt(np.diag(np.linalg.inv(M)))
+            assert np.all(rate <= sigma * (1 + 1e-12)), "sigma_j must bound |dq_j| / sqrt(2 KE)"
+            for link in range(n):
+                for p in _corners(arm, q, origins, link):
+                    gain = _point_speed_gain(arm, q, M, origins, link, p)
+                    assert gain <= gov.alpha[i] * (1 + 1e-12), "alpha must bound a point's speed / sqrt(2 KE)"
+                    ratio.append(gain / gov.alpha[i])
+        start += n
+    assert max(ratio) > 0.3  # how tight the bound is: a quarter of it would be exceeded
+
+
+def test_the_mutated_constants_fail_these_checks():
+    """The mutants issue 23 found alive: each, applied to a fresh governor, breaks one of the
+    checks above (so those checks can fail)."""
+    scene = paper_scene(limits=True)
+    arm = scene.arms[0]
+    n = arm.dof
+    M, g, origins = _arm_terms(arm, np.zeros(n))
+    usable = (1 - TORQUE_HEADROOM) * np.asarray(arm.torque_limits)
+    gov = BrakingGovernor(scene, 0.01)
+    # kappa x 1.5: the worst-case brake torque exceeds the usable torque at some joint
+    worst = np.abs(g) + 1.5 * gov.kappa * np.sqrt(np.diag(M))
+    assert np.any(worst > usable[:n] * (1 + 1e-9))
+    # alpha x 0.25 and sigma x 0.1: some configuration's gain exceeds them
+    rng = np.random.default_rng(3)
+    alpha_ok = sigma_ok = True
+    for q in _samples(arm, rng, 10):
+        M, _, origins = _arm_terms(arm, q)
+        sigma_ok &= bool(np.all(np.sqrt(np.diag(np.linalg.inv(M))) <= 0.1 * gov.sigma[:n]))
+        alpha_ok &= all(_point_speed_gain(arm, q, M, origins, link, p) <= 0.25 * gov.alpha[0]
+                        for link in range(n) for p in _corners(arm, q, origins, link))
+    assert not alpha_ok and not sigma_ok
