@@ -1,0 +1,218 @@
+"""The certificate audit (issue 23; a benchmark, not a test): does ``info["certificate"]`` ever
+say "certified" where some pair of bodies is in contact?
+
+Every cell is one configuration driven by one adversarial policy in the native vector env,
+``--steps`` env steps. Configurations (``CONFIGS``): ``apf`` (the default shield, unlimited torque,
+torque mode at ``tau_max`` = 200 N m), ``apf+limits+governor`` (torque and joint limits, the
+braking governor), ``cbf+limits`` (the CBF-QP filter under the limits), ``randomized`` (apf in
+randomized worlds), ``disturbance`` (apf with a 5 N m step disturbance within its declared bound)
+and ``arms8x6`` (the 8 x 6 scene, crossing task). Policies: ``uniform`` in the action box,
+``bang-bang`` (each entry -1 or +1 at random every step), ``push`` (one random corner of the box
+per env, held for a block of 200 steps) and ``chaser`` (every joint driven against the avoidance
+torque of a wide-range APF field, rho = 1 m, i.e. toward the nearest other body; the push where
+that field is zero).
+
+On a fraction ``--oracle-rate`` of states (at least 1 %) an independent exact audit, the tests'
+oracle (``tests/oracle/safety.py``: numpy separating-axis geometry, not the kernel), measures
+every pair of bodies that can meet (the guarded pairs and each first link against its mount)
+and every joint against its limits. Per cell it reports: env steps; steps certified (the
+fraction); certified-but-contact (a state the oracle finds in contact while an involved arm's
+certificate is "certified": must be 0); contacts of any pair (the env's own audit, every
+step, and the oracle's count on its sample); steps whose only failed premise was the audit
+(``certificate_premises == AUDIT``: the theorem's other premises held and the audit disagreed,
+must be 0); steps with a torque over a limit before clipping (``torque_saturated``); exceptions;
+and env steps per second.
+
+``python benchmarks/certificate_audit.py --steps 20000`` is a smoke run; the committed table
+(docs/limits.md) is from ``--steps 400000 --json docs/data/certificate_audit.json --resume``
+(``--resume`` skips the cells already in the JSON file: a killed run continues).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+import traceback
+
+import gymnasium as gym
+import numpy as np
+
+import apf_envs  # noqa: F401  (registers the gym ids)
+from apf_envs import certificate as cert
+from apf_envs.shield import APFShield
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from tests.oracle import dynamics as odyn  # noqa: E402
+from tests.oracle import safety as osafe  # noqa: E402
+
+BLOCK = 200
+POLICIES = ("uniform", "bang-bang", "push", "chaser")
+RANDOMIZE = dict(base_x=(-0.2, 0.2), obstacle_xy=(-0.05, 0.05), mass_scale=(0.8, 1.2))
+CONFIGS = {
+    "apf": dict(task="random", control="torque", tau_max=200.0),
+    "apf+limits+governor": dict(task="random", control="torque", tau_max=200.0, limits=True, governor="braking"),
+    "cbf+limits": dict(task="random", control="torque", tau_max=200.0, limits=True, shield="cbf"),
+    "randomized": dict(task="random", control="torque", tau_max=200.0, randomize=RANDOMIZE),
+    "disturbance": dict(task="random", control="torque", tau_max=200.0,
+                        disturbance=dict(kind="step", magnitude=5.0, start=0.0)),
+    "arms8x6": dict(scene="arms8x6", task="crossing", control="torque", tau_max=200.0),
+}
+
+
+class _Chaser(APFShield):
+    """A wide APF field: its avoidance torque points away from every body within 1 m."""
+
+    rho = 1.0
+
+
+def oracle_contacts(scene, q):
+    """The oracle's exact audit of one state: (min distance over every pair that can meet [m],
+    the pairs' (a, b) body indices at <= 0, any joint at or past a limit)."""
+    centers, angles = [], []
+    for arm, sl in zip(scene.arms, scene.arm_slices):
+        kin = odyn.forward_kinematics(arm, q[sl])
+        centers.append(np.asarray(kin.centers))
+        angles.append(np.asarray(kin.angles))
+    obs = scene.obstacles
+    centers = np.concatenate(centers + [np.array([o.center for o in obs])])
+    angles = np.concatenate(angles + [np.array([o.angle for o in obs])])
+    pairs, trim = scene.audit_pairs()
+    d = osafe.pair_distance(centers, angles, scene.body_sizes(), pairs, trim=trim, shapes=scene.body_shapes())
+    lo, hi = scene.joint_limit_vectors()
+    joint = bool(np.any(q <= lo) or np.any(q >= hi))
+    return float(d.min()), pairs[d <= 0], joint
+
+
+def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, oracle_rate: float) -> dict:
+    kwargs = dict(CONFIGS[config])
+    env = gym.make_vec("apf_envs/PlanarArms-v0", num_envs=num_envs, vectorization_mode="vector_entry_point",
+                       **kwargs)
+    core = env.unwrapped._task
+    scene = core.scene
+    owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
+    chaser = _Chaser(scene) if policy == "chaser" else None
+    rng = np.random.default_rng(seed)
+    shape = (num_envs,) + env.single_action_space.shape
+    row = dict(config=config, policy=policy, env_steps=0, certified=0, void=0, none=0, certified_but_contact=0,
+               contact_steps=0, oracle_states=0, oracle_contacts=0, oracle_min_m=math.inf, audit_only_void=0,
+               torque_saturated=0, exceptions=0, premises={}, wall_s=0.0)
+    env.reset(seed=seed)
+    t0 = time.perf_counter()
+    push = np.where(rng.random(shape) < 0.5, -1.0, 1.0).astype(np.float32)
+    k = 0
+    while row["env_steps"] < steps:
+        if k % BLOCK == 0:
+            push = np.where(rng.random(shape) < 0.5, -1.0, 1.0).astype(np.float32)
+        if policy == "uniform":
+            a = rng.uniform(-1.0, 1.0, shape).astype(np.float32)
+        elif policy == "bang-bang":
+            a = np.where(rng.random(shape) < 0.5, -1.0, 1.0).astype(np.float32)
+        elif policy == "push":
+            a = push
+        else:
+            tau = chaser(core.sim.q).torque.reshape(shape)
+            a = np.where(tau != 0, -np.sign(tau), push).astype(np.float32)
+        try:
+            _, _, _, _, info = env.step(a)
+        except Exception:  # counted, never expected: an admissible action must not raise
+            row["exceptions"] += 1
+            traceback.print_exc()
+            env.reset(seed=int(rng.integers(1 << 30)))
+            k += 1
+            continue
+        k += 1
+        row["env_steps"] += num_envs
+        arms = info["arms"] if "arms" in info else None
+        code = _per_arm(info, arms, "certificate", core)
+        prem = _per_arm(info, arms, "certificate_premises", core)
+        row["certified"] += int(np.sum(np.all(code == cert.CERTIFIED, axis=1)))
+        row["void"] += int(np.sum(np.any(code == cert.VOID, axis=1)))
+        row["none"] += int(np.sum(np.all(code == cert.NONE, axis=1)))
+        row["audit_only_void"] += int(np.sum(np.any(prem == cert.AUDIT, axis=1)))
+        for name, bit in cert.PREMISES.items():
+            row["premises"][name] = row["premises"].get(name, 0) + int(np.sum(np.any(prem & bit, axis=1)))
+        row["contact_steps"] += int(np.sum(info["cost"] > 0))
+        if "torque_saturated" in info:
+            row["torque_saturated"] += int(np.sum(info["torque_saturated"]))
+        sample = np.flatnonzero(rng.random(num_envs) < oracle_rate)
+        q = core.sim.q
+        for b in sample:
+            world = core.sim.scenes[b]
+            dmin, touching, joint = oracle_contacts(world, q[b])
+            row["oracle_states"] += 1
+            row["oracle_min_m"] = min(row["oracle_min_m"], dmin)
+            if len(touching) or joint:
+                row["oracle_contacts"] += 1
+                involved = set(owner[touching.ravel()]) - {-1}
+                if joint:
+                    involved |= set(range(len(scene.arms)))
+                if any(code[b, i] == cert.CERTIFIED for i in involved):
+                    row["certified_but_contact"] += 1
+    row["wall_s"] = time.perf_counter() - t0
+    env.close()
+    return row
+
+
+def _per_arm(info, arms, key, core):
+    """(N, n_arms) values of a per-arm key from the vector env's info (its ``arms`` sub-dict)."""
+    if arms is not None:
+        return np.stack([np.asarray(arms[a][key]) for a in core.agents], axis=1)
+    return np.asarray(info[key])[:, None]
+
+
+HEADER = ("| config | policy | env steps | certified | certified but contact | contact steps | oracle states "
+          "(contacts) | oracle min m | audit-only void | torque over a limit | exceptions | env steps/s |")
+
+
+def markdown(rows) -> str:
+    lines = [HEADER, "|" + "---|" * 12]
+    for r in rows:
+        lines.append(f"| {r['config']} | {r['policy']} | {r['env_steps']:,} | {r['certified'] / r['env_steps']:.3f} | "
+                     f"{r['certified_but_contact']} | {r['contact_steps']:,} | {r['oracle_states']:,} "
+                     f"({r['oracle_contacts']:,}) | {r['oracle_min_m']:.4g} | {r['audit_only_void']} | "
+                     f"{r['torque_saturated']:,} | {r['exceptions']} | {r['env_steps'] / r['wall_s']:,.0f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--steps", type=int, default=400_000, help="env steps per cell")
+    p.add_argument("--num-envs", type=int, default=64)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--oracle-rate", type=float, default=0.02, help="fraction of states the oracle audits (>= 0.01)")
+    p.add_argument("--configs", nargs="*", default=list(CONFIGS), choices=list(CONFIGS))
+    p.add_argument("--policies", nargs="*", default=list(POLICIES), choices=list(POLICIES))
+    p.add_argument("--json", default=None, help="write the rows here (and read them with --resume)")
+    p.add_argument("--resume", action="store_true", help="skip the cells already in --json")
+    p.add_argument("--from-json", default=None, help="only print the table of a saved --json")
+    args = p.parse_args(argv)
+    if args.from_json:
+        with open(args.from_json) as f:
+            print(markdown(json.load(f)))
+        return
+    if not 0.01 <= args.oracle_rate <= 1:
+        p.error(f"--oracle-rate must be in [0.01, 1], got {args.oracle_rate}")
+    rows = []
+    if args.resume and args.json and os.path.exists(args.json):
+        with open(args.json) as f:
+            rows = json.load(f)
+    done = {(r["config"], r["policy"]) for r in rows}
+    for config in args.configs:
+        for policy in args.policies:
+            if (config, policy) in done:
+                continue
+            row = run_cell(config, policy, args.steps, args.num_envs, args.seed, args.oracle_rate)
+            rows.append(row)
+            print(markdown([row]).splitlines()[-1], flush=True)
+            if args.json:
+                with open(args.json, "w") as f:
+                    json.dump(rows, f, indent=1)
+    print(markdown(rows))
+
+
+if __name__ == "__main__":
+    main()
