@@ -17,11 +17,12 @@ the options and two envs never share a stream.
 
 The certificate (DESIGN.md 3, ``docs/robustness.md``) survives a disturbance bounded by ``bound``
 per joint: sqrt(L) grows by at most ``ctrl_dt (|tau| + sqrt(nq) bound) / sqrt(2 lambda_min)``
-per period, so ``certified_floor`` is computed from that bound, and ``certificate_holds`` also
-asks that the period's disturbance kept to it. Mismatch and estimation noise break the premise
-that the controller evaluates L with the plant's own model and state: with either, the envs
-report ``certificate_holds`` False (nothing is certified), and ``shield_margin`` is the robust
-option whose effect the robustness sweep measures.
+per period, so ``certified_floor`` is computed from that bound, and the certificate also asks
+that the period's disturbance kept to it (``apf_envs.certificate``: "void", premise
+``disturbance``, otherwise). Mismatch and estimation noise break the premise that the controller
+evaluates L with the plant's own model and state: with either, the certificate is "void"
+(premise ``model``), and ``shield_margin`` is the robust option whose effect the robustness
+sweep measures.
 """
 
 from __future__ import annotations

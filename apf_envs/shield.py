@@ -32,7 +32,7 @@ has:
   motor torque the policy asks for (torque mode only; ``apf_envs.cbf.CBFShield``, ``"cbf"``).
 - ``certifies`` (bool): whether ``certified_floor`` holds for it (True for potential
   fields whose W is a sum of eq. (7)); with False the envs report ``certified_floor``
-  ``-inf`` and ``certificate_holds`` True (nothing certified, nothing broken).
+  ``-inf`` and ``info["certificate"]`` "none" (``certificate_holds`` False: nothing certified).
 - ``__init__(scene)``: built from the ``Scene``.
 - ``evaluate(kins) -> ShieldOutput``: the evaluation at per-arm ``Kinematics`` (the
   built-ins': the kernel's, ``kernel.shield_batch``).

@@ -85,7 +85,8 @@ PlanarArmsEnv.__doc__ = """Planar multi-arm workspace with an APF shield, all ar
     ``terminated`` once every arm has terminated (an arm that succeeded holds its goal while
     the others go on), ``truncated`` after ``max_cycles``. ``info`` carries every per-arm key
     combined over arms (``cost``, ``shield_torque``: max; ``clearance``,
-    ``exact_clearance``, ``certified_floor``: min; ``success``, ``certificate_holds``: all;
+    ``exact_clearance``, ``certified_floor``, ``certificate``: min; ``success``,
+    ``certificate_holds``: all; ``certificate_premises``: bitwise or;
     ``shield_active``, ``action_clipped``: any; reward terms: sum) and the per-arm infos
     under ``info["arms"][agent]``.
 """ + manual.COMMON
