@@ -1,0 +1,191 @@
+"""Sampled-data check of the braking governor (issue 23, item 3; a benchmark, not a test): are
+the governed periods safe for the continuous-time plant, between samples too?
+
+The governor decides on the simulator's state at a period's end. This script re-integrates
+sampled periods of the governed env (``limits=True, governor="braking"``, torque mode at
+``tau_max``, 30 N m by default: at 200 N m the governor brakes nearly every period from rest;
+the APF shield, and no shield) from the period's start state with the
+law the period ran under (the policy's torque with the shield and the limits for a kept
+period, the brake for a braked one: the same compiled right-hand side, ``kernel.eval_batch``)
+by scipy's Radau at rtol = atol = 1e-10 with dense output, and reports per cell:
+
+- kept and braked periods re-integrated;
+- periods whose continuous end state is outside the safe set S (a braking margin < 0), of them
+  those the simulator's own end state put inside (the sampled-data gap);
+- periods with an exact overlap or a joint past its limit at any of ``--dense`` instants
+  inside the period (the tests' oracle geometry, ``tests/oracle/safety.py``);
+- the largest difference between the simulated and the continuous end state (q, dq).
+
+Policies: uniform in the action box, bang-bang and constant push (one corner held 100
+periods: the fastest approach to the safe set's boundary the env produces).
+``python benchmarks/sampled_data.py --periods 200`` is a smoke run; ``--json PATH --resume``
+continues a killed run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+from scipy.integrate import solve_ivp
+
+import apf_envs  # noqa: F401  (registers the gym ids)
+from apf_envs import kernel
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from benchmarks.certificate_audit import oracle_contacts  # noqa: E402
+
+POLICIES = ("uniform", "bang-bang", "push")
+SHIELDS = ("apf", "none")
+
+
+def _rhs(sim, model, mode, act):
+    """The compiled closed-loop right-hand side of env 0's world under ``model`` and ``mode``."""
+    nq = sim.scene.nq
+    cfg = sim._cfg._replace(mode=mode, scheme=kernel.RK4, cull=True, hdamp=0.0)
+    g = max(cfg.n_gap, 1)
+    ev = kernel.EvalOut(np.zeros((1, nq)), np.zeros((1, nq)), np.zeros((1, g)), np.zeros((1, g)), np.zeros((1, 6)))
+    buf = np.zeros((1, sim._buf.shape[1]))
+    world = kernel.World(*(np.ascontiguousarray(f[:1]) for f in sim._world))
+    act = np.ascontiguousarray(act[None], dtype=float)
+
+    def f(t, y):
+        kernel.eval_batch(model, world, cfg, np.ascontiguousarray(y)[None], act, buf, ev)
+        return np.concatenate((y[nq:2 * nq], ev.DDQ[0], ev.OUT[0, 1:2]))
+
+    return f
+
+
+def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_max: float, task: str) -> dict:
+    env = gym.make("apf_envs/PlanarArms-v0", task=task, control="torque", tau_max=tau_max, limits=True,
+                   governor="braking", shield=None if shield == "none" else shield)
+    core = env.unwrapped._task
+    sim, gov, scene = core.sim, core.governor, core.scene
+    rng = np.random.default_rng(seed)
+    row = dict(shield=shield, policy=policy, task=task, tau_max=tau_max, kept=0, braked=0, end_outside=0,
+               end_outside_sim_inside=0, overlap_inside=0, joint_inside=0, max_dq_end=0.0, max_q_end=0.0,
+               min_margin_m=math.inf, wall_s=0.0)
+    env.reset(seed=seed)
+    push = np.sign(rng.standard_normal(env.action_space.shape)).astype(np.float32)
+    t0 = time.perf_counter()
+    k = 0
+    while row["kept"] + row["braked"] < periods:
+        if k % 100 == 0:
+            push = np.sign(rng.standard_normal(env.action_space.shape)).astype(np.float32)
+        if policy == "push":
+            a = push
+        elif policy == "bang-bang":
+            a = np.sign(rng.standard_normal(env.action_space.shape)).astype(np.float32)
+        else:
+            a = rng.uniform(-1.0, 1.0, env.action_space.shape).astype(np.float32)
+        y0 = sim.state_array[0].copy()
+        cmd = core.command(a[None].astype(float))[0]
+        _, _, term, trunc, info = env.step(a)
+        k += 1
+        braked = bool(info["braked"])
+        if braked:
+            act = np.zeros(scene.nq)
+            act[:2] = np.broadcast_to(gov.brake_action, (2,))
+            f = _rhs(sim, sim._governor_model, kernel.BRAKE, act)
+        else:
+            f = _rhs(sim, sim._model, kernel.TORQUE, cmd)
+        sol = solve_ivp(f, (0.0, sim.ctrl_dt), y0, method="Radau", rtol=1e-10, atol=1e-10, dense_output=True)
+        y_sim = sim.state_array[0]
+        y_ref = sol.y[:, -1]
+        nq = scene.nq
+        row["max_q_end"] = max(row["max_q_end"], float(np.max(np.abs(y_ref[:nq] - y_sim[:nq]))))
+        row["max_dq_end"] = max(row["max_dq_end"], float(np.max(np.abs(y_ref[nq:2 * nq] - y_sim[nq:2 * nq]))))
+        row["braked" if braked else "kept"] += 1
+        # the continuous end state against the safe set: the exact clearances by the oracle
+        margin = _margin(core, gov, scene, y_ref)
+        row["min_margin_m"] = min(row["min_margin_m"], margin)
+        if margin < 0:
+            row["end_outside"] += 1
+            if np.all(info["braking_margin"] >= 0) and np.all(info["joint_braking_margin"] >= 0):
+                row["end_outside_sim_inside"] += 1
+        overlap = joint = False
+        for t in np.linspace(0.0, sim.ctrl_dt, dense)[1:-1]:
+            dmin, _, past = oracle_contacts(scene, sol.sol(t)[:nq])
+            overlap |= dmin <= 0
+            joint |= past
+        row["overlap_inside"] += int(overlap)
+        row["joint_inside"] += int(joint)
+        if term or trunc:
+            env.reset(seed=int(rng.integers(1 << 30)))
+    row["wall_s"] = time.perf_counter() - t0
+    return row
+
+
+def _margin(core, gov, scene, y):
+    """The smallest braking margin (pair [m] or joint [rad]) of state y, from the oracle's exact
+    clearances of each arm's guarded pairs (the mount pairs are the joint limits' business)."""
+    from tests.oracle import dynamics as odyn
+    from tests.oracle import safety as osafe
+
+    nq = scene.nq
+    q, dq = y[:nq], y[nq:2 * nq]
+    ke = 0.0
+    centers, angles = [], []
+    for arm, sl in zip(scene.arms, scene.arm_slices):
+        ke += float(odyn.kinetic_energy(arm, q[sl], dq[sl]))
+        kin = odyn.forward_kinematics(arm, q[sl])
+        centers.append(np.asarray(kin.centers))
+        angles.append(np.asarray(kin.angles))
+    obs = scene.obstacles
+    centers = np.concatenate(centers + [np.array([o.center for o in obs])])
+    angles = np.concatenate(angles + [np.array([o.angle for o in obs])])
+    pairs = scene.pairs()
+    d = osafe.pair_distance(centers, angles, scene.body_sizes(), pairs, shapes=scene.body_shapes())
+    owner = np.concatenate([scene.link_owner(), np.full(len(obs), -1)])
+    guarded = np.full(len(scene.arms), np.inf)
+    for (a, b), dist in zip(pairs, d):
+        for i in {owner[a], owner[b]} - {-1}:
+            guarded[i] = min(guarded[i], dist)
+    pair, joint = gov.margins(guarded[None], q[None], np.array([ke]))
+    return float(min(pair.min(), joint.min()))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--periods", type=int, default=2000, help="periods re-integrated per cell")
+    p.add_argument("--dense", type=int, default=12, help="instants checked inside each period")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tau-max", type=float, default=30.0, help="the policy torque of a full action [N m] (200: "
+                   "full push, where the governor brakes nearly every period from rest)")
+    p.add_argument("--task", default="paper", help="the env's task (paper: the paper's start, away from the walls)")
+    p.add_argument("--shields", nargs="*", default=list(SHIELDS), choices=list(SHIELDS))
+    p.add_argument("--policies", nargs="*", default=list(POLICIES), choices=list(POLICIES))
+    p.add_argument("--json", default=None)
+    p.add_argument("--resume", action="store_true")
+    args = p.parse_args(argv)
+    rows = []
+    if args.resume and args.json and os.path.exists(args.json):
+        with open(args.json) as f:
+            rows = json.load(f)
+    done = {(r["shield"], r["policy"]) for r in rows}
+    keys = ("shield", "policy", "kept", "braked", "end_outside", "end_outside_sim_inside", "overlap_inside",
+            "joint_inside", "max_q_end", "max_dq_end", "min_margin_m", "wall_s")
+    print("| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))
+    for r in rows:
+        print("| " + " | ".join(f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |")
+    for shield in args.shields:
+        for policy in args.policies:
+            if (shield, policy) in done:
+                continue
+            r = run_cell(shield, policy, args.periods, args.seed, args.dense, args.tau_max, args.task)
+            rows.append(r)
+            print("| " + " | ".join(f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |",
+                  flush=True)
+            if args.json:
+                with open(args.json, "w") as f:
+                    json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
