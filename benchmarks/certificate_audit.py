@@ -69,9 +69,9 @@ class _Chaser(APFShield):
     rho = 1.0
 
 
-def oracle_contacts(scene, q):
-    """The oracle's exact audit of one state: (min distance over every pair that can meet [m],
-    the pairs' (a, b) body indices at <= 0, any joint at or past a limit)."""
+def oracle_distances(scene, q, pairs, trim=None):
+    """The oracle's exact distances [m] of body ``pairs`` (P, 2) at configuration q: every body's
+    pose by the numpy kinematics (``tests/oracle/dynamics.py``), then separating-axis geometry."""
     centers, angles = [], []
     for arm, sl in zip(scene.arms, scene.arm_slices):
         kin = odyn.forward_kinematics(arm, q[sl])
@@ -80,8 +80,14 @@ def oracle_contacts(scene, q):
     obs = scene.obstacles
     centers = np.concatenate(centers + [np.array([o.center for o in obs])])
     angles = np.concatenate(angles + [np.array([o.angle for o in obs])])
+    return osafe.pair_distance(centers, angles, scene.body_sizes(), pairs, trim=trim, shapes=scene.body_shapes())
+
+
+def oracle_contacts(scene, q):
+    """The oracle's exact audit of one state: (min distance over every pair that can meet [m],
+    the pairs' (a, b) body indices at <= 0, any joint at or past a limit)."""
     pairs, trim = scene.audit_pairs()
-    d = osafe.pair_distance(centers, angles, scene.body_sizes(), pairs, trim=trim, shapes=scene.body_shapes())
+    d = oracle_distances(scene, q, pairs, trim)
     lo, hi = scene.joint_limit_vectors()
     joint = bool(np.any(q <= lo) or np.any(q >= hi))
     return float(d.min()), pairs[d <= 0], joint

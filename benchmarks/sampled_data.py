@@ -39,7 +39,7 @@ import apf_envs  # noqa: F401  (registers the gym ids)
 from apf_envs import kernel
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from benchmarks.certificate_audit import oracle_contacts  # noqa: E402
+from benchmarks.certificate_audit import oracle_contacts, oracle_distances  # noqa: E402
 
 POLICIES = ("uniform", "bang-bang", "push")
 SHIELDS = ("apf", "none")
@@ -126,23 +126,13 @@ def _margin(core, gov, scene, y):
     """The smallest braking margin (pair [m] or joint [rad]) of state y, from the oracle's exact
     clearances of each arm's guarded pairs (the mount pairs are the joint limits' business)."""
     from tests.oracle import dynamics as odyn
-    from tests.oracle import safety as osafe
 
     nq = scene.nq
     q, dq = y[:nq], y[nq:2 * nq]
-    ke = 0.0
-    centers, angles = [], []
-    for arm, sl in zip(scene.arms, scene.arm_slices):
-        ke += float(odyn.kinetic_energy(arm, q[sl], dq[sl]))
-        kin = odyn.forward_kinematics(arm, q[sl])
-        centers.append(np.asarray(kin.centers))
-        angles.append(np.asarray(kin.angles))
-    obs = scene.obstacles
-    centers = np.concatenate(centers + [np.array([o.center for o in obs])])
-    angles = np.concatenate(angles + [np.array([o.angle for o in obs])])
+    ke = sum(float(odyn.kinetic_energy(arm, q[sl], dq[sl])) for arm, sl in zip(scene.arms, scene.arm_slices))
     pairs = scene.pairs()
-    d = osafe.pair_distance(centers, angles, scene.body_sizes(), pairs, shapes=scene.body_shapes())
-    owner = np.concatenate([scene.link_owner(), np.full(len(obs), -1)])
+    d = oracle_distances(scene, q, pairs)
+    owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
     guarded = np.full(len(scene.arms), np.inf)
     for (a, b), dist in zip(pairs, d):
         for i in {owner[a], owner[b]} - {-1}:
