@@ -153,3 +153,69 @@ def test_the_mutated_constants_fail_these_checks():
         alpha_ok &= all(_point_speed_gain(arm, q, M, origins, link, p) <= 0.25 * gov.alpha[0]
                         for link in range(n) for p in _corners(arm, q, origins, link))
     assert not alpha_ok and not sigma_ok
+
+
+def test_margins_are_the_safe_sets_slacks():
+    """``margins`` against the formula of the module docstring, arm by arm, on arms8x6 (alpha 3.65,
+    so alpha_A + alpha_max differs from alpha_A * alpha_max) with random clearances, states and
+    kinetic energies in both regimes of S."""
+    scene = arms8x6_scene(limits=True)
+    gov = BrakingGovernor(scene, 0.01)
+    rng = np.random.default_rng(4)
+    N, n_arms = 6, len(scene.arms)
+    lo, hi = scene.joint_limit_vectors()
+    q = rng.uniform(lo, hi, (N, scene.nq))
+    guarded = rng.uniform(0.0, 2.0, (N, n_arms))
+    ke = np.array([0.0, 0.5 * gov.ke_switch, gov.ke_switch, 2.0 * gov.ke_switch, 0.3, 3.0])
+    pair, joint = gov.margins(guarded, q, ke)
+    for b in range(N):
+        s = float(gov.stopping(ke[b]))
+        for i, sl in enumerate(scene.arm_slices):
+            expect = guarded[b, i] - gov.margin - (gov.alpha[i] + gov.alpha.max()) * s
+            assert pair[b, i] == pytest.approx(expect, rel=1e-12, abs=1e-12)
+            room = np.minimum(q[b, sl] - lo[sl], hi[sl] - q[b, sl])
+            assert joint[b, i] == pytest.approx(float(np.min(room - gov.joint_margin - gov.sigma[sl] * s)),
+                                                rel=1e-12, abs=1e-12)
+
+
+def test_stopping_is_the_brakes_travel_integral():
+    """S(KE) = int sqrt(2 KE(t)) dt along dKE/dt = -2 k KE, k = min(kappa / sqrt(2 KE), k_max),
+    integrated numerically (scipy, tight tolerances), in both regimes."""
+    from scipy.integrate import solve_ivp
+
+    gov = BrakingGovernor(paper_scene(limits=True), 0.01)
+    kappa, kmax = gov.kappa, gov.k_max
+
+    def f(t, y):
+        ke = max(y[0], 0.0)
+        s = math.sqrt(2 * ke)
+        k = kmax if s == 0 else min(kappa / s, kmax)
+        return [-2 * k * ke, s]
+
+    for ke0 in (0.1 * gov.ke_switch, gov.ke_switch, 4 * gov.ke_switch, 0.7, 5.0):
+        sol = solve_ivp(f, (0.0, 60.0 / kmax + 2 * math.sqrt(2 * ke0) / kappa), [ke0, 0.0], rtol=1e-11, atol=1e-13,
+                        method="LSODA")
+        assert sol.y[0, -1] < 1e-12 * max(ke0, 1.0)
+        assert float(gov.stopping(ke0)) == pytest.approx(sol.y[1, -1], rel=1e-6)
+
+
+@pytest.mark.parametrize("name, value", [("sim_dt", 0.0), ("sim_dt", -0.01), ("margin", -0.005), ("margin", 0.0),
+                                         ("joint_margin", -0.01), ("torque_headroom", -0.1),
+                                         ("torque_headroom", 1.0)])
+def test_bad_constants_are_refused(name, value):
+    kwargs = dict(sim_dt=0.01)
+    kwargs[name] = value
+    with pytest.raises(ValueError, match=name):
+        BrakingGovernor(paper_scene(limits=True), **kwargs)
+
+
+def test_an_arm_on_no_mount_without_joint_limits_has_no_joint_margin():
+    import dataclasses
+
+    base = paper_scene(limits=True)
+    free = dataclasses.replace(base, arms=tuple(dataclasses.replace(a, joint_limits=None, mount=None)
+                                                for a in base.arms))
+    gov = BrakingGovernor(free, 0.01)
+    assert np.all(gov.lower == -math.inf) and np.all(gov.upper == math.inf)
+    _, joint = gov.margins(np.ones((1, 2)), free.flat(free.initial)[None], np.array([0.5]))
+    assert np.all(joint == math.inf)
