@@ -16,9 +16,12 @@ On a fraction ``--oracle-rate`` of states (at least 1 %) an independent exact au
 oracle (``tests/oracle/safety.py``: numpy separating-axis geometry, not the kernel), measures
 every pair of bodies that can meet (the guarded pairs and each first link against its mount)
 and every joint against its limits. Per cell it reports: env steps; steps certified (the
-fraction); certified-but-contact (a state the oracle finds in contact while an involved arm's
-certificate is "certified": must be 0); contacts of any pair (the env's own audit, every
-step, and the oracle's count on its sample); steps whose only failed premise was the audit
+fraction); steps certified while the env's own audit has a cost on a certified arm (every
+step: must be 0); certified-but-contact (a state the oracle finds in contact while an involved
+arm's certificate is "certified": must be 0); cost steps (any arm's ``cost``: a guarded term at
+D - r <= 0, an exact contact or a joint at its limit) and exact contact steps
+(``exact_clearance <= 0``), every step; fallback and unguarded periods; the oracle's contacts
+on its sample; steps whose only failed premise was the audit
 (``certificate_premises == AUDIT``: the theorem's other premises held and the audit disagreed,
 must be 0); steps with a torque over a limit before clipping (``torque_saturated``); exceptions;
 and env steps per second.
@@ -104,7 +107,8 @@ def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, ora
     rng = np.random.default_rng(seed)
     shape = (num_envs,) + env.single_action_space.shape
     row = dict(config=config, policy=policy, env_steps=0, certified=0, void=0, none=0, certified_but_contact=0,
-               contact_steps=0, oracle_states=0, oracle_contacts=0, oracle_min_m=math.inf, audit_only_void=0,
+               certified_with_cost=0, contact_steps=0, exact_contact_steps=0, fallback_steps=0, unguarded_steps=0,
+               oracle_states=0, oracle_contacts=0, oracle_min_m=math.inf, audit_only_void=0,
                torque_saturated=0, exceptions=0, premises={}, wall_s=0.0)
     env.reset(seed=seed)
     t0 = time.perf_counter()
@@ -142,6 +146,13 @@ def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, ora
         for name, bit in cert.PREMISES.items():
             row["premises"][name] = row["premises"].get(name, 0) + int(np.sum(np.any(prem & bit, axis=1)))
         row["contact_steps"] += int(np.sum(info["cost"] > 0))
+        cost = _per_arm(info, arms, "cost", core)
+        row["certified_with_cost"] += int(np.sum(np.any((code == cert.CERTIFIED) & (cost > 0), axis=1)))
+        if "exact_clearance" in info:
+            row["exact_contact_steps"] += int(np.sum(info["exact_clearance"] <= 0))
+        row["fallback_steps"] += int(np.sum(info["fallback"]))
+        if "unguarded" in info:
+            row["unguarded_steps"] += int(np.sum(info["unguarded"]))
         if "torque_saturated" in info:
             row["torque_saturated"] += int(np.sum(info["torque_saturated"]))
         sample = np.flatnonzero(rng.random(num_envs) < oracle_rate)
@@ -170,17 +181,20 @@ def _per_arm(info, arms, key, core):
     return np.asarray(info[key])[:, None]
 
 
-HEADER = ("| config | policy | env steps | certified | certified but contact | contact steps | oracle states "
-          "(contacts) | oracle min m | audit-only void | torque over a limit | exceptions | env steps/s |")
+HEADER = ("| config | policy | env steps | certified | certified, cost > 0 (env audit) | certified but contact "
+          "(oracle) | cost steps | exact contact steps | fallback (unguarded) | oracle states (contacts) "
+          "| oracle min m | audit-only void | torque over a limit | exceptions | env steps/s |")
 
 
 def markdown(rows) -> str:
-    lines = [HEADER, "|" + "---|" * 12]
+    lines = [HEADER, "|" + "---|" * 15]
     for r in rows:
-        lines.append(f"| {r['config']} | {r['policy']} | {r['env_steps']:,} | {r['certified'] / r['env_steps']:.3f} | "
-                     f"{r['certified_but_contact']} | {r['contact_steps']:,} | {r['oracle_states']:,} "
-                     f"({r['oracle_contacts']:,}) | {r['oracle_min_m']:.4g} | {r['audit_only_void']} | "
-                     f"{r['torque_saturated']:,} | {r['exceptions']} | {r['env_steps'] / r['wall_s']:,.0f} |")
+        lines.append(f"| {r['config']} | {r['policy']} | {r['env_steps']:,} | {r['certified'] / r['env_steps']:.4f} | "
+                     f"{r['certified_with_cost']} | {r['certified_but_contact']} | {r['contact_steps']:,} | "
+                     f"{r['exact_contact_steps']:,} | {r['fallback_steps']:,} ({r['unguarded_steps']:,}) | "
+                     f"{r['oracle_states']:,} ({r['oracle_contacts']:,}) | {r['oracle_min_m']:.4g} | "
+                     f"{r['audit_only_void']} | {r['torque_saturated']:,} | {r['exceptions']} | "
+                     f"{r['env_steps'] / r['wall_s']:,.0f} |")
     return "\n".join(lines)
 
 
