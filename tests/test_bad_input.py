@@ -293,13 +293,14 @@ def test_random_task_on_arms8x6_hint_names_only_what_the_scene_takes():
 def test_paper_random_draws_are_the_uniform_samplers():
     """The paper scene (2 arms) keeps the uniform sampler: the start is the first admissible row
     of the env generator's first batch of 256 uniform draws in [-pi, pi] (cut to the joint
-    limits)."""
+    limits less the joint terms' range, ``Scene.rho_joint``)."""
     from gymnasium.utils import seeding
 
     env = gym.make(ID, task="random").unwrapped
     env.reset(seed=5)
     task = env._task
     lo, hi = task._joint_limits
+    lo, hi = lo + task.scene.rho_joint, hi - task.scene.rho_joint
     rng, _ = seeding.np_random(5)
     draws = rng.uniform(np.maximum(-np.pi, lo), np.minimum(np.pi, hi), size=(256, task.scene.nq))
     first = draws[np.flatnonzero(task._admissible(draws))[0]]

@@ -550,7 +550,7 @@ class ArmsTask:
         """An admissible configuration per env in ``envs``, each from its own generator: up to
         ``_SAMPLE_TRIES`` batches of ``_SAMPLE_BATCH`` draws, uniform in [-pi, pi] (``centre``
         None) or in ``centre[j] +- goal_spread`` per joint (``centre``: (len(envs), nq)), cut to
-        the joint limits (less the braking governor's joint_margin, with one), the first admissible one kept (the
+        the joint limits less ``Scene.rho_joint`` (the joint terms' range), the first admissible one kept (the
         envs' batches are checked together, in chunks). A uniform draw in a scene of more than
         ``sampling.UNIFORM_MAX_ARMS`` arms (``arms8x6``, where no uniform draw of every joint is
         admissible) places the arms one by one instead (``apf_envs.sampling.armwise``). Raises
@@ -562,10 +562,13 @@ class ArmsTask:
         else:
             spread = self.config.goal_spread
             low, high = centre[:, None] - spread, centre[:, None] + spread
-        lo, hi = self._joint_limits  # within the joint limits (-inf, inf where a joint is free)
-        if self.governor is not None:  # and inside the governor's safe set at rest
-            lo, hi = lo + self.governor.joint_margin, hi - self.governor.joint_margin
-        low, high = np.maximum(low, lo), np.minimum(high, hi)
+        # within the joint limits (-inf, inf where a joint is free), outside every joint-limit term's range
+        # (a start a hair inside a limit's barrier, 0.4 mrad from the limit in a randomized world, sent the
+        # period into the fallback on every step: issue 23's audit benchmark), and inside the governor's safe
+        # set at rest (its joint_margin, smaller)
+        room = self.scene.rho_joint if self.governor is None else max(self.scene.rho_joint, self.governor.joint_margin)
+        lo, hi = self._joint_limits
+        low, high = np.maximum(low, lo + room), np.minimum(high, hi - room)
         if centre is None and self.n_arms > sampling.UNIFORM_MAX_ARMS:  # arms8x6: uniform draws are never clear
             return self._sample_armwise(rngs, envs, low[:, 0], high[:, 0])
         out = np.zeros((len(envs), nq))
