@@ -219,3 +219,48 @@ def test_an_arm_on_no_mount_without_joint_limits_has_no_joint_margin():
     assert np.all(gov.lower == -math.inf) and np.all(gov.upper == math.inf)
     _, joint = gov.margins(np.ones((1, 2)), free.flat(free.initial)[None], np.array([0.5]))
     assert np.all(joint == math.inf)
+
+
+def test_alpha_is_the_uniform_rectangles_closed_form_and_batch_stacks_each_envs_constants():
+    """For a uniform rectangle I = m (l^2 + w^2) / 12 and rho^2 = (l^2 + w^2) / 4, so
+    alpha_l = sqrt(1/m + rho^2/I) = 2 / sqrt(m_l): alpha_A is 2 / sqrt(min_l m_l)."""
+    import dataclasses
+
+    for scene in (paper_scene(limits=True), arms8x6_scene(limits=True)):
+        gov = BrakingGovernor(scene, 0.01)
+        expect = [2.0 / math.sqrt(min(arm.masses)) for arm in scene.arms]
+        np.testing.assert_allclose(gov.alpha, expect, rtol=1e-12)
+    base = paper_scene(limits=True)
+    heavy = dataclasses.replace(base, arms=tuple(dataclasses.replace(a, masses=tuple(1.1 * m for m in a.masses))
+                                                 for a in base.arms))
+    g1, g2 = BrakingGovernor(base, 0.01), BrakingGovernor(heavy, 0.01)
+    both = BrakingGovernor.batch([g1, g2])
+    for name in ("kappa", "ke_switch", "alpha", "pair_alpha", "sigma"):
+        np.testing.assert_array_equal(getattr(both, name), np.stack([getattr(g1, name), getattr(g2, name)]))
+    assert g1.kappa != g2.kappa
+
+
+def test_headroom_bounds_and_the_refusal_names_the_travel():
+    import dataclasses
+
+    assert BrakingGovernor(paper_scene(limits=True), 0.01, torque_headroom=0.0).torque_headroom == 0.0
+    limited = paper_scene(limits=True)
+    wide = dataclasses.replace(limited, arms=tuple(dataclasses.replace(a, joint_limits=((0.1, math.pi - 0.1),) + tuple(
+        a.joint_limits[1:])) for a in limited.arms))
+    with pytest.raises(ValueError, match=r"arm 0: .*mount \(obstacle 1\) and its joint 0 travel \(0\.1, 3\.04159\) "
+                                         r"rad lets it come within -"):
+        BrakingGovernor(wide, 0.01)
+
+
+def test_mount_guard_is_the_grid_minimum_less_the_lipschitz_slack():
+    """``mount_guard`` is exactly min over its 4,097-point grid of the oracle's exact distance less
+    reach h / 2 (h the grid step, reach the joint-to-far-corner distance)."""
+    from apf_envs.certificate import mount_guard
+    from tests.test_certificate import _dense_mount_distance
+
+    scene = paper_scene()
+    guard = mount_guard(scene)
+    for i, arm in enumerate(scene.arms):
+        d, h = _dense_mount_distance(scene, i, n=4097)
+        reach = math.hypot(arm.lengths[0], 0.5 * arm.widths[0])
+        assert guard[i] == pytest.approx(d.min() - reach * h / 2, abs=1e-12)
