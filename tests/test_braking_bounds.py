@@ -264,3 +264,29 @@ def test_mount_guard_is_the_grid_minimum_less_the_lipschitz_slack():
         d, h = _dense_mount_distance(scene, i, n=4097)
         reach = math.hypot(arm.lengths[0], 0.5 * arm.widths[0])
         assert guard[i] == pytest.approx(d.min() - reach * h / 2, abs=1e-12)
+
+
+def test_sigma_is_its_closed_form_and_headroom_above_one_is_refused():
+    """sigma_j = sqrt(1 / I_j + 1 / I_{j-1}) (sigma_0 = sqrt(1 / I_0)); a headroom of 1 or more is
+    refused by name, not by the spare-torque check it would fail later."""
+    scene = paper_scene(limits=True)
+    gov = BrakingGovernor(scene, 0.01)
+    expect = []
+    for arm in scene.arms:
+        inv = 1.0 / np.asarray(arm.inertias)
+        expect.extend(np.sqrt(inv + np.concatenate([[0.0], inv[:-1]])))
+    np.testing.assert_allclose(gov.sigma, expect, rtol=1e-12)
+    for h in (1.0, 1.5):
+        with pytest.raises(ValueError, match="torque_headroom must be a fraction"):
+            BrakingGovernor(scene, 0.01, torque_headroom=h)
+
+
+def test_mount_guard_of_a_mounted_arm_after_an_unmounted_one():
+    import dataclasses
+
+    from apf_envs.certificate import mount_guard
+
+    scene = paper_scene()
+    mixed = dataclasses.replace(scene, arms=(dataclasses.replace(scene.arms[0], mount=None), scene.arms[1]))
+    guard = mount_guard(mixed)
+    assert guard[0] == math.inf and guard[1] == mount_guard(scene)[1] > 0
