@@ -550,8 +550,8 @@ class ArmsTask:
         """An admissible configuration per env in ``envs``, each from its own generator: up to
         ``_SAMPLE_TRIES`` batches of ``_SAMPLE_BATCH`` draws, uniform in [-pi, pi] (``centre``
         None) or in ``centre[j] +- goal_spread`` per joint (``centre``: (len(envs), nq)), cut to
-        the joint limits less ``Scene.rho_joint`` (the joint terms' range), the first admissible one kept (the
-        envs' batches are checked together, in chunks). A uniform draw in a scene of more than
+        the joint limits (a uniform draw: less ``Scene.rho_joint``, the joint terms' range), the first
+        admissible one kept (the envs' batches are checked together, in chunks). A uniform draw in a scene of more than
         ``sampling.UNIFORM_MAX_ARMS`` arms (``arms8x6``, where no uniform draw of every joint is
         admissible) places the arms one by one instead (``apf_envs.sampling.armwise``). Raises
         ``sampling.NoAdmissibleStart`` (a ``RuntimeError``) naming what to change when the budget
@@ -562,11 +562,14 @@ class ArmsTask:
         else:
             spread = self.config.goal_spread
             low, high = centre[:, None] - spread, centre[:, None] + spread
-        # within the joint limits (-inf, inf where a joint is free), outside every joint-limit term's range
-        # (a start a hair inside a limit's barrier, 0.4 mrad from the limit in a randomized world, sent the
-        # period into the fallback on every step: issue 23's audit benchmark), and inside the governor's safe
-        # set at rest (its joint_margin, smaller)
-        room = self.scene.rho_joint if self.governor is None else max(self.scene.rho_joint, self.governor.joint_margin)
+        # within the joint limits (-inf, inf where a joint is free) and inside the governor's safe set at rest
+        # (its joint_margin); a uniform draw also outside every joint-limit term's range (a random-task start a
+        # hair inside a limit's barrier, 0.4 mrad from the limit in a randomized world, sent the period into
+        # the fallback on every step: issue 23's audit benchmark). Draws around a centre (the crossing task's,
+        # far from the limits) are cut to the limits as before.
+        room = 0.0 if self.governor is None else self.governor.joint_margin
+        if centre is None:
+            room = max(room, self.scene.rho_joint)
         lo, hi = self._joint_limits
         low, high = np.maximum(low, lo + room), np.minimum(high, hi - room)
         if centre is None and self.n_arms > sampling.UNIFORM_MAX_ARMS:  # arms8x6: uniform draws are never clear
