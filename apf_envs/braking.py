@@ -120,19 +120,20 @@ class BrakingGovernor:
             m, inertia = np.asarray(arm.masses, float), np.asarray(arm.inertias, float)
             length, width = np.asarray(arm.lengths, float), np.asarray(arm.widths, float)
             usable = (1.0 - self.torque_headroom) * np.asarray(arm.torque_limits, float)
-            spare = usable - arm.max_gravity_torque(scene.gravity)
+            worst = arm.max_gravity_torque(scene.gravity)
+            spare = usable - worst
             n = len(m)
             reach = np.concatenate([[0.0], np.cumsum(length)])
             for j in range(n):
                 if spare[j] <= 0:
                     raise ValueError(f"arm {i} joint {j}: torque limit {arm.torque_limits[j]:.6g} N m, less the "
                                      f"{self.torque_headroom:.0%} headroom, leaves no torque to brake with beyond "
-                                     f"the worst gravity torque {arm.max_gravity_torque(scene.gravity)[j]:.6g} N m")
+                                     f"the worst gravity torque {worst[j]:.6g} N m")
                 d = reach[j:n] - reach[j] + 0.5 * length[j:n]
                 gamma = math.sqrt(float(np.sum(m[j:] * d * d + inertia[j:])))
                 gammas.append(gamma)
                 kappa = min(kappa, spare[j] / gamma)
-            gmax.extend(arm.max_gravity_torque(scene.gravity))
+            gmax.extend(worst)
             alpha.append(float(np.max(np.sqrt(1.0 / m + (0.25 * (length ** 2 + width ** 2)) / inertia))))
             inv = 1.0 / inertia
             sigma.extend(np.sqrt(inv + np.concatenate([[0.0], inv[:-1]])))
