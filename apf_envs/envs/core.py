@@ -349,6 +349,8 @@ class ArmsTask:
         self._mount_pairs = self._audit_pairs.pairs[len(pairs):]
         self._mount_trim = self._audit_pairs.trim[len(pairs):]
         self._build_spaces()
+        self._armwise_plan = None  # sampling.ArmwisePlan of the last world sampled arm by arm
+        self._reward_checked = False  # the task's reward checked once, at the first reset (_check_reward)
         margins = ("clearance",) + (("exact_clearance",) if config.exact_audit else ()) + (
             ("joint_limit_clearance",) if self.sim._model.jointed else ())
         self.constraint = SafetyConstraint(cost_key="cost", cost_budget=0.0, margin_keys=margins,
@@ -634,7 +636,7 @@ class ArmsTask:
         failed = []
         for j, b in enumerate(envs):
             world = self.sim.scenes[b]
-            plan = self.__dict__.get("_armwise_plan")  # the last world's (the only one without randomize)
+            plan = self._armwise_plan  # the last world's (the only one without randomize)
             if plan is None or plan.world is not world:
                 plan = self._armwise_plan = sampling.ArmwisePlan(world, self._mount_pairs, self._mount_trim)
             q, _ = sampling.armwise(self, rngs[b], low[j], high[j], int(b), plan)
@@ -681,7 +683,7 @@ class ArmsTask:
         self._started[idx] = True
         self._feat = None
         info = self._info(mask, np.zeros((N, self.n_arms), dtype=bool), None)
-        if not self.__dict__.get("_reward_checked"):
+        if not self._reward_checked:
             self._check_reward(info)
         return info
 
