@@ -374,3 +374,34 @@ def test_report_arrays_equal_numpy(shield_name):
                 np.testing.assert_allclose(vec.r[b], terms.shield.r, rtol=0, atol=1e-12)
                 assert rel(vec.shield_torque[b], terms.shield.torque) < 1e-12
                 assert rel(vec.potential[b], terms.shield.potential) < 1e-12
+
+
+def test_the_envs_fault_brake_never_raises_where_raise_does():
+    """The period of ``test_vector_step_that_cannot_be_made_safe_advances_no_env`` with
+    ``fault="brake"`` (the envs'): no exception, the failing env braked on damping alone and marked
+    unguarded, the harmless one stepped as with ``fault="raise"``."""
+    scene = paper_scene()
+    ram = np.zeros((2, scene.nq))
+    ram[:, 0], ram[:, 4] = -100.0, 100.0
+    ram[0] = 0.0
+    sims = [VecSimulator(scene, "apf", control="torque", ctrl_dt=0.02, sim_dt=0.02, num_envs=2, max_halvings=0,
+                         fault=f) for f in ("raise", "brake")]
+    for v in sims:
+        v.reset(scene.flat(scene.initial))
+    unguarded = 0
+    for _ in range(200):
+        try:
+            sims[0].step(ram)
+        except UnsafeStepError:
+            break
+        info = sims[1].step(ram)
+        np.testing.assert_array_equal(sims[0].q, sims[1].q)
+    else:
+        raise AssertionError("the raising simulator must meet a period it cannot make safe")
+    for _ in range(20):
+        info = sims[1].step(ram)
+        unguarded += int(info.unguarded[1])
+        assert not info.unguarded[0] and np.all(np.isfinite(sims[1].q))
+    assert unguarded > 0
+    with pytest.raises(ValueError, match="fault must be one of"):
+        VecSimulator(scene, "apf", fault="ignore")
