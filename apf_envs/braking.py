@@ -58,12 +58,33 @@ apart and the joints inside their limits, keeps every period's end in S.
 Premises, each checked at run time and reported per step (``info``): the state is in S
 (``braking_margin`` >= 0, ``joint_braking_margin`` >= 0); the brake's torque was never clipped
 (``torque_excess`` 0 on braked steps); the model is exact (no ``mismatch``, no estimation noise;
-``info["certificate"]`` is "void" with the ``model`` premise otherwise); no disturbance acts (the
-theorem has no disturbance term: the envs refuse ``governor="braking"`` with a ``disturbance``).
+``info["certificate"]`` is "void" with the ``model`` premise otherwise); every joint's disturbance
+stays within the declared bound D (below; the ``disturbance`` premise).
 Every mounted first link is held off its mount by its joint-0 limits, proven at construction
 (``certificate.mount_guard``): a scene where it is not is refused, naming the arm. The theorem
 is about continuous time; the integrated brake (RK4 at sim_dt) follows it to the integration
 error, and the margins measure what it did.
+
+A declared disturbance (``disturbance_bound`` D [N m], every joint; the envs pass
+``Disturbance.bound``)
+-------------------------------------------------------------------------------------------
+An external torque d with |d_j| <= D adds dq^T d to dKE/dt, and |dq^T d| <= D sum_j |dq_j| <=
+D G sqrt(2 KE), G = min(sum_j sigma_j, sqrt(nq / lambda_min)) (``disturbance_gain``; lambda_min:
+``dynamics.mass_matrix_lower_bound``). The brake is then uncapped, k = kappa / sqrt(2 KE) at every
+speed (``k_max`` = inf: a capped brake's sqrt(2 KE) only falls to D G / k_max and the arm drifts
+forever), its torque bound is unchanged (k sqrt(2 KE) = kappa), and
+
+    d sqrt(2 KE)/dt = (-kappa sqrt(2 KE) + dq^T d) / sqrt(2 KE) <= -(kappa - D G) = -kappa_net,
+
+so the arm stops within sqrt(2 KE) / kappa_net seconds (and, in Filippov's sense, stays at rest:
+sqrt(2 KE) cannot grow from 0), having moved sqrt(2 KE)^2 / (2 kappa_net) = KE / kappa_net in
+sqrt(2 KE)-travel (``stopping``: S(KE) = KE / kappa_net; the disturbance's work is the difference
+from KE / kappa). The invariance argument above is unchanged with this S. A bound with
+D G >= kappa is refused, naming the arm and joint whose limit sets kappa and the largest D the
+brake overcomes (0.359 N m in the paper scene, 0.0395 N m in arms8x6: a worst case over every
+configuration and sign). At rest the integrated brake chatters on its discontinuity (RK4, sim_dt
+5 ms, the power-maximizing disturbance at 0.3 N m: the stopped points drift 7 cm in 10 s); the
+``in_set`` premise is checked at every period's end, so such drift voids, never passes.
 """
 
 from __future__ import annotations
@@ -74,6 +95,7 @@ import math
 import numpy as np
 
 from .certificate import mount_guard
+from .dynamics import mass_matrix_lower_bound
 from .scene import Scene
 
 # The fraction of every torque limit the brake leaves unused: its demand is at most (1 - this) of
@@ -90,7 +112,7 @@ class BrakingGovernor:
     """
 
     def __init__(self, scene: Scene, sim_dt: float, margin: float = 0.005, joint_margin: float = 0.01,
-                 torque_headroom: float = TORQUE_HEADROOM):
+                 torque_headroom: float = TORQUE_HEADROOM, disturbance_bound: float = 0.0):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
         for name, v in (("sim_dt", sim_dt), ("margin", margin), ("joint_margin", joint_margin)):
@@ -100,6 +122,10 @@ class BrakingGovernor:
                 and 0 <= torque_headroom < 1):
             raise ValueError(f"torque_headroom must be a fraction in [0, 1) of each torque limit, got "
                              f"{torque_headroom!r}")
+        if not (isinstance(disturbance_bound, (int, float, np.integer, np.floating))
+                and not isinstance(disturbance_bound, bool) and math.isfinite(disturbance_bound)
+                and disturbance_bound >= 0):
+            raise ValueError(f"disturbance_bound must be a finite number >= 0 [N m per joint], got {disturbance_bound!r}")
         self.scene, self.margin, self.joint_margin = scene, float(margin), float(joint_margin)
         self.torque_headroom = float(torque_headroom)
         self.k_max = 0.5 / float(sim_dt)
@@ -132,7 +158,8 @@ class BrakingGovernor:
                 d = reach[j:n] - reach[j] + 0.5 * length[j:n]
                 gamma = math.sqrt(float(np.sum(m[j:] * d * d + inertia[j:])))
                 gammas.append(gamma)
-                kappa = min(kappa, spare[j] / gamma)
+                if spare[j] / gamma < kappa:
+                    kappa, sets = spare[j] / gamma, (i, j)
             gmax.extend(worst)
             alpha.append(float(np.max(np.sqrt(1.0 / m + (0.25 * (length ** 2 + width ** 2)) / inertia))))
             inv = 1.0 / inertia
@@ -141,6 +168,24 @@ class BrakingGovernor:
             lo.extend([-math.inf] * n if jl is None else [a for a, _ in jl])
             hi.extend([math.inf] * n if jl is None else [b for _, b in jl])
         self.kappa = float(kappa)  # [N m / (kg^1/2 m)]: the brake gain's scale, k = kappa / sqrt(2 KE)
+        # the disturbance's power per sqrt(2 KE) and N m: |dq^T d| <= D sum_j |dq_j|, with |dq_j| <= sigma_j
+        # sqrt(2 KE) and sum_j |dq_j| <= sqrt(nq) |dq| <= sqrt(nq / lambda_min) sqrt(2 KE); the smaller bound
+        lam = min(mass_matrix_lower_bound(arm) for arm in scene.arms)
+        self.disturbance_gain = min(float(np.sum(sigma)), math.sqrt(scene.nq / lam))  # [kg^-1/2]
+        self.disturbance_bound = float(disturbance_bound)  # [N m], on every joint
+        self.disturbance_power = self.disturbance_bound * self.disturbance_gain  # [N m / (kg^1/2 m)]
+        if self.disturbance_power >= self.kappa:
+            i, j = sets
+            raise ValueError(
+                f"the braking governor cannot certify a disturbance of {self.disturbance_bound:.6g} N m per joint: "
+                f"its power can reach {self.disturbance_power:.6g} sqrt(2 KE) W, and the brake removes "
+                f"{self.kappa:.6g} sqrt(2 KE) W (set by arm {i} joint {j}: torque limit "
+                f"{scene.arms[i].torque_limits[j]:.6g} N m less headroom and gravity); the brake overcomes a "
+                f"disturbance below {self.kappa / self.disturbance_gain:.6g} N m per joint")
+        # kappa less the disturbance's power: sqrt(2 KE) falls at least this fast under the brake (d/dt)
+        self.kappa_net = self.kappa - self.disturbance_power
+        if self.disturbance_bound > 0:  # no cap: a brake capped at k_max drifts at D gain / k_max forever
+            self.k_max = math.inf
         self.gamma = np.asarray(gammas)  # (nq,) [kg^1/2 m]: |(M dq)_j| <= gamma_j sqrt(2 KE)
         self.gravity_bound = np.asarray(gmax)  # (nq,) [N m]: max_q |g_j(q)|
         self.alpha = np.asarray(alpha)  # (n_arms,) [kg^-1/2]: a point's speed per sqrt(2 KE)
@@ -157,7 +202,7 @@ class BrakingGovernor:
         leading env axis, so ``margins`` and ``brake_action`` take each env's own constants. The
         governors share a scene's arms, joint limits, margins and sim_dt."""
         out = copy.copy(governors[0])
-        for name in ("kappa", "ke_switch", "alpha", "pair_alpha", "sigma"):
+        for name in ("kappa", "kappa_net", "ke_switch", "alpha", "pair_alpha", "sigma"):
             setattr(out, name, np.array([getattr(g, name) for g in governors]))
         return out
 
@@ -170,7 +215,7 @@ class BrakingGovernor:
         """S(KE) = int sqrt(2 KE(t)) dt along the brake from kinetic energy ``ke`` [J] (any shape):
         a link point's travel until rest is at most alpha times this."""
         ke = np.maximum(np.asarray(ke, float), 0.0)
-        ks, kappa, kmax = self.ke_switch, self.kappa, self.k_max
+        ks, kappa, kmax = self.ke_switch, self.kappa_net, self.k_max
         return np.where(ke >= ks, (ke - ks) / kappa + np.sqrt(2 * ks) / kmax, np.sqrt(2 * ke) / kmax)
 
     def margins(self, guarded, q, ke) -> tuple[np.ndarray, np.ndarray]:

@@ -846,7 +846,8 @@ def _accel(y, act, model, mode, work):
     |applied| and |demanded - applied| over the evaluations since they were last zeroed.
 
     BRAKE (``apf_envs.braking``, the governor's brake): tau_policy = -k M(q) dq with
-    k = min(kappa / sqrt(2 KE), k_max), act[0] = kappa, act[1] = k_max, KE = 1/2 dq^T M dq; M dq
+    k = min(kappa / sqrt(2 KE), k_max), act[0] = kappa, act[1] = k_max (inf: the uncapped brake a
+    declared disturbance needs), KE = 1/2 dq^T M dq; M dq
     from the factor in work.Lf (the brake's model has B = 0, so the factor is M's)."""
     arm_start, A, B = model.arm_start, model.A, model.B
     nq = arm_start[-1]
@@ -870,7 +871,7 @@ def _accel(y, act, model, mode, work):
                 mdq[lo + m] = t
         for j in range(nq):
             ke += 0.5 * y[nq + j] * mdq[j]
-        kb = act[1] if ke <= 0.0 else min(act[0] / math.sqrt(2.0 * ke), act[1])
+        kb = 0.0 if ke <= 0.0 else min(act[0] / math.sqrt(2.0 * ke), act[1])  # at rest M dq = 0: no torque
     for j in range(nq):
         qj, dqj = y[j], y[nq + j]
         if mode == IMPEDANCE:

@@ -305,10 +305,15 @@ class ArmsTask:
         self._joint_limits = scene.joint_limit_vectors()
         self.governor = None
         if config.governor == "braking":
-            if config.disturbance is not None:
-                raise ValueError("governor='braking' cannot certify a disturbance: its theorem has no disturbance "
-                                 f"term (apf_envs.braking), got disturbance={config.disturbance!r}; drop one of them")
-            self.governor = BrakingGovernor(scene, self.sim.sim_dt)  # refuses a scene without torque limits
+            # the brake overcomes the disturbance's declared bound, or the governor refuses it (apf_envs.braking)
+            self._brake_bound = 0.0 if config.disturbance is None else config.disturbance.bound
+            try:
+                self.governor = self._make_governor(scene)  # refuses a scene without torque limits
+            except ValueError as e:
+                if config.disturbance is None:
+                    raise
+                raise ValueError(f"governor='braking' cannot certify a disturbance of bound "
+                                 f"{config.disturbance.bound:.6g} N m: {e}") from None
             self._governors = [self.governor] * N
             self._governing = self.governor  # all envs' constants (BrakingGovernor.batch once worlds differ)
         self._audit = APFShield(scene)  # eq. (10) of the scene pairs (sampling, names), whatever shield acts
@@ -448,7 +453,10 @@ class ArmsTask:
         self.sim.set_world(b, world)
         self._audits[b] = (APFShield(world), make_shield(world, self.config.shield))
         if self.governor is not None:  # its constants depend on the world's masses
-            self._governors[b] = BrakingGovernor(world, self.sim.sim_dt)
+            self._governors[b] = self._make_governor(world)
+
+    def _make_governor(self, world: Scene) -> BrakingGovernor:
+        return BrakingGovernor(world, self.sim.sim_dt, disturbance_bound=self._brake_bound)
 
     def _check_worlds(self) -> None:
         """Refuse ``randomize`` ranges that can draw a world in which no start and goal can be

@@ -315,8 +315,9 @@ COMMON = r"""
       ``|d_j|``. The certificate assumes ``|d_j| <= bound`` (default the magnitude): its energy
       bound grows by ``ctrl_dt sqrt(nq) bound / sqrt(2 lambda_min)`` per period (in both control
       modes), and the certificate is "void" (premise ``disturbance``) in a period whose
-      disturbance exceeded it. ``governor="braking"`` refuses a disturbance: its theorem has
-      none.
+      disturbance exceeded it. ``governor="braking"`` certifies up to ``bound`` with an uncapped
+      brake whose margin shrinks by the disturbance's power, and refuses a bound its brake cannot
+      overcome, naming the largest it can (``apf_envs.braking``; 0.359 N m in the paper scene).
     - ``mismatch`` (a ``Mismatch`` or a dict of its ranges): per episode, per link, the plant's
       mass and inertia scaled by factors drawn from ``mass_scale`` and ``inertia_scale``, its
       centre of mass at a fraction of the link drawn from ``com`` (the model's is 0.5), and joint

@@ -1,0 +1,140 @@
+"""The braking governor under a declared disturbance bound (issue 23, item 4): the disturbance's
+power bound against sampled states, the uncapped brake against the theorem's rates under the
+worst-case (power-maximizing) disturbance, a capped brake and a disturbance-blind rate caught by
+the same checks, and the governed env under violent actions with a disturbance within its bound."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import apf_envs  # noqa: F401  (registers the envs)
+from apf_envs import certificate as cert
+from apf_envs.braking import BrakingGovernor
+from apf_envs.dynamics import forward_kinematics, mass_matrix
+from apf_envs.integrate import VecSimulator
+from apf_envs.scene import arms8x6_scene, paper_scene
+
+ID = "apf_envs/PlanarArms-v0"
+D = 0.3  # [N m] on every joint: below the paper scene's 0.359 N m
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return paper_scene(limits=True)
+
+
+@pytest.mark.parametrize("name", ["paper", "arms8x6"])
+def test_the_disturbance_power_bound_holds_on_sampled_states(name):
+    """|dq^T d| <= |d|_inf disturbance_gain sqrt(2 KE) for every q, dq and sign pattern."""
+    scene = paper_scene(limits=True) if name == "paper" else arms8x6_scene(limits=True)
+    gov = BrakingGovernor(scene, 0.005)
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(200):
+        blocks = [mass_matrix(arm, rng.uniform(-math.pi, math.pi, arm.dof)) for arm in scene.arms]
+        for _ in range(5):
+            dq = rng.standard_normal(scene.nq) * rng.uniform(0.01, 10)
+            u = math.sqrt(sum(float(dq[sl] @ M @ dq[sl]) for sl, M in zip(scene.arm_slices, blocks)))
+            worst = max(worst, float(np.sum(np.abs(dq))) / u)  # the sign pattern sign(dq) maximizes the power
+    assert worst <= gov.disturbance_gain
+    assert worst >= 0.05 * gov.disturbance_gain  # a bound, not a blanket
+
+
+def test_the_bound_the_brake_overcomes_is_refused_above_and_named(scene):
+    gov = BrakingGovernor(scene, 0.005)
+    top = gov.kappa / gov.disturbance_gain
+    assert 0.3 < top < 0.4  # paper scene with its preset limits: 0.359 N m
+    ok = BrakingGovernor(scene, 0.005, disturbance_bound=0.99 * top)
+    assert ok.kappa_net == pytest.approx(0.01 * gov.kappa) and ok.k_max == math.inf and ok.ke_switch == 0
+    with pytest.raises(ValueError, match=r"arm 1 joint 2.*below 0\.3589"):
+        BrakingGovernor(scene, 0.005, disturbance_bound=top)
+    with pytest.raises(ValueError, match="governor='braking' cannot certify a disturbance of bound 0.5 N m"):
+        gym.make(ID, limits=True, governor="braking", disturbance=dict(kind="step", magnitude=0.5))
+    for bad in (-0.1, math.nan, math.inf, True):
+        with pytest.raises(ValueError, match="disturbance_bound"):
+            BrakingGovernor(scene, 0.005, disturbance_bound=bad)
+    # undisturbed: the constants and the stopping distance are those of the capped brake
+    assert gov.kappa_net == gov.kappa and gov.k_max == pytest.approx(100.0)
+    assert ok.stopping(2.0) == pytest.approx(2.0 / ok.kappa_net)
+
+
+def _brake_run(scene, gov, action, sim_dt=0.005, periods=300):
+    """Brake from a fast state under d = D sign(dq) (held per period: the power-maximizing sign),
+    returning sqrt(KE) after each period, the largest link-point travel and the drift of the
+    points between period 100 and the end."""
+    sim = VecSimulator(scene, shield=None, control="torque", ctrl_dt=0.05, sim_dt=sim_dt, scheme="rk4")
+    q0 = np.concatenate([np.asarray(q, float) for q in scene.initial])
+    sim.reset(q0, np.array([1.0, -1.5, 2.0, -2.0, -1.0, 1.5, -2.0, 2.0]))
+
+    def points(q):
+        return np.concatenate([np.asarray(forward_kinematics(a, qi)[0]) for a, qi in
+                               zip(scene.arms, scene.split(q))]).reshape(-1, 2)
+
+    p0, travel, roots, ke0 = points(sim.q[0]), 0.0, [math.sqrt(sim.kinetic[0])], float(sim.kinetic[0])
+    lim = np.concatenate([a.torque_limits for a in scene.arms])
+    for k in range(periods):
+        sim.disturb((D * np.where(sim.dq[0] >= 0, 1.0, -1.0))[None])
+        sim.brake(np.ones(1, dtype=bool), action)
+        assert np.all(sim.torque_excess == 0) and np.all(sim.applied_torque[0] <= (1 - gov.torque_headroom) * lim + 1e-9)
+        p = points(sim.q[0])
+        travel = max(travel, float(np.max(np.linalg.norm(p - p0, axis=-1))))
+        roots.append(math.sqrt(sim.kinetic[0]))
+        if k == 99:
+            stopped = p
+    return np.array(roots), travel, float(np.max(np.linalg.norm(p - stopped, axis=-1))), ke0
+
+
+def _theorem_holds(gov, roots, travel, drift, ke0):
+    fast = roots[1:] ** 2 > 0.05 * ke0
+    slope = (np.diff(roots) / 0.05)[fast]  # while moving (the chatter at rest is the integrator's)
+    return (len(slope) >= 3 and bool(np.all(slope <= -gov.kappa_net / math.sqrt(2) * (1 - 1e-3)))
+            and travel <= gov.alpha.max() * gov.stopping(ke0) and drift <= 0.15)
+
+
+def test_the_uncapped_brake_stops_under_the_worst_disturbance_and_the_mutants_do_not(scene):
+    """sqrt(KE) falls at least kappa_net / sqrt(2) per second, no point travels farther than
+    alpha S(KE_0), and the stopped arms stay put to within the integrator's chatter (RK4 on the
+    brake's discontinuity at rest: 7 cm over 10 s at sim_dt 5 ms, against 27 cm capped)."""
+    gov = BrakingGovernor(scene, 0.005, disturbance_bound=D)
+    assert _theorem_holds(gov, *_brake_run(scene, gov, gov.brake_action))
+    # mutant 1: the brake capped at k_max = 0.5 / sim_dt, as without a disturbance: it drifts
+    capped = gov.brake_action.copy()
+    capped[1] = 0.5 / 0.005
+    assert not _theorem_holds(gov, *_brake_run(scene, gov, capped))
+    # mutant 2: a stopping rate blind to the disturbance (kappa_net = kappa): the measured fall is slower
+    blind = BrakingGovernor(scene, 0.005, disturbance_bound=D)
+    blind.kappa_net = blind.kappa
+    assert not _theorem_holds(blind, *_brake_run(scene, gov, gov.brake_action))
+
+
+@pytest.mark.parametrize("kind", ["step", "uniform"])
+def test_governed_env_with_a_disturbance_in_its_bound_under_violent_actions(kind):
+    env = gym.make(ID, task="random", limits=True, governor="braking", control="torque", tau_max=200.0,
+                   max_cycles=200, disturbance=dict(kind=kind, magnitude=D))
+    assert env.unwrapped._task.governor.disturbance_bound == D
+    rng = np.random.default_rng(1)
+    env.reset(seed=1)
+    braked = 0
+    for k in range(240):
+        a = (env.action_space.sample() if k % 3 == 0 else rng.choice([-1.0, 1.0], size=env.action_space.shape)
+             if k % 3 == 1 else np.ones(env.action_space.shape))
+        _, _, term, trunc, info = env.step(a.astype(np.float32))
+        assert info["exact_clearance"] > 0 and info["joint_limit_clearance"] > 0
+        assert info["braking_margin"] >= 0 and info["joint_braking_margin"] >= 0
+        assert info["certificate"] == cert.CERTIFIED, cert.premise_names(info["certificate_premises"])
+        assert info["disturbance_torque"] <= D
+        braked += bool(info["braked"])
+        if term or trunc:
+            env.reset()
+    assert braked > 0
+
+
+def test_a_disturbance_past_its_declared_bound_voids_with_the_premise():
+    env = gym.make(ID, limits=True, governor="braking", disturbance=dict(kind="step", magnitude=0.3, bound=0.2, start=0.0))
+    _, info = env.reset(seed=0)
+    for _ in range(5):
+        _, _, _, _, info = env.step(env.action_space.sample())
+    assert info["disturbance_torque"] > 0.2
+    assert info["certificate"] == cert.VOID and info["certificate_premises"] & cert.DISTURBANCE
