@@ -125,7 +125,8 @@ class BrakingGovernor:
         if not (isinstance(disturbance_bound, (int, float, np.integer, np.floating))
                 and not isinstance(disturbance_bound, bool) and math.isfinite(disturbance_bound)
                 and disturbance_bound >= 0):
-            raise ValueError(f"disturbance_bound must be a finite number >= 0 [N m per joint], got {disturbance_bound!r}")
+            raise ValueError(f"disturbance_bound must be a finite number >= 0 [N m per joint], got "
+                             f"{disturbance_bound!r}")
         self.scene, self.margin, self.joint_margin = scene, float(margin), float(joint_margin)
         self.torque_headroom = float(torque_headroom)
         self.k_max = 0.5 / float(sim_dt)

@@ -77,7 +77,8 @@ def _brake_run(scene, gov, action, sim_dt=0.005, periods=300):
     for k in range(periods):
         sim.disturb((D * np.where(sim.dq[0] >= 0, 1.0, -1.0))[None])
         sim.brake(np.ones(1, dtype=bool), action)
-        assert np.all(sim.torque_excess == 0) and np.all(sim.applied_torque[0] <= (1 - gov.torque_headroom) * lim + 1e-9)
+        assert np.all(sim.torque_excess == 0)
+        assert np.all(sim.applied_torque[0] <= (1 - gov.torque_headroom) * lim + 1e-9)
         p = points(sim.q[0])
         travel = max(travel, float(np.max(np.linalg.norm(p - p0, axis=-1))))
         roots.append(math.sqrt(sim.kinetic[0]))
@@ -132,7 +133,8 @@ def test_governed_env_with_a_disturbance_in_its_bound_under_violent_actions(kind
 
 
 def test_a_disturbance_past_its_declared_bound_voids_with_the_premise():
-    env = gym.make(ID, limits=True, governor="braking", disturbance=dict(kind="step", magnitude=0.3, bound=0.2, start=0.0))
+    env = gym.make(ID, limits=True, governor="braking",
+                   disturbance=dict(kind="step", magnitude=0.3, bound=0.2, start=0.0))
     _, info = env.reset(seed=0)
     for _ in range(5):
         _, _, _, _, info = env.step(env.action_space.sample())
