@@ -68,8 +68,8 @@ error, and the margins measure what it did.
 A declared disturbance (``disturbance_bound`` D [N m], every joint; the envs pass
 ``Disturbance.bound``)
 -------------------------------------------------------------------------------------------
-An external torque d with |d_j| <= D adds dq^T d to dKE/dt, and |dq^T d| <= D sum_j |dq_j| <=
-D G sqrt(2 KE), G = min(sum_j sigma_j, sqrt(nq / lambda_min)) (``disturbance_gain``; lambda_min:
+An external torque d with ``|d_j| <= D`` adds ``dq^T d`` to dKE/dt, and ``|dq^T d| <= D sum_j |dq_j| <=
+D G sqrt(2 KE)``, ``G = min(sum_j sigma_j, sqrt(nq / lambda_min))`` (``disturbance_gain``; lambda_min:
 ``dynamics.mass_matrix_lower_bound``). The brake is then uncapped, k = kappa / sqrt(2 KE) at every
 speed (``k_max`` = inf: a capped brake's sqrt(2 KE) only falls to D G / k_max and the arm drifts
 forever), its torque bound is unchanged (k sqrt(2 KE) = kappa), and
