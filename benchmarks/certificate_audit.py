@@ -6,7 +6,8 @@ Every cell is one configuration driven by one adversarial policy in the native v
 torque mode at ``tau_max`` = 200 N m), ``apf+limits+governor`` (torque and joint limits, the
 braking governor), ``cbf+limits`` (the CBF-QP filter under the limits), ``randomized`` (apf in
 randomized worlds), ``disturbance`` (apf with a 5 N m step disturbance within its declared bound)
-and ``arms8x6`` (the 8 x 6 scene, crossing task). Policies: ``uniform`` in the action box,
+``arms8x6`` (the 8 x 6 scene, crossing task) and ``governor+disturbance`` (the governor under a
+0.3 N m step disturbance, within the 0.359 N m its brake overcomes). Policies: ``uniform`` in the action box,
 ``bang-bang`` (each entry -1 or +1 at random every step), ``push`` (one random corner of the box
 per env, held for a block of 200 steps) and ``chaser`` (every joint driven against the avoidance
 torque of a wide-range APF field, rho = 1 m, i.e. toward the nearest other body; the push where
@@ -17,7 +18,9 @@ oracle (``tests/oracle/safety.py``: numpy separating-axis geometry, not the kern
 every pair of bodies that can meet (the guarded pairs and each first link against its mount)
 and every joint against its limits. Per cell it reports: env steps; steps certified (the
 fraction); steps certified while the env's own audit has a cost on a certified arm (every
-step: must be 0); certified-but-contact (a state the oracle finds in contact while an involved
+step: must be 0 under the energy theorem, whose conclusion includes every guarded term's
+D - r > 0; the braking theorem concludes on exact distances, and an envelope cost there is
+reported, not a failure); certified-but-contact (a state the oracle finds in contact while an involved
 arm's certificate is "certified": must be 0); cost steps (any arm's ``cost``: a guarded term at
 D - r <= 0, an exact contact or a joint at its limit) and exact contact steps
 (``exact_clearance <= 0``), every step; fallback and unguarded periods; the oracle's contacts
@@ -63,6 +66,8 @@ CONFIGS = {
     "disturbance": dict(task="random", control="torque", tau_max=200.0,
                         disturbance=dict(kind="step", magnitude=5.0, start=0.0)),
     "arms8x6": dict(scene="arms8x6", task="crossing", control="torque", tau_max=200.0),
+    "governor+disturbance": dict(task="random", control="torque", tau_max=200.0, limits=True, governor="braking",
+                                 disturbance=dict(kind="step", magnitude=0.3, start=0.0)),
 }
 
 
