@@ -1,0 +1,201 @@
+"""Stage 6, the audit: per arm, the exact distances of every pair it can meet (separating axis,
+branch and bound), its clearances, the certificate check, and the batched ``arm_report``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numba import prange
+
+from ..scene import Scene
+from .common import AUDIT_SLACK, FLOOR_ROUNDING, _jit, _threads
+from .geometry import _point_rectangle, rect_distance
+from .dynamics import _kinematics, _new_kin
+from .batch import _certified_floor
+
+
+# Columns of the per-arm audit (``arm_report``'s OUT[..., column]).
+ERROR, SPEED, CLEARANCE, EXACT, FLOOR, HOLDS, SHIELD_TORQUE, MOUNT, GUARDED = range(9)
+
+REPORT_COLUMNS = ("error", "speed", "clearance", "exact", "floor", "holds", "shield_torque", "mount", "guarded")
+
+
+@_jit  # a function of its own, called by both loops: inlined into a prange body it miscompiled (issue 23)
+def _arm_report(b, model, world, audit, data):
+    """One env's per-arm audit into OUT (n_arms, 8), columns ``REPORT_COLUMNS``: error
+    ||q - goal||, speed ||dq||, clearance (min D - r over the arm's terms), exact (min exact
+    distance over the arm's audited pairs, ``rect_distance``, or against a circular obstacle the
+    exact rectangle-circle distance, ``_point_rectangle`` less the radius), floor (the certified floor,
+    min over its terms, DESIGN.md 3), holds (1/0: every term at or above its floor, less
+    FLOOR_ROUNDING: a term alone in its range at a reset, where V_bar = W = its V, sits on its floor
+    exactly and rounding may put it an ulp below),
+    shield_torque ||tau_avoid||, mount (exact distance of its first link, joint housing
+    excluded, to its mount: the one audited pair no shield guards), guarded (exact over the
+    audited pairs less the mount: what the braking governor's separation bound reads); IDX (n_arms,) the arm's
+    closest term (-1: none). Empty minima are inf. audit: an ``Audit``; data: an
+    ``AuditData`` (OUT, IDX: env b's rows written)."""
+    arm_start, lengths = model.arm_start, model.lengths
+    bases, sizes, obs = world.bases[b], world.sizes[b], world.obs[b]
+    pairs, trim, pair_arms, n_guarded = audit.pairs, audit.trim, audit.arms, audit.n_guarded
+    term_arms, exact_on, shielded, rho = audit.term_arms, audit.exact_on, audit.shielded, audit.rho
+    GOAL, TAU = data.GOAL, data.TAU
+    nq = lengths.shape[0]
+    n_arms = arm_start.shape[0] - 1
+    y = data.Y[b]
+    out = data.OUT[b]
+    idx = data.IDX[b]
+    for i in range(n_arms):
+        e2, v2, t2 = 0.0, 0.0, 0.0
+        for j in range(arm_start[i], arm_start[i + 1]):
+            e = y[j] - GOAL[b, j]
+            e2 += e * e
+            v2 += y[nq + j] * y[nq + j]
+            t2 += TAU[b, j] * TAU[b, j]
+        out[i, ERROR], out[i, SPEED], out[i, SHIELD_TORQUE] = math.sqrt(e2), math.sqrt(v2), math.sqrt(t2)
+        out[i, CLEARANCE], out[i, EXACT], out[i, FLOOR], out[i, HOLDS] = math.inf, math.inf, math.inf, 1.0
+        out[i, MOUNT], out[i, GUARDED] = math.inf, math.inf
+        idx[i] = -1
+    gap, rr = data.GAP[b], data.RR[b]
+    root = math.sqrt(data.VBAR[b])
+    for t in range(term_arms.shape[0]):
+        g = gap[t]
+        if shielded:
+            r = rr[t]
+            floor = _certified_floor(r, rho, root)
+        for side in range(2):
+            i = term_arms[t, side]
+            if i < 0 or (side == 1 and i == term_arms[t, 0]):
+                continue
+            if g < out[i, CLEARANCE]:
+                out[i, CLEARANCE], idx[i] = g, t
+            if shielded:
+                out[i, FLOOR] = min(out[i, FLOOR], floor)
+                if g < floor - FLOOR_ROUNDING:
+                    out[i, HOLDS] = 0.0
+    if exact_on:
+        kin = _new_kin(nq)
+        _kinematics(y[:nq], arm_start, lengths, bases, kin)
+        cx, cy, cs, sn = kin.cx, kin.cy, kin.ux, kin.uy
+        ca, cb = np.empty((4, 2)), np.empty((4, 2))
+        # Branch and bound, exact: a pair's distance lies in [D - half diagonals, D] (D: centre
+        # distance; each centre is inside its rectangle; a circle's half diagonal is its radius:
+        # every point of the disc is within R of its centre), so an arm's minimum is at most its
+        # smallest D (ub), and a pair whose lower bound exceeds ub for each of its arms, or is
+        # at least the minimum found so far, cannot be the minimum and is skipped (both over the
+        # guarded pairs). Mount pairs (p >= n_guarded) are always measured: their distance is
+        # reported on its own, and exact is the smaller of the two. The bounds take sqrt, not
+        # hypot (a libm call, most of the audit's time), and AUDIT_SLACK covers their rounding:
+        # the distances themselves are rect_distance's, whichever pairs the bounds let through.
+        ub = np.full(n_arms, math.inf)
+        for p in range(n_guarded):
+            a, o = pairs[p, 0], pairs[p, 1]
+            bx, by = (cx[o], cy[o]) if o < nq else (obs[o - nq, 0], obs[o - nq, 1])
+            ax, ay = cx[a] + 0.5 * trim[p] * cs[a], cy[a] + 0.5 * trim[p] * sn[a]
+            dx, dy = bx - ax, by - ay
+            D = math.sqrt(dx * dx + dy * dy)
+            for side in range(2):
+                i = pair_arms[p, side]
+                if i >= 0:
+                    ub[i] = min(ub[i], D)
+        for p in range(pairs.shape[0]):
+            a, o = pairs[p, 0], pairs[p, 1]
+            if o < nq:
+                bx, by, bc, bs = cx[o], cy[o], cs[o], sn[o]
+            else:
+                bx, by, bc, bs = obs[o - nq, 0], obs[o - nq, 1], obs[o - nq, 2], obs[o - nq, 3]
+            # body a's rectangle after the trim: centre moved by trim / 2 along its axis
+            la = sizes[a, 0] - trim[p]
+            ax, ay = cx[a] + 0.5 * trim[p] * cs[a], cy[a] + 0.5 * trim[p] * sn[a]
+            circle = o >= nq and obs[o - nq, 6] == 1.0
+            lo, wo, wa = sizes[o, 0], sizes[o, 1], sizes[a, 1]
+            reach_o = 0.5 * lo if circle else 0.5 * math.sqrt(lo * lo + wo * wo)
+            dx, dy = bx - ax, by - ay
+            lower = math.sqrt(dx * dx + dy * dy) - (0.5 * math.sqrt(la * la + wa * wa) + reach_o) - AUDIT_SLACK
+            useful = p >= n_guarded
+            for side in range(2):
+                i = pair_arms[p, side]
+                if i >= 0 and lower <= ub[i] and lower < out[i, GUARDED]:
+                    useful = True
+            if not useful:
+                continue
+            if circle:  # the circle's centre to the (trimmed) link rectangle, less the radius
+                d = _point_rectangle(bx, by, ax, ay, cs[a], sn[a], la, sizes[a, 1])[0] - 0.5 * sizes[o, 0]
+            else:
+                d = rect_distance((ax, ay, cs[a], sn[a], la, sizes[a, 1]), (bx, by, bc, bs, sizes[o, 0], sizes[o, 1]),
+                                  ca, cb)
+            for side in range(2):
+                i = pair_arms[p, side]
+                if i >= 0:
+                    out[i, EXACT] = min(out[i, EXACT], d)
+                    if p >= n_guarded:
+                        out[i, MOUNT] = d
+                    else:
+                        out[i, GUARDED] = min(out[i, GUARDED], d)
+
+
+@_jit
+def _arm_report_serial(mask, model, world, audit, data):
+    for b in range(mask.shape[0]):
+        if mask[b]:
+            _arm_report(b, model, world, audit, data)
+
+
+@_jit(parallel=True)
+def _arm_report_parallel(mask, model, world, audit, data):
+    for b in prange(mask.shape[0]):
+        if mask[b]:
+            _arm_report(b, model, world, audit, data)
+
+
+class Audit(NamedTuple):
+    """What the per-arm audit covers (``audit_of``): pairs (P, 2) int64 body indices of every
+    pair that can meet (``Scene.audit_pairs``); trim (P,) [m] cut from body a at its joint end;
+    arms (P, 2) int64, the arm of each side (-1: an obstacle); n_guarded: pairs[:n_guarded]
+    are ``Scene.pairs()``, the rest the mount pairs; term_arms (n_terms, 2) int64, the arm of
+    each side of every term of the acting shield (the scene pairs without one); exact_on: run
+    the exact audit; shielded: a shield acts (the certified floor is computed); rho [m]."""
+
+    pairs: np.ndarray
+    trim: np.ndarray
+    arms: np.ndarray
+    n_guarded: int
+    term_arms: np.ndarray
+    exact_on: bool
+    shielded: bool
+    rho: float
+
+
+class AuditData(NamedTuple):
+    """The per-arm audit's inputs and outputs, N leading: Y (N, 2 nq + 1); GOAL (N, nq); GAP,
+    RR (N, n_terms) the terms' D - r and r; TAU (N, nq) tau_avoid; VBAR (N,) the energy bound;
+    OUT (N, n_arms, len(REPORT_COLUMNS)); IDX (N, n_arms) int64."""
+
+    Y: np.ndarray
+    GOAL: np.ndarray
+    GAP: np.ndarray
+    RR: np.ndarray
+    TAU: np.ndarray
+    VBAR: np.ndarray
+    OUT: np.ndarray
+    IDX: np.ndarray
+
+
+def audit_of(scene: Scene, term_bodies=None, exact_on: bool = True, shielded: bool = True,
+             rho: float | None = None) -> Audit:
+    """The ``Audit`` of a scene: every pair that can physically meet. term_bodies (n_terms, 2):
+    the bodies of each of the acting shield's terms (default: the scene pairs); shielded: a
+    shield acts that certifies a floor; rho: its avoidance range (default the scene's)."""
+    pairs, trim = scene.audit_pairs()
+    owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
+    terms = scene.pairs() if term_bodies is None else np.asarray(term_bodies)
+    return Audit(pairs.astype(np.int64), trim.astype(np.float64), owner[pairs].astype(np.int64).reshape(-1, 2),
+                 len(scene.pairs()), owner[terms].astype(np.int64).reshape(-1, 2), bool(exact_on), bool(shielded),
+                 float(scene.rho if rho is None else rho))
+
+
+def arm_report(mask, model, world, audit, data):
+    """``_arm_report`` for the masked envs (into data.OUT, data.IDX)."""
+    (_arm_report_parallel if _threads(mask) else _arm_report_serial)(mask, model, world, audit, data)
