@@ -223,9 +223,6 @@ class Shield:
         return certified_floor(r, self.rho, V_bar)
 
 
-_Shield = Shield  # the former private name
-
-
 class APFShield(Shield):
     """The paper's shield: eq. (6b) summed as in (6a), with r of eq. (10), over every guarded
     body pair of the scene (``Scene.pairs``); a pair whose body b is a circular obstacle takes

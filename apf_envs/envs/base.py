@@ -5,9 +5,10 @@ from __future__ import annotations
 import gymnasium
 import numpy as np
 
+from .core import RENDER_MODES as _MODES
 from .core import ArmsTask, EnvConfig
 
-RENDER_MODES = ["human", "rgb_array"]
+RENDER_MODES = list(_MODES)  # the renderer's, as the list the ecosystems' metadata holds
 SEED_ACCEPTED = "None or an int >= 0 (a Python or numpy integer; a bool is not a seed)"
 
 

@@ -25,6 +25,7 @@ from .. import certificate as cert
 from ..braking import BrakingGovernor
 from ..dynamics import gravity
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator, default_sim_dt
+from ..render import RENDER_MODES  # one definition: the renderer's
 from ..robust import DELAY_UNITS, Plant, disturbance_of, mismatch_of, noise_of
 from ..sampling import NoAdmissibleStart
 from ..safety import pair_distance
@@ -41,7 +42,6 @@ SCENES = {"paper": paper_scene, "arms8x6": arms8x6_scene}
 # SHIELDS (imported from ..shield): the read-only registry of shield names -> shield classes
 OUT_OF_RANGE = ("clip", "error")
 ARM_TERMINATION = ("each", "together")
-RENDER_MODES = ("human", "rgb_array")
 _SAMPLE_BATCH = 256
 _SAMPLE_PREFIX = 8  # draws of a batch checked before the rest
 _SAMPLE_TRIES = 40  # batches
