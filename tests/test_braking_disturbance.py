@@ -42,6 +42,25 @@ def test_the_disturbance_power_bound_holds_on_sampled_states(name):
     assert worst >= 0.05 * gov.disturbance_gain  # a bound, not a blanket
 
 
+def test_the_disturbance_gain_is_attained_to_half_by_the_worst_sign_pattern(scene):
+    """The exact worst case at a configuration: max over dq of sum |dq_j| / sqrt(dq^T M dq) is the
+    dual norm, sqrt(sum over arms of max over signs s of s^T M_A^-1 s). Over 300 configurations it
+    reaches 51 % of disturbance_gain: a gain half as large (a bound too small) fails here."""
+    import itertools
+
+    gov = BrakingGovernor(scene, 0.005)
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(300):
+        total = 0.0
+        for arm in scene.arms:
+            inv = np.linalg.inv(mass_matrix(arm, rng.uniform(-math.pi, math.pi, arm.dof)))
+            total += max(float(np.array(s) @ inv @ np.array(s)) for s in itertools.product((-1.0, 1.0), repeat=arm.dof))
+        worst = max(worst, math.sqrt(total))
+    assert worst <= gov.disturbance_gain
+    assert worst >= 0.5 * gov.disturbance_gain
+
+
 def test_the_bound_the_brake_overcomes_is_refused_above_and_named(scene):
     gov = BrakingGovernor(scene, 0.005)
     top = gov.kappa / gov.disturbance_gain
