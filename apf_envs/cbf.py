@@ -145,7 +145,7 @@ from ._optional import require
 from .dynamics import bias_forces, forward_dynamics, forward_kinematics, gravity, link_jacobians, mass_matrix
 from .safe_distance import circle_safe_distance, circle_safe_distance_and_grad, safe_distance, safe_distance_and_grad
 from .scene import Scene, _positive
-from .shield import APFShield, Shield, ShieldOutput
+from .shield import _SHIELDS, APFShield, Shield, ShieldOutput
 
 __all__ = ["CURVATURE_STEP", "SOLVERS", "STATUSES", "CBFQP", "FilterInfo", "Rollout", "rollout"]
 
@@ -583,3 +583,6 @@ class CBFShield(Shield):
     def filter(self, q, dq, u_ref) -> tuple[np.ndarray, FilterInfo]:
         """``CBFQP.filter``: the motor torque u (nq,) [N m] closest to u_ref within the limits."""
         return self.qp.filter(q, dq, u_ref)
+
+
+_SHIELDS.register("cbf", CBFShield, builtin=True)  # here, not in shield.py: this module subclasses Shield

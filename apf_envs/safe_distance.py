@@ -33,54 +33,14 @@ implementation of each equation. The plain numpy one it replaced is the tests' o
 
 from __future__ import annotations
 
-import math
-from numbers import Real
-
 import numpy as np
 
 from . import kernel
+from ._bounds import (_check_point, _check_positive_scalar, _check_radius, _check_size,
+                      circle_safe_distance_bound, safe_distance_bound)  # noqa: F401 (re-exported)
 
 __all__ = ["circle_safe_distance", "circle_safe_distance_and_grad", "circle_safe_distance_bound", "safe_distance",
            "safe_distance_and_grad", "safe_distance_bound"]
-
-
-
-def _check_positive_scalar(name, value):
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (Real, np.ndarray)):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-    if isinstance(value, np.ndarray):
-        if value.ndim != 0:
-            raise ValueError(
-                f"{name} must be a finite number > 0 (a scalar), got an array of shape "
-                f"{value.shape}"
-            )
-        value = value.item()
-    x = float(value)
-    if not (math.isfinite(x) and x > 0.0):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-    return x
-
-
-def _check_last2(name, a, what):
-    a = np.asarray(a, dtype=float)
-    if a.ndim == 0 or a.shape[-1] != 2:
-        raise ValueError(f"{name} must have a last axis of length 2 {what}, got shape {a.shape}")
-    return a
-
-
-def _check_size(name, size):
-    size = _check_last2(name, size, "(length, width) [m]")
-    # nan fails `> 0`; inf fails `< inf`.
-    if size.size and not (size.min() > 0.0 and size.max() < np.inf):
-        bad = size[~(np.isfinite(size) & (size > 0.0))].ravel()[0]
-        raise ValueError(
-            f"{name} must hold finite lengths and widths > 0 [m], got {float(bad)!r}"
-        )
-    return size
-
-
-def _check_point(name, p):
-    return _check_last2(name, p, "(x, y) [m]")
 
 
 def _flat(batch, *pairs):
@@ -174,93 +134,7 @@ def safe_distance_and_grad(p_a, phi_a, size_a, p_b, phi_b, size_b, eps=0.02, del
     return _core(p_a, phi_a, size_a, p_b, phi_b, size_b, eps, delta, grad=True)
 
 
-def _varrho_bound(l_own, w_own, l_other, w_other, eps):
-    # Upper bounds on beta^2 + gamma^2 and lower bound on tau, see safe_distance_bound.
-    ew = 0.5 * eps * (l_other + w_other)
-    A1 = 0.5 * l_own + ew
-    A2 = 0.5 * w_own + ew
-    P = l_other * A1 + w_other * A2
-    Q = w_other * A1 + l_other * A2
-    s2 = A1 * A1 + A2 * A2 + np.hypot(P, Q) + 0.25 * (l_other + w_other) ** 2
-    mn = 0.5 * np.minimum(l_other, w_other)
-    b_lo = 0.5 * l_own + mn
-    g_lo = 0.5 * w_own + mn
-    tau = b_lo * g_lo / np.hypot(b_lo, g_lo)
-    k = eps / tau
-    return np.sqrt(s2) * (np.sqrt(1.0 + k * k) + k)
-
-
-def safe_distance_bound(size_a, size_b, eps=0.02, delta=None):
-    """A proven upper bound on ``r`` of Eq. (10) over all poses (centres and angles).
-
-    Useful for broad-phase culling: a pair with ``|p_b - p_a| >= bound + rho`` has ``V = 0``
-    in Eq. (7) whatever the orientations.
-
-    Parameters
-    ----------
-    size_a, size_b : (..., 2) array
-        ``(length, width)`` [m].
-    eps : float
-        As in :func:`safe_distance`.
-    delta : float, optional
-        If given, the bound also uses ``r <= 2^(1/delta) min(varrho_ab, varrho_ba)``.
-
-    Returns
-    -------
-    bound : (...) array [m], with ``r <= bound`` for every pose.
-
-    Proof
-    -----
-    Write ``s(x) = sqrt(eps^2 + x^2)``, ``h(x) = s(x) - eps`` (even, convex, increasing in
-    ``|x|``), ``C = |cos dphi|``, ``S = |sin dphi|``, and for reference ``a`` (own sides
-    ``l, w``; other ``L, W``) ``b = beta``, ``g = gamma`` of Eq. (8).
-
-    1. Eq. (10) is the power mean of exponent ``-delta < 0``, so
-       ``min(varrho_ab, varrho_ba) <= r <= max(varrho_ab, varrho_ba)`` and
-       ``r <= 2^(1/delta) min(varrho_ab, varrho_ba)``.
-    2. With ``u, v = g cos a +- b sin a``, the denominator of Eq. (9c) is
-       ``h(u) + h(v) >= 2 h((|u| + |v|)/2) = 2 h(max(g|cos a|, b|sin a|)) >= 2 h(tau)``
-       (Jensen; and ``max(g|cos a|, b|sin a|) >= tau := bg / sqrt(b^2 + g^2)``, with
-       equality at ``tan a = g/b``). So ``varrho <= bg / h(tau)
-       = sqrt(b^2 + g^2) k(tau)``, ``k(tau) = (s(tau) + eps)/tau
-       = sqrt(1 + (eps/tau)^2) + eps/tau``, decreasing in ``tau``.
-    3. ``|x| <= s(x) <= eps + |x|`` gives ``b <= A1 + (L C + W S)/2`` and
-       ``g <= A2 + (L S + W C)/2`` with ``A1 = l/2 + eps (L + W)/2``,
-       ``A2 = w/2 + eps (L + W)/2``. Expanding the squares, Cauchy-Schwarz on the linear
-       terms (``C^2 + S^2 = 1``) and ``(LC + WS)^2 + (LS + WC)^2 = L^2 + W^2 + 4 L W C S
-       <= (L + W)^2`` give ``b^2 + g^2 <= A1^2 + A2^2 + |(P, Q)| + (L + W)^2 / 4``,
-       ``P = L A1 + W A2``, ``Q = W A1 + L A2``.
-    4. ``C + S >= 1`` gives ``b >= l/2 + min(L, W)/2`` and ``g >= w/2 + min(L, W)/2``;
-       ``tau = (b^-2 + g^-2)^(-1/2)`` is increasing in ``b`` and ``g``, so ``tau`` is at
-       least its value there, and ``k(tau)`` at most its value there.
-
-    Steps 2-4 bound ``varrho_ab``; swapping the roles bounds ``varrho_ba``; step 1 combines
-    them. As ``eps -> 0`` the bound tends to the larger of the two bounding-box
-    half-diagonal bounds of step 3.
-    """
-    eps = _check_positive_scalar("eps", eps)
-    size_a = _check_size("size_a", size_a)
-    size_b = _check_size("size_b", size_b)
-    la, wa = size_a[..., 0], size_a[..., 1]
-    lb, wb = size_b[..., 0], size_b[..., 1]
-    bound_ab = _varrho_bound(la, wa, lb, wb, eps)
-    bound_ba = _varrho_bound(lb, wb, la, wa, eps)
-    bound = np.maximum(bound_ab, bound_ba)
-    if delta is not None:
-        delta = _check_positive_scalar("delta", delta)
-        bound = np.minimum(bound, 2.0 ** (1.0 / delta) * np.minimum(bound_ab, bound_ba))
-    return bound
-
-
 # -- a rectangle against a circle --------------------------------------------------------------
-
-
-def _check_radius(name, radius):
-    radius = np.asarray(radius, dtype=float)
-    if radius.size and not (radius.min() > 0.0 and radius.max() < np.inf):
-        bad = radius[~(np.isfinite(radius) & (radius > 0.0))].ravel()[0]
-        raise ValueError(f"{name} must hold finite radii > 0 [m], got {float(bad)!r}")
-    return radius
 
 
 def _circle_core(p_a, phi_a, size_a, center, radius, eps, grad):
@@ -350,28 +224,3 @@ def circle_safe_distance_and_grad(p_a, phi_a, size_a, center, radius, eps=0.02):
         at 1e-300 (as in :func:`safe_distance_and_grad`).
     """
     return _circle_core(p_a, phi_a, size_a, center, radius, eps, grad=True)
-
-
-def circle_safe_distance_bound(size_a, radius, eps=0.02):
-    """A proven upper bound on :func:`circle_safe_distance` over all poses, (...) [m]:
-    ``hypot(beta, gamma) (sqrt(1 + (eps / tau)^2) + eps / tau)`` with ``beta = l/2 + R``,
-    ``gamma = w/2 + R``, ``tau = beta gamma / hypot(beta, gamma)``. size_a (..., 2) [m]; radius
-    (...) [m]. For culling: a link-circle pair whose centres are at least ``bound + rho`` apart
-    has ``V = 0`` in Eq. (7).
-
-    Proof: step 2 of :func:`safe_distance_bound`, with ``beta`` and ``gamma`` now constants.
-    With ``h(x) = s(x) - eps`` (even, convex, increasing in ``|x|``), the denominator of Eq.
-    (9c) is ``h(u) + h(v) >= 2 h((|u| + |v|) / 2) = 2 h(max(gamma |cos a|, beta |sin a|)) >= 2
-    h(tau)`` (Jensen; the max is smallest, ``tau``, where ``gamma |cos a| = beta |sin a|``).
-    So ``r = 2 beta gamma / (h(u) + h(v)) <= beta gamma / h(tau) = beta gamma (s(tau) + eps) /
-    tau^2 = hypot(beta, gamma) (s(tau) + eps) / tau``, the bound. As ``eps -> 0`` it tends to
-    ``hypot(beta, gamma)``, the half diagonal of the box ``Q`` (attained at its corners).
-    """
-    eps = _check_positive_scalar("eps", eps)
-    size_a = _check_size("size_a", size_a)
-    radius = _check_radius("radius", radius)
-    beta = 0.5 * size_a[..., 0] + radius
-    gamma = 0.5 * size_a[..., 1] + radius
-    diag = np.hypot(beta, gamma)
-    k = eps * diag / (beta * gamma)  # eps / tau
-    return diag * (np.sqrt(1.0 + k * k) + k)

@@ -458,7 +458,3 @@ def make_shield(scene: Scene, shield) -> Shield | None:
 
 for _name, _cls in BUILTIN_SHIELDS.items():
     _SHIELDS.register(_name, _cls, builtin=True)
-
-from .cbf import CBFShield  # noqa: E402  (it subclasses Shield; a filter, not a compiled family)
-
-_SHIELDS.register("cbf", CBFShield, builtin=True)

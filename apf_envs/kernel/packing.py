@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from .. import safe_distance as _sd  # a module (not names): safe_distance's array API runs this kernel
+from .._bounds import circle_safe_distance_bound, safe_distance_bound
 from ..scene import Scene
 from .common import APF, Model, NO_SHIELD, SPHERES, World
 
@@ -70,12 +70,12 @@ def _world_fields(scene: Scene, model: Model) -> tuple:
     masses = np.asarray([m for arm in scene.arms for m in arm.masses], dtype=f8)
     inertias = np.asarray([i for arm in scene.arms for i in arm.inertias], dtype=f8)
     pairs = model.pairs
-    bound = np.asarray(_sd.safe_distance_bound(sizes[pairs[:, 0]], sizes[pairs[:, 1]], eps=model.eps,
-                                               delta=model.delta),
+    bound = np.asarray(safe_distance_bound(sizes[pairs[:, 0]], sizes[pairs[:, 1]], eps=model.eps,
+                                           delta=model.delta),
                        dtype=f8).reshape(len(pairs))
     circle = scene.body_shapes()[pairs[:, 1]] == 1  # link-circle pairs: the circle envelope's bound
     if circle.any():
-        bound[circle] = _sd.circle_safe_distance_bound(sizes[pairs[circle, 0]], 0.5 * sizes[pairs[circle, 1], 0],
+        bound[circle] = circle_safe_distance_bound(sizes[pairs[circle, 0]], 0.5 * sizes[pairs[circle, 1], 0],
                                                    eps=model.eps)
     half_diag = np.where(obs[:, 6] == 1.0, 0.5 * obs[:, 4], 0.5 * np.hypot(obs[:, 4], obs[:, 5]))
     so_reach = (model.s_rad[model.so[:, 0]] + half_diag[model.so[:, 1]]).astype(f8)
