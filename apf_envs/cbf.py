@@ -543,7 +543,7 @@ def rollout(scene: Scene, reference, q0, dq0=None, duration: float = 3.0, ctrl_d
     return Rollout(t, np.array(qs), np.array(dqs), np.array(us).reshape(-1, nq), tuple(infos))
 
 
-STATUS_CODES = ("ok", "slack", "infeasible", "fallback")  # FilterInfo.status as the envs' info reports it
+STATUS_CODES = STATUSES  # FilterInfo.status as the envs' info reports it: info["filter_status"] indexes this
 
 
 class CBFShield(Shield):

@@ -405,3 +405,20 @@ def test_the_envs_fault_brake_never_raises_where_raise_does():
     assert unguarded > 0
     with pytest.raises(ValueError, match="fault must be one of"):
         VecSimulator(scene, "apf", fault="ignore")
+
+
+@pytest.mark.parametrize("nq,max_dof,n_gap", [(1, 1, 0), (6, 3, 27), (48, 6, 1224)])
+def test_carve_tiles_the_scratch_row(nq, max_dof, n_gap):
+    """``_carve``'s views cover the row after the header exactly once each, and end where
+    ``scratch_size`` says: a field added to ``Work`` without its length, or a length changed in one
+    place only, fails here."""
+    size = kernel.scratch_size(nq, max_dof, n_gap)
+    buf = np.zeros(size)
+    work = kernel._carve.py_func(buf, nq, max_dof, n_gap)
+    views = [work.head, *work.kin] + [f for f in work[2:]]
+    assert len(views) == len(kernel.Work._fields) - 1 + len(kernel.Kin._fields)
+    for v in views:
+        assert np.shares_memory(v, buf) and v.size > 0
+        v += 1.0
+    np.testing.assert_array_equal(buf, 1.0)  # every entry in exactly one view
+    assert sum(v.size for v in views) == size

@@ -128,9 +128,9 @@ try:
     from .shields import _apf, _avoidance, _joint_limits, _note, _spheres  # noqa: F401
     from .evaluation import _accel, _all_finite, _arm_norms, _eval, _merge_peaks, _state_terms  # noqa: F401
     from .integrator import (  # noqa: F401
-        _carve, eval_batch, EvalOut, _fill_report, H_ACTIVE, H_GMIN, H_HDAMP, H_KE, H_VALID, H_W, _HEAD, _period,
+        _carve, eval_batch, EvalOut, _fill_report, H_ACTIVE, H_HDAMP, H_KE, H_VALID, H_W, _HEAD, _period,
         _period_at, report_batch, _report_parallel, _report_serial, _reset_at, scratch_size, shield_batch, ShieldOut,
-        step_batch, _step_parallel, _step_serial
+        step_batch, _step_parallel, _step_serial, _take
     )
     from .packing import pack, set_world, _world_fields, world_of  # noqa: F401
     from .batch import (  # noqa: F401

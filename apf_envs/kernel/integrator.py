@@ -22,34 +22,58 @@ from .evaluation import _accel, _all_finite, _arm_norms, _eval, _merge_peaks, _s
 # ``_carve``. The cache lets a period start from the terms the previous period ended with.
 _HEAD = 8
 
-H_VALID, H_HDAMP, H_KE, H_W, H_GMIN, H_ACTIVE = range(6)  # the header's slots (two spare)
+H_VALID, H_HDAMP, H_KE, H_W, H_ACTIVE = range(5)  # the header's slots (three spare)
 
 
 def scratch_size(nq: int, max_dof: int, n_gap: int) -> int:
-    """Length of one env's float scratch row (see ``_carve``)."""
+    """Length of one env's float scratch row: the header and ``_carve``'s views, which tile the rest
+    (``tests/test_kernel.py`` holds the two to each other)."""
     ny = 2 * nq + 1
     return _HEAD + 20 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny
 
 
+@_jit(inline="always")
+def _take(buf, o, n):
+    """The next ``n`` entries of a scratch row from offset ``o``, and the offset after them."""
+    return buf[o:o + n], o + n
+
+
 @_jit(inline="always")  # inlined into borrowing loops: its views then count no references
 def _carve(buf, nq, max_dof, n_gap):
-    """One env's ``Work``: views into its scratch row (after the ``_HEAD`` header)."""
-    ny = 2 * nq + 1
-    g = max(n_gap, 1)
-    v = _HEAD
-    o = v + 20 * nq
-    Lf = buf[o:o + nq * max_dof].reshape((nq, max_dof))
-    o += nq * max_dof
-    kin = Kin(buf[v:v + nq], buf[v + nq:v + 2 * nq], buf[v + 2 * nq:v + 3 * nq], buf[v + 3 * nq:v + 4 * nq],
-              buf[v + 4 * nq:v + 5 * nq], buf[v + 5 * nq:v + 6 * nq], buf[v + 6 * nq:v + 7 * nq])
-    return Work(buf[:_HEAD], kin, buf[v + 7 * nq:v + 8 * nq], buf[v + 8 * nq:v + 9 * nq], buf[v + 9 * nq:v + 10 * nq],
-                buf[v + 10 * nq:v + 11 * nq], Lf, buf[o:o + g], buf[o + g:o + 2 * g], buf[v + 11 * nq:v + 12 * nq],
-                buf[v + 12 * nq:v + 13 * nq], buf[v + 13 * nq:v + 16 * nq].reshape((3, nq)),
-                buf[o + 2 * g:o + 2 * g + ny], buf[o + 2 * g + ny:o + 2 * g + 2 * ny],
-                buf[o + 2 * g + 2 * ny:o + 2 * g + 3 * ny], buf[o + 2 * g + 3 * ny:o + 2 * g + 4 * ny],
-                buf[o + 2 * g + 4 * ny:o + 2 * g + 5 * ny], buf[o + 2 * g + 5 * ny:o + 2 * g + 6 * ny],
-                buf[o + 2 * g + 6 * ny:o + 2 * g + 7 * ny], buf[v + 16 * nq:v + 17 * nq], buf[v + 17 * nq:v + 18 * nq],
-                buf[v + 18 * nq:v + 19 * nq], buf[v + 19 * nq:v + 20 * nq])
+    """One env's ``Work``: views into its scratch row after the ``_HEAD`` header, taken in turn, each
+    field's length written once beside its name."""
+    ny, g = 2 * nq + 1, max(n_gap, 1)
+    o = _HEAD
+    ox, o = _take(buf, o, nq)
+    oy, o = _take(buf, o, nq)
+    cx, o = _take(buf, o, nq)
+    cy, o = _take(buf, o, nq)
+    phi, o = _take(buf, o, nq)
+    ux, o = _take(buf, o, nq)
+    uy, o = _take(buf, o, nq)
+    fx, o = _take(buf, o, nq)
+    fy, o = _take(buf, o, nq)
+    mz, o = _take(buf, o, nq)
+    rhs, o = _take(buf, o, nq)
+    tau, o = _take(buf, o, nq)
+    dd, o = _take(buf, o, nq)
+    lim, o = _take(buf, o, 3 * nq)
+    res, o = _take(buf, o, nq)
+    px, o = _take(buf, o, nq)
+    py, o = _take(buf, o, nq)
+    qe, o = _take(buf, o, nq)
+    Lf, o = _take(buf, o, nq * max_dof)
+    gap, o = _take(buf, o, g)
+    rr, o = _take(buf, o, g)
+    k1, o = _take(buf, o, ny)
+    k2, o = _take(buf, o, ny)
+    k3, o = _take(buf, o, ny)
+    k4, o = _take(buf, o, ny)
+    ys, o = _take(buf, o, ny)
+    yn, o = _take(buf, o, ny)
+    cur, o = _take(buf, o, ny)
+    return Work(buf[:_HEAD], Kin(ox, oy, cx, cy, phi, ux, uy), fx, fy, mz, rhs, Lf.reshape((nq, max_dof)), gap, rr,
+                tau, dd, lim.reshape((3, nq)), k1, k2, k3, k4, ys, yn, cur, res, px, py, qe)
 
 
 @_jit(borrow=True)
@@ -266,7 +290,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
         top += 2
     _copy(y, cur)
     # The last evaluation was the accepted final state's: cache its terms.
-    head[H_VALID], head[H_HDAMP], head[H_KE], head[H_W], head[H_GMIN], head[H_ACTIVE] = 1.0, h_k1, ke_n, W_n, gm, act_n
+    head[H_VALID], head[H_HDAMP], head[H_KE], head[H_W], head[H_ACTIVE] = 1.0, h_k1, ke_n, W_n, act_n
     return OK
 
 
@@ -311,10 +335,10 @@ def step_batch(mask, model, world, cfg, state):
 def _reset_at(b, model, world, cfg, state):
     w = _world_row(world, b)
     work = _carve(state.BUF[b], model.lengths.shape[0], cfg.max_dof, cfg.n_gap)
-    ke, W, gm, active = _state_terms(state.Y[b], model, w, cfg.cull, cfg.hdamp, work)
+    ke, W, _, active = _state_terms(state.Y[b], model, w, cfg.cull, cfg.hdamp, work)
     head = work.head
     head[H_VALID], head[H_HDAMP], head[H_KE] = 1.0, cfg.hdamp, ke
-    head[H_W], head[H_GMIN], head[H_ACTIVE] = W, gm, active
+    head[H_W], head[H_ACTIVE] = W, active
     _fill_report(b, model, w, cfg, state, work)
 
 
