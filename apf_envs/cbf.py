@@ -142,7 +142,8 @@ from typing import NamedTuple
 import numpy as np
 
 from ._optional import require
-from .dynamics import bias_forces, forward_dynamics, forward_kinematics, gravity, link_jacobians, mass_matrix
+from .dynamics import (bias_forces, body_poses, forward_dynamics, forward_kinematics, gravity, link_jacobians,
+                       mass_matrix)
 from .safe_distance import circle_safe_distance, circle_safe_distance_and_grad, safe_distance, safe_distance_and_grad
 from .scene import Scene, _positive
 from .shield import _SHIELDS, APFShield, Shield, ShieldOutput
@@ -249,9 +250,6 @@ class CBFQP:
         self._size_a, self._size_b = sizes[self._a], sizes[self._b]
         self._circ = np.flatnonzero(scene.body_shapes()[self._b] == 1)
         self._circ_radius = 0.5 * sizes[self._b[self._circ], 0]
-        n_obs = len(scene.obstacles)
-        self._obs_centers = np.asarray([o.center for o in scene.obstacles], dtype=float).reshape(n_obs, 2)
-        self._obs_angles = np.asarray([o.angle for o in scene.obstacles], dtype=float)
         lo, hi = scene.joint_limit_vectors()
         self._lo_j = np.flatnonzero(np.isfinite(lo))
         self._hi_j = np.flatnonzero(np.isfinite(hi))
@@ -286,10 +284,7 @@ class CBFQP:
         scene = self.scene
         kins = [forward_kinematics(arm, qi) for arm, qi in zip(scene.arms, scene.split(Q))]
         B = Q.shape[0]
-        n_obs = len(scene.obstacles)
-        centers = np.concatenate([k.centers for k in kins] + [np.broadcast_to(self._obs_centers, (B, n_obs, 2))],
-                                 axis=1)
-        angles = np.concatenate([k.angles for k in kins] + [np.broadcast_to(self._obs_angles, (B, n_obs))], axis=1)
+        centers, angles = body_poses(scene, kins)
         a, b, c = self._a, self._b, self._circ
         pa, pb = centers[:, a], centers[:, b]
         phia, phib = angles[:, a], angles[:, b]

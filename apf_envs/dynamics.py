@@ -25,6 +25,7 @@ from .scene import Arm
 __all__ = [
     "Kinematics",
     "bias_forces",
+    "body_poses",
     "coriolis",
     "forward_dynamics",
     "forward_kinematics",
@@ -84,6 +85,20 @@ def forward_kinematics(arm: Arm, q) -> Kinematics:
     kernel.chain_kinematics(Q, _arm_arrays(arm)[0], np.asarray(arm.base, dtype=float)[None], J0, C, A, X)
     return Kinematics(J0.reshape(batch + (n + 1, 2)), C.reshape(batch + (n, 2)), A.reshape(batch + (n,)),
                       X.reshape(batch + (n, 2)))
+
+
+def body_poses(scene, kins) -> tuple[np.ndarray, np.ndarray]:
+    """Every body's pose, links in arm order then obstacles (the numbering of ``Scene.pairs``):
+    centers (..., n_bodies, 2) [m] and angles (..., n_bodies) [rad], from one ``Kinematics`` per
+    arm (``forward_kinematics``, any common leading batch axes); the obstacles, which do not move,
+    broadcast to the batch. The shields, the CBF-QP and the renderer all take their poses here."""
+    batch = kins[0].angles.shape[:-1]
+    obs = scene.obstacles
+    obs_centers = np.asarray([o.center for o in obs], dtype=float).reshape(len(obs), 2)
+    obs_angles = np.asarray([o.angle for o in obs], dtype=float)
+    centers = [k.centers for k in kins] + [np.broadcast_to(obs_centers, batch + (len(obs), 2))]
+    angles = [k.angles for k in kins] + [np.broadcast_to(obs_angles, batch + (len(obs),))]
+    return np.concatenate(centers, axis=-2), np.concatenate(angles, axis=-1)
 
 
 def _cross_z(v: np.ndarray) -> np.ndarray:

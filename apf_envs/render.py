@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ._optional import require
-from .dynamics import forward_kinematics
+from .dynamics import body_poses, forward_kinematics
 from .safe_distance import circle_safe_distance, safe_distance
 from .safety import rectangle_corners
 from .scene import Scene
@@ -70,10 +70,7 @@ def _check_q(scene: Scene, q, name: str) -> np.ndarray:
 def _body_poses(scene: Scene, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """centers (n_bodies, 2) [m], angles (n_bodies,) [rad], joints (n_links + n_arms, 2) [m]."""
     kins = [forward_kinematics(arm, qi) for arm, qi in zip(scene.arms, scene.split(q))]
-    obs = scene.obstacles
-    centers = np.concatenate([k.centers for k in kins] + [np.reshape([o.center for o in obs], (-1, 2))])
-    angles = np.concatenate([k.angles for k in kins] + [np.asarray([o.angle for o in obs], float)])
-    return centers, angles, np.concatenate([k.joints for k in kins])
+    return *body_poses(scene, kins), np.concatenate([k.joints for k in kins])
 
 
 def envelope_points(scene: Scene, center_a, angle_a, size_a, angle_b, size_b, n: int = 96,

@@ -73,7 +73,7 @@ import numpy as np
 
 from . import kernel
 from ._registry import Registry
-from .dynamics import Kinematics, forward_kinematics
+from .dynamics import Kinematics, body_poses, forward_kinematics
 from .safe_distance import circle_safe_distance, safe_distance
 from .safety import certified_floor
 from .scene import Scene
@@ -145,20 +145,14 @@ class Shield:
             raise ValueError(f"{type(self).__name__}.rho must be a finite number > 0 [m], got {rho!r}")
         self.rho = float(rho)
         self.body_pairs = scene.pairs()
-        n_obs = len(scene.obstacles)
-        self._obs_centers = np.asarray([o.center for o in scene.obstacles], dtype=float).reshape(n_obs, 2)
-        self._obs_angles = np.asarray([o.angle for o in scene.obstacles], dtype=float)
 
     def kinematics(self, q) -> list[Kinematics]:
         return [forward_kinematics(arm, qi) for arm, qi in zip(self.scene.arms, self.scene.split(q))]
 
     def body_poses(self, kins: Sequence[Kinematics]) -> tuple[np.ndarray, np.ndarray]:
-        """centers (..., n_bodies, 2) and angles (..., n_bodies): links in arm order, then obstacles."""
-        batch = kins[0].angles.shape[:-1]
-        n_obs = len(self.scene.obstacles)
-        centers = [k.centers for k in kins] + [np.broadcast_to(self._obs_centers, batch + (n_obs, 2))]
-        angles = [k.angles for k in kins] + [np.broadcast_to(self._obs_angles, batch + (n_obs,))]
-        return np.concatenate(centers, axis=-2), np.concatenate(angles, axis=-1)
+        """centers (..., n_bodies, 2) and angles (..., n_bodies): links in arm order, then obstacles
+        (``dynamics.body_poses``)."""
+        return body_poses(self.scene, kins)
 
     def _compiled(self, kins: Sequence[Kinematics]) -> ShieldOutput:
         """``evaluate`` by the kernel (``kernel.shield_batch``, this shield's family and
