@@ -54,12 +54,13 @@ import numpy as np
 
 from . import kernel
 from .dynamics import coriolis, forward_kinematics, gravity, mass_matrix, mass_matrix_lower_bound
+from .pd import pd_torque
 from .scene import Scene
 from .shield import ShieldOutput, make_shield
 
 __all__ = ["CONTROL_MODES", "DEFAULT_CTRL_DT", "DEFAULT_INTEGRATOR", "DEFAULT_SIM_DT", "INTEGRATORS", "RK4_SIM_DT",
            "SCHEMES", "Simulator", "StepInfo", "Terms", "UnsafeStepError", "VecSimulator", "VecStepInfo",
-           "default_sim_dt"]
+           "default_sim_dt", "energy_cap"]
 
 CONTROL_MODES = ("impedance", "torque")
 # Defaults chosen by measurement against the reference on the paper scene
@@ -650,9 +651,7 @@ class VecSimulator:
 
     def _energy_bound(self, actions, residual=None) -> np.ndarray:
         """``energy_bound`` of actions already checked (float (N, nq))."""
-        growth = self._growth(actions, residual)
-        root = np.sqrt(np.maximum(self._lyapunov(actions), 0.0)) + self.ctrl_dt * growth
-        bound = root * root
+        bound = energy_cap(self._lyapunov(actions), self._growth(actions, residual), self.ctrl_dt)
         if self.scheme == "implicit":  # the kernel enforces L <= bound + energy_tol max(bound, 1) on every step
             bound = bound + self.energy_tol * np.maximum(bound, 1.0)
         return bound
@@ -670,6 +669,14 @@ class VecSimulator:
     def _residual(self) -> np.ndarray:
         """(N,) the bound on ``|g_nominal - g_plant + ext|`` the integrator's energy cap allows [N m]."""
         return self._ext_norm + self._gravity_residual
+
+
+def energy_cap(L, growth, t):
+    """``(sqrt(L) + t growth)^2`` [J]: the bound on the Lyapunov function t seconds into a period
+    that starts at L, when ``d sqrt(L)/dt <= growth`` (DESIGN.md 3; ``VecSimulator._growth``).
+    The compiled integrator holds every step to the same cap (``kernel._period``)."""
+    root = np.sqrt(np.maximum(L, 0.0)) + t * growth
+    return root * root
 
 
 def gravity_residual_bound(scene: Scene, nominal, masses, com) -> float:
@@ -878,7 +885,7 @@ class Simulator:
     def policy_torque(self, q, dq, action) -> np.ndarray:
         """tau_policy: -A (q - q_target) - B dq (impedance) or the action itself (torque)."""
         if self.control == "impedance":
-            return -self.A * (q - action) - self.B * dq
+            return pd_torque(self.A, self.B, q, dq, action)
         return action
 
     def torques(self, action, q=None, dq=None) -> dict:
@@ -900,10 +907,9 @@ class Simulator:
         if self._vec is not None:
             return float(self._vec.energy_bound(action[None])[0])
         L = self.lyapunov(action)
-        if self.control == "impedance":
+        if self.control == "impedance":  # dL/dt <= 0 for a held target
             return L
-        root = math.sqrt(max(L, 0.0)) + self.ctrl_dt * float(np.linalg.norm(action)) / math.sqrt(2 * self._lambda_min)
-        return root * root
+        return float(energy_cap(L, float(np.linalg.norm(action)) / math.sqrt(2 * self._lambda_min), self.ctrl_dt))
 
     def _lyapunov(self, y, action, terms: Terms) -> float:
         nq = self.scene.nq

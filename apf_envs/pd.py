@@ -14,6 +14,13 @@ from .scene import Scene
 MODES = ("impedance", "torque")
 
 
+def pd_torque(A, B, q, dq, target) -> np.ndarray:
+    """Eq. (6a)'s PD part, ``-A (q - q^d) - B dq`` [N m], elementwise over (..., nq) arrays: the
+    agent's torque mode and the simulators' impedance law in numpy (the compiled kernel's is
+    ``kernel._accel``, held to these at 1e-12 by tests/test_kernel.py)."""
+    return -A * (np.asarray(q) - target) - B * np.asarray(dq)
+
+
 class PDAgent:
     """tau_i = -A_i (q_i - q_i^d) - B_i dq_i, eq. (6a) minus g_i and the shield terms.
 
@@ -56,7 +63,7 @@ class PDAgent:
         goal = self.goal if goal is None else np.asarray(goal, dtype=float)
         if self.mode == "impedance":
             return goal.copy()
-        return -self.A * (np.asarray(q) - goal) - self.B * np.asarray(dq)
+        return pd_torque(self.A, self.B, q, dq, goal)
 
     def action(self, obs, env) -> np.ndarray:
         """The agents' common interface (``SB3Agent`` has it too): the normalized flat action
