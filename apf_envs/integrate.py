@@ -24,7 +24,8 @@ Integrators:
 Both are compiled (``apf_envs.kernel``) and batched: ``VecSimulator`` steps N states in
 one call, ``Simulator`` is its one-state view. With a shield, a step that puts a guarded
 pair at ``D <= r`` (at any stage) or yields a non-finite state is rejected and retried as
-two half steps, down to ``sim_dt / 2**max_halvings``. A control period that cannot be made
+two half steps, down to ``sim_dt / 2**max_halvings`` (``DEFAULT_MAX_HALVINGS`` = 30), within
+``kernel.Config.max_evaluations`` (20,000) evaluations per period. A control period that cannot be made
 safe that way is run again under the braking fallback (``VecSimulator.step``: the policy's
 action replaced by pure joint damping, under which L cannot rise, so the certificate's bound
 for the period still holds), and ``VecStepInfo.fallback`` says so; only a period that not
@@ -58,9 +59,9 @@ from .pd import pd_torque
 from .scene import Scene
 from .shield import ShieldOutput, make_shield
 
-__all__ = ["CONTROL_MODES", "DEFAULT_CTRL_DT", "DEFAULT_INTEGRATOR", "DEFAULT_SIM_DT", "INTEGRATORS", "RK4_SIM_DT",
-           "SCHEMES", "Simulator", "StepInfo", "Terms", "UnsafeStepError", "VecSimulator", "VecStepInfo",
-           "default_sim_dt", "energy_cap"]
+__all__ = ["CONTROL_MODES", "DEFAULT_CTRL_DT", "DEFAULT_INTEGRATOR", "DEFAULT_MAX_HALVINGS", "DEFAULT_SIM_DT",
+           "INTEGRATORS", "RK4_SIM_DT", "SCHEMES", "Simulator", "StepInfo", "Terms", "UnsafeStepError", "VecSimulator",
+           "VecStepInfo", "default_sim_dt", "energy_cap"]
 
 CONTROL_MODES = ("impedance", "torque")
 # Defaults chosen by measurement against the reference on the paper scene
@@ -123,6 +124,12 @@ class VecStepInfo(NamedTuple):
     failed: np.ndarray | None = None  # (N,) bool: step(fallback=False) only: no safe step, the state not advanced
 
 
+# The halvings a rejected step may take (down to sim_dt / 2**30, 9 ns at the implicit scheme's 10 ms): issue 23's
+# bang-bang periods at 200 N m, with joints past 500 rad/s, needed 20 to 24 (measured: 16 left 11 to 15 periods per
+# 40,000 env steps with no guarded step); the evaluation budget (kernel.Config.max_evaluations) bounds their cost.
+DEFAULT_MAX_HALVINGS = 30
+
+
 def _check_rates(control, ctrl_dt, sim_dt, max_halvings, energy_tol) -> int:
     """Validate the shared settings; return the number of substeps per control period."""
     if control not in CONTROL_MODES:
@@ -158,7 +165,7 @@ class VecSimulator:
     """
 
     def __init__(self, scene: Scene, shield="apf", control: str = "impedance", ctrl_dt: float = DEFAULT_CTRL_DT,
-                 sim_dt: float | None = None, num_envs: int = 1, max_halvings: int = 16,
+                 sim_dt: float | None = None, num_envs: int = 1, max_halvings: int = DEFAULT_MAX_HALVINGS,
                  energy_tol: float = 1e-6, culling: bool = True, scheme: str = DEFAULT_INTEGRATOR,
                  margin: float = 0.0, fault: str = "raise"):
         if not isinstance(scene, Scene):
@@ -514,7 +521,8 @@ class VecSimulator:
             k = int(np.argmin(self.gap[b])) if self.n_terms else 0
             h = self.sim_dt / 2 ** self.max_halvings
             raise UnsafeStepError(
-                f"{self._where(b)}t = {self.t[b]:.6f} s: no step down to {h:.3g} s keeps every guarded pair outside "
+                f"{self._where(b)}t = {self.t[b]:.6f} s: no step down to {h:.3g} s (within "
+                f"{cfg.max_evaluations:,} evaluations) keeps every guarded pair outside "
                 f"its barrier with the {self.scheme} scheme's energy check (energy_tol = {self.energy_tol:g}; "
                 f"closest pair "
                 f"{self.shield.pair_name(k) if self.shield else '-'} at D - r = "
@@ -723,7 +731,7 @@ class Simulator:
         integrator: str = DEFAULT_INTEGRATOR,
         rtol: float = 1e-10,
         atol: float = 1e-10,
-        max_halvings: int = 16,
+        max_halvings: int = DEFAULT_MAX_HALVINGS,
         energy_tol: float = 1e-6,
     ):
         if not isinstance(scene, Scene):

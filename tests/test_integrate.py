@@ -101,3 +101,39 @@ def test_energy_bound_bounds_the_lyapunov_function_over_the_period(control):
         assert L1 <= bound * (1 + 1e-12) + 1e-12  # the implicit scheme enforces it on every step
         if control == "torque":
             assert L0 <= bound
+
+
+def test_the_implicit_scheme_gains_no_energy_beyond_the_work_supplied():
+    """Issue 23: the certificate's cap on L is loose by design (its growth rate is a worst case over
+    every configuration: about 1,960 J in 10 ms from rest for the paper scene at 200 N m, 158,000 J
+    for arms8x6), so a first-order step that gains energy on a stiff barrier passed it. On arms8x6
+    under bang-bang torques at 200 N m that ran the joints to 2e4 to 6e4 rad/s within a period or
+    two, where no guarded step was found: fallbacks in most periods. Every step now also gains at
+    most ``balance_tol`` (relative) over the work supplied, so no period gains more than its steps
+    allow, and no period falls back (without the check: fallbacks from the second period)."""
+    import gymnasium as gym
+
+    from apf_envs import kernel
+
+    N = 8
+    env = gym.make_vec("apf_envs/PlanarArms-v0", num_envs=N, vectorization_mode="vector_entry_point",
+                       scene="arms8x6", task="crossing", control="torque", tau_max=200.0)
+    sim = env.unwrapped._task.sim
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    shape = (N,) + env.single_action_space.shape
+    tol = kernel.Config._field_defaults["balance_tol"]
+    fallbacks = 0
+    for _ in range(40):
+        a = np.where(rng.random(shape) < 0.5, -1.0, 1.0).astype(np.float32)
+        tau = 200.0 * a.astype(float)
+        L0, S0 = sim.lyapunov(tau), sim.supplied.copy()
+        _, _, _, _, info = env.step(a)
+        fallbacks += int(np.sum(info["fallback"]))
+        L1, S1 = sim.lyapunov(tau), sim.supplied
+        steps = sim._stats[:, 0]
+        gain = (L1 - L0) - (S1 - S0)
+        allowed = tol * np.maximum(np.maximum(L0, L1), 1.0) * steps + 1e-9 * np.maximum(L1, 1.0)
+        assert np.all(gain[~info["fallback"]] <= allowed[~info["fallback"]])
+    assert fallbacks == 0
+    assert np.abs(sim.dq).max() < 1e4

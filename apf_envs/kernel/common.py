@@ -131,6 +131,10 @@ class Config(NamedTuple):
     cull: bool  # skip pairs proven out of range (exact)
     hdamp: float  # the damping factor h B a fresh evaluation is built with (the implicit first step)
     guard: bool = True  # reject unsafe steps and ones that break the energy checks (False: accept every finite
+    # step, the last-resort fallback of a torque-limited plant that can no longer stop in time)
+    balance_tol: float = 1e-3  # the implicit scheme's steps gain at most this (relative) over the work supplied
+    max_evaluations: int = 20_000  # a period that needs more evaluations than this fails (UNSAFE), whatever its
+    # depth: the halvings' bound on the step size leaves their count unbounded
 
 
 class State(NamedTuple):

@@ -157,7 +157,10 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
     is non-finite or has a pair at D - r <= 0 (RK4: at any stage), or when L rises above the
     certificate's bound for the period: L_cap(t) = (sqrt(L_0) + t growth)^2, L_0 the L at the
     period's start (with the new action), growth = |tau| / sqrt(2 lambda_min) in torque mode
-    and 0 in impedance mode (dL/dt <= 0), up to energy_tol max(L_cap, 1).
+    and 0 in impedance mode (dL/dt <= 0), up to energy_tol max(L_cap, 1), or when it gains more
+    than ``cfg.balance_tol`` max(|L|, 1) over the work supplied (the exact flow gains exactly
+    that work: the cap, a worst case over configurations, is loose enough in torque mode to let a
+    first-order step on a stiff barrier gain far more, issue 23).
 
     With torque limits (``_accel``), a step whose derivative at its start saturates a joint is
     taken by RK4 (the implicit step's (M + h B) treats a damping the clipped motor may not
@@ -166,7 +169,8 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
     certificate's bound, which assumes unclipped torque; the period's ``EXCESS`` tells the
     envs that the certificate's premise failed.
 
-    A rejected step is retried as two half steps, down to sim_dt / 2**max_halvings.
+    A rejected step is retried as two half steps, down to sim_dt / 2**max_halvings, within
+    ``cfg.max_evaluations`` evaluations for the period.
     stats: [accepted, rejected, min gap of accepted end states, evaluations]; peaks: (peak,
     applied, excess): per-arm max ||tau_avoid|| and per-joint max |applied torque| and
     |demanded - applied|, at the start and over every evaluation of accepted steps. The scratch row's header caches the
@@ -206,6 +210,8 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
     top = substeps
     ke_n, W_n, gm, act_n, Ln, pw, sat_n = 0.0, 0.0, math.inf, 0, 0.0, 0.0, 0.0
     while top > 0:
+        if stats[3] >= cfg.max_evaluations:
+            return UNSAFE
         top -= 1
         depth = stack[top]
         h = sim_dt / 2.0 ** depth
@@ -268,6 +274,8 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
             root = math.sqrt(L0) + (elapsed + h) * growth
             cap = root * root
             ok = Ln <= cap + energy_tol * max(cap, 1.0)
+            # and no step gains more than the work supplied: the exact flow has dL/dt = power
+            ok = ok and (Ln - L) - (yn[-1] - cur[-1]) <= cfg.balance_tol * max(abs(L), 1.0)
         if ok:
             stats[0] += 1
             stats[2] = min(stats[2], gm)
