@@ -6,12 +6,13 @@ Every cell is one configuration driven by one adversarial policy in the native v
 torque mode at ``tau_max`` = 200 N m), ``apf+limits+governor`` (torque and joint limits, the
 braking governor), ``cbf+limits`` (the CBF-QP filter under the limits), ``randomized`` (apf in
 randomized worlds), ``disturbance`` (apf with a 5 N m step disturbance within its declared bound)
-``arms8x6`` (the 8 x 6 scene, crossing task) and ``governor+disturbance`` (the governor under a
-0.3 N m step disturbance, within the 0.359 N m its brake overcomes). Policies: ``uniform`` in the action box,
-``bang-bang`` (each entry -1 or +1 at random every step), ``push`` (one random corner of the box
-per env, held for a block of 200 steps) and ``chaser`` (every joint driven against the avoidance
-torque of a wide-range APF field, rho = 1 m, i.e. toward the nearest other body; the push where
-that field is zero).
+``arms8x6`` (the 8 x 6 scene, crossing task), ``governor+disturbance`` (the governor under a
+0.3 N m step disturbance, within the 0.359 N m its brake overcomes) and ``cbf+limits+governor``
+(the CBF-QP filter with the governor's brake as its backup: the braking theorem certifies it).
+Policies: ``uniform`` in the action box, ``bang-bang`` (each entry -1 or +1 at random every step),
+``push`` (one random corner of the box per env, held for a block of 200 steps) and ``chaser``
+(every joint driven against the avoidance torque of a wide-range APF field, rho = 1 m, i.e.
+toward the nearest other body; the push where that field is zero).
 
 On a fraction ``--oracle-rate`` of states (at least 1 %) an independent exact audit, the tests'
 oracle (``tests/oracle/safety.py``: numpy separating-axis geometry, not the kernel), measures
@@ -68,6 +69,8 @@ CONFIGS = {
     "arms8x6": dict(scene="arms8x6", task="crossing", control="torque", tau_max=200.0),
     "governor+disturbance": dict(task="random", control="torque", tau_max=200.0, limits=True, governor="braking",
                                  disturbance=dict(kind="step", magnitude=0.3, start=0.0)),
+    "cbf+limits+governor": dict(task="random", control="torque", tau_max=200.0, limits=True, shield="cbf",
+                                governor="braking"),
 }
 
 
