@@ -302,8 +302,8 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
     return OK
 
 
-@_jit(borrow=True)  # a function of its own, called by both loops: inlined into a prange body it miscompiled (issue 23)
-def _period_at(b, model, world, cfg, state):
+@_jit(inline="always")  # into the serial loop only: see _period_at
+def _period_body(b, model, world, cfg, state):
     """Env b's control period (``_period``) and, if it succeeded, its report (``_fill_report``)."""
     stats, peak = state.STATS[b], state.PEAK[b]
     stats[0], stats[1], stats[2], stats[3] = 0.0, 0.0, math.inf, 0.0
@@ -318,11 +318,18 @@ def _period_at(b, model, world, cfg, state):
         _fill_report(b, model, w, cfg, state, work)
 
 
+@_jit(borrow=True)  # a function of its own for the threaded loop: inlined into a prange body it miscompiled (issue 23)
+def _period_at(b, model, world, cfg, state):
+    """``_period_body`` as a compiled function of its own, for ``_step_parallel``."""
+    _period_body(b, model, world, cfg, state)
+
+
 @_jit(borrow=True)
 def _step_serial(mask, model, world, cfg, state):
+    # the body inlined: one wrapper level less to compile (numba emits a caller's whole call tree again)
     for b in range(mask.shape[0]):
         if mask[b]:
-            _period_at(b, model, world, cfg, state)
+            _period_body(b, model, world, cfg, state)
 
 
 @_jit(parallel=True, borrow=True)
@@ -339,8 +346,9 @@ def step_batch(mask, model, world, cfg, state):
     (_step_parallel if _threads(mask) else _step_serial)(mask, model, world, cfg, state)
 
 
-@_jit(borrow=True)  # a function of its own, called by both loops: inlined into a prange body it miscompiled (issue 23)
-def _reset_at(b, model, world, cfg, state):
+@_jit(inline="always")  # into the serial loop only: see _reset_at
+def _reset_body(b, model, world, cfg, state):
+    """Env b's terms at its current state (cached in its scratch header) and its report."""
     w = _world_row(world, b)
     work = _carve(state.BUF[b], model.lengths.shape[0], cfg.max_dof, cfg.n_gap)
     ke, W, _, active = _state_terms(state.Y[b], model, w, cfg.cull, cfg.hdamp, work)
@@ -350,11 +358,17 @@ def _reset_at(b, model, world, cfg, state):
     _fill_report(b, model, w, cfg, state, work)
 
 
+@_jit(borrow=True)  # a function of its own for the threaded loop: inlined into a prange body it miscompiled (issue 23)
+def _reset_at(b, model, world, cfg, state):
+    """``_reset_body`` as a compiled function of its own, for ``_report_parallel``."""
+    _reset_body(b, model, world, cfg, state)
+
+
 @_jit(borrow=True)
 def _report_serial(mask, model, world, cfg, state):
     for b in range(mask.shape[0]):
         if mask[b]:
-            _reset_at(b, model, world, cfg, state)
+            _reset_body(b, model, world, cfg, state)
 
 
 @_jit(parallel=True, borrow=True)
