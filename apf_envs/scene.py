@@ -20,7 +20,7 @@ __all__ = ["OBSTACLE_SHAPES", "PAPER_SPHERE_RADII", "Arm", "Obstacle", "Scene", 
            "holding_torque_limits", "paper_scene", "preset_joint_limits"]
 
 # The shapes an obstacle can have; the index is the shape code of ``Scene.body_shapes`` and of
-# the kernel's ``World.obs[..., 6]`` (0 = rectangle, 1 = circle).
+# the kernel's ``World.obs[..., O_SHAPE]`` (0 = rectangle, 1 = circle: ``kernel.RECTANGLE``, ``kernel.CIRCLE``).
 OBSTACLE_SHAPES = ("rectangle", "circle")
 
 

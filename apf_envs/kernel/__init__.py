@@ -24,7 +24,8 @@ its batch, the built-in shields' ``evaluate`` runs the shield part of ``_eval``
 runs ``_eval``. The plain numpy implementation is the tests' oracle (``tests/oracle/``,
 the shields' eq. (6b) included); the tests hold the kernel to it at 1e-12.
 
-An obstacle is a rectangle or a circle (``World.obs[..., 6]``: 0 or 1, ``Scene.body_shapes``);
+An obstacle is a rectangle or a circle (``World.obs[..., O_SHAPE]``: ``RECTANGLE`` or ``CIRCLE``,
+``Scene.body_shapes``; the row's columns are named ``O_X`` .. ``O_SHAPE``);
 a link against a circle takes the circle envelope (``safe_distance.circle_safe_distance``)
 in the apf family, the exact ``|c_s - c_o| - R`` in the sphere family and the exact
 rectangle-circle distance in the audit.
@@ -116,8 +117,9 @@ for _old in CACHE_DIR.parent.glob("apf-kernel-*") if CACHE_DIR.parent.is_dir() e
 _saved, numba.config.CACHE_DIR = numba.config.CACHE_DIR, str(CACHE_DIR)
 try:
     from .common import (  # noqa: F401
-        APF, AUDIT_SLACK, BRAKE, Config, _copy, COULOMB_SPEED, FLOOR_ROUNDING, IMPEDANCE, IMPLICIT, _jit, Kin, Model,
-        NO_SHIELD, OK, PARALLEL_MIN_BATCH, RK4, SPHERES, State, _threads, TORQUE, UNSAFE, Work, World, _world_row
+        APF, AUDIT_SLACK, BRAKE, CIRCLE, Config, _copy, COULOMB_SPEED, FLOOR_ROUNDING, IMPEDANCE, IMPLICIT, _jit, Kin,
+        Model, NO_SHIELD, O_COS, O_LEN, O_SHAPE, O_SIN, O_WID, O_X, O_Y, OK, PARALLEL_MIN_BATCH, RECTANGLE, RK4,
+        SPHERES, State, _threads, TORQUE, UNSAFE, Work, World, _world_row
     )
     from .geometry import (  # noqa: F401
         _body, _circle_safe_distance, _circle_safe_distance_grad, _corners, _direction, _point_rectangle, _potential,

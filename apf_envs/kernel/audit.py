@@ -11,7 +11,7 @@ import numpy as np
 from numba import prange
 
 from ..scene import Scene
-from .common import AUDIT_SLACK, FLOOR_ROUNDING, _jit, _threads
+from .common import AUDIT_SLACK, CIRCLE, FLOOR_ROUNDING, _jit, O_COS, O_SHAPE, O_SIN, O_X, O_Y, _threads
 from .geometry import _point_rectangle, rect_distance
 from .dynamics import _kinematics, _new_kin
 from .batch import _certified_floor
@@ -92,7 +92,7 @@ def _arm_report(b, model, world, audit, data):
         ub = np.full(n_arms, math.inf)
         for p in range(n_guarded):
             a, o = pairs[p, 0], pairs[p, 1]
-            bx, by = (cx[o], cy[o]) if o < nq else (obs[o - nq, 0], obs[o - nq, 1])
+            bx, by = (cx[o], cy[o]) if o < nq else (obs[o - nq, O_X], obs[o - nq, O_Y])
             ax, ay = cx[a] + 0.5 * trim[p] * cs[a], cy[a] + 0.5 * trim[p] * sn[a]
             dx, dy = bx - ax, by - ay
             D = math.sqrt(dx * dx + dy * dy)
@@ -105,11 +105,11 @@ def _arm_report(b, model, world, audit, data):
             if o < nq:
                 bx, by, bc, bs = cx[o], cy[o], cs[o], sn[o]
             else:
-                bx, by, bc, bs = obs[o - nq, 0], obs[o - nq, 1], obs[o - nq, 2], obs[o - nq, 3]
+                bx, by, bc, bs = obs[o - nq, O_X], obs[o - nq, O_Y], obs[o - nq, O_COS], obs[o - nq, O_SIN]
             # body a's rectangle after the trim: centre moved by trim / 2 along its axis
             la = sizes[a, 0] - trim[p]
             ax, ay = cx[a] + 0.5 * trim[p] * cs[a], cy[a] + 0.5 * trim[p] * sn[a]
-            circle = o >= nq and obs[o - nq, 6] == 1.0
+            circle = o >= nq and obs[o - nq, O_SHAPE] == CIRCLE
             lo, wo, wa = sizes[o, 0], sizes[o, 1], sizes[a, 1]
             reach_o = 0.5 * lo if circle else 0.5 * math.sqrt(lo * lo + wo * wo)
             dx, dy = bx - ax, by - ay

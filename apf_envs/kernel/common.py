@@ -21,6 +21,11 @@ RK4, IMPLICIT = 0, 1
 # Status codes of one environment's control period.
 OK, UNSAFE = 0, 1
 
+# The columns of an obstacle's row of ``World.obs``: its centre, the cosine and sine of its angle,
+# its length and width (a circle: its diameter twice) and its shape (``Scene.body_shapes``).
+O_X, O_Y, O_COS, O_SIN, O_LEN, O_WID, O_SHAPE = range(7)
+RECTANGLE, CIRCLE = 0.0, 1.0  # the values of the O_SHAPE column
+
 # Batches with at least this many envs stepped run over threads (prange); smaller ones run serially.
 PARALLEL_MIN_BATCH = 16
 
@@ -97,7 +102,7 @@ class World(NamedTuple):
     ``set_world`` rewrites one env's rows from a ``Scene``)."""
 
     bases: np.ndarray  # (N, n_arms, 2) joint 0 of every arm [m]
-    obs: np.ndarray  # (N, n_obs, 7) every obstacle's centre x, y, cos, sin of its angle, length, width, shape
+    obs: np.ndarray  # (N, n_obs, 7) every obstacle's columns O_X .. O_SHAPE (below)
     # (0.0 rectangle, 1.0 circle of diameter length = width, angle 0: Scene.body_shapes)
     sizes: np.ndarray  # (N, n_bodies, 2) (length, width) of every body [m]
     masses: np.ndarray  # (N, nq) link masses [kg]

@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from .common import _jit
+from .common import CIRCLE, _jit, O_COS, O_LEN, O_SHAPE, O_SIN, O_WID, O_X, O_Y
 
 
 @_jit
@@ -161,12 +161,13 @@ def _circle_safe_distance_grad(pose_a, ccx, ccy, R, eps):
 def _sphere_obstacle(px, py, obs, o):
     """Exact distance from the point (px, py) [m] to obstacle o (a row of ``World.obs``) and its
     gradient w.r.t. the point: ``_point_rectangle`` for a rectangle, ``|p - c_o| - R`` for a circle."""
-    if obs[o, 6] == 1.0:
-        rx, ry = px - obs[o, 0], py - obs[o, 1]
+    if obs[o, O_SHAPE] == CIRCLE:
+        rx, ry = px - obs[o, O_X], py - obs[o, O_Y]
         dist = math.sqrt(rx * rx + ry * ry)
         dm = max(dist, 1e-300)
-        return dist - 0.5 * obs[o, 4], rx / dm, ry / dm
-    return _point_rectangle(px, py, obs[o, 0], obs[o, 1], obs[o, 2], obs[o, 3], obs[o, 4], obs[o, 5])
+        return dist - 0.5 * obs[o, O_LEN], rx / dm, ry / dm
+    return _point_rectangle(px, py, obs[o, O_X], obs[o, O_Y], obs[o, O_COS], obs[o, O_SIN], obs[o, O_LEN],
+                            obs[o, O_WID])
 
 
 @_jit  # D = r exactly: inf, as in numpy (a state never accepted), not a raise
@@ -212,7 +213,7 @@ def _body(k, nq, cx, cy, ux, uy, obs):
     if k < nq:
         return cx[k], cy[k], ux[k], uy[k]
     o = k - nq
-    return obs[o, 0], obs[o, 1], obs[o, 2], obs[o, 3]
+    return obs[o, O_X], obs[o, O_Y], obs[o, O_COS], obs[o, O_SIN]
 
 
 # -- the exact audit and the per-arm report of the envs -------------------------------------

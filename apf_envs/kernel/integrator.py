@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import prange
 
-from .common import APF, _copy, IMPLICIT, _jit, Kin, OK, SPHERES, _threads, UNSAFE, Work, _world_row
+from .common import APF, CIRCLE, _copy, IMPLICIT, _jit, Kin, O_SHAPE, OK, SPHERES, _threads, UNSAFE, Work, _world_row
 from .geometry import _body, _circle_safe_distance, _safe_distance, _sphere_obstacle
 from .shields import _avoidance
 from .evaluation import _accel, _all_finite, _arm_norms, _eval, _merge_peaks, _state_terms
@@ -123,7 +123,7 @@ def _fill_report(b, model, w, cfg, state, work):
         a, c = pairs[p, 0], pairs[p, 1]
         pbx, pby, cB, sB = _body(c, nq, cx, cy, ux, uy, obs)
         pose_a = (cx[a], cy[a], ux[a], uy[a], sizes[a, 0], sizes[a, 1])
-        if c >= nq and obs[c - nq, 6] == 1.0:  # the circle envelope
+        if c >= nq and obs[c - nq, O_SHAPE] == CIRCLE:  # the circle envelope
             r, D = _circle_safe_distance(pose_a, pbx, pby, 0.5 * sizes[c, 0], model.eps)
         else:
             r, D = _safe_distance(pose_a, (pbx, pby, cB, sB, sizes[c, 0], sizes[c, 1]), model.eps, model.delta)

@@ -10,7 +10,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import prange
 
-from .common import _jit, _threads
+from .common import _jit, O_COS, O_SIN, O_X, O_Y, _threads
 from .dynamics import _kinematics, _new_kin
 
 
@@ -44,13 +44,13 @@ def _fill(prog, out, y, goal, sgap, kin, bases, obs, index, rho):
         elif f == F_CLEARANCE:
             v = min(max(sgap[k] / rho, -1.0), 1.0)
         elif f == F_X:
-            v = (kin.cx[k] if k < nq else obs[k - nq, 0]) - bases[i, 0]
+            v = (kin.cx[k] if k < nq else obs[k - nq, O_X]) - bases[i, 0]
         elif f == F_Y:
-            v = (kin.cy[k] if k < nq else obs[k - nq, 1]) - bases[i, 1]
+            v = (kin.cy[k] if k < nq else obs[k - nq, O_Y]) - bases[i, 1]
         elif k < nq:  # a link's sin, cos phi: _kinematics's, the same libm calls on the same angle
             v = kin.uy[k] if f == F_SIN_PHI else kin.ux[k]
         else:
-            bp = math.atan2(obs[k - nq, 3], obs[k - nq, 2])
+            bp = math.atan2(obs[k - nq, O_SIN], obs[k - nq, O_COS])
             v = math.sin(bp) if f == F_SIN_PHI else math.cos(bp)
         out[m] = v
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from .._bounds import circle_safe_distance_bound, safe_distance_bound
 from ..scene import Scene
-from .common import APF, Model, NO_SHIELD, SPHERES, World
+from .common import APF, CIRCLE, Model, NO_SHIELD, O_LEN, O_SHAPE, O_WID, SPHERES, World
 
 
 def pack(scene: Scene, shield, A, B, margin: float = 0.0) -> tuple[Model, int, int]:
@@ -77,7 +77,7 @@ def _world_fields(scene: Scene, model: Model) -> tuple:
     if circle.any():
         bound[circle] = circle_safe_distance_bound(sizes[pairs[circle, 0]], 0.5 * sizes[pairs[circle, 1], 0],
                                                    eps=model.eps)
-    half_diag = np.where(obs[:, 6] == 1.0, 0.5 * obs[:, 4], 0.5 * np.hypot(obs[:, 4], obs[:, 5]))
+    half_diag = np.where(obs[:, O_SHAPE] == CIRCLE, 0.5 * obs[:, O_LEN], 0.5 * np.hypot(obs[:, O_LEN], obs[:, O_WID]))
     so_reach = (model.s_rad[model.so[:, 0]] + half_diag[model.so[:, 1]]).astype(f8)
     nq = len(masses)  # the plant is the controller's model, nothing disturbs it (VecSimulator.set_plant, disturb)
     com = np.full(nq, 0.5)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 
-from .common import APF, _jit, NO_SHIELD, SPHERES
+from .common import APF, CIRCLE, _jit, NO_SHIELD, O_SHAPE, O_X, O_Y, SPHERES
 from .geometry import (
     _body, _circle_safe_distance, _circle_safe_distance_grad, _potential, _safe_distance, _safe_distance_grad,
     _sphere_obstacle
@@ -46,7 +46,7 @@ def _apf(model, w, work, cull):
                 gap[p] = math.nan
                 rr[p] = math.nan
                 continue
-        circle = b >= nq and obs[b - nq, 6] == 1.0
+        circle = b >= nq and obs[b - nq, O_SHAPE] == CIRCLE
         pose_a = (pax, pay, cA, sA, sizes[a, 0], sizes[a, 1])
         pose_b = (pbx, pby, cB, sB, sizes[b, 0], sizes[b, 1])
         # r alone first; the gradient only for a pair inside its range (V > 0 needs D < r + rho)
@@ -145,7 +145,7 @@ def _spheres(model, w, work, cull):
         py = cy[l] + s_off[s] * uy[l]
         p = n_ss + k
         if cull:
-            ddx, ddy = px - obs[o, 0], py - obs[o, 1]
+            ddx, ddy = px - obs[o, O_X], py - obs[o, O_Y]
             lim = so_reach[k] + margin + rho
             if ddx * ddx + ddy * ddy >= lim * lim:
                 gap[p] = math.nan
