@@ -159,3 +159,31 @@ def test_a_disturbance_past_its_declared_bound_voids_with_the_premise():
         _, _, _, _, info = env.step(env.action_space.sample())
     assert info["disturbance_torque"] > 0.2
     assert info["certificate"] == cert.VOID and info["certificate_premises"] & cert.DISTURBANCE
+
+
+def test_governed_vector_env_with_a_disturbance_on_the_threaded_loop_matches_the_serial_one():
+    """N = 16 envs (``kernel.PARALLEL_MIN_BATCH``: the threaded loop) under a uniform disturbance in its
+    bound and violent actions: certified, apart and within the joint limits at every step, and every
+    env's trajectory bit for bit that of the serial loop (the first 15 envs of an N = 15 run with the
+    same seeds and actions; the threaded loop once lost failed periods, issue 23)."""
+    from apf_envs import kernel
+
+    kwargs = dict(task="random", limits=True, governor="braking", control="torque", tau_max=200.0, max_cycles=200,
+                  disturbance=dict(kind="uniform", magnitude=D))
+    runs = {}
+    for n in (kernel.PARALLEL_MIN_BATCH - 1, kernel.PARALLEL_MIN_BATCH):
+        env = gym.make_vec(ID, num_envs=n, vectorization_mode="vector_entry_point", **kwargs)
+        rng = np.random.default_rng(3)
+        env.reset(seed=list(range(n)))
+        qs, braked = [], 0
+        for _ in range(60):
+            a = rng.choice([-1.0, 1.0], size=(kernel.PARALLEL_MIN_BATCH,) + env.single_action_space.shape)[:n]
+            _, _, _, _, info = env.step(a.astype(np.float32))
+            assert np.all(info["certificate"] == cert.CERTIFIED)
+            assert np.all(info["exact_clearance"] > 0) and np.all(info["joint_limit_clearance"] > 0)
+            braked += int(np.sum(info["braked"]))
+            qs.append(env.unwrapped._task.sim.state_array[:kernel.PARALLEL_MIN_BATCH - 1].copy())
+        assert braked > 0
+        runs[n] = np.stack(qs)
+        env.close()
+    np.testing.assert_array_equal(runs[kernel.PARALLEL_MIN_BATCH], runs[kernel.PARALLEL_MIN_BATCH - 1])
