@@ -66,3 +66,17 @@ def test_the_site_builds_with_no_warnings(tmp_path):
     assert 'href="envs.html"' in home  # its docs/ links point at the site's pages
     manual = (tmp_path / "site" / "api" / "envs.html").read_text(encoding="utf-8")
     assert "Observation Space" in manual and "clearance[pair]" in manual  # the manual, built at import
+
+
+def test_the_readme_layout_lists_every_module_and_no_other():
+    """The README's Layout section names every module of the package, its subpackages, agents/,
+    train/ and benchmarks/, and names no module that is not there (issue 24: it listed 6 of 9
+    train scripts)."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = text[text.index("## Layout"):]
+    section = section[:section.find("\n## ", 5)] if "\n## " in section[5:] else section
+    named = {t for t in re.findall(r"`([A-Za-z_][A-Za-z0-9_]*)`", section)}
+    folders = ["apf_envs", "apf_envs/kernel", "apf_envs/envs", "agents", "train", "benchmarks"]
+    modules = {f.stem for d in folders for f in (ROOT / d).glob("*.py") if f.stem != "__init__"}
+    assert modules - named == set(), f"modules the README's layout does not name: {sorted(modules - named)}"
+    assert named - modules == set(), f"names in the README's layout that are no module: {sorted(named - modules)}"
