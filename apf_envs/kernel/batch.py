@@ -124,7 +124,7 @@ def chain_bias(J0, C, A, X, DQ, lengths, masses, g0, OUT):
     fx, fy, mz, half = np.empty(n), np.empty(n), np.zeros(n), np.full(n, 0.5)
     for b in range(C.shape[0]):
         kin = _arm_kin(J0, C, A, X, b)
-        _centre_forces(DQ[b], 0, n, lengths, half, kin.ux, kin.uy, masses, (1.0, g0), fx, fy)
+        _centre_forces(DQ[b], 0, n, lengths, half, kin.ux, kin.uy, masses, (1.0, g0), (fx, fy))
         _wrench(0, n, kin.ox, kin.oy, kin.cx, kin.cy, fx, fy, mz, OUT[b])
 
 

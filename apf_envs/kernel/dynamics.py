@@ -49,14 +49,15 @@ def _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, out):
 
 
 @_jit(borrow=True)
-def _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, coef, fx, fy):
+def _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, coef, out):
     """Forces on the links' centres of mass of one arm [lo, hi) for its bias torques (eq. (3)):
     sign m_j a_j with a_j the accelerations of the centres of mass at ddq = 0
     (``dynamics._centre_accelerations``: Omega_k = dq_1 + ... + dq_k, a_j = -sum_{k<j} l_k
     Omega_k^2 u_k - c_j l_j Omega_j^2 u_j, c_j = com[j], 1/2 at the link centre), plus (0, m_j
-    g0), with coef = (sign, g0); J^T of them at the centres of mass (``_wrench``) is sign C(q, dq)
-    dq + g(q)."""
+    g0), with coef = (sign, g0), into out = (fx, fy); J^T of them at the centres of mass
+    (``_wrench``) is sign C(q, dq) dq + g(q)."""
     sign, g0 = coef
+    fx, fy = out
     om, ax, ay = 0.0, 0.0, 0.0
     for j in range(lo, hi):
         om += dq[j]

@@ -58,10 +58,10 @@ def _state_terms(y, model, w, cull, hdamp, work):
         if model.limited or model.plant:  # the controller's g(q) = J^T of the forces (0, m_j g0) at the link
             # centres, nominal masses: the saturation in _accel, and the plant's residual
             mz[lo:hi] = 0.0
-            _centre_forces(dq, lo, hi, lengths, w.nominal[1], ux, uy, w.nominal[0], (0.0, model.g0), fx, fy)
+            _centre_forces(dq, lo, hi, lengths, w.nominal[1], ux, uy, w.nominal[0], (0.0, model.g0), (fx, fy))
             _wrench(lo, hi, ox, oy, cx, cy, fx, fy, mz, work.lim[0])
         if model.plant:  # res = g_nominal - g_plant - friction
-            _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, (0.0, model.g0), fx, fy)
+            _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, (0.0, model.g0), (fx, fy))
             _wrench(lo, hi, ox, oy, px, py, fx, fy, mz, res)
             for j in range(lo, hi):
                 v = y[nq + j]
@@ -72,7 +72,7 @@ def _state_terms(y, model, w, cull, hdamp, work):
         if model.disturbed:
             for j in range(lo, hi):
                 res[j] += w.ext[j]
-        _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, (-1.0, 0.0), fx, fy)
+        _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, (-1.0, 0.0), (fx, fy))
         mz[lo:hi] = 0.0
         _wrench(lo, hi, ox, oy, px, py, fx, fy, mz, rhs)
         for j in range(lo, hi):
