@@ -124,7 +124,7 @@ class VecStepInfo(NamedTuple):
     failed: np.ndarray | None = None  # (N,) bool: step(fallback=False) only: no safe step, the state not advanced
 
 
-# The halvings a rejected step may take (down to sim_dt / 2**30, 9 ns at the implicit scheme's 10 ms): issue 23's
+# The halvings a rejected step may take (down to sim_dt / 2**30, 9.3 ps at the implicit scheme's 10 ms): issue 23's
 # bang-bang periods at 200 N m, with joints past 500 rad/s, needed 20 to 24 (measured: 16 left 11 to 15 periods per
 # 40,000 env steps with no guarded step); the evaluation budget (kernel.Config.max_evaluations) bounds their cost.
 DEFAULT_MAX_HALVINGS = 30
