@@ -339,17 +339,17 @@ class VecSimulator:
     @property
     def kinetic(self) -> np.ndarray:
         """(N,) 1/2 dq^T M dq [J] at the current states."""
-        return self._out[:, 0]
+        return self._out[:, kernel.OUT_KE]
 
     @property
     def potential(self) -> np.ndarray:
         """(N,) W, the sum of the shield's avoidance functions [J], at the current states."""
-        return self._out[:, 1]
+        return self._out[:, kernel.OUT_W]
 
     @property
     def active(self) -> np.ndarray:
         """(N,) shield terms inside their avoidance range at the current states."""
-        return self._out[:, 2].astype(np.int64)
+        return self._out[:, kernel.OUT_ACTIVE].astype(np.int64)
 
     # -- state --------------------------------------------------------------
     @property
@@ -530,10 +530,11 @@ class VecSimulator:
         self._y = Y
         if whole:
             self._k[mask] += 1
-        self.evaluations[mask] += stats[mask, 3].astype(np.int64)
-        steps = np.where(mask, stats[:, 0], 0).astype(np.int64)
-        rejected = np.where(mask, stats[:, 1], 0).astype(np.int64)
-        return VecStepInfo(steps, rejected, np.where(mask, stats[:, 2], np.inf), np.where(mask[:, None], peak, 0.0),
+        self.evaluations[mask] += stats[mask, kernel.ST_EVALUATIONS].astype(np.int64)
+        steps = np.where(mask, stats[:, kernel.ST_ACCEPTED], 0).astype(np.int64)
+        rejected = np.where(mask, stats[:, kernel.ST_REJECTED], 0).astype(np.int64)
+        min_gap = np.where(mask, stats[:, kernel.ST_MIN_GAP], np.inf)
+        return VecStepInfo(steps, rejected, min_gap, np.where(mask[:, None], peak, 0.0),
                            failing if fallback else np.zeros(self.num_envs, dtype=bool), unguarded,
                            None if fallback else failing)
 
@@ -556,7 +557,7 @@ class VecSimulator:
             b = int(np.flatnonzero(envs & (self._status != kernel.OK))[0])
             raise UnsafeStepError(f"{self._where(b)}the braking governor's brake produced a non-finite state")
         self._y[envs] = Y[envs]
-        self.evaluations[envs] += self._stats[envs, 3].astype(np.int64)
+        self.evaluations[envs] += self._stats[envs, kernel.ST_EVALUATIONS].astype(np.int64)
         self._buf[envs, kernel.H_VALID] = 0.0
         self._report(envs)  # the shield's gaps and the cache of the braked states, with the real model
 

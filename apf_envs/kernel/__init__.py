@@ -118,8 +118,9 @@ _saved, numba.config.CACHE_DIR = numba.config.CACHE_DIR, str(CACHE_DIR)
 try:
     from .common import (  # noqa: F401
         APF, AUDIT_SLACK, BRAKE, CIRCLE, Config, _copy, COULOMB_SPEED, FLOOR_ROUNDING, IMPEDANCE, IMPLICIT, _jit, Kin,
-        Model, NO_SHIELD, O_COS, O_LEN, O_SHAPE, O_SIN, O_WID, O_X, O_Y, OK, PARALLEL_MIN_BATCH, RECTANGLE, RK4,
-        SPHERES, State, _threads, TORQUE, UNSAFE, Work, World, _world_row
+        Model, NO_SHIELD, O_COS, O_LEN, O_SHAPE, O_SIN, O_WID, O_X, O_Y, OK, OUT_ACTIVE, OUT_KE, OUT_W,
+        PARALLEL_MIN_BATCH, RECTANGLE, RK4, SPHERES, ST_ACCEPTED, ST_EVALUATIONS, ST_MIN_GAP, ST_REJECTED, State,
+        _threads, TORQUE, UNSAFE, Work, World, _world_row
     )
     from .geometry import (  # noqa: F401
         _body, _circle_safe_distance, _circle_safe_distance_grad, _corners, _direction, _point_rectangle, _potential,

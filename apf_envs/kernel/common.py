@@ -26,6 +26,12 @@ OK, UNSAFE = 0, 1
 O_X, O_Y, O_COS, O_SIN, O_LEN, O_WID, O_SHAPE = range(7)
 RECTANGLE, CIRCLE = 0.0, 1.0  # the values of the O_SHAPE column
 
+# The columns of ``State.STATS`` (one control period: accepted and rejected integrator steps, the
+# smallest guarded gap of the accepted end states, evaluations) and of ``State.OUT`` (the state's
+# kinetic energy, W and active terms).
+ST_ACCEPTED, ST_REJECTED, ST_MIN_GAP, ST_EVALUATIONS = range(4)
+OUT_KE, OUT_W, OUT_ACTIVE = range(3)
+
 # Batches with at least this many envs stepped run over threads (prange); smaller ones run serially.
 PARALLEL_MIN_BATCH = 16
 
@@ -150,10 +156,10 @@ class State(NamedTuple):
     GROWTH: np.ndarray  # (N,) the certificate's rate bound on sqrt(L) (torque mode)
     BUF: np.ndarray  # (N, scratch_size) scratch rows (``Work``)
     STACK: np.ndarray  # (N, substeps + max_halvings + 2) int64 scratch
-    STATS: np.ndarray  # (N, 4) [accepted, rejected, min gap, evaluations] of the period
+    STATS: np.ndarray  # (N, 4) the period's columns ST_ACCEPTED .. ST_EVALUATIONS (below)
     PEAK: np.ndarray  # (N, n_arms) the period's peak ||tau_avoid|| per arm
     STATUS: np.ndarray  # (N,) int64 OK or UNSAFE
-    OUT: np.ndarray  # (N, 3) [KE, W, active]
+    OUT: np.ndarray  # (N, 3) the state's columns OUT_KE, OUT_W, OUT_ACTIVE (below)
     GAP: np.ndarray  # (N, n_gap) D - r of the acting shield's terms
     RR: np.ndarray  # (N, n_gap) their r
     SGAP: np.ndarray  # (N, P) D - r of eq. (10) for every scene pair

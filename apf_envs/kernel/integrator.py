@@ -12,7 +12,10 @@ from typing import NamedTuple
 import numpy as np
 from numba import prange
 
-from .common import APF, CIRCLE, _copy, IMPLICIT, _jit, Kin, O_SHAPE, OK, SPHERES, _threads, UNSAFE, Work, _world_row
+from .common import (
+    APF, CIRCLE, _copy, IMPLICIT, _jit, Kin, O_SHAPE, OK, OUT_ACTIVE, OUT_KE, OUT_W, SPHERES, ST_ACCEPTED,
+    ST_EVALUATIONS, ST_MIN_GAP, ST_REJECTED, _threads, UNSAFE, Work, _world_row
+)
 from .geometry import _body, _circle_safe_distance, _safe_distance, _sphere_obstacle
 from .shields import _avoidance
 from .evaluation import _accel, _all_finite, _arm_norms, _eval, _merge_peaks, _state_terms
@@ -88,7 +91,7 @@ def _fill_report(b, model, w, cfg, state, work):
     nq = model.lengths.shape[0]
     cx, cy, ux, uy = kin.cx, kin.cy, kin.ux, kin.uy
     _copy(state.TAU[b], work.tau)
-    OUT[0], OUT[1], OUT[2] = head[H_KE], head[H_W], head[H_ACTIVE]
+    OUT[OUT_KE], OUT[OUT_W], OUT[OUT_ACTIVE] = head[H_KE], head[H_W], head[H_ACTIVE]
     if model.kind == SPHERES:
         n_ss = ss.shape[0]
         for k in range(lp.shape[0]):
@@ -191,7 +194,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
     else:
         h_k1 = sim_dt if implicit else 0.0
         ke, W, _, _ = _state_terms(cur, model, w, cull, h_k1, work)
-        stats[3] += 1
+        stats[ST_EVALUATIONS] += 1
     peak, applied, excess = peaks
     app, exc = work.lim[1], work.lim[2]
     app[:] = 0.0
@@ -210,7 +213,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
     top = substeps
     ke_n, W_n, gm, act_n, Ln, pw, sat_n = 0.0, 0.0, math.inf, 0, 0.0, 0.0, 0.0
     while top > 0:
-        if stats[3] >= cfg.max_evaluations:
+        if stats[ST_EVALUATIONS] >= cfg.max_evaluations:
             return UNSAFE
         top -= 1
         depth = stack[top]
@@ -222,7 +225,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
         if h_k1 != need:  # the cached derivative was built for another damping factor
             _state_terms(cur, model, w, cull, need, work)
             _, _, sat1 = _accel(cur, act, model, mode, work)
-            stats[3] += 1
+            stats[ST_EVALUATIONS] += 1
             _copy(k1[nq:2 * nq], dd)
             h_k1 = need
         sat = sat1
@@ -236,7 +239,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
             if ok:
                 ke_n, W_n, gm, act_n = _state_terms(yn, model, w, cull, h, work)
                 pw, pe, sat_n = _accel(yn, act, model, mode, work)
-                stats[3] += 1
+                stats[ST_EVALUATIONS] += 1
                 Ln = ke_n + W_n + pe
                 yn[-1] = cur[-1] + h * pw
                 ok = gm > 0.0 or not cfg.guard
@@ -249,7 +252,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
                 _, _, gs, _ = _state_terms(ys, model, w, cull, 0.0, work)
                 pws, _, sat_s = _accel(ys, act, model, mode, work)
                 sat = max(sat, sat_s)
-                stats[3] += 1
+                stats[ST_EVALUATIONS] += 1
                 kk = k2 if stage == 0 else (k3 if stage == 1 else k4)
                 _copy(kk[:nq], ys[nq:2 * nq])
                 _copy(kk[nq:2 * nq], dd)
@@ -264,7 +267,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
             if ok:
                 ke_n, W_n, gm, act_n = _state_terms(yn, model, w, cull, 0.0, work)
                 pw, pe, sat_n = _accel(yn, act, model, mode, work)
-                stats[3] += 1
+                stats[ST_EVALUATIONS] += 1
                 Ln = ke_n + W_n + pe
                 drift = (Ln - L) - (yn[-1] - cur[-1])
                 sat = max(sat, sat_n)
@@ -277,8 +280,8 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
             # and no step gains more than the work supplied: the exact flow has dL/dt = power
             ok = ok and (Ln - L) - (yn[-1] - cur[-1]) <= cfg.balance_tol * max(abs(L), 1.0)
         if ok:
-            stats[0] += 1
-            stats[2] = min(stats[2], gm)
+            stats[ST_ACCEPTED] += 1
+            stats[ST_MIN_GAP] = min(stats[ST_MIN_GAP], gm)
             _arm_norms(tau, arm_start, peak)
             _merge_peaks(app, exc, applied, excess)
             sat1 = sat_n
@@ -290,7 +293,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
             _copy(k1[nq:2 * nq], dd)
             k1[-1] = pw
             continue
-        stats[1] += 1
+        stats[ST_REJECTED] += 1
         if depth >= cfg.max_halvings:
             return UNSAFE
         stack[top] = depth + 1
@@ -306,7 +309,7 @@ def _period(y, act, growth, model, w, cfg, work, stack, stats, peaks):
 def _period_body(b, model, world, cfg, state):
     """Env b's control period (``_period``) and, if it succeeded, its report (``_fill_report``)."""
     stats, peak = state.STATS[b], state.PEAK[b]
-    stats[0], stats[1], stats[2], stats[3] = 0.0, 0.0, math.inf, 0.0
+    stats[ST_ACCEPTED], stats[ST_REJECTED], stats[ST_MIN_GAP], stats[ST_EVALUATIONS] = 0.0, 0.0, math.inf, 0.0
     peak[:] = 0.0
     state.APPLIED[b, :] = 0.0
     state.EXCESS[b, :] = 0.0
