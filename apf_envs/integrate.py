@@ -561,6 +561,21 @@ class VecSimulator:
         self._buf[envs, kernel.H_VALID] = 0.0
         self._report(envs)  # the shield's gaps and the cache of the braked states, with the real model
 
+    def hold(self, envs, speed) -> np.ndarray:
+        """The holding brake: every env of ``envs`` (bool (N,)) whose ``sqrt(2 KE)`` is at most ``speed``
+        (scalar or (N,) [sqrt(J)]) is stopped where it is (dq = 0; q unchanged), as a joint brake
+        engaging at rest holds a real arm. It only removes kinetic energy. Returns the envs it
+        stopped (bool (N,)); their reports are rewritten."""
+        envs = self._mask(envs)
+        nq = self.scene.nq
+        self._report(envs)  # the reports (KE among them) of the states they are in now
+        stop = envs & (np.sqrt(2.0 * np.maximum(self.kinetic, 0.0)) <= speed)
+        if stop.any():
+            self._y[stop, nq:2 * nq] = 0.0
+            self._buf[stop, kernel.H_VALID] = 0.0
+            self._report(stop)
+        return stop
+
     def restore(self, Y, envs) -> None:
         """Put ``envs`` (bool (N,)) back to the states ``Y`` (a copy of ``state_array`` taken before
         a step), keeping their period count: the governor re-runs that period."""

@@ -187,3 +187,27 @@ def test_governed_vector_env_with_a_disturbance_on_the_threaded_loop_matches_the
         runs[n] = np.stack(qs)
         env.close()
     np.testing.assert_array_equal(runs[kernel.PARALLEL_MIN_BATCH], runs[kernel.PARALLEL_MIN_BATCH - 1])
+
+
+def test_the_holding_brake_keeps_a_braked_arm_from_creeping_under_a_disturbance():
+    """Issue 23's long audit: under a 0.3 N m step disturbance every period from rest is braked, and the
+    integrated brake chatters at rest, so the arms crept (7 cm in 10 s) out of the safe set and into
+    contact over 5,000 steps (void, never certified). With the holding brake (``VecSimulator.hold``:
+    an arm braked to within one period of rest is stopped and held) they do not move at all over
+    the episode (10 s or more), and every step is certified."""
+    env = gym.make(ID, task="random", limits=True, governor="braking", control="torque", tau_max=200.0,
+                   max_cycles=2000, disturbance=dict(kind="step", magnitude=D, start=0.0))
+    core = env.unwrapped._task
+    env.reset(seed=0)
+    q0 = core.sim.q[0].copy()
+    steps = braked = 0
+    term = trunc = False
+    while not (term or trunc):
+        _, _, term, trunc, info = env.step(env.action_space.sample())
+        assert info["certificate"] == cert.CERTIFIED, cert.premise_names(info["certificate_premises"])
+        assert info["exact_clearance"] > 0
+        steps += 1
+        braked += bool(info["braked"])
+        if not (term or trunc):
+            np.testing.assert_array_equal(core.sim.q[0], q0)
+    assert steps >= 1000 and braked == steps
