@@ -137,3 +137,22 @@ def test_the_implicit_scheme_gains_no_energy_beyond_the_work_supplied():
         assert np.all(gain[~info["fallback"]] <= allowed[~info["fallback"]])
     assert fallbacks == 0
     assert np.abs(sim.dq).max() < 1e4
+
+
+def test_the_default_halvings_reach_a_period_that_sixteen_could_not():
+    """``DEFAULT_MAX_HALVINGS`` (30) against the 16 it replaced: a state the certificate audit met
+    under bang-bang torques at 200 N m (a joint at 2,394 rad/s, paper scene) whose period had no
+    guarded step down to sim_dt / 2^16; at the default it is made safe."""
+    from apf_envs.integrate import DEFAULT_MAX_HALVINGS, VecSimulator
+
+    y = np.array([1.7917007904355253, -0.15010400116409206, 1.300379889686029, 1.8107789329691246,
+                  1.3704041605039574, -2.920323136176257, 1.3513189644040742, -0.011843761511290962,
+                  85.21728378645237, -287.5113554815091, 184.07107649742863, -118.29096356099076, -18.59284260396447,
+                  -121.39376167003724, 348.3566929849934, -2393.5295190680854])
+    tau = 200.0 * np.array([[-1.0, -1.0, 1.0, -1.0, 1.0, -1.0, -1.0, -1.0]])
+    failed = {}
+    for halvings in (16, DEFAULT_MAX_HALVINGS):
+        sim = VecSimulator(paper_scene(), shield="apf", control="torque", max_halvings=halvings)
+        sim.reset(y[None, :8], y[None, 8:])
+        failed[halvings] = bool(sim.step(tau, fallback=False).failed[0])
+    assert failed == {16: True, DEFAULT_MAX_HALVINGS: False}
