@@ -538,43 +538,44 @@ class VecSimulator:
                            failing if fallback else np.zeros(self.num_envs, dtype=bool), unguarded,
                            None if fallback else failing)
 
-    def brake(self, envs, brake_action) -> None:
+    def brake(self, envs, brake_action, hold=None) -> None:
         """Run one control period of the braking governor's brake (``apf_envs.braking``,
         ``kernel.BRAKE``: tau = g - k M dq, no shield, RK4 at sim_dt, every finite step accepted:
         its safety is the governor's theorem, not the guard's) for ``envs`` (bool (N,)) from their
         current states; ``brake_action`` (2,) or per env (N, 2): kappa, k_max. Counts as the same period (t does not
-        advance again); ``applied_torque`` and ``torque_excess`` are the brake's."""
+        advance again); ``applied_torque`` and ``torque_excess`` are the brake's.
+
+        hold: the holding brake's engaging speed (scalar or (N,), on ``sqrt(2 KE)`` [sqrt(J)]; None: no
+        holding brake). An env at rest is held (not integrated: the integrated brake chatters at rest,
+        and a disturbance makes it creep), and an env the brake leaves with ``sqrt(2 KE) <= hold`` is
+        stopped where it is (dq = 0), as a joint brake engaging at rest holds a real arm. Both only
+        remove kinetic energy."""
         envs = np.ascontiguousarray(self._mask(envs))
         if not envs.any():
             return
+        nq = self.scene.nq
+        held = envs & np.all(self._y[:, nq:2 * nq] == 0.0, axis=1) if hold is not None else np.zeros_like(envs)
+        run = np.ascontiguousarray(envs & ~held)  # the envs the brake is integrated for
         act = np.zeros((self.num_envs, self.scene.nq))
         act[:, :2] = brake_action
         Y = self._y.copy()
-        self._buf[envs, kernel.H_VALID] = 0.0
+        self._buf[run, kernel.H_VALID] = 0.0
         cfg = self._cfg._replace(mode=kernel.BRAKE, scheme=kernel.RK4, guard=False, cull=self.culling)
-        self._step_kernel(envs, self._governor_model, self._world, cfg, self._state(Y, act, np.zeros(self.num_envs)))
-        if (self._status[envs] != kernel.OK).any():
-            b = int(np.flatnonzero(envs & (self._status != kernel.OK))[0])
+        self._step_kernel(run, self._governor_model, self._world, cfg, self._state(Y, act, np.zeros(self.num_envs)))
+        if (self._status[run] != kernel.OK).any():
+            b = int(np.flatnonzero(run & (self._status != kernel.OK))[0])
             raise UnsafeStepError(f"{self._where(b)}the braking governor's brake produced a non-finite state")
-        self._y[envs] = Y[envs]
-        self.evaluations[envs] += self._stats[envs, kernel.ST_EVALUATIONS].astype(np.int64)
+        self._y[run] = Y[run]
+        self.evaluations[run] += self._stats[run, kernel.ST_EVALUATIONS].astype(np.int64)
+        self.applied_torque[held], self.torque_excess[held] = 0.0, 0.0
         self._buf[envs, kernel.H_VALID] = 0.0
         self._report(envs)  # the shield's gaps and the cache of the braked states, with the real model
-
-    def hold(self, envs, speed) -> np.ndarray:
-        """The holding brake: every env of ``envs`` (bool (N,)) whose ``sqrt(2 KE)`` is at most ``speed``
-        (scalar or (N,) [sqrt(J)]) is stopped where it is (dq = 0; q unchanged), as a joint brake
-        engaging at rest holds a real arm. It only removes kinetic energy. Returns the envs it
-        stopped (bool (N,)); their reports are rewritten."""
-        envs = self._mask(envs)
-        nq = self.scene.nq
-        self._report(envs)  # the reports (KE among them) of the states they are in now
-        stop = envs & (np.sqrt(2.0 * np.maximum(self.kinetic, 0.0)) <= speed)
-        if stop.any():
-            self._y[stop, nq:2 * nq] = 0.0
-            self._buf[stop, kernel.H_VALID] = 0.0
-            self._report(stop)
-        return stop
+        if hold is not None:
+            stop = run & (np.sqrt(2.0 * np.maximum(self.kinetic, 0.0)) <= hold)
+            if stop.any():
+                self._y[stop, nq:2 * nq] = 0.0
+                self._buf[stop, kernel.H_VALID] = 0.0
+                self._report(stop)
 
     def restore(self, Y, envs) -> None:
         """Put ``envs`` (bool (N,)) back to the states ``Y`` (a copy of ``state_array`` taken before

@@ -990,17 +990,10 @@ class ArmsTask:
         braked = mask & (~np.all((pair >= 0) & (joint >= 0), axis=1) | step.failed)
         if braked.any():
             self.sim.restore(start, braked)
-            if self.governor.disturbance_bound > 0:
-                # the holding brake (VecSimulator.hold): an arm braked to within one period of rest is
-                # stopped and held, so a disturbance cannot make it creep (the integrated brake chatters at
-                # rest: 7 cm in 10 s under 0.3 N m, out of the safe set over long runs; issue 23)
-                nq = self.sim.scene.nq
-                held = braked & np.all(start[:, nq:2 * nq] == 0.0, axis=1)
-                self.sim.brake(braked & ~held, self._governing.brake_action)
-                self.sim.applied_torque[held], self.sim.torque_excess[held] = 0.0, 0.0
-                self.sim.hold(braked, self._governing.kappa_net * self.sim.ctrl_dt)
-            else:
-                self.sim.brake(braked, self._governing.brake_action)
+            # under a disturbance, the brake's holding brake: the integrated brake chatters at rest, and a braked
+            # arm crept (7 cm in 10 s under 0.3 N m) out of the safe set over long runs (issue 23)
+            hold = self._governing.kappa_net * self.sim.ctrl_dt if self.governor.disturbance_bound > 0 else None
+            self.sim.brake(braked, self._governing.brake_action, hold=hold)
             again, near = self._report(braked)
             out[braked], closest[braked] = again[braked], near[braked]
         self._braked = braked
