@@ -115,7 +115,7 @@ def test_the_implicit_scheme_gains_no_energy_beyond_the_work_supplied():
 
     from apf_envs import kernel
 
-    N = 8
+    N = 16  # the threaded loop (kernel.PARALLEL_MIN_BATCH)
     env = gym.make_vec("apf_envs/PlanarArms-v0", num_envs=N, vectorization_mode="vector_entry_point",
                        scene="arms8x6", task="crossing", control="torque", tau_max=200.0)
     sim = env.unwrapped._task.sim
