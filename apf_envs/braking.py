@@ -189,6 +189,11 @@ class BrakingGovernor:
             self.k_max = math.inf
         self.gamma = np.asarray(gammas)  # (nq,) [kg^1/2 m]: |(M dq)_j| <= gamma_j sqrt(2 KE)
         self.gravity_bound = np.asarray(gmax)  # (nq,) [N m]: max_q |g_j(q)|
+        # the holding brake's premise (a held joint resists gravity and the disturbance within the brake's share
+        # of its limit): implied by kappa_net > 0, since spare_j >= kappa gamma_j > D G gamma_j >= D (G gamma_j >= 1:
+        # sum_k sigma_k >= 1 / sqrt(I_j), lambda_min <= M_jj <= gamma_j^2); the smallest slack [N m], reported
+        usable = (1.0 - self.torque_headroom) * np.concatenate([np.asarray(a.torque_limits, float) for a in scene.arms])
+        self.holding_margin = float(np.min(usable - self.gravity_bound - self.disturbance_bound))
         self.alpha = np.asarray(alpha)  # (n_arms,) [kg^-1/2]: a point's speed per sqrt(2 KE)
         self.pair_alpha = self.alpha + self.alpha.max()  # (n_arms,): the two bodies of an arm's pair
         self.sigma = np.asarray(sigma)  # (nq,) joint rate per sqrt(2 KE)

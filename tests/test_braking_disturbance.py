@@ -199,6 +199,7 @@ def test_the_holding_brake_keeps_a_braked_arm_from_creeping_under_a_disturbance(
                    max_cycles=2000, disturbance=dict(kind="step", magnitude=D, start=0.0))
     core = env.unwrapped._task
     env.reset(seed=0)
+    env.action_space.seed(0)
     q0 = core.sim.q[0].copy()
     steps = braked = 0
     term = trunc = False
@@ -211,3 +212,50 @@ def test_the_holding_brake_keeps_a_braked_arm_from_creeping_under_a_disturbance(
         if not (term or trunc):
             np.testing.assert_array_equal(core.sim.q[0], q0)
     assert steps >= 1000 and braked == steps
+
+
+def test_the_holding_brake_engages_on_an_arm_braked_to_within_one_period_of_rest():
+    """The holding brake's engaging speed (``kappa_net ctrl_dt`` on sqrt(2 KE)): an arm moving
+    slower than that when its period is braked is stopped by that period (dq exactly 0) and held
+    from then on. The test above brakes every period from rest, so it cannot see the engaging speed;
+    here the arm starts moving at half of it, and an engaging speed of 0 (only an arm already at
+    rest held) leaves the integrated brake chattering: dq is not 0 after the period."""
+    env = gym.make(ID, task="random", limits=True, governor="braking", control="torque", tau_max=200.0,
+                   max_cycles=200, disturbance=dict(kind="step", magnitude=D, start=0.0))
+    core = env.unwrapped._task
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    engaging = core._governing.kappa_net * core.sim.ctrl_dt
+    assert engaging > 0
+    nq = core.scene.nq
+    Y = core.sim.state_array
+    q, dq = Y[0, :nq], np.linspace(1.0, -1.0, nq)
+    speed = math.sqrt(sum(float(dq[sl] @ mass_matrix(arm, q[sl]) @ dq[sl])
+                          for sl, arm in zip(core.scene.arm_slices, core.scene.arms)))  # sqrt(2 KE)
+    Y[0, nq:2 * nq] = dq * 0.5 * engaging / speed  # half the engaging speed
+    core.sim.restore(Y, np.array([True]))
+    _, _, term, trunc, info = env.step(env.action_space.high)
+    assert info["braked"] and info["certificate"] == cert.CERTIFIED
+    np.testing.assert_array_equal(core.sim.dq[0], 0.0)  # stopped by the braked period
+    q1 = core.sim.q[0].copy()
+    for _ in range(50):
+        _, _, term, trunc, info = env.step(env.action_space.sample())
+        assert info["certificate"] == cert.CERTIFIED, cert.premise_names(info["certificate_premises"])
+        np.testing.assert_array_equal(core.sim.q[0], q1)
+
+
+@pytest.mark.parametrize("name", ["paper", "arms8x6"])
+def test_the_brake_overcoming_a_disturbance_implies_the_holding_torque(name):
+    """The holding brake's premise (a held joint resists gravity plus the disturbance within the
+    brake's share of its limit, ``(1 - h) tau_lim_j - max|g_j| - D > 0``) follows from the refusal
+    of a bound the brake cannot overcome: spare_j >= kappa gamma_j > D G gamma_j >= D, as
+    G gamma_j >= 1 (``BrakingGovernor.holding_margin``). Checked just below the largest bound
+    accepted, where the margin is smallest."""
+    scene = paper_scene(limits=True) if name == "paper" else arms8x6_scene(limits=True)
+    largest = BrakingGovernor(scene, 0.005)
+    bound = 0.999 * largest.kappa / largest.disturbance_gain
+    gov = BrakingGovernor(scene, 0.005, disturbance_bound=bound)
+    assert gov.holding_margin > 0
+    usable = (1 - gov.torque_headroom) * np.concatenate([np.asarray(a.torque_limits, float) for a in scene.arms])
+    assert gov.holding_margin == pytest.approx(float(np.min(usable - gov.gravity_bound - bound)))
+    assert np.all(gov.disturbance_gain * gov.gamma >= 1.0)  # the lemma's step G gamma_j >= 1
