@@ -20,6 +20,13 @@ Policies: uniform in the action box, bang-bang and constant push (one corner hel
 periods: the fastest approach to the safe set's boundary the env produces).
 ``python benchmarks/sampled_data.py --periods 200`` is a smoke run; ``--json PATH --resume``
 continues a killed run.
+
+``--authority`` prints instead why no margin that ignores the period's own torque can close the
+gap: how fast the motors can raise sqrt(2 KE) (``beta``, sampled over configurations and the
+torque box's corners) against how fast the brake lowers it (``kappa``), and the clearance a
+state would need so that *any* torque within the limits held for a check interval h keeps every
+instant in the safe set: ``(alpha_A + alpha_max) (v h + beta h^2 / 2 + S((v + beta h)^2 / 2))``
+at sqrt(2 KE) = v.
 """
 
 from __future__ import annotations
@@ -141,6 +148,34 @@ def _margin(core, gov, scene, y):
     return float(min(pair.min(), joint.min()))
 
 
+def authority(samples: int = 3000, seed: int = 0) -> None:
+    """The ``--authority`` table (module docstring) for the paper preset with its limits."""
+    from apf_envs.braking import BrakingGovernor
+    from apf_envs.dynamics import mass_matrix
+    from apf_envs.scene import paper_scene
+
+    scene = paper_scene(limits=True)
+    gov = BrakingGovernor(scene, 0.01)
+    rng = np.random.default_rng(seed)
+    beta2 = 0.0  # the arms' blocks of M are independent: the squares add
+    for arm, sl in zip(scene.arms, scene.arm_slices):
+        w = np.asarray(arm.torque_limits, float) + gov.gravity_bound[sl]  # |tau_j - g_j| at most
+        corners = w * np.array([[1 if s >> k & 1 else -1 for k in range(arm.dof)] for s in range(2 ** arm.dof)])
+        worst = 0.0  # max over the box of w^T M^-1 w is at a corner (a convex quadratic)
+        for _ in range(samples):
+            Minv = np.linalg.inv(mass_matrix(arm, rng.uniform(-math.pi, math.pi, arm.dof)))
+            worst = max(worst, float(np.max(np.einsum("ci,ij,cj->c", corners, Minv, corners))))
+        beta2 += worst
+    beta, pa = math.sqrt(beta2), float(gov.pair_alpha.max())
+    print(f"paper preset: beta >= {beta:.4g} sqrt(J)/s (sampled), kappa = {gov.kappa:.4g} sqrt(J)/s, "
+          f"alpha_A + alpha_max = {pa:.3g}")
+    print("| check interval h [s] | clearance needed at rest [m] | at sqrt(2 KE) = 1 [m] | the safe set's at 1 [m] |")
+    print("|---|---|---|---|")
+    for h in (0.01, 1e-3, 1e-4):
+        need = [pa * (v * h + beta * h * h / 2 + float(gov.stopping((v + beta * h) ** 2 / 2))) for v in (0.0, 1.0)]
+        print(f"| {h:g} | {need[0]:.3g} | {need[1]:.3g} | {pa * float(gov.stopping(0.5)):.3g} |")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--periods", type=int, default=2000, help="periods re-integrated per cell")
@@ -153,7 +188,10 @@ def main(argv=None):
     p.add_argument("--policies", nargs="*", default=list(POLICIES), choices=list(POLICIES))
     p.add_argument("--json", default=None)
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--authority", action="store_true", help="print the torque-authority table and exit")
     args = p.parse_args(argv)
+    if args.authority:
+        return authority()
     rows = []
     if args.resume and args.json and os.path.exists(args.json):
         with open(args.json) as f:
