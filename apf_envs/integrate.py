@@ -57,7 +57,7 @@ from . import kernel
 from .dynamics import coriolis, forward_kinematics, gravity, mass_matrix, mass_matrix_lower_bound
 from .pd import pd_torque
 from .scene import Scene
-from .shield import ShieldOutput, make_shield
+from .shield import APFShield, ShieldOutput, make_shield
 
 __all__ = ["CONTROL_MODES", "DEFAULT_CTRL_DT", "DEFAULT_INTEGRATOR", "DEFAULT_MAX_HALVINGS", "DEFAULT_SIM_DT",
            "INTEGRATORS", "RK4_SIM_DT", "SCHEMES", "Simulator", "StepInfo", "Terms", "UnsafeStepError", "VecSimulator",
@@ -160,8 +160,10 @@ class VecSimulator:
     After every ``reset`` and ``step`` these hold the current states (N leading): ``gap``,
     ``r`` (N, n_terms): D - r and r of the acting shield's terms; ``scene_gap``,
     ``scene_r`` (N, P): the same with r of eq. (10) for every scene pair (``Scene.pairs``),
-    whatever shield acts; ``shield_torque`` (N, nq) tau_avoid [N m]; ``kinetic``,
-    ``potential`` (N,) 1/2 dq^T M dq and W [J]; ``active`` (N,) terms inside their range.
+    whatever shield acts; with culling, a far pair (centre distance at least its proven bound on
+    r plus rho) holds that bound instead, ``gap`` = max(D - r_bound, rho) <= its exact D - r, and
+    ``r`` NaN, the mark (``exact_scene_clearance`` gives the exact values); ``shield_torque`` (N, nq)
+    tau_avoid [N m]; ``kinetic``, ``potential`` (N,) 1/2 dq^T M dq and W [J]; ``active`` (N,) terms inside their range.
     """
 
     def __init__(self, scene: Scene, shield="apf", control: str = "impedance", ctrl_dt: float = DEFAULT_CTRL_DT,
@@ -576,6 +578,15 @@ class VecSimulator:
                 self._y[stop, nq:2 * nq] = 0.0
                 self._buf[stop, kernel.H_VALID] = 0.0
                 self._report(stop)
+
+    def exact_scene_clearance(self, env: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(gap, r), (P,) each: eq. (10) D - r and r of every scene pair of env ``env`` at its current
+        state, exact for every pair (``scene_gap`` and ``scene_r`` hold a bound for the far ones)."""
+        if not (isinstance(env, (int, np.integer)) and not isinstance(env, bool) and 0 <= env < self.num_envs):
+            raise ValueError(f"env must be an integer in [0, {self.num_envs}), got {env!r}")
+        audit = APFShield(self.scenes[env])
+        gap, r = audit.clearance(audit.kinematics(self.q[env]))
+        return np.asarray(gap, float), np.asarray(r, float)
 
     def restore(self, Y, envs) -> None:
         """Put ``envs`` (bool (N,)) back to the states ``Y`` (a copy of ``state_array`` taken before

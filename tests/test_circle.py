@@ -291,10 +291,10 @@ def test_reports_and_exact_audit_with_a_column(shield_name):
         if terms.shield is not None:
             terms = terms._replace(shield=oracle.evaluate(ref.shield, oracle.kinematics(scene, vec.q[b])))
         gap, r = audit.clearance(terms.kins)
-        np.testing.assert_allclose(vec.scene_gap[b], gap, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(vec.scene_r[b], r, rtol=0, atol=1e-12)
+        oracle.assert_reported(vec.scene_gap[b], vec.scene_r[b], gap, r, scene.rho)
+        np.testing.assert_allclose(vec.exact_scene_clearance(b)[0], gap, rtol=0, atol=1e-12)
         if terms.shield is not None:
-            np.testing.assert_allclose(vec.gap[b], terms.shield.gap, rtol=0, atol=1e-12)
+            oracle.assert_reported(vec.gap[b], vec.r[b], terms.shield.gap, terms.shield.r, scene.rho)
     terms = vec.shield.pair_bodies if vec.shield is not None else scene.pairs()
     gap, rr = (vec.gap, vec.r) if vec.shield is not None else (vec.scene_gap, vec.scene_r)
     n_arms = len(scene.arms)
@@ -471,5 +471,6 @@ def test_randomized_worlds_move_and_scale_the_column_per_env():
     for b, w in enumerate(worlds):
         shield = APFShield(w)
         gap, r = shield.clearance(shield.kinematics(q[b]))
-        np.testing.assert_allclose(vec.scene_gap[b], gap, rtol=0, atol=1e-12)
+        oracle.assert_reported(vec.scene_gap[b], vec.scene_r[b], gap, r, w.rho)
+        np.testing.assert_allclose(vec.exact_scene_clearance(b)[0], gap, rtol=0, atol=1e-12)
         np.testing.assert_array_equal(vec._world.bound[b], kernel.world_of(w, vec._model, 1).bound[0])

@@ -146,9 +146,13 @@ def test_culling_changes_no_torque(shield_name):
         v.reset(Y[:20, : scene.nq])
         for _ in range(30):
             v.step(act[:20])
-        runs.append((v.q, v.dq, v.gap.copy()))
-    for a, b in zip(*runs):
-        np.testing.assert_array_equal(a, b)
+        runs.append((v.q, v.dq, v.gap.copy(), v.r.copy()))
+    (q1, dq1, gap1, r1), (q0, dq0, gap0, r0) = runs
+    np.testing.assert_array_equal(q1, q0)
+    np.testing.assert_array_equal(dq1, dq0)
+    # the same gaps, except that the culled run reports a far term's proven bound (r NaN)
+    assert (shield_name == "apf") == np.isnan(r1).any()
+    oracle.assert_reported(gap1, r1, gap0, r0, scene.rho, atol=0.0)
 
 
 def test_safe_distance_bound_covers_every_culled_pair():
@@ -328,7 +332,9 @@ def test_arm_report_equals_numpy(shield_name):
     assert len(audit_pairs) == len(scene.pairs()) + 3 and np.all(trim[-3:] > 0)
     exact = pair_distance(*audit.body_poses(audit.kinematics(Y[:, : scene.nq])), scene.body_sizes(), audit_pairs,
                           trim)
-    floor = certified_floor(r, scene.rho, V_bar[:, None])
+    far = np.isnan(r)  # a far term reports its bound (kernel._fill_report): V = 0, gap >= rho, floor rho
+    assert far.any() == (shield_name != "spheres") and np.all(gap[far] >= scene.rho)  # sphere terms: exact
+    floor = np.where(far, scene.rho, certified_floor(np.where(far, 0.0, r), scene.rho, V_bar[:, None]))
     for i, s in enumerate(scene.arm_slices):
         mine = (owner[terms] == i).any(axis=1)
         mine_pairs = (owner[audit_pairs] == i).any(axis=1)
@@ -340,7 +346,7 @@ def test_arm_report_equals_numpy(shield_name):
         np.testing.assert_allclose(out[:, i, kernel.MOUNT], exact[:, mount].min(axis=1), rtol=0, atol=1e-12)
         if vec.shield is not None:
             np.testing.assert_allclose(out[:, i, 4], floor[:, mine].min(axis=1), rtol=1e-12)
-            np.testing.assert_array_equal(out[:, i, 5] > 0.5, np.all(gap[:, mine] >= floor[:, mine], axis=1))
+            np.testing.assert_array_equal(out[:, i, 5] > 0.5, np.all((gap >= floor)[:, mine], axis=1))
             np.testing.assert_allclose(out[:, i, 6], np.linalg.norm(vec.shield_torque[:, s], axis=1), rtol=1e-14)
 
 
@@ -348,7 +354,8 @@ def test_arm_report_equals_numpy(shield_name):
 def test_report_arrays_equal_numpy(shield_name):
     """What VecSimulator reports after a reset and after steps (every term's gap and r, the
     scene pairs' eq. (10) gap and r, tau_avoid, W, KE) equals the numpy implementation at
-    the same states, culled terms included."""
+    the same states; a far pair reports its proven bound (r NaN, gap in [rho, exact]), and
+    ``exact_scene_clearance`` gives every pair exactly."""
     scene = mixed_scene()
     rng = np.random.default_rng(8)
     N = 12
@@ -365,13 +372,14 @@ def test_report_arrays_equal_numpy(shield_name):
             if terms.shield is not None:
                 terms = terms._replace(shield=oracle.evaluate(ref.shield, oracle.kinematics(scene, vec.q[b])))
             gap, r = audit.clearance(terms.kins)
-            np.testing.assert_allclose(vec.scene_gap[b], gap, rtol=0, atol=1e-12)
-            np.testing.assert_allclose(vec.scene_r[b], r, rtol=0, atol=1e-12)
+            oracle.assert_reported(vec.scene_gap[b], vec.scene_r[b], gap, r, scene.rho)
+            exact = vec.exact_scene_clearance(b)  # every pair exactly, on request
+            np.testing.assert_allclose(exact[0], gap, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(exact[1], r, rtol=0, atol=1e-12)
             ke = sum(0.5 * vec.dq[b][s] @ M @ vec.dq[b][s] for M, s in zip(terms.M, scene.arm_slices))
             assert rel(vec.kinetic[b], ke) < 1e-12
             if terms.shield is not None:
-                np.testing.assert_allclose(vec.gap[b], terms.shield.gap, rtol=0, atol=1e-12)
-                np.testing.assert_allclose(vec.r[b], terms.shield.r, rtol=0, atol=1e-12)
+                oracle.assert_reported(vec.gap[b], vec.r[b], terms.shield.gap, terms.shield.r, scene.rho)
                 assert rel(vec.shield_torque[b], terms.shield.torque) < 1e-12
                 assert rel(vec.potential[b], terms.shield.potential) < 1e-12
 

@@ -76,13 +76,13 @@ def check_core(core, info=None):
     the (N, n_terms) gaps."""
     sim, shield = core.sim, core.sim.shield
     ref = oracle.evaluate(shield, oracle.kinematics(shield.scene, sim.q))
-    np.testing.assert_allclose(sim.gap, ref.gap, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(sim.r, ref.r, rtol=0, atol=1e-12)
+    oracle.assert_reported(sim.gap, sim.r, ref.gap, ref.r, shield.rho)  # a far term: its proven bound
     for b in range(core.num_envs):
         assert rel(sim.shield_torque[b], ref.torque[b]) < 1e-12
         assert rel(sim.potential[b], ref.potential[b]) < 1e-12
     if info is not None:
-        floor = shield.certified_floor(sim.r, core.V_bar[:, None])
+        far = np.isnan(sim.r)  # a far term cannot attain the floor: it counts as rho (kernel audit)
+        floor = np.where(far, shield.rho, shield.certified_floor(np.where(far, 0.0, sim.r), core.V_bar[:, None]))
         for i in range(core.n_arms):
             mine = np.any(core._audit_pairs.term_arms == i, axis=1)
             np.testing.assert_allclose(info["certified_floor"][:, i], floor[:, mine].min(axis=1), rtol=1e-12, atol=0)
@@ -166,8 +166,7 @@ def test_the_compiled_kernel_runs_each_family_with_the_shields_rho(shields):
             if k:
                 vec.step(vec.q + 0.2)
             ref = oracle.evaluate(shield, oracle.kinematics(scene, vec.q))
-            np.testing.assert_allclose(vec.gap, ref.gap, rtol=0, atol=1e-12)
-            np.testing.assert_allclose(vec.r, ref.r, rtol=0, atol=1e-12)
+            oracle.assert_reported(vec.gap, vec.r, ref.gap, ref.r, shield.rho)
             for b in range(6):
                 assert rel(vec.shield_torque[b], ref.torque[b]) < 1e-12
                 assert rel(vec.potential[b], ref.potential[b]) < 1e-12

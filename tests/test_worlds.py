@@ -53,7 +53,7 @@ def test_each_env_steps_in_its_own_world_as_the_numpy_reference_does():
     for b, w in enumerate(worlds):
         shield = APFShield(w)
         out = oracle.evaluate(shield, oracle.kinematics(w, q0))
-        np.testing.assert_allclose(vec.gap[b], out.gap, rtol=0, atol=1e-12)
+        oracle.assert_reported(vec.gap[b], vec.r[b], out.gap, out.r, w.rho)  # a far pair: its proven bound
         np.testing.assert_allclose(vec.shield_torque[b], out.torque, rtol=1e-12, atol=1e-12)
     assert not np.array_equal(vec.scene_gap[0], vec.scene_gap[1])
     singles = [Simulator(w, "apf") for w in worlds]

@@ -26,7 +26,8 @@ REPORT_COLUMNS = ("error", "speed", "clearance", "exact", "floor", "holds", "shi
 @_jit  # a function of its own, called by both loops: inlined into a prange body it miscompiled (issue 23)
 def _arm_report(b, model, world, audit, data):
     """One env's per-arm audit into OUT (n_arms, 8), columns ``REPORT_COLUMNS``: error
-    ||q - goal||, speed ||dq||, clearance (min D - r over the arm's terms), exact (min exact
+    ||q - goal||, speed ||dq||, clearance (min D - r over the arm's terms: exact below rho, a bound >= rho
+    where every term is far), exact (min exact
     distance over the arm's audited pairs, ``rect_distance``, or against a circular obstacle the
     exact rectangle-circle distance, ``_point_rectangle`` less the radius), floor (the certified floor,
     min over its terms, DESIGN.md 3), holds (1/0: every term at or above its floor, less
@@ -62,9 +63,10 @@ def _arm_report(b, model, world, audit, data):
     root = math.sqrt(data.VBAR[b])
     for t in range(term_arms.shape[0]):
         g = gap[t]
+        far = not rr[t] == rr[t]  # a far term reports a bound (``_fill_report``): its exact gap is >= rho
         if shielded:
-            r = rr[t]
-            floor = _certified_floor(r, rho, root)
+            # a far term cannot attain the floor: its V is 0, its gap >= rho >= the floor of any r (DESIGN.md 3)
+            floor = rho if far else _certified_floor(rr[t], rho, root)
         for side in range(2):
             i = term_arms[t, side]
             if i < 0 or (side == 1 and i == term_arms[t, 0]):
@@ -73,7 +75,7 @@ def _arm_report(b, model, world, audit, data):
                 out[i, CLEARANCE], idx[i] = g, t
             if shielded:
                 out[i, FLOOR] = min(out[i, FLOOR], floor)
-                if g < floor - FLOOR_ROUNDING:
+                if not far and g < floor - FLOOR_ROUNDING:
                     out[i, HOLDS] = 0.0
     if exact_on:
         kin = _new_kin(nq)

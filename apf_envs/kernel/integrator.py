@@ -82,8 +82,13 @@ def _carve(buf, nq, max_dof, n_gap):
 @_jit(borrow=True)
 def _fill_report(b, model, w, cfg, state, work):
     """Env b's report of the state whose terms are in its scratch row: tau_avoid, KE, W,
-    active, and every term's gap and r exactly (culled entries recomputed, r alone), plus the
-    eq. (10) gap and r of every scene pair whatever shield acts."""
+    active, and every term's gap and r, plus the eq. (10) gap and r of every scene pair whatever
+    shield acts. With culling, a far scene pair (centre distance D >= its proven bound on r plus
+    rho, ``World.bound``) reports the bound, not its exact values: gap max(D - bound, rho) <= its
+    exact D - r, and r NaN (the mark of a bound). Its exact gap is >= rho, so every clearance below
+    rho, the observation's clip((D - r) / rho, -1, 1) and the certificate are unchanged
+    (``_arm_report``); ``VecSimulator.exact_scene_clearance`` computes the exact values on request.
+    A culled sphere term is recomputed exactly (r alone)."""
     head, OUT, GAP, RR, SGAP, SR = work.head, state.OUT[b], state.GAP[b], state.RR[b], state.SGAP[b], state.SR[b]
     gap, rr, kin, obs, sizes = work.gap, work.rr, work.kin, w.obs, w.sizes
     s_link, s_off, s_rad, lp, lp_start, ss, so = (model.s_link, model.s_off, model.s_rad, model.lp, model.lp_start,
@@ -119,12 +124,19 @@ def _fill_report(b, model, w, cfg, state, work):
     # the apf terms are the scene pairs: their gaps are the report's, unless the shield's differ from eq. (10)'s
     # at the true state (a robust margin, an estimated state)
     same = model.kind == APF and model.margin == 0.0 and not model.estimated
+    bound, rho = w.bound, model.rho
     for p in range(cfg.n_pairs):
         if same and gap[p] == gap[p]:
             SGAP[p], SR[p] = gap[p], rr[p]
             continue
         a, c = pairs[p, 0], pairs[p, 1]
         pbx, pby, cB, sB = _body(c, nq, cx, cy, ux, uy, obs)
+        if cfg.cull:  # a far pair (D >= its proven bound on r, plus rho): the bound D - r_bound, r not computed (NaN)
+            ddx, ddy = pbx - cx[a], pby - cy[a]
+            d2, lim = ddx * ddx + ddy * ddy, bound[p] + rho
+            if d2 >= lim * lim:
+                SGAP[p], SR[p] = max(math.sqrt(d2) - bound[p], rho), math.nan
+                continue
         pose_a = (cx[a], cy[a], ux[a], uy[a], sizes[a, 0], sizes[a, 1])
         if c >= nq and obs[c - nq, O_SHAPE] == CIRCLE:  # the circle envelope
             r, D = _circle_safe_distance(pose_a, pbx, pby, 0.5 * sizes[c, 0], model.eps)

@@ -187,3 +187,15 @@ def spheres_evaluate(shield, kins) -> ShieldOutput:
     Vj, tauj, activej = _joint_terms(scene, kins)
     return ShieldOutput(V_total + Vj, tau + tauj, np.concatenate(gaps, axis=-1), np.concatenate(radii, axis=-1),
                         active + activej)
+
+
+def assert_reported(gap, r, gap_ref, r_ref, rho, atol=1e-12):
+    """A report's per-pair (gap, r) against the exact (gap_ref, r_ref): a pair reported exactly
+    (r finite) equals them to ``atol``; a far pair (r NaN: ``kernel._fill_report`` reports its
+    proven bound) has a gap in [rho, exact gap], so its exact gap is at least rho too."""
+    gap, r, gap_ref, r_ref = (np.asarray(x, float) for x in (gap, r, gap_ref, r_ref))
+    far = np.isnan(r)
+    np.testing.assert_allclose(gap[~far], gap_ref[~far], rtol=0, atol=atol)
+    np.testing.assert_allclose(r[~far], r_ref[~far], rtol=0, atol=atol)
+    assert np.all(gap[far] >= rho) and np.all(gap[far] <= gap_ref[far] + atol), "a far pair's bound is not one"
+    assert not np.isnan(gap).any()
