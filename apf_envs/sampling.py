@@ -2,7 +2,7 @@
 once is almost never admissible.
 
 The random task draws its start and goal uniformly in the joint box and keeps a draw only if it
-is admissible (``ArmsTask._admissible``: every guarded pair at ``D - r >= start_margin``, no
+is admissible (``ArmsCore._admissible``: every guarded pair at ``D - r >= start_margin``, no
 first link in its mount). The chance that all arms are clear at once falls geometrically with
 the number of arms: 2 % of uniform draws on the paper preset (2 arms of 4 links), none in
 20,000 on ``arms8x6`` (8 arms of 6 links 1 m apart, measured), whose arms each fold into
@@ -16,7 +16,7 @@ configuration over from arm 0, and the whole configuration is checked by ``_admi
 
 The draws are those of a sequential rejection sampler, not of the uniform law restricted to
 the admissible set (the arms placed first are a little freer); every kept configuration is
-admissible. ``ArmsTask._sample`` uses it for scenes of more than ``UNIFORM_MAX_ARMS`` arms
+admissible. ``ArmsCore.sample_admissible`` uses it for scenes of more than ``UNIFORM_MAX_ARMS`` arms
 with a uniform draw (the random task, not the crossing task's draws about a goal); scenes
 of fewer arms draw exactly as before.
 """
@@ -56,7 +56,7 @@ class ArmwisePlan:
 
     def __init__(self, world, mounts, trim):
         """world: the ``Scene``; mounts (k, 2), trim (k,): the mount pairs and their trims
-        (``Scene.audit_pairs``' last rows, ``ArmsTask._mount_pairs``, ``_mount_trim``)."""
+        (``Scene.audit_pairs``' last rows, ``ArmsCore._mount_pairs``, ``_mount_trim``)."""
         self.world = world
         n_links = world.n_links
         owner = np.concatenate([world.link_owner(), np.full(len(world.obstacles), -1)])
@@ -97,7 +97,7 @@ def armwise(core, rng, low, high, env: int = 0, plan: ArmwisePlan | None = None)
     """One admissible configuration (nq,) of env ``env``'s world, drawn arm by arm from ``rng``
     uniformly in [low, high] (each (nq,), already cut to the joint limits), and the number of
     single-arm draws it took; (None, draws) if ``RESTARTS`` configurations all failed.
-    ``core``: the ``ArmsTask`` (its ``_admissible`` and margins)."""
+    ``core``: the ``ArmsCore`` (its ``_admissible`` and margins)."""
     world = core.sim.scenes[env]
     if plan is None:
         plan = ArmwisePlan(world, core._mount_pairs, core._mount_trim)

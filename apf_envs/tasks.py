@@ -1,6 +1,6 @@
 """Tasks: where episodes start, where they aim, what a step pays and when an arm has succeeded.
 
-The env core (``apf_envs.envs.core.ArmsTask``) simulates; a task object decides the rest,
+The env core (``apf_envs.envs.core.ArmsCore``) simulates; a task object decides the rest,
 through one small interface (batch axis first: N envs, ``n_arms`` arms, ``nq`` joints):
 
 - ``cls(scene, config)``: built once per env from the resolved ``Scene`` and the
@@ -8,7 +8,8 @@ through one small interface (batch axis first: N envs, ``n_arms`` arms, ``nq`` j
 - ``check(core)``: called once the core is built (e.g. refuse an unsafe fixed start).
 - ``reset(core, rngs, idx) -> (q0, goal)``: start and goal configurations, each
   (len(idx), nq), of the envs ``idx``, env ``idx[k]`` drawing only from ``rngs[idx[k]]``
-  (``core._sample`` draws admissible configurations, ``core.mirror`` reflects them).
+  (``core.sample_admissible`` draws admissible configurations, ``core.check_start`` refuses
+  an unsafe fixed one, ``core.mirror`` reflects them).
 - ``success(core, error, speed) -> (N, n_arms) bool``: from each arm's ``||q_i - goal_i||``
   and ``||dq_i||``.
 - ``reward(core, action, info, terminated) -> dict``: the four terms ``REWARD_TERMS``, each
@@ -17,6 +18,11 @@ through one small interface (batch axis first: N envs, ``n_arms`` arms, ``nq`` j
   info, which has every step key; hold actions, nothing terminated), and refuses a result
   that lacks a term or has the wrong shape there, before any step. It must not keep state.
 - ``description``: the task's paragraph of the env manual's Starting State section.
+- optional observation extras: ``observation_extras``, a tuple of blocks ``(name, size, low,
+  high)`` appended to every arm's observation (and, per arm, to the global state's end), and
+  ``observe_extras(core) -> (N, n_arms, total size)``, their values at the current states
+  (after every reset and step; within ``[low, high]``, or the env raises naming the block).
+  The built-in tasks have none, so their spaces are the core's.
 
 ``Task`` holds the default formulas (the manual's Rewards and Episode End sections); the
 built-in tasks ``"paper"``, ``"random"`` and ``"crossing"`` subclass it and differ only in
@@ -37,8 +43,8 @@ import numpy as np
 from ._registry import Registry
 
 __all__ = ["BUILTIN_TASKS", "REQUIRED_ATTRIBUTES", "REQUIRED_METHODS", "REWARD_TERMS", "SIGNATURES", "TASKS",
-           "CrossingTask", "PaperTask", "RandomTask", "Task", "make_task", "register_task", "reward_terms_problem",
-           "task_names", "unregister_task"]
+           "CrossingTask", "PaperTask", "RandomTask", "Task", "extras_problem", "make_task", "register_task",
+           "reward_terms_problem", "task_names", "unregister_task"]
 
 REWARD_TERMS = ("reward_error", "reward_effort", "reward_success", "reward_collision")
 REQUIRED_METHODS = ("check", "reset", "success", "reward")
@@ -50,13 +56,20 @@ class Task:
     (at least ``reset`` and ``description``)."""
 
     description = ""
+    observation_extras: tuple = ()  # (name, size, low, high) blocks appended to every arm's observation
+
+    def observe_extras(self, core) -> np.ndarray:
+        """(N, n_arms, sum of the extras' sizes): the ``observation_extras`` blocks of every arm at the
+        current states, in their order; called only for a task that declares some."""
+        raise NotImplementedError(f"{type(self).__name__} declares observation_extras and must define "
+                                  f"observe_extras(core)")
 
     def __init__(self, scene, config):
         self.scene = scene
         self.config = config
 
     def check(self, core) -> None:
-        """Called once ``core`` (the ``ArmsTask``) is built; nothing to check by default."""
+        """Called once ``core`` (the ``ArmsCore``) is built; nothing to check by default."""
 
     def reset(self, core, rngs, idx) -> tuple[np.ndarray, np.ndarray]:
         """(q0, goal), each (len(idx), nq): the start and goal of envs ``idx``."""
@@ -100,7 +113,7 @@ class PaperTask(Task):
 
     def check(self, core) -> None:
         """Refuse an unsafe initial or goal configuration, naming the pair (eq. (10))."""
-        core._check_start(self.q0, self.goal)
+        core.check_start(self.q0, self.goal)
 
     def reset(self, core, rngs, idx):
         shape = (len(idx), self.scene.nq)
@@ -119,8 +132,8 @@ class RandomTask(Task):
                    "before it (``apf_envs.sampling``).")
 
     def reset(self, core, rngs, idx):
-        q0 = core._sample(rngs, idx)
-        return q0, core._sample(rngs, idx)
+        q0 = core.sample_admissible(rngs, idx)
+        return q0, core.sample_admissible(rngs, idx)
 
 
 class CrossingTask(Task):
@@ -140,14 +153,15 @@ class CrossingTask(Task):
         self.goal = scene.flat(scene.goals, "goals")
 
     def reset(self, core, rngs, idx):
-        goal = core._sample(rngs, idx, np.broadcast_to(self.goal, (len(idx), self.scene.nq)))
-        return core._sample(rngs, idx, core.mirror(goal)), goal
+        goal = core.sample_admissible(rngs, idx, np.broadcast_to(self.goal, (len(idx), self.scene.nq)))
+        return core.sample_admissible(rngs, idx, core.mirror(goal)), goal
 
 
 BUILTIN_TASKS = {"paper": PaperTask, "random": RandomTask, "crossing": CrossingTask}
 # How the core calls each method (after self): the arguments a registered class's methods must take.
 SIGNATURES = {"__init__": ("scene", "config"), "check": ("core",), "reset": ("core", "rngs", "idx"),
-              "success": ("core", "error", "speed"), "reward": ("core", "action", "info", "terminated")}
+              "success": ("core", "error", "speed"), "reward": ("core", "action", "info", "terminated"),
+              "observe_extras": ("core",)}
 
 
 def _missing(cls) -> list[str]:
@@ -155,7 +169,30 @@ def _missing(cls) -> list[str]:
     if issubclass(cls, Task) and cls.reset is Task.reset:  # Task's own only raises NotImplementedError
         missing.append("method reset() (it inherits Task.reset, which only raises NotImplementedError)")
     missing += [f"attribute {a}" for a in REQUIRED_ATTRIBUTES if not isinstance(getattr(cls, a, None), str)]
+    if getattr(cls, "observation_extras", ()) and getattr(cls, "observe_extras", None) in (None, Task.observe_extras):
+        missing.append("method observe_extras() (it declares observation_extras)")
     return missing
+
+
+def extras_problem(extras) -> str | None:
+    """What is wrong with an ``observation_extras`` declaration (None: nothing)."""
+    if not isinstance(extras, tuple):
+        return f"observation_extras must be a tuple of (name, size, low, high) blocks, got {type(extras).__name__}"
+    names = set()
+    for block in extras:
+        if not (isinstance(block, tuple) and len(block) == 4):
+            return f"an observation_extras block must be a tuple (name, size, low, high), got {block!r}"
+        name, size, low, high = block
+        ok_bounds = all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in (low, high))
+        if not (isinstance(name, str) and name and name not in names):
+            return f"observation_extras block {block!r}: its name must be a new, non-empty str"
+        if not (isinstance(size, int) and not isinstance(size, bool) and size > 0):
+            return f"observation_extras block {name!r}: its size must be an int > 0, got {size!r}"
+        if not (ok_bounds and low < high):
+            return (f"observation_extras block {name!r}: low and high must be finite numbers with low < high; "
+                    f"got {low!r}, {high!r}")
+        names.add(name)
+    return None
 
 
 def _bad_signatures(cls) -> list[str]:
@@ -182,6 +219,9 @@ def _check_task(name: str, cls: type) -> None:
     if missing:
         raise ValueError(f"task {name!r} ({cls.__qualname__}) lacks {', '.join(missing)}; a task needs methods "
                          f"{REQUIRED_METHODS} and a str description (subclass apf_envs.tasks.Task)")
+    problem = extras_problem(getattr(cls, "observation_extras", ()))
+    if problem:
+        raise ValueError(f"task {name!r} ({cls.__qualname__}): {problem}")
     bad = _bad_signatures(cls)
     if bad:
         raise ValueError(f"task {name!r} ({cls.__qualname__}) has methods the env cannot call: {'; '.join(bad)}")

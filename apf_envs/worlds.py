@@ -97,14 +97,14 @@ class WorldRanges:
 
     def corners(self, scene: Scene) -> list[tuple[str, str | None, object]]:
         """The extreme worlds of these ranges for ``scene``, which the envs try at construction
-        (``ArmsTask._check_worlds``): (label, key, make) with ``make()`` building the world (a
+        (``ArmsCore._check_worlds``): (label, key, make) with ``make()`` building the world (a
         ``Scene``; it may raise ``ValueError``). First the nominal world (key None); then, for
         each range that is not the identity, the worlds with that range alone drawn (key: its
         name); then, with more than one such range, all of them drawn (key ``"*"``). Each with
         every draw at its range's low end, at its high end, or alternating (low, high, ... and
         high, low, ...: two neighbouring arms' bases, an obstacle's x and y); a range of one
         value gives one world. The corners bound the drawn worlds' geometry for the monotone
-        ranges (offsets, scales, masses), not for every angle in between: ``ArmsTask.reset``
+        ranges (offsets, scales, masses), not for every angle in between: ``ArmsCore.reset``
         draws a world again where it finds no admissible start."""
         out = [("the nominal world", None, lambda: scene)]
         identity = {f.name: f.default for f in dataclasses.fields(self)}

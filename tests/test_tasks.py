@@ -220,3 +220,96 @@ def test_the_manual_lists_the_registered_builtins():
         assert f'``"{name}"``' in row
         assert f'``task="{name}"``' in start
         assert " ".join(cls.description.split()[:6]) in " ".join(start.split())
+
+
+class TimeLeft(JitteredGoal):
+    """A task that adds to the observation: the fraction of the episode left, in [0, 1], and the
+    arm's own error, which the task bounds by 10 rad itself."""
+
+    description = "a test task: the jittered goal, with the time left and the error observed."
+    observation_extras = (("time_left", 1, 0.0, 1.0), ("error", 1, 0.0, 10.0))
+
+    def success(self, core, error, speed):
+        return np.zeros(error.shape, dtype=bool)  # episodes run to their truncation
+
+    def observe_extras(self, core):
+        left = 1.0 - core.cycles / core.max_cycles
+        error = np.stack([np.linalg.norm((core.sim.q - core.goal)[:, s], axis=1) for s in core._slices], axis=1)
+        return np.stack([np.repeat(left[:, None], core.n_arms, axis=1), np.minimum(error, 10.0)], axis=-1)
+
+
+def test_a_task_adds_blocks_to_every_api_observation():
+    """``observation_extras``: appended to every arm's observation and, per arm, to the state's
+    end, in the spaces and layouts of the three APIs; Gymnasium's and PettingZoo's checkers pass;
+    the values are the task's."""
+    from gymnasium.utils.env_checker import check_env
+    from pettingzoo.test import parallel_api_test
+
+    name = "time_left_for_tests"
+    register_task(name, TimeLeft)
+    try:
+        base = planar_arms_v0.parallel_env(task="paper")
+        env = planar_arms_v0.parallel_env(task=name, max_cycles=20)
+        for agent in env.possible_agents:
+            assert env.observation_space(agent).shape[0] == base.observation_space(agent).shape[0] + 2
+            assert env.observation_layout(agent)[-2:] == [("time_left", 1), ("error", 1)]
+        obs, _ = env.reset(seed=1)
+        base.reset(seed=1)
+        core = env._task
+        assert env.state().shape == (base.state().shape[0] + 4,)
+        np.testing.assert_array_equal([obs[a][-2] for a in env.agents], 1.0)  # at a reset: all the time left
+        for _ in range(3):
+            obs, *_ = env.step({a: np.zeros(env.action_space(a).shape, np.float32) for a in env.agents})
+        for i, agent in enumerate(env.agents):
+            assert obs[agent][-2] == np.float32(1.0 - 3 / 20)
+            assert obs[agent][-1] == np.float32(np.linalg.norm(core.sim.q[0, core._slices[i]]
+                                                               - core.goal[0, core._slices[i]]))
+        assert env.state()[-4:].tolist() == [obs[a][j] for a in env.agents for j in (-2, -1)]
+        parallel_api_test(planar_arms_v0.parallel_env(task=name, max_cycles=20), num_cycles=30)
+        gym_env = gym.make(ID, task=name, max_cycles=20)
+        check_env(gym_env.unwrapped, skip_render_check=True)
+        assert gym_env.observation_space.shape == (base.state_space.shape[0] + 4,)
+        vec = gym.make_vec(ID, num_envs=2, vectorization_mode="vector_entry_point", task=name, max_cycles=20)
+        o, _ = vec.reset(seed=0)
+        assert o.shape == (2, base.state_space.shape[0] + 4) and vec.single_observation_space.contains(o[0])
+        vec.close()
+    finally:
+        unregister_task(name)
+
+
+class BadExtras(TimeLeft):
+    def observe_extras(self, core):
+        return super().observe_extras(core) + 2.0  # time left above its declared 1.0
+
+
+@pytest.mark.parametrize("extras, match", [
+    ((("t", 0, 0.0, 1.0),), "size must be an int > 0"),
+    ((("t", 1, 1.0, 0.0),), "low < high"),
+    ((("t", 1, 0.0, float("inf")),), "finite numbers"),
+    ((("t", 1, 0.0, 1.0), ("t", 1, 0.0, 1.0)), "new, non-empty str"),
+    ([("t", 1, 0.0, 1.0)], "must be a tuple"),
+])
+def test_register_refuses_bad_observation_extras(extras, match):
+    cls = type("Bad", (TimeLeft,), {"observation_extras": extras})
+    with pytest.raises(ValueError, match=match):
+        register_task("bad_extras_for_tests", cls)
+    assert "bad_extras_for_tests" not in TASKS
+    lacking = type("Lacking", (JitteredGoal,), {"observation_extras": (("t", 1, 0.0, 1.0),)})
+    with pytest.raises(ValueError, match="observe_extras"):
+        register_task("bad_extras_for_tests", lacking)
+
+
+def test_extras_outside_their_bounds_are_refused_naming_the_block():
+    register_task("bad_extras_for_tests", BadExtras)
+    try:
+        with pytest.raises(ValueError, match="outside block 'time_left'"):
+            planar_arms_v0.parallel_env(task="bad_extras_for_tests").reset(seed=0)
+    finally:
+        unregister_task("bad_extras_for_tests")
+
+
+def test_the_env_core_keeps_its_earlier_name():
+    from apf_envs.envs import ArmsCore
+
+    assert ArmsTask is ArmsCore
+    assert ArmsCore.sample_admissible is ArmsCore._sample and ArmsCore.check_start is ArmsCore._check_start

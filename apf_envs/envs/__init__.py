@@ -1,14 +1,14 @@
-"""The envs: one task implementation (``core.ArmsTask``, batched) behind a PettingZoo
+"""The envs: one env core (``core.ArmsCore``, batched) behind a PettingZoo
 ``ParallelEnv``, Gymnasium envs and the native Gymnasium vector env; ``register_envs``
 registers the Gymnasium ids (with their vector entry points)."""
 
-from .core import ArmsTask, EnvConfig, SafetyConstraint, make_config
+from .core import ArmsCore, ArmsTask, EnvConfig, SafetyConstraint, make_config
 from .gym_env import PaperArmsEnv, PlanarArmsEnv
 from .parallel import PlanarArmsParallelEnv
 from .vector import PaperArmsVectorEnv, PlanarArmsVectorEnv
 
-__all__ = ["ArmsTask", "EnvConfig", "PaperArmsEnv", "PaperArmsVectorEnv", "PlanarArmsEnv", "PlanarArmsParallelEnv",
-           "PlanarArmsVectorEnv", "SafetyConstraint", "make_config", "register_envs"]
+__all__ = ["ArmsCore", "ArmsTask", "EnvConfig", "PaperArmsEnv", "PaperArmsVectorEnv", "PlanarArmsEnv",
+           "PlanarArmsParallelEnv", "PlanarArmsVectorEnv", "SafetyConstraint", "make_config", "register_envs"]
 
 ENV_IDS = ("apf_envs/PlanarArms-v0", "apf_envs/PaperArms-v0")
 

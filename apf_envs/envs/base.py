@@ -6,7 +6,7 @@ import gymnasium
 import numpy as np
 
 from .core import RENDER_MODES as _MODES
-from .core import ArmsTask, EnvConfig
+from .core import ArmsCore, EnvConfig
 
 RENDER_MODES = list(_MODES)  # the renderer's, as the list the ecosystems' metadata holds
 SEED_ACCEPTED = "None or an int >= 0 (a Python or numpy integer; a bool is not a seed)"
@@ -27,7 +27,7 @@ class _ArmsEnvMixin:
     """Rendering through ``apf_envs.render`` (pygame, imported on first use), pickling without
     the renderer, and the read-only views users audit an env with."""
 
-    _task: ArmsTask
+    _task: ArmsCore
     _config: EnvConfig
     _renderer = None
 

@@ -1,7 +1,7 @@
 """The one task implementation behind every env: configuration, reset, step, observation,
 reward, cost and the per-step safety audit, for a batch of N envs at once.
 
-``ArmsTask`` drives one ``VecSimulator`` (the compiled physics, shield and integrator of the
+``ArmsCore`` drives one ``VecSimulator`` (the compiled physics, shield and integrator of the
 core) over N envs and turns their states into what the envs hand out. The PettingZoo and
 Gymnasium envs run it with N = 1, the vector env with N = num_envs; they only adapt its
 arrays to their API, and nothing here is re-typed there.
@@ -35,7 +35,8 @@ from ..worlds import world_ranges
 from .observation import DQ_OBS_MAX, ERR_OBS_MAX, arm_program, state_program
 from ..tasks import REWARD_TERMS, TASKS, make_task, reward_terms_problem
 
-__all__ = ["DQ_OBS_MAX", "ERR_OBS_MAX", "EnvConfig", "ArmsTask", "INFO_COMBINE", "SafetyConstraint", "make_config"]
+__all__ = ["DQ_OBS_MAX", "ERR_OBS_MAX", "EnvConfig", "ArmsCore", "ArmsTask", "INFO_COMBINE",
+           "SafetyConstraint", "make_config"]
 
 SCENES = {"paper": paper_scene, "arms8x6": arms8x6_scene}
 # TASKS (imported from ..tasks): the read-only registry of task names -> task classes
@@ -257,7 +258,7 @@ def _resolve_scene(config: EnvConfig) -> Scene:
     return scene
 
 
-class ArmsTask:
+class ArmsCore:
     """N envs of one scene under one shield, stepped one control period at a time, every arm.
 
     Actions are normalized, (N, nq) in [-1, 1] (every arm's joints concatenated): in
@@ -382,16 +383,29 @@ class ArmsTask:
     def _build_spaces(self):
         """Spaces, layouts and the compiled fill's programs, all from ``envs.observation``."""
         self.observation_spaces, self.action_spaces, self._layouts, progs = {}, {}, [], []
+        # the task's observation extras (apf_envs.tasks): appended to every arm's observation, and per arm to the
+        # state's end; the compiled fill writes the rest
+        extras = tuple(getattr(self.task, "observation_extras", ()))
+        self._extras = extras
+        x_lo = np.concatenate([np.full(size, low, float) for _, size, low, _ in extras] + [np.zeros(0)])
+        x_hi = np.concatenate([np.full(size, high, float) for _, size, _, high in extras] + [np.zeros(0)])
+        self._extras_bounds = x_lo.astype(np.float32), x_hi.astype(np.float32)
         for i, (agent, arm) in enumerate(zip(self.agents, self.scene.arms)):
             rows, high, layout = arm_program(self, i)
-            self.observation_spaces[agent] = spaces.Box(-high.astype(np.float32), high.astype(np.float32),
+            self.observation_spaces[agent] = spaces.Box(np.concatenate([-high, x_lo]).astype(np.float32),
+                                                        np.concatenate([high, x_hi]).astype(np.float32),
                                                         dtype=np.float32)
             self.action_spaces[agent] = spaces.Box(-1.0, 1.0, shape=(arm.dof,), dtype=np.float32)
-            self._layouts.append(layout)
+            self._layouts.append(layout + [(name, size) for name, size, _, _ in extras])
             progs.append(rows)
         rows, high, self._state_layout = state_program(self)
-        self.state_space = spaces.Box(-high.astype(np.float32), high.astype(np.float32), dtype=np.float32)
-        self._obs_ptr = np.cumsum([0] + [len(p) for p in progs])
+        self._state_base = len(rows)
+        n = self.n_arms
+        self.state_space = spaces.Box(np.concatenate([-high, np.tile(x_lo, n)]).astype(np.float32),
+                                      np.concatenate([high, np.tile(x_hi, n)]).astype(np.float32), dtype=np.float32)
+        self._state_layout += [(f"arm_{i}.{name}", size) for i in range(n) for name, size, _, _ in extras]
+        self._base_ptr = np.cumsum([0] + [len(p) for p in progs])  # the compiled fill's per-arm slices
+        self._obs_ptr = np.cumsum([0] + [len(p) + len(x_lo) for p in progs])
         self._obs_index = kernel.ObsIndex(np.concatenate(progs), rows, DQ_OBS_MAX, ERR_OBS_MAX)
         self._observe_kernel, self._audit_kernel = kernel.bind("observe"), kernel.bind("arm_report")
 
@@ -528,7 +542,7 @@ class ArmsTask:
             start[k], goal[k] = np.asarray(s)[0], np.asarray(g)[0]
         return start, goal
 
-    def _check_start(self, q0, goal):
+    def check_start(self, q0, goal):
         """Refuse a task whose start (or goal) is unsafe, naming the pair."""
         for what, q in (("initial", q0), ("goal", goal)):
             gap = self._audit.clearance(self._audit.kinematics(q))[0]
@@ -556,7 +570,7 @@ class ArmsTask:
         out[..., self._arm_starts] += math.pi
         return out
 
-    def _sample(self, rngs, envs, centre=None) -> np.ndarray:
+    def sample_admissible(self, rngs, envs, centre=None) -> np.ndarray:
         """An admissible configuration per env in ``envs``, each from its own generator: up to
         ``_SAMPLE_TRIES`` batches of ``_SAMPLE_BATCH`` draws, uniform in [-pi, pi] (``centre``
         None) or in ``centre[j] +- goal_spread`` per joint (``centre``: (len(envs), nq)), cut to
@@ -636,8 +650,11 @@ class ArmsTask:
             text += f"; or narrow the randomize ranges, which drew this world: {c.randomize}"
         return text
 
+    # the earlier private names, kept for tasks written against them
+    _sample, _check_start = sample_admissible, check_start
+
     def _sample_armwise(self, rngs, envs, low, high) -> np.ndarray:
-        """``_sample``'s uniform draw for a scene of more than ``sampling.UNIFORM_MAX_ARMS`` arms:
+        """``sample_admissible``'s uniform draw for a scene of more than ``sampling.UNIFORM_MAX_ARMS`` arms:
         each env's configuration placed arm by arm (``apf_envs.sampling.armwise``), in [low,
         high] (each (len(envs), nq))."""
         out = np.zeros((len(envs), self.scene.nq))
@@ -844,8 +861,7 @@ class ArmsTask:
         by the compiled ``kernel.observe_batch``."""
         if self._feat is None:
             N = self.num_envs
-            obs, state = np.empty((N, self._obs_ptr[-1]), np.float32), np.empty((N, self.state_space.shape[0]),
-                                                                                 np.float32)
+            obs, state = np.empty((N, self._base_ptr[-1]), np.float32), np.empty((N, self._state_base), np.float32)
             sim = self.sim
             y = sim._y
             if self.plant is not None and self.config.noise is not None:  # what the policy sees
@@ -853,8 +869,32 @@ class ArmsTask:
                 y[:, :-1] += self._obs_noise
             self._observe_kernel(np.ones(N, dtype=bool), sim._model, sim._world, self._obs_index,
                                  kernel.ObsData(y, self.goal, sim.scene_gap, obs, state))
+            if self._extras:
+                x = self._observe_extras()
+                p = self._base_ptr
+                obs = np.concatenate([part for i in range(self.n_arms) for part in (obs[:, p[i]:p[i + 1]], x[:, i])],
+                                     axis=1)
+                state = np.concatenate([state, x.reshape(N, -1)], axis=1)
             self._feat = obs, state
         return self._feat
+
+    def _observe_extras(self) -> np.ndarray:
+        """The task's observation extras (N, n_arms, E) float32, checked against their declaration."""
+        name = self.config.task
+        shape = (self.num_envs, self.n_arms, len(self._extras_bounds[0]))
+        x = np.asarray(self.task.observe_extras(self), dtype=np.float32)
+        if x.shape != shape:
+            raise ValueError(f"task {name!r}: observe_extras must return shape {shape} (N, n_arms, the "
+                             f"observation_extras sizes), got {x.shape}")
+        lo, hi = self._extras_bounds
+        bad = ~((x >= lo) & (x <= hi))  # NaN is outside
+        if bad.any():
+            k = int(np.flatnonzero(bad.any(axis=(0, 1)))[0])
+            ends = np.cumsum([size for _, size, _, _ in self._extras])
+            block = self._extras[int(np.searchsorted(ends, k, side="right"))]
+            raise ValueError(f"task {name!r}: observe_extras gave a value outside block {block[0]!r}'s declared "
+                             f"[{block[2]}, {block[3]}] (or not finite); declare bounds that hold its values")
+        return x
 
     def observe(self, i: int) -> np.ndarray:
         """Arm i's observations, (N, obs_dim_i) float32 (see ``observation_layout``)."""
@@ -1073,3 +1113,7 @@ class ArmsTask:
         and the eq. (10) clearance and exact distance of every scene pair."""
         q = self.sim.q[env]
         return q, self.goal[env].copy(), self.sim.scene_gap[env].copy(), self._exact(q, self._pairs, env=env)
+
+
+# the env core's earlier name, kept: tasks and tests written against it still run
+ArmsTask = ArmsCore

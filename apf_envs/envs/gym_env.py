@@ -7,7 +7,7 @@ import numpy as np
 
 from . import manual
 from .base import RENDER_MODES, _ArmsEnvMixin, check_seed
-from .core import INFO_COMBINE, PY_FOLDS, ArmsTask, make_config
+from .core import INFO_COMBINE, PY_FOLDS, ArmsCore, make_config
 
 _FOLDS = PY_FOLDS
 
@@ -18,7 +18,7 @@ class PlanarArmsEnv(_ArmsEnvMixin, gym.Env):
 
     def __init__(self, **kwargs):
         self._config = make_config(**kwargs)
-        self._task = ArmsTask(self._config)
+        self._task = ArmsCore(self._config)
         self._set_metadata()
         self.observation_space = self._task.state_space
         nq = self._task.scene.nq
@@ -38,7 +38,7 @@ class PlanarArmsEnv(_ArmsEnvMixin, gym.Env):
         return {a: self._task.observe(i)[0].copy() for i, a in enumerate(self._task.agents)}
 
     def _combine(self, info: dict) -> dict:
-        """``ArmsTask.combined_info`` of the one env, folded in Python over the per-arm values
+        """``ArmsCore.combined_info`` of the one env, folded in Python over the per-arm values
         (the same folds, ``INFO_COMBINE``; cheaper than numpy on two numbers)."""
         task = self._task
         cols = task.arm_columns(info, 0)

@@ -8,7 +8,7 @@ from pettingzoo import ParallelEnv
 
 from . import manual
 from .base import RENDER_MODES, _ArmsEnvMixin, check_seed
-from .core import ArmsTask, make_config
+from .core import ArmsCore, make_config
 
 
 class PlanarArmsParallelEnv(_ArmsEnvMixin, ParallelEnv):
@@ -17,7 +17,7 @@ class PlanarArmsParallelEnv(_ArmsEnvMixin, ParallelEnv):
 
     def __init__(self, **kwargs):
         self._config = make_config(**kwargs)
-        self._task = ArmsTask(self._config)
+        self._task = ArmsCore(self._config)
         self._set_metadata()
         self.possible_agents = list(self._task.agents)
         self.agents = []

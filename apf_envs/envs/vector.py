@@ -1,5 +1,5 @@
 """The native Gymnasium vector env: N copies of ``PlanarArmsEnv`` stepped in one batched call
-of the same core (``ArmsTask`` over one ``VecSimulator``, the compiled kernel)."""
+of the same core (``ArmsCore`` over one ``VecSimulator``, the compiled kernel)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .base import SEED_ACCEPTED, check_seed
-from .core import ArmsTask, make_config
+from .core import ArmsCore, make_config
 
 _MODES = {m.value: m for m in AutoresetMode}
 
@@ -127,7 +127,7 @@ class PlanarArmsVectorEnv(VectorEnv):
                 and max_episode_steps >= 1):
             raise ValueError(f"max_episode_steps must be None or an integer >= 1, got {max_episode_steps!r}")
         self._config = make_config(**kwargs)
-        self._task = ArmsTask(self._config, num_envs=num_envs)
+        self._task = ArmsCore(self._config, num_envs=num_envs)
         task = self._task
         self.num_envs = task.num_envs
         self.max_episode_steps = max_episode_steps
