@@ -129,14 +129,9 @@ def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_
     return row
 
 
-def _margin(core, gov, scene, y):
-    """The smallest braking margin (pair [m] or joint [rad]) of state y, from the oracle's exact
-    clearances of each arm's guarded pairs (the mount pairs are the joint limits' business)."""
-    from tests.oracle import dynamics as odyn
-
-    nq = scene.nq
-    q, dq = y[:nq], y[nq:2 * nq]
-    ke = sum(float(odyn.kinetic_energy(arm, q[sl], dq[sl])) for arm, sl in zip(scene.arms, scene.arm_slices))
+def guarded_clearances(scene, q) -> np.ndarray:
+    """(n_arms,) each arm's smallest exact distance to a body it can meet at configuration q, by
+    the tests' oracle geometry (the mount pairs are the joint limits' business)."""
     pairs = scene.pairs()
     d = oracle_distances(scene, q, pairs)
     owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
@@ -144,7 +139,18 @@ def _margin(core, gov, scene, y):
     for (a, b), dist in zip(pairs, d):
         for i in {owner[a], owner[b]} - {-1}:
             guarded[i] = min(guarded[i], dist)
-    pair, joint = gov.margins(guarded[None], q[None], np.array([ke]))
+    return guarded
+
+
+def _margin(core, gov, scene, y):
+    """The smallest braking margin (pair [m] or joint [rad]) of state y, from the oracle's exact
+    clearances of each arm's guarded pairs and its kinetic energy."""
+    from tests.oracle import dynamics as odyn
+
+    nq = scene.nq
+    q, dq = y[:nq], y[nq:2 * nq]
+    ke = sum(float(odyn.kinetic_energy(arm, q[sl], dq[sl])) for arm, sl in zip(scene.arms, scene.arm_slices))
+    pair, joint = gov.margins(guarded_clearances(scene, q)[None], q[None], np.array([ke]))
     return float(min(pair.min(), joint.min()))
 
 

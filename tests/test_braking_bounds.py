@@ -290,3 +290,26 @@ def test_mount_guard_of_a_mounted_arm_after_an_unmounted_one():
     mixed = dataclasses.replace(scene, arms=(dataclasses.replace(scene.arms[0], mount=None), scene.arms[1]))
     guard = mount_guard(mixed)
     assert guard[0] == math.inf and guard[1] == mount_guard(scene)[1] > 0
+
+
+@pytest.mark.parametrize("spare", [-0.5, 0.0, 0.5])
+def test_a_limit_that_leaves_no_torque_beyond_gravity_is_refused_and_a_small_spare_is_not(spare):
+    """The brake needs ``(1 - h) tau_lim_j - max|g_j| > 0`` on every joint: a limit at the worst
+    gravity torque, or 0.5 N m under it, is refused naming the arm, joint and both torques; 0.5 N m
+    over it is accepted (and then sets kappa). The mutation run's survivors ``<= 0 -> == 0`` and
+    ``<= 0 -> <= +-1`` die here."""
+    import dataclasses
+
+    base = paper_scene(limits=True)
+    arm = base.arms[1]
+    worst = arm.max_gravity_torque(base.gravity)
+    limits = list(arm.torque_limits)
+    limits[2] = float((worst[2] + spare) / (1.0 - TORQUE_HEADROOM))
+    scene = dataclasses.replace(base, arms=(base.arms[0], dataclasses.replace(arm, torque_limits=tuple(limits))))
+    if spare <= 0:
+        with pytest.raises(ValueError, match=r"arm 1 joint 2: torque limit .* leaves no torque to brake with beyond "
+                                             r"the worst gravity torque"):
+            BrakingGovernor(scene, 0.01)
+    else:
+        gov = BrakingGovernor(scene, 0.01)
+        assert 0 < gov.kappa <= spare / gov.gamma[4 + 2] * (1 + 1e-12)

@@ -1,0 +1,122 @@
+"""The braking theorem's invariance, from the safe set's boundary, against a reference
+integrator (issue 23, items 3 and 6): states placed exactly on the boundary of S (a braking
+margin of 0), moving at the fastest approach to the body that sets it (the steepest descent of
+that clearance in the kinetic-energy metric), are braked by the compiled brake law (``kernel.BRAKE``,
+the torque limits applied) and integrated by scipy's Radau at 1e-10; the margin, from the tests'
+oracle geometry, stays >= 0 at every instant until rest. A safe set built on a stop promised in
+half its travel is left by the same construction."""
+
+import copy
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import apf_envs  # noqa: F401  (registers the envs)
+from apf_envs import kernel
+from apf_envs.dynamics import mass_matrix
+from benchmarks.sampled_data import _margin, _rhs, guarded_clearances
+
+STATES = 6
+DENSE = 60
+
+
+def _boundary_state(core, gov, rng):
+    """A state on the boundary of S: an admissible q, dq along -M^-1 grad c (c: the clearance or
+    joint room that binds), scaled so that the smallest margin is 0."""
+    scene = core.scene
+    nq = scene.nq
+    lo, hi = gov.lower, gov.upper
+    while True:
+        q = rng.uniform(np.maximum(lo, -math.pi) + 0.1, np.minimum(hi, math.pi) - 0.1)
+        c = guarded_clearances(scene, q)
+        if np.all(c > gov.margin + 0.05):
+            break
+    # the binding constraint at a given S: the smallest of (c_A - margin) / pa_A and (room_j - jm) / sigma_j
+    room = np.minimum(q - lo, hi - q)
+    pa = np.broadcast_to(gov.pair_alpha, c.shape)
+    budgets = np.concatenate([(c - gov.margin) / pa, (room - gov.joint_margin) / gov.sigma])
+    k = int(np.argmin(budgets))
+    s_star = float(budgets[k])
+
+    def binding(qq):
+        if k < len(c):
+            return guarded_clearances(scene, qq)[k]
+        j = k - len(c)
+        return min(qq[j] - lo[j], hi[j] - qq[j])
+
+    grad = np.array([(binding(q + 1e-6 * e) - binding(q - 1e-6 * e)) / 2e-6 for e in np.eye(nq)])
+    M = _mass(scene, q)
+    dq = -np.linalg.solve(M, grad)
+    ke1 = 0.5 * dq @ M @ dq
+    # S(KE*) = s_star, inverted (BrakingGovernor.stopping)
+    ks, kappa, kmax = gov.ke_switch, gov.kappa_net, gov.k_max
+    knee = math.sqrt(2 * ks) / kmax
+    ke = ks + kappa * (s_star - knee) if s_star >= knee else 0.5 * (s_star * kmax) ** 2
+    y = np.concatenate([q, dq * math.sqrt(ke / ke1), [0.0]])
+    return y
+
+
+def _braked_min_margin(core, gov, brake_gov, y0):
+    """The smallest margin (of ``gov``'s safe set) along the reference integration of the brake
+    with ``brake_gov``'s gains, from y0 until rest, at DENSE instants."""
+    sim = core.sim
+    act = np.zeros(core.scene.nq)
+    act[:2] = brake_gov.brake_action
+    f = _rhs(sim, sim._governor_model, kernel.BRAKE, act)
+    nq = core.scene.nq
+    dq = y0[nq:2 * nq]
+    ke0 = 0.5 * float(dq @ _mass(core.scene, y0[:nq]) @ dq)
+    t_end = math.sqrt(2 * ke0) / brake_gov.kappa_net + 20.0 / brake_gov.k_max
+    sol = solve_ivp(f, (0.0, t_end), y0, method="Radau", rtol=1e-10, atol=1e-10, dense_output=True)
+    assert sol.success
+    return min(_margin(core, gov, core.scene, sol.sol(t)) for t in np.linspace(0.0, t_end, DENSE))
+
+
+def _mass(scene, q):
+    """The block-diagonal mass matrix of every arm at q."""
+    M = np.zeros((scene.nq, scene.nq))
+    for arm, sl in zip(scene.arms, scene.arm_slices):
+        M[sl, sl] = mass_matrix(arm, q[sl])
+    return M
+
+
+@pytest.fixture(scope="module")
+def governed():
+    env = gym.make("apf_envs/PlanarArms-v0", task="random", limits=True, governor="braking", control="torque",
+                   shield=None)
+    env.reset(seed=0)
+    core = env.unwrapped._task
+    return core, core.governor
+
+
+def test_the_brake_keeps_boundary_states_in_the_safe_set(governed):
+    """Paper preset, preset limits, no shield: every margin >= -1e-7 until rest (measured: the
+    smallest is within rounding of 0, at the start)."""
+    core, gov = governed
+    rng = np.random.default_rng(0)
+    worst = math.inf
+    for _ in range(STATES):
+        y0 = _boundary_state(core, gov, rng)
+        assert abs(_margin(core, gov, core.scene, y0)) < 1e-6  # on the boundary
+        worst = min(worst, _braked_min_margin(core, gov, gov, y0))
+    assert worst >= -1e-7, worst
+
+
+def test_a_stop_promised_in_half_its_travel_is_left_from_its_boundary(governed):
+    """The mutant S(KE) / 2 (``kappa_net`` doubled in the stopping distance, the brake itself
+    unchanged): the same construction on the boundary of the mutant's S, braked by the true
+    brake, leaves it. (The worst-case bound mutants, kappa x 1.5 and alpha x 0.25, are caught by
+    ``test_braking_bounds.py``: from these states the brake kappa x 1.5 asks for is not clipped,
+    and the steepest approach runs at under a quarter of the alpha bound.)"""
+    core, gov = governed
+    wrong = copy.copy(gov)
+    wrong.kappa_net = 2.0 * gov.kappa_net
+    rng = np.random.default_rng(0)
+    worst = math.inf
+    for _ in range(STATES):
+        y0 = _boundary_state(core, wrong, rng)
+        worst = min(worst, _braked_min_margin(core, wrong, gov, y0))
+    assert worst < -1e-4, worst
