@@ -1,0 +1,177 @@
+"""Each premise of the certificate, violated on purpose at a state built for it, voids the
+certificate with its own bit (issue 23, item 6: the hand mutants of ``envs/core.py``'s
+certificate code that ``tests/test_certificate.py`` let live die here). Every case reads the
+env's own info at the built state: ``ArmsCore._info`` of the current states, as a reset does."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import apf_envs  # noqa: F401  (registers the gym ids)
+from apf_envs import certificate as cert
+from apf_envs.dynamics import mass_matrix
+from apf_envs.scene import paper_scene
+
+ID = "apf_envs/PlanarArms-v0"
+
+
+def _info(core):
+    N = core.num_envs
+    return core._info(np.ones(N, dtype=bool), np.zeros((N, core.n_arms), dtype=bool), None)
+
+
+def _with_speed(core, speed, direction=None):
+    """Put env 0 at its current q with sqrt(2 KE) = speed along ``direction`` (default: every joint)."""
+    scene, nq = core.scene, core.scene.nq
+    Y = core.sim.state_array
+    q = Y[0, :nq]
+    dq = np.ones(nq) if direction is None else np.asarray(direction, float)
+    u = math.sqrt(sum(float(dq[sl] @ mass_matrix(arm, q[sl]) @ dq[sl])
+                      for sl, arm in zip(scene.arm_slices, scene.arms)))
+    Y[0, nq:2 * nq] = dq * speed / u
+    core.sim.restore(Y, np.array([True] + [False] * (core.num_envs - 1)))
+    core.sim._report(np.array([True] + [False] * (core.num_envs - 1)))  # the kinetic energy and gaps of the new state
+
+
+def _speed_for_margin(gov, guarded, target):
+    """sqrt(2 KE) at which the pair margin c - margin - pa S(KE) equals ``target`` (the paper preset:
+    pa is the same for both arms)."""
+    s = (float(np.min(guarded)) - gov.margin - target) / float(np.max(gov.pair_alpha))
+    knee = math.sqrt(2 * gov.ke_switch) / gov.k_max
+    ke = gov.ke_switch + gov.kappa_net * (s - knee) if s >= knee else 0.5 * (s * gov.k_max) ** 2
+    return math.sqrt(2 * ke)
+
+
+@pytest.fixture
+def governed():
+    env = gym.make(ID, task="paper", limits=True, governor="braking", control="torque")
+    env.reset(seed=0)
+    return env.unwrapped._task
+
+
+@pytest.mark.parametrize("target", [-5e-4, 5e-4])
+def test_a_state_just_outside_the_braking_set_is_void_with_in_set(governed, target):
+    """Half a millimetre outside S (pair margin -0.5 mm, every joint margin positive): void, premise
+    ``in_set``; half a millimetre inside: certified. Kills ``&`` -> ``|`` of the two margins and a
+    1 mm slack."""
+    core = governed
+    guarded = _info(core)["braking_margin"] + core.governor.margin  # at rest: S(0) = 0, margin = c - margin
+    _with_speed(core, _speed_for_margin(core.governor, guarded[0], target))
+    info = _info(core)
+    assert float(np.min(info["braking_margin"])) == pytest.approx(target, abs=1e-9)
+    assert np.all(info["joint_braking_margin"] > 0)
+    worst = int(np.argmin(info["braking_margin"][0]))
+    if target < 0:
+        assert info["certificate"][0, worst] == cert.VOID and info["certificate_premises"][0, worst] & cert.IN_SET
+    else:
+        assert np.all(info["certificate"] == cert.CERTIFIED)
+
+
+def test_a_braked_period_whose_brake_saturates_is_void_with_torque(governed):
+    """A brake gain 50 times what the limits allow saturates the motors on a fast braked period:
+    the braking certificate's torque premise fails. Kills the mutant that ignores a braked
+    period's saturation."""
+    core = governed
+    core._governing.kappa = 50.0 * core._governing.kappa
+    _with_speed(core, 2.0)
+    rewards, term, trunc, info = core.step(np.zeros((1, core.scene.nq)))
+    assert info["braked"][0] and info["torque_saturated"][0].any()
+    assert np.all(info["certificate_premises"][0] & cert.TORQUE) and np.all(info["certificate"][0] == cert.VOID)
+
+
+def test_a_term_below_its_certified_floor_is_void_with_in_set():
+    """The energy certificate: V_bar set below the scene's W (every term's floor then above its
+    gap for the nearest term): void, premise ``in_set``, for that term's arms. Kills the mutant
+    that ignores ``holds``."""
+    env = gym.make(ID, task="random")
+    core = env.unwrapped._task
+    for seed in range(50):  # a start with a term inside its range
+        env.reset(seed=seed)
+        info = _info(core)
+        if np.any(info["clearance"] < core._rho):
+            break
+    assert np.all(info["certificate"] == cert.CERTIFIED)
+    # the floor of a term at gap g is >= g when sqrt(V_bar) is small enough: V_bar = 0 puts every floor at rho
+    core.V_bar[:] = 0.0
+    info = _info(core)
+    near = info["clearance"] < core._rho  # an arm with a term inside its range: its floor rho is above it
+    assert near.any()
+    assert np.all(info["certificate_premises"][near] & cert.IN_SET) and np.all(info["certificate"][near] == cert.VOID)
+
+
+def test_an_unguarded_period_is_void_with_period():
+    """Limits without the governor, full push: a period the brake cannot make safe runs unguarded
+    and its certificate is void with the ``period`` premise. Kills the mutant that ignores it."""
+    env = gym.make(ID, task="random", limits=True, control="torque", tau_max=200.0)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    seen = 0
+    push = np.sign(rng.standard_normal(env.action_space.shape)).astype(np.float32)
+    for k in range(600):
+        if k % 100 == 0:
+            push = np.sign(rng.standard_normal(env.action_space.shape)).astype(np.float32)
+        _, _, term, trunc, info = env.step(push)
+        if info["unguarded"]:
+            seen += 1
+            assert info["certificate_premises"] & cert.PERIOD and info["certificate"] == cert.VOID
+        if term or trunc:
+            env.reset()
+    assert seen > 0, "no unguarded period: the test would not see the premise"
+
+
+def _put(core, q):
+    """Env 0 at rest at configuration q (the guard bypassed: a built state, not a simulated one)."""
+    nq = core.scene.nq
+    Y = core.sim.state_array
+    Y[0, :nq], Y[0, nq:2 * nq] = q, 0.0
+    mask = np.array([True] + [False] * (core.num_envs - 1))
+    core.sim.restore(Y, mask)
+    core.sim._report(mask)
+
+
+@pytest.mark.parametrize("depth", [5e-4, 0.05])
+def test_an_overlap_is_void_with_audit(depth):
+    """Arm 0's first joint turned until a link overlaps another body by ``depth`` (0.5 mm and 5 cm,
+    by bisection on the angle against the env's exact audit): premise ``audit``. Kills the mutants
+    that ignore the audit or give it 1 mm of slack."""
+    env = gym.make(ID, task="paper", scene=paper_scene(joint_limits=False))  # no joint term joins the audit
+    env.reset(seed=0)
+    core = env.unwrapped._task
+    q0 = core.sim.q[0].copy()
+
+    def clearance(t):
+        q = q0.copy()
+        q[0] -= t  # arm 0 turns toward the floor and its pedestal's side
+        _put(core, q)
+        return float(np.min(_info(core)["exact_clearance"]))
+
+    lo, hi = 0.0, 0.05
+    while clearance(hi) > -depth:
+        hi += 0.05
+        assert hi < math.pi, "no overlap found"
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if clearance(mid) > -depth else (lo, mid)
+    assert clearance(hi) == pytest.approx(-depth, abs=1e-6)
+    info = _info(core)
+    arm = int(np.argmin(info["exact_clearance"][0]))
+    assert info["certificate_premises"][0, arm] & cert.AUDIT and info["certificate"][0, arm] == cert.VOID
+
+
+def test_a_joint_past_its_limit_is_void_with_audit():
+    """A joint 1 mrad past its limit: premise ``audit`` (with ``in_set``: the joint term's gap is
+    negative). Kills the mutant whose audit ignores the joints."""
+    env = gym.make(ID, task="paper")
+    env.reset(seed=0)
+    core = env.unwrapped._task
+    lo, hi = core._joint_limits
+    q = core.sim.q[0].copy()
+    j = 1 + int(np.argmin(np.minimum(q - lo, hi - q)[1:]))  # not a first joint: its mount pair is audited too
+    q[j] = hi[j] + 1e-3 if hi[j] - q[j] < q[j] - lo[j] else lo[j] - 1e-3
+    _put(core, q)
+    info = _info(core)
+    arm = int(np.searchsorted(core._arm_starts, j, side="right") - 1)
+    assert info["joint_limit_clearance"][0, arm] == pytest.approx(-1e-3)
+    assert info["certificate_premises"][0, arm] & cert.AUDIT
