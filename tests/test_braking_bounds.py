@@ -313,3 +313,27 @@ def test_a_limit_that_leaves_no_torque_beyond_gravity_is_refused_and_a_small_spa
     else:
         gov = BrakingGovernor(scene, 0.01)
         assert 0 < gov.kappa <= spare / gov.gamma[4 + 2] * (1 + 1e-12)
+
+
+def test_kappa_is_the_smallest_spare_per_gamma_over_random_limits():
+    """kappa = min_j ((1 - h) tau_lim_j - max|g_j|) / gamma_j, recomputed here for 20 random sets
+    of torque limits (each 1.2 to 4 times the worst gravity torque plus 1 N m): the argmin's
+    comparison is exact (the mutation run's ``/`` -> ``//`` in it picked a larger kappa). The
+    stopping distance of a kinetic energy rounded below 0 is 0 (the clamp's survivor)."""
+    import dataclasses
+
+    base = paper_scene(limits=True)
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        arms, expect = [], math.inf
+        for arm in base.arms:
+            worst = arm.max_gravity_torque(base.gravity)
+            lim = (worst + 1.0) * rng.uniform(1.2, 4.0, arm.dof)
+            arms.append(dataclasses.replace(arm, torque_limits=tuple(float(x) for x in lim)))
+        scene = dataclasses.replace(base, arms=tuple(arms))
+        gov = BrakingGovernor(scene, 0.01)
+        spare = np.concatenate([(1 - TORQUE_HEADROOM) * np.asarray(a.torque_limits) - a.max_gravity_torque(base.gravity)
+                                for a in scene.arms])
+        expect = float(np.min(spare / gov.gamma))
+        assert gov.kappa == pytest.approx(expect, rel=1e-15)
+    assert float(gov.stopping(-1e-15)) == 0.0 and float(gov.stopping(0.0)) == 0.0
