@@ -259,3 +259,35 @@ def test_the_brake_overcoming_a_disturbance_implies_the_holding_torque(name):
     usable = (1 - gov.torque_headroom) * np.concatenate([np.asarray(a.torque_limits, float) for a in scene.arms])
     assert gov.holding_margin == pytest.approx(float(np.min(usable - gov.gravity_bound - bound)))
     assert np.all(gov.disturbance_gain * gov.gamma >= 1.0)  # the lemma's step G gamma_j >= 1
+
+
+def test_the_holding_brake_stops_exactly_the_arms_it_leaves_below_the_engaging_speed():
+    """``VecSimulator.brake(hold=h)``: after the integrated braked period, an env with sqrt(2 KE) <= h
+    is stopped (dq = 0), one above it is left as the integration left it. From 16 start speeds
+    between 1 and 40 times h (the uncapped brake removes kappa / kappa_net, about 6 h, a period), each run
+    twice from the same state, without and with the hold: the arms ending above h keep their
+    velocity bit for bit. Kills an engaging speed larger than declared (x 10)."""
+    scene = paper_scene(limits=True)
+    gov = BrakingGovernor(scene, 0.01, disturbance_bound=D)
+    n = 16
+    sim = VecSimulator(scene, None, control="torque", num_envs=n)
+    q = np.tile(scene.flat(scene.initial), (n, 1))
+    sim.reset(q)
+    h = gov.kappa_net * sim.ctrl_dt
+    dq = np.tile(np.linspace(1.0, -1.0, scene.nq), (n, 1))
+    speed = math.sqrt(sum(float(dq[0, sl] @ mass_matrix(arm, q[0, sl]) @ dq[0, sl])
+                          for sl, arm in zip(scene.arm_slices, scene.arms)))
+    dq *= (h * np.linspace(1.0, 40.0, n) / speed)[:, None]
+    start = sim.state_array
+    start[:, scene.nq:2 * scene.nq] = dq
+    envs = np.ones(n, dtype=bool)
+    ends = []
+    for hold in (None, h):
+        sim.restore(start, envs)
+        sim.brake(envs, gov.brake_action, hold=hold)
+        ends.append((np.sqrt(2.0 * np.maximum(sim.kinetic, 0.0)), sim.dq.copy()))
+    (free_speed, free_dq), (_, held_dq) = ends
+    above = free_speed > h
+    assert np.any(above & (free_speed < 10 * h)), "no arm ends between h and 10 h: the test would not see x 10"
+    np.testing.assert_array_equal(held_dq[above], free_dq[above])
+    np.testing.assert_array_equal(held_dq[~above], 0.0)

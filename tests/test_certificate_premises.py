@@ -168,10 +168,50 @@ def test_a_joint_past_its_limit_is_void_with_audit():
     core = env.unwrapped._task
     lo, hi = core._joint_limits
     q = core.sim.q[0].copy()
-    j = 1 + int(np.argmin(np.minimum(q - lo, hi - q)[1:]))  # not a first joint: its mount pair is audited too
-    q[j] = hi[j] + 1e-3 if hi[j] - q[j] < q[j] - lo[j] else lo[j] - 1e-3
+    j = core._arm_starts[1] - 1  # arm 0's last joint: folded past its limit onto the link before it, no body
+    q[j] = hi[j] + 1e-3  # touches (that pair is adjacent); a first joint would drive its link into its mount
     _put(core, q)
     info = _info(core)
     arm = int(np.searchsorted(core._arm_starts, j, side="right") - 1)
     assert info["joint_limit_clearance"][0, arm] == pytest.approx(-1e-3)
+    assert np.all(info["exact_clearance"] > 0)  # the joint alone is past its limit
     assert info["certificate_premises"][0, arm] & cert.AUDIT
+
+
+def test_a_mount_within_reach_of_a_limited_first_link_is_void_with_guarded():
+    """Joint-0 limits too wide to keep a first link off its pedestal (proven bound -2 cm or so,
+    ``certificate.mount_guard``): premise ``guarded`` on that arm, every step. (A free arm's bound
+    is -inf; this one is finite, which kills the mutant that tolerates a bound above -1.)"""
+    import dataclasses
+
+    base = paper_scene()
+    wide = dataclasses.replace(base, arms=tuple(dataclasses.replace(a, joint_limits=((0.1, math.pi - 0.1),) + tuple(
+        a.joint_limits[1:])) for a in base.arms))
+    guard = cert.mount_guard(wide)
+    assert np.all((-1.0 < guard) & (guard < 0))
+    env = gym.make(ID, scene=wide, task="paper")
+    _, info = env.reset(seed=0)
+    assert info["certificate"] == cert.VOID and "guarded" in cert.premise_names(info["certificate_premises"])
+
+
+def test_the_governor_brakes_a_period_the_integrator_could_not_make_safe(governed):
+    """A policy period that comes back failed (``VecStepInfo.failed``: no safe step, the state not
+    advanced) is braked, whatever its (unchanged, in-set) end state says. The failure is injected:
+    the simulator's step is wrapped to report it. Kills the mutant that brakes on the margins alone."""
+    core = governed
+    sim = core.sim
+    step = sim.step
+
+    def failing(*args, **kwargs):
+        start = sim.state_array
+        out = step(*args, **kwargs)
+        sim.restore(start, np.ones(core.num_envs, dtype=bool))  # a failed period leaves the state where it was
+        sim._report(np.ones(core.num_envs, dtype=bool))
+        return out._replace(failed=np.ones(core.num_envs, dtype=bool))
+
+    sim.step = failing
+    try:
+        _, _, _, info = core.step(np.zeros((1, core.scene.nq)))
+    finally:
+        sim.step = step
+    assert info["braked"][0]
