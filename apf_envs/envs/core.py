@@ -1,4 +1,4 @@
-"""The one task implementation behind every env: configuration, reset, step, observation,
+"""The env core behind every env: configuration, reset, step, observation,
 reward, cost and the per-step safety audit, for a batch of N envs at once.
 
 ``ArmsCore`` drives one ``VecSimulator`` (the compiled physics, shield and integrator of the
