@@ -69,9 +69,10 @@ def _rhs(sim, model, mode, act):
     return f
 
 
-def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_max: float, task: str) -> dict:
+def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_max: float, task: str,
+             sim_dt: float | None = None) -> dict:
     env = gym.make("apf_envs/PlanarArms-v0", task=task, control="torque", tau_max=tau_max, limits=True,
-                   governor="braking", shield=None if shield == "none" else shield)
+                   governor="braking", shield=None if shield == "none" else shield, sim_dt=sim_dt)
     core = env.unwrapped._task
     sim, gov, scene = core.sim, core.governor, core.scene
     rng = np.random.default_rng(seed)
@@ -190,6 +191,7 @@ def main(argv=None):
     p.add_argument("--tau-max", type=float, default=30.0, help="the policy torque of a full action [N m] (200: "
                    "full push, where the governor brakes nearly every period from rest)")
     p.add_argument("--task", default="paper", help="the env's task (paper: the paper's start, away from the walls)")
+    p.add_argument("--sim-dt", type=float, default=None, help="the env's integrator step [s] (default: the env's)")
     p.add_argument("--shields", nargs="*", default=list(SHIELDS), choices=list(SHIELDS))
     p.add_argument("--policies", nargs="*", default=list(POLICIES), choices=list(POLICIES))
     p.add_argument("--json", default=None)
@@ -212,7 +214,7 @@ def main(argv=None):
         for policy in args.policies:
             if (shield, policy) in done:
                 continue
-            r = run_cell(shield, policy, args.periods, args.seed, args.dense, args.tau_max, args.task)
+            r = run_cell(shield, policy, args.periods, args.seed, args.dense, args.tau_max, args.task, args.sim_dt)
             rows.append(r)
             print("| " + " | ".join(f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |",
                   flush=True)
