@@ -19,7 +19,8 @@ by scipy's Radau at rtol = atol = 1e-10 with dense output, and reports per cell:
 Policies: uniform in the action box, bang-bang and constant push (one corner held 100
 periods: the fastest approach to the safe set's boundary the env produces).
 ``python benchmarks/sampled_data.py --periods 200`` is a smoke run; ``--json PATH --resume``
-continues a killed run.
+continues a killed run; ``--sim-dt`` sets the env's integrator step (the committed runs: the
+default 10 ms, and 2 ms, docs/limits.md).
 
 ``--authority`` prints instead why no margin that ignores the period's own torque can close the
 gap: how fast the motors can raise sqrt(2 KE) (``beta``, sampled over configurations and the
