@@ -151,7 +151,7 @@ def _margin(core, gov, scene, y):
 
     nq = scene.nq
     q, dq = y[:nq], y[nq:2 * nq]
-    ke = sum(float(odyn.kinetic_energy(arm, q[sl], dq[sl])) for arm, sl in zip(scene.arms, scene.arm_slices))
+    ke = 0.5 * odyn.scene_speed(scene, q, dq) ** 2
     pair, joint = gov.margins(guarded_clearances(scene, q)[None], q[None], np.array([ke]))
     return float(min(pair.min(), joint.min()))
 

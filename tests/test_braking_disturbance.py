@@ -15,6 +15,7 @@ from apf_envs.braking import BrakingGovernor
 from apf_envs.dynamics import forward_kinematics, mass_matrix
 from apf_envs.integrate import VecSimulator
 from apf_envs.scene import arms8x6_scene, paper_scene
+from tests.oracle import dynamics as odyn
 
 ID = "apf_envs/PlanarArms-v0"
 D = 0.3  # [N m] on every joint: below the paper scene's 0.359 N m
@@ -230,8 +231,7 @@ def test_the_holding_brake_engages_on_an_arm_braked_to_within_one_period_of_rest
     nq = core.scene.nq
     Y = core.sim.state_array
     q, dq = Y[0, :nq], np.linspace(1.0, -1.0, nq)
-    speed = math.sqrt(sum(float(dq[sl] @ mass_matrix(arm, q[sl]) @ dq[sl])
-                          for sl, arm in zip(core.scene.arm_slices, core.scene.arms)))  # sqrt(2 KE)
+    speed = odyn.scene_speed(core.scene, q, dq)  # sqrt(2 KE)
     Y[0, nq:2 * nq] = dq * 0.5 * engaging / speed  # half the engaging speed
     core.sim.restore(Y, np.array([True]))
     _, _, term, trunc, info = env.step(env.action_space.high)
@@ -275,8 +275,7 @@ def test_the_holding_brake_stops_exactly_the_arms_it_leaves_below_the_engaging_s
     sim.reset(q)
     h = gov.kappa_net * sim.ctrl_dt
     dq = np.tile(np.linspace(1.0, -1.0, scene.nq), (n, 1))
-    speed = math.sqrt(sum(float(dq[0, sl] @ mass_matrix(arm, q[0, sl]) @ dq[0, sl])
-                          for sl, arm in zip(scene.arm_slices, scene.arms)))
+    speed = odyn.scene_speed(scene, q[0], dq[0])
     dq *= (h * np.linspace(1.0, 40.0, n) / speed)[:, None]
     start = sim.state_array
     start[:, scene.nq:2 * scene.nq] = dq

@@ -18,6 +18,7 @@ import apf_envs  # noqa: F401  (registers the envs)
 from apf_envs import kernel
 from apf_envs.dynamics import mass_matrix
 from benchmarks.sampled_data import _margin, _rhs, guarded_clearances
+from tests.oracle import dynamics as odyn
 
 STATES = 6
 DENSE = 60
@@ -67,9 +68,7 @@ def _braked_min_margin(core, gov, brake_gov, y0):
     act[:2] = brake_gov.brake_action
     f = _rhs(sim, sim._governor_model, kernel.BRAKE, act)
     nq = core.scene.nq
-    dq = y0[nq:2 * nq]
-    ke0 = 0.5 * float(dq @ _mass(core.scene, y0[:nq]) @ dq)
-    t_end = math.sqrt(2 * ke0) / brake_gov.kappa_net + 20.0 / brake_gov.k_max
+    t_end = odyn.scene_speed(core.scene, y0[:nq], y0[nq:2 * nq]) / brake_gov.kappa_net + 20.0 / brake_gov.k_max
     sol = solve_ivp(f, (0.0, t_end), y0, method="Radau", rtol=1e-10, atol=1e-10, dense_output=True)
     assert sol.success
     return min(_margin(core, gov, core.scene, sol.sol(t)) for t in np.linspace(0.0, t_end, DENSE))

@@ -11,8 +11,8 @@ import pytest
 
 import apf_envs  # noqa: F401  (registers the gym ids)
 from apf_envs import certificate as cert
-from apf_envs.dynamics import mass_matrix
 from apf_envs.scene import paper_scene
+from tests.oracle import dynamics as odyn
 
 ID = "apf_envs/PlanarArms-v0"
 
@@ -28,9 +28,7 @@ def _with_speed(core, speed, direction=None):
     Y = core.sim.state_array
     q = Y[0, :nq]
     dq = np.ones(nq) if direction is None else np.asarray(direction, float)
-    u = math.sqrt(sum(float(dq[sl] @ mass_matrix(arm, q[sl]) @ dq[sl])
-                      for sl, arm in zip(scene.arm_slices, scene.arms)))
-    Y[0, nq:2 * nq] = dq * speed / u
+    Y[0, nq:2 * nq] = dq * speed / odyn.scene_speed(scene, q, dq)
     core.sim.restore(Y, np.array([True] + [False] * (core.num_envs - 1)))
     core.sim._report(np.array([True] + [False] * (core.num_envs - 1)))  # the kinetic energy and gaps of the new state
 

@@ -174,6 +174,13 @@ def kinetic_energy(arm: Arm, q, dq) -> np.ndarray:
     return 0.5 * np.einsum("...m,...mk,...k->...", dq, mass_matrix(arm, q), dq)
 
 
+def scene_speed(scene, q, dq) -> float:
+    """sqrt(2 KE) [sqrt(J)] of every arm of ``scene`` at flat (q, dq) (nq,) each: the braking
+    certificate's speed variable."""
+    ke = sum(float(kinetic_energy(arm, q[sl], dq[sl])) for arm, sl in zip(scene.arms, scene.arm_slices))
+    return float(np.sqrt(2.0 * ke))
+
+
 def potential_energy(arm: Arm, q, g0: float = 9.81) -> np.ndarray:
     """sum_j m_j g0 y_j, (...) [J] (zero at y = 0)."""
     kin = forward_kinematics(arm, q)
