@@ -131,7 +131,7 @@ def test_the_implicit_scheme_gains_no_energy_beyond_the_work_supplied():
         _, _, _, _, info = env.step(a)
         fallbacks += int(np.sum(info["fallback"]))
         L1, S1 = sim.lyapunov(tau), sim.supplied
-        steps = sim._stats[:, 0]
+        steps = sim._stats[:, kernel.ST_ACCEPTED]
         gain = (L1 - L0) - (S1 - S0)
         allowed = tol * np.maximum(np.maximum(L0, L1), 1.0) * steps + 1e-9 * np.maximum(L1, 1.0)
         assert np.all(gain[~info["fallback"]] <= allowed[~info["fallback"]])
