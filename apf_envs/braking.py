@@ -65,6 +65,24 @@ Every mounted first link is held off its mount by its joint-0 limits, proven at 
 is about continuous time; the integrated brake (RK4 at sim_dt) follows it to the integration
 error, and the margins measure what it did.
 
+Sampled data (issue 23, item 3)
+-------------------------------
+The governor decides on a simulated period end; the theorem needs the continuous one in S. Each
+policy period is therefore integrated twice from its start by RK4 (``ArmsCore._govern``): in n
+steps (``VecSimulator.governed_steps``: the env's own step count, made RK4_SIM_DT = 5 ms or finer)
+and in 2n. The state goes on from the 2n-step run, and each arm's margins are reported less
+their step-doubling estimate e = |m_2n - m_n| (the ``braking_margin`` an env reports is m_2n - e).
+For a scheme of order p the 2n-step run's own error is about e / (2^p - 1): e / 15 for RK4, and e
+itself at order 1, where clipped torques and the barrier's kinks leave it; so the margin kept is
+at least the estimate for any order >= 1. This is a posteriori: an estimate, not a validated
+enclosure (a Taylor-model step of the stiff closed loop is not built), and the docs say so.
+Measured against Radau at 1e-10 (``benchmarks/sampled_data.py``, ``docs/limits.md``): with it, no
+kept period ends outside S in continuous time; with the semi-implicit 10 ms step before it, 5 of 11,680
+did (by up to 3.4 mm). Between a period's samples the shield's guard covers the integrator's
+steps (every accepted step has D > r), and the benchmark checks instants inside each period
+against the oracle. Why no margin that ignores the period's own torque can do it at 10 ms:
+``sampled_data.py --authority``.
+
 A declared disturbance (``disturbance_bound`` D [N m], every joint; the envs pass
 ``Disturbance.bound``)
 -------------------------------------------------------------------------------------------

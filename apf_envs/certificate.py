@@ -26,7 +26,8 @@ The theorems (``docs/limits.md``, "The certificate"):
 The premises (bits of ``certificate_premises``):
 
 - ``IN_SET``: the state is in the theorem's set (``"energy"``: every term at or above its
-  floor; ``"braking"``: ``braking_margin`` and ``joint_braking_margin`` >= 0).
+  floor; ``"braking"``: ``braking_margin`` and ``joint_braking_margin`` >= 0, which after a kept
+  period include its integration-error estimate, ``apf_envs.braking``'s "Sampled data").
 - ``TORQUE``: no torque the theorem needs was clipped by a motor limit (``"energy"``: no
   joint saturated in the period; ``"braking"``: a braked period's brake never saturated).
 - ``DISTURBANCE``: the period's disturbance kept to its declared bound (``"braking"``: no

@@ -215,7 +215,10 @@ class VecSimulator:
         self._ext_norm = np.zeros(N)
         self._max_dof = max(scene.dofs)
         self._buf = np.zeros((N, kernel.scratch_size(nq, self._max_dof, self.n_terms)))
-        self._stack = np.zeros((N, self.substeps + max_halvings + 2), dtype=np.int64)
+        # the braking governor's coarse RK4 run of a policy period: the env's own steps, as many times
+        # over as make the step RK4_SIM_DT or finer (``step(rk4_steps=)``; its fine run takes twice as many)
+        self.governed_steps = self.substeps * math.ceil(math.ceil(ctrl_dt / RK4_SIM_DT - 1e-9) / self.substeps)
+        self._stack = np.zeros((N, max(self.substeps, 2 * self.governed_steps) + max_halvings + 2), dtype=np.int64)
         self._y = np.zeros((N, 2 * nq + 1))
         self._k = np.zeros(N, dtype=np.int64)
         self._ready = np.zeros(N, dtype=bool)
@@ -442,7 +445,7 @@ class VecSimulator:
         return self._batch(actions, f"action ({what})", self._mask(mask))
 
     def step(self, actions, mask=None, fallback: bool = True, first=None, split: int = 0,
-             checked: bool = False) -> VecStepInfo:
+             checked: bool = False, rk4_steps: int | None = None, guard: bool = True) -> VecStepInfo:
         """Advance the masked envs one control period each, actions (N, nq) held (with ``split`` s >
         0, an actuation delay: ``first`` (N, nq) is held over the period's first s integrator steps,
         ``actions`` over the rest; the report, peaks and counts are the whole period's).
@@ -466,23 +469,45 @@ class VecSimulator:
         runs: those envs stay at their start states, marked in ``VecStepInfo.failed``.
         ``checked``: the caller has validated ``actions`` (and ``first``): float arrays of shape (N,
         nq), finite in the masked envs, and ``mask``, a bool (N,) array (the envs do): those checks
-        are skipped."""
-        if not split:
-            return self._advance(actions, mask, fallback, self.substeps, True, checked)
-        if not (isinstance(split, (int, np.integer)) and 0 < split < self.substeps):
-            raise ValueError(f"split must be a whole number of integrator steps in [0, {self.substeps}), got {split!r}")
-        a = self._advance(first, mask, fallback, int(split), False, checked)
+        are skipped. ``rk4_steps``: integrate the period by RK4 in that many steps (a multiple of
+        ``substeps``; ``split`` is scaled with it) instead of the scheme at sim_dt: the braking
+        governor's two runs of a policy period (``governed_steps`` and twice that; ``apf_envs.braking``,
+        sampled data); with ``guard=False`` (the governor's coarse run, an error estimate only) its
+        every finite step is accepted: no step is halved, so its steps stay twice the fine run's."""
+        cfg, scale = self._cfg, 1
+        if rk4_steps is not None:
+            if not (isinstance(rk4_steps, (int, np.integer)) and rk4_steps >= 1 and rk4_steps % self.substeps == 0):
+                raise ValueError(f"rk4_steps must be a positive multiple of the {self.substeps} integrator steps of a "
+                                 f"period, got {rk4_steps!r}")
+            scale = int(rk4_steps) // self.substeps
+            cfg = cfg._replace(scheme=kernel.RK4, substeps=int(rk4_steps), sim_dt=self.ctrl_dt / int(rk4_steps),
+                               hdamp=0.0, guard=bool(guard))
+            self._buf[:, kernel.H_VALID] = 0.0  # the cached terms carry the scheme's damping factor
+        try:
+            if not split:
+                return self._advance(actions, mask, fallback, cfg, cfg.substeps, True, checked)
+            if not (isinstance(split, (int, np.integer)) and 0 < split < self.substeps):
+                raise ValueError(f"split must be a whole number of integrator steps in [0, {self.substeps}), "
+                                 f"got {split!r}")
+            return self._split(actions, first, mask, fallback, cfg, int(split) * scale, checked)
+        finally:
+            if rk4_steps is not None:
+                self._buf[:, kernel.H_VALID] = 0.0
+
+    def _split(self, actions, first, mask, fallback, cfg, split, checked) -> VecStepInfo:
+        """``step`` with an actuation delay: ``first`` over ``split`` of ``cfg``'s steps, ``actions`` after."""
+        a = self._advance(first, mask, fallback, cfg, split, False, checked)
         applied, excess = self.applied_torque.copy(), self.torque_excess.copy()
-        b = self._advance(actions, mask, fallback, self.substeps - int(split), True, checked)
+        b = self._advance(actions, mask, fallback, cfg, cfg.substeps - split, True, checked)
         np.maximum(self.applied_torque, applied, out=self.applied_torque)
         np.maximum(self.torque_excess, excess, out=self.torque_excess)
         return VecStepInfo(a.steps + b.steps, a.rejected + b.rejected, np.minimum(a.min_gap, b.min_gap),
                            np.maximum(a.peak_shield_torque, b.peak_shield_torque), a.fallback | b.fallback,
                            a.unguarded | b.unguarded, None if fallback else a.failed | b.failed)
 
-    def _advance(self, actions, mask, fallback: bool, substeps: int, whole: bool, checked: bool) -> VecStepInfo:
-        """``step``'s work over ``substeps`` integrator steps; ``whole``: the period's last part (t
-        advances)."""
+    def _advance(self, actions, mask, fallback: bool, cfg, substeps: int, whole: bool, checked: bool) -> VecStepInfo:
+        """``step``'s work over ``substeps`` of ``cfg``'s integrator steps; ``whole``: the period's last
+        part (t advances)."""
         if checked:
             mask, actions = np.ascontiguousarray(mask), np.ascontiguousarray(actions, dtype=float)
         else:
@@ -492,7 +517,8 @@ class VecSimulator:
             raise RuntimeError("call reset() before step() (for every env that is stepped)")
         Y = self._y.copy()
         stats, peak, status = self._stats, self._peak, self._status
-        cfg = self._cfg if self._cfg.cull == self.culling else self._cfg._replace(cull=self.culling)
+        if cfg.cull != self.culling:
+            cfg = cfg._replace(cull=self.culling)
         if substeps != cfg.substeps:
             cfg = cfg._replace(substeps=substeps)
         state = self._state(Y, actions, self._growth(actions))
@@ -588,12 +614,15 @@ class VecSimulator:
         gap, r = audit.clearance(audit.kinematics(self.q[env]))
         return np.asarray(gap, float), np.asarray(r, float)
 
-    def restore(self, Y, envs) -> None:
+    def restore(self, Y, envs, rewind: bool = False) -> None:
         """Put ``envs`` (bool (N,)) back to the states ``Y`` (a copy of ``state_array`` taken before
-        a step), keeping their period count: the governor re-runs that period."""
+        a step), keeping their period count (the governor re-runs that period), or with ``rewind``
+        taking that period back (t as before it)."""
         envs = self._mask(envs)
         self._y[envs] = Y[envs]
         self._buf[envs, kernel.H_VALID] = 0.0
+        if rewind:
+            self._k[envs] -= 1
 
     @property
     def state_array(self) -> np.ndarray:

@@ -14,10 +14,15 @@ by scipy's Radau at rtol = atol = 1e-10 with dense output, and reports per cell:
   those the simulator's own end state put inside (the sampled-data gap);
 - periods with an exact overlap or a joint past its limit at any of ``--dense`` instants
   inside the period (the tests' oracle geometry, ``tests/oracle/safety.py``);
-- the largest difference between the simulated and the continuous end state (q, dq).
+- the largest difference between the simulated and the continuous end state (q, dq);
+- kept periods whose reported margins (the simulated ones less the governor's integration-error
+  estimate) exceed the continuous end's (``estimate_short``: the estimate fell short), and the
+  least the continuous margin exceeded the reported one by (``min_spare``, [m] or [rad]).
 
 Policies: uniform in the action box, bang-bang and constant push (one corner held 100
-periods: the fastest approach to the safe set's boundary the env produces).
+periods: the fastest approach to the safe set's boundary the env produces). ``--starts boundary``
+starts every period afresh on the boundary of S (``boundary_state``: the binding clearance's
+steepest descent, at the speed that puts the margin at 0, scaled by a uniform draw in [0, 1]).
 ``python benchmarks/sampled_data.py --periods 200`` is a smoke run; ``--json PATH --resume``
 continues a killed run; ``--sim-dt`` sets the env's integrator step (the committed runs: the
 default 10 ms, and 2 ms, docs/limits.md).
@@ -45,6 +50,7 @@ from scipy.integrate import solve_ivp
 
 import apf_envs  # noqa: F401  (registers the gym ids)
 from apf_envs import kernel
+from apf_envs.dynamics import mass_matrix
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from benchmarks.certificate_audit import oracle_contacts, oracle_distances  # noqa: E402
@@ -71,15 +77,15 @@ def _rhs(sim, model, mode, act):
 
 
 def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_max: float, task: str,
-             sim_dt: float | None = None) -> dict:
+             sim_dt: float | None = None, starts: str = "episode") -> dict:
     env = gym.make("apf_envs/PlanarArms-v0", task=task, control="torque", tau_max=tau_max, limits=True,
                    governor="braking", shield=None if shield == "none" else shield, sim_dt=sim_dt)
     core = env.unwrapped._task
     sim, gov, scene = core.sim, core.governor, core.scene
     rng = np.random.default_rng(seed)
-    row = dict(shield=shield, policy=policy, task=task, tau_max=tau_max, kept=0, braked=0, end_outside=0,
+    row = dict(shield=shield, policy=policy, task=task, tau_max=tau_max, starts=starts, kept=0, braked=0, end_outside=0,
                end_outside_sim_inside=0, overlap_inside=0, joint_inside=0, max_dq_end=0.0, max_q_end=0.0,
-               min_margin_m=math.inf, wall_s=0.0)
+               min_margin_m=math.inf, estimate_short=0, min_spare=math.inf, wall_s=0.0)
     env.reset(seed=seed)
     push = np.sign(rng.standard_normal(env.action_space.shape)).astype(np.float32)
     t0 = time.perf_counter()
@@ -93,6 +99,11 @@ def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_
             a = np.sign(rng.standard_normal(env.action_space.shape)).astype(np.float32)
         else:
             a = rng.uniform(-1.0, 1.0, env.action_space.shape).astype(np.float32)
+        if starts == "boundary":  # a fresh start on S's boundary, at the fastest approach times a speed in [0, 1]
+            y = sim.state_array
+            y[0] = boundary_state(core, gov, rng, speed=float(rng.uniform()))
+            sim.restore(y, np.ones(1, dtype=bool))
+            sim._report(np.ones(1, dtype=bool))
         y0 = sim.state_array[0].copy()
         cmd = core.command(a[None].astype(float))[0]
         _, _, term, trunc, info = env.step(a)
@@ -112,8 +123,13 @@ def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_
         row["max_dq_end"] = max(row["max_dq_end"], float(np.max(np.abs(y_ref[nq:2 * nq] - y_sim[nq:2 * nq]))))
         row["braked" if braked else "kept"] += 1
         # the continuous end state against the safe set: the exact clearances by the oracle
-        margin = _margin(core, gov, scene, y_ref)
+        pair, joint = margins(gov, scene, y_ref)
+        margin = min(pair, joint)
         row["min_margin_m"] = min(row["min_margin_m"], margin)
+        if not braked:  # what the reported margin (the simulated one less its error estimate) left to spare
+            spare = min(pair - float(info["braking_margin"]), joint - float(info["joint_braking_margin"]))
+            row["min_spare"] = min(row["min_spare"], spare)
+            row["estimate_short"] += int(spare < -1e-9)
         if margin < 0:
             row["end_outside"] += 1
             if np.all(info["braking_margin"] >= 0) and np.all(info["joint_braking_margin"] >= 0):
@@ -144,16 +160,65 @@ def guarded_clearances(scene, q) -> np.ndarray:
     return guarded
 
 
-def _margin(core, gov, scene, y):
-    """The smallest braking margin (pair [m] or joint [rad]) of state y, from the oracle's exact
-    clearances of each arm's guarded pairs and its kinetic energy."""
+def boundary_state(core, gov, rng, speed: float = 1.0):
+    """A state on the boundary of S: an admissible q, dq along -M^-1 grad c (c: the clearance or
+    joint room that binds: the fastest approach to it), scaled so that the smallest margin is 0;
+    with ``speed`` < 1, that velocity times ``speed`` (inside S)."""
+    scene = core.scene
+    nq = scene.nq
+    lo, hi = gov.lower, gov.upper
+    while True:
+        q = rng.uniform(np.maximum(lo, -math.pi) + 0.1, np.minimum(hi, math.pi) - 0.1)
+        c = guarded_clearances(scene, q)
+        if np.all(c > gov.margin + 0.05):
+            break
+    # the binding constraint at a given S: the smallest of (c_A - margin) / pa_A and (room_j - jm) / sigma_j
+    room = np.minimum(q - lo, hi - q)
+    pa = np.broadcast_to(gov.pair_alpha, c.shape)
+    budgets = np.concatenate([(c - gov.margin) / pa, (room - gov.joint_margin) / gov.sigma])
+    k = int(np.argmin(budgets))
+    s_star = float(budgets[k])
+
+    def binding(qq):
+        if k < len(c):
+            return guarded_clearances(scene, qq)[k]
+        j = k - len(c)
+        return min(qq[j] - lo[j], hi[j] - qq[j])
+
+    grad = np.array([(binding(q + 1e-6 * e) - binding(q - 1e-6 * e)) / 2e-6 for e in np.eye(nq)])
+    M = _mass(scene, q)
+    dq = -np.linalg.solve(M, grad)
+    ke1 = 0.5 * dq @ M @ dq
+    # S(KE*) = s_star, inverted (BrakingGovernor.stopping)
+    ks, kappa, kmax = gov.ke_switch, gov.kappa_net, gov.k_max
+    knee = math.sqrt(2 * ks) / kmax
+    ke = ks + kappa * (s_star - knee) if s_star >= knee else 0.5 * (s_star * kmax) ** 2
+    return np.concatenate([q, speed * dq * math.sqrt(ke / ke1), [0.0]])
+
+
+def _mass(scene, q):
+    """The block-diagonal mass matrix of every arm at q."""
+    M = np.zeros((scene.nq, scene.nq))
+    for arm, sl in zip(scene.arms, scene.arm_slices):
+        M[sl, sl] = mass_matrix(arm, q[sl])
+    return M
+
+
+def margins(gov, scene, y) -> tuple[float, float]:
+    """The smallest braking margins over the arms, (pair [m], joint [rad]), of state y, from the
+    oracle's exact clearances of each arm's guarded pairs and its kinetic energy."""
     from tests.oracle import dynamics as odyn
 
     nq = scene.nq
     q, dq = y[:nq], y[nq:2 * nq]
     ke = 0.5 * odyn.scene_speed(scene, q, dq) ** 2
     pair, joint = gov.margins(guarded_clearances(scene, q)[None], q[None], np.array([ke]))
-    return float(min(pair.min(), joint.min()))
+    return float(pair.min()), float(joint.min())
+
+
+def _margin(core, gov, scene, y):
+    """The smallest braking margin (pair [m] or joint [rad]) of state y (``margins``)."""
+    return min(margins(gov, scene, y))
 
 
 def authority(samples: int = 3000, seed: int = 0) -> None:
@@ -193,6 +258,9 @@ def main(argv=None):
                    "full push, where the governor brakes nearly every period from rest)")
     p.add_argument("--task", default="paper", help="the env's task (paper: the paper's start, away from the walls)")
     p.add_argument("--sim-dt", type=float, default=None, help="the env's integrator step [s] (default: the env's)")
+    p.add_argument("--starts", default="episode", choices=("episode", "boundary"), help="each period from where "
+                   "the episode is (episode), or from a fresh state on the safe set's boundary at the fastest "
+                   "approach, its speed scaled by a uniform draw in [0, 1] (boundary)")
     p.add_argument("--shields", nargs="*", default=list(SHIELDS), choices=list(SHIELDS))
     p.add_argument("--policies", nargs="*", default=list(POLICIES), choices=list(POLICIES))
     p.add_argument("--json", default=None)
@@ -207,7 +275,7 @@ def main(argv=None):
             rows = json.load(f)
     done = {(r["shield"], r["policy"]) for r in rows}
     keys = ("shield", "policy", "kept", "braked", "end_outside", "end_outside_sim_inside", "overlap_inside",
-            "joint_inside", "max_q_end", "max_dq_end", "min_margin_m", "wall_s")
+            "joint_inside", "max_q_end", "max_dq_end", "min_margin_m", "estimate_short", "min_spare", "wall_s")
     print("| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))
     for r in rows:
         print("| " + " | ".join(f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |")
@@ -215,7 +283,8 @@ def main(argv=None):
         for policy in args.policies:
             if (shield, policy) in done:
                 continue
-            r = run_cell(shield, policy, args.periods, args.seed, args.dense, args.tau_max, args.task, args.sim_dt)
+            r = run_cell(shield, policy, args.periods, args.seed, args.dense, args.tau_max, args.task, args.sim_dt,
+                         args.starts)
             rows.append(r)
             print("| " + " | ".join(f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |",
                   flush=True)

@@ -16,48 +16,11 @@ from scipy.integrate import solve_ivp
 
 import apf_envs  # noqa: F401  (registers the envs)
 from apf_envs import kernel
-from apf_envs.dynamics import mass_matrix
-from benchmarks.sampled_data import _margin, _rhs, guarded_clearances
+from benchmarks.sampled_data import _margin, _rhs, boundary_state
 from tests.oracle import dynamics as odyn
 
 STATES = 6
 DENSE = 60
-
-
-def _boundary_state(core, gov, rng):
-    """A state on the boundary of S: an admissible q, dq along -M^-1 grad c (c: the clearance or
-    joint room that binds), scaled so that the smallest margin is 0."""
-    scene = core.scene
-    nq = scene.nq
-    lo, hi = gov.lower, gov.upper
-    while True:
-        q = rng.uniform(np.maximum(lo, -math.pi) + 0.1, np.minimum(hi, math.pi) - 0.1)
-        c = guarded_clearances(scene, q)
-        if np.all(c > gov.margin + 0.05):
-            break
-    # the binding constraint at a given S: the smallest of (c_A - margin) / pa_A and (room_j - jm) / sigma_j
-    room = np.minimum(q - lo, hi - q)
-    pa = np.broadcast_to(gov.pair_alpha, c.shape)
-    budgets = np.concatenate([(c - gov.margin) / pa, (room - gov.joint_margin) / gov.sigma])
-    k = int(np.argmin(budgets))
-    s_star = float(budgets[k])
-
-    def binding(qq):
-        if k < len(c):
-            return guarded_clearances(scene, qq)[k]
-        j = k - len(c)
-        return min(qq[j] - lo[j], hi[j] - qq[j])
-
-    grad = np.array([(binding(q + 1e-6 * e) - binding(q - 1e-6 * e)) / 2e-6 for e in np.eye(nq)])
-    M = _mass(scene, q)
-    dq = -np.linalg.solve(M, grad)
-    ke1 = 0.5 * dq @ M @ dq
-    # S(KE*) = s_star, inverted (BrakingGovernor.stopping)
-    ks, kappa, kmax = gov.ke_switch, gov.kappa_net, gov.k_max
-    knee = math.sqrt(2 * ks) / kmax
-    ke = ks + kappa * (s_star - knee) if s_star >= knee else 0.5 * (s_star * kmax) ** 2
-    y = np.concatenate([q, dq * math.sqrt(ke / ke1), [0.0]])
-    return y
 
 
 def _braked_min_margin(core, gov, brake_gov, y0):
@@ -72,14 +35,6 @@ def _braked_min_margin(core, gov, brake_gov, y0):
     sol = solve_ivp(f, (0.0, t_end), y0, method="Radau", rtol=1e-10, atol=1e-10, dense_output=True)
     assert sol.success
     return min(_margin(core, gov, core.scene, sol.sol(t)) for t in np.linspace(0.0, t_end, DENSE))
-
-
-def _mass(scene, q):
-    """The block-diagonal mass matrix of every arm at q."""
-    M = np.zeros((scene.nq, scene.nq))
-    for arm, sl in zip(scene.arms, scene.arm_slices):
-        M[sl, sl] = mass_matrix(arm, q[sl])
-    return M
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +53,7 @@ def test_the_brake_keeps_boundary_states_in_the_safe_set(governed):
     rng = np.random.default_rng(0)
     worst = math.inf
     for _ in range(STATES):
-        y0 = _boundary_state(core, gov, rng)
+        y0 = boundary_state(core, gov, rng)
         assert abs(_margin(core, gov, core.scene, y0)) < 1e-6  # on the boundary
         worst = min(worst, _braked_min_margin(core, gov, gov, y0))
     assert worst >= -1e-7, worst
@@ -116,6 +71,6 @@ def test_a_stop_promised_in_half_its_travel_is_left_from_its_boundary(governed):
     rng = np.random.default_rng(0)
     worst = math.inf
     for _ in range(STATES):
-        y0 = _boundary_state(core, wrong, rng)
+        y0 = boundary_state(core, wrong, rng)
         worst = min(worst, _braked_min_margin(core, wrong, gov, y0))
     assert worst < -1e-4, worst

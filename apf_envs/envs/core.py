@@ -789,9 +789,10 @@ class ArmsCore:
             self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim._energy_bound(cmd, residual)), self.V_bar)
             if split:  # the period's first steps hold the command before
                 self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim._energy_bound(first, residual)), self.V_bar)
-        start = self.sim.state_array if self.governor is not None else None
-        step = self.sim.step(cmd, mask, fallback=self.governor is None, first=first, split=split, checked=True)
-        report = self._govern(start, mask, step) if self.governor is not None else None
+        if self.governor is not None:
+            step, report = self._govern(cmd, mask, first, split)
+        else:
+            step, report = self.sim.step(cmd, mask, first=first, split=split, checked=True), None
         self._feat = None
         self.cycles[mask] += 1
         if self.plant is not None:
@@ -939,8 +940,9 @@ class ArmsCore:
         if self.governor is not None:
             # the braking certificate (apf_envs.braking): the state is in the safe set, and a braked
             # period's brake was never clipped; the policy's own periods may saturate
-            pair, joint = self._braking_margins(out)
-            braked = self._braked if step is not None else np.zeros(N, dtype=bool)
+            stepped = step is not None
+            pair, joint = self._braking_margins(out, self._margin_error if stepped else None)
+            braked = self._braked if stepped else np.zeros(N, dtype=bool)
             info["braking_margin"], info["joint_braking_margin"] = pair, joint
             failed |= np.where((pair >= 0) & (joint >= 0), 0, cert.IN_SET)
             failed |= np.where(braked[:, None] & saturated, cert.TORQUE, 0)
@@ -1013,31 +1015,49 @@ class ArmsCore:
         self._audit_kernel(np.ascontiguousarray(mask), sim._model, sim._world, self._audit_pairs, data)
         return out, closest
 
-    def _braking_margins(self, out) -> tuple[np.ndarray, np.ndarray]:
+    def _braking_margins(self, out, error=None) -> tuple[np.ndarray, np.ndarray]:
         """The braking certificate's slack (``BrakingGovernor.margins``, each env with its own
         world's constants) of the current states, from an audit ``out``: (pair [m], joint
-        [rad]), (N, n_arms) each."""
-        return self._governing.margins(out[..., kernel.GUARDED], self.sim.q, self.sim.kinetic)
+        [rad]), (N, n_arms) each; less ``error`` (N, n_arms, 2), the integration-error estimate
+        of each (``_govern``)."""
+        pair, joint = self._governing.margins(out[..., kernel.GUARDED], self.sim.q, self.sim.kinetic)
+        return (pair, joint) if error is None else (pair - error[..., 0], joint - error[..., 1])
 
-    def _govern(self, start, mask, step) -> tuple[np.ndarray, np.ndarray]:
-        """The braking governor: every masked env whose period ended outside the safe set (a
-        negative braking margin; NaN counts as outside), or whose period the integrator could not
-        make safe (``VecStepInfo.failed``: the governor's brake is then the fallback), runs the
-        period again from ``start`` under the brake (``VecSimulator.brake``). Returns the audit
-        of the states it leaves (``_report``): only the braked envs are audited again."""
+    def _govern(self, cmd, mask, first, split):
+        """The braking governor's control period (``apf_envs.braking``) for the masked envs: the
+        policy's period is run twice from the same start by RK4, in ``sim.governed_steps`` steps
+        (every finite step accepted: an estimate only) and in twice as many; the state goes on from
+        the finer run, and each arm's braking margins are taken less their integration-error
+        estimate, |fine - coarse| (sampled data, in the module's docstring). Every env whose period
+        then ends outside the safe set (a negative margin; NaN counts as outside), or whose period
+        the integrator could not make safe (``VecStepInfo.failed``, of either run: the governor's
+        brake is then the fallback), runs the period again
+        from its start under the brake (``VecSimulator.brake``), whose margins carry no estimate
+        (its invariance is the theorem's, in continuous time). Returns (the fine run's
+        ``VecStepInfo``, the audit of the states it leaves (``_report``): only the braked envs are
+        audited again)."""
+        sim, steps = self.sim, self.sim.governed_steps
+        start = sim.state_array
+        coarse = sim.step(cmd, mask, fallback=False, first=first, split=split, checked=True, rk4_steps=steps,
+                          guard=False)
+        coarse_margins = self._braking_margins(self._report(mask)[0])
+        sim.restore(start, mask, rewind=True)
+        step = sim.step(cmd, mask, fallback=False, first=first, split=split, checked=True, rk4_steps=2 * steps)
         out, closest = self._report(mask)
-        pair, joint = self._braking_margins(out)
-        braked = mask & (~np.all((pair >= 0) & (joint >= 0), axis=1) | step.failed)
+        error = np.stack([np.abs(f - c) for f, c in zip(self._braking_margins(out), coarse_margins)], axis=-1)
+        pair, joint = self._braking_margins(out, error)
+        braked = mask & (~np.all((pair >= 0) & (joint >= 0), axis=1) | step.failed | coarse.failed)
+        error[braked] = 0.0
         if braked.any():
-            self.sim.restore(start, braked)
+            sim.restore(start, braked)
             # under a disturbance, the brake's holding brake: the integrated brake chatters at rest, and a braked
             # arm crept (7 cm in 10 s under 0.3 N m) out of the safe set over long runs (issue 23)
-            hold = self._governing.kappa_net * self.sim.ctrl_dt if self.governor.disturbance_bound > 0 else None
-            self.sim.brake(braked, self._governing.brake_action, hold=hold)
+            hold = self._governing.kappa_net * sim.ctrl_dt if self.governor.disturbance_bound > 0 else None
+            sim.brake(braked, self._governing.brake_action, hold=hold)
             again, near = self._report(braked)
             out[braked], closest[braked] = again[braked], near[braked]
-        self._braked = braked
-        return out, closest
+        self._braked, self._margin_error = braked, np.where(mask[:, None, None], error, 0.0)
+        return step, (out, closest)
 
     def _limits(self, step) -> dict:
         """The limits' per-arm info (N, n_arms), present only for a scene with them: with torque

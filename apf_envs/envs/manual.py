@@ -50,7 +50,9 @@ COMMON = r"""
     while the integrator (compiled, with safe-step rejection, ``apf_envs.integrate``:
     ``integrator="implicit"``, the default, is semi-implicit Euler with implicit damping at
     ``sim_dt`` = 10 ms, and runs RK4 only for the half steps that retry a rejected step;
-    ``"rk4"`` is RK4 throughout, at 5 ms) applies, at every stage, exact gravity
+    ``"rk4"`` is RK4 throughout, at 5 ms; under ``governor="braking"`` every policy period is
+    RK4, run twice (at the integrator step or 5 ms, whichever is finer, and at half that) for its
+    error estimate) applies, at every stage, exact gravity
     compensation, the APF shield's avoidance torque (eq. (6b), ``apf_envs.shield``) and, in
     impedance mode, the impedance law. No two links and no link and wall ever collide with
     the shield on: a step that would put a guarded pair at ``D <= r`` is retried smaller
@@ -131,8 +133,9 @@ COMMON = r"""
       certificate says so (``certificate_premises``, ``guarded``).
     - With ``governor="braking"``: ``braking_margin`` [m] and ``joint_braking_margin`` [rad],
       the braking certificate's slack (``apf_envs.braking``: the exact clearance, or a joint's
-      room to its limit, less what the brake needs to stop; >= 0: the state is in the safe
-      set), and ``braked`` (env-wide, at steps), whether the period was run under the brake;
+      room to its limit, less what the brake needs to stop, and after a kept policy period less
+      the step-doubling estimate of its integration error; >= 0: the state is in the safe set
+      with that estimate to spare), and ``braked`` (env-wide, at steps), whether the period was run under the brake;
       the certificate is then that theorem's (both margins >= 0, and a braked period's brake
       never clipped).
     - With torque limits (``limits=True``): ``applied_torque`` [N m], the step's peak
