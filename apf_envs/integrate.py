@@ -617,10 +617,11 @@ class VecSimulator:
     def restore(self, Y, envs, rewind: bool = False) -> None:
         """Put ``envs`` (bool (N,)) back to the states ``Y`` (a copy of ``state_array`` taken before
         a step), keeping their period count (the governor re-runs that period), or with ``rewind``
-        taking that period back (t as before it)."""
+        taking that period back (t as before it). Their report (``gap``, ``r``, ...) is the restored
+        states' again: a step reads it (an env in contact runs unguarded)."""
         envs = self._mask(envs)
         self._y[envs] = Y[envs]
-        self._buf[envs, kernel.H_VALID] = 0.0
+        self._report(envs)
         if rewind:
             self._k[envs] -= 1
 

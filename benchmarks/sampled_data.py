@@ -103,7 +103,6 @@ def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_
             y = sim.state_array
             y[0] = boundary_state(core, gov, rng, speed=float(rng.uniform()))
             sim.restore(y, np.ones(1, dtype=bool))
-            sim._report(np.ones(1, dtype=bool))
         y0 = sim.state_array[0].copy()
         cmd = core.command(a[None].astype(float))[0]
         _, _, term, trunc, info = env.step(a)

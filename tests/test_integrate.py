@@ -156,3 +156,27 @@ def test_the_default_halvings_reach_a_period_that_sixteen_could_not():
         sim.reset(y[None, :8], y[None, 8:])
         failed[halvings] = bool(sim.step(tau, fallback=False).failed[0])
     assert failed == {16: True, DEFAULT_MAX_HALVINGS: False}
+
+
+def test_restore_gives_back_the_restored_states_report_and_rewinds_the_clock():
+    """``VecSimulator.restore`` (the governor's two runs of a period, its brake): after a period,
+    the restored envs' gaps and shield torques are those of the restored state (a step reads
+    them: an env whose report says contact runs unguarded), the others' untouched; ``rewind``
+    takes the period back."""
+    from apf_envs.integrate import VecSimulator
+
+    scene = paper_scene()
+    sim = VecSimulator(scene, shield="apf", control="torque", num_envs=2)
+    sim.reset(np.concatenate(scene.initial))
+    start, gap0, tau0 = sim.state_array, sim.gap.copy(), sim.shield_torque.copy()
+    sim.step(np.stack([ramming_torque(scene), -ramming_torque(scene)]))
+    moved = sim.gap.copy()
+    assert not np.allclose(moved, gap0)
+    back = np.array([True, False])
+    sim.restore(start, back)
+    np.testing.assert_array_equal(sim.gap[0], gap0[0])
+    np.testing.assert_array_equal(sim.shield_torque[0], tau0[0])
+    np.testing.assert_array_equal(sim.gap[1], moved[1])
+    assert list(sim.t) == [sim.ctrl_dt, sim.ctrl_dt]
+    sim.restore(start, back, rewind=True)
+    assert list(sim.t) == [0.0, sim.ctrl_dt]

@@ -18,12 +18,13 @@ from benchmarks.sampled_data import _rhs, boundary_state, margins
 PERIODS = 60
 
 
-@pytest.fixture(scope="module")
-def periods():
+@pytest.fixture(scope="module", params=[None, "apf"])
+def periods(request):
     """(reported (pair, joint), continuous (pair, joint), raw simulated (pair, joint)) of every
-    kept period, and the number braked."""
+    kept period, and the number braked; no shield and the APF (whose barrier the coarse run may
+    cross)."""
     env = gym.make("apf_envs/PlanarArms-v0", task="paper", control="torque", tau_max=30.0, limits=True,
-                   governor="braking", shield=None)
+                   governor="braking", shield=request.param)
     env.reset(seed=0)
     core = env.unwrapped._task
     sim, gov, scene = core.sim, core.governor, core.scene
@@ -34,7 +35,6 @@ def periods():
         y = sim.state_array
         y[0] = boundary_state(core, gov, rng, speed=float(rng.uniform()))
         sim.restore(y, one)
-        sim._report(one)
         y0 = sim.state_array[0].copy()
         a = rng.uniform(-1.0, 1.0, env.action_space.shape).astype(np.float32)
         cmd = core.command(a[None].astype(float))[0]
