@@ -20,7 +20,8 @@ import subprocess
 import sys
 
 TESTS = ("tests/test_certificate_premises.py", "tests/test_certificate.py", "tests/test_braking.py",
-         "tests/test_braking_disturbance.py", "tests/test_limits.py", "tests/test_robust.py")
+         "tests/test_braking_disturbance.py", "tests/test_limits.py", "tests/test_robust.py",
+         "tests/test_sampled_data.py", "tests/test_integrate.py")
 
 CORE, INTEGRATE = "apf_envs/envs/core.py", "apf_envs/integrate.py"
 MUTANTS = [  # (file, original, mutant, what it breaks)
@@ -44,11 +45,21 @@ MUTANTS = [  # (file, original, mutant, what it breaks)
     (CORE, "            failed |= cert.MODEL", "            failed |= 0", "model premise ignored"),
     (CORE, "np.where(cert.mount_guard(scene) > 0, 0, cert.GUARDED)",
      "np.where(cert.mount_guard(scene) > -1, 0, cert.GUARDED)", "mount guard premise slack"),
-    (CORE, "braked = mask & (~np.all((pair >= 0) & (joint >= 0), axis=1) | step.failed)",
+    (CORE, "braked = mask & (~np.all((pair >= 0) & (joint >= 0), axis=1) | step.failed | coarse.failed)",
      "braked = mask & ~np.all((pair >= 0) & (joint >= 0), axis=1)", "governor ignores failed periods"),
-    (CORE, "braked = mask & (~np.all((pair >= 0) & (joint >= 0), axis=1) | step.failed)",
-     "braked = mask & (~np.all((pair >= 0), axis=1) | step.failed)", "governor ignores joint margins"),
-    (CORE, "            self.sim.restore(start, braked)\n", "", "brake from the policy's end"),
+    (CORE, "braked = mask & (~np.all((pair >= 0) & (joint >= 0), axis=1) | step.failed | coarse.failed)",
+     "braked = mask & (~np.all((pair >= 0), axis=1) | step.failed | coarse.failed)", "governor ignores joint margins"),
+    (CORE, "            sim.restore(start, braked)\n", "", "brake from the policy's end"),
+    (CORE, "        pair, joint = self._braking_margins(out, error)\n",
+     "        pair, joint = self._braking_margins(out)\n", "governor keeps on the raw margin"),
+    (CORE, "pair, joint = self._braking_margins(out, self._margin_error if stepped else None)",
+     "pair, joint = self._braking_margins(out)", "raw margin reported"),
+    (CORE, "checked=True, rk4_steps=2 * steps)", "checked=True, rk4_steps=steps)", "fine run = coarse run"),
+    (CORE, "checked=True, rk4_steps=steps,\n                          guard=False)",
+     "checked=True, rk4_steps=steps)", "coarse run halved like the fine one"),
+    (INTEGRATE, "        self._y[envs] = Y[envs]\n        self._report(envs)\n",
+     "        self._y[envs] = Y[envs]\n        self._buf[envs, kernel.H_VALID] = 0.0\n",
+     "restore keeps the old report"),
     (CORE, "info[\"certificate_holds\"] = info[\"certificate\"] == cert.CERTIFIED",
      "info[\"certificate_holds\"] = info[\"certificate\"] != cert.VOID", "holds when none"),
     (INTEGRATE, "            stop = run & (np.sqrt(2.0 * np.maximum(self.kinetic, 0.0)) <= hold)",
