@@ -104,7 +104,7 @@ def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_
             y[0] = boundary_state(core, gov, rng, speed=float(rng.uniform()))
             sim.restore(y, np.ones(1, dtype=bool))
         y0 = sim.state_array[0].copy()
-        cmd = core.command(a[None].astype(float))[0]
+        cmd = core.command(core.check_actions(a[None], ~core.done)[0])[0]  # a done arm's entries are 0
         _, _, term, trunc, info = env.step(a)
         k += 1
         braked = bool(info["braked"])

@@ -37,7 +37,7 @@ def periods(request):
         sim.restore(y, one)
         y0 = sim.state_array[0].copy()
         a = rng.uniform(-1.0, 1.0, env.action_space.shape).astype(np.float32)
-        cmd = core.command(a[None].astype(float))[0]
+        cmd = core.command(core.check_actions(a[None], ~core.done)[0])[0]  # a done arm's entries are 0
         _, _, term, trunc, info = env.step(a)
         if info["braked"]:
             braked += 1
