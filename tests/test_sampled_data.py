@@ -70,3 +70,34 @@ def test_the_reported_margin_carries_an_estimate(periods):
     assert np.all(estimates >= -1e-9)
     assert np.max(estimates[:, 0]) > 1e-9  # the pair margins' estimate is not zero
     assert np.max(estimates) < 1e-3
+
+
+def test_a_period_its_estimate_does_not_cover_is_braked(monkeypatch):
+    """The coarse run's end moved by 0.01 rad on one joint (an estimate of millimetres): every
+    period whose simulated margin is below its estimate is braked, so every kept period still
+    reports margins >= 0 (a governor that keeps a period on its raw margin reports negative ones)."""
+    env = gym.make("apf_envs/PlanarArms-v0", task="paper", control="torque", tau_max=30.0, limits=True,
+                   governor="braking", shield=None)
+    env.reset(seed=0)
+    sim = env.unwrapped._task.sim
+    step = sim.step
+
+    def coarse_off(*args, **kwargs):
+        info = step(*args, **kwargs)
+        if kwargs.get("guard") is False:  # the governor's coarse run
+            sim._y[:, 1] += 0.01
+        return info
+
+    monkeypatch.setattr(sim, "step", coarse_off)
+    rng = np.random.default_rng(0)
+    kept = braked = 0
+    for _ in range(80):
+        _, _, term, trunc, info = env.step(rng.uniform(-1.0, 1.0, env.action_space.shape).astype(np.float32))
+        if info["braked"]:
+            braked += 1
+        else:
+            kept += 1
+            assert info["braking_margin"] >= 0.0 and info["joint_braking_margin"] >= 0.0
+        if term or trunc:
+            env.reset(seed=int(rng.integers(1 << 30)))
+    assert kept >= 5 and braked >= 5, (kept, braked)
