@@ -70,18 +70,20 @@ Sampled data (issue 23, item 3)
 The governor decides on a simulated period end; the theorem needs the continuous one in S. Each
 policy period is therefore integrated twice from its start by RK4 (``ArmsCore._govern``): in n
 steps (``VecSimulator.governed_steps``: the env's own step count, made RK4_SIM_DT = 5 ms or finer)
-and in 2n. The state goes on from the 2n-step run, and each arm's margins are reported less
-their step-doubling estimate e = |m_2n - m_n| (the ``braking_margin`` an env reports is m_2n - e).
-For a scheme of order p the 2n-step run's own error is about e / (2^p - 1): e / 15 for RK4, and e
-itself at order 1, where clipped torques and the barrier's kinks leave it; so the margin kept is
-at least the estimate for any order >= 1. This is a posteriori: an estimate, not a validated
-enclosure (a Taylor-model step of the stiff closed loop is not built), and the docs say so.
-Measured against Radau at 1e-10 (``benchmarks/sampled_data.py``, ``docs/limits.md``): with it, no
-kept period ends outside S in continuous time; with the semi-implicit 10 ms step before it, 5 of 11,680
-did (by up to 3.4 mm). Between a period's samples the shield's guard covers the integrator's
-steps (every accepted step has D > r), and the benchmark checks instants inside each period
-against the oracle. Why no margin that ignores the period's own torque can do it at 10 ms:
-``sampled_data.py --authority``.
+and in 2n (the n-step run accepts every finite step, so its steps stay twice the other's). The
+state goes on from the 2n-step run, and each arm's margins are reported less e = F |m_2n - m_n|
+(the ``braking_margin`` an env reports is m_2n - e), F = ``ESTIMATE_FACTOR`` = 10. For a scheme of
+order p the 2n-step run's own error is about |m_2n - m_n| / (2^p - 1) in the asymptotic regime:
+a fifteenth for RK4, all of it at order 1; clipped torques and the barrier's stiffness leave that
+regime, where measured against Radau it reached 4.8 times the difference, and F covers twice that.
+This is a posteriori: an estimate with a measured factor, not a validated enclosure (an interval or
+Taylor-model step of the stiff closed loop is not built), and the docs say so. Measured against
+Radau at 1e-10 (``benchmarks/sampled_data.py``, ``docs/limits.md``): no kept period ends outside S
+in continuous time, and none reports more margin than the continuous end has; with the
+semi-implicit 10 ms step before it, 5 of 11,680 kept periods ended outside S (by up to 3.4 mm).
+Between a period's samples the shield's guard covers the integrator's steps (every accepted step
+has D > r), and the benchmark checks instants inside each period against the oracle. Why no
+margin that ignores the period's own torque can do it at 10 ms: ``sampled_data.py --authority``.
 
 A declared disturbance (``disturbance_bound`` D [N m], every joint; the envs pass
 ``Disturbance.bound``)
@@ -119,6 +121,11 @@ from .scene import Scene
 # The fraction of every torque limit the brake leaves unused: its demand is at most (1 - this) of
 # the limit, so a model error smaller than that never clips it (``docs/limits.md``).
 TORQUE_HEADROOM = 0.05
+# The factor on the step-doubling estimate |m_2n - m_n| that a kept period's margins are reported
+# less ("Sampled data" above): measured against Radau, the 2n-step run's true error was at most
+# 4.8 times that estimate (1,539 kept periods started on the boundary of S under full push; the
+# median 0.066, RK4's 1/15), so 10 leaves twice the worst seen.
+ESTIMATE_FACTOR = 10.0
 
 
 class BrakingGovernor:

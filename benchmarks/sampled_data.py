@@ -17,7 +17,9 @@ by scipy's Radau at rtol = atol = 1e-10 with dense output, and reports per cell:
 - the largest difference between the simulated and the continuous end state (q, dq);
 - kept periods whose reported margins (the simulated ones less the governor's integration-error
   estimate) exceed the continuous end's (``estimate_short``: the estimate fell short), and the
-  least the continuous margin exceeded the reported one by (``min_spare``, [m] or [rad]).
+  least the continuous margin exceeded the reported one by (``min_spare``, [m] or [rad]), and the
+  largest ratio of the simulated end's true margin error to the estimate it was reported less
+  (``max_error_ratio``: < 1 where the estimate covered it; errors under 1e-9 skipped).
 
 Policies: uniform in the action box, bang-bang and constant push (one corner held 100
 periods: the fastest approach to the safe set's boundary the env produces). ``--starts boundary``
@@ -85,7 +87,7 @@ def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_
     rng = np.random.default_rng(seed)
     row = dict(shield=shield, policy=policy, task=task, tau_max=tau_max, starts=starts, kept=0, braked=0, end_outside=0,
                end_outside_sim_inside=0, overlap_inside=0, joint_inside=0, max_dq_end=0.0, max_q_end=0.0,
-               min_margin_m=math.inf, estimate_short=0, min_spare=math.inf, wall_s=0.0)
+               min_margin_m=math.inf, estimate_short=0, min_spare=math.inf, max_error_ratio=0.0, wall_s=0.0)
     env.reset(seed=seed)
     push = np.sign(rng.standard_normal(env.action_space.shape)).astype(np.float32)
     t0 = time.perf_counter()
@@ -126,9 +128,14 @@ def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_
         margin = min(pair, joint)
         row["min_margin_m"] = min(row["min_margin_m"], margin)
         if not braked:  # what the reported margin (the simulated one less its error estimate) left to spare
-            spare = min(pair - float(info["braking_margin"]), joint - float(info["joint_braking_margin"]))
+            reported = (float(info["braking_margin"]), float(info["joint_braking_margin"]))
+            spare = min(pair - reported[0], joint - reported[1])
             row["min_spare"] = min(row["min_spare"], spare)
             row["estimate_short"] += int(spare < -1e-9)
+            # the simulated end's true error against the estimate it was reported less (above Radau's 1e-9)
+            for raw, cont, rep in zip(margins(gov, scene, y_sim), (pair, joint), reported):
+                if abs(raw - cont) > 1e-9:
+                    row["max_error_ratio"] = max(row["max_error_ratio"], abs(raw - cont) / max(raw - rep, 1e-300))
         if margin < 0:
             row["end_outside"] += 1
             if np.all(info["braking_margin"] >= 0) and np.all(info["joint_braking_margin"] >= 0):
@@ -274,7 +281,8 @@ def main(argv=None):
             rows = json.load(f)
     done = {(r["shield"], r["policy"]) for r in rows}
     keys = ("shield", "policy", "kept", "braked", "end_outside", "end_outside_sim_inside", "overlap_inside",
-            "joint_inside", "max_q_end", "max_dq_end", "min_margin_m", "estimate_short", "min_spare", "wall_s")
+            "joint_inside", "max_q_end", "max_dq_end", "min_margin_m", "estimate_short", "min_spare", "max_error_ratio",
+            "wall_s")
     print("| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))
     for r in rows:
         print("| " + " | ".join(f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |")

@@ -22,7 +22,7 @@ from gymnasium import spaces
 
 from .. import kernel, sampling
 from .. import certificate as cert
-from ..braking import BrakingGovernor
+from ..braking import ESTIMATE_FACTOR, BrakingGovernor
 from ..dynamics import gravity
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator, default_sim_dt
 from ..render import RENDER_MODES  # one definition: the renderer's
@@ -1028,7 +1028,7 @@ class ArmsCore:
         policy's period is run twice from the same start by RK4, in ``sim.governed_steps`` steps
         (every finite step accepted: an estimate only) and in twice as many; the state goes on from
         the finer run, and each arm's braking margins are taken less their integration-error
-        estimate, |fine - coarse| (sampled data, in the module's docstring). Every env whose period
+        estimate, ``ESTIMATE_FACTOR`` |fine - coarse| (sampled data, in the module's docstring). Every env whose period
         then ends outside the safe set (a negative margin; NaN counts as outside), or whose period
         the integrator could not make safe (``VecStepInfo.failed``, of either run: the governor's
         brake is then the fallback), runs the period again
@@ -1044,7 +1044,8 @@ class ArmsCore:
         sim.restore(start, mask, rewind=True)
         step = sim.step(cmd, mask, fallback=False, first=first, split=split, checked=True, rk4_steps=2 * steps)
         out, closest = self._report(mask)
-        error = np.stack([np.abs(f - c) for f, c in zip(self._braking_margins(out), coarse_margins)], axis=-1)
+        error = ESTIMATE_FACTOR * np.stack([np.abs(f - c) for f, c in zip(self._braking_margins(out), coarse_margins)],
+                                           axis=-1)
         pair, joint = self._braking_margins(out, error)
         braked = mask & (~np.all((pair >= 0) & (joint >= 0), axis=1) | step.failed | coarse.failed)
         error[braked] = 0.0
