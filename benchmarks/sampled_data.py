@@ -19,7 +19,8 @@ by scipy's Radau at rtol = atol = 1e-10 with dense output, and reports per cell:
   estimate) exceed the continuous end's (``estimate_short``: the estimate fell short), and the
   least the continuous margin exceeded the reported one by (``min_spare``, [m] or [rad]), and the
   largest ratio of the simulated end's true margin error to the estimate it was reported less
-  (``max_error_ratio``: < 1 where the estimate covered it; errors under 1e-9 skipped).
+  (``max_error_ratio``: < 1 where the estimate covered it; errors under 1e-7, near the reference's
+  own, skipped).
 
 Policies: uniform in the action box, bang-bang and constant push (one corner held 100
 periods: the fastest approach to the safe set's boundary the env produces). ``--starts boundary``
@@ -132,9 +133,10 @@ def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_
             spare = min(pair - reported[0], joint - reported[1])
             row["min_spare"] = min(row["min_spare"], spare)
             row["estimate_short"] += int(spare < -1e-9)
-            # the simulated end's true error against the estimate it was reported less (above Radau's 1e-9)
+            # the simulated end's true error against the estimate it was reported less: errors above 1e-7 only
+            # (Radau's own at 1e-10 reaches 1e-9 in a margin, and made ratios near 1 of 4e-9 errors)
             for raw, cont, rep in zip(margins(gov, scene, y_sim), (pair, joint), reported):
-                if abs(raw - cont) > 1e-9:
+                if abs(raw - cont) > 1e-7:
                     row["max_error_ratio"] = max(row["max_error_ratio"], abs(raw - cont) / max(raw - rep, 1e-300))
         if margin < 0:
             row["end_outside"] += 1
