@@ -40,7 +40,7 @@ def _arm_report(b, model, world, audit, data):
     ``AuditData`` (OUT, IDX: env b's rows written)."""
     arm_start, lengths = model.arm_start, model.lengths
     bases, sizes, obs = world.bases[b], world.sizes[b], world.obs[b]
-    pairs, trim, pair_arms, n_guarded = audit.pairs, audit.trim, audit.arms, audit.n_guarded
+    pairs, pair_arms, n_guarded = audit.pairs, audit.arms, audit.n_guarded
     term_arms, exact_on, shielded, rho = audit.term_arms, audit.exact_on, audit.shielded, audit.rho
     GOAL, TAU = data.GOAL, data.TAU
     nq = lengths.shape[0]
@@ -80,62 +80,85 @@ def _arm_report(b, model, world, audit, data):
     if exact_on:
         kin = _new_kin(nq)
         _kinematics(y[:nq], arm_start, lengths, bases, kin)
-        cx, cy, cs, sn = kin.cx, kin.cy, kin.ux, kin.uy
         ca, cb = np.empty((4, 2)), np.empty((4, 2))
         # Branch and bound, exact: a pair's distance lies in [D - half diagonals, D] (D: centre
         # distance; each centre is inside its rectangle; a circle's half diagonal is its radius:
-        # every point of the disc is within R of its centre), so an arm's minimum is at most its
-        # smallest D (ub), and a pair whose lower bound exceeds ub for each of its arms, or is
-        # at least the minimum found so far, cannot be the minimum and is skipped (both over the
-        # guarded pairs). Mount pairs (p >= n_guarded) are always measured: their distance is
-        # reported on its own, and exact is the smaller of the two. The bounds take sqrt, not
-        # hypot (a libm call, most of the audit's time), and AUDIT_SLACK covers their rounding:
-        # the distances themselves are rect_distance's, whichever pairs the bounds let through.
-        ub = np.full(n_arms, math.inf)
-        for p in range(n_guarded):
+        # every point of the disc is within R of its centre). Each arm's guarded pair of least D
+        # is measured first (its distance, at most that D, bounds the arm's minimum from above);
+        # then a guarded pair whose lower bound is at least the minimum found so far for each of
+        # its arms cannot be the minimum and is skipped: D - h >= m, tested as D^2 >= (m + h)^2
+        # (no square root; m + h <= 0 skips too). Mount pairs (p >= n_guarded, their body a
+        # trimmed at its joint end) are always measured: their distance is reported on its own,
+        # and exact is the smaller of the two. AUDIT_SLACK covers the bounds' rounding: the
+        # distances themselves are rect_distance's, whichever pairs the bounds let through.
+        cx, cy = kin.cx, kin.cy
+        hd = np.empty(sizes.shape[0])  # every body's half diagonal (a circle's: its radius) [m]
+        for k in range(sizes.shape[0]):
+            lk, wk = sizes[k, 0], sizes[k, 1]
+            hd[k] = 0.5 * lk if k >= nq and obs[k - nq, O_SHAPE] == CIRCLE else 0.5 * math.sqrt(lk * lk + wk * wk)
+        d2 = np.empty(n_guarded)
+        nearest, seed = np.full(n_arms, math.inf), np.full(n_arms, -1, dtype=np.int64)
+        for p in range(n_guarded):  # untrimmed (audit_of)
             a, o = pairs[p, 0], pairs[p, 1]
             bx, by = (cx[o], cy[o]) if o < nq else (obs[o - nq, O_X], obs[o - nq, O_Y])
-            ax, ay = cx[a] + 0.5 * trim[p] * cs[a], cy[a] + 0.5 * trim[p] * sn[a]
-            dx, dy = bx - ax, by - ay
-            D = math.sqrt(dx * dx + dy * dy)
+            dx, dy = bx - cx[a], by - cy[a]
+            d2[p] = dx * dx + dy * dy
             for side in range(2):
                 i = pair_arms[p, side]
-                if i >= 0:
-                    ub[i] = min(ub[i], D)
+                if i >= 0 and d2[p] < nearest[i]:
+                    nearest[i], seed[i] = d2[p], p
+        measured = np.zeros(pairs.shape[0], dtype=np.bool_)
+        for i in range(n_arms):
+            p = seed[i]
+            if p >= 0 and not measured[p]:
+                _record(out, p, _pair_distance(p, audit, sizes, obs, kin, ca, cb), pair_arms, n_guarded)
+                measured[p] = True
         for p in range(pairs.shape[0]):
-            a, o = pairs[p, 0], pairs[p, 1]
-            if o < nq:
-                bx, by, bc, bs = cx[o], cy[o], cs[o], sn[o]
-            else:
-                bx, by, bc, bs = obs[o - nq, O_X], obs[o - nq, O_Y], obs[o - nq, O_COS], obs[o - nq, O_SIN]
-            # body a's rectangle after the trim: centre moved by trim / 2 along its axis
-            la = sizes[a, 0] - trim[p]
-            ax, ay = cx[a] + 0.5 * trim[p] * cs[a], cy[a] + 0.5 * trim[p] * sn[a]
-            circle = o >= nq and obs[o - nq, O_SHAPE] == CIRCLE
-            lo, wo, wa = sizes[o, 0], sizes[o, 1], sizes[a, 1]
-            reach_o = 0.5 * lo if circle else 0.5 * math.sqrt(lo * lo + wo * wo)
-            dx, dy = bx - ax, by - ay
-            lower = math.sqrt(dx * dx + dy * dy) - (0.5 * math.sqrt(la * la + wa * wa) + reach_o) - AUDIT_SLACK
-            useful = p >= n_guarded
-            for side in range(2):
-                i = pair_arms[p, side]
-                if i >= 0 and lower <= ub[i] and lower < out[i, GUARDED]:
-                    useful = True
-            if not useful:
+            if measured[p]:
                 continue
-            if circle:  # the circle's centre to the (trimmed) link rectangle, less the radius
-                d = _point_rectangle(bx, by, ax, ay, cs[a], sn[a], la, sizes[a, 1])[0] - 0.5 * sizes[o, 0]
+            useful = p >= n_guarded
+            if not useful:
+                h = hd[pairs[p, 0]] + hd[pairs[p, 1]] + AUDIT_SLACK
+                for side in range(2):
+                    i = pair_arms[p, side]
+                    if i >= 0:
+                        t = out[i, GUARDED] + h
+                        if t > 0.0 and d2[p] < t * t:
+                            useful = True
+            if useful:
+                _record(out, p, _pair_distance(p, audit, sizes, obs, kin, ca, cb), pair_arms, n_guarded)
+
+
+@_jit(borrow=True)
+def _pair_distance(p, audit, sizes, obs, kin, ca, cb):
+    """Audited pair p's exact distance [m]: ``rect_distance`` of body a's trimmed rectangle and
+    body b, or against a circular obstacle its centre's distance to that rectangle less the radius."""
+    a, o = audit.pairs[p, 0], audit.pairs[p, 1]
+    nq = kin.cx.shape[0]
+    cx, cy, cs, sn = kin.cx, kin.cy, kin.ux, kin.uy
+    trim = audit.trim[p]
+    la = sizes[a, 0] - trim
+    ax, ay = cx[a] + 0.5 * trim * cs[a], cy[a] + 0.5 * trim * sn[a]
+    if o < nq:
+        bx, by, bc, bs = cx[o], cy[o], cs[o], sn[o]
+    else:
+        bx, by, bc, bs = obs[o - nq, O_X], obs[o - nq, O_Y], obs[o - nq, O_COS], obs[o - nq, O_SIN]
+    if o >= nq and obs[o - nq, O_SHAPE] == CIRCLE:
+        return _point_rectangle(bx, by, ax, ay, cs[a], sn[a], la, sizes[a, 1])[0] - 0.5 * sizes[o, 0]
+    return rect_distance((ax, ay, cs[a], sn[a], la, sizes[a, 1]), (bx, by, bc, bs, sizes[o, 0], sizes[o, 1]), ca, cb)
+
+
+@_jit(borrow=True)
+def _record(out, p, d, pair_arms, n_guarded):
+    """Pair p's exact distance d into its arms' rows of the report (EXACT, and MOUNT or GUARDED)."""
+    for side in range(2):
+        i = pair_arms[p, side]
+        if i >= 0:
+            out[i, EXACT] = min(out[i, EXACT], d)
+            if p >= n_guarded:
+                out[i, MOUNT] = d
             else:
-                d = rect_distance((ax, ay, cs[a], sn[a], la, sizes[a, 1]), (bx, by, bc, bs, sizes[o, 0], sizes[o, 1]),
-                                  ca, cb)
-            for side in range(2):
-                i = pair_arms[p, side]
-                if i >= 0:
-                    out[i, EXACT] = min(out[i, EXACT], d)
-                    if p >= n_guarded:
-                        out[i, MOUNT] = d
-                    else:
-                        out[i, GUARDED] = min(out[i, GUARDED], d)
+                out[i, GUARDED] = min(out[i, GUARDED], d)
 
 
 @_jit
@@ -191,6 +214,8 @@ def audit_of(scene: Scene, term_bodies=None, exact_on: bool = True, shielded: bo
     the bodies of each of the acting shield's terms (default: the scene pairs); shielded: a
     shield acts that certifies a floor; rho: its avoidance range (default the scene's)."""
     pairs, trim = scene.audit_pairs()
+    if np.any(trim[:len(scene.pairs())] != 0.0):  # _arm_report's bounds take the guarded pairs untrimmed
+        raise ValueError("Scene.audit_pairs trims only the mount pairs, after the guarded ones")
     owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
     terms = scene.pairs() if term_bodies is None else np.asarray(term_bodies)
     return Audit(pairs.astype(np.int64), trim.astype(np.float64), owner[pairs].astype(np.int64).reshape(-1, 2),
