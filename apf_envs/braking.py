@@ -71,9 +71,9 @@ The governor decides on a simulated period end; the theorem needs the continuous
 policy period is therefore integrated twice from its start by RK4 (``ArmsCore._govern``): in n
 steps (``VecSimulator.governed_steps``: the env's own step count, made RK4_SIM_DT = 5 ms or finer)
 and in 2n (the n-step run accepts every finite step, so its steps stay twice the other's). The
-state goes on from the 2n-step run, and each arm's margins are reported less e = F |m_2n - m_n|
+state goes on from the 2n-step run, and each arm's margins are reported less e = F ``|m_2n - m_n|``
 (the ``braking_margin`` an env reports is m_2n - e), F = ``ESTIMATE_FACTOR`` = 10. For a scheme of
-order p the 2n-step run's own error is about |m_2n - m_n| / (2^p - 1) in the asymptotic regime:
+order p the 2n-step run's own error is about ``|m_2n - m_n| / (2^p - 1)`` in the asymptotic regime:
 a fifteenth for RK4, all of it at order 1; clipped torques and the barrier's stiffness leave that
 regime, where measured against Radau it reached 4.8 times the difference, and F covers twice that.
 This is a posteriori: an estimate with a measured factor, not a validated enclosure (an interval or

@@ -1028,10 +1028,10 @@ class ArmsCore:
         policy's period is run twice from the same start by RK4, in ``sim.governed_steps`` steps
         (every finite step accepted: an estimate only) and in twice as many; the state goes on from
         the finer run, and each arm's braking margins are taken less their integration-error
-        estimate, ``ESTIMATE_FACTOR`` |fine - coarse| (sampled data, in the module's docstring). Every env whose period
-        then ends outside the safe set (a negative margin; NaN counts as outside), or whose period
-        the integrator could not make safe (``VecStepInfo.failed``, of either run: the governor's
-        brake is then the fallback), runs the period again
+        estimate, ``ESTIMATE_FACTOR * |fine - coarse|`` (sampled data, in the module's docstring).
+        Every env whose period then ends outside the safe set (a negative margin; NaN counts as
+        outside), or whose period the integrator could not make safe (``VecStepInfo.failed``, of
+        either run: the governor's brake is then the fallback), runs the period again
         from its start under the brake (``VecSimulator.brake``), whose margins carry no estimate
         (its invariance is the theorem's, in continuous time). Returns (the fine run's
         ``VecStepInfo``, the audit of the states it leaves (``_report``): only the braked envs are
