@@ -1044,9 +1044,9 @@ class ArmsCore:
         sim.restore(start, mask, rewind=True)
         step = sim.step(cmd, mask, fallback=False, first=first, split=split, checked=True, rk4_steps=2 * steps)
         out, closest = self._report(mask)
-        error = ESTIMATE_FACTOR * np.stack([np.abs(f - c) for f, c in zip(self._braking_margins(out), coarse_margins)],
-                                           axis=-1)
-        pair, joint = self._braking_margins(out, error)
+        raw = self._braking_margins(out)
+        error = ESTIMATE_FACTOR * np.stack([np.abs(f - c) for f, c in zip(raw, coarse_margins)], axis=-1)
+        pair, joint = raw[0] - error[..., 0], raw[1] - error[..., 1]
         braked = mask & (~np.all((pair >= 0) & (joint >= 0), axis=1) | step.failed | coarse.failed)
         error[braked] = 0.0
         if braked.any():
