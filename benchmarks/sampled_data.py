@@ -27,8 +27,10 @@ periods: the fastest approach to the safe set's boundary the env produces). ``--
 starts every period afresh on the boundary of S (``boundary_state``: the binding clearance's
 steepest descent, at the speed that puts the margin at 0, scaled by a uniform draw in [0, 1]).
 ``python benchmarks/sampled_data.py --periods 200`` is a smoke run; ``--json PATH --resume``
-continues a killed run; ``--sim-dt`` sets the env's integrator step (the committed runs: the
-default 10 ms, and 2 ms, docs/limits.md).
+continues a killed run; ``--sim-dt`` sets the env's integrator step. The committed runs
+(docs/limits.md): ``--periods 8000`` (docs/data/sampled_data.json) and ``--periods 4000 --starts
+boundary`` (sampled_data_boundary.json) on the governor's two RK4 runs; sampled_data_seed1.json
+and sampled_data_dt2ms.json are from the governor before them (one semi-implicit step a period).
 
 ``--authority`` prints instead why no margin that ignores the period's own torque can close the
 gap: how fast the motors can raise sqrt(2 KE) (``beta``, sampled over configurations and the
