@@ -57,6 +57,7 @@ MUTANTS = [  # (file, original, mutant, what it breaks)
     (CORE, "checked=True, rk4_steps=2 * steps)", "checked=True, rk4_steps=steps)", "fine run = coarse run"),
     (CORE, "checked=True, rk4_steps=steps,\n                          guard=False)",
      "checked=True, rk4_steps=steps)", "coarse run halved like the fine one"),
+    ("apf_envs/braking.py", "ESTIMATE_FACTOR = 10.0", "ESTIMATE_FACTOR = 1.0", "estimate taken at face value"),
     (INTEGRATE, "        self._y[envs] = Y[envs]\n        self._report(envs)\n",
      "        self._y[envs] = Y[envs]\n        self._buf[envs, kernel.H_VALID] = 0.0\n",
      "restore keeps the old report"),

@@ -101,3 +101,43 @@ def test_a_period_its_estimate_does_not_cover_is_braked(monkeypatch):
         if term or trunc:
             env.reset(seed=int(rng.integers(1 << 30)))
     assert kept >= 5 and braked >= 5, (kept, braked)
+
+
+# Two periods from the benchmark's boundary starts (apf, full push, seed 0) where the fine run's
+# error exceeded the raw step-doubling difference (by 2.1e-5 m and 1.3e-5 m of pair margin): start
+# states (q, dq, supplied) and actions (arm 0's zero: it had reached its goal, and the env gives it
+# no torque). ``ESTIMATE_FACTOR`` = 1 reports more margin than the continuous plant has at both, 1.5 at
+# one; from 2 up both pass (what sets 10 is the benchmark's worst ratio, docs/limits.md).
+FAST_PERIODS = [
+    ([2.135414590336629, -0.35440164184570433, 1.4699301643917093, 0.5603613547673967, 1.4179205019175782,
+      2.5798192529280954, -0.12429933000645743, -1.4495659201720752, 0.6898120503011959, -2.0032330084022014,
+      1.0169165389843942, 0.3923591578531324, -0.0, -0.0, -0.0, -0.0, 0.0],
+     [0.0, 0.0, 0.0, 0.0, -1.0, -1.0, -1.0, -1.0]),
+    ([1.4787091314142655, -1.7007359829675774, 2.333783683833286, 1.7763956639513334, 1.0092424241663458,
+      -0.09595039845496522, -2.036457512155685, -0.07773777690364891, -0.0, -0.0, -0.0, -0.0,
+      -0.4478370044016775, 0.9442840643222632, -0.5485194458470116, 0.09791072903513987, 0.0],
+     [0.0, 0.0, 0.0, 0.0, 1.0, -1.0, -1.0, -1.0]),
+]
+
+
+@pytest.mark.parametrize("y0, action", FAST_PERIODS)
+def test_the_estimate_factor_covers_periods_where_step_doubling_falls_short(y0, action):
+    env = gym.make("apf_envs/PlanarArms-v0", task="paper", control="torque", tau_max=30.0, limits=True,
+                   governor="braking", shield="apf")
+    env.reset(seed=0)
+    core = env.unwrapped._task
+    sim, gov, scene = core.sim, core.governor, core.scene
+    y = sim.state_array
+    y[0] = y0
+    sim.restore(y, np.ones(1, dtype=bool))
+    a = np.array(action, dtype=np.float32)
+    cmd = core.command(a[None].astype(float))[0]
+    _, _, _, _, info = env.step(a)
+    assert not info["braked"]
+    sol = solve_ivp(_rhs(sim, sim._model, kernel.TORQUE, cmd), (0.0, sim.ctrl_dt), np.array(y0), method="Radau",
+                    rtol=1e-10, atol=1e-10)
+    continuous = margins(gov, scene, sol.y[:, -1])
+    raw = margins(gov, scene, sim.state_array[0])
+    assert continuous[0] < raw[0] - 1e-5  # the simulated end overstates the pair margin by more than 10 um
+    assert float(info["braking_margin"]) <= continuous[0] + 1e-9
+    assert float(info["joint_braking_margin"]) <= continuous[1] + 1e-9
