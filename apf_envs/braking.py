@@ -49,11 +49,9 @@ the exact distance between two bodies changes no faster than the sum of their po
 at most (alpha_A + alpha_max) sqrt(2 KE), while S(KE(t)) = int_t^inf sqrt(2 KE) falls at exactly
 that rate; joints likewise. So S is forward invariant under the brake, which stays within the
 torque limits and stops the arm; on S every pair is at least ``margin`` apart and every joint
-``joint_margin`` inside its limits. **The governor**: each control period the policy's own
-period (policy, shield, limits as always) is computed; if it ends outside S, or the shield's
-integrator had to fall back, the period is run again from its start (a state in S) under the
-brake, which ends in S by the theorem. Induction from a start at rest (KE = 0), with the pairs
-apart and the joints inside their limits, keeps every period's end in S.
+``joint_margin`` inside its limits. **The governor** mixes the brake into the policy's law (next
+section) so that S is forward invariant for the continuous-time plant whatever the policy asks,
+between samples too.
 
 Premises, each checked at run time and reported per step (``info``): the state is in S
 (``braking_margin`` >= 0, ``joint_braking_margin`` >= 0); the brake's torque was never clipped
@@ -65,25 +63,46 @@ Every mounted first link is held off its mount by its joint-0 limits, proven at 
 is about continuous time; the integrated brake (RK4 at sim_dt) follows it to the integration
 error, and the margins measure what it did.
 
-Sampled data (issue 23, item 3)
--------------------------------
-The governor decides on a simulated period end; the theorem needs the continuous one in S. Each
-policy period is therefore integrated twice from its start by RK4 (``ArmsCore._govern``): in n
-steps (``VecSimulator.governed_steps``: the env's own step count, made RK4_SIM_DT = 5 ms or finer)
-and in 2n (the n-step run accepts every finite step, so its steps stay twice the other's). The
-state goes on from the 2n-step run, and each arm's margins are reported less e = F ``|m_2n - m_n|``
-(the ``braking_margin`` an env reports is m_2n - e), F = ``ESTIMATE_FACTOR`` = 10. For a scheme of
-order p the 2n-step run's own error is about ``|m_2n - m_n| / (2^p - 1)`` in the asymptotic regime:
-a fifteenth for RK4, all of it at order 1; clipped torques and the barrier's stiffness leave that
-regime, where measured against Radau it reached 4.8 times the difference, and F covers twice that.
-This is a posteriori: an estimate with a measured factor, not a validated enclosure (an interval or
-Taylor-model step of the stiff closed loop is not built), and the docs say so. Measured against
-Radau at 1e-10 (``benchmarks/sampled_data.py``, ``docs/limits.md``): no kept period ends outside S
-in continuous time, and none reports more margin than the continuous end has; with the
-semi-implicit 10 ms step before it, 5 of 11,680 kept periods ended outside S (by up to 3.4 mm).
-Between a period's samples the shield's guard covers the integrator's steps (every accepted step
-has D > r), and the benchmark checks instants inside each period against the oracle. Why no
-margin that ignores the period's own torque can do it at 10 ms: ``sampled_data.py --authority``.
+The blend (sampled data, issue 23, item 3)
+------------------------------------------
+The governor is a state feedback, evaluated with the shield at every evaluation of the closed loop
+(the premise the shield itself has: both run at servo rate): the motor torque is
+
+    tau = lambda(x) tau_law + (1 - lambda(x)) tau_brake,
+    lambda(x) = clip(min(H_pair(x) / BLEND, H_joint(x) / JOINT_BLEND), 0, 1),
+
+tau_law the period's own (the policy's held action through the shield, gravity compensation and
+the torque limits), tau_brake = g - k M dq the brake, H_pair the smallest pair constraint of S
+(``margins``: c_A - margin - (alpha_A + alpha_max) S(KE)) and H_joint the smallest joint one
+(``kernel.governor``, ``World.gov``). **Theorem (the blend).** For the continuous-time plant under
+this feedback and any measurable held action, a start in S stays in S for all time. Proof: let
+h_i be any constraint of S and H = min_i h_i (H_pair and H_joint in their units). Under the brake
+alone dh_i/dt >= 0 at every state (the theorem above is pointwise: the distance falls no faster
+than alpha sqrt(2 KE), S(KE) at exactly that rate). The torque enters dh_i/dt only through
+dKE/dt, which is affine in it with coefficient dq^T, so dh_i/dt = dh_i/dt|_brake + lambda D_i(x),
+D_i = -(alpha or sigma) S'(KE) dq^T (tau_law - tau_brake), and ``|D_i| <= B`` on S: ``|dq| <= sqrt(2 KE /
+lambda_min)``, both torques lie within the limits, S'(KE) is 1 / kappa_net above KE_s and 1 / (k_max
+sqrt(2 KE)) below, and KE is bounded on S (alpha S(KE) <= c_A, a clearance in a bounded workspace).
+Since lambda <= max(H, 0) / w (w the width in H's units), dh_i/dt >= -(B / w) max(H, 0), so the
+upper Dini derivative of H along a solution obeys D+H >= -(B / w) max(H, 0) (H is Lipschitz in time:
+a minimum of Lipschitz functions). By the comparison lemma H(t) >= H(0) exp(-B t / w) >= 0. No integration
+error enters: the theorem is about the plant, not the simulator, and lambda = 0 on the boundary of
+S is all it needs of the law. The torque premise: tau_brake stays within (1 - headroom) of every
+limit (``kappa``), tau_law within the limits (clipped), so tau does too, unclipped; each period
+reports the brake's largest demand / limit where it took part (``VecSimulator.brake_demand``, the
+``torque`` premise if above 1).
+
+The envs integrate the blended closed loop by RK4 in steps of at most RK4_SIM_DT = 5 ms
+(``VecSimulator.governed_steps``); a simulated period that still ends outside S (RK4's error, near
+the boundary where lambda moves fast) or that the integrator could not make safe is run again from
+its start under the brake alone (``braked``); ``in_set`` is checked on every period's simulated end.
+``info["governor_blend"]`` is the period's smallest lambda (1: the policy's law throughout; 0 on a
+braked period). Measured against Radau at 1e-10 (``benchmarks/sampled_data.py``, ``docs/limits.md``):
+no re-integrated period leaves S at any instant checked, from starts on the boundary of S too;
+with the step-doubling governor before it (an a-posteriori estimate times a measured factor, no
+proof) none did either, and with the semi-implicit step before that, 5 of 11,680 kept periods ended
+outside S. Why no margin that ignores the period's own torque can do it at 10 ms: ``sampled_data.py
+--authority``.
 
 A declared disturbance (``disturbance_bound`` D [N m], every joint; the envs pass
 ``Disturbance.bound``)
@@ -121,11 +140,10 @@ from .scene import Scene
 # The fraction of every torque limit the brake leaves unused: its demand is at most (1 - this) of
 # the limit, so a model error smaller than that never clips it (``docs/limits.md``).
 TORQUE_HEADROOM = 0.05
-# The factor on the step-doubling estimate |m_2n - m_n| that a kept period's margins are reported
-# less ("Sampled data" above): measured against Radau, the 2n-step run's true error was at most
-# 4.8 times that estimate (1,539 kept periods started on the boundary of S under full push; the
-# median 0.066, RK4's 1/15), so 10 leaves twice the worst seen.
-ESTIMATE_FACTOR = 10.0
+# The blend's widths (module docstring, "The blend"): lambda = clip(min(pair margin / BLEND, joint margin /
+# JOINT_BLEND), 0, 1), so the brake takes part within BLEND [m] (JOINT_BLEND [rad]) of the safe set's boundary.
+BLEND = 0.02
+JOINT_BLEND = 0.02
 
 
 class BrakingGovernor:
@@ -137,10 +155,12 @@ class BrakingGovernor:
     """
 
     def __init__(self, scene: Scene, sim_dt: float, margin: float = 0.005, joint_margin: float = 0.01,
-                 torque_headroom: float = TORQUE_HEADROOM, disturbance_bound: float = 0.0):
+                 torque_headroom: float = TORQUE_HEADROOM, disturbance_bound: float = 0.0, blend: float = BLEND,
+                 joint_blend: float = JOINT_BLEND):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
-        for name, v in (("sim_dt", sim_dt), ("margin", margin), ("joint_margin", joint_margin)):
+        for name, v in (("sim_dt", sim_dt), ("margin", margin), ("joint_margin", joint_margin), ("blend", blend),
+                        ("joint_blend", joint_blend)):
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if not (isinstance(torque_headroom, (int, float)) and not isinstance(torque_headroom, bool)
@@ -153,6 +173,7 @@ class BrakingGovernor:
             raise ValueError(f"disturbance_bound must be a finite number >= 0 [N m per joint], got "
                              f"{disturbance_bound!r}")
         self.scene, self.margin, self.joint_margin = scene, float(margin), float(joint_margin)
+        self.blend, self.joint_blend = float(blend), float(joint_blend)  # the blend's widths [m], [rad]
         self.torque_headroom = float(torque_headroom)
         self.k_max = 0.5 / float(sim_dt)
         guard = mount_guard(scene)
@@ -236,6 +257,16 @@ class BrakingGovernor:
         for name in ("kappa", "kappa_net", "ke_switch", "alpha", "pair_alpha", "sigma"):
             setattr(out, name, np.array([getattr(g, name) for g in governors]))
         return out
+
+    def kernel_row(self) -> np.ndarray:
+        """The constants the compiled blend reads (``kernel.World.gov``, columns ``kernel.G_KAPPA`` ..):
+        (G,), or (N, G) for a ``batch`` governor."""
+        scalars = np.broadcast_arrays(self.kappa, self.k_max, self.ke_switch, self.kappa_net, self.margin,
+                                      self.joint_margin, self.blend, self.joint_blend)
+        lead = scalars[0].shape
+        per = [np.broadcast_to(a, lead + a.shape[-1:]) for a in (self.pair_alpha, self.sigma)]
+        limits = [np.broadcast_to(a, lead + a.shape) for a in (self.lower, self.upper)]
+        return np.concatenate([np.stack(scalars, axis=-1)] + per + limits, axis=-1).astype(float)
 
     @property
     def brake_action(self) -> np.ndarray:

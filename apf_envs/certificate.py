@@ -21,15 +21,17 @@ The theorems (``docs/limits.md``, "The certificate"):
   limits of a scene enter ``W`` like pairs, so a first link whose joint range keeps it off its
   mount (``mount_guard``) is guarded too.
 - ``"braking"`` (``governor="braking"``, ``apf_envs.braking``): a state in the safe set ``S``
-  from which the brake, within the torque limits, stops every arm in the free space.
+  from which the brake, within the torque limits, stops every arm in the free space; the blend
+  of the brake into the policy's law keeps the continuous-time plant in ``S``.
 
 The premises (bits of ``certificate_premises``):
 
 - ``IN_SET``: the state is in the theorem's set (``"energy"``: every term at or above its
-  floor; ``"braking"``: ``braking_margin`` and ``joint_braking_margin`` >= 0, which after a kept
-  period include its integration-error estimate, ``apf_envs.braking``'s "Sampled data").
+  floor; ``"braking"``: ``braking_margin`` and ``joint_braking_margin`` >= 0 at the period's
+  simulated end; the blend's theorem, ``apf_envs.braking``, keeps the continuous plant in S).
 - ``TORQUE``: no torque the theorem needs was clipped by a motor limit (``"energy"``: no
-  joint saturated in the period; ``"braking"``: a braked period's brake never saturated).
+  joint saturated in the period; ``"braking"``: the brake, alone or blended in, never asked
+  for more than a limit).
 - ``DISTURBANCE``: the period's disturbance kept to its declared bound (``"braking"``: no
   disturbance, which its theorem does not model).
 - ``MODEL``: the controller's model and the state its shield sees are the plant's (no

@@ -233,7 +233,7 @@ class VecSimulator:
         self.applied_torque = np.zeros((N, nq))
         self.torque_excess = np.zeros((N, nq))
         self._out = np.zeros((N, 3))  # [KE, W, active]
-        self._stats, self._peak = np.zeros((N, 4)), np.zeros((N, len(scene.arms)))
+        self._stats, self._peak = np.zeros((N, 6)), np.zeros((N, len(scene.arms)))
         self._status = np.zeros(N, dtype=np.int64)
         # the damping factor h B the cached terms are built with (the implicit first step)
         self._hdamp = self.sim_dt if scheme == "implicit" else 0.0
@@ -257,6 +257,34 @@ class VecSimulator:
         return kernel.State(Y, actions, growth, self._buf, self._stack, self._stats, self._peak, self._status,
                             self._out, self.gap, self.r, self.scene_gap, self.scene_r, self.shield_torque,
                             self.applied_torque, self.torque_excess)
+
+    def govern(self, rows) -> None:
+        """Put every env under the braking governor's blend (``apf_envs.braking``, "The blend"): rows
+        (N, G) or (G,), ``BrakingGovernor.kernel_row`` (``kernel.G_KAPPA`` ..); None ends it. A governed
+        env's every evaluation mixes the period's law with the brake, lambda law + (1 - lambda) brake,
+        and each period reports its smallest lambda and the brake's largest demand / limit
+        (``blend``, ``brake_demand``)."""
+        N, nq = self.num_envs, self.scene.nq
+        if rows is None:
+            gov = np.zeros((N, 0))
+        else:
+            width = kernel.governor_columns(len(self.scene.arms), nq)
+            gov = np.ascontiguousarray(np.broadcast_to(np.asarray(rows, dtype=float), (N, width)))
+        self._world = self._world._replace(gov=gov.copy())
+        self._buf[:, kernel.H_VALID] = 0.0
+
+    @property
+    def blend(self) -> np.ndarray:
+        """(N,) the last period's smallest blend factor lambda (1: the period's law throughout, or no
+        governor; ``govern``), over every evaluation the integrator made, rejected trial steps included."""
+        return self._stats[:, kernel.ST_BLEND].copy()
+
+    @property
+    def brake_demand(self) -> np.ndarray:
+        """(N,) the last period's largest ``|g_j - k (M dq)_j| / limit_j`` of the governor's brake over the
+        evaluations where it took part (lambda < 1; 0 where none did): at most 1 - headroom by the
+        governor's construction, so > 1 means a limit would have clipped it."""
+        return self._stats[:, kernel.ST_BRAKE_DEMAND].copy()
 
     def set_world(self, b: int, scene: Scene) -> None:
         """Put env b in another world: ``scene`` has this simulator's arms (joint counts, link

@@ -6,21 +6,23 @@ sampled periods of the governed env (``limits=True, governor="braking"``, torque
 ``tau_max``, 30 N m by default: at 200 N m the governor brakes nearly every period from rest;
 the APF shield, and no shield) from the period's start state with the
 law the period ran under (the policy's torque with the shield and the limits for a kept
-period, the brake for a braked one: the same compiled right-hand side, ``kernel.eval_batch``)
+period under the blend, the brake for a braked one: the same compiled right-hand side,
+``kernel.eval_batch``)
 by scipy's Radau at rtol = atol = 1e-10 with dense output, and reports per cell:
 
-- kept and braked periods re-integrated;
+- kept periods (run under the blend: ``blended`` of them with the brake taking part, lambda < 1) and
+  braked ones (run again under the brake alone) re-integrated;
 - periods whose continuous end state is outside the safe set S (a braking margin < 0), of them
   those the simulator's own end state put inside (the sampled-data gap);
-- periods with an exact overlap or a joint past its limit at any of ``--dense`` instants
-  inside the period (the tests' oracle geometry, ``tests/oracle/safety.py``);
+- periods with an instant of the continuous trajectory outside S (``outside_inside``, of ``--dense``
+  instants inside the period; margins below -1e-9, about Radau's own error at 1e-10) and the smallest
+  margin at those instants (``min_margin_inside``): the blend's theorem says none and >= 0;
+- periods with an exact overlap or a joint past its limit at any of those instants (the tests'
+  oracle geometry, ``tests/oracle/safety.py``);
 - the largest difference between the simulated and the continuous end state (q, dq);
-- kept periods whose reported margins (the simulated ones less the governor's integration-error
-  estimate) exceed the continuous end's (``estimate_short``: the estimate fell short), and the
-  least the continuous margin exceeded the reported one by (``min_spare``, [m] or [rad]), and the
-  largest ratio of the simulated end's true margin error to the estimate it was reported less
-  (``max_error_ratio``: < 1 where the estimate covered it; errors under 1e-7, near the reference's
-  own, skipped).
+- kept periods whose reported margin (the simulated end's) exceeds the continuous end's by more than
+  1e-9 (``estimate_short``), and the least the continuous margin exceeded the reported one by
+  (``min_spare``, [m] or [rad]: negative where the simulation overstated it).
 
 Policies: uniform in the action box, bang-bang and constant push (one corner held 100
 periods: the fastest approach to the safe set's boundary the env produces). ``--starts boundary``
@@ -64,14 +66,18 @@ POLICIES = ("uniform", "bang-bang", "push")
 SHIELDS = ("apf", "none")
 
 
-def _rhs(sim, model, mode, act):
-    """The compiled closed-loop right-hand side of env 0's world under ``model`` and ``mode``."""
+def _rhs(sim, model, mode, act, gov_row=None):
+    """The compiled closed-loop right-hand side of env 0's world under ``model`` and ``mode``
+    (governed: the blend, if the simulator's world is); ``gov_row``: that world's ``World.gov`` row
+    replaced by this one (``()``: ungoverned, the period's law alone)."""
     nq = sim.scene.nq
     cfg = sim._cfg._replace(mode=mode, scheme=kernel.RK4, cull=True, hdamp=0.0)
     g = max(cfg.n_gap, 1)
     ev = kernel.EvalOut(np.zeros((1, nq)), np.zeros((1, nq)), np.zeros((1, g)), np.zeros((1, g)), np.zeros((1, 6)))
     buf = np.zeros((1, sim._buf.shape[1]))
     world = kernel.World(*(np.ascontiguousarray(f[:1]) for f in sim._world))
+    if gov_row is not None:
+        world = world._replace(gov=np.ascontiguousarray(np.asarray(gov_row, dtype=float).reshape(1, -1)))
     act = np.ascontiguousarray(act[None], dtype=float)
 
     def f(t, y):
@@ -90,7 +96,8 @@ def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_
     rng = np.random.default_rng(seed)
     row = dict(shield=shield, policy=policy, task=task, tau_max=tau_max, starts=starts, kept=0, braked=0, end_outside=0,
                end_outside_sim_inside=0, overlap_inside=0, joint_inside=0, max_dq_end=0.0, max_q_end=0.0,
-               min_margin_m=math.inf, estimate_short=0, min_spare=math.inf, max_error_ratio=0.0, wall_s=0.0)
+               min_margin_m=math.inf, outside_inside=0, min_margin_inside=math.inf, blended=0, estimate_short=0,
+               min_spare=math.inf, wall_s=0.0)
     env.reset(seed=seed)
     push = np.sign(rng.standard_normal(env.action_space.shape)).astype(np.float32)
     t0 = time.perf_counter()
@@ -130,27 +137,28 @@ def run_cell(shield: str, policy: str, periods: int, seed: int, dense: int, tau_
         pair, joint = margins(gov, scene, y_ref)
         margin = min(pair, joint)
         row["min_margin_m"] = min(row["min_margin_m"], margin)
-        if not braked:  # what the reported margin (the simulated one less its error estimate) left to spare
+        if not braked:  # how much more margin the simulated end reported than the continuous end has
             reported = (float(info["braking_margin"]), float(info["joint_braking_margin"]))
             spare = min(pair - reported[0], joint - reported[1])
             row["min_spare"] = min(row["min_spare"], spare)
             row["estimate_short"] += int(spare < -1e-9)
-            # the simulated end's true error against the estimate it was reported less: errors above 1e-7 only
-            # (Radau's own at 1e-10 reaches 1e-9 in a margin, and made ratios near 1 of 4e-9 errors)
-            for raw, cont, rep in zip(margins(gov, scene, y_sim), (pair, joint), reported):
-                if abs(raw - cont) > 1e-7:
-                    row["max_error_ratio"] = max(row["max_error_ratio"], abs(raw - cont) / max(raw - rep, 1e-300))
+            row["blended"] += int(info["governor_blend"] < 1.0)
         if margin < 0:
             row["end_outside"] += 1
             if np.all(info["braking_margin"] >= 0) and np.all(info["joint_braking_margin"] >= 0):
                 row["end_outside_sim_inside"] += 1
-        overlap = joint = False
+        overlap = joint = outside = False
         for t in np.linspace(0.0, sim.ctrl_dt, dense)[1:-1]:
-            dmin, _, past = oracle_contacts(scene, sol.sol(t)[:nq])
+            yt = sol.sol(t)
+            dmin, _, past = oracle_contacts(scene, yt[:nq])
             overlap |= dmin <= 0
             joint |= past
+            inside = min(margins(gov, scene, yt))
+            row["min_margin_inside"] = min(row["min_margin_inside"], inside)
+            outside |= inside < -1e-9  # Radau's own error in a margin at 1e-10 is about 1e-9
         row["overlap_inside"] += int(overlap)
         row["joint_inside"] += int(joint)
+        row["outside_inside"] += int(outside)
         if term or trunc:
             env.reset(seed=int(rng.integers(1 << 30)))
     row["wall_s"] = time.perf_counter() - t0
@@ -284,9 +292,9 @@ def main(argv=None):
         with open(args.json) as f:
             rows = json.load(f)
     done = {(r["shield"], r["policy"]) for r in rows}
-    keys = ("shield", "policy", "kept", "braked", "end_outside", "end_outside_sim_inside", "overlap_inside",
-            "joint_inside", "max_q_end", "max_dq_end", "min_margin_m", "estimate_short", "min_spare", "max_error_ratio",
-            "wall_s")
+    keys = ("shield", "policy", "kept", "blended", "braked", "end_outside", "end_outside_sim_inside", "outside_inside",
+            "min_margin_inside", "overlap_inside", "joint_inside", "max_q_end", "max_dq_end", "min_margin_m",
+            "estimate_short", "min_spare", "wall_s")
     print("| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))
     for r in rows:
         print("| " + " | ".join(f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |")

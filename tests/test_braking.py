@@ -101,10 +101,10 @@ def test_governed_env_under_violent_actions(control):
         assert info["braking_margin"] >= 0 and info["joint_braking_margin"] >= 0, "outside the safe set"
         assert info["certificate_holds"]
         assert np.all(core.sim.applied_torque[0] <= lim + 1e-9)
-        braked += bool(info["braked"])
+        braked += bool(info["braked"]) or info["governor_blend"] < 1.0
         if term or trunc:
             obs, info = env.reset()
-    assert braked > 0  # the test exercised the brake
+    assert braked > 0  # the test exercised the brake (alone, or blended in)
 
 
 def test_per_env_worlds_get_their_own_constants():

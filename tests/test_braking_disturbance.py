@@ -190,37 +190,37 @@ def test_governed_vector_env_with_a_disturbance_on_the_threaded_loop_matches_the
     np.testing.assert_array_equal(runs[kernel.PARALLEL_MIN_BATCH], runs[kernel.PARALLEL_MIN_BATCH - 1])
 
 
-def test_the_holding_brake_keeps_a_braked_arm_from_creeping_under_a_disturbance():
-    """Issue 23's long audit: under a 0.3 N m step disturbance every period from rest is braked, and the
-    integrated brake chatters at rest, so the arms crept (7 cm in 10 s) out of the safe set and into
-    contact over 5,000 steps (void, never certified). With the holding brake (``VecSimulator.hold``:
-    an arm braked to within one period of rest is stopped and held) they do not move at all over
-    the episode (10 s or more), and every step is certified."""
+def test_the_governed_arms_stay_in_the_safe_set_under_a_disturbance():
+    """Issue 23's long audit: under a 0.3 N m step disturbance the integrated brake chatters at rest, and
+    with a governor that braked whole periods the arms crept (7 cm in 10 s) out of the safe set and
+    into contact over 5,000 steps (void, never certified). Under the blend (the brake mixed in near
+    the boundary of S) and the holding brake of a period braked alone, the arms move under random
+    actions for the whole episode (10 s or more) and every step is certified, in S and apart."""
     env = gym.make(ID, task="random", limits=True, governor="braking", control="torque", tau_max=200.0,
                    max_cycles=2000, disturbance=dict(kind="step", magnitude=D, start=0.0))
     core = env.unwrapped._task
     env.reset(seed=0)
     env.action_space.seed(0)
     q0 = core.sim.q[0].copy()
-    steps = braked = 0
+    steps = blended = 0
     term = trunc = False
     while not (term or trunc):
         _, _, term, trunc, info = env.step(env.action_space.sample())
         assert info["certificate"] == cert.CERTIFIED, cert.premise_names(info["certificate_premises"])
         assert info["exact_clearance"] > 0
+        assert info["braking_margin"] >= 0 and info["joint_braking_margin"] >= 0
         steps += 1
-        braked += bool(info["braked"])
-        if not (term or trunc):
-            np.testing.assert_array_equal(core.sim.q[0], q0)
-    assert steps >= 1000 and braked == steps
+        blended += info["governor_blend"] < 1.0
+    assert steps >= 1000 and blended > steps // 2
+    assert np.abs(core.sim.q[0] - q0).max() > 0.1  # the arms were not simply held
 
 
 def test_the_holding_brake_engages_on_an_arm_braked_to_within_one_period_of_rest():
     """The holding brake's engaging speed (``kappa_net ctrl_dt`` on sqrt(2 KE)): an arm moving
     slower than that when its period is braked is stopped by that period (dq exactly 0) and held
-    from then on. The test above brakes every period from rest, so it cannot see the engaging speed;
-    here the arm starts moving at half of it, and an engaging speed of 0 (only an arm already at
-    rest held) leaves the integrated brake chattering: dq is not 0 after the period."""
+    by it. The period is braked alone by injection (its policy run reported failed); the arm starts
+    moving at half the engaging speed, and an engaging speed of 0 (only an arm already at rest held)
+    leaves the integrated brake chattering: dq is not 0 after the period."""
     env = gym.make(ID, task="random", limits=True, governor="braking", control="torque", tau_max=200.0,
                    max_cycles=200, disturbance=dict(kind="step", magnitude=D, start=0.0))
     core = env.unwrapped._task
@@ -234,14 +234,24 @@ def test_the_holding_brake_engages_on_an_arm_braked_to_within_one_period_of_rest
     speed = odyn.scene_speed(core.scene, q, dq)  # sqrt(2 KE)
     Y[0, nq:2 * nq] = dq * 0.5 * engaging / speed  # half the engaging speed
     core.sim.restore(Y, np.array([True]))
-    _, _, term, trunc, info = env.step(env.action_space.high)
+    sim, step = core.sim, core.sim.step
+
+    def failing(*args, **kwargs):  # the period braked alone: its policy run reported failed (as the integrator can)
+        start = sim.state_array
+        out = step(*args, **kwargs)
+        sim.restore(start, np.ones(1, dtype=bool))
+        return out._replace(failed=np.ones(1, dtype=bool))
+
+    sim.step = failing
+    try:
+        _, _, term, trunc, info = env.step(env.action_space.high)
+    finally:
+        sim.step = step
     assert info["braked"] and info["certificate"] == cert.CERTIFIED
     np.testing.assert_array_equal(core.sim.dq[0], 0.0)  # stopped by the braked period
-    q1 = core.sim.q[0].copy()
-    for _ in range(50):
+    for _ in range(50):  # and free to move again under the blend, certified
         _, _, term, trunc, info = env.step(env.action_space.sample())
         assert info["certificate"] == cert.CERTIFIED, cert.premise_names(info["certificate_premises"])
-        np.testing.assert_array_equal(core.sim.q[0], q1)
 
 
 @pytest.mark.parametrize("name", ["paper", "arms8x6"])

@@ -11,6 +11,7 @@ import pytest
 
 import apf_envs  # noqa: F401  (registers the gym ids)
 from apf_envs import certificate as cert
+from apf_envs import kernel
 from apf_envs.scene import paper_scene
 from tests.oracle import dynamics as odyn
 
@@ -77,6 +78,26 @@ def test_a_braked_period_whose_brake_saturates_is_void_with_torque(governed):
     rewards, term, trunc, info = core.step(np.zeros((1, core.scene.nq)))
     assert info["braked"][0] and info["torque_saturated"][0].any()
     assert np.all(info["certificate_premises"][0] & cert.TORQUE) and np.all(info["certificate"][0] == cert.VOID)
+
+
+@pytest.mark.parametrize("scale, holds", [(1.0, True), (50.0, False)])
+def test_a_blended_brake_that_would_exceed_a_limit_is_void_with_torque(governed, scale, holds):
+    """The blend's torque premise: the compiled brake's gain set 50 times what the limits allow
+    (``World.gov``'s kappa; k_max and the set unchanged), at a speed where the brake is blended in: its demand exceeds a
+    limit (``VecSimulator.brake_demand`` > 1) and the certificate is void with ``torque``, where
+    the true constants certify the same period. Kills the mutant that ignores the blended brake's
+    demand."""
+    core = governed
+    row = core._governing.kernel_row().copy()
+    row[..., kernel.G_KAPPA] *= scale
+    core.sim.govern(row)
+    guarded = _info(core)["braking_margin"] + core.governor.margin
+    _with_speed(core, _speed_for_margin(core.governor, guarded, 0.5 * core.governor.blend))
+    _, _, _, info = core.step(np.zeros((1, core.scene.nq)))
+    assert 0.0 < info["governor_blend"][0] < 1.0 and not info["braked"][0]
+    assert (core.sim.brake_demand[0] <= 1.0) == holds
+    assert bool(np.all(info["certificate_premises"][0] & cert.TORQUE)) != holds
+    assert bool(np.all(info["certificate"][0] == cert.CERTIFIED)) == holds
 
 
 def test_a_term_below_its_certified_floor_is_void_with_in_set():

@@ -247,10 +247,10 @@ def test_threaded_vector_env_equals_sync_vector_env_in_failing_periods():
 
 
 def test_threaded_and_serial_governed_vector_envs_agree():
-    """The braking governor's two RK4 runs a period (``ArmsCore._govern``; the coarse one
-    unguarded) and its brake through the threaded loop (N = 16) and the serial one (N = 15): under
-    full push, where most periods are braked and some kept, the first 15 envs give the same
-    results bit for bit, the reported margins (less their integration-error estimate) included."""
+    """The braking governor's blended period (``ArmsCore._govern``: the brake mixed in at every
+    evaluation) and its brake alone through the threaded loop (N = 16) and the serial one (N = 15):
+    under full push, where the brake takes part in most periods, wholly in some and in part in
+    others, the first 15 envs give the same results bit for bit, the blend factor included."""
     governed = dict(LIMITED, governor="braking")
     small, large = native(15, **governed), native(16, **governed)
     small.reset(seed=4)
@@ -260,9 +260,11 @@ def test_threaded_and_serial_governed_vector_envs_agree():
         out, big = small.step(a[:15]), large.step(a)
         for x, y in zip(out[:4], big[:4]):
             np.testing.assert_array_equal(x, y[:15])
-        for key in ("braked", "braking_margin", "joint_braking_margin", "certificate", "certificate_premises",
-                    "exact_clearance", "applied_torque", "integrator_steps", "rejected_steps", "t"):
+        for key in ("braked", "governor_blend", "braking_margin", "joint_braking_margin", "certificate",
+                    "certificate_premises", "exact_clearance", "applied_torque", "integrator_steps", "rejected_steps",
+                    "t"):
             np.testing.assert_array_equal(out[4][key], big[4][key][:15], err_msg=key)
-        braked += int(out[4]["braked"].sum())
-        kept += int((~out[4]["braked"]).sum())
+        blend = out[4]["governor_blend"]
+        braked += int((out[4]["braked"] | (blend == 0.0)).sum())
+        kept += int(((blend > 0.0) & (blend < 1.0)).sum())
     assert braked > 0 and kept > 0, (braked, kept)

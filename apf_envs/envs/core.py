@@ -22,7 +22,7 @@ from gymnasium import spaces
 
 from .. import kernel, sampling
 from .. import certificate as cert
-from ..braking import ESTIMATE_FACTOR, BrakingGovernor
+from ..braking import BrakingGovernor
 from ..dynamics import gravity
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator, default_sim_dt
 from ..render import RENDER_MODES  # one definition: the renderer's
@@ -316,7 +316,7 @@ class ArmsCore:
                 raise ValueError(f"governor='braking' cannot certify a disturbance of bound "
                                  f"{config.disturbance.bound:.6g} N m: {e}") from None
             self._governors = [self.governor] * N
-            self._governing = self.governor  # all envs' constants (BrakingGovernor.batch once worlds differ)
+            self._regovern()
         self._audit = APFShield(scene)  # eq. (10) of the scene pairs (sampling, names), whatever shield acts
         # per env: (its eq. (10) audit, the acting shield's numpy form) in its own world (the
         # world's scene itself is sim.scenes[env]), for sampling starts and the exact audit
@@ -460,7 +460,7 @@ class ArmsCore:
         for b in idx:
             self._set_world(int(b), ranges.draw(self.scene, rngs[b]))
         if self.governor is not None and len(idx):
-            self._governing = BrakingGovernor.batch(self._governors)
+            self._regovern()
 
     def _set_world(self, b: int, world: Scene) -> None:
         """Put env b in ``world`` (the simulator, the audit, the shield and the governor)."""
@@ -468,6 +468,12 @@ class ArmsCore:
         self._audits[b] = (APFShield(world), make_shield(world, self.config.shield))
         if self.governor is not None:  # its constants depend on the world's masses
             self._governors[b] = self._make_governor(world)
+
+    def _regovern(self) -> None:
+        """All envs' governor constants (``BrakingGovernor.batch`` of their worlds') into
+        ``_governing`` and into the simulator's compiled blend (``VecSimulator.govern``)."""
+        self._governing = BrakingGovernor.batch(self._governors)
+        self.sim.govern(self._governing.kernel_row())
 
     def _make_governor(self, world: Scene) -> BrakingGovernor:
         return BrakingGovernor(world, self.sim.sim_dt, disturbance_bound=self._brake_bound)
@@ -537,7 +543,7 @@ class ArmsCore:
                                       "had no admissible start; this episode runs in the nominal world")
                 self._set_world(int(b), self.scene)
                 if self.governor is not None:
-                    self._governing = BrakingGovernor.batch(self._governors)
+                    self._regovern()
                 s, g = self.task.reset(self, rngs, one)
             start[k], goal[k] = np.asarray(s)[0], np.asarray(g)[0]
         return start, goal
@@ -941,11 +947,13 @@ class ArmsCore:
             # the braking certificate (apf_envs.braking): the state is in the safe set, and a braked
             # period's brake was never clipped; the policy's own periods may saturate
             stepped = step is not None
-            pair, joint = self._braking_margins(out, self._margin_error if stepped else None)
+            pair, joint = self._braking_margins(out)
             braked = self._braked if stepped else np.zeros(N, dtype=bool)
+            demand = self._brake_demand if stepped else np.zeros(N)
             info["braking_margin"], info["joint_braking_margin"] = pair, joint
             failed |= np.where((pair >= 0) & (joint >= 0), 0, cert.IN_SET)
-            failed |= np.where(braked[:, None] & saturated, cert.TORQUE, 0)
+            # the brake's torque within the limits: the whole braked period's, and the blend's brake part
+            failed |= np.where((braked[:, None] & saturated) | (demand[:, None] > 1.0), cert.TORQUE, 0)
         else:  # the energy certificate: every term at or above its floor, every torque delivered
             failed |= np.where(out[..., K.HOLDS] > 0.5, 0, cert.IN_SET)
             failed |= np.where(saturated, cert.TORQUE, 0)
@@ -970,6 +978,7 @@ class ArmsCore:
             info["fallback"] = step.fallback
             if self.governor is not None:
                 info["braked"] = self._braked
+                info["governor_blend"] = self._blend
             if self.sim._can_collide:
                 info["unguarded"] = step.unguarded
         else:  # a reset: no period ran
@@ -978,6 +987,7 @@ class ArmsCore:
             info["fallback"] = np.zeros(N, dtype=bool)
             if self.governor is not None:
                 info["braked"] = np.zeros(N, dtype=bool)
+                info["governor_blend"] = np.ones(N)
             if self.sim._can_collide:
                 info["unguarded"] = np.zeros(N, dtype=bool)
         info["t"] = sim.t
@@ -1015,40 +1025,30 @@ class ArmsCore:
         self._audit_kernel(np.ascontiguousarray(mask), sim._model, sim._world, self._audit_pairs, data)
         return out, closest
 
-    def _braking_margins(self, out, error=None) -> tuple[np.ndarray, np.ndarray]:
+    def _braking_margins(self, out) -> tuple[np.ndarray, np.ndarray]:
         """The braking certificate's slack (``BrakingGovernor.margins``, each env with its own
         world's constants) of the current states, from an audit ``out``: (pair [m], joint
-        [rad]), (N, n_arms) each; less ``error`` (N, n_arms, 2), the integration-error estimate
-        of each (``_govern``)."""
-        pair, joint = self._governing.margins(out[..., kernel.GUARDED], self.sim.q, self.sim.kinetic)
-        return (pair, joint) if error is None else (pair - error[..., 0], joint - error[..., 1])
+        [rad]), (N, n_arms) each."""
+        return self._governing.margins(out[..., kernel.GUARDED], self.sim.q, self.sim.kinetic)
 
     def _govern(self, cmd, mask, first, split):
         """The braking governor's control period (``apf_envs.braking``) for the masked envs: the
-        policy's period is run twice from the same start by RK4, in ``sim.governed_steps`` steps
-        (every finite step accepted: an estimate only) and in twice as many; the state goes on from
-        the finer run, and each arm's braking margins are taken less their integration-error
-        estimate, ``ESTIMATE_FACTOR * |fine - coarse|`` (sampled data, in the module's docstring).
-        Every env whose period then ends outside the safe set (a negative margin; NaN counts as
-        outside), or whose period the integrator could not make safe (``VecStepInfo.failed``, of
-        either run: the governor's brake is then the fallback), runs the period again
-        from its start under the brake (``VecSimulator.brake``), whose margins carry no estimate
-        (its invariance is the theorem's, in continuous time). Returns (the fine run's
+        policy's period under the blend (``VecSimulator.govern``: lambda policy + (1 - lambda)
+        brake at every evaluation, lambda = 0 on the safe set's boundary), by RK4 in
+        ``sim.governed_steps`` steps of at most RK4_SIM_DT. An env whose simulated period still
+        ends outside the safe set (a negative margin: integration error, NaN counts as outside),
+        or whose period the integrator could not make safe (``VecStepInfo.failed``), runs the period
+        again from its start under the brake alone (``VecSimulator.brake``). Returns (the
         ``VecStepInfo``, the audit of the states it leaves (``_report``): only the braked envs are
         audited again)."""
-        sim, steps = self.sim, self.sim.governed_steps
+        sim = self.sim
         start = sim.state_array
-        coarse = sim.step(cmd, mask, fallback=False, first=first, split=split, checked=True, rk4_steps=steps,
-                          guard=False)
-        coarse_margins = self._braking_margins(self._report(mask)[0])
-        sim.restore(start, mask, rewind=True)
-        step = sim.step(cmd, mask, fallback=False, first=first, split=split, checked=True, rk4_steps=2 * steps)
+        step = sim.step(cmd, mask, fallback=False, first=first, split=split, checked=True,
+                        rk4_steps=sim.governed_steps)
+        blend, demand = np.where(mask, sim.blend, 1.0), np.where(mask, sim.brake_demand, 0.0)
         out, closest = self._report(mask)
-        raw = self._braking_margins(out)
-        error = ESTIMATE_FACTOR * np.stack([np.abs(f - c) for f, c in zip(raw, coarse_margins)], axis=-1)
-        pair, joint = raw[0] - error[..., 0], raw[1] - error[..., 1]
-        braked = mask & (~np.all((pair >= 0) & (joint >= 0), axis=1) | step.failed | coarse.failed)
-        error[braked] = 0.0
+        pair, joint = self._braking_margins(out)
+        braked = mask & (~np.all((pair >= 0) & (joint >= 0), axis=1) | step.failed)
         if braked.any():
             sim.restore(start, braked)
             # under a disturbance, the brake's holding brake: the integrated brake chatters at rest, and a braked
@@ -1057,7 +1057,8 @@ class ArmsCore:
             sim.brake(braked, self._governing.brake_action, hold=hold)
             again, near = self._report(braked)
             out[braked], closest[braked] = again[braked], near[braked]
-        self._braked, self._margin_error = braked, np.where(mask[:, None, None], error, 0.0)
+        self._braked, self._blend = braked, np.where(braked, 0.0, blend)
+        self._brake_demand = np.where(braked, 0.0, demand)
         return step, (out, closest)
 
     def _limits(self, step) -> dict:
@@ -1081,8 +1082,8 @@ class ArmsCore:
             out["joint_limit_clearance"] = np.minimum.reduceat(np.minimum(q - lo, hi - q), starts, axis=1)
         return out
 
-    ENV_KEYS = ("integrator_steps", "rejected_steps", "fallback", "unguarded", "braked", "filter_status",
-                "filter_change", "disturbance_torque", "t")
+    ENV_KEYS = ("integrator_steps", "rejected_steps", "fallback", "unguarded", "braked", "governor_blend",
+                "filter_status", "filter_change", "disturbance_torque", "t")
 
     def arm_columns(self, info: dict, env: int = 0) -> dict:
         """Env ``env``'s info as Python values: a per-arm key as a list over arms, an env-wide key

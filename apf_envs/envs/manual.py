@@ -133,11 +133,12 @@ COMMON = r"""
       certificate says so (``certificate_premises``, ``guarded``).
     - With ``governor="braking"``: ``braking_margin`` [m] and ``joint_braking_margin`` [rad],
       the braking certificate's slack (``apf_envs.braking``: the exact clearance, or a joint's
-      room to its limit, less what the brake needs to stop, and after a kept policy period less
-      the step-doubling estimate of its integration error; >= 0: the state is in the safe set
-      with that estimate to spare), and ``braked`` (env-wide, at steps), whether the period was run under the brake;
-      the certificate is then that theorem's (both margins >= 0, and a braked period's brake
-      never clipped).
+      room to its limit, less what the brake needs to stop; >= 0: the state is in the safe set);
+      ``governor_blend`` (env-wide, at steps), the period's smallest blend factor lambda (the
+      torque is lambda times the policy's law plus 1 - lambda times the brake: 1, the policy's
+      law throughout; 0, the brake alone at some instant); and ``braked`` (env-wide), whether
+      the period was run again under the brake alone. The certificate is then the blend's
+      theorem (both margins >= 0, the brake's part of the torque within every limit).
     - With torque limits (``limits=True``): ``applied_torque`` [N m], the step's peak
       ``|motor torque|`` over the arm's joints after the limits; ``torque_excess`` [N m], the
       peak of what the motors could not deliver (demanded minus applied; 0 when nothing

@@ -59,7 +59,8 @@ than the arithmetic of an evaluation).
 The stages, one module each, in the order they import one another: ``common`` (constants,
 ``_jit``, the structures), ``geometry`` (safe distance, potential, exact distance),
 ``dynamics`` (kinematics, wrenches, the mass matrix), ``shields`` (the shield families and
-eq. (6b)), ``evaluation`` (``_eval``), ``integrator`` (``_period`` and the batched step),
+eq. (6b)), ``governor`` (the braking governor's blend), ``evaluation`` (``_eval``), ``integrator``
+(``_period`` and the batched step),
 ``packing`` (``pack``, ``world_of``), ``batch`` (the array API's loops), ``audit``
 (``arm_report``), ``observation`` (``observe_batch``) and ``bound`` (``bind``). This package
 re-exports every name, so ``kernel.X`` is as before the split.
@@ -83,8 +84,8 @@ import shutil
 
 import numba
 
-STAGES = ("common", "geometry", "dynamics", "shields", "evaluation", "integrator", "packing", "batch", "audit",
-          "observation", "bound")
+STAGES = ("common", "geometry", "dynamics", "shields", "governor", "evaluation", "integrator", "packing", "batch",
+          "audit", "observation", "bound")
 _HERE = pathlib.Path(__file__).parent
 
 
@@ -119,8 +120,10 @@ try:
     from .common import (  # noqa: F401
         APF, AUDIT_SLACK, BRAKE, CIRCLE, Config, _copy, COULOMB_SPEED, FLOOR_ROUNDING, IMPEDANCE, IMPLICIT, _jit, Kin,
         Model, NO_SHIELD, O_COS, O_LEN, O_SHAPE, O_SIN, O_WID, O_X, O_Y, OK, OUT_ACTIVE, OUT_KE, OUT_W,
-        PARALLEL_MIN_BATCH, RECTANGLE, RK4, SPHERES, ST_ACCEPTED, ST_EVALUATIONS, ST_MIN_GAP, ST_REJECTED, State,
-        _threads, TORQUE, UNSAFE, Work, World, _world_row
+        PARALLEL_MIN_BATCH, RECTANGLE, RK4, SPHERES, ST_ACCEPTED, ST_BLEND, ST_BRAKE_DEMAND, ST_EVALUATIONS,
+        ST_MIN_GAP, ST_REJECTED, State, _threads, TORQUE, UNSAFE, Work, World, _world_row, governor_columns, G_ALPHA,
+        G_BLEND, G_JOINT_BLEND, G_JOINT_MARGIN, G_KAPPA, G_KAPPA_NET, G_KE_SWITCH, G_KMAX, G_MARGIN, GV_BRAKE,
+        GV_DEMAND, GV_LAMBDA, GV_MIN, GV_ON
     )
     from .geometry import (  # noqa: F401
         _body, _circle_safe_distance, _circle_safe_distance_grad, _corners, _direction, _point_rectangle, _potential,
@@ -129,6 +132,7 @@ try:
     )
     from .dynamics import _centre_forces, _kinematics, _mass_block, _new_kin, _wrench  # noqa: F401
     from .shields import _apf, _avoidance, _joint_limits, _note, _spheres  # noqa: F401
+    from .governor import _clearances, _govern_terms, _stopping  # noqa: F401
     from .evaluation import _accel, _all_finite, _arm_norms, _eval, _merge_peaks, _state_terms  # noqa: F401
     from .integrator import (  # noqa: F401
         _carve, eval_batch, EvalOut, _fill_report, H_ACTIVE, H_HDAMP, H_KE, H_VALID, H_W, _HEAD, _period,

@@ -18,6 +18,16 @@ IMPEDANCE, TORQUE, BRAKE = 0, 1, 2  # BRAKE: the braking governor's law (``_acce
 
 RK4, IMPLICIT = 0, 1
 
+# The columns of a row of ``World.gov`` (``apf_envs.braking.BrakingGovernor.kernel_row``): the brake's kappa and
+# k_max, KE_s, kappa_net, the margins kept at rest [m] and [rad], the blend's widths [m] and [rad]; then
+# (alpha_A + alpha_max) of each arm, sigma_j, and the joint limits (lower, upper) of each joint.
+G_KAPPA, G_KMAX, G_KE_SWITCH, G_KAPPA_NET, G_MARGIN, G_JOINT_MARGIN, G_BLEND, G_JOINT_BLEND, G_ALPHA = range(9)
+
+
+def governor_columns(n_arms: int, nq: int) -> int:
+    """The width G of a governed ``World.gov`` row."""
+    return G_ALPHA + n_arms + 3 * nq
+
 # Status codes of one environment's control period.
 OK, UNSAFE = 0, 1
 
@@ -29,8 +39,15 @@ RECTANGLE, CIRCLE = 0.0, 1.0  # the values of the O_SHAPE column
 # The columns of ``State.STATS`` (one control period: accepted and rejected integrator steps, the
 # smallest guarded gap of the accepted end states, evaluations) and of ``State.OUT`` (the state's
 # kinetic energy, W and active terms).
-ST_ACCEPTED, ST_REJECTED, ST_MIN_GAP, ST_EVALUATIONS = range(4)
+ST_ACCEPTED, ST_REJECTED, ST_MIN_GAP, ST_EVALUATIONS, ST_BLEND, ST_BRAKE_DEMAND = range(6)
+# (a governed world, ``World.gov``: the smallest blend factor of the period's evaluations, 1 without one, and
+# the brake's largest |demanded torque| / limit over the evaluations where it took part, 0 where it took none)
 OUT_KE, OUT_W, OUT_ACTIVE = range(3)
+
+# The slots of ``Work.gv``: the blend factor lambda at the state, 1.0 where the world is governed, the
+# period's smallest lambda and the brake's largest demand / limit (``ST_BLEND``, ``ST_BRAKE_DEMAND``); the
+# brake's torque and the clearances follow from GV_BRAKE.
+GV_LAMBDA, GV_ON, GV_MIN, GV_DEMAND, GV_BRAKE = range(5)
 
 # Batches with at least this many envs stepped run over threads (prange); smaller ones run serially.
 PARALLEL_MIN_BATCH = 16
@@ -125,6 +142,9 @@ class World(NamedTuple):
     friction: np.ndarray  # (N, 2, nq) the plant's viscous [N m s/rad] and Coulomb [N m] joint friction
     ext: np.ndarray  # (N, nq) the external joint torque over the current control period [N m] (Model.disturbed)
     est: np.ndarray  # (N, nq) the shield's error in q over the current control period [rad] (Model.estimated)
+    gov: np.ndarray  # (N, G) the braking governor's constants (``apf_envs.braking``, the blend): G_KAPPA ..
+    # G_JOINT_BLEND, then from G_ALPHA the pair alpha of every arm, sigma, and the lower and upper joint limits of
+    # every joint (``governor_columns``); G = 0: no governor, the policy's law alone
 
 
 class Config(NamedTuple):
@@ -208,6 +228,10 @@ class Work(NamedTuple):
     px: np.ndarray  # (nq,) the plant's link centres of mass (Model.plant)
     py: np.ndarray
     qe: np.ndarray  # (nq,) the configuration the shield sees (Model.estimated)
+    gv: np.ndarray  # (GV_BRAKE + 2 nq,) the governor's terms of the current state (``_state_terms``): slots
+    # GV_LAMBDA .. GV_DEMAND, then from GV_BRAKE the brake's tau_policy = -k M dq (nq), each arm's clearance c_A
+    ca: np.ndarray  # (4, 2) rectangle corners (``rect_distance``)
+    cb: np.ndarray
 
 
 @_jit(inline="always")
@@ -222,7 +246,8 @@ def _copy(dst, src):
 def _world_row(world, b):
     """Env b's world (the same fields without the leading axis)."""
     return World(world.bases[b], world.obs[b], world.sizes[b], world.masses[b], world.inertias[b], world.bound[b],
-                 world.so_reach[b], world.com[b], world.nominal[b], world.friction[b], world.ext[b], world.est[b])
+                 world.so_reach[b], world.com[b], world.nominal[b], world.friction[b], world.ext[b], world.est[b],
+                 world.gov[b])
 
 
 def _threads(mask) -> bool:

@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import math
 
-from .common import BRAKE, COULOMB_SPEED, IMPEDANCE, _jit
+from .common import BRAKE, COULOMB_SPEED, GV_BRAKE, GV_DEMAND, GV_LAMBDA, GV_MIN, GV_ON, IMPEDANCE, _jit
 from .dynamics import _centre_forces, _kinematics, _mass_block, _wrench
+from .governor import _govern_terms
 from .shields import _avoidance
 
 
@@ -53,6 +54,7 @@ def _state_terms(y, model, w, cull, hdamp, work):
     ke = 0.0
     dq = y[nq:2 * nq]
     com = w.com
+    governed = w.gov.shape[0] > 0
     for i in range(n_arms):
         lo, hi = arm_start[i], arm_start[i + 1]
         if model.limited or model.plant:  # the controller's g(q) = J^T of the forces (0, m_j g0) at the link
@@ -85,6 +87,12 @@ def _state_terms(y, model, w, cull, hdamp, work):
         for m in range(n):
             for k in range(n):
                 ke += 0.5 * y[nq + lo + m] * Lf[lo + m, k] * y[nq + lo + k]
+        if governed:  # M dq, for the governor's brake (``_govern_terms``)
+            for m in range(n):
+                t = 0.0
+                for k in range(n):
+                    t += Lf[lo + m, k] * y[nq + lo + k]
+                work.gv[GV_BRAKE + lo + m] = t
         if hdamp > 0.0:
             for m in range(n):
                 Lf[lo + m, m] += hdamp * B[lo + m]
@@ -99,6 +107,10 @@ def _state_terms(y, model, w, cull, hdamp, work):
                 for k in range(m):
                     t -= Lf[lo + r, k] * Lf[lo + m, k]
                 Lf[lo + r, m] = t / d
+    if governed:
+        _govern_terms(y, ke, model, w, work)
+    else:
+        work.gv[GV_ON] = 0.0
     return ke, W, gmin, active
 
 
@@ -143,6 +155,11 @@ def _accel(y, act, model, mode, work):
         for j in range(nq):
             ke += 0.5 * y[nq + j] * mdq[j]
         kb = 0.0 if ke <= 0.0 else min(act[0] / math.sqrt(2.0 * ke), act[1])  # at rest M dq = 0: no torque
+    gv = work.gv
+    blend = gv[GV_ON] == 1.0 and mode != BRAKE
+    lam = gv[GV_LAMBDA]
+    if blend:
+        gv[GV_MIN] = min(gv[GV_MIN], lam)
     for j in range(nq):
         qj, dqj = y[j], y[nq + j]
         if mode == IMPEDANCE:
@@ -165,9 +182,20 @@ def _accel(y, act, model, mode, work):
             ex = demand - applied
             pol -= ex
             power -= dqj * ex
+            if blend:  # the governor: lambda (policy, shield, limits) + (1 - lambda) brake (g - k M dq)
+                mixed = lam * pol + (1.0 - lam) * (gv[GV_BRAKE + j] - work.tau[j])
+                power += dqj * (mixed - pol)
+                pol = mixed
+                applied = work.lim[0, j] + work.tau[j] + pol
+                if lam < 1.0:
+                    gv[GV_DEMAND] = max(gv[GV_DEMAND], abs(work.lim[0, j] + gv[GV_BRAKE + j]) / lim)
             work.lim[1, j] = max(work.lim[1, j], abs(applied))
             work.lim[2, j] = max(work.lim[2, j], abs(ex))
             excess = max(excess, abs(ex))
+        elif blend:
+            mixed = lam * pol + (1.0 - lam) * (gv[GV_BRAKE + j] - work.tau[j])
+            power += dqj * (mixed - pol)
+            pol = mixed
         ddq[j] = rhs[j] + pol
     for i in range(arm_start.shape[0] - 1):
         lo, hi = arm_start[i], arm_start[i + 1]

@@ -13,8 +13,9 @@ import numpy as np
 from numba import prange
 
 from .common import (
-    APF, CIRCLE, _copy, IMPLICIT, _jit, Kin, O_SHAPE, OK, OUT_ACTIVE, OUT_KE, OUT_W, SPHERES, ST_ACCEPTED,
-    ST_EVALUATIONS, ST_MIN_GAP, ST_REJECTED, _threads, UNSAFE, Work, _world_row
+    APF, CIRCLE, _copy, GV_BRAKE, GV_DEMAND, GV_MIN, IMPLICIT, _jit, Kin, O_SHAPE, OK, OUT_ACTIVE, OUT_KE, OUT_W,
+    SPHERES, ST_ACCEPTED, ST_BLEND, ST_BRAKE_DEMAND, ST_EVALUATIONS, ST_MIN_GAP, ST_REJECTED, _threads, UNSAFE, Work,
+    _world_row
 )
 from .geometry import _body, _circle_safe_distance, _safe_distance, _sphere_obstacle
 from .shields import _avoidance
@@ -32,7 +33,7 @@ def scratch_size(nq: int, max_dof: int, n_gap: int) -> int:
     """Length of one env's float scratch row: the header and ``_carve``'s views, which tile the rest
     (``tests/test_kernel.py`` holds the two to each other)."""
     ny = 2 * nq + 1
-    return _HEAD + 20 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny
+    return _HEAD + 22 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny + GV_BRAKE + 16
 
 
 @_jit(inline="always")
@@ -75,8 +76,12 @@ def _carve(buf, nq, max_dof, n_gap):
     ys, o = _take(buf, o, ny)
     yn, o = _take(buf, o, ny)
     cur, o = _take(buf, o, ny)
+    gv, o = _take(buf, o, GV_BRAKE + 2 * nq)
+    ca, o = _take(buf, o, 8)
+    cb, o = _take(buf, o, 8)
     return Work(buf[:_HEAD], Kin(ox, oy, cx, cy, phi, ux, uy), fx, fy, mz, rhs, Lf.reshape((nq, max_dof)), gap, rr,
-                tau, dd, lim.reshape((3, nq)), k1, k2, k3, k4, ys, yn, cur, res, px, py, qe)
+                tau, dd, lim.reshape((3, nq)), k1, k2, k3, k4, ys, yn, cur, res, px, py, qe, gv, ca.reshape((4, 2)),
+                cb.reshape((4, 2)))
 
 
 @_jit(borrow=True)
@@ -322,13 +327,16 @@ def _period_body(b, model, world, cfg, state):
     """Env b's control period (``_period``) and, if it succeeded, its report (``_fill_report``)."""
     stats, peak = state.STATS[b], state.PEAK[b]
     stats[ST_ACCEPTED], stats[ST_REJECTED], stats[ST_MIN_GAP], stats[ST_EVALUATIONS] = 0.0, 0.0, math.inf, 0.0
+    stats[ST_BLEND], stats[ST_BRAKE_DEMAND] = 1.0, 0.0
     peak[:] = 0.0
     state.APPLIED[b, :] = 0.0
     state.EXCESS[b, :] = 0.0
     w = _world_row(world, b)
     work = _carve(state.BUF[b], model.lengths.shape[0], cfg.max_dof, cfg.n_gap)
+    work.gv[GV_MIN], work.gv[GV_DEMAND] = 1.0, 0.0
     state.STATUS[b] = _period(state.Y[b], state.ACT[b], state.GROWTH[b], model, w, cfg, work, state.STACK[b], stats,
                               (peak, state.APPLIED[b], state.EXCESS[b]))
+    stats[ST_BLEND], stats[ST_BRAKE_DEMAND] = work.gv[GV_MIN], work.gv[GV_DEMAND]
     if state.STATUS[b] == OK:
         _fill_report(b, model, w, cfg, state, work)
 

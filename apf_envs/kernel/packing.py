@@ -86,12 +86,15 @@ def _world_fields(scene: Scene, model: Model) -> tuple:
 
 
 def world_of(scene: Scene, model: Model, num_envs: int) -> World:
-    """The ``World`` of N envs that all hold ``scene``'s world."""
-    return World(*(np.broadcast_to(f, (num_envs,) + f.shape).copy() for f in _world_fields(scene, model)))
+    """The ``World`` of N envs that all hold ``scene``'s world, ungoverned (``World.gov`` (N, 0):
+    ``VecSimulator.govern`` sets it)."""
+    fields = (np.broadcast_to(f, (num_envs,) + f.shape).copy() for f in _world_fields(scene, model))
+    return World(*fields, np.zeros((num_envs, 0)))
 
 
 def set_world(world: World, b: int, scene: Scene, model: Model) -> None:
     """Rewrite env b's rows of ``world`` from ``scene`` (same arms' joint counts and lengths,
-    same obstacle count: what ``model`` was packed from; the caller checks)."""
+    same obstacle count: what ``model`` was packed from; the caller checks). ``World.gov`` is
+    left as it is (the governor's constants: ``VecSimulator.govern``)."""
     for field, value in zip(world, _world_fields(scene, model)):
         field[b] = value

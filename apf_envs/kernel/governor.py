@@ -1,0 +1,99 @@
+"""Stage 4b, the braking governor's blend (``apf_envs.braking``, "The blend"): at one state of a
+governed world, the brake's torque, every arm's exact clearance and the blend factor lambda that
+``_accel`` mixes the policy's law and the brake with.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .common import (
+    AUDIT_SLACK, CIRCLE, G_ALPHA, G_BLEND, G_JOINT_BLEND, G_JOINT_MARGIN, G_KAPPA, G_KAPPA_NET, G_KE_SWITCH, G_KMAX,
+    G_MARGIN, GV_BRAKE, GV_LAMBDA, GV_ON, _jit, O_COS, O_SHAPE, O_SIN, O_X, O_Y
+)
+from .geometry import _point_rectangle, rect_distance
+
+
+@_jit(borrow=True)
+def _stopping(ke, gov):
+    """S(KE) [sqrt(kg) m / s * s]: ``BrakingGovernor.stopping`` from a ``World.gov`` row."""
+    ks, kappa, kmax = gov[G_KE_SWITCH], gov[G_KAPPA_NET], gov[G_KMAX]
+    ke = max(ke, 0.0)
+    if ke >= ks:
+        return (ke - ks) / kappa + math.sqrt(2.0 * ks) / kmax
+    return math.sqrt(2.0 * ke) / kmax
+
+
+@_jit(borrow=True)
+def _clearances(model, w, work, clear):
+    """clear[i] = c_A of arm i: the smallest exact distance of the guarded pairs (``model.pairs``,
+    ``Scene.pairs``: every pair that can meet but the mounts, which the joint-0 limits hold) with a
+    body of arm i, at the kinematics in work.kin (``_arm_report``'s GUARDED column; the same
+    ``rect_distance`` and rectangle-circle distance). A pair is skipped when its centre distance less
+    both half diagonals (a lower bound on its distance) is at least the minimum found so far on
+    each of its arms: it cannot be that minimum."""
+    arm_start, pairs, sizes, obs = model.arm_start, model.pairs, w.sizes, w.obs
+    kin = work.kin
+    cx, cy, ux, uy = kin.cx, kin.cy, kin.ux, kin.uy
+    nq = cx.shape[0]
+    n_arms = arm_start.shape[0] - 1
+    for i in range(n_arms):
+        clear[i] = math.inf
+    for p in range(pairs.shape[0]):
+        a, o = pairs[p, 0], pairs[p, 1]
+        ia, io = 0, -1
+        while arm_start[ia + 1] <= a:
+            ia += 1
+        if o < nq:
+            io = 0
+            while arm_start[io + 1] <= o:
+                io += 1
+            bx, by, bc, bs = cx[o], cy[o], ux[o], uy[o]
+        else:
+            bx, by, bc, bs = obs[o - nq, O_X], obs[o - nq, O_Y], obs[o - nq, O_COS], obs[o - nq, O_SIN]
+        circle = o >= nq and obs[o - nq, O_SHAPE] == CIRCLE
+        la, wa, lb, wb = sizes[a, 0], sizes[a, 1], sizes[o, 0], sizes[o, 1]
+        hb = 0.5 * lb if circle else 0.5 * math.sqrt(lb * lb + wb * wb)
+        low = math.sqrt((bx - cx[a]) ** 2 + (by - cy[a]) ** 2) - 0.5 * math.sqrt(la * la + wa * wa) - hb - AUDIT_SLACK
+        if low >= clear[ia] and (io < 0 or low >= clear[io]):
+            continue
+        if circle:
+            d = _point_rectangle(bx, by, cx[a], cy[a], ux[a], uy[a], la, wa)[0] - 0.5 * lb
+        else:
+            d = rect_distance((cx[a], cy[a], ux[a], uy[a], la, wa), (bx, by, bc, bs, lb, wb), work.ca, work.cb)
+        clear[ia] = min(clear[ia], d)
+        if io >= 0:
+            clear[io] = min(clear[io], d)
+
+
+@_jit(borrow=True)
+def _govern_terms(y, ke, model, w, work):
+    """The governor's terms of state y (its kinetic energy ke) in the governed world w, into
+    work.gv (``_state_terms`` has left M dq from GV_BRAKE): the brake's tau_policy = -k M dq, k =
+    min(kappa / sqrt(2 KE), k_max) (``kernel.BRAKE``'s), and lambda = clip(min(H_pair / blend,
+    H_joint / joint_blend), 0, 1), H_pair = min_A c_A - margin - (alpha_A + alpha_max) S(KE) and
+    H_joint = min_j room_j - joint_margin - sigma_j S(KE) over the limited joints: the state's
+    braking margins (``BrakingGovernor.margins``), so lambda = 0 wherever the state is on the safe
+    set's boundary or outside it (NaN counts as outside)."""
+    gov, gv = w.gov, work.gv
+    nq = model.lengths.shape[0]
+    n_arms = model.arm_start.shape[0] - 1
+    k = 0.0 if ke <= 0.0 else min(gov[G_KAPPA] / math.sqrt(2.0 * ke), gov[G_KMAX])
+    for j in range(nq):
+        gv[GV_BRAKE + j] *= -k
+    clear = gv[GV_BRAKE + nq:GV_BRAKE + nq + n_arms]
+    _clearances(model, w, work, clear)
+    s = _stopping(ke, gov)
+    h, finite = math.inf, True
+    for i in range(n_arms):
+        v = (clear[i] - gov[G_MARGIN] - gov[G_ALPHA + i] * s) / gov[G_BLEND]
+        finite = finite and v == v
+        h = min(h, v)
+    sigma, lower, upper = G_ALPHA + n_arms, G_ALPHA + n_arms + nq, G_ALPHA + n_arms + 2 * nq
+    for j in range(nq):
+        room = min(y[j] - gov[lower + j], gov[upper + j] - y[j])
+        v = (room - gov[G_JOINT_MARGIN] - gov[sigma + j] * s) / gov[G_JOINT_BLEND]
+        finite = finite and v == v
+        h = min(h, v)
+    gv[GV_LAMBDA] = min(h, 1.0) if finite and h > 0.0 else 0.0
+    gv[GV_ON] = 1.0
