@@ -12,7 +12,8 @@ entry -1 or +1 at random every step) and a constant push (one random corner of t
 env, held for the block). Episodes end and reset as the env does (autoreset).
 
 With ``--governor braking`` every case runs under the braking governor and the row adds its braked
-steps, premise failures (``certificate_holds`` False) and smallest braking margins.
+steps (run again under the brake alone), blended steps (the brake mixed in: ``governor_blend`` < 1),
+premise failures (``certificate_holds`` False) and smallest braking margins.
 
 Per case it prints one markdown row: env steps; overlaps (env steps where any pair of bodies
 that can meet has an exact distance <= 0: ``exact_clearance <= 0`` of some arm, which
@@ -59,7 +60,7 @@ def run_case(task: str, control: str, shield: str, steps: int, num_envs: int, ta
     row = dict(task=task, control=control, shield=shield, env_steps=0, overlaps=0, mount_contacts=0,
                other_overlaps=0, joint_crossings=0,
                limit_violations=0, saturated=0, fallbacks=0, unguarded=0, exceptions=0, peak_applied=0.0,
-               evaluations=0, seconds=0.0, braked=0, premise_failures=0, min_braking_margin=float("inf"),
+               evaluations=0, seconds=0.0, braked=0, blended=0, premise_failures=0, min_braking_margin=float("inf"),
                min_joint_braking_margin=float("inf"))
     env.reset(seed=seed)
     push = np.zeros(shape)
@@ -97,6 +98,7 @@ def run_case(task: str, control: str, shield: str, steps: int, num_envs: int, ta
         row["evaluations"] += int(np.sum(info["integrator_steps"]))
         if governor is not None:
             row["braked"] += int(np.count_nonzero(info["braked"]))
+            row["blended"] += int(np.count_nonzero(info["governor_blend"] < 1.0))
             row["premise_failures"] += int(np.count_nonzero(~info["certificate_holds"]))
             row["min_braking_margin"] = min(row["min_braking_margin"], float(np.min(info["braking_margin"])))
             row["min_joint_braking_margin"] = min(row["min_joint_braking_margin"],
@@ -148,7 +150,8 @@ def main(argv=None) -> list[dict]:
                       f"{r['unguarded']:,} | {r['exceptions']} | {r['peak_applied']:.1f} | "
                       f"{r['env_steps'] / r['seconds']:,.0f} | {r['evaluations'] / r['seconds']:,.0f} | "
                       f"{r.get('filter_slack', '-')} / {r.get('filter_fallback', '-')} |"
-                      + (f" braked {r['braked']:,}, premise failures {r['premise_failures']}, min margins "
+                      + (f" braked {r['braked']:,}, blended {r['blended']:,}, premise failures "
+                         f"{r['premise_failures']}, min margins "
                          f"{r['min_braking_margin']:.4f} m / {r['min_joint_braking_margin']:.4f} rad"
                          if args.governor else ""), flush=True)
     if args.json:

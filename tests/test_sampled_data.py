@@ -117,3 +117,45 @@ def test_the_blend_mixes_the_two_laws_by_the_oracles_lambda():
         np.testing.assert_allclose(mixed, lam * policy + (1.0 - lam) * brake, rtol=1e-9, atol=1e-9)
     lams = np.array(lams)
     assert np.any(lams == 0.0) and np.any((lams > 0.0) & (lams < 1.0))
+
+
+def test_the_blend_at_a_barriers_edge_is_the_brake_exactly():
+    """A state a hair outside an APF term's barrier (D - r about 1e-16 m after bisection: tau_avoid
+    astronomical) and far outside S (lambda = 0): the blended acceleration is the brake's, to
+    rounding. Found by the governor's stress run, where unguarded periods pass such states: the mix
+    taken as rhs + tau_policy cancelled tau_avoid in rounding (motor torques of 8.6e9 N m reported)."""
+    env = gym.make("apf_envs/PlanarArms-v0", task="random", control="torque", tau_max=200.0, limits=True,
+                   governor="braking")
+    env.reset(seed=0)
+    core = env.unwrapped._task
+    sim, gov, scene = core.sim, core.governor, core.scene
+    nq = scene.nq
+    lo, hi = core._joint_limits
+    rng = np.random.default_rng(0)
+    one = np.ones(1, dtype=bool)
+    act = np.zeros(nq)
+    act[:2] = np.broadcast_to(gov.brake_action, (2,))
+    edges = 0
+    while edges < 3:
+        y = sim.state_array
+        q_in, q_out = (rng.uniform(np.maximum(lo, -3.0) + 0.05, np.minimum(hi, 3.0) - 0.05) for _ in range(2))
+        gaps = []
+        for q in (q_in, q_out):
+            y[0, :nq], y[0, nq:] = q, 0.0
+            sim.restore(y, one)
+            gaps.append(sim.gap.min())
+        if not (gaps[0] <= 0 < gaps[1]):
+            continue
+        for _ in range(80):
+            y[0, :nq] = mid = 0.5 * (q_in + q_out)
+            sim.restore(y, one)
+            q_in, q_out = (mid, q_out) if sim.gap.min() <= 0 else (q_in, mid)
+        y[0, :nq], y[0, nq:2 * nq] = q_out, 3.0  # fast: far outside S
+        sim.restore(y, one)
+        if not np.max(np.abs(sim.shield_torque[0])) > 1e8:
+            continue
+        mixed = _rhs(sim, sim._model, kernel.TORQUE, rng.uniform(-200.0, 200.0, nq))(0.0, y[0])[nq:2 * nq]
+        brake = _rhs(sim, sim._governor_model, kernel.BRAKE, act)(0.0, y[0])[nq:2 * nq]
+        assert min(margins(gov, scene, y[0])) < 0
+        np.testing.assert_allclose(mixed, brake, rtol=1e-9, atol=1e-9)
+        edges += 1

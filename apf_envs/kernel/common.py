@@ -46,7 +46,7 @@ OUT_KE, OUT_W, OUT_ACTIVE = range(3)
 
 # The slots of ``Work.gv``: the blend factor lambda at the state, 1.0 where the world is governed, the
 # period's smallest lambda and the brake's largest demand / limit (``ST_BLEND``, ``ST_BRAKE_DEMAND``); the
-# brake's torque and the clearances follow from GV_BRAKE.
+# brake's torque, the bias and the clearances follow from GV_BRAKE.
 GV_LAMBDA, GV_ON, GV_MIN, GV_DEMAND, GV_BRAKE = range(5)
 
 # Batches with at least this many envs stepped run over threads (prange); smaller ones run serially.
@@ -228,8 +228,9 @@ class Work(NamedTuple):
     px: np.ndarray  # (nq,) the plant's link centres of mass (Model.plant)
     py: np.ndarray
     qe: np.ndarray  # (nq,) the configuration the shield sees (Model.estimated)
-    gv: np.ndarray  # (GV_BRAKE + 2 nq,) the governor's terms of the current state (``_state_terms``): slots
-    # GV_LAMBDA .. GV_DEMAND, then from GV_BRAKE the brake's tau_policy = -k M dq (nq), each arm's clearance c_A
+    gv: np.ndarray  # (GV_BRAKE + 3 nq,) the governor's terms of the current state (``_state_terms``): slots
+    # GV_LAMBDA .. GV_DEMAND, then from GV_BRAKE the brake's tau_policy = -k M dq (nq), the bias -C dq (+ the
+    # plant's residual) without tau_avoid (nq), each arm's clearance c_A (n_arms)
     ca: np.ndarray  # (4, 2) rectangle corners (``rect_distance``)
     cb: np.ndarray
 

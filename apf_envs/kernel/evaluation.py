@@ -77,6 +77,9 @@ def _state_terms(y, model, w, cull, hdamp, work):
         _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, (-1.0, 0.0), (fx, fy))
         mz[lo:hi] = 0.0
         _wrench(lo, hi, ox, oy, px, py, fx, fy, mz, rhs)
+        if governed:  # the bias without tau_avoid: the blend's acceleration, exact however large tau_avoid is
+            for j in range(lo, hi):
+                work.gv[GV_BRAKE + nq + j] = rhs[j] + res[j] if model.plant or model.disturbed else rhs[j]
         for j in range(lo, hi):
             rhs[j] += tau_sh[j]
         if model.plant or model.disturbed:
@@ -182,21 +185,26 @@ def _accel(y, act, model, mode, work):
             ex = demand - applied
             pol -= ex
             power -= dqj * ex
-            if blend:  # the governor: lambda (policy, shield, limits) + (1 - lambda) brake (g - k M dq)
+            work.lim[2, j] = max(work.lim[2, j], abs(ex))
+            excess = max(excess, abs(ex))
+            if blend:  # the governor: lambda (the law's motor torque) + (1 - lambda) the brake's, g - k M dq
+                brake = work.lim[0, j] + gv[GV_BRAKE + j]
+                if lam < 1.0:
+                    gv[GV_DEMAND] = max(gv[GV_DEMAND], abs(brake) / lim)
+                applied = lam * applied + (1.0 - lam) * brake
+                mixed = applied - work.lim[0, j] - work.tau[j]
+                power += dqj * (mixed - pol)
+                pol = mixed
+            work.lim[1, j] = max(work.lim[1, j], abs(applied))
+            # M ddq = applied - g - C dq, from the motor torque itself: rhs + pol would cancel tau_avoid, which
+            # inside a barrier (an unguarded period) is large enough to lose the torque in rounding
+            ddq[j] = gv[GV_BRAKE + nq + j] + applied - work.lim[0, j] if blend else rhs[j] + pol
+        else:
+            if blend:  # (the governor needs torque limits; this branch is the blend's algebra without them)
                 mixed = lam * pol + (1.0 - lam) * (gv[GV_BRAKE + j] - work.tau[j])
                 power += dqj * (mixed - pol)
                 pol = mixed
-                applied = work.lim[0, j] + work.tau[j] + pol
-                if lam < 1.0:
-                    gv[GV_DEMAND] = max(gv[GV_DEMAND], abs(work.lim[0, j] + gv[GV_BRAKE + j]) / lim)
-            work.lim[1, j] = max(work.lim[1, j], abs(applied))
-            work.lim[2, j] = max(work.lim[2, j], abs(ex))
-            excess = max(excess, abs(ex))
-        elif blend:
-            mixed = lam * pol + (1.0 - lam) * (gv[GV_BRAKE + j] - work.tau[j])
-            power += dqj * (mixed - pol)
-            pol = mixed
-        ddq[j] = rhs[j] + pol
+            ddq[j] = rhs[j] + pol
     for i in range(arm_start.shape[0] - 1):
         lo, hi = arm_start[i], arm_start[i + 1]
         n = hi - lo

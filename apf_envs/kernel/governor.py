@@ -69,7 +69,7 @@ def _clearances(model, w, work, clear):
 @_jit(borrow=True)
 def _govern_terms(y, ke, model, w, work):
     """The governor's terms of state y (its kinetic energy ke) in the governed world w, into
-    work.gv (``_state_terms`` has left M dq from GV_BRAKE): the brake's tau_policy = -k M dq, k =
+    work.gv (``_state_terms`` has left M dq from GV_BRAKE and the bias after it): the brake's tau_policy = -k M dq, k =
     min(kappa / sqrt(2 KE), k_max) (``kernel.BRAKE``'s), and lambda = clip(min(H_pair / blend,
     H_joint / joint_blend), 0, 1), H_pair = min_A c_A - margin - (alpha_A + alpha_max) S(KE) and
     H_joint = min_j room_j - joint_margin - sigma_j S(KE) over the limited joints: the state's
@@ -81,7 +81,7 @@ def _govern_terms(y, ke, model, w, work):
     k = 0.0 if ke <= 0.0 else min(gov[G_KAPPA] / math.sqrt(2.0 * ke), gov[G_KMAX])
     for j in range(nq):
         gv[GV_BRAKE + j] *= -k
-    clear = gv[GV_BRAKE + nq:GV_BRAKE + nq + n_arms]
+    clear = gv[GV_BRAKE + 2 * nq:GV_BRAKE + 2 * nq + n_arms]
     _clearances(model, w, work, clear)
     s = _stopping(ke, gov)
     h, finite = math.inf, True
