@@ -28,7 +28,13 @@ D - r <= 0, an exact contact or a joint at its limit) and exact contact steps
 on its sample; steps whose only failed premise was the audit
 (``certificate_premises == AUDIT``: the theorem's other premises held and the audit disagreed,
 must be 0); steps with a torque over a limit before clipping (``torque_saturated``); exceptions;
-and env steps per second.
+and env steps per second. With ``--reintegrate R`` (the governor's cells without the CBF filter,
+whose torque is solved per period, or a disturbance, whose uncapped brake is discontinuous at
+rest), at a fraction R of vector steps one env's period is re-integrated by Radau at 1e-10
+from its start under the law it ran (``reintegrate_period``):
+``reintegrated``, those whose continuous trajectory left the safe set at an instant checked
+(``reintegrated_outside``) and of them those the env certified (``certified_but_left``), all
+must be 0.
 
 ``python benchmarks/certificate_audit.py --steps 20000`` is a smoke run; the committed table
 (docs/limits.md) is from ``--steps 400000 --json docs/data/certificate_audit.json --resume``
@@ -104,8 +110,33 @@ def oracle_contacts(scene, q):
     return float(d.min()), pairs[d <= 0], joint
 
 
-def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, oracle_rate: float) -> dict:
+def reintegrate_period(core, b, y0, cmd, braked, instants: int = 6) -> float:
+    """Env b's last period re-integrated by Radau at 1e-10 from its start y0 under the law it ran
+    (the blend with the held command ``cmd``, or the brake alone where ``braked``): the smallest
+    braking margin of the continuous trajectory (``sampled_data.margins``, the oracle's exact
+    clearances and the env's own governor) at ``instants`` instants inside it and at its end."""
+    from scipy.integrate import solve_ivp
+
+    from apf_envs import kernel
+    from benchmarks.sampled_data import _rhs, margins
+
+    sim, gov = core.sim, core._governors[b]
+    if braked:
+        act = np.zeros(sim.scene.nq)
+        act[:2] = np.broadcast_to(core._governing.brake_action, (core.num_envs, 2))[b]
+        f = _rhs(sim, sim._governor_model, kernel.BRAKE, act, env=b)
+    else:
+        f = _rhs(sim, sim._model, sim._mode, cmd, env=b)
+    sol = solve_ivp(f, (0.0, sim.ctrl_dt), y0, method="Radau", rtol=1e-10, atol=1e-10, dense_output=True)
+    return min(min(margins(gov, sim.scenes[b], sol.sol(t))) for t in np.linspace(0.0, sim.ctrl_dt, instants + 2)[1:])
+
+
+def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, oracle_rate: float,
+             reintegrate: float = 0.0) -> dict:
     kwargs = dict(CONFIGS[config])
+    # the governed periods the reference integrator can replay: the blend of the held command (no filter)
+    # (not under a disturbance: the uncapped brake's discontinuity at rest stalls an implicit integrator)
+    replay = kwargs.get("governor") == "braking" and kwargs.get("shield") != "cbf" and "disturbance" not in kwargs
     env = gym.make_vec("apf_envs/PlanarArms-v0", num_envs=num_envs, vectorization_mode="vector_entry_point",
                        **kwargs)
     core = env.unwrapped._task
@@ -117,7 +148,8 @@ def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, ora
     row = dict(config=config, policy=policy, env_steps=0, certified=0, void=0, none=0, certified_but_contact=0,
                certified_with_cost=0, contact_steps=0, exact_contact_steps=0, fallback_steps=0, unguarded_steps=0,
                oracle_states=0, oracle_contacts=0, oracle_min_m=math.inf, audit_only_void=0,
-               torque_saturated=0, exceptions=0, premises={}, wall_s=0.0)
+               torque_saturated=0, exceptions=0, premises={}, reintegrated=0, reintegrated_outside=0,
+               certified_but_left=0, wall_s=0.0)
     env.reset(seed=seed)
     t0 = time.perf_counter()
     push = np.where(rng.random(shape) < 0.5, -1.0, 1.0).astype(np.float32)
@@ -134,8 +166,13 @@ def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, ora
         else:
             tau = chaser(core.sim.q).torque.reshape(shape)
             a = np.where(tau != 0, -np.sign(tau), push).astype(np.float32)
+        check = replay and rng.random() < reintegrate
+        if check:  # one env's period, to re-integrate: its start and held command
+            b = int(rng.integers(num_envs))
+            y0 = core.sim.state_array[b].copy()
+            cmd = core.command(core.check_actions(a, ~core.done)[0])[b].copy()  # a done arm's entries are 0
         try:
-            _, _, _, _, info = env.step(a)
+            _, _, term, trunc, info = env.step(a)
         except Exception:  # counted, never expected: an admissible action must not raise
             row["exceptions"] += 1
             traceback.print_exc()
@@ -163,6 +200,11 @@ def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, ora
             row["unguarded_steps"] += int(np.sum(info["unguarded"]))
         if "torque_saturated" in info:
             row["torque_saturated"] += int(np.sum(info["torque_saturated"]))
+        if check and not (term[b] or trunc[b]):  # (an ended episode's state is its reset's)
+            low = reintegrate_period(core, b, y0, cmd, bool(info["braked"][b]))
+            row["reintegrated"] += 1
+            row["reintegrated_outside"] += int(low < -1e-9)  # Radau's own error in a margin is about 1e-9
+            row["certified_but_left"] += int(low < -1e-9 and bool(np.all(code[b] == cert.CERTIFIED)))
         sample = np.flatnonzero(rng.random(num_envs) < oracle_rate)
         q = core.sim.q
         for b in sample:
@@ -212,6 +254,8 @@ def main(argv=None):
     p.add_argument("--num-envs", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--oracle-rate", type=float, default=0.02, help="fraction of states the oracle audits (>= 0.01)")
+    p.add_argument("--reintegrate", type=float, default=0.0, help="fraction of vector steps at which one env's "
+                   "governed period is re-integrated by Radau (the governor's configs without the CBF filter)")
     p.add_argument("--configs", nargs="*", default=list(CONFIGS), choices=list(CONFIGS))
     p.add_argument("--policies", nargs="*", default=list(POLICIES), choices=list(POLICIES))
     p.add_argument("--json", default=None, help="write the rows here (and read them with --resume)")
@@ -233,7 +277,7 @@ def main(argv=None):
         for policy in args.policies:
             if (config, policy) in done:
                 continue
-            row = run_cell(config, policy, args.steps, args.num_envs, args.seed, args.oracle_rate)
+            row = run_cell(config, policy, args.steps, args.num_envs, args.seed, args.oracle_rate, args.reintegrate)
             rows.append(row)
             print(markdown([row]).splitlines()[-1], flush=True)
             if args.json:

@@ -66,8 +66,8 @@ POLICIES = ("uniform", "bang-bang", "push")
 SHIELDS = ("apf", "none")
 
 
-def _rhs(sim, model, mode, act, gov_row=None):
-    """The compiled closed-loop right-hand side of env 0's world under ``model`` and ``mode``
+def _rhs(sim, model, mode, act, gov_row=None, env=0):
+    """The compiled closed-loop right-hand side of env ``env``'s world under ``model`` and ``mode``
     (governed: the blend, if the simulator's world is); ``gov_row``: that world's ``World.gov`` row
     replaced by this one (``()``: ungoverned, the period's law alone)."""
     nq = sim.scene.nq
@@ -75,7 +75,7 @@ def _rhs(sim, model, mode, act, gov_row=None):
     g = max(cfg.n_gap, 1)
     ev = kernel.EvalOut(np.zeros((1, nq)), np.zeros((1, nq)), np.zeros((1, g)), np.zeros((1, g)), np.zeros((1, 6)))
     buf = np.zeros((1, sim._buf.shape[1]))
-    world = kernel.World(*(np.ascontiguousarray(f[:1]) for f in sim._world))
+    world = kernel.World(*(np.ascontiguousarray(f[env:env + 1]) for f in sim._world))
     if gov_row is not None:
         world = world._replace(gov=np.ascontiguousarray(np.asarray(gov_row, dtype=float).reshape(1, -1)))
     act = np.ascontiguousarray(act[None], dtype=float)
