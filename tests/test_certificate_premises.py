@@ -234,3 +234,32 @@ def test_the_governor_brakes_a_period_the_integrator_could_not_make_safe(governe
     finally:
         sim.step = step
     assert info["braked"][0]
+
+
+def test_a_period_that_ends_outside_the_set_is_braked_from_its_start(governed):
+    """A blended period whose simulated end leaves S (injected: the end's speeds raised by 50 rad/s,
+    as RK4's error can put it outside) is run again under the brake alone from the period's start,
+    the state the theorem covers, not from that end. Kills the mutant that brakes from the policy's end."""
+    core = governed
+    sim, nq = core.sim, core.scene.nq
+    one = np.ones(core.num_envs, dtype=bool)
+    start = sim.state_array.copy()
+    step = sim.step
+
+    def overshoot(*args, **kwargs):
+        out = step(*args, **kwargs)
+        y = sim.state_array
+        y[:, nq:2 * nq] += 50.0
+        sim.restore(y, one)
+        return out
+
+    sim.step = overshoot
+    try:
+        _, _, _, info = core.step(np.zeros((1, nq)))
+    finally:
+        sim.step = step
+    assert info["braked"][0] and info["certificate"][0, 0] == cert.CERTIFIED
+    end = sim.state_array[0].copy()
+    sim.restore(start, one, rewind=True)
+    sim.brake(one, core._governing.brake_action)
+    np.testing.assert_array_equal(sim.state_array[0, :2 * nq], end[:2 * nq])
