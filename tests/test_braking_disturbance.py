@@ -300,3 +300,33 @@ def test_the_holding_brake_stops_exactly_the_arms_it_leaves_below_the_engaging_s
     assert np.any(above & (free_speed < 10 * h)), "no arm ends between h and 10 h: the test would not see x 10"
     np.testing.assert_array_equal(held_dq[above], free_dq[above])
     np.testing.assert_array_equal(held_dq[~above], 0.0)
+
+
+def test_an_arm_at_rest_whose_period_is_braked_alone_is_held_where_it_is():
+    """Under the disturbance, a period braked alone from rest (its policy run injected as failed) holds
+    the arm where it is, dq and q exactly unchanged, for ten such periods: the integrated brake would
+    chatter on its discontinuity at rest and let the disturbance move it. Kills the mutant that holds
+    no arm at rest."""
+    env = gym.make(ID, task="random", limits=True, governor="braking", control="torque", tau_max=200.0,
+                   max_cycles=200, disturbance=dict(kind="step", magnitude=D, start=0.0))
+    core = env.unwrapped._task
+    env.reset(seed=0)
+    sim, step = core.sim, core.sim.step
+    q0 = sim.q[0].copy()
+    assert np.all(sim.dq[0] == 0.0)
+
+    def failing(*args, **kwargs):
+        start = sim.state_array
+        out = step(*args, **kwargs)
+        sim.restore(start, np.ones(1, dtype=bool))
+        return out._replace(failed=np.ones(1, dtype=bool))
+
+    sim.step = failing
+    try:
+        for _ in range(10):
+            _, _, _, _, info = env.step(env.action_space.high)
+            assert info["braked"] and info["certificate"] == cert.CERTIFIED
+            np.testing.assert_array_equal(sim.dq[0], 0.0)
+            np.testing.assert_array_equal(sim.q[0], q0)
+    finally:
+        sim.step = step
