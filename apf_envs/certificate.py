@@ -39,7 +39,10 @@ The premises (bits of ``certificate_premises``):
 - ``GUARDED``: every pair of bodies that can touch is guarded: each mounted first link is held
   off its mount by its joint limits (``mount_guard``). A scene property, fixed at construction.
 - ``PERIOD``: the period ran under its guard (not ``unguarded``: the brake could not keep the
-  env safe either, or it was already in contact).
+  env safe either, or it was already in contact). ``"energy"`` only: the braking governor's blend
+  keeps the continuous-time plant in S whatever the integrator's rejection rules, so an unguarded
+  governed period (a state inside an APF envelope after a braked one) is certified on the other
+  premises.
 - ``AUDIT``: the exact audit finds every pair apart and every joint inside its limits. A
   theorem whose other premises hold implies it; the bit is the run-time check of that
   implication, and the audit benchmark (``benchmarks/certificate_audit.py``) counts how often

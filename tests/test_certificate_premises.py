@@ -263,3 +263,27 @@ def test_a_period_that_ends_outside_the_set_is_braked_from_its_start(governed):
     sim.restore(start, one, rewind=True)
     sim.brake(one, core._governing.brake_action)
     np.testing.assert_array_equal(sim.state_array[0, :2 * nq], end[:2 * nq])
+
+
+def test_an_unguarded_governed_period_is_certified_on_the_blends_premises():
+    """Under the governor, full push (16 envs): periods run unguarded (a state inside an APF envelope
+    after a braked one) and are certified when in S with the audit clear, since the blend's theorem
+    does not need the integrator's guard; every such step has no overlap by the env's exact audit."""
+    env = gym.make_vec(ID, num_envs=16, vectorization_mode="vector_entry_point", task="random", limits=True,
+                       governor="braking", control="torque", tau_max=200.0)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    shape = (16,) + env.single_action_space.shape
+    seen = 0
+    for k in range(300):
+        if k % 100 == 0:
+            push = np.where(rng.random(shape) < 0.5, -1.0, 1.0).astype(np.float32)
+        _, _, _, _, info = env.step(push)
+        arms = np.stack([info["arms"][a]["certificate"] for a in env.unwrapped._task.agents], axis=1)
+        prem = np.stack([info["arms"][a]["certificate_premises"] for a in env.unwrapped._task.agents], axis=1)
+        for b in np.flatnonzero(info["unguarded"]):
+            seen += 1
+            assert not np.any(prem[b] & cert.PERIOD)
+            assert info["exact_clearance"][b] > 0
+            assert np.all(arms[b] == cert.CERTIFIED), cert.premise_names(int(np.bitwise_or.reduce(prem[b])))
+    assert seen > 0, "no unguarded period: the test would not see the premise"

@@ -959,7 +959,7 @@ class ArmsCore:
             failed |= np.where(saturated, cert.TORQUE, 0)
         if self.plant is not None:
             failed |= self._plant_info(info, step)
-        if step is not None:
+        if step is not None and self.governor is None:  # (the blend's theorem does not need the guard)
             failed |= np.where(step.unguarded[:, None], cert.PERIOD, 0)
         contact = (out[..., K.EXACT] <= 0) if c.exact_audit else (out[..., K.CLEARANCE] <= 0)
         if "joint_limit_clearance" in lims:
