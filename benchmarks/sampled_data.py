@@ -30,9 +30,11 @@ starts every period afresh on the boundary of S (``boundary_state``: the binding
 steepest descent, at the speed that puts the margin at 0, scaled by a uniform draw in [0, 1]).
 ``python benchmarks/sampled_data.py --periods 200`` is a smoke run; ``--json PATH --resume``
 continues a killed run; ``--sim-dt`` sets the env's integrator step. The committed runs
-(docs/limits.md): ``--periods 8000`` (docs/data/sampled_data.json) and ``--periods 4000 --starts
-boundary`` (sampled_data_boundary.json) on the governor's two RK4 runs; sampled_data_seed1.json
-and sampled_data_dt2ms.json are from the governor before them (one semi-implicit step a period).
+(docs/limits.md): under the blend, ``--periods 1000`` (docs/data/sampled_data_blend.json) and
+``--periods 2000 --starts boundary`` (sampled_data_blend_boundary.json); sampled_data.json,
+sampled_data_boundary.json and its two seeds are the step-doubling governor's (stop 31), whose
+columns included ``max_error_ratio``; sampled_data_seed1.json and sampled_data_dt2ms.json are from
+the governor before it (one semi-implicit step a period).
 
 ``--authority`` prints instead why no margin that ignores the period's own torque can close the
 gap: how fast the motors can raise sqrt(2 KE) (``beta``, sampled over configurations and the
