@@ -25,7 +25,9 @@ def _state_terms(y, model, w, cull, hdamp, work):
     w.masses at w.com along each link) while the controller compensates the nominal g (w.nominal
     at w.nominal's centres of mass, the link centres): work.res = g_nominal - g_plant - (viscous dq + Coulomb tanh(dq /
     COULOMB_SPEED)) (+ w.ext with ``model.disturbed``) joins rhs_state; ``_accel`` adds its
-    power to the supplied energy, so the Lyapunov balance stays exact."""
+    power to the supplied energy, so the Lyapunov balance stays exact. In a governed world
+    (``World.gov`` not empty) it also fills work.gv: M dq, the bias without tau_avoid, and the blend's
+    terms (``_govern_terms``)."""
     arm_start, lengths, B = model.arm_start, model.lengths, model.B
     masses, inertias = w.masses, w.inertias
     nq = lengths.shape[0]
@@ -134,7 +136,12 @@ def _accel(y, act, model, mode, work):
     BRAKE (``apf_envs.braking``, the governor's brake): tau_policy = -k M(q) dq with
     k = min(kappa / sqrt(2 KE), k_max), act[0] = kappa, act[1] = k_max (inf: the uncapped brake a
     declared disturbance needs), KE = 1/2 dq^T M dq; M dq
-    from the factor in work.Lf (the brake's model has B = 0, so the factor is M's)."""
+    from the factor in work.Lf (the brake's model has B = 0, so the factor is M's).
+
+    A governed world (``_govern_terms`` left work.gv, ``apf_envs.braking``'s "The blend"): the motor
+    torque is lambda times the law's (clipped) plus 1 - lambda times the brake's g - k M dq, and
+    M ddq = applied - g - C dq is formed from it directly; the period's smallest lambda and the
+    brake's largest demand / limit where lambda < 1 go to work.gv (GV_MIN, GV_DEMAND)."""
     arm_start, A, B = model.arm_start, model.A, model.B
     nq = arm_start[-1]
     rhs, Lf, ddq = work.rhs, work.Lf, work.dd
