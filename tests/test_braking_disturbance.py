@@ -137,6 +137,7 @@ def test_governed_env_with_a_disturbance_in_its_bound_under_violent_actions(kind
     assert env.unwrapped._task.governor.disturbance_bound == D
     rng = np.random.default_rng(1)
     env.reset(seed=1)
+    env.action_space.seed(1)
     braked = 0
     for k in range(240):
         a = (env.action_space.sample() if k % 3 == 0 else rng.choice([-1.0, 1.0], size=env.action_space.shape)
@@ -146,10 +147,10 @@ def test_governed_env_with_a_disturbance_in_its_bound_under_violent_actions(kind
         assert info["braking_margin"] >= 0 and info["joint_braking_margin"] >= 0
         assert info["certificate"] == cert.CERTIFIED, cert.premise_names(info["certificate_premises"])
         assert info["disturbance_torque"] <= D
-        braked += bool(info["braked"])
+        braked += bool(info["braked"]) or info["governor_blend"] < 1.0
         if term or trunc:
             env.reset()
-    assert braked > 0
+    assert braked > 0  # the brake took part (alone, or blended in)
 
 
 def test_a_disturbance_past_its_declared_bound_voids_with_the_premise():

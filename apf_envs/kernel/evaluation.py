@@ -79,7 +79,7 @@ def _state_terms(y, model, w, cull, hdamp, work):
         _centre_forces(dq, lo, hi, lengths, com, ux, uy, masses, (-1.0, 0.0), (fx, fy))
         mz[lo:hi] = 0.0
         _wrench(lo, hi, ox, oy, px, py, fx, fy, mz, rhs)
-        if governed:  # the bias without tau_avoid: the blend's acceleration, exact however large tau_avoid is
+        if model.limited:  # the bias without tau_avoid: the limited acceleration, exact however large tau_avoid is
             for j in range(lo, hi):
                 work.gv[GV_BRAKE + nq + j] = rhs[j] + res[j] if model.plant or model.disturbed else rhs[j]
         for j in range(lo, hi):
@@ -204,8 +204,8 @@ def _accel(y, act, model, mode, work):
                 pol = mixed
             work.lim[1, j] = max(work.lim[1, j], abs(applied))
             # M ddq = applied - g - C dq, from the motor torque itself: rhs + pol would cancel tau_avoid, which
-            # inside a barrier (an unguarded period) is large enough to lose the torque in rounding
-            ddq[j] = gv[GV_BRAKE + nq + j] + applied - work.lim[0, j] if blend else rhs[j] + pol
+            # next to a barrier (an unguarded period) is large enough to lose the torque in rounding
+            ddq[j] = gv[GV_BRAKE + nq + j] + applied - work.lim[0, j]
         else:
             if blend:  # (the governor needs torque limits; this branch is the blend's algebra without them)
                 mixed = lam * pol + (1.0 - lam) * (gv[GV_BRAKE + j] - work.tau[j])
