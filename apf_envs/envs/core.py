@@ -57,8 +57,8 @@ INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mo
                 "success": "all", "action_clipped": "any", "reward_error": "sum", "reward_effort": "sum",
                 "reward_success": "sum",
                 "reward_collision": "sum"}
-# The braking governor (apf_envs.braking): the policy's period is kept only if it ends where the
-# brake can still stop in the free space; otherwise the period is braked.
+# The braking governor (apf_envs.braking): near the edge of the set from which the brake stops the arms in
+# the free space the brake is blended into the policy's law, wholly on the edge.
 GOVERNORS = ("braking",)
 # The largest tau_max accepted [N m]: two orders of magnitude above the largest joint torques of
 # industrial arms (~1e4 N m), far from where the policy torque's square (the shield's energy
