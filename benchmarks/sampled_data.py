@@ -216,6 +216,34 @@ def boundary_state(core, gov, rng, speed: float = 1.0):
     return np.concatenate([q, speed * dq * math.sqrt(ke / ke1), [0.0]])
 
 
+def barrier_edge_state(core, rng, dq, torque: float = 1e8):
+    """A state of env 0 a hair outside an APF term's barrier, where its shield torque exceeds
+    ``torque`` [N m]: two admissible configurations drawn until one is inside a barrier (D - r <= 0)
+    and one outside, then 80 bisections toward it (D - r about 1e-16 m); dq (nq,) or a scalar. The
+    simulator is left at that state; returns its row of ``state_array``."""
+    sim, nq = core.sim, core.scene.nq
+    lo, hi = core._joint_limits
+    one = np.ones(sim.num_envs, dtype=bool)
+    y = sim.state_array
+
+    def gap(q):
+        y[0, :nq], y[0, nq:] = q, 0.0
+        sim.restore(y, one)
+        return sim.gap.min()
+
+    while True:
+        q_in, q_out = (rng.uniform(np.maximum(lo, -3.0) + 0.05, np.minimum(hi, 3.0) - 0.05) for _ in range(2))
+        if not (gap(q_in) <= 0 < gap(q_out)):
+            continue
+        for _ in range(80):
+            mid = 0.5 * (q_in + q_out)
+            q_in, q_out = (mid, q_out) if gap(mid) <= 0 else (q_in, mid)
+        y[0, :nq], y[0, nq:2 * nq], y[0, 2 * nq:] = q_out, dq, 0.0
+        sim.restore(y, one)
+        if np.max(np.abs(sim.shield_torque[0])) > torque:
+            return y[0].copy()
+
+
 def _mass(scene, q):
     """The block-diagonal mass matrix of every arm at q."""
     M = np.zeros((scene.nq, scene.nq))

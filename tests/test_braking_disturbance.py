@@ -15,6 +15,7 @@ from apf_envs.braking import BrakingGovernor
 from apf_envs.dynamics import forward_kinematics, mass_matrix
 from apf_envs.integrate import VecSimulator
 from apf_envs.scene import arms8x6_scene, paper_scene
+from tests.inject import failed_periods
 from tests.oracle import dynamics as odyn
 
 ID = "apf_envs/PlanarArms-v0"
@@ -235,19 +236,8 @@ def test_the_holding_brake_engages_on_an_arm_braked_to_within_one_period_of_rest
     speed = odyn.scene_speed(core.scene, q, dq)  # sqrt(2 KE)
     Y[0, nq:2 * nq] = dq * 0.5 * engaging / speed  # half the engaging speed
     core.sim.restore(Y, np.array([True]))
-    sim, step = core.sim, core.sim.step
-
-    def failing(*args, **kwargs):  # the period braked alone: its policy run reported failed (as the integrator can)
-        start = sim.state_array
-        out = step(*args, **kwargs)
-        sim.restore(start, np.ones(1, dtype=bool))
-        return out._replace(failed=np.ones(1, dtype=bool))
-
-    sim.step = failing
-    try:
+    with failed_periods(core.sim):  # the period braked alone: its policy run reported failed
         _, _, term, trunc, info = env.step(env.action_space.high)
-    finally:
-        sim.step = step
     assert info["braked"] and info["certificate"] == cert.CERTIFIED
     np.testing.assert_array_equal(core.sim.dq[0], 0.0)  # stopped by the braked period
     for _ in range(50):  # and free to move again under the blend, certified
@@ -312,22 +302,12 @@ def test_an_arm_at_rest_whose_period_is_braked_alone_is_held_where_it_is():
                    max_cycles=200, disturbance=dict(kind="step", magnitude=D, start=0.0))
     core = env.unwrapped._task
     env.reset(seed=0)
-    sim, step = core.sim, core.sim.step
+    sim = core.sim
     q0 = sim.q[0].copy()
     assert np.all(sim.dq[0] == 0.0)
-
-    def failing(*args, **kwargs):
-        start = sim.state_array
-        out = step(*args, **kwargs)
-        sim.restore(start, np.ones(1, dtype=bool))
-        return out._replace(failed=np.ones(1, dtype=bool))
-
-    sim.step = failing
-    try:
+    with failed_periods(sim):
         for _ in range(10):
             _, _, _, _, info = env.step(env.action_space.high)
             assert info["braked"] and info["certificate"] == cert.CERTIFIED
             np.testing.assert_array_equal(sim.dq[0], 0.0)
             np.testing.assert_array_equal(sim.q[0], q0)
-    finally:
-        sim.step = step

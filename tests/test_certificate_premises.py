@@ -13,6 +13,7 @@ import apf_envs  # noqa: F401  (registers the gym ids)
 from apf_envs import certificate as cert
 from apf_envs import kernel
 from apf_envs.scene import paper_scene
+from tests.inject import failed_periods
 from tests.oracle import dynamics as odyn
 
 ID = "apf_envs/PlanarArms-v0"
@@ -218,21 +219,8 @@ def test_the_governor_brakes_a_period_the_integrator_could_not_make_safe(governe
     advanced) is braked, whatever its (unchanged, in-set) end state says. The failure is injected:
     the simulator's step is wrapped to report it. Kills the mutant that brakes on the margins alone."""
     core = governed
-    sim = core.sim
-    step = sim.step
-
-    def failing(*args, **kwargs):
-        start = sim.state_array
-        out = step(*args, **kwargs)
-        sim.restore(start, np.ones(core.num_envs, dtype=bool))  # a failed period leaves the state where it was
-        sim._report(np.ones(core.num_envs, dtype=bool))
-        return out._replace(failed=np.ones(core.num_envs, dtype=bool))
-
-    sim.step = failing
-    try:
+    with failed_periods(core.sim):
         _, _, _, info = core.step(np.zeros((1, core.scene.nq)))
-    finally:
-        sim.step = step
     assert info["braked"][0]
 
 

@@ -208,7 +208,7 @@ def test_the_limited_acceleration_at_a_barriers_edge_comes_from_the_clipped_torq
 
     import apf_envs  # noqa: F401  (registers the envs)
     from apf_envs import kernel
-    from benchmarks.sampled_data import _rhs
+    from benchmarks.sampled_data import _rhs, barrier_edge_state
     from tests.oracle import dynamics as odyn
 
     env = gym.make("apf_envs/PlanarArms-v0", task="random", control="torque", tau_max=200.0, limits=True)
@@ -216,29 +216,10 @@ def test_the_limited_acceleration_at_a_barriers_edge_comes_from_the_clipped_torq
     core = env.unwrapped._task
     sim, scene = core.sim, core.scene
     nq = scene.nq
-    lo, hi = core._joint_limits
     lim = scene.torque_limit_vector()
     rng = np.random.default_rng(0)
-    one = np.ones(1, dtype=bool)
-    edges = 0
-    while edges < 3:
-        y = sim.state_array
-        q_in, q_out = (rng.uniform(np.maximum(lo, -3.0) + 0.05, np.minimum(hi, 3.0) - 0.05) for _ in range(2))
-        gaps = []
-        for q in (q_in, q_out):
-            y[0, :nq], y[0, nq:] = q, 0.0
-            sim.restore(y, one)
-            gaps.append(sim.gap.min())
-        if not (gaps[0] <= 0 < gaps[1]):
-            continue
-        for _ in range(80):
-            y[0, :nq] = mid = 0.5 * (q_in + q_out)
-            sim.restore(y, one)
-            q_in, q_out = (mid, q_out) if sim.gap.min() <= 0 else (q_in, mid)
-        y[0, :nq], y[0, nq:2 * nq] = q_out, rng.uniform(-1.0, 1.0, nq)
-        sim.restore(y, one)
-        if not np.max(np.abs(sim.shield_torque[0])) > 1e8:
-            continue
+    for _ in range(3):
+        y = barrier_edge_state(core, rng, rng.uniform(-1.0, 1.0, nq))[None]
         cmd = rng.uniform(-200.0, 200.0, nq)
         ddq = _rhs(sim, sim._model, kernel.TORQUE, cmd)(0.0, y[0])[nq:2 * nq]
         q, dq = y[0, :nq], y[0, nq:2 * nq]
@@ -247,4 +228,3 @@ def test_the_limited_acceleration_at_a_barriers_edge_comes_from_the_clipped_torq
         applied, g = (np.concatenate(p) for p in zip(*parts))
         expected = np.clip(g + sim.shield_torque[0] + cmd, -lim, lim)  # what the motors deliver
         np.testing.assert_allclose(applied, expected, rtol=1e-6, atol=1e-6)
-        edges += 1

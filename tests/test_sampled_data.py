@@ -14,7 +14,7 @@ from scipy.integrate import solve_ivp
 import apf_envs  # noqa: F401  (registers the envs)
 from apf_envs import kernel
 from benchmarks.certificate_audit import oracle_contacts
-from benchmarks.sampled_data import _rhs, boundary_state, margins
+from benchmarks.sampled_data import _rhs, barrier_edge_state, boundary_state, margins
 
 PERIODS = 40
 INSTANTS = 12  # inside each period, besides its end
@@ -130,32 +130,12 @@ def test_the_blend_at_a_barriers_edge_is_the_brake_exactly():
     core = env.unwrapped._task
     sim, gov, scene = core.sim, core.governor, core.scene
     nq = scene.nq
-    lo, hi = core._joint_limits
     rng = np.random.default_rng(0)
-    one = np.ones(1, dtype=bool)
     act = np.zeros(nq)
     act[:2] = np.broadcast_to(gov.brake_action, (2,))
-    edges = 0
-    while edges < 3:
-        y = sim.state_array
-        q_in, q_out = (rng.uniform(np.maximum(lo, -3.0) + 0.05, np.minimum(hi, 3.0) - 0.05) for _ in range(2))
-        gaps = []
-        for q in (q_in, q_out):
-            y[0, :nq], y[0, nq:] = q, 0.0
-            sim.restore(y, one)
-            gaps.append(sim.gap.min())
-        if not (gaps[0] <= 0 < gaps[1]):
-            continue
-        for _ in range(80):
-            y[0, :nq] = mid = 0.5 * (q_in + q_out)
-            sim.restore(y, one)
-            q_in, q_out = (mid, q_out) if sim.gap.min() <= 0 else (q_in, mid)
-        y[0, :nq], y[0, nq:2 * nq] = q_out, 3.0  # fast: far outside S
-        sim.restore(y, one)
-        if not np.max(np.abs(sim.shield_torque[0])) > 1e8:
-            continue
+    for _ in range(3):
+        y = barrier_edge_state(core, rng, 3.0)[None]  # fast: far outside S
         mixed = _rhs(sim, sim._model, kernel.TORQUE, rng.uniform(-200.0, 200.0, nq))(0.0, y[0])[nq:2 * nq]
         brake = _rhs(sim, sim._governor_model, kernel.BRAKE, act)(0.0, y[0])[nq:2 * nq]
         assert min(margins(gov, scene, y[0])) < 0
         np.testing.assert_allclose(mixed, brake, rtol=1e-9, atol=1e-9)
-        edges += 1
