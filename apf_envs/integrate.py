@@ -215,10 +215,10 @@ class VecSimulator:
         self._ext_norm = np.zeros(N)
         self._max_dof = max(scene.dofs)
         self._buf = np.zeros((N, kernel.scratch_size(nq, self._max_dof, self.n_terms)))
-        # the braking governor's coarse RK4 run of a policy period: the env's own steps, as many times
-        # over as make the step RK4_SIM_DT or finer (``step(rk4_steps=)``; its fine run takes twice as many)
+        # the braking governor's blended period: RK4 in the env's own steps, as many times over as make the
+        # step RK4_SIM_DT or finer (``step(rk4_steps=)``)
         self.governed_steps = self.substeps * math.ceil(math.ceil(ctrl_dt / RK4_SIM_DT - 1e-9) / self.substeps)
-        self._stack = np.zeros((N, max(self.substeps, 2 * self.governed_steps) + max_halvings + 2), dtype=np.int64)
+        self._stack = np.zeros((N, max(self.substeps, self.governed_steps) + max_halvings + 2), dtype=np.int64)
         self._y = np.zeros((N, 2 * nq + 1))
         self._k = np.zeros(N, dtype=np.int64)
         self._ready = np.zeros(N, dtype=bool)
@@ -267,6 +267,9 @@ class VecSimulator:
         N, nq = self.num_envs, self.scene.nq
         if rows is None:
             gov = np.zeros((N, 0))
+        elif not self._model.limited:
+            raise ValueError("govern needs torque limits on the simulator's scene (the blend mixes two torques "
+                             "within them: Arm.torque_limits, or the envs' limits=True)")
         else:
             width = kernel.governor_columns(len(self.scene.arms), nq)
             gov = np.ascontiguousarray(np.broadcast_to(np.asarray(rows, dtype=float), (N, width)))
@@ -473,7 +476,7 @@ class VecSimulator:
         return self._batch(actions, f"action ({what})", self._mask(mask))
 
     def step(self, actions, mask=None, fallback: bool = True, first=None, split: int = 0,
-             checked: bool = False, rk4_steps: int | None = None, guard: bool = True) -> VecStepInfo:
+             checked: bool = False, rk4_steps: int | None = None) -> VecStepInfo:
         """Advance the masked envs one control period each, actions (N, nq) held (with ``split`` s >
         0, an actuation delay: ``first`` (N, nq) is held over the period's first s integrator steps,
         ``actions`` over the rest; the report, peaks and counts are the whole period's).
@@ -499,9 +502,7 @@ class VecSimulator:
         nq), finite in the masked envs, and ``mask``, a bool (N,) array (the envs do): those checks
         are skipped. ``rk4_steps``: integrate the period by RK4 in that many steps (a multiple of
         ``substeps``; ``split`` is scaled with it) instead of the scheme at sim_dt: the braking
-        governor's two runs of a policy period (``governed_steps`` and twice that; ``apf_envs.braking``,
-        sampled data); with ``guard=False`` (the governor's coarse run, an error estimate only) its
-        every finite step is accepted: no step is halved, so its steps stay twice the fine run's."""
+        governor's blended period (``governed_steps``; ``apf_envs.braking``, "The blend")."""
         cfg, scale = self._cfg, 1
         if rk4_steps is not None:
             if not (isinstance(rk4_steps, (int, np.integer)) and rk4_steps >= 1 and rk4_steps % self.substeps == 0):
@@ -509,7 +510,7 @@ class VecSimulator:
                                  f"period, got {rk4_steps!r}")
             scale = int(rk4_steps) // self.substeps
             cfg = cfg._replace(scheme=kernel.RK4, substeps=int(rk4_steps), sim_dt=self.ctrl_dt / int(rk4_steps),
-                               hdamp=0.0, guard=bool(guard))
+                               hdamp=0.0)
             self._buf[:, kernel.H_VALID] = 0.0  # the cached terms carry the scheme's damping factor
         try:
             if not split:

@@ -125,3 +125,10 @@ def test_per_env_worlds_get_their_own_constants():
         _, _, term, trunc, info = env.step(np.ones(env.action_space.shape, np.float32))
         assert np.all(info["braking_margin"] >= 0) and np.all(info["joint_braking_margin"] >= 0)
         assert np.all(info["exact_clearance"] > 0)
+
+
+def test_govern_refuses_a_simulator_without_torque_limits():
+    """The blend mixes two torques within the limits; a scene without them is refused by name."""
+    sim = VecSimulator(paper_scene(), shield="apf", control="torque")
+    with pytest.raises(ValueError, match="govern needs torque limits"):
+        sim.govern(np.zeros(8))

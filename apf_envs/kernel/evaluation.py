@@ -206,11 +206,7 @@ def _accel(y, act, model, mode, work):
             # M ddq = applied - g - C dq, from the motor torque itself: rhs + pol would cancel tau_avoid, which
             # next to a barrier (an unguarded period) is large enough to lose the torque in rounding
             ddq[j] = gv[GV_BRAKE + nq + j] + applied - work.lim[0, j]
-        else:
-            if blend:  # (the governor needs torque limits; this branch is the blend's algebra without them)
-                mixed = lam * pol + (1.0 - lam) * (gv[GV_BRAKE + j] - work.tau[j])
-                power += dqj * (mixed - pol)
-                pol = mixed
+        else:  # (a governed world has torque limits: ``VecSimulator.govern``)
             ddq[j] = rhs[j] + pol
     for i in range(arm_start.shape[0] - 1):
         lo, hi = arm_start[i], arm_start[i + 1]
