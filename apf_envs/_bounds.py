@@ -59,23 +59,43 @@ def _check_radius(name, radius):
     return radius
 
 
-def _varrho_bound(l_own, w_own, l_other, w_other, eps):
-    # Upper bounds on beta^2 + gamma^2 and lower bound on tau, see safe_distance_bound.
+def _varrho_bound(l_own, w_own, l_other, w_other, eps, R=0.0):
+    # Upper bounds on beta^2 + gamma^2 and lower bound on tau, see safe_distance_bound (R: the radii
+    # added to beta and gamma, rounded bodies).
     ew = 0.5 * eps * (l_other + w_other)
-    A1 = 0.5 * l_own + ew
-    A2 = 0.5 * w_own + ew
+    A1 = 0.5 * l_own + ew + R
+    A2 = 0.5 * w_own + ew + R
     P = l_other * A1 + w_other * A2
     Q = w_other * A1 + l_other * A2
     s2 = A1 * A1 + A2 * A2 + np.hypot(P, Q) + 0.25 * (l_other + w_other) ** 2
     mn = 0.5 * np.minimum(l_other, w_other)
-    b_lo = 0.5 * l_own + mn
-    g_lo = 0.5 * w_own + mn
+    b_lo = 0.5 * l_own + mn + R
+    g_lo = 0.5 * w_own + mn + R
     tau = b_lo * g_lo / np.hypot(b_lo, g_lo)
     k = eps / tau
     return np.sqrt(s2) * (np.sqrt(1.0 + k * k) + k)
 
 
-def safe_distance_bound(size_a, size_b, eps=0.02, delta=None):
+def _check_rounding(name, radius, size):
+    """Rounding radii (...) [m] in [0, min(length, width) / 2] of the bodies of sizes (..., 2)."""
+    radius = np.asarray(radius, dtype=float)
+    half = 0.5 * np.min(size, axis=-1)
+    ok = np.isfinite(radius) & (radius >= 0.0) & (radius <= half)
+    if not np.all(ok):
+        bad = np.broadcast_to(radius, ok.shape)[~ok].ravel()[0]
+        raise ValueError(f"{name} must hold rounding radii in [0, min(length, width) / 2] [m] (a body is its size "
+                         f"less 2 radius, swept by a disc of that radius), got {float(bad)!r}")
+    return radius
+
+
+def _with_radius(size, radius):
+    """(..., 3): sizes (..., 2) with their rounding radii (...) as a third column (leading axes broadcast)."""
+    size, radius = np.asarray(size, dtype=float), np.asarray(radius, dtype=float)
+    lead = np.broadcast_shapes(size.shape[:-1], radius.shape)
+    return np.concatenate([np.broadcast_to(size, lead + (2,)), np.broadcast_to(radius, lead)[..., None]], axis=-1)
+
+
+def safe_distance_bound(size_a, size_b, eps=0.02, delta=None, radius_a=0.0, radius_b=0.0):
     """A proven upper bound on ``r`` of Eq. (10) over all poses (centres and angles).
 
     Useful for broad-phase culling: a pair with ``|p_b - p_a| >= bound + rho`` has ``V = 0``
@@ -89,6 +109,11 @@ def safe_distance_bound(size_a, size_b, eps=0.02, delta=None):
         As in :func:`safe_distance`.
     delta : float, optional
         If given, the bound also uses ``r <= 2^(1/delta) min(varrho_ab, varrho_ba)``.
+    radius_a, radius_b : (...) array, optional
+        Rounding radii [m] (``safe_distance``'s, ``apf_envs.shapes``): the bound of the rounded
+        bodies' envelope, the cores' with ``R = radius_a + radius_b`` added to beta and gamma
+        (steps 3 and 4 below hold with the constant added); where b's core is a point (a circle),
+        ``circle_safe_distance_bound`` of a's core and ``R``.
 
     Returns
     -------
@@ -126,14 +151,20 @@ def safe_distance_bound(size_a, size_b, eps=0.02, delta=None):
     eps = _check_positive_scalar("eps", eps)
     size_a = _check_size("size_a", size_a)
     size_b = _check_size("size_b", size_b)
-    la, wa = size_a[..., 0], size_a[..., 1]
-    lb, wb = size_b[..., 0], size_b[..., 1]
-    bound_ab = _varrho_bound(la, wa, lb, wb, eps)
-    bound_ba = _varrho_bound(lb, wb, la, wa, eps)
+    ra = _check_rounding("radius_a", radius_a, size_a)
+    rb = _check_rounding("radius_b", radius_b, size_b)
+    la, wa = size_a[..., 0] - 2.0 * ra, size_a[..., 1] - 2.0 * ra  # the cores
+    lb, wb = size_b[..., 0] - 2.0 * rb, size_b[..., 1] - 2.0 * rb
+    R = ra + rb
+    bound_ab = _varrho_bound(la, wa, lb, wb, eps, R)
+    bound_ba = _varrho_bound(lb, wb, la, wa, eps, R)
     bound = np.maximum(bound_ab, bound_ba)
     if delta is not None:
         delta = _check_positive_scalar("delta", delta)
         bound = np.minimum(bound, 2.0 ** (1.0 / delta) * np.minimum(bound_ab, bound_ba))
+    point = (lb == 0.0) & (wb == 0.0)
+    if np.any(point):
+        bound = np.where(point, _circle_bound(la, wa, np.broadcast_to(R, point.shape), eps), bound)
     return bound
 
 
@@ -155,8 +186,12 @@ def circle_safe_distance_bound(size_a, radius, eps=0.02):
     eps = _check_positive_scalar("eps", eps)
     size_a = _check_size("size_a", size_a)
     radius = _check_radius("radius", radius)
-    beta = 0.5 * size_a[..., 0] + radius
-    gamma = 0.5 * size_a[..., 1] + radius
+    return _circle_bound(size_a[..., 0], size_a[..., 1], radius, eps)
+
+
+def _circle_bound(la, wa, radius, eps):
+    beta = 0.5 * la + radius
+    gamma = 0.5 * wa + radius
     diag = np.hypot(beta, gamma)
     k = eps * diag / (beta * gamma)  # eps / tau
     return diag * (np.sqrt(1.0 + k * k) + k)

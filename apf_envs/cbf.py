@@ -13,8 +13,8 @@ All arms stacked (nq joints): ``M(q) ddq + C(q, dq) dq + g(q) = u`` (eq. (3),
 ``apf_envs.dynamics``). The barrier functions (``CBFQP.barriers``; ``h > 0`` is safe):
 
 - every guarded pair k (``Scene.pairs()``): ``h_k(q) = D_k - r_k``, D the centre distance, r the
-  safe distance of eq. (10) (``safe_distance_and_grad``; ``circle_safe_distance_and_grad`` for
-  a circular obstacle). ``h_k > 0`` implies the two bodies do not overlap (the envelope is
+  safe distance of eq. (10) (``safe_distance_and_grad``, with the bodies' rounding radii: a
+  circular obstacle takes the circle envelope). ``h_k > 0`` implies the two bodies do not overlap (the envelope is
   conservative, ``safe_distance``'s docstring). Units: m.
 - every finite joint limit (``Scene.joint_limit_vectors``): ``q_j - lo_j`` and ``hi_j - q_j``,
   in that order per joint, after the pairs. Units: rad.
@@ -144,7 +144,7 @@ import numpy as np
 from ._optional import require
 from .dynamics import (bias_forces, body_poses, forward_dynamics, forward_kinematics, gravity, link_jacobians,
                        mass_matrix)
-from .safe_distance import circle_safe_distance, circle_safe_distance_and_grad, safe_distance, safe_distance_and_grad
+from .safe_distance import safe_distance, safe_distance_and_grad
 from .scene import Scene, _positive
 from .shield import _SHIELDS, APFShield, Shield, ShieldOutput
 
@@ -248,8 +248,8 @@ class CBFQP:
         self._a, self._b = pairs[:, 0], pairs[:, 1]
         sizes = scene.body_sizes()
         self._size_a, self._size_b = sizes[self._a], sizes[self._b]
-        self._circ = np.flatnonzero(scene.body_shapes()[self._b] == 1)
-        self._circ_radius = 0.5 * sizes[self._b[self._circ], 0]
+        radii = scene.body_radii()  # rounded bodies (apf_envs.shapes): a circle pair takes the circle envelope
+        self._rad_a, self._rad_b = radii[self._a], radii[self._b]
         lo, hi = scene.joint_limit_vectors()
         self._lo_j = np.flatnonzero(np.isfinite(lo))
         self._hi_j = np.flatnonzero(np.isfinite(hi))
@@ -285,23 +285,18 @@ class CBFQP:
         kins = [forward_kinematics(arm, qi) for arm, qi in zip(scene.arms, scene.split(Q))]
         B = Q.shape[0]
         centers, angles = body_poses(scene, kins)
-        a, b, c = self._a, self._b, self._circ
+        a, b = self._a, self._b
         pa, pb = centers[:, a], centers[:, b]
         phia, phib = angles[:, a], angles[:, b]
         d = pb - pa
         D = np.sqrt(np.einsum("bkc,bkc->bk", d, d))
         if not grad:
-            r = safe_distance(pa, phia, self._size_a, pb, phib, self._size_b, eps=self.eps, delta=self.delta)
-            if len(c):
-                r[:, c] = circle_safe_distance(pa[:, c], phia[:, c], self._size_a[c], pb[:, c], self._circ_radius,
-                                               eps=self.eps)
+            r = safe_distance(pa, phia, self._size_a, pb, phib, self._size_b, eps=self.eps, delta=self.delta,
+                              radius_a=self._rad_a, radius_b=self._rad_b)
             return D - r, None, kins
         r, dr_dpa, dr_dphia, dr_dpb, dr_dphib = safe_distance_and_grad(
-            pa, phia, self._size_a, pb, phib, self._size_b, eps=self.eps, delta=self.delta)
-        if len(c):  # link-circle pairs: one eq. (9) radius; the circle has no angle
-            r[:, c], dr_dpa[:, c], dr_dphia[:, c], dr_dpb[:, c] = circle_safe_distance_and_grad(
-                pa[:, c], phia[:, c], self._size_a[c], pb[:, c], self._circ_radius, eps=self.eps)
-            dr_dphib[:, c] = 0.0
+            pa, phia, self._size_a, pb, phib, self._size_b, eps=self.eps, delta=self.delta, radius_a=self._rad_a,
+            radius_b=self._rad_b)
         e = d / np.maximum(D, 1e-300)[..., None]
         # Translational and rotational Jacobians of every body's centre, (B, n_bodies, 2, nq) and
         # (n_bodies, nq): zero for the obstacles (they do not move) and off each arm's own block.

@@ -246,12 +246,12 @@ def _draw_scene(ax, scene: Scene, q, alpha=1.0, goal=False):
     from matplotlib.patches import Polygon
 
     from .dynamics import forward_kinematics
-    from .safety import rectangle_corners
+    from .shapes import outline_at
 
     for i, (arm, qi) in enumerate(zip(scene.arms, scene.split(q))):
         kin = forward_kinematics(arm, qi)
-        corners = rectangle_corners(kin.centers, kin.angles, np.column_stack((arm.lengths, arm.widths)))
-        for c in corners:
+        for c in (outline_at(*body) for body in zip(arm.link_shapes, kin.centers, kin.angles, arm.lengths,
+                                                          arm.widths)):
             if goal:
                 ax.add_patch(Polygon(c, closed=True, fill=False, edgecolor="red", lw=0.8, alpha=0.9, zorder=5))
             else:
@@ -262,13 +262,13 @@ def _draw_scene(ax, scene: Scene, q, alpha=1.0, goal=False):
 def _draw_static(ax, scene: Scene):
     from matplotlib.patches import Circle, Polygon
 
-    from .safety import rectangle_corners
+    from .shapes import outline_at
 
     for o, color in [(o, "0.35") for o in scene.obstacles] + [(d, "0.75") for d in scene.decorations]:
-        if o.shape == "circle":
+        if o.shape == "circle":  # matplotlib's own disc (exact at any zoom); every other shape its outline
             ax.add_patch(Circle(o.center, o.radius, facecolor=color, edgecolor="none", zorder=2))
             continue
-        c = rectangle_corners(np.asarray(o.center), o.angle, np.asarray([o.length, o.width]))
+        c = outline_at(o.shape, o.center, o.angle, o.length, o.width)
         ax.add_patch(Polygon(c, closed=True, facecolor=color, edgecolor="none", zorder=2))
 
 

@@ -19,8 +19,8 @@ import numpy as np
 
 from ._optional import require
 from .dynamics import body_poses, forward_kinematics
-from .safe_distance import circle_safe_distance, safe_distance
-from .safety import rectangle_corners
+from .safe_distance import safe_distance
+from . import shapes
 from .scene import Scene
 
 __all__ = [
@@ -74,7 +74,7 @@ def _body_poses(scene: Scene, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def envelope_points(scene: Scene, center_a, angle_a, size_a, angle_b, size_b, n: int = 96,
-                    circle_b: bool = False) -> np.ndarray:
+                    circle_b: bool = False, radius_a: float = 0.0, radius_b: float = 0.0) -> np.ndarray:
     """(n, 2) world points [m]: where body b's centre sits when D = r, both orientations held.
 
     ``center_a + r(theta) [cos theta, sin theta]`` for n equally spaced theta, with r the
@@ -82,6 +82,7 @@ def envelope_points(scene: Scene, center_a, angle_a, size_a, angle_b, size_b, n:
     direction of p_b - p_a). This is the region the shield keeps b's centre out of.
     center_a: (2,) [m]; angle_a, angle_b: [rad]; size_a, size_b: (length, width) [m].
     circle_b: body b is a circle of diameter size_b[0] (r of ``circle_safe_distance``).
+    radius_a, radius_b: the bodies' rounding radii [m] (``Scene.body_radii``; ``safe_distance``'s).
     """
     if not isinstance(n, (int, np.integer)) or n < 3:
         raise ValueError(f"n must be an integer >= 3 (points on the curve), got {n!r}")
@@ -89,9 +90,9 @@ def envelope_points(scene: Scene, center_a, angle_a, size_a, angle_b, size_b, n:
     theta = np.linspace(0.0, 2.0 * math.pi, int(n), endpoint=False)
     u = np.stack([np.cos(theta), np.sin(theta)], axis=-1)
     if circle_b:
-        r = circle_safe_distance(center_a, angle_a, size_a, center_a + u, 0.5 * np.asarray(size_b, float)[0], scene.eps)
-    else:
-        r = safe_distance(center_a, angle_a, size_a, center_a + u, angle_b, size_b, scene.eps, scene.delta)
+        radius_b = 0.5 * float(np.asarray(size_b, float)[0])
+    r = safe_distance(center_a, angle_a, size_a, center_a + u, angle_b, size_b, scene.eps, scene.delta, radius_a,
+                      radius_b)
     return center_a + r[:, None] * u
 
 
@@ -112,14 +113,10 @@ def nearest_overlay(scene: Scene, q, gap, exact=None) -> Overlay:
     a, b = (int(i) for i in pairs[k])
     centers, angles, _ = _body_poses(scene, q)
     sizes = scene.body_sizes()
-    env = envelope_points(scene, centers[a], angles[a], sizes[a], angles[b], sizes[b],
-                          circle_b=bool(scene.body_shapes()[b] == 1))
+    radii = scene.body_radii()
+    env = envelope_points(scene, centers[a], angles[a], sizes[a], angles[b], sizes[b], radius_a=radii[a],
+                          radius_b=radii[b])
     return Overlay(a, b, float(gap[k]), None if exact is None else float(np.asarray(exact)[k]), env)
-
-
-def _outline(o) -> np.ndarray:
-    """An obstacle's outline [m]: its 4 corners, or for a circle its bounding square's (the view's extent)."""
-    return rectangle_corners(np.asarray(o.center), o.angle, (o.length, o.width))
 
 
 class Renderer:
@@ -148,9 +145,10 @@ class Renderer:
         self._window = self._clock = None
         self._sizes = scene.body_sizes()
 
-        static = [_outline(o) for o in scene.obstacles + scene.decorations]
+        static = [shapes.outline_at(o.shape, o.center, o.angle, o.length, o.width)
+                  for o in scene.obstacles + scene.decorations]
         reach = [np.asarray(a.base) + s * sum(a.lengths) for a in scene.arms for s in (-1.0, 1.0)]
-        pts = np.concatenate([np.reshape(static, (-1, 2)), np.reshape(reach, (-1, 2))])
+        pts = np.concatenate(static + [np.reshape(reach, (-1, 2))])
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         span = np.maximum(hi - lo, 1e-9)
         self._scale = float(min((self.width - 2 * _MARGIN_PX) / span[0],
@@ -168,17 +166,12 @@ class Renderer:
     def _pix(self, xy) -> list:
         return np.rint(self.world_to_pixel(xy)).astype(int).tolist()
 
-    def _shape(self, o) -> tuple:
-        """What draws obstacle o: ("polygon", corners [px]) or ("circle", centre [px], radius [px])."""
-        if o.shape == "circle":
-            return "circle", self._pix(o.center), max(1, int(round(o.radius * self._scale)))
-        return "polygon", self._pix(_outline(o))
+    def _shape(self, o) -> list:
+        """Obstacle o's outline [px] (its shape's drawing)."""
+        return self._pix(shapes.outline_at(o.shape, o.center, o.angle, o.length, o.width))
 
-    def _fill(self, colour, shape):
-        if shape[0] == "circle":
-            self._pg.draw.circle(self._surface, colour, shape[1], shape[2])
-        else:
-            self._pg.draw.polygon(self._surface, colour, shape[1])
+    def _fill(self, colour, outline):
+        self._pg.draw.polygon(self._surface, colour, outline)
 
     def frame(self, q, goals=None, overlay: Overlay | None = None, caption: str | None = None,
               world: Scene | None = None):
@@ -197,14 +190,14 @@ class Renderer:
             self._fill(OBSTACLE_COLOUR, shape)
         n_links = scene.n_links
         owner = scene.link_owner()
+        link_shapes = [k for arm in scene.arms for k in arm.link_shapes]
         if goals is not None:
             gc, ga, _ = _body_poses(scene, _check_q(scene, goals, "goals"))
-            for c in rectangle_corners(gc[:n_links], ga[:n_links], self._sizes[:n_links]):
-                pg.draw.polygon(surf, GOAL_COLOUR, self._pix(c), width=2)
+            for k, c, a, (l, w) in zip(link_shapes, gc[:n_links], ga[:n_links], self._sizes[:n_links]):
+                pg.draw.polygon(surf, GOAL_COLOUR, self._pix(shapes.outline_at(k, c, a, l, w)), width=2)
         centers, angles, joints = _body_poses(scene, q)
-        corners = rectangle_corners(centers[:n_links], angles[:n_links], self._sizes[:n_links])
-        for i, c in zip(owner, corners):
-            poly = self._pix(c)
+        for i, k, c, a, (l, w) in zip(owner, link_shapes, centers[:n_links], angles[:n_links], self._sizes[:n_links]):
+            poly = self._pix(shapes.outline_at(k, c, a, l, w))
             pg.draw.polygon(surf, ARM_COLOURS[i % len(ARM_COLOURS)], poly)
             pg.draw.polygon(surf, INK_COLOUR, poly, width=1)
         for p in self._pix(joints):

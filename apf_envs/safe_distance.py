@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import kernel
-from ._bounds import (_check_point, _check_positive_scalar, _check_radius, _check_size,
+from ._bounds import (_check_point, _check_positive_scalar, _check_radius, _check_rounding, _check_size, _with_radius,
                       circle_safe_distance_bound, safe_distance_bound)  # noqa: F401 (re-exported)
 
 __all__ = ["circle_safe_distance", "circle_safe_distance_and_grad", "circle_safe_distance_bound", "safe_distance",
@@ -49,20 +49,26 @@ def _flat(batch, *pairs):
             for a, tail in pairs]
 
 
-def _core(p_a, phi_a, size_a, p_b, phi_b, size_b, eps, delta, grad):
-    """Eqs. (8)-(10) by the kernel's primitives (``kernel._safe_distance``,
-    ``_safe_distance_grad``) over the broadcast batch."""
+def _rounded(name, size, radius):
+    """(..., 3) (length, width, rounding radius): the kernel's body row (``kernel.safe_distance_batch``)."""
+    size = _check_size(name, size)
+    return _with_radius(size, _check_rounding("radius" + name[-2:], radius, size))
+
+
+def _core(p_a, phi_a, size_a, p_b, phi_b, size_b, eps, delta, grad, radius_a=0.0, radius_b=0.0):
+    """Eqs. (8)-(10) by the kernel's primitives (``kernel._envelope``, ``_envelope_grad``; two
+    rectangles: ``_safe_distance``, ``_safe_distance_grad``) over the broadcast batch."""
     eps = _check_positive_scalar("eps", eps)
     delta = _check_positive_scalar("delta", delta)
-    size_a = _check_size("size_a", size_a)
-    size_b = _check_size("size_b", size_b)
+    body_a = _rounded("size_a", size_a, radius_a)
+    body_b = _rounded("size_b", size_b, radius_b)
     p_a = _check_point("p_a", p_a)
     p_b = _check_point("p_b", p_b)
     phi_a = np.asarray(phi_a, dtype=float)
     phi_b = np.asarray(phi_b, dtype=float)
-    batch = np.broadcast_shapes(p_a.shape[:-1], phi_a.shape, size_a.shape[:-1], p_b.shape[:-1], phi_b.shape,
-                                size_b.shape[:-1])
-    flat = _flat(batch, (p_a, (2,)), (phi_a, ()), (size_a, (2,)), (p_b, (2,)), (phi_b, ()), (size_b, (2,)))
+    batch = np.broadcast_shapes(p_a.shape[:-1], phi_a.shape, body_a.shape[:-1], p_b.shape[:-1], phi_b.shape,
+                                body_b.shape[:-1])
+    flat = _flat(batch, (p_a, (2,)), (phi_a, ()), (body_a, (3,)), (p_b, (2,)), (phi_b, ()), (body_b, (3,)))
     out = np.empty((flat[0].shape[0], 6))
     kernel.safe_distance_batch(*flat, eps, delta, grad, out)
     r = out[:, 0].reshape(batch)[()]  # [()]: a scalar for scalar inputs
@@ -72,7 +78,7 @@ def _core(p_a, phi_a, size_a, p_b, phi_b, size_b, eps, delta, grad):
     return r, -dr_dp_b, out[:, 4].reshape(batch)[()], dr_dp_b, out[:, 5].reshape(batch)[()]
 
 
-def safe_distance(p_a, phi_a, size_a, p_b, phi_b, size_b, eps=0.02, delta=8.0):
+def safe_distance(p_a, phi_a, size_a, p_b, phi_b, size_b, eps=0.02, delta=8.0, radius_a=0.0, radius_b=0.0):
     """Minimum safe centre distance ``r`` of Eq. (10), built from Eq. (8a)-(8b) and Eq. (9a)-(9c).
 
     Parameters
@@ -89,6 +95,11 @@ def safe_distance(p_a, phi_a, size_a, p_b, phi_b, size_b, eps=0.02, delta=8.0):
     delta : float
         Power-mean exponent ``delta > 0`` of Eq. (10) (the paper asks ``delta >= 2``; any
         ``delta > 0`` keeps the envelope conservative).
+    radius_a, radius_b : (...) array, optional
+        Rounding radii [m] in ``[0, min(length, width) / 2]`` (``apf_envs.shapes``): body ``k`` is
+        then its core, the ``size_k - 2 radius_k`` rectangle, swept by a disc of ``radius_k`` (a
+        capsule: ``width = 2 radius``; a circle: ``length = width = 2 radius``). 0: rectangles, eq.
+        (10) itself.
 
     Returns
     -------
@@ -96,19 +107,31 @@ def safe_distance(p_a, phi_a, size_a, p_b, phi_b, size_b, eps=0.02, delta=8.0):
         ``r_ab = r_ba`` [m], symmetric in ``a`` and ``b``; ``|p_b - p_a| > r`` implies the
         rectangles are disjoint. All inputs broadcast together (leading axes).
 
+    Rounded bodies
+    --------------
+    With radii, r is eq. (10) on the cores with ``R = radius_a + radius_b`` added to every
+    ``beta`` and ``gamma`` of Eq. (8); where b's core is a point (a circle), it is
+    :func:`circle_safe_distance` of a's core with radius ``R``. Conservative: the bodies overlap
+    iff the offset lies in ``K (+) B_R``, ``K`` the cores' Minkowski sum ``A_c (+) (-B_c)`` and
+    ``B_R`` the disc; the bounding box of ``K (+) B_R`` in any frame is ``K``'s grown by ``R`` on
+    every side, so ``beta + R`` and ``gamma + R`` are its half sides (with ``eps > 0``, larger), and
+    the argument above (eq. (9) bounds each box's exit distance, the power mean lies above the
+    smaller) applies to ``K (+) B_R`` word for word. Checked on 1e5 random capsule pairs against
+    exact geometry (``tests/test_capsule.py``).
+
     Raises
     ------
     ValueError
         If ``eps`` or ``delta`` is not a finite number > 0, a size is not finite and > 0,
         or a last axis is not of length 2.
     """
-    return _core(p_a, phi_a, size_a, p_b, phi_b, size_b, eps, delta, grad=False)
+    return _core(p_a, phi_a, size_a, p_b, phi_b, size_b, eps, delta, False, radius_a, radius_b)
 
 
-def safe_distance_and_grad(p_a, phi_a, size_a, p_b, phi_b, size_b, eps=0.02, delta=8.0):
+def safe_distance_and_grad(p_a, phi_a, size_a, p_b, phi_b, size_b, eps=0.02, delta=8.0, radius_a=0.0, radius_b=0.0):
     """Eq. (10) and its analytic gradient (hand-written chain rule through Eq. (8), (9), (10)).
 
-    Arguments as :func:`safe_distance`.
+    Arguments as :func:`safe_distance` (the radii are constants: the chain rule is unchanged).
 
     Returns
     -------
@@ -131,7 +154,7 @@ def safe_distance_and_grad(p_a, phi_a, size_a, p_b, phi_b, size_b, eps=0.02, del
     undefined (taken as ``atan2(0, 0) = 0``) and the position gradient is meaningless,
     but finite: ``D^2`` is floored at 1e-300.
     """
-    return _core(p_a, phi_a, size_a, p_b, phi_b, size_b, eps, delta, grad=True)
+    return _core(p_a, phi_a, size_a, p_b, phi_b, size_b, eps, delta, True, radius_a, radius_b)
 
 
 # -- a rectangle against a circle --------------------------------------------------------------

@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 
 from . import kernel
+from . import shapes as _shapes
+from ._bounds import _with_radius
 
 __all__ = [
     "certified_floor",
@@ -72,15 +74,22 @@ def _flat(batch, *pairs):
             for a, tail in pairs]
 
 
-def rectangle_distance(center_a, angle_a, size_a, center_b, angle_b, size_b):
+def rectangle_distance(center_a, angle_a, size_a, center_b, angle_b, size_b, radius_a=0.0, radius_b=0.0):
     """Exact signed distance between two rectangles [m]: the Euclidean distance between them when
     disjoint; minus the penetration depth (minimum translation distance, from the separating-axis
     theorem over the 4 edge normals) when they overlap; 0 when touching. Shape (...), all inputs
-    broadcasting. The kernel's ``rect_distance`` over the batch (the envs' exact audit)."""
+    broadcasting. The kernel's ``rect_distance`` over the batch (the envs' exact audit).
+
+    radius_a, radius_b (...) [m]: rounded bodies (``apf_envs.shapes``: each its core, the size less
+    2 radius, swept by a disc of that radius): the cores' signed distance less radius_a + radius_b,
+    exact for both signs (the distance to a set swept by a disc, and the penetration depth into it,
+    change by the radius: ``kernel.geometry._exact``)."""
+    ra, rb = np.asarray(radius_a, dtype=float), np.asarray(radius_b, dtype=float)
     parts = [np.asarray(a, dtype=float) for a in (center_a, angle_a, size_a, center_b, angle_b, size_b)]
     batch = np.broadcast_shapes(parts[0].shape[:-1], parts[1].shape, parts[2].shape[:-1], parts[3].shape[:-1],
-                                parts[4].shape, parts[5].shape[:-1])
-    flat = _flat(batch, *zip(parts, ((2,), (), (2,), (2,), (), (2,))))
+                                parts[4].shape, parts[5].shape[:-1], ra.shape, rb.shape)
+    parts[2], parts[5] = _with_radius(parts[2], ra), _with_radius(parts[5], rb)
+    flat = _flat(batch, *zip(parts, ((2,), (), (3,), (2,), (), (3,))))
     out = np.empty(flat[0].shape[0])
     kernel.rectangle_distance_batch(*flat, out)
     return out.reshape(batch)[()]  # [()]: a scalar for scalar inputs
@@ -96,16 +105,17 @@ def circle_rectangle_distance(center, radius, rect_center, rect_angle, rect_size
     return point_rectangle_distance(center, rect_center, rect_angle, rect_size) - np.asarray(radius, dtype=float)
 
 
-def pair_distance(centers, angles, sizes, pairs, trim=None, shapes=None):
+def pair_distance(centers, angles, sizes, pairs, trim=None, shapes=None, radii=None):
     """``rectangle_distance`` of body pairs: centers (..., B, 2) [m], angles (..., B) [rad],
     sizes (B, 2) (length, width) [m], pairs (P, 2) body indices; returns (..., P) [m].
 
     trim: None or (P,) [m], a length cut from body a of each pair at its start (joint) end
     before measuring: the rectangle from ``trim`` to ``l`` along the link (``Scene.audit_pairs``
     uses it to leave a mounted first link's joint housing out of its pair with the mount).
-    shapes: None (every body a rectangle) or (B,) shape codes (``Scene.body_shapes``: 0
-    rectangle, 1 circle of diameter ``sizes[k, 0]``); a pair whose body b is a circle is
-    measured by ``circle_rectangle_distance`` (body a is a rectangle: a link).
+    shapes: None (every body a rectangle) or (B,) shape codes (``Scene.body_shapes``: indices into
+    ``apf_envs.shapes.names()``, 0 rectangle, 1 circle of diameter ``sizes[k, 0]``, 2 capsule of
+    width 2 R); radii: None or (B,) rounding radii [m] (``Scene.body_radii``) in their place. A
+    pair is then measured as rounded bodies (``rectangle_distance``'s radii).
     """
     a, b = np.asarray(pairs, dtype=np.intp).reshape(-1, 2).T
     size_a, center_a, angle_a = sizes[a], centers[..., a, :], angles[..., a]
@@ -116,18 +126,21 @@ def pair_distance(centers, angles, sizes, pairs, trim=None, shapes=None):
         axis = np.stack([np.cos(angle_a), np.sin(angle_a)], axis=-1)
         center_a = center_a + 0.5 * trim[:, None] * axis
         size_a = size_a - np.stack([trim, np.zeros_like(trim)], axis=-1)
-    d = rectangle_distance(center_a, angle_a, size_a, centers[..., b, :], angles[..., b], sizes[b])
+    if shapes is not None and radii is not None:
+        raise ValueError("pass shapes or radii, not both")
+    R = np.zeros(len(sizes))
     if shapes is not None:
         shapes = np.asarray(shapes)
         if shapes.shape != (len(sizes),):
             raise ValueError(f"shapes must be None or ({len(sizes)},) shape codes, got shape {shapes.shape}")
-        if np.any(shapes[a] != 0):
-            raise ValueError("body a of every pair must be a rectangle (a link); a circle goes as body b")
-        circ = np.flatnonzero(shapes[b] == 1)
-        if len(circ):
-            d[..., circ] = circle_rectangle_distance(centers[..., b[circ], :], 0.5 * sizes[b[circ], 0],
-                                                     center_a[..., circ, :], angle_a[..., circ], size_a[circ])
-    return d
+        R = np.array([_shapes.radius_of(_shapes.names()[int(c)], *sizes[k]) for k, c in enumerate(shapes)])
+    elif radii is not None:
+        R = np.asarray(radii, dtype=float)
+        if R.shape != (len(sizes),):
+            raise ValueError(f"radii must be None or ({len(sizes)},) rounding radii [m], got shape {R.shape}")
+    if np.any(np.all(sizes[a] - 2.0 * R[a, None] == 0.0, axis=-1)):
+        raise ValueError("body a of every pair must have a core that is not a point (a link); a circle goes as body b")
+    return rectangle_distance(center_a, angle_a, size_a, centers[..., b, :], angles[..., b], sizes[b], R[a], R[b])
 
 
 def contact_distance(angle_a, size_a, angle_b, size_b, direction):

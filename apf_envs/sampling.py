@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from .dynamics import forward_kinematics
-from .safe_distance import circle_safe_distance, safe_distance
+from .safe_distance import safe_distance
 from .safety import pair_distance
 
 __all__ = ["ARM_TRIES", "BATCH", "RESTARTS", "UNIFORM_MAX_ARMS", "ArmwisePlan", "NoAdmissibleStart", "armwise"]
@@ -62,16 +62,15 @@ class ArmwisePlan:
         owner = np.concatenate([world.link_owner(), np.full(len(world.obstacles), -1)])
         pairs = world.pairs()
         last = np.maximum(owner[pairs[:, 0]], owner[pairs[:, 1]])
-        sizes, shapes = world.body_sizes(), world.body_shapes()
-        self.sizes, self.shapes = sizes, shapes
+        sizes, radii = world.body_sizes(), world.body_radii()
+        self.sizes, self.radii = sizes, radii
         self.stages = []
         mounts, trim = np.asarray(mounts, dtype=np.intp).reshape(-1, 2), np.asarray(trim, dtype=float)
         for i in range(len(world.arms)):
             sel = pairs[last == i]
             a, b = sel[:, 0], sel[:, 1]
-            circ = np.flatnonzero(shapes[b] == 1)
             m = owner[mounts[:, 0]] == i if len(mounts) else np.zeros(0, dtype=bool)
-            self.stages.append((a, b, sizes[a], sizes[b], circ, 0.5 * sizes[b[circ], 0], mounts[m], trim[m]))
+            self.stages.append((a, b, sizes[a], sizes[b], radii[a], radii[b], mounts[m], trim[m]))
         self.obs_centers = np.asarray([o.center for o in world.obstacles], dtype=float).reshape(-1, 2)
         self.obs_angles = np.asarray([o.angle for o in world.obstacles], dtype=float)
         self.n_links = n_links
@@ -80,16 +79,14 @@ class ArmwisePlan:
         """(batch,) whether stage i's pairs are clear at body poses centers (batch, n_bodies, 2),
         angles (batch, n_bodies): eq. (10)'s ``D - r >= margin``, and the mount pair's exact
         distance > 0."""
-        a, b, size_a, size_b, circ, radius, mounts, trim = self.stages[i]
+        a, b, size_a, size_b, rad_a, rad_b, mounts, trim = self.stages[i]
         w = self.world
         pa, pb = centers[:, a], centers[:, b]
-        r = safe_distance(pa, angles[:, a], size_a, pb, angles[:, b], size_b, eps=w.eps, delta=w.delta)
-        if len(circ):
-            r[:, circ] = circle_safe_distance(pa[:, circ], angles[:, a[circ]], size_a[circ], pb[:, circ], radius,
-                                              eps=w.eps)
+        r = safe_distance(pa, angles[:, a], size_a, pb, angles[:, b], size_b, eps=w.eps, delta=w.delta,
+                          radius_a=rad_a, radius_b=rad_b)
         ok = np.all(np.linalg.norm(pb - pa, axis=-1) - r >= margin, axis=-1)
         if len(mounts):
-            ok &= np.all(pair_distance(centers, angles, self.sizes, mounts, trim, shapes=self.shapes) > 0, axis=-1)
+            ok &= np.all(pair_distance(centers, angles, self.sizes, mounts, trim, radii=self.radii) > 0, axis=-1)
         return ok
 
 

@@ -1,4 +1,5 @@
-"""Scene model: arms, obstacles (rectangles and circles), and the pairs a shield must guard.
+"""Scene model: arms, obstacles (rectangles, circles, capsules: ``apf_envs.shapes``), and the pairs a
+shield must guard.
 
 Everything here is a frozen dataclass validated on construction, so a scene that
 exists is a scene the simulator can run. Bodies are numbered globally: the links
@@ -16,12 +17,15 @@ from functools import cached_property
 
 import numpy as np
 
+from . import shapes
+
 __all__ = ["OBSTACLE_SHAPES", "PAPER_SPHERE_RADII", "Arm", "Obstacle", "Scene", "arms8x6_scene",
            "holding_torque_limits", "paper_scene", "preset_joint_limits"]
 
-# The shapes an obstacle can have; the index is the shape code of ``Scene.body_shapes`` and of
-# the kernel's ``World.obs[..., O_SHAPE]`` (0 = rectangle, 1 = circle: ``kernel.RECTANGLE``, ``kernel.CIRCLE``).
-OBSTACLE_SHAPES = ("rectangle", "circle")
+# The built-in shapes (``apf_envs.shapes``: more may be registered); the index is the shape code of
+# ``Scene.body_shapes`` and of the kernel's ``World.obs[..., O_SHAPE]`` (0 = rectangle, 1 = circle, 2 = capsule:
+# ``kernel.RECTANGLE``, ``kernel.CIRCLE``, ``kernel.CAPSULE``).
+OBSTACLE_SHAPES = ("rectangle", "circle", "capsule")
 
 
 def _floats(name: str, values, *, length: int | None = None, positive: bool = False) -> tuple:
@@ -70,6 +74,11 @@ class Arm:
     (unlimited). joint_limits: (n,) pairs (lower, upper) [rad], lower < upper, of each joint's
     travel, or None (a joint turns freely). A scene checks its goals and starts against them
     (``Scene``); ``docs/limits.md`` says how the presets' values were chosen.
+    link_shapes: each link's shape (``apf_envs.shapes``), one name for every link or (n,) names;
+    None: rectangles. A ``"capsule"`` link is the stadium inscribed in its length x width
+    rectangle (the points within w/2 of the segment between the two half-width points on its
+    axis): a subset of the rectangle, so its envelopes are tighter; its mass and inertia stay the
+    rectangle's (``inertias``), and its covering spheres too (the sphere shield).
     """
 
     base: tuple[float, float]
@@ -80,6 +89,7 @@ class Arm:
     spheres: tuple[int, ...] | None = None
     torque_limits: tuple[float, ...] | None = None
     joint_limits: tuple[tuple[float, float], ...] | None = None
+    link_shapes: tuple[str, ...] | str | None = None
 
     def __post_init__(self):
         lengths = _floats("Arm.lengths", self.lengths, positive=True)
@@ -119,6 +129,19 @@ class Arm:
                     raise ValueError(f"Arm.joint_limits[{j}] must be finite with lower < upper [rad], got "
                                      f"({lo!r}, {hi!r})")
             object.__setattr__(self, "joint_limits", tuple((float(lo), float(hi)) for lo, hi in lim))
+        link_shapes = self.link_shapes
+        if link_shapes is None:
+            link_shapes = ("rectangle",) * n
+        elif isinstance(link_shapes, str):
+            link_shapes = (link_shapes,) * n
+        link_shapes = tuple(link_shapes)
+        if len(link_shapes) != n or not all(isinstance(k, str) and k in shapes.names() for k in link_shapes):
+            raise ValueError(f"Arm.link_shapes must be None, one shape name or {n} names (one per link) from "
+                             f"{shapes.names()}, got {self.link_shapes!r}")
+        for j, (k, l, w) in enumerate(zip(link_shapes, lengths, self.widths)):
+            shapes.get(k).check(f"Arm.link_shapes[{j}]", l, w, 0.0)
+            shapes.radius_of(k, l, w)
+        object.__setattr__(self, "link_shapes", link_shapes)
 
     @property
     def dof(self) -> int:
@@ -142,9 +165,11 @@ class Arm:
 class Obstacle:
     """A static body: centre (2,) [m], angle [rad] of its length axis, length and width [m].
 
-    shape: ``"rectangle"`` (the default: a length x width rectangle) or ``"circle"`` (a disc of
-    diameter ``length == width``, radius ``radius``; its angle is 0: a disc has no orientation,
-    ``Obstacle.circle`` makes one). ``Scene.body_sizes`` gives a circle as (2 R, 2 R), its
+    shape: a name in the shape table (``apf_envs.shapes``): ``"rectangle"`` (the default: a length x
+    width rectangle), ``"circle"`` (a disc of diameter ``length == width``, radius ``radius``; its
+    angle is 0: a disc has no orientation, ``Obstacle.circle`` makes one) or ``"capsule"`` (the points
+    within ``width / 2`` of a segment of length ``length - width`` along its angle,
+    ``Obstacle.capsule`` makes one). ``Scene.body_sizes`` gives a circle as (2 R, 2 R), its
     bounding square; the shields and the audit treat it as the disc.
     name: how ``Scene.body_names`` calls it (default ``obstacle_<index>``).
     """
@@ -164,14 +189,10 @@ class Obstacle:
         object.__setattr__(self, "width", _positive("Obstacle.width", self.width))
         if self.name is not None and not (isinstance(self.name, str) and self.name):
             raise ValueError(f"Obstacle.name must be None or a non-empty string, got {self.name!r}")
-        if not (isinstance(self.shape, str) and self.shape in OBSTACLE_SHAPES):
-            raise ValueError(f"Obstacle.shape must be one of {OBSTACLE_SHAPES}, got {self.shape!r}")
-        if self.shape == "circle":
-            if self.length != self.width:
-                raise ValueError(f"a circle's length and width are its diameter and must be equal, got length "
-                                 f"{self.length!r} and width {self.width!r} (Obstacle.circle(center, radius))")
-            if self.angle != 0.0:
-                raise ValueError(f"a circle has no orientation: its angle must be 0, got {self.angle!r}")
+        if not (isinstance(self.shape, str) and self.shape in shapes.names()):
+            raise ValueError(f"Obstacle.shape must be one of {shapes.names()} (apf_envs.shapes), got {self.shape!r}")
+        shapes.get(self.shape).check(f"Obstacle {self.name or ''}".rstrip(), self.length, self.width, self.angle)
+        shapes.radius_of(self.shape, self.length, self.width)
 
     @classmethod
     def circle(cls, center, radius, name: str | None = None) -> Obstacle:
@@ -179,13 +200,33 @@ class Obstacle:
         radius = _positive("Obstacle.circle radius", radius)
         return cls(center=center, angle=0.0, length=2.0 * radius, width=2.0 * radius, name=name, shape="circle")
 
+    @classmethod
+    def capsule(cls, start, end, radius, name: str | None = None) -> Obstacle:
+        """A capsule (stadium): the points within ``radius`` [m] of the segment from ``start`` to ``end``
+        (each (2,) [m]): length = ``|end - start|`` + 2 radius, width = 2 radius, along the segment."""
+        radius = _positive("Obstacle.capsule radius", radius)
+        start = np.asarray(_floats("Obstacle.capsule start", start, length=2))
+        end = np.asarray(_floats("Obstacle.capsule end", end, length=2))
+        seg = float(np.hypot(*(end - start)))
+        if not seg > 0.0:
+            raise ValueError(f"Obstacle.capsule: start and end must differ (a degenerate segment is a circle: "
+                             f"Obstacle.circle), got start = end = {tuple(start)}")
+        d = end - start
+        return cls(center=tuple(0.5 * (start + end)), angle=math.atan2(d[1], d[0]), length=seg + 2.0 * radius,
+                   width=2.0 * radius, name=name, shape="capsule")
+
+    @property
+    def rounding(self) -> float:
+        """Its rounding radius [m] (``apf_envs.shapes``): 0 for a rectangle, a circle's radius, half a
+        capsule's width."""
+        return shapes.radius_of(self.shape, self.length, self.width)
+
     @property
     def radius(self) -> float:
-        """A circle's radius [m]; for a rectangle, its half diagonal (the radius of the smallest
-        disc about its centre that holds it)."""
-        if self.shape == "circle":
-            return 0.5 * self.length
-        return 0.5 * math.hypot(self.length, self.width)
+        """The radius of the smallest disc about its centre that holds it [m]: a circle's radius, a
+        rectangle's half diagonal, half a capsule's length."""
+        R = self.rounding
+        return 0.5 * math.hypot(self.length - 2.0 * R, self.width - 2.0 * R) + R
 
     @property
     def is_circle(self) -> bool:
@@ -329,10 +370,20 @@ class Scene:
         return np.asarray(sizes, dtype=float).reshape(-1, 2)
 
     def body_shapes(self) -> np.ndarray:
-        """(n_bodies,) int shape code of every body (index into ``OBSTACLE_SHAPES``): 0 for a
-        rectangle (every link, rectangular obstacles), 1 for a circle."""
-        codes = [0] * self.n_links + [OBSTACLE_SHAPES.index(o.shape) for o in self.obstacles]
+        """(n_bodies,) int shape code of every body (index into ``apf_envs.shapes.names()``, whose first
+        entries are ``OBSTACLE_SHAPES``): 0 a rectangle, 1 a circle, 2 a capsule."""
+        table = shapes.names()
+        codes = [table.index(s) for arm in self.arms for s in arm.link_shapes]
+        codes += [table.index(o.shape) for o in self.obstacles]
         return np.asarray(codes, dtype=np.int64)
+
+    def body_radii(self) -> np.ndarray:
+        """(n_bodies,) every body's rounding radius [m] (``apf_envs.shapes``): a body is its core rectangle,
+        its size less twice this, swept by a disc of this radius."""
+        radii = [shapes.radius_of(s, l, w) for arm in self.arms for s, l, w in zip(arm.link_shapes, arm.lengths,
+                                                                                      arm.widths)]
+        radii += [o.rounding for o in self.obstacles]
+        return np.asarray(radii, dtype=float)
 
     def link_owner(self) -> np.ndarray:
         """(n_links,) arm index of every link."""

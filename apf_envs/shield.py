@@ -1,11 +1,12 @@
 """The APF shields: avoidance torques tau_avoid = -dW/dq, W = sum of eq. (7) over guarded pairs.
 
 ``APFShield`` is the paper's method: one avoidance function per pair of bodies, with
-the shape- and orientation-aware safe distance r of eq. (10) (for a link against a circular
-obstacle, ``safe_distance.circle_safe_distance``). ``SphereShield`` is the
+the shape- and orientation-aware safe distance r of eq. (10) (for rounded bodies, the cores'
+with the radii added: ``safe_distance.safe_distance``'s radii; a link against a circle,
+``safe_distance.circle_safe_distance``). ``SphereShield`` is the
 traditional comparison: every link covered by spheres (Table I counts, covering
 radii), one avoidance function per pair of spheres with r = r_a + r_b, and the exact
-distance from a sphere centre to an obstacle (rectangle or circle).
+distance from a sphere centre to an obstacle (its core's less its rounding radius).
 
 Both take per-arm ``Kinematics`` with any leading batch axes and return a
 ``ShieldOutput``. Their ``evaluate`` runs the compiled kernel's own code for their family
@@ -74,7 +75,7 @@ import numpy as np
 from . import kernel
 from ._registry import Registry
 from .dynamics import Kinematics, body_poses, forward_kinematics
-from .safe_distance import circle_safe_distance, safe_distance
+from .safe_distance import safe_distance
 from .safety import certified_floor
 from .scene import Scene
 
@@ -219,8 +220,8 @@ class Shield:
 
 class APFShield(Shield):
     """The paper's shield: eq. (6b) summed as in (6a), with r of eq. (10), over every guarded
-    body pair of the scene (``Scene.pairs``); a pair whose body b is a circular obstacle takes
-    r of ``circle_safe_distance`` instead (one eq. (9) radius of the link grown by the radius)."""
+    body pair of the scene (``Scene.pairs``); every pair takes the envelope of its rounded bodies
+    (``safe_distance``'s radii, ``apf_envs.shapes``: a circular obstacle, ``circle_safe_distance``)."""
 
     name = "apf"
     family = "apf"
@@ -232,9 +233,8 @@ class APFShield(Shield):
         a, b = self.body_pairs.T
         self._a, self._b = a, b
         self._size_a, self._size_b = sizes[a], sizes[b]
-        # pairs whose body b is a circle (index into the pairs) and those circles' radii [m]
-        self._circ = np.flatnonzero(scene.body_shapes()[b] == 1)
-        self._circ_radius = 0.5 * sizes[b[self._circ], 0]
+        radii = scene.body_radii()  # rounded bodies (apf_envs.shapes)
+        self._rad_a, self._rad_b = radii[a], radii[b]
 
     def clearance(self, kins: Sequence[Kinematics]) -> tuple[np.ndarray, np.ndarray]:
         """(D - r, r) of every guarded pair, (..., P) [m], with r of eq. (10): the audit an
@@ -242,11 +242,7 @@ class APFShield(Shield):
         centers, angles = self.body_poses(kins)
         pa, pb = centers[..., self._a, :], centers[..., self._b, :]
         r = safe_distance(pa, angles[..., self._a], self._size_a, pb, angles[..., self._b], self._size_b,
-                          eps=self.scene.eps, delta=self.scene.delta)
-        c = self._circ
-        if len(c):
-            r[..., c] = circle_safe_distance(pa[..., c, :], angles[..., self._a[c]], self._size_a[c], pb[..., c, :],
-                                             self._circ_radius, eps=self.scene.eps)
+                          eps=self.scene.eps, delta=self.scene.delta, radius_a=self._rad_a, radius_b=self._rad_b)
         return np.linalg.norm(pb - pa, axis=-1) - r, r
 
     def evaluate(self, kins: Sequence[Kinematics]) -> ShieldOutput:

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import shapes
 from .scene import Scene
 
 __all__ = ["WorldRanges", "world_ranges"]
@@ -140,11 +141,11 @@ class WorldRanges:
                 oxy = rng.uniform(*self.obstacle_xy, size=2)
                 angle = o.angle + rng.uniform(*self.obstacle_angle)
                 scale = rng.uniform(*self.obstacle_scale, size=2)
-                if o.shape == "circle":  # the same draws; a disc keeps angle 0 and scales by scale[0]
-                    angle, scale[1] = 0.0, scale[0]
+                shape = shapes.get(o.shape)  # the same draws; a disc keeps angle 0 and scales by scale[0]
+                length, width = shape.resize(o.length, o.width, scale[0], scale[1])
                 obstacles.append(dataclasses.replace(o, center=(o.center[0] + oxy[0], o.center[1] + oxy[1]),
-                                                     angle=angle, length=o.length * scale[0],
-                                                     width=o.width * scale[1]))
+                                                     angle=angle if shape.oriented else o.angle, length=length,
+                                                     width=width))
         return dataclasses.replace(scene, arms=arms, obstacles=tuple(obstacles))
 
 

@@ -24,15 +24,18 @@ its batch, the built-in shields' ``evaluate`` runs the shield part of ``_eval``
 runs ``_eval``. The plain numpy implementation is the tests' oracle (``tests/oracle/``,
 the shields' eq. (6b) included); the tests hold the kernel to it at 1e-12.
 
-An obstacle is a rectangle or a circle (``World.obs[..., O_SHAPE]``: ``RECTANGLE`` or ``CIRCLE``,
-``Scene.body_shapes``; the row's columns are named ``O_X`` .. ``O_SHAPE``);
-a link against a circle takes the circle envelope (``safe_distance.circle_safe_distance``)
-in the apf family, the exact ``|c_s - c_o| - R`` in the sphere family and the exact
-rectangle-circle distance in the audit.
+Every body is a rounded rectangle (``apf_envs.shapes``): its core, the rectangle of its size
+less twice its rounding radius ``World.rad``, swept by a disc of that radius (a rectangle,
+radius 0; a capsule, half its width; a circle, a point core). The geometry takes the cores
+with the radii added and branches on no shape code (``geometry._envelope``, ``_exact``,
+``_half_extent``; the obstacle row's ``O_SHAPE`` column is the shape's code, for the record):
+a pair takes eq. (10) of the cores with beta and gamma grown by the radii (a circle, the circle
+envelope ``safe_distance.circle_safe_distance``) in the apf family, the core's exact distance
+less the radius in the sphere family, and the cores' exact distance less the radii in the audit.
 
 Broadphase culling (exact): a pair whose centres are at least ``bound + rho`` apart, with
-``bound`` the proven upper bound on its ``r`` (``safe_distance_bound``; a link-circle pair,
-``circle_safe_distance_bound``; for sphere pairs of a
+``bound`` the proven upper bound on its ``r`` (``safe_distance_bound`` with the radii; a
+link-circle pair, ``circle_safe_distance_bound``; for sphere pairs of a
 link pair, the bounding radii of the two covers), has ``V = 0``, zero gradient and
 ``D - r >= rho > 0``, so skipping it changes no torque, no potential and no safety decision.
 
@@ -118,17 +121,17 @@ for _old in CACHE_DIR.parent.glob("apf-kernel-*") if CACHE_DIR.parent.is_dir() e
 _saved, numba.config.CACHE_DIR = numba.config.CACHE_DIR, str(CACHE_DIR)
 try:
     from .common import (  # noqa: F401
-        APF, AUDIT_SLACK, BRAKE, CIRCLE, Config, _copy, COULOMB_SPEED, FLOOR_ROUNDING, IMPEDANCE, IMPLICIT, _jit, Kin,
-        Model, NO_SHIELD, O_COS, O_LEN, O_SHAPE, O_SIN, O_WID, O_X, O_Y, OK, OUT_ACTIVE, OUT_KE, OUT_W,
+        APF, AUDIT_SLACK, BRAKE, CAPSULE, CIRCLE, Config, _copy, COULOMB_SPEED, FLOOR_ROUNDING, IMPEDANCE, IMPLICIT,
+        _jit, Kin, Model, NO_SHIELD, O_COS, O_LEN, O_SHAPE, O_SIN, O_WID, O_X, O_Y, OK, OUT_ACTIVE, OUT_KE, OUT_W,
         PARALLEL_MIN_BATCH, RECTANGLE, RK4, SPHERES, ST_ACCEPTED, ST_BLEND, ST_BRAKE_DEMAND, ST_EVALUATIONS,
         ST_MIN_GAP, ST_REJECTED, State, _threads, TORQUE, UNSAFE, Work, World, _world_row, governor_columns, G_ALPHA,
         G_BLEND, G_JOINT_BLEND, G_JOINT_MARGIN, G_KAPPA, G_KAPPA_NET, G_KE_SWITCH, G_KMAX, G_MARGIN, GV_BRAKE,
         GV_DEMAND, GV_LAMBDA, GV_MIN, GV_ON
     )
     from .geometry import (  # noqa: F401
-        _body, _circle_safe_distance, _circle_safe_distance_grad, _corners, _direction, _point_rectangle, _potential,
-        _pow, rect_distance, _safe_distance, _safe_distance_grad, _segment_d2, _SIGNS, _sphere_obstacle, _varrho,
-        _varrho_only
+        _body, _circle_safe_distance, _circle_safe_distance_grad, _core, _corners, _direction, _envelope,
+        _envelope_grad, _exact, _half_extent, _point_rectangle, _potential, _pow, rect_distance, _safe_distance,
+        _safe_distance_grad, _segment_d2, _SIGNS, _sphere_obstacle, _varrho, _varrho_only
     )
     from .dynamics import _centre_forces, _kinematics, _mass_block, _new_kin, _wrench  # noqa: F401
     from .shields import _apf, _avoidance, _joint_limits, _note, _spheres  # noqa: F401

@@ -11,8 +11,8 @@ import numpy as np
 from numba import prange
 
 from ..scene import Scene
-from .common import AUDIT_SLACK, CIRCLE, FLOOR_ROUNDING, _jit, O_COS, O_SHAPE, O_SIN, O_X, O_Y, _threads
-from .geometry import _point_rectangle, rect_distance
+from .common import AUDIT_SLACK, FLOOR_ROUNDING, _jit, O_COS, O_SIN, O_X, O_Y, _threads
+from .geometry import _exact, _half_extent
 from .dynamics import _kinematics, _new_kin
 from .batch import _certified_floor
 
@@ -27,9 +27,8 @@ REPORT_COLUMNS = ("error", "speed", "clearance", "exact", "floor", "holds", "shi
 def _arm_report(b, model, world, audit, data):
     """One env's per-arm audit into OUT (n_arms, 8), columns ``REPORT_COLUMNS``: error
     ||q - goal||, speed ||dq||, clearance (min D - r over the arm's terms: exact below rho, a bound >= rho
-    where every term is far), exact (min exact
-    distance over the arm's audited pairs, ``rect_distance``, or against a circular obstacle the
-    exact rectangle-circle distance, ``_point_rectangle`` less the radius), floor (the certified floor,
+    where every term is far), exact (min exact distance over the arm's audited pairs, ``_exact``:
+    the cores' distance less the rounding radii), floor (the certified floor,
     min over its terms, DESIGN.md 3), holds (1/0: every term at or above its floor, less
     FLOOR_ROUNDING: a term alone in its range at a reset, where V_bar = W = its V, sits on its floor
     exactly and rounding may put it an ulp below),
@@ -39,7 +38,7 @@ def _arm_report(b, model, world, audit, data):
     closest term (-1: none). Empty minima are inf. audit: an ``Audit``; data: an
     ``AuditData`` (OUT, IDX: env b's rows written)."""
     arm_start, lengths = model.arm_start, model.lengths
-    bases, sizes, obs = world.bases[b], world.sizes[b], world.obs[b]
+    bases, sizes, rad, obs = world.bases[b], world.sizes[b], world.rad[b], world.obs[b]
     pairs, pair_arms, n_guarded = audit.pairs, audit.arms, audit.n_guarded
     term_arms, exact_on, shielded, rho = audit.term_arms, audit.exact_on, audit.shielded, audit.rho
     GOAL, TAU = data.GOAL, data.TAU
@@ -81,21 +80,20 @@ def _arm_report(b, model, world, audit, data):
         kin = _new_kin(nq)
         _kinematics(y[:nq], arm_start, lengths, bases, kin)
         ca, cb = np.empty((4, 2)), np.empty((4, 2))
-        # Branch and bound, exact: a pair's distance lies in [D - half diagonals, D] (D: centre
-        # distance; each centre is inside its rectangle; a circle's half diagonal is its radius:
-        # every point of the disc is within R of its centre). Each arm's guarded pair of least D
+        # Branch and bound, exact: a pair's distance lies in [D - half extents, D] (D: centre
+        # distance; a body lies within its half extent of its centre: its core's half diagonal
+        # plus its rounding radius, ``_half_extent``). Each arm's guarded pair of least D
         # is measured first (its distance, at most that D, bounds the arm's minimum from above);
         # then a guarded pair whose lower bound is at least the minimum found so far for each of
         # its arms cannot be the minimum and is skipped: D - h >= m, tested as D^2 >= (m + h)^2
         # (no square root; m + h <= 0 skips too). Mount pairs (p >= n_guarded, their body a
         # trimmed at its joint end) are always measured: their distance is reported on its own,
         # and exact is the smaller of the two. AUDIT_SLACK covers the bounds' rounding: the
-        # distances themselves are rect_distance's, whichever pairs the bounds let through.
+        # distances themselves are _exact's, whichever pairs the bounds let through.
         cx, cy = kin.cx, kin.cy
-        hd = np.empty(sizes.shape[0])  # every body's half diagonal (a circle's: its radius) [m]
+        hd = np.empty(sizes.shape[0])  # every body's half extent (a circle's: its radius) [m]
         for k in range(sizes.shape[0]):
-            lk, wk = sizes[k, 0], sizes[k, 1]
-            hd[k] = 0.5 * lk if k >= nq and obs[k - nq, O_SHAPE] == CIRCLE else 0.5 * math.sqrt(lk * lk + wk * wk)
+            hd[k] = _half_extent(sizes[k, 0], sizes[k, 1], rad[k])
         d2 = np.empty(n_guarded)
         nearest, seed = np.full(n_arms, math.inf), np.full(n_arms, -1, dtype=np.int64)
         for p in range(n_guarded):  # untrimmed (audit_of)
@@ -111,7 +109,7 @@ def _arm_report(b, model, world, audit, data):
         for i in range(n_arms):
             p = seed[i]
             if p >= 0 and not measured[p]:
-                _record(out, p, _pair_distance(p, audit, sizes, obs, kin, ca, cb), pair_arms, n_guarded)
+                _record(out, p, _pair_distance(p, audit, sizes, rad, obs, kin, ca, cb), pair_arms, n_guarded)
                 measured[p] = True
         for p in range(pairs.shape[0]):
             if measured[p]:
@@ -126,13 +124,13 @@ def _arm_report(b, model, world, audit, data):
                         if t > 0.0 and d2[p] < t * t:
                             useful = True
             if useful:
-                _record(out, p, _pair_distance(p, audit, sizes, obs, kin, ca, cb), pair_arms, n_guarded)
+                _record(out, p, _pair_distance(p, audit, sizes, rad, obs, kin, ca, cb), pair_arms, n_guarded)
 
 
 @_jit(borrow=True)
-def _pair_distance(p, audit, sizes, obs, kin, ca, cb):
-    """Audited pair p's exact distance [m]: ``rect_distance`` of body a's trimmed rectangle and
-    body b, or against a circular obstacle its centre's distance to that rectangle less the radius."""
+def _pair_distance(p, audit, sizes, rad, obs, kin, ca, cb):
+    """Audited pair p's exact distance [m]: ``_exact`` of body a, trimmed at its joint end, and body b
+    (their cores' distance less their rounding radii)."""
     a, o = audit.pairs[p, 0], audit.pairs[p, 1]
     nq = kin.cx.shape[0]
     cx, cy, cs, sn = kin.cx, kin.cy, kin.ux, kin.uy
@@ -143,9 +141,8 @@ def _pair_distance(p, audit, sizes, obs, kin, ca, cb):
         bx, by, bc, bs = cx[o], cy[o], cs[o], sn[o]
     else:
         bx, by, bc, bs = obs[o - nq, O_X], obs[o - nq, O_Y], obs[o - nq, O_COS], obs[o - nq, O_SIN]
-    if o >= nq and obs[o - nq, O_SHAPE] == CIRCLE:
-        return _point_rectangle(bx, by, ax, ay, cs[a], sn[a], la, sizes[a, 1])[0] - 0.5 * sizes[o, 0]
-    return rect_distance((ax, ay, cs[a], sn[a], la, sizes[a, 1]), (bx, by, bc, bs, sizes[o, 0], sizes[o, 1]), ca, cb)
+    return _exact((ax, ay, cs[a], sn[a], la, sizes[a, 1]), rad[a], (bx, by, bc, bs, sizes[o, 0], sizes[o, 1]), rad[o],
+                  ca, cb)
 
 
 @_jit(borrow=True)

@@ -12,8 +12,7 @@ from numba import vectorize
 
 from .common import _jit, Kin
 from .geometry import (
-    _circle_safe_distance, _circle_safe_distance_grad, _point_rectangle, _potential, rect_distance, _safe_distance,
-    _safe_distance_grad
+    _circle_safe_distance, _circle_safe_distance_grad, _envelope, _envelope_grad, _exact, _point_rectangle, _potential
 )
 from .dynamics import _centre_forces, _kinematics, _mass_block, _wrench
 
@@ -34,17 +33,18 @@ def certified_floor_ufunc(r, rho, V_bar):
 # -- the public array API's loops (``safe_distance``, ``safety``, ``shield``) ----------------
 @_jit
 def safe_distance_batch(PA, PHA, SA, PB, PHB, SB, eps, delta, grad, OUT):
-    """Eq. (10) at B pairs (``_safe_distance``, with ``grad`` ``_safe_distance_grad``): centres
-    PA, PB (B, 2) [m], angles PHA, PHB (B,) [rad], sizes SA, SB (B, 2) [m]; into OUT (B, 6) =
+    """The envelope of eq. (10) at B pairs of rounded bodies (``_envelope``, with ``grad``
+    ``_envelope_grad``; two rectangles: ``_safe_distance`` itself): centres PA, PB (B, 2) [m], angles
+    PHA, PHB (B,) [rad], SA, SB (B, 3) (length, width, rounding radius) [m]; into OUT (B, 6) =
     [r, D, dr/dp_b (x, y), dr/dphi_a, dr/dphi_b] (the gradient columns only with grad)."""
     for k in range(PA.shape[0]):
         pose_a = (PA[k, 0], PA[k, 1], math.cos(PHA[k]), math.sin(PHA[k]), SA[k, 0], SA[k, 1])
         pose_b = (PB[k, 0], PB[k, 1], math.cos(PHB[k]), math.sin(PHB[k]), SB[k, 0], SB[k, 1])
         if grad:
-            r, D, gx, gy, da, db = _safe_distance_grad(pose_a, pose_b, eps, delta)
+            r, D, gx, gy, da, db = _envelope_grad(pose_a, SA[k, 2], pose_b, SB[k, 2], eps, delta)
             OUT[k, 0], OUT[k, 1], OUT[k, 2], OUT[k, 3], OUT[k, 4], OUT[k, 5] = r, D, gx, gy, da, db
         else:
-            OUT[k, 0], OUT[k, 1] = _safe_distance(pose_a, pose_b, eps, delta)
+            OUT[k, 0], OUT[k, 1] = _envelope(pose_a, SA[k, 2], pose_b, SB[k, 2], eps, delta)
 
 
 @_jit
@@ -63,12 +63,13 @@ def circle_safe_distance_batch(PA, PHA, SA, C, R, eps, grad, OUT):
 
 @_jit
 def rectangle_distance_batch(CA, AA, SA, CB, AB, SB, OUT):
-    """``rect_distance`` at B pairs: centres CA, CB (B, 2), angles AA, AB (B,), sizes SA, SB
-    (B, 2); into OUT (B,) [m]."""
+    """The exact distance at B pairs of rounded bodies (``_exact``; two rectangles, ``rect_distance``):
+    centres CA, CB (B, 2), angles AA, AB (B,), SA, SB (B, 3) (length, width, rounding radius); into
+    OUT (B,) [m]."""
     ca, cb = np.empty((4, 2)), np.empty((4, 2))
     for k in range(CA.shape[0]):
-        OUT[k] = rect_distance((CA[k, 0], CA[k, 1], math.cos(AA[k]), math.sin(AA[k]), SA[k, 0], SA[k, 1]),
-                               (CB[k, 0], CB[k, 1], math.cos(AB[k]), math.sin(AB[k]), SB[k, 0], SB[k, 1]), ca, cb)
+        OUT[k] = _exact((CA[k, 0], CA[k, 1], math.cos(AA[k]), math.sin(AA[k]), SA[k, 0], SA[k, 1]), SA[k, 2],
+                        (CB[k, 0], CB[k, 1], math.cos(AB[k]), math.sin(AB[k]), SB[k, 0], SB[k, 1]), SB[k, 2], ca, cb)
 
 
 @_jit

@@ -32,9 +32,10 @@ def governor_columns(n_arms: int, nq: int) -> int:
 OK, UNSAFE = 0, 1
 
 # The columns of an obstacle's row of ``World.obs``: its centre, the cosine and sine of its angle,
-# its length and width (a circle: its diameter twice) and its shape (``Scene.body_shapes``).
+# its length and width (a circle: its diameter twice) and its shape code (``Scene.body_shapes``: the index of
+# its shape in ``apf_envs.shapes.names()``; for the record, the geometry reads ``World.rad``).
 O_X, O_Y, O_COS, O_SIN, O_LEN, O_WID, O_SHAPE = range(7)
-RECTANGLE, CIRCLE = 0.0, 1.0  # the values of the O_SHAPE column
+RECTANGLE, CIRCLE, CAPSULE = 0.0, 1.0, 2.0  # the built-in shapes' codes in the O_SHAPE column
 
 # The columns of ``State.STATS`` (one control period: accepted and rejected integrator steps, the
 # smallest guarded gap of the accepted end states, evaluations) and of ``State.OUT`` (the state's
@@ -126,8 +127,10 @@ class World(NamedTuple):
 
     bases: np.ndarray  # (N, n_arms, 2) joint 0 of every arm [m]
     obs: np.ndarray  # (N, n_obs, 7) every obstacle's columns O_X .. O_SHAPE (below)
-    # (0.0 rectangle, 1.0 circle of diameter length = width, angle 0: Scene.body_shapes)
     sizes: np.ndarray  # (N, n_bodies, 2) (length, width) of every body [m]
+    rad: np.ndarray  # (N, n_bodies) every body's rounding radius [m] (``Scene.body_radii``; a body is its core
+    # rectangle, sizes less 2 rad, swept by a disc of this radius: 0 a rectangle, a circle's radius, half a capsule's
+    # width). The geometry reads this, not the shape code (``geometry._envelope``, ``apf_envs.shapes``)
     masses: np.ndarray  # (N, nq) link masses [kg]
     inertias: np.ndarray  # (N, nq) link inertias about their centres [kg m^2]
     bound: np.ndarray  # (N, P) upper bound on r of every scene pair (culling, safe_distance_bound or, a link
@@ -246,9 +249,9 @@ def _copy(dst, src):
 @_jit(inline="always")  # inlined into borrowing loops: its views then count no references
 def _world_row(world, b):
     """Env b's world (the same fields without the leading axis)."""
-    return World(world.bases[b], world.obs[b], world.sizes[b], world.masses[b], world.inertias[b], world.bound[b],
-                 world.so_reach[b], world.com[b], world.nominal[b], world.friction[b], world.ext[b], world.est[b],
-                 world.gov[b])
+    return World(world.bases[b], world.obs[b], world.sizes[b], world.rad[b], world.masses[b], world.inertias[b],
+                 world.bound[b], world.so_reach[b], world.com[b], world.nominal[b], world.friction[b], world.ext[b],
+                 world.est[b], world.gov[b])
 
 
 def _threads(mask) -> bool:

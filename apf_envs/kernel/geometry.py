@@ -1,6 +1,7 @@
 """Stage 1, geometry: the safe distance r of a rectangle pair and of a rectangle and a circle
-(eq. (5), with gradients), the APF potential of eq. (7), a point against a rectangle, and the
-exact rectangle distance of the audit (separating-axis theorem).
+(eq. (5), with gradients), the same for rounded bodies (every shape, ``_envelope``), the APF
+potential of eq. (7), a point against a rectangle, and the exact distance of the audit
+(separating-axis theorem).
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ import math
 
 import numpy as np
 
-from .common import CIRCLE, _jit, O_COS, O_LEN, O_SHAPE, O_SIN, O_WID, O_X, O_Y
+from .common import _jit, O_COS, O_LEN, O_SIN, O_WID, O_X, O_Y
 
 
 @_jit
@@ -38,9 +39,10 @@ def _direction(dx, dy):
 
 
 @_jit(borrow=True)
-def _safe_distance(pose_a, pose_b, eps, delta):
+def _safe_distance(pose_a, pose_b, eps, delta, R=0.0):
     """r of eq. (10) alone (``safe_distance.safe_distance``, one pair) and D. A pose is a tuple
-    (x, y, cos phi, sin phi, length, width) of a rectangle [m, -, -, m, m]."""
+    (x, y, cos phi, sin phi, length, width) of a rectangle [m, -, -, m, m]. R: the sum of the
+    two bodies' rounding radii (``_envelope``; 0 for two rectangles), added to eq. (8)'s beta and gamma."""
     pax, pay, cA, sA, la, wa = pose_a
     pbx, pby, cB, sB, lb, wb = pose_b
     e2 = eps * eps
@@ -51,9 +53,9 @@ def _safe_distance(pose_a, pose_b, eps, delta):
     sc = math.sqrt(e2 + c * c)
     ss = math.sqrt(e2 + sn * sn)
     D, ux, uy = _direction(dx, dy)
-    x = _varrho_only(0.5 * (la + lb * sc + wb * ss), 0.5 * (wa + lb * ss + wb * sc), ux * cA + uy * sA,
+    x = _varrho_only(0.5 * (la + lb * sc + wb * ss) + R, 0.5 * (wa + lb * ss + wb * sc) + R, ux * cA + uy * sA,
                      uy * cA - ux * sA, eps, e2)
-    y = _varrho_only(0.5 * (lb + la * sc + wa * ss), 0.5 * (wb + la * ss + wa * sc), ux * cB + uy * sB,
+    y = _varrho_only(0.5 * (lb + la * sc + wa * ss) + R, 0.5 * (wb + la * ss + wa * sc) + R, ux * cB + uy * sB,
                      uy * cB - ux * sB, eps, e2)
     m = min(x, y)
     M = max(x, y)
@@ -90,9 +92,10 @@ def _varrho(beta, gamma, ca, sa, eps, e2):
 
 
 @_jit(borrow=True)
-def _safe_distance_grad(pose_a, pose_b, eps, delta):
+def _safe_distance_grad(pose_a, pose_b, eps, delta, R=0.0):
     """r of eq. (10) (eqs. (8)-(10)) and dr/dp_b (= -dr/dp_a), dr/dphi_a, dr/dphi_b
-    (``safe_distance._core`` with grad, one pair)."""
+    (``safe_distance._core`` with grad, one pair). R as in ``_safe_distance`` (a constant: the
+    derivatives of beta and gamma do not change)."""
     pax, pay, cA, sA, la, wa = pose_a
     pbx, pby, cB, sB, lb, wb = pose_b
     e2 = eps * eps
@@ -102,10 +105,10 @@ def _safe_distance_grad(pose_a, pose_b, eps, delta):
     sn = sA * cB - cA * sB
     sc = math.sqrt(e2 + c * c)
     ss = math.sqrt(e2 + sn * sn)
-    beta_a = 0.5 * (la + lb * sc + wb * ss)
-    gamma_a = 0.5 * (wa + lb * ss + wb * sc)
-    beta_b = 0.5 * (lb + la * sc + wa * ss)
-    gamma_b = 0.5 * (wb + la * ss + wa * sc)
+    beta_a = 0.5 * (la + lb * sc + wb * ss) + R
+    gamma_a = 0.5 * (wa + lb * ss + wb * sc) + R
+    beta_b = 0.5 * (lb + la * sc + wa * ss) + R
+    gamma_b = 0.5 * (wb + la * ss + wa * sc) + R
     D, ux, uy = _direction(dx, dy)
     ca_a = ux * cA + uy * sA
     sa_a = uy * cA - ux * sA
@@ -157,17 +160,69 @@ def _circle_safe_distance_grad(pose_a, ccx, ccy, R, eps):
     return r, D, -dy * k, dx * k, -d_a
 
 
+# -- rounded bodies: every shape is a core rectangle swept by a disc (apf_envs.shapes) ---------
+# A body of extents (l, w) and rounding radius R is the set of points within R of its core, the
+# rectangle (l - 2R, w - 2R) of the same pose: a rectangle (R = 0), a capsule (a segment: w = 2R), a
+# circle (a point: l = w = 2R). Every pair's envelope, exact distance and culling bound below is the
+# rectangles' construction on the cores with the radii added, so a shape of this family needs no code
+# here (``apf_envs.shapes``). The proofs are in ``safe_distance.rounded_safe_distance``.
+@_jit(inline="always")
+def _core(pose, R):
+    """The core rectangle's pose of a body of pose (extents) ``pose`` and rounding radius R."""
+    x, y, c, s, l, w = pose
+    return (x, y, c, s, max(l - 2.0 * R, 0.0), max(w - 2.0 * R, 0.0))
+
+
 @_jit(borrow=True)
-def _sphere_obstacle(px, py, obs, o):
-    """Exact distance from the point (px, py) [m] to obstacle o (a row of ``World.obs``) and its
-    gradient w.r.t. the point: ``_point_rectangle`` for a rectangle, ``|p - c_o| - R`` for a circle."""
-    if obs[o, O_SHAPE] == CIRCLE:
+def _envelope(pose_a, Ra, pose_b, Rb, eps, delta):
+    """r and D of the pair's envelope: eq. (10) on the cores with beta and gamma grown by Ra + Rb; when
+    b's core is a point (a circle), one eq. (9) radius of a's core grown by Ra + Rb (``_circle_safe_distance``)."""
+    ca, cb = _core(pose_a, Ra), _core(pose_b, Rb)
+    if cb[4] == 0.0 and cb[5] == 0.0:
+        return _circle_safe_distance(ca, pose_b[0], pose_b[1], Ra + Rb, eps)
+    return _safe_distance(ca, cb, eps, delta, Ra + Rb)
+
+
+@_jit(borrow=True)
+def _envelope_grad(pose_a, Ra, pose_b, Rb, eps, delta):
+    """``_envelope`` with its gradient: r, D, dr/dp_b (x, y) (= -dr/dp_a), dr/dphi_a, dr/dphi_b."""
+    ca, cb = _core(pose_a, Ra), _core(pose_b, Rb)
+    if cb[4] == 0.0 and cb[5] == 0.0:
+        r, D, gx, gy, da = _circle_safe_distance_grad(ca, pose_b[0], pose_b[1], Ra + Rb, eps)
+        return r, D, gx, gy, da, 0.0
+    return _safe_distance_grad(ca, cb, eps, delta, Ra + Rb)
+
+
+@_jit(borrow=True)
+def _exact(pose_a, Ra, pose_b, Rb, corners_a, corners_b):
+    """The exact signed distance of two rounded bodies: their cores' (``rect_distance``; b's core a point,
+    ``_point_rectangle``) less Ra + Rb. corners_a, corners_b: (4, 2) scratch."""
+    ca, cb = _core(pose_a, Ra), _core(pose_b, Rb)
+    if cb[4] == 0.0 and cb[5] == 0.0:
+        return _point_rectangle(pose_b[0], pose_b[1], ca[0], ca[1], ca[2], ca[3], ca[4], ca[5])[0] - (Ra + Rb)
+    return rect_distance(ca, cb, corners_a, corners_b) - (Ra + Rb)
+
+
+@_jit(inline="always")
+def _half_extent(l, w, R):
+    """The radius about its centre of a body of extents (l, w) and rounding R: its core's half diagonal plus R."""
+    lc, wc = max(l - 2.0 * R, 0.0), max(w - 2.0 * R, 0.0)
+    return 0.5 * math.sqrt(lc * lc + wc * wc) + R
+
+
+@_jit(borrow=True)
+def _sphere_obstacle(px, py, obs, rad, o):
+    """Exact distance from the point (px, py) [m] to obstacle o (a row of ``World.obs``, rounding radius
+    rad) and its gradient w.r.t. the point: ``_point_rectangle`` to its core less rad (a point core, a
+    circle: ``|p - c_o| - R``)."""
+    lc, wc = max(obs[o, O_LEN] - 2.0 * rad, 0.0), max(obs[o, O_WID] - 2.0 * rad, 0.0)
+    if lc == 0.0 and wc == 0.0:
         rx, ry = px - obs[o, O_X], py - obs[o, O_Y]
         dist = math.sqrt(rx * rx + ry * ry)
         dm = max(dist, 1e-300)
-        return dist - 0.5 * obs[o, O_LEN], rx / dm, ry / dm
-    return _point_rectangle(px, py, obs[o, O_X], obs[o, O_Y], obs[o, O_COS], obs[o, O_SIN], obs[o, O_LEN],
-                            obs[o, O_WID])
+        return dist - rad, rx / dm, ry / dm
+    d, gx, gy = _point_rectangle(px, py, obs[o, O_X], obs[o, O_Y], obs[o, O_COS], obs[o, O_SIN], lc, wc)
+    return d - rad, gx, gy
 
 
 @_jit  # D = r exactly: inf, as in numpy (a state never accepted), not a raise
@@ -232,7 +287,8 @@ def _corners(cx, cy, c, s, l, w, out):
 @_jit(borrow=True)
 def _segment_d2(px, py, sx, sy, ex, ey):
     dx, dy = px - sx, py - sy
-    t = min(max((dx * ex + dy * ey) / (ex * ex + ey * ey), 0.0), 1.0)
+    ee = ex * ex + ey * ey  # 0: an edge of a core of no width (a capsule's segment, _exact)
+    t = min(max((dx * ex + dy * ey) / ee, 0.0), 1.0) if ee > 0.0 else 0.0
     rx, ry = dx - t * ex, dy - t * ey
     return rx * rx + ry * ry
 

@@ -8,10 +8,10 @@ from __future__ import annotations
 import math
 
 from .common import (
-    AUDIT_SLACK, CIRCLE, G_ALPHA, G_BLEND, G_JOINT_BLEND, G_JOINT_MARGIN, G_KAPPA, G_KAPPA_NET, G_KE_SWITCH, G_KMAX,
-    G_MARGIN, GV_BRAKE, GV_LAMBDA, GV_ON, _jit, O_COS, O_SHAPE, O_SIN, O_X, O_Y
+    AUDIT_SLACK, G_ALPHA, G_BLEND, G_JOINT_BLEND, G_JOINT_MARGIN, G_KAPPA, G_KAPPA_NET, G_KE_SWITCH, G_KMAX,
+    G_MARGIN, GV_BRAKE, GV_LAMBDA, GV_ON, _jit, O_COS, O_SIN, O_X, O_Y
 )
-from .geometry import _point_rectangle, rect_distance
+from .geometry import _exact, _half_extent
 
 
 @_jit(borrow=True)
@@ -29,10 +29,10 @@ def _clearances(model, w, work, clear):
     """clear[i] = c_A of arm i: the smallest exact distance of the guarded pairs (``model.pairs``,
     ``Scene.pairs``: every pair that can meet but the mounts, which the joint-0 limits hold) with a
     body of arm i, at the kinematics in work.kin (``_arm_report``'s GUARDED column; the same
-    ``rect_distance`` and rectangle-circle distance). A pair is skipped when its centre distance less
-    both half diagonals (a lower bound on its distance) is at least the minimum found so far on
+    ``_exact``, the rounded bodies' distance). A pair is skipped when its centre distance less
+    both half extents (a lower bound on its distance) is at least the minimum found so far on
     each of its arms: it cannot be that minimum."""
-    arm_start, pairs, sizes, obs = model.arm_start, model.pairs, w.sizes, w.obs
+    arm_start, pairs, sizes, rad, obs = model.arm_start, model.pairs, w.sizes, w.rad, w.obs
     kin = work.kin
     cx, cy, ux, uy = kin.cx, kin.cy, kin.ux, kin.uy
     nq = cx.shape[0]
@@ -51,16 +51,12 @@ def _clearances(model, w, work, clear):
             bx, by, bc, bs = cx[o], cy[o], ux[o], uy[o]
         else:
             bx, by, bc, bs = obs[o - nq, O_X], obs[o - nq, O_Y], obs[o - nq, O_COS], obs[o - nq, O_SIN]
-        circle = o >= nq and obs[o - nq, O_SHAPE] == CIRCLE
         la, wa, lb, wb = sizes[a, 0], sizes[a, 1], sizes[o, 0], sizes[o, 1]
-        hb = 0.5 * lb if circle else 0.5 * math.sqrt(lb * lb + wb * wb)
-        low = math.sqrt((bx - cx[a]) ** 2 + (by - cy[a]) ** 2) - 0.5 * math.sqrt(la * la + wa * wa) - hb - AUDIT_SLACK
+        low = (math.sqrt((bx - cx[a]) ** 2 + (by - cy[a]) ** 2) - _half_extent(la, wa, rad[a])
+               - _half_extent(lb, wb, rad[o]) - AUDIT_SLACK)
         if low >= clear[ia] and (io < 0 or low >= clear[io]):
             continue
-        if circle:
-            d = _point_rectangle(bx, by, cx[a], cy[a], ux[a], uy[a], la, wa)[0] - 0.5 * lb
-        else:
-            d = rect_distance((cx[a], cy[a], ux[a], uy[a], la, wa), (bx, by, bc, bs, lb, wb), work.ca, work.cb)
+        d = _exact((cx[a], cy[a], ux[a], uy[a], la, wa), rad[a], (bx, by, bc, bs, lb, wb), rad[o], work.ca, work.cb)
         clear[ia] = min(clear[ia], d)
         if io >= 0:
             clear[io] = min(clear[io], d)

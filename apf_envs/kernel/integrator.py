@@ -13,11 +13,11 @@ import numpy as np
 from numba import prange
 
 from .common import (
-    APF, CIRCLE, _copy, GV_BRAKE, GV_DEMAND, GV_MIN, IMPLICIT, _jit, Kin, O_SHAPE, OK, OUT_ACTIVE, OUT_KE, OUT_W,
+    APF, _copy, GV_BRAKE, GV_DEMAND, GV_MIN, IMPLICIT, _jit, Kin, OK, OUT_ACTIVE, OUT_KE, OUT_W,
     SPHERES, ST_ACCEPTED, ST_BLEND, ST_BRAKE_DEMAND, ST_EVALUATIONS, ST_MIN_GAP, ST_REJECTED, _threads, UNSAFE, Work,
     _world_row
 )
-from .geometry import _body, _circle_safe_distance, _safe_distance, _sphere_obstacle
+from .geometry import _body, _envelope, _sphere_obstacle
 from .shields import _avoidance
 from .evaluation import _accel, _all_finite, _arm_norms, _eval, _merge_peaks, _state_terms
 
@@ -122,7 +122,7 @@ def _fill_report(b, model, w, cfg, state, work):
                 continue
             s, o = so[k, 0], so[k, 1]
             l = s_link[s]
-            D, _, _ = _sphere_obstacle(cx[l] + s_off[s] * ux[l], cy[l] + s_off[s] * uy[l], obs, o)
+            D, _, _ = _sphere_obstacle(cx[l] + s_off[s] * ux[l], cy[l] + s_off[s] * uy[l], obs, w.rad[nq + o], o)
             rr[p] = s_rad[s] + model.margin
             gap[p] = D - rr[p]
     pairs = model.pairs
@@ -142,11 +142,8 @@ def _fill_report(b, model, w, cfg, state, work):
             if d2 >= lim * lim:
                 SGAP[p], SR[p] = max(math.sqrt(d2) - bound[p], rho), math.nan
                 continue
-        pose_a = (cx[a], cy[a], ux[a], uy[a], sizes[a, 0], sizes[a, 1])
-        if c >= nq and obs[c - nq, O_SHAPE] == CIRCLE:  # the circle envelope
-            r, D = _circle_safe_distance(pose_a, pbx, pby, 0.5 * sizes[c, 0], model.eps)
-        else:
-            r, D = _safe_distance(pose_a, (pbx, pby, cB, sB, sizes[c, 0], sizes[c, 1]), model.eps, model.delta)
+        r, D = _envelope((cx[a], cy[a], ux[a], uy[a], sizes[a, 0], sizes[a, 1]), w.rad[a],
+                         (pbx, pby, cB, sB, sizes[c, 0], sizes[c, 1]), w.rad[c], model.eps, model.delta)
         SGAP[p], SR[p] = D - r, r
     if same:
         _copy(GAP, SGAP)

@@ -8,9 +8,9 @@ import math
 
 import numpy as np
 
-from .._bounds import circle_safe_distance_bound, safe_distance_bound
+from .._bounds import safe_distance_bound
 from ..scene import Scene
-from .common import APF, CIRCLE, Model, NO_SHIELD, O_LEN, O_SHAPE, O_WID, SPHERES, World
+from .common import APF, Model, NO_SHIELD, SPHERES, World
 
 
 def pack(scene: Scene, shield, A, B, margin: float = 0.0) -> tuple[Model, int, int]:
@@ -60,41 +60,42 @@ def pack(scene: Scene, shield, A, B, margin: float = 0.0) -> tuple[Model, int, i
     return model, n_gap, len(pairs)
 
 
-def _world_fields(scene: Scene, model: Model) -> tuple:
-    """One env's ``World`` fields (no leading axis) from a scene of the model's topology."""
+def _world_fields(scene: Scene, model: Model) -> dict:
+    """One env's ``World`` fields (no leading axis) from a scene of the model's topology, by name
+    (every field but ``gov``, the governor's: ``VecSimulator.govern``)."""
     f8 = np.float64
-    bases = np.asarray([arm.base for arm in scene.arms], dtype=f8).reshape(-1, 2)
-    obs = np.asarray([(o.center[0], o.center[1], math.cos(o.angle), math.sin(o.angle), o.length, o.width,
-                       float(o.shape == "circle")) for o in scene.obstacles], dtype=f8).reshape(-1, 7)
+    codes = scene.body_shapes()[scene.n_links:]
+    obs = np.asarray([(o.center[0], o.center[1], math.cos(o.angle), math.sin(o.angle), o.length, o.width, float(c))
+                      for o, c in zip(scene.obstacles, codes)], dtype=f8).reshape(-1, 7)
     sizes = scene.body_sizes().astype(f8)
+    rad = scene.body_radii().astype(f8)
     masses = np.asarray([m for arm in scene.arms for m in arm.masses], dtype=f8)
-    inertias = np.asarray([i for arm in scene.arms for i in arm.inertias], dtype=f8)
     pairs = model.pairs
-    bound = np.asarray(safe_distance_bound(sizes[pairs[:, 0]], sizes[pairs[:, 1]], eps=model.eps,
-                                           delta=model.delta),
-                       dtype=f8).reshape(len(pairs))
-    circle = scene.body_shapes()[pairs[:, 1]] == 1  # link-circle pairs: the circle envelope's bound
-    if circle.any():
-        bound[circle] = circle_safe_distance_bound(sizes[pairs[circle, 0]], 0.5 * sizes[pairs[circle, 1], 0],
-                                                   eps=model.eps)
-    half_diag = np.where(obs[:, O_SHAPE] == CIRCLE, 0.5 * obs[:, O_LEN], 0.5 * np.hypot(obs[:, O_LEN], obs[:, O_WID]))
-    so_reach = (model.s_rad[model.so[:, 0]] + half_diag[model.so[:, 1]]).astype(f8)
+    a, b = pairs[:, 0], pairs[:, 1]
+    # culling: the rounded bodies' bound (two rectangles: eq. (10)'s; a link against a circle, the circle envelope's)
+    bound = np.asarray(safe_distance_bound(sizes[a], sizes[b], eps=model.eps, delta=model.delta, radius_a=rad[a],
+                                           radius_b=rad[b]), dtype=f8).reshape(len(pairs))
+    core = np.maximum(sizes - 2.0 * rad[:, None], 0.0)
+    half_extent = 0.5 * np.hypot(core[:, 0], core[:, 1]) + rad  # kernel.geometry._half_extent
+    so_reach = (model.s_rad[model.so[:, 0]] + half_extent[scene.n_links + model.so[:, 1]]).astype(f8)
     nq = len(masses)  # the plant is the controller's model, nothing disturbs it (VecSimulator.set_plant, disturb)
     com = np.full(nq, 0.5)
-    return (bases, obs, sizes, masses, inertias, bound, so_reach, com, np.stack([masses, com]), np.zeros((2, nq)),
-            np.zeros(nq), np.zeros(nq))
+    return dict(bases=np.asarray([arm.base for arm in scene.arms], dtype=f8).reshape(-1, 2), obs=obs, sizes=sizes,
+                rad=rad, masses=masses, inertias=np.asarray([i for arm in scene.arms for i in arm.inertias], dtype=f8),
+                bound=bound, so_reach=so_reach, com=com, nominal=np.stack([masses, com]), friction=np.zeros((2, nq)),
+                ext=np.zeros(nq), est=np.zeros(nq))
 
 
 def world_of(scene: Scene, model: Model, num_envs: int) -> World:
     """The ``World`` of N envs that all hold ``scene``'s world, ungoverned (``World.gov`` (N, 0):
     ``VecSimulator.govern`` sets it)."""
-    fields = (np.broadcast_to(f, (num_envs,) + f.shape).copy() for f in _world_fields(scene, model))
-    return World(*fields, np.zeros((num_envs, 0)))
+    fields = {k: np.broadcast_to(f, (num_envs,) + f.shape).copy() for k, f in _world_fields(scene, model).items()}
+    return World(**fields, gov=np.zeros((num_envs, 0)))
 
 
 def set_world(world: World, b: int, scene: Scene, model: Model) -> None:
     """Rewrite env b's rows of ``world`` from ``scene`` (same arms' joint counts and lengths,
     same obstacle count: what ``model`` was packed from; the caller checks). ``World.gov`` is
     left as it is (the governor's constants: ``VecSimulator.govern``)."""
-    for field, value in zip(world, _world_fields(scene, model)):
-        field[b] = value
+    for name, value in _world_fields(scene, model).items():
+        getattr(world, name)[b] = value

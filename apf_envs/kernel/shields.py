@@ -7,11 +7,8 @@ from __future__ import annotations
 
 import math
 
-from .common import APF, CIRCLE, _jit, NO_SHIELD, O_SHAPE, O_X, O_Y, SPHERES
-from .geometry import (
-    _body, _circle_safe_distance, _circle_safe_distance_grad, _potential, _safe_distance, _safe_distance_grad,
-    _sphere_obstacle
-)
+from .common import APF, _jit, NO_SHIELD, O_X, O_Y, SPHERES
+from .geometry import _body, _envelope, _envelope_grad, _potential, _sphere_obstacle
 from .dynamics import _kinematics, _wrench
 
 
@@ -27,11 +24,11 @@ def _note(gap, rr, p, D, r, gmin):
 def _apf(model, w, work, cull):
     """Eq. (6b) summed over eq. (10) pairs: accumulates link forces and moments (work.fx, fy,
     mz) and returns (W, min D - r over evaluated pairs, number of active pairs). work.gap, rr:
-    filled for evaluated pairs (NaN for culled ones). w: this env's ``World`` row. A pair whose
-    body b is a circular obstacle takes the circle envelope (``_circle_safe_distance``)."""
+    filled for evaluated pairs (NaN for culled ones). w: this env's ``World`` row. Every pair takes
+    the envelope of its two rounded bodies (``_envelope``: two rectangles, eq. (10) itself)."""
     cx, cy, ux, uy = work.kin.cx, work.kin.cy, work.kin.ux, work.kin.uy
     fx, fy, mz, gap, rr = work.fx, work.fy, work.mz, work.gap, work.rr
-    pairs, sizes, obs, bound = model.pairs, w.sizes, w.obs, w.bound
+    pairs, sizes, rad, obs, bound = model.pairs, w.sizes, w.rad, w.obs, w.bound
     rho, eps, delta, margin = model.rho, model.eps, model.delta, model.margin
     nq = model.lengths.shape[0]
     W, gmin, active = 0.0, math.inf, 0
@@ -46,23 +43,15 @@ def _apf(model, w, work, cull):
                 gap[p] = math.nan
                 rr[p] = math.nan
                 continue
-        circle = b >= nq and obs[b - nq, O_SHAPE] == CIRCLE
         pose_a = (pax, pay, cA, sA, sizes[a, 0], sizes[a, 1])
         pose_b = (pbx, pby, cB, sB, sizes[b, 0], sizes[b, 1])
         # r alone first; the gradient only for a pair inside its range (V > 0 needs D < r + rho)
-        if circle:
-            r, D = _circle_safe_distance(pose_a, pbx, pby, 0.5 * sizes[b, 0], eps)
-        else:
-            r, D = _safe_distance(pose_a, pose_b, eps, delta)
+        r, D = _envelope(pose_a, rad[a], pose_b, rad[b], eps, delta)
         r += margin
         gmin = _note(gap, rr, p, D, r, gmin)
         if D >= r + rho:
             continue
-        if circle:
-            r, D, gbx, gby, dphia = _circle_safe_distance_grad(pose_a, pbx, pby, 0.5 * sizes[b, 0], eps)
-            dphib = 0.0
-        else:
-            r, D, gbx, gby, dphia, dphib = _safe_distance_grad(pose_a, pose_b, eps, delta)
+        r, D, gbx, gby, dphia, dphib = _envelope_grad(pose_a, rad[a], pose_b, rad[b], eps, delta)
         r += margin
         V, dV_dD, dV_dr = _potential(D, r, rho)
         if not V > 0.0:
@@ -90,10 +79,11 @@ def _apf(model, w, work, cull):
 def _spheres(model, w, work, cull):
     """The sphere shield (``shield.SphereShield.evaluate``): eq. (7) over sphere pairs (r = r_a +
     r_b) grouped by link pair (model.lp, lp_start), and sphere-obstacle pairs (model.so) with
-    the exact point-obstacle distance (``_sphere_obstacle``: point-rectangle, or |c_s - c_o| - R
-    for a circle). lp_reach: per link pair, a bound on every sphere pair's r plus the centre
-    offsets (culling); w.so_reach: per sphere-obstacle pair, r plus the obstacle's half diagonal
-    (a circle: its radius). Returns (W, min gap, active) like ``_apf``."""
+    the exact point-obstacle distance (``_sphere_obstacle``: to the obstacle's core less its
+    rounding radius; a circle: |c_s - c_o| - R). lp_reach: per link pair, a bound on every
+    sphere pair's r plus the centre offsets (culling); w.so_reach: per sphere-obstacle pair, r
+    plus the obstacle's half extent
+    (``_half_extent``; a circle: its radius). Returns (W, min gap, active) like ``_apf``."""
     cx, cy, ux, uy = work.kin.cx, work.kin.cy, work.kin.ux, work.kin.uy
     fx, fy, mz, gap, rr = work.fx, work.fy, work.mz, work.gap, work.rr
     s_link, s_off, s_rad, ss, so = model.s_link, model.s_off, model.s_rad, model.ss, model.so
@@ -151,7 +141,7 @@ def _spheres(model, w, work, cull):
                 gap[p] = math.nan
                 rr[p] = math.nan
                 continue
-        D, gx, gy = _sphere_obstacle(px, py, obs, o)
+        D, gx, gy = _sphere_obstacle(px, py, obs, w.rad[cx.shape[0] + o], o)
         gmin = _note(gap, rr, p, D, s_rad[s] + margin, gmin)
         V, dV_dD, _ = _potential(D, s_rad[s] + margin, rho)
         if not V > 0.0:
