@@ -90,20 +90,24 @@ def test_a_blend_keyed_to_the_wrong_set_or_none_leaves_it():
         assert np.sum(worst < -1e-6) > 0
 
 
+def _governed(**kwargs):
+    """A governed torque env reset at seed 0: (core, sim, governor, scene, nq, the brake's action)."""
+    env = gym.make("apf_envs/PlanarArms-v0", control="torque", limits=True, governor="braking", **kwargs)
+    env.reset(seed=0)
+    core = env.unwrapped._task
+    gov = core.governor
+    act = np.zeros(core.scene.nq)
+    act[:2] = np.broadcast_to(gov.brake_action, (2,))
+    return core, core.sim, gov, core.scene, core.scene.nq, act
+
+
 def test_the_blend_mixes_the_two_laws_by_the_oracles_lambda():
     """At states around S's boundary, the compiled closed loop's acceleration under the blend is
     lambda ddq_policy + (1 - lambda) ddq_brake, with lambda = clip(min(pair margin / BLEND, joint
     margin / JOINT_BLEND), 0, 1) from the oracle's exact clearances (``margins``): an independent
     check of the compiled clearances, S(KE), the brake and the mix."""
-    env = gym.make("apf_envs/PlanarArms-v0", task="paper", control="torque", tau_max=30.0, limits=True,
-                   governor="braking", shield="apf")
-    env.reset(seed=0)
-    core = env.unwrapped._task
-    sim, gov, scene = core.sim, core.governor, core.scene
-    nq = scene.nq
+    core, sim, gov, scene, nq, act = _governed(task="paper", tau_max=30.0, shield="apf")
     rng = np.random.default_rng(5)
-    act = np.zeros(nq)
-    act[:2] = np.broadcast_to(gov.brake_action, (2,))
     lams = []
     for k in range(40):  # every fourth outside S (lambda 0), the others inside
         y = boundary_state(core, gov, rng, speed=1.2 if k % 4 == 0 else float(rng.uniform(0.0, 1.0)))
@@ -124,15 +128,8 @@ def test_the_blend_at_a_barriers_edge_is_the_brake_exactly():
     astronomical) and far outside S (lambda = 0): the blended acceleration is the brake's, to
     rounding. Found by the governor's stress run, where unguarded periods pass such states: the mix
     taken as rhs + tau_policy cancelled tau_avoid in rounding (motor torques of 8.6e9 N m reported)."""
-    env = gym.make("apf_envs/PlanarArms-v0", task="random", control="torque", tau_max=200.0, limits=True,
-                   governor="braking")
-    env.reset(seed=0)
-    core = env.unwrapped._task
-    sim, gov, scene = core.sim, core.governor, core.scene
-    nq = scene.nq
+    core, sim, gov, scene, nq, act = _governed(task="random", tau_max=200.0)
     rng = np.random.default_rng(0)
-    act = np.zeros(nq)
-    act[:2] = np.broadcast_to(gov.brake_action, (2,))
     for _ in range(3):
         y = barrier_edge_state(core, rng, 3.0)[None]  # fast: far outside S
         mixed = _rhs(sim, sim._model, kernel.TORQUE, rng.uniform(-200.0, 200.0, nq))(0.0, y[0])[nq:2 * nq]
