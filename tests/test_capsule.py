@@ -283,3 +283,31 @@ def test_capsule_pairs_in_the_exact_audit():
                 assert d[k] == pytest.approx(want, abs=1e-12)
             else:
                 assert d[k] <= want + 1e-12
+
+
+def test_threaded_batch_equals_serial_with_capsules():
+    """16 envs (the threaded loop, kernel.PARALLEL_MIN_BATCH) give each env the serial loop's result, bit
+    for bit, in a scene of capsules; the crossing's goals drive the arms into each other's range."""
+    from apf_envs import kernel
+    from apf_envs.integrate import VecSimulator
+
+    scene = capsule_scene()
+    N = kernel.PARALLEL_MIN_BATCH
+    rng = np.random.default_rng(4)
+    q0 = np.tile(scene.flat(scene.initial, "initial"), (N, 1))
+    goal = scene.flat(scene.goals, "goals")  # the paper's crossing: the arms meet on the way
+    acts = [goal + rng.uniform(-0.5, 0.5, q0.shape) for _ in range(600)]
+    vec = VecSimulator(scene, "apf", num_envs=N)
+    vec.reset(q0)
+    closest = np.inf
+    for a in acts:
+        vec.step(a)
+        closest = min(closest, float(np.min(vec.scene_gap)))
+    one = VecSimulator(scene, "apf", num_envs=1)
+    for b in (0, 7, N - 1):
+        one.reset(q0[b:b + 1])
+        for a in acts:
+            one.step(a[b:b + 1])
+        np.testing.assert_array_equal(one.q[0], vec.q[b])
+        np.testing.assert_array_equal(one.scene_gap[0], vec.scene_gap[b])
+    assert closest < scene.rho  # some terms were inside their range
