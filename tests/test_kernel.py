@@ -142,7 +142,8 @@ def test_culling_changes_no_torque(shield_name):
     # whole trajectories, too: culling on and off step to identical states
     runs = []
     for culling in (True, False):
-        v = VecSimulator(scene, shield_name, num_envs=len(Y[:20]), culling=culling)
+        v = VecSimulator(scene, shield_name, num_envs=len(Y[:20]))
+        v.culling = culling
         v.reset(Y[:20, : scene.nq])
         for _ in range(30):
             v.step(act[:20])
@@ -196,18 +197,22 @@ def test_vector_simulator_equals_single_simulators(scheme, control):
             np.testing.assert_array_equal(vec.dq[b], s.dq)
 
 
-def test_stepping_leaves_no_numba_memory_behind():
+def test_stepping_leaves_no_numba_memory_behind(monkeypatch):
     """The kernel's functions borrow their arrays (``kernel._jit(borrow=True)``: no reference
     counting) inside loops that count references: every numba allocation a step, an audit, an
     observation or a reset makes (the arrays it wraps, the scratch it allocates) is freed by
-    the time it returns, over the serial loops (one env) and the threaded ones (32)."""
+    the time it returns, over the serial loops (one env) and the threaded ones (32). The jitted
+    loops: the module compiled ahead of time (``kernel.aot``, the same functions) counts its
+    allocations in its own runtime, which numba's statistics do not see."""
     import gc
 
     import gymnasium as gym
     from numba.core.runtime import _nrt_python, rtsys
 
     import apf_envs  # noqa: F401  (registers the gym ids)
+    from apf_envs.kernel import bound
 
+    monkeypatch.setattr(bound, "_AOT", None)  # the jitted loops
     envs = [gym.make("apf_envs/PlanarArms-v0", task="random"),
             gym.make_vec("apf_envs/PlanarArms-v0", num_envs=32, vectorization_mode="vector_entry_point",
                          task="random")]

@@ -65,8 +65,18 @@ The stages, one module each, in the order they import one another: ``common`` (c
 eq. (6b)), ``governor`` (the braking governor's blend), ``evaluation`` (``_eval``), ``integrator``
 (``_period`` and the batched step),
 ``packing`` (``pack``, ``world_of``), ``batch`` (the array API's loops), ``audit``
-(``arm_report``), ``observation`` (``observe_batch``) and ``bound`` (``bind``). This package
-re-exports every name, so ``kernel.X`` is as before the split.
+(``arm_report``), ``observation`` (``observe_batch``), ``bound`` (``bind``) and ``aot`` (the
+batched loops compiled ahead of time). This package re-exports every name, so ``kernel.X`` is
+as before the split.
+
+Compiled at install. ``pip install`` compiles the serial loops of the four batched kernels
+ahead of time into one extension module (``aot``, numba's ``pycc``; ``setup.py``), so a fresh
+process's envs step without compiling them: 8 s to the first step of a fresh install, against
+53 s jitted (docs/speed.md). ``Bound`` takes its entry points where the arguments have their
+types, and runs the threaded case as Python threads over them (they release the GIL) from
+``bound.THREADS_MIN_BATCH`` envs; everything else (the module-level ``step_batch`` and its
+peers, the array API's loops, a stage edited after the install) is jitted and cached as below.
+``APF_ENVS_AOT=0`` turns the module off.
 
 The on-disk cache across files. numba keys a cached function on its own file's time stamp
 only, so a caller cached in one stage would keep running a callee edited in another (numba
@@ -88,7 +98,7 @@ import shutil
 import numba
 
 STAGES = ("common", "geometry", "dynamics", "shields", "governor", "evaluation", "integrator", "packing", "batch",
-          "audit", "observation", "bound")
+          "audit", "observation", "bound", "aot")
 _HERE = pathlib.Path(__file__).parent
 
 

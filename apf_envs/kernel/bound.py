@@ -1,13 +1,65 @@
 """Binding a batched kernel to its argument types (``Bound``, ``bind``): the owner calls the
-compiled entry point directly, skipping numba's dispatcher.
+compiled entry point directly, skipping numba's dispatcher; the entry point compiled ahead of
+time (``aot``) where the arguments have its types.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
+import threading
+
+import numba
+import numpy as np
+
+from . import aot
 from .common import PARALLEL_MIN_BATCH, _threads
 from .integrator import _report_parallel, _report_serial, _step_parallel, _step_serial
 from .audit import _arm_report_parallel, _arm_report_serial
 from .observation import _observe_parallel, _observe_serial
+
+_AOT = aot.load()
+# Python threads pay off from this many envs: a hand-off to a thread and back costs 60 to 100 us
+# on this machine (GIL and futex wake-ups; numba's own pool does without), so below it the serial
+# entry point is faster (measured, paper scene, 2 cores: 22.7 serial, 20.7 threaded us per env at
+# N = 128; 47 serial, 91 to 112 threaded at N = 16; docs/speed.md)
+THREADS_MIN_BATCH = 128
+_POOL: list = []
+_POOL_LOCK = threading.Lock()
+
+
+def _pool() -> concurrent.futures.ThreadPoolExecutor:
+    with _POOL_LOCK:
+        if not _POOL:
+            _POOL.append(concurrent.futures.ThreadPoolExecutor(max(1, numba.config.NUMBA_NUM_THREADS - 1),
+                                                               thread_name_prefix="apf-kernel"))
+        return _POOL[0]
+
+
+class _Threaded:
+    """A serial entry point that releases the GIL, run over ``NUMBA_NUM_THREADS`` threads from
+    ``THREADS_MIN_BATCH`` masked envs: the masked envs split in contiguous chunks, one mask each
+    (every env's rows are its own, so the result is the serial loop's bit for bit)."""
+
+    __slots__ = ("entry",)
+
+    def __init__(self, entry):
+        self.entry = entry
+
+    def __call__(self, mask, *args):
+        n = numba.config.NUMBA_NUM_THREADS
+        idx = np.flatnonzero(mask)
+        if n < 2 or idx.shape[0] < THREADS_MIN_BATCH:
+            self.entry(mask, *args)
+            return
+        masks = []
+        for part in np.array_split(idx, n):
+            m = np.zeros_like(mask)
+            m[part] = True
+            masks.append(m)
+        futures = [_pool().submit(self.entry, m, *args) for m in masks[1:]]
+        self.entry(masks[0], *args)
+        for f in futures:
+            f.result()
 
 
 class Bound:
@@ -18,7 +70,9 @@ class Bound:
     that costs about 11 us a call (docs/speed.md), a twentieth of a single env's step. An
     owner (a simulator, an env core) holds one ``Bound`` per kernel and passes arguments of
     the same types on every call, its own arrays; the module-level ``step_batch`` and its
-    peers go through the dispatcher and take any types."""
+    peers go through the dispatcher and take any types. Where the module compiled ahead of
+    time is installed and the arguments have its types (``aot.entry_types``), the entry points
+    are its own (serial) and Python threads over them (threaded): nothing is compiled."""
 
     __slots__ = ("name", "_loops", "_entries")
 
@@ -30,15 +84,27 @@ class Bound:
     def __reduce__(self):  # pickle and copy by name; the copy binds afresh
         return bind, (self.name,)
 
+    @property
+    def ahead_of_time(self) -> bool | None:
+        """Whether the bound entry points are the ones compiled ahead of time (None: not bound yet)."""
+        entry = self._entries[0] or self._entries[1]
+        return None if entry is None else isinstance(entry, _Threaded) or entry is getattr(_AOT, self.name, None)
+
     def __call__(self, mask, *args):
         k = int(mask.shape[0] >= PARALLEL_MIN_BATCH and _threads(mask))
         entry = self._entries[k]
         if entry is None:
-            fn = self._loops[k]
-            types = tuple(fn.typeof_pyval(a) for a in (mask,) + args)
-            fn.compile(types)
-            entry = self._entries[k] = fn.overloads[types].entry_point
+            entry = self._entries[k] = self._bind(k, (mask,) + args)
         entry(mask, *args)
+
+    def _bind(self, k, args):
+        fn = self._loops[k]
+        types = tuple(fn.typeof_pyval(a) for a in args)
+        if _AOT is not None and types == aot.entry_types()[self.name]:
+            entry = getattr(_AOT, self.name)
+            return _Threaded(entry) if k else entry
+        fn.compile(types)
+        return fn.overloads[types].entry_point
 
 
 def bind(name: str) -> Bound:

@@ -1,0 +1,138 @@
+"""The batched kernels compiled ahead of time, at install: no compile in a fresh process.
+
+numba compiles the kernel's call tree on the first step of every fresh process with an empty
+cache (53 s for ``gym.make`` + reset + step, measured: 30 s of it LLVM, the rest numba's typing
+and lowering). Every new user, CI run and cluster worker paid it. ``setup.py`` runs
+:func:`build` at install, which compiles the serial loops of the four batched kernels (``step``,
+``report``, ``arm_report``, ``observe``; ``bound.bind``) and the array API's loops that a reset
+calls into one extension module with numba's ahead-of-time compiler (``numba.pycc``), in about
+15 s. :func:`load` imports it. ``Bound`` calls its entry points when the arguments have the
+types they were compiled for (:data:`ENTRIES`, every structure's field types written out
+below; a test holds them to ``numba.typeof`` of the envs' own structures), and numba's
+just-in-time path otherwise, so a different type costs a compile, never a wrong answer.
+
+The compiled code is the same functions' (each entry point is a one-line call of the jitted
+loop, so each loop keeps its own options: numpy's error model, no reference counting where
+it borrows): the tests run the suite through it and compare it with the jitted path bit for bit.
+
+The module's name carries ``CACHE_KEY``, the hash of every stage's source: after an edit to a
+stage, :func:`load` finds no module of that name and the kernel runs jitted (cached as before)
+until the next install builds it again. No module is built where numba has no ``pycc``, or the
+build fails (no C compiler): then everything runs jitted, as before.
+
+The entry points release the GIL, so the threaded loops run as Python threads over the serial
+entry points (``Bound``), not numba's ``prange`` loops, which cannot be compiled ahead of time.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import os
+import pathlib
+from numba import types
+
+
+_CODES = {"i": types.int64, "f": types.float64, "b": types.boolean}
+_ARRAYS = {"i": types.int64, "f": types.float64, "g": types.float32, "b": types.boolean}
+
+
+def _types(spec: str) -> list:
+    """numba types of a space-separated spec: ``i``, ``f``, ``b`` a scalar int64, float64 or
+    bool; ``f2`` a C-contiguous float64 array of 2 dimensions (``i`` int64, ``g`` float32,
+    ``b`` bool)."""
+    return [_CODES[s] if len(s) == 1 else types.Array(_ARRAYS[s[0]], int(s[1:]), "C") for s in spec.split()]
+
+
+def _tuple(cls, spec: str):
+    fields = _types(spec)
+    if len(fields) != len(cls._fields):
+        raise AssertionError(f"{cls.__name__}: {len(fields)} types for {len(cls._fields)} fields")
+    return types.NamedTuple(fields, cls)
+
+
+@functools.cache
+def entry_types() -> dict:
+    """name -> the argument types each batched kernel's entry point is compiled for: the
+    types of the envs' own structures (``tests/test_aot.py`` holds them to ``numba.typeof``)."""
+    from .audit import Audit, AuditData
+    from .common import Config, Model, State, World
+    from .observation import ObsData, ObsIndex
+
+    mask = types.Array(types.boolean, 1, "C")
+    model = _tuple(Model, "i1 f1 f1 f1 i2 i1 f1 f1 i2 i1 f1 i2 i2 i f f f f2 f b b f f b b b")
+    world = _tuple(World, "f3 f3 f3 f2 f2 f2 f2 f2 f2 f3 f3 f2 f2 f2")
+    cfg = _tuple(Config, "i i i f i f i i i b f b f i")
+    state = _tuple(State, "f2 f2 f1 f2 i2 f2 f2 i1 f2 f2 f2 f2 f2 f2 f2 f2")
+    audit = _tuple(Audit, "i2 f1 i2 i i2 b b f")
+    audit_data = _tuple(AuditData, "f2 f2 f2 f2 f2 f1 f3 i2")
+    obs_index = _tuple(ObsIndex, "i2 i2 f f")
+    obs_data = _tuple(ObsData, "f2 f2 f2 g2 g2")
+    return {"step": (mask, model, world, cfg, state), "report": (mask, model, world, cfg, state),
+            "arm_report": (mask, model, world, audit, audit_data), "observe": (mask, model, world, obs_index, obs_data)}
+
+
+def _entries():
+    """name -> the jitted serial loop each entry point calls."""
+    from .audit import _arm_report_serial
+    from .integrator import _report_serial, _step_serial
+    from .observation import _observe_serial
+
+    return {"step": _step_serial, "report": _report_serial, "arm_report": _arm_report_serial,
+            "observe": _observe_serial}
+
+
+def _caller(loop):
+    def entry(mask, a, b, c, d):
+        loop(mask, a, b, c, d)
+    return entry
+
+
+def build(directory: str | os.PathLike) -> pathlib.Path:
+    """Compile every entry point into ``directory/module_name()`` (an extension module) and return
+    its path. Raises ImportError where numba has no ``pycc``."""
+    from numba.pycc import CC, compiler
+
+    class _Flags(compiler.Flags):  # the entry points release the GIL (the threaded loops)
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.release_gil = True
+            self.error_model = "numpy"
+
+    cc = CC(module_name())
+    cc.output_dir = str(directory)
+    cc.verbose = False
+    cc.target_cpu = os.environ.get("APF_ENVS_AOT_CPU", "")
+    for name, loop in _entries().items():
+        cc.export(name, types.void(*entry_types()[name]))(_caller(loop))
+    saved, compiler.Flags = compiler.Flags, _Flags
+    try:
+        cc.compile()
+    finally:
+        compiler.Flags = saved
+    built = pathlib.Path(directory) / cc.output_file
+    for old in built.parent.glob("_aot_*"):  # modules of sources that are gone
+        if old != built:
+            old.unlink()
+    return built
+
+
+def module_name() -> str:
+    """The module's name: ``_aot_`` and ``CACHE_KEY``."""
+    from . import CACHE_KEY  # the package's (set before it imports this module)
+
+    return f"_aot_{CACHE_KEY}"
+
+
+def load():
+    """The compiled module of these sources, or None (not built, or built from other sources)."""
+    if os.environ.get("APF_ENVS_AOT", "1") == "0":
+        return None
+    try:
+        return importlib.import_module(f"{__package__}.{module_name()}")
+    except ImportError:
+        return None
+
+
+if __name__ == "__main__":  # python -m apf_envs.kernel.aot: rebuild in place after an edit to a stage
+    print(build(pathlib.Path(__file__).parent))

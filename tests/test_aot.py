@@ -1,0 +1,119 @@
+"""The kernel compiled ahead of time (``apf_envs.kernel.aot``, built by ``pip install``): its entry
+points have the envs' own argument types, the envs run through it, and it gives the jitted
+path's results bit for bit, serial and over threads."""
+
+import os
+
+import gymnasium as gym
+import numba
+import numpy as np
+import pytest
+
+import apf_envs  # noqa: F401 (registers the envs)
+from apf_envs.kernel import aot, bound
+
+from test_capsule import capsule_scene
+
+ID = "apf_envs/PlanarArms-v0"
+CONFIGS = {
+    "paper apf": {},
+    "spheres": dict(shield="spheres"),
+    "no shield": dict(shield=None),
+    "torque, limits, governor": dict(control="torque", limits=True, governor="braking"),
+    "8x6": dict(scene="arms8x6"),
+    "capsules": dict(scene=capsule_scene()),
+    "disturbed, mismatched, noisy": dict(disturbance=dict(kind="uniform", magnitude=0.5),
+                                         mismatch=dict(mass_scale=(0.9, 1.1)), noise=dict(est_q=0.005)),
+    "cbf": dict(shield="cbf", control="torque"),
+}
+needs_module = pytest.mark.skipif(os.environ.get("APF_ENVS_AOT") == "0", reason="APF_ENVS_AOT=0 turns the module off")
+
+
+def _rollout(steps=60, num_envs=None, seed=3, **kwargs):
+    """Every array an env returns over ``steps`` steps of seeded random actions."""
+    if num_envs is None:
+        env = gym.make(ID, **kwargs)
+    else:
+        env = gym.make_vec(ID, num_envs=num_envs, vectorization_mode="vector_entry_point", **kwargs)
+    obs, _ = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    out = [obs]
+    for _ in range(steps):
+        obs, reward, term, trunc, info = env.step(env.action_space.sample())
+        out += [obs, np.asarray(reward), np.asarray(term), np.asarray(trunc)]
+        out += [np.asarray(v) for _, v in sorted(info.items()) if isinstance(v, (np.ndarray, float, bool, int))]
+        if num_envs is None and (term or trunc):
+            obs, _ = env.reset()
+    env.close()
+    return out
+
+
+def _stepped_kernel(kwargs):
+    """The step kernel of an env stepped once."""
+    env = gym.make(ID, **kwargs)
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    return env.unwrapped._task.sim._step_kernel
+
+
+def _jitted(monkeypatch):
+    """Bounds made from here on take numba's jitted loops."""
+    monkeypatch.setattr(bound, "_AOT", None)
+
+
+@needs_module
+def test_the_module_of_these_sources_is_built():
+    """``pip install`` builds it (setup.py); after an edit to a stage, ``python -m
+    apf_envs.kernel.aot`` builds it again."""
+    assert aot.load() is not None, (f"no {aot.module_name()} in apf_envs/kernel: run `pip install -e .` or "
+                                    "`python -m apf_envs.kernel.aot`")
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_entry_types_are_the_envs_own(name, monkeypatch):
+    """Every kernel every configuration binds has exactly the types the module is compiled for,
+    so no env falls back to a compile (a fallback would be correct, and slow to start)."""
+    seen = []
+    original = bound.Bound._bind
+
+    def record(self, k, args):
+        seen.append((self.name, tuple(numba.typeof(a) for a in args)))
+        return original(self, k, args)
+
+    monkeypatch.setattr(bound.Bound, "_bind", record)
+    _rollout(steps=2, **CONFIGS[name])
+    _rollout(steps=2, num_envs=2, **CONFIGS[name])
+    assert {n for n, _ in seen} >= {"step", "report", "observe"}
+    expected = aot.entry_types()
+    for kernel_name, types in seen:
+        assert types == expected[kernel_name], kernel_name
+
+
+@needs_module
+@pytest.mark.parametrize("name", ["paper apf", "torque, limits, governor", "capsules", "disturbed, mismatched, noisy"])
+def test_module_equals_the_jitted_loops_bit_for_bit(name, monkeypatch):
+    ahead = _rollout(**CONFIGS[name])
+    assert _stepped_kernel(CONFIGS[name]).ahead_of_time
+    _jitted(monkeypatch)
+    assert _stepped_kernel(CONFIGS[name]).ahead_of_time is False
+    jitted = _rollout(**CONFIGS[name])
+    assert len(ahead) == len(jitted)
+    for a, j in zip(ahead, jitted):
+        np.testing.assert_array_equal(a, j)
+
+
+@needs_module
+def test_threads_over_the_module_equal_its_serial_loop(monkeypatch):
+    """At THREADS_MIN_BATCH envs the step, report, audit and observation run over Python
+    threads, each on its own envs' rows: bit for bit the serial entry points' result."""
+    monkeypatch.setattr(numba.config, "NUMBA_NUM_THREADS", 2)
+    n = bound.THREADS_MIN_BATCH
+    handed = []
+    pool = bound._pool
+    monkeypatch.setattr(bound, "_pool", lambda: handed.append(1) or pool())
+    threaded = _rollout(steps=20, num_envs=n, control="torque", limits=True, governor="braking")
+    assert len(handed) >= 3 * 20  # the step, the audit and the observation of every step over threads
+    monkeypatch.setattr(bound, "THREADS_MIN_BATCH", 10 * n)
+    serial = _rollout(steps=20, num_envs=n, control="torque", limits=True, governor="braking")
+    for a, s in zip(threaded, serial):
+        np.testing.assert_array_equal(a, s)
