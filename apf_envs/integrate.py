@@ -128,6 +128,7 @@ class VecStepInfo(NamedTuple):
 # bang-bang periods at 200 N m, with joints past 500 rad/s, needed 20 to 24 (measured: 16 left 11 to 15 periods per
 # 40,000 env steps with no guarded step); the evaluation budget (kernel.Config.max_evaluations) bounds their cost.
 DEFAULT_MAX_HALVINGS = 30
+DEFAULT_ENERGY_TOL = 1e-6  # the energy checks' relative slack
 
 
 def _check_rates(control, ctrl_dt, sim_dt, max_halvings, energy_tol) -> int:
@@ -149,9 +150,9 @@ class VecSimulator:
     """N states of one scene, one shield, one control mode, stepped together by the compiled
     fast integrator (``kernel.step_batch``): the core every env runs on.
 
-    scene, shield, control, ctrl_dt, sim_dt, max_halvings, energy_tol: as ``Simulator``;
-    num_envs: N; culling: skip pairs beyond their proven ``r + rho`` bound (exact; off only
-    to check that it changes nothing); scheme: ``"implicit"`` or ``"rk4"``. fault: what
+    scene, shield, control, ctrl_dt, sim_dt, max_halvings: as ``Simulator`` (``energy_tol``, 1e-6,
+    is an attribute: set it after construction);
+    num_envs: N; scheme: ``"implicit"`` or ``"rk4"``. fault: what
     ``step`` does with an env whose period cannot be made safe and whose braking fallback fails
     too (``step``): ``"raise"`` (UnsafeStepError, no env advanced) or ``"brake"`` (the envs'
     choice: the drive faults its shield and brakes on damping alone, the period ``unguarded``,
@@ -168,8 +169,7 @@ class VecSimulator:
 
     def __init__(self, scene: Scene, shield="apf", control: str = "impedance", ctrl_dt: float = DEFAULT_CTRL_DT,
                  sim_dt: float | None = None, num_envs: int = 1, max_halvings: int = DEFAULT_MAX_HALVINGS,
-                 energy_tol: float = 1e-6, culling: bool = True, scheme: str = DEFAULT_INTEGRATOR,
-                 margin: float = 0.0, fault: str = "raise"):
+                 scheme: str = DEFAULT_INTEGRATOR, margin: float = 0.0, fault: str = "raise"):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
         if fault not in FAULTS:
@@ -178,7 +178,7 @@ class VecSimulator:
         if scheme not in SCHEMES:
             raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
         sim_dt = default_sim_dt(scheme) if sim_dt is None else sim_dt
-        self.substeps = _check_rates(control, ctrl_dt, sim_dt, max_halvings, energy_tol)
+        self.substeps = _check_rates(control, ctrl_dt, sim_dt, max_halvings, DEFAULT_ENERGY_TOL)
         if not (isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool) and num_envs >= 1):
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         self.scene = scene
@@ -189,8 +189,7 @@ class VecSimulator:
                              f"compiled shields only: pass shield=None and filter the torque yourself")
         self.control = control
         self.ctrl_dt, self.sim_dt = float(ctrl_dt), float(sim_dt)
-        self.max_halvings, self.energy_tol = max_halvings, float(energy_tol)
-        self.culling = bool(culling)
+        self.max_halvings = max_halvings
         self.num_envs = N = int(num_envs)
         nq = scene.nq
         if control == "impedance":
@@ -237,8 +236,8 @@ class VecSimulator:
         self._status = np.zeros(N, dtype=np.int64)
         # the damping factor h B the cached terms are built with (the implicit first step)
         self._hdamp = self.sim_dt if scheme == "implicit" else 0.0
-        self._cfg = kernel.Config(self._mode, self._scheme, self.substeps, self.sim_dt, max_halvings, self.energy_tol,
-                                  self._max_dof, self.n_terms, self.n_pairs, self.culling, self._hdamp)
+        self._cfg = kernel.Config(self._mode, self._scheme, self.substeps, self.sim_dt, max_halvings,
+                                  DEFAULT_ENERGY_TOL, self._max_dof, self.n_terms, self.n_pairs, True, self._hdamp)
         self._step_kernel, self._report_kernel = kernel.bind("step"), kernel.bind("report")
         # the braking fallback: impedance mode with A = 0 and B the scene's damping (or
         # FALLBACK_DAMPING per joint for a scene without gains), the same shield and limits
@@ -248,6 +247,26 @@ class VecSimulator:
         self._governor_model = self._brake_model._replace(kind=kernel.NO_SHIELD, jointed=False, B=np.zeros(nq))
         # the last resort of a plant with robustness options (_brake): damping alone, no shield
         self._bare_brake_model = self._brake_model._replace(kind=kernel.NO_SHIELD, jointed=False)
+
+    @property
+    def energy_tol(self) -> float:
+        """The energy checks' relative slack (1e-6 unless set; a finite number > 0)."""
+        return self._cfg.energy_tol
+
+    @energy_tol.setter
+    def energy_tol(self, tol: float):
+        _check_rates(self.control, self.ctrl_dt, self.sim_dt, self.max_halvings, tol)
+        self._cfg = self._cfg._replace(energy_tol=float(tol))
+
+    @property
+    def culling(self) -> bool:
+        """Whether the kernel skips pairs beyond their proven ``r + rho`` bound (exact; True;
+        set it False only to check that it changes nothing)."""
+        return self._cfg.cull
+
+    @culling.setter
+    def culling(self, on: bool):
+        self._cfg = self._cfg._replace(cull=bool(on))
 
     def _state(self, Y, actions=None, growth=None) -> kernel.State:
         """The kernel's ``State`` over the simulator's arrays (Y: the states to advance)."""
@@ -546,8 +565,6 @@ class VecSimulator:
             raise RuntimeError("call reset() before step() (for every env that is stepped)")
         Y = self._y.copy()
         stats, peak, status = self._stats, self._peak, self._status
-        if cfg.cull != self.culling:
-            cfg = cfg._replace(cull=self.culling)
         if substeps != cfg.substeps:
             cfg = cfg._replace(substeps=substeps)
         state = self._state(Y, actions, self._growth(actions))
@@ -617,7 +634,7 @@ class VecSimulator:
         act[:, :2] = brake_action
         Y = self._y.copy()
         self._buf[run, kernel.H_VALID] = 0.0
-        cfg = self._cfg._replace(mode=kernel.BRAKE, scheme=kernel.RK4, guard=False, cull=self.culling)
+        cfg = self._cfg._replace(mode=kernel.BRAKE, scheme=kernel.RK4, guard=False)
         self._step_kernel(run, self._governor_model, self._world, cfg, self._state(Y, act, np.zeros(self.num_envs)))
         if (self._status[run] != kernel.OK).any():
             b = int(np.flatnonzero(run & (self._status != kernel.OK))[0])
@@ -819,7 +836,7 @@ class Simulator:
         rtol: float = 1e-10,
         atol: float = 1e-10,
         max_halvings: int = DEFAULT_MAX_HALVINGS,
-        energy_tol: float = 1e-6,
+        energy_tol: float = DEFAULT_ENERGY_TOL,
     ):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
@@ -840,8 +857,8 @@ class Simulator:
         self.energy_tol = float(energy_tol)
         self._vec = None
         if integrator in SCHEMES:
-            self._vec = VecSimulator(scene, shield, control, ctrl_dt, sim_dt, 1, max_halvings, energy_tol,
-                                     scheme=integrator)
+            self._vec = VecSimulator(scene, shield, control, ctrl_dt, sim_dt, 1, max_halvings, scheme=integrator)
+            self._vec.energy_tol = energy_tol
             self.shield = self._vec.shield
         else:
             self.shield = make_shield(scene, shield)
