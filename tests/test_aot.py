@@ -117,3 +117,73 @@ def test_threads_over_the_module_equal_its_serial_loop(monkeypatch):
     serial = _rollout(steps=20, num_envs=n, control="torque", limits=True, governor="braking")
     for a, s in zip(threaded, serial):
         np.testing.assert_array_equal(a, s)
+
+
+FRESH = """
+import gymnasium as gym
+from numba.core import event
+import apf_envs
+compiled = []
+class Listener(event.Listener):
+    def on_start(self, ev):
+        pass
+    def on_end(self, ev):
+        compiled.append(ev.data["dispatcher"].py_func.__qualname__)
+event.register("numba:compile", Listener())
+for env in (gym.make("apf_envs/PlanarArms-v0"),
+            gym.make_vec("apf_envs/PlanarArms-v0", num_envs={n}, vectorization_mode="vector_entry_point")):
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+print(compiled)
+"""
+
+
+@needs_module
+def test_a_fresh_process_compiles_nothing_to_step(tmp_path):
+    """With an empty numba cache, making, resetting and stepping the Gymnasium env and the
+    native vector env (serial, and over threads) compiles no function: every compiled call of
+    that path is the module's."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path), NUMBA_NUM_THREADS="2")
+    out = subprocess.run([sys.executable, "-c", FRESH.format(n=bound.THREADS_MIN_BATCH)], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+@needs_module
+def test_array_api_entry_points_equal_the_jitted_loops():
+    """The array API's loops (``kernel.Ahead``) give the jitted functions' results bit for bit,
+    from the module where the types match (read-only broadcast inputs included) and jitted where
+    they do not (a strided input)."""
+    from apf_envs import kernel
+
+    rng = np.random.default_rng(0)
+    B = 500
+    CA, CB = rng.uniform(-1, 1, (B, 2)), rng.uniform(-1, 1, (B, 2))
+    AA, AB = rng.uniform(-np.pi, np.pi, B), rng.uniform(-np.pi, np.pi, B)
+    SA = np.stack([rng.uniform(0.2, 1, B), rng.uniform(0.05, 0.2, B), np.zeros(B)], -1)
+    SB = np.broadcast_to(np.array([0.3, 0.1, 0.05]), (B, 3))  # read-only
+    for fn, args, out in [
+        (kernel.rectangle_distance_batch, (CA, AA, SA, CB, AB, SB), np.empty(B)),
+        (kernel.safe_distance_batch, (CA, AA, SA, CB, AB, SB, 0.1, 0.1, True), np.empty((B, 6))),
+    ]:
+        assert isinstance(fn, bound.Ahead) and fn._entry is not None
+        ahead, jitted = out.copy(), out.copy()
+        fn(*args, ahead)
+        fn._jitted(*args, jitted)
+        np.testing.assert_array_equal(ahead, jitted)
+        strided = (np.asfortranarray(CA),) + args[1:]  # not C-contiguous: the jitted function
+        again = out.copy()
+        fn(*strided, again)
+        np.testing.assert_array_equal(again, jitted)
+    Q = rng.uniform(-np.pi, np.pi, (B, 3))
+    lengths, base = np.array([0.5, 0.4, 0.3]), np.array([[0.1, 0.2]])
+    outs = [np.empty((B, 4, 2)), np.empty((B, 3, 2)), np.empty((B, 3)), np.empty((B, 3, 2))]
+    ahead, jitted = [o.copy() for o in outs], [o.copy() for o in outs]
+    kernel.chain_kinematics(Q, lengths, base, *ahead)
+    kernel.chain_kinematics._jitted(Q, lengths, base, *jitted)
+    for a, j in zip(ahead, jitted):
+        np.testing.assert_array_equal(a, j)

@@ -166,7 +166,11 @@ try:
         F_CLEARANCE, F_COS_GOAL, F_COS_PHI, F_COS_Q, F_DQ, F_ERROR, F_SIN_GOAL, F_SIN_PHI, F_SIN_Q, F_X, F_Y, _fill,
         ObsData, _observe, observe_batch, _observe_parallel, _observe_serial, ObsIndex
     )
-    from .bound import bind, Bound  # noqa: F401
+    from .bound import Ahead, bind, Bound  # noqa: F401
 finally:
     numba.config.CACHE_DIR = _saved
 del _saved
+# the array API's loops an env's reset calls: compiled ahead of time where the types match (``aot``)
+rectangle_distance_batch = Ahead("rectangle_distance_batch", rectangle_distance_batch)
+safe_distance_batch = Ahead("safe_distance_batch", safe_distance_batch)
+chain_kinematics = Ahead("chain_kinematics", chain_kinematics)

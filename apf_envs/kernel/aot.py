@@ -72,20 +72,37 @@ def entry_types() -> dict:
             "arm_report": (mask, model, world, audit, audit_data), "observe": (mask, model, world, obs_index, obs_data)}
 
 
+@functools.cache
+def array_types() -> dict:
+    """name -> the argument types of the array API's loops that an env's reset calls (its start
+    and goal checks), compiled too: their inputs typed read-only (a writable array is accepted
+    as one), their outputs writable (``bound.Ahead`` compares with the arguments' types)."""
+    f1, f2, f3 = (types.Array(types.float64, n, "C", readonly=True) for n in (1, 2, 3))
+    o1, o2, o3 = (types.Array(types.float64, n, "C") for n in (1, 2, 3))
+    return {"rectangle_distance_batch": (f2, f1, f2, f2, f1, f2, o1),
+            "safe_distance_batch": (f2, f1, f2, f2, f1, f2, types.float64, types.float64, types.boolean, o2),
+            "chain_kinematics": (f2, f1, f2, o3, o3, o2, o3)}
+
+
 def _entries():
-    """name -> the jitted serial loop each entry point calls."""
+    """name -> the jitted function each entry point calls: the batched kernels' serial loops,
+    then the array API's loops."""
     from .audit import _arm_report_serial
+    from .batch import chain_kinematics, rectangle_distance_batch, safe_distance_batch
     from .integrator import _report_serial, _step_serial
     from .observation import _observe_serial
 
     return {"step": _step_serial, "report": _report_serial, "arm_report": _arm_report_serial,
-            "observe": _observe_serial}
+            "observe": _observe_serial, "rectangle_distance_batch": rectangle_distance_batch,
+            "safe_distance_batch": safe_distance_batch, "chain_kinematics": chain_kinematics}
 
 
-def _caller(loop):
-    def entry(mask, a, b, c, d):
-        loop(mask, a, b, c, d)
-    return entry
+def _caller(fn, n):
+    """A one-line function of n arguments calling fn (compiled with fn's own options)."""
+    names = ", ".join(f"a{i}" for i in range(n))
+    space = {"fn": fn}
+    exec(f"def entry({names}):\n    fn({names})\n", space)
+    return space["entry"]
 
 
 def build(directory: str | os.PathLike) -> pathlib.Path:
@@ -103,8 +120,9 @@ def build(directory: str | os.PathLike) -> pathlib.Path:
     cc.output_dir = str(directory)
     cc.verbose = False
     cc.target_cpu = os.environ.get("APF_ENVS_AOT_CPU", "")
-    for name, loop in _entries().items():
-        cc.export(name, types.void(*entry_types()[name]))(_caller(loop))
+    signatures = {**entry_types(), **array_types()}
+    for name, fn in _entries().items():
+        cc.export(name, types.void(*signatures[name]))(_caller(fn, len(signatures[name])))
     saved, compiler.Flags = compiler.Flags, _Flags
     try:
         cc.compile()

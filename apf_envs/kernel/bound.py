@@ -107,6 +107,36 @@ class Bound:
         return fn.overloads[types].entry_point
 
 
+class Ahead:
+    """An array API loop (``kernel.rectangle_distance_batch``, ``safe_distance_batch``,
+    ``chain_kinematics``) that calls its entry point compiled ahead of time where the arguments
+    have its types (``aot.array_types``: inputs of any writability, outputs writable, every array
+    C-contiguous float64), and the jitted function otherwise; any other attribute is the jitted
+    function's (``py_func``, ``signatures``)."""
+
+    __slots__ = ("_jitted", "_entry", "_types")
+
+    def __init__(self, name, jitted):
+        self._jitted = jitted
+        self._entry = getattr(_AOT, name, None)
+        self._types = aot.array_types()[name]
+
+    def __getattr__(self, attr):
+        return getattr(self._jitted, attr)
+
+    def __call__(self, *args):
+        if self._entry is not None and len(args) == len(self._types):
+            for a, t in zip(args, self._types):
+                got = numba.typeof(a)
+                if isinstance(got, numba.types.Array) and t.mutable is False:
+                    got = got.copy(readonly=True)
+                if got != t:
+                    break
+            else:
+                return self._entry(*args)
+        return self._jitted(*args)
+
+
 def bind(name: str) -> Bound:
     """A ``Bound`` of a batched kernel: ``"step"`` (``step_batch``), ``"report"``
     (``report_batch``), ``"arm_report"`` or ``"observe"`` (``observe_batch``)."""
