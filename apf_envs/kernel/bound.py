@@ -6,6 +6,7 @@ time (``aot``) where the arguments have its types.
 from __future__ import annotations
 
 import concurrent.futures
+import os
 import threading
 
 import numba
@@ -72,7 +73,10 @@ class Bound:
     the same types on every call, its own arrays; the module-level ``step_batch`` and its
     peers go through the dispatcher and take any types. Where the module compiled ahead of
     time is installed and the arguments have its types (``aot.entry_types``), the entry points
-    are its own (serial) and Python threads over them (threaded): nothing is compiled."""
+    are its own (serial) and Python threads over them (threaded): nothing is compiled. With
+    ``APF_ENVS_PRANGE=1`` the threaded case binds numba's ``prange`` loops instead: a compile
+    of about 110 s once per machine (cached), then 1.1 to 1.8 times faster per env from 64 envs
+    (docs/speed.md)."""
 
     __slots__ = ("name", "_loops", "_entries")
 
@@ -100,7 +104,8 @@ class Bound:
     def _bind(self, k, args):
         fn = self._loops[k]
         types = tuple(fn.typeof_pyval(a) for a in args)
-        if _AOT is not None and types == aot.entry_types()[self.name]:
+        prange = k and os.environ.get("APF_ENVS_PRANGE") == "1"  # numba's threaded loops (compiled once, cached)
+        if _AOT is not None and types == aot.entry_types()[self.name] and not prange:
             entry = getattr(_AOT, self.name)
             return _Threaded(entry) if k else entry
         fn.compile(types)
