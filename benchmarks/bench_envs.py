@@ -319,6 +319,10 @@ def run_child(case: dict, seconds: float, min_steps: int, heap: bool) -> dict:
         if runner.step(action):
             runner.reset()
     del warm
+    if case["family"] == "ours":  # the threaded loops' background compile done: the steady state is timed
+        from apf_envs.kernel import bound
+
+        bound.settle()
     gc.collect()
     rss1 = rss_bytes()
     if heap:

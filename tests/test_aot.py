@@ -107,6 +107,7 @@ def test_threads_over_the_module_equal_its_serial_loop(monkeypatch):
     """At THREADS_MIN_BATCH envs the step, report, audit and observation run over Python
     threads, each on its own envs' rows: bit for bit the serial entry points' result."""
     monkeypatch.setattr(numba.config, "NUMBA_NUM_THREADS", 2)
+    monkeypatch.setenv("APF_ENVS_PRANGE", "never")  # the threads throughout
     n = bound.THREADS_MIN_BATCH
     handed = []
     pool = bound._pool
@@ -146,7 +147,7 @@ def test_a_fresh_process_compiles_nothing_to_step(tmp_path):
     import subprocess
     import sys
 
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path), NUMBA_NUM_THREADS="2")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path), NUMBA_NUM_THREADS="2", APF_ENVS_PRANGE="never")
     out = subprocess.run([sys.executable, "-c", FRESH.format(n=bound.THREADS_MIN_BATCH)], env=env,
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
@@ -187,3 +188,30 @@ def test_array_api_entry_points_equal_the_jitted_loops():
     kernel.chain_kinematics._jitted(Q, lengths, base, *jitted)
     for a, j in zip(ahead, jitted):
         np.testing.assert_array_equal(a, j)
+
+
+@needs_module
+def test_the_prange_loop_compiled_later_takes_over_bit_for_bit(monkeypatch):
+    """By default (``APF_ENVS_PRANGE=later``) 16 envs start on the module's entry points and
+    numba's threaded loop compiles on a background thread; once it is done (``bound.settle``)
+    the step runs it, and the run equals one that never leaves the module, bit for bit."""
+    kwargs = dict(control="torque", limits=True, governor="braking")
+    monkeypatch.setenv("APF_ENVS_PRANGE", "never")
+    never = _rollout(steps=30, num_envs=16, **kwargs)
+    monkeypatch.setenv("APF_ENVS_PRANGE", "later")
+    env = gym.make_vec(ID, num_envs=16, vectorization_mode="vector_entry_point", **kwargs)
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    step = env.unwrapped._task.sim._step_kernel
+    assert isinstance(step._entries[1], bound._Threaded)  # the module's, while the loop compiles
+    bound.settle()
+    assert not isinstance(step._entries[1], bound._Threaded)  # the prange loop took over
+    later = _rollout(steps=30, num_envs=16, **kwargs)
+    for a, b in zip(never, later):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_bad_prange_setting_is_refused(monkeypatch):
+    monkeypatch.setenv("APF_ENVS_PRANGE", "sometimes")
+    with pytest.raises(ValueError, match="APF_ENVS_PRANGE must be one of"):
+        _rollout(steps=1, num_envs=16)

@@ -213,7 +213,7 @@ def test_threaded_and_serial_vector_envs_agree_in_failing_periods(monkeypatch):
     from apf_envs import kernel
 
     assert kernel.PARALLEL_MIN_BATCH == 16
-    monkeypatch.setenv("APF_ENVS_PRANGE", "1")  # numba's threaded loops at N = 16 (the serial one: the module's)
+    monkeypatch.setenv("APF_ENVS_PRANGE", "now")  # numba's threaded loops at N = 16 (the serial one: the module's)
     small, large = native(15, **LIMITED), native(16, **LIMITED)
     small.reset(seed=3)
     large.reset(seed=3)
@@ -253,7 +253,7 @@ def test_threaded_and_serial_governed_vector_envs_agree(monkeypatch):
     under full push, where the brake takes part in most periods, wholly in some and in part in
     others, the first 15 envs give the same results bit for bit, the blend factor included."""
     governed = dict(LIMITED, governor="braking")
-    monkeypatch.setenv("APF_ENVS_PRANGE", "1")
+    monkeypatch.setenv("APF_ENVS_PRANGE", "now")
     small, large = native(15, **governed), native(16, **governed)
     small.reset(seed=4)
     large.reset(seed=4)

@@ -71,12 +71,13 @@ as before the split.
 
 Compiled at install. ``pip install`` compiles the serial loops of the four batched kernels
 ahead of time into one extension module (``aot``, numba's ``pycc``; ``setup.py``), so a fresh
-process's envs step without compiling them: 8 s to the first step of a fresh install, against
-53 s jitted (docs/speed.md). ``Bound`` takes its entry points where the arguments have their
-types, and runs the threaded case as Python threads over them (they release the GIL) from
-``bound.THREADS_MIN_BATCH`` envs; everything else (the module-level ``step_batch`` and its
-peers, the array API's loops, a stage edited after the install) is jitted and cached as below.
-``APF_ENVS_AOT=0`` turns the module off.
+process's envs step without compiling anything: 1.3 s to the first step of a fresh install,
+against 46.5 s jitted (docs/speed.md). ``Bound`` (and ``Ahead``, for the three array API loops
+a reset calls) takes its entry points where the arguments have their types, and runs the
+threaded case as Python threads over them (they release the GIL) while numba's ``prange``
+loop compiles on a background thread to replace them (``APF_ENVS_PRANGE``); everything else
+(the module-level ``step_batch`` and its peers, a stage edited after the install) is jitted
+and cached as below. ``APF_ENVS_AOT=0`` turns the module off.
 
 The on-disk cache across files. numba keys a cached function on its own file's time stamp
 only, so a caller cached in one stage would keep running a callee edited in another (numba

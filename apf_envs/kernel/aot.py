@@ -1,32 +1,39 @@
-"""The batched kernels compiled ahead of time, at install: no compile in a fresh process.
+"""The path an env steps on, compiled ahead of time at install: no compile in a fresh process.
 
 numba compiles the kernel's call tree on the first step of every fresh process with an empty
-cache (53 s for ``gym.make`` + reset + step, measured: 30 s of it LLVM, the rest numba's typing
-and lowering). Every new user, CI run and cluster worker paid it. ``setup.py`` runs
-:func:`build` at install, which compiles the serial loops of the four batched kernels (``step``,
-``report``, ``arm_report``, ``observe``; ``bound.bind``) and the array API's loops that a reset
-calls into one extension module with numba's ahead-of-time compiler (``numba.pycc``), in about
-15 s. :func:`load` imports it. ``Bound`` calls its entry points when the arguments have the
-types they were compiled for (:data:`ENTRIES`, every structure's field types written out
-below; a test holds them to ``numba.typeof`` of the envs' own structures), and numba's
-just-in-time path otherwise, so a different type costs a compile, never a wrong answer.
+cache: 46 to 61 s for ``gym.make`` + reset + step, 83 to 122 s for a native vector env
+(measured; 30 s of 53 in LLVM, the rest numba's typing and lowering). Every new user, CI run
+and cluster worker paid it. ``setup.py`` runs :func:`build` at install (about 80 s), which
+compiles the serial loops of the four batched kernels (``step``, ``report``, ``arm_report``,
+``observe``; ``bound.bind``) and the three array API loops a reset calls into one extension
+module with numba's ahead-of-time compiler (``numba.pycc``). :func:`load` imports it.
+``bound.Bound`` and ``bound.Ahead`` call its entry points when the arguments have the types
+they were compiled for (:func:`entry_types`, :func:`array_types`: every structure's field
+types written out; a test holds them to ``numba.typeof`` of every configuration's own), and
+numba's jitted functions otherwise, so a different type costs a compile, never a wrong answer.
 
 The compiled code is the same functions' (each entry point is a one-line call of the jitted
-loop, so each loop keeps its own options: numpy's error model, no reference counting where
-it borrows): the tests run the suite through it and compare it with the jitted path bit for bit.
+function, which keeps its own options: numpy's error model, no reference counting where it
+borrows). The tests compare it with the jitted path bit for bit.
 
-The module's name carries ``CACHE_KEY``, the hash of every stage's source: after an edit to a
-stage, :func:`load` finds no module of that name and the kernel runs jitted (cached as before)
-until the next install builds it again. No module is built where numba has no ``pycc``, or the
-build fails (no C compiler): then everything runs jitted, as before.
+The module's name carries ``CACHE_KEY``, the hash of every stage's source, and the CPU it is
+compiled for: by default this machine's model and features, as numba's jitted code is, with a
+hash of them in the name, so a machine with another CPU that shares the install does not load
+it; ``APF_ENVS_AOT_CPU=generic`` at install compiles for any x86-64. After an edit to a stage,
+:func:`load` finds no module of that name and the kernel runs jitted (cached as before) until
+the next install, or ``python -m apf_envs.kernel.aot``, builds it again. No module is built
+where numba has no ``pycc`` or the build fails (no C compiler): then everything runs jitted.
+``APF_ENVS_AOT=0`` turns the module off.
 
-The entry points release the GIL, so the threaded loops run as Python threads over the serial
-entry points (``Bound``), not numba's ``prange`` loops, which cannot be compiled ahead of time.
+numba's ``prange`` loops cannot be compiled ahead of time. The entry points release the GIL,
+so the threaded case starts as Python threads over them, and the ``prange`` loop compiles on
+a background thread to replace them (``bound.Bound``, ``APF_ENVS_PRANGE``).
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import importlib
 import os
 import pathlib
@@ -105,10 +112,25 @@ def _caller(fn, n):
     return space["entry"]
 
 
-def build(directory: str | os.PathLike) -> pathlib.Path:
+def host_cpu() -> tuple[str, str]:
+    """This machine's CPU model and ISA features, as LLVM names them (what numba's jitted code is
+    compiled for)."""
+    import llvmlite.binding as llvm
+
+    return llvm.get_host_cpu_name(), llvm.get_host_cpu_features().flatten()
+
+
+def build(directory: str | os.PathLike, cpu: str | None = None) -> pathlib.Path:
     """Compile every entry point into ``directory/module_name()`` (an extension module) and return
-    its path. Raises ImportError where numba has no ``pycc``."""
+    its path. cpu: ``"host"`` (the default, or ``APF_ENVS_AOT_CPU``), code for this machine's CPU
+    model and features, as numba's jitted code is, which :func:`load` takes on the same CPU only
+    (a machine without one of the features would fault); ``"generic"``, code for any x86-64 (10
+    to 15 % slower for a single env, measured). The module's name says which (``module_name``).
+    Raises ImportError where numba has no ``pycc``."""
+    from numba.core import codegen
     from numba.pycc import CC, compiler
+
+    cpu = _cpu(cpu)
 
     class _Flags(compiler.Flags):  # the entry points release the GIL (the threaded loops)
         def __init__(self, *args, **kwargs):
@@ -116,18 +138,22 @@ def build(directory: str | os.PathLike) -> pathlib.Path:
             self.release_gil = True
             self.error_model = "numpy"
 
-    cc = CC(module_name())
+    model, features = host_cpu()
+    cc = CC(module_name(cpu))
     cc.output_dir = str(directory)
     cc.verbose = False
-    cc.target_cpu = os.environ.get("APF_ENVS_AOT_CPU", "")
+    cc.target_cpu = model if cpu == "host" else ""
     signatures = {**entry_types(), **array_types()}
     for name, fn in _entries().items():
         cc.export(name, types.void(*signatures[name]))(_caller(fn, len(signatures[name])))
-    saved, compiler.Flags = compiler.Flags, _Flags
+    saved = compiler.Flags, codegen.AOTCPUCodegen._customize_tm_features
+    compiler.Flags = _Flags
+    if cpu == "host":  # the host's features too, not only its model's (a virtual machine may lack some)
+        codegen.AOTCPUCodegen._customize_tm_features = lambda self: features
     try:
         cc.compile()
     finally:
-        compiler.Flags = saved
+        compiler.Flags, codegen.AOTCPUCodegen._customize_tm_features = saved
     built = pathlib.Path(directory) / cc.output_file
     for old in built.parent.glob("_aot_*"):  # modules of sources that are gone
         if old != built:
@@ -135,21 +161,33 @@ def build(directory: str | os.PathLike) -> pathlib.Path:
     return built
 
 
-def module_name() -> str:
-    """The module's name: ``_aot_`` and ``CACHE_KEY``."""
+def _cpu(cpu):
+    cpu = cpu or os.environ.get("APF_ENVS_AOT_CPU", "host")
+    if cpu not in ("host", "generic"):
+        raise ValueError(f"APF_ENVS_AOT_CPU must be 'host' or 'generic', got {cpu!r}")
+    return cpu
+
+
+def module_name(cpu: str | None = None) -> str:
+    """The module's name: ``_aot_``, ``CACHE_KEY`` and the CPU it is compiled for (a hash of
+    ``host_cpu()``, or ``generic``)."""
     from . import CACHE_KEY  # the package's (set before it imports this module)
 
-    return f"_aot_{CACHE_KEY}"
+    target = "generic" if _cpu(cpu) == "generic" else hashlib.sha256(" ".join(host_cpu()).encode()).hexdigest()[:8]
+    return f"_aot_{CACHE_KEY}_{target}"
 
 
 def load():
-    """The compiled module of these sources, or None (not built, or built from other sources)."""
+    """The compiled module of these sources for this CPU (else the generic one), or None (not
+    built, or built from other sources or for another CPU)."""
     if os.environ.get("APF_ENVS_AOT", "1") == "0":
         return None
-    try:
-        return importlib.import_module(f"{__package__}.{module_name()}")
-    except ImportError:
-        return None
+    for cpu in ("host", "generic"):
+        try:
+            return importlib.import_module(f"{__package__}.{module_name(cpu)}")
+        except ImportError:
+            pass
+    return None
 
 
 if __name__ == "__main__":  # python -m apf_envs.kernel.aot: rebuild in place after an edit to a stage

@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import concurrent.futures
 import os
+import queue
 import threading
+import warnings
 
 import numba
 import numpy as np
@@ -26,6 +28,8 @@ _AOT = aot.load()
 THREADS_MIN_BATCH = 128
 _POOL: list = []
 _POOL_LOCK = threading.Lock()
+_COMPILES: list = []  # the background compile thread's queue of jobs, once started
+PRANGE = ("later", "now", "never")  # APF_ENVS_PRANGE: when the threaded case binds numba's prange loop
 
 
 def _pool() -> concurrent.futures.ThreadPoolExecutor:
@@ -71,12 +75,16 @@ class Bound:
     that costs about 11 us a call (docs/speed.md), a twentieth of a single env's step. An
     owner (a simulator, an env core) holds one ``Bound`` per kernel and passes arguments of
     the same types on every call, its own arrays; the module-level ``step_batch`` and its
-    peers go through the dispatcher and take any types. Where the module compiled ahead of
-    time is installed and the arguments have its types (``aot.entry_types``), the entry points
-    are its own (serial) and Python threads over them (threaded): nothing is compiled. With
-    ``APF_ENVS_PRANGE=1`` the threaded case binds numba's ``prange`` loops instead: a compile
-    of about 110 s once per machine (cached), then 1.1 to 1.8 times faster per env from 64 envs
-    (docs/speed.md)."""
+    peers go through the dispatcher and take any types.
+
+    Where the module compiled ahead of time is installed and the arguments have its types
+    (``aot.entry_types``), the serial entry point is the module's: nothing is compiled. The
+    threaded case (``PARALLEL_MIN_BATCH`` envs or more) starts as Python threads over it, and
+    ``APF_ENVS_PRANGE`` says what follows (``PRANGE``): ``"later"`` (the default), numba's
+    ``prange`` loop compiles on a background thread (about 110 s once per machine, cached; the
+    process steps meanwhile) and replaces the threads when it is done, as it is 1.1 to 1.8
+    times faster per env from 16 envs (docs/speed.md); ``"now"``, it compiles before the first
+    step; ``"never"``, the threads stay. Every choice gives the same results bit for bit."""
 
     __slots__ = ("name", "_loops", "_entries")
 
@@ -104,12 +112,48 @@ class Bound:
     def _bind(self, k, args):
         fn = self._loops[k]
         types = tuple(fn.typeof_pyval(a) for a in args)
-        prange = k and os.environ.get("APF_ENVS_PRANGE") == "1"  # numba's threaded loops (compiled once, cached)
-        if _AOT is not None and types == aot.entry_types()[self.name] and not prange:
+        prange = os.environ.get("APF_ENVS_PRANGE", "later")
+        if prange not in PRANGE:
+            raise ValueError(f"APF_ENVS_PRANGE must be one of {PRANGE}, got {prange!r}")
+        if _AOT is not None and types == aot.entry_types()[self.name] and not (k and prange == "now"):
             entry = getattr(_AOT, self.name)
-            return _Threaded(entry) if k else entry
+            if not k:
+                return entry
+            if prange == "later":
+                _compile_later(self, k, fn, types)
+            return _Threaded(entry)
         fn.compile(types)
         return fn.overloads[types].entry_point
+
+
+def _compile_later(owner: Bound, k: int, fn, types):
+    """Compile fn for types on the background compile thread (one, in order), then make it
+    owner's entry point k (a list item's assignment: atomic)."""
+    with _POOL_LOCK:
+        if not _COMPILES:
+            _COMPILES.append(queue.Queue())
+            threading.Thread(target=_compile_loop, args=(_COMPILES[0],), daemon=True,
+                             name="apf-kernel-compile").start()
+    _COMPILES[0].put((owner, k, fn, types))
+
+
+def _compile_loop(jobs: queue.Queue):
+    while True:
+        owner, k, fn, types = jobs.get()
+        try:
+            fn.compile(types)
+            owner._entries[k] = fn.overloads[types].entry_point
+        except Exception as exc:  # the module's threads stay bound: slower, as correct
+            warnings.warn(f"the threaded {owner.name} loop did not compile ({exc!r}); the module's threads run it",
+                          RuntimeWarning, stacklevel=1)
+        finally:
+            jobs.task_done()
+
+
+def settle():
+    """Wait for the background compiles of the threaded loops to finish (a benchmark's warm-up)."""
+    if _COMPILES:
+        _COMPILES[0].join()
 
 
 class Ahead:
