@@ -55,13 +55,14 @@ def _rounded(name, size, radius):
     return _with_radius(size, _check_rounding("radius" + name[-2:], radius, size))
 
 
-def _core(p_a, phi_a, size_a, p_b, phi_b, size_b, eps, delta, grad, radius_a=0.0, radius_b=0.0):
+def _core(p_a, phi_a, rounded_a, p_b, phi_b, rounded_b, eps, delta, grad):
     """Eqs. (8)-(10) by the kernel's primitives (``kernel._envelope``, ``_envelope_grad``; two
-    rectangles: ``_safe_distance``, ``_safe_distance_grad``) over the broadcast batch."""
+    rectangles: ``_safe_distance``, ``_safe_distance_grad``) over the broadcast batch; each body
+    rounded_a, rounded_b given as (size, rounding radius)."""
     eps = _check_positive_scalar("eps", eps)
     delta = _check_positive_scalar("delta", delta)
-    body_a = _rounded("size_a", size_a, radius_a)
-    body_b = _rounded("size_b", size_b, radius_b)
+    body_a = _rounded("size_a", *rounded_a)
+    body_b = _rounded("size_b", *rounded_b)
     p_a = _check_point("p_a", p_a)
     p_b = _check_point("p_b", p_b)
     phi_a = np.asarray(phi_a, dtype=float)
@@ -125,7 +126,7 @@ def safe_distance(p_a, phi_a, size_a, p_b, phi_b, size_b, eps=0.02, delta=8.0, r
         If ``eps`` or ``delta`` is not a finite number > 0, a size is not finite and > 0,
         or a last axis is not of length 2.
     """
-    return _core(p_a, phi_a, size_a, p_b, phi_b, size_b, eps, delta, False, radius_a, radius_b)
+    return _core(p_a, phi_a, (size_a, radius_a), p_b, phi_b, (size_b, radius_b), eps, delta, False)
 
 
 def safe_distance_and_grad(p_a, phi_a, size_a, p_b, phi_b, size_b, eps=0.02, delta=8.0, radius_a=0.0, radius_b=0.0):
@@ -154,7 +155,7 @@ def safe_distance_and_grad(p_a, phi_a, size_a, p_b, phi_b, size_b, eps=0.02, del
     undefined (taken as ``atan2(0, 0) = 0``) and the position gradient is meaningless,
     but finite: ``D^2`` is floored at 1e-300.
     """
-    return _core(p_a, phi_a, size_a, p_b, phi_b, size_b, eps, delta, True, radius_a, radius_b)
+    return _core(p_a, phi_a, (size_a, radius_a), p_b, phi_b, (size_b, radius_b), eps, delta, True)
 
 
 # -- a rectangle against a circle --------------------------------------------------------------
