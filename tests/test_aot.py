@@ -215,3 +215,48 @@ def test_a_bad_prange_setting_is_refused(monkeypatch):
     monkeypatch.setenv("APF_ENVS_PRANGE", "sometimes")
     with pytest.raises(ValueError, match="APF_ENVS_PRANGE must be one of"):
         _rollout(steps=1, num_envs=16)
+
+
+FORK = """
+import os, sys, time
+import numpy as np
+import gymnasium as gym
+import apf_envs
+from apf_envs import kernel
+env = gym.make_vec("apf_envs/PlanarArms-v0", num_envs=16, vectorization_mode="vector_entry_point")
+env.reset(seed=0)
+env.step(env.action_space.sample())  # the prange loops start compiling in the background
+pid = os.fork()
+if pid == 0:  # a compile of its own (potential_batch is not in the module) and a step
+    out = np.empty((1, 3))
+    kernel.potential_batch(np.array([0.5]), np.array([0.1]), np.array([1.0]), out)
+    env.step(env.action_space.sample())
+    os._exit(0 if out[0, 0] > 0 else 1)
+deadline = time.monotonic() + 400
+while time.monotonic() < deadline:
+    done, status = os.waitpid(pid, os.WNOHANG)
+    if done:
+        print("child", os.waitstatus_to_exitcode(status))
+        sys.exit(0)
+    time.sleep(0.2)
+os.kill(pid, 9)
+print("child hung")
+"""
+
+
+@needs_module
+def test_a_fork_during_the_background_compile_does_not_hang_the_child(tmp_path):
+    """With an empty cache the background compile holds numba's compiler lock for a minute or
+    more; a process forked then (a fork-context AsyncVectorEnv) must not inherit it held: the
+    fork waits for the compile, and the child compiles and steps. (Without the fork hook the
+    child hung, killed after 400 s.) numba's workqueue threading layer: GNU OpenMP's ends a
+    child forked after any ``prange`` use ("fork() called from a process already using GNU
+    OpenMP"), numba's own limit, with or without the module."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path), NUMBA_NUM_THREADS="2", APF_ENVS_PRANGE="later",
+               NUMBA_THREADING_LAYER="workqueue")
+    out = subprocess.run([sys.executable, "-c", FORK], env=env, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "child 0"

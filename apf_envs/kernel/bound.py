@@ -156,6 +156,18 @@ def settle():
         _COMPILES[0].join()
 
 
+def _forget_threads():
+    """In a forked child: the parent's threads are gone, so its pool and compile queue are too."""
+    _POOL.clear()
+    _COMPILES.clear()
+
+
+# A fork waits for the background compile: a child would otherwise inherit numba's compiler lock
+# held by a thread it does not have, and hang at its first compile (tests/test_aot.py; the names
+# are looked up at each fork, so the test's mutant can take them out)
+os.register_at_fork(before=lambda: settle(), after_in_child=lambda: _forget_threads())
+
+
 class Ahead:
     """An array API loop (``kernel.rectangle_distance_batch``, ``safe_distance_batch``,
     ``chain_kinematics``) that calls its entry point compiled ahead of time where the arguments
