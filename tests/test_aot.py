@@ -105,19 +105,37 @@ def test_module_equals_the_jitted_loops_bit_for_bit(name, monkeypatch):
 @needs_module
 def test_threads_over_the_module_equal_its_serial_loop(monkeypatch):
     """At THREADS_MIN_BATCH envs the step, report, audit and observation run over Python
-    threads, each on its own envs' rows: bit for bit the serial entry points' result."""
+    threads, each on its own envs' rows: bit for bit the serial entry points' result, under
+    torque limits and full push, in periods that fail, fall back and run unguarded too (the
+    threaded-loop bug of issue 23 hid in those)."""
+    from test_vector import LIMITED, _full_push, assert_info_equal, native
+
     monkeypatch.setattr(numba.config, "NUMBA_NUM_THREADS", 2)
     monkeypatch.setenv("APF_ENVS_PRANGE", "never")  # the threads throughout
-    n = bound.THREADS_MIN_BATCH
+    n = bound.THREADS_MIN_BATCH + 64  # threaded while up to 64 envs end their episodes (autoreset)
     handed = []
     pool = bound._pool
     monkeypatch.setattr(bound, "_pool", lambda: handed.append(1) or pool())
-    threaded = _rollout(steps=20, num_envs=n, control="torque", limits=True, governor="braking")
-    assert len(handed) >= 3 * 20  # the step, the audit and the observation of every step over threads
-    monkeypatch.setattr(bound, "THREADS_MIN_BATCH", 10 * n)
-    serial = _rollout(steps=20, num_envs=n, control="torque", limits=True, governor="braking")
-    for a, s in zip(threaded, serial):
-        np.testing.assert_array_equal(a, s)
+
+    def run():
+        env = native(n, **LIMITED)
+        out = [env.reset(seed=3)]
+        out += [env.step(a) for a in _full_push(n, 25, env.single_action_space.shape[0], seed=5)]
+        env.close()
+        return out
+
+    threaded = run()
+    assert len(handed) >= 3 * 25  # the step, the audit and the observation of every step over threads
+    monkeypatch.setattr(bound, "THREADS_MIN_BATCH", 10 * n)  # the serial entry points alone
+    serial = run()
+    np.testing.assert_array_equal(threaded[0][0], serial[0][0])
+    events = 0
+    for a, b in zip(threaded[1:], serial[1:]):
+        for x, y in zip(a[:4], b[:4]):
+            np.testing.assert_array_equal(x, y)
+        assert_info_equal(a[4], b[4])
+        events += int(a[4]["fallback"].sum() + a[4]["unguarded"].sum())
+    assert events > 0, "the run must reach periods that fall back or run unguarded"
 
 
 FRESH = """
