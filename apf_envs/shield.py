@@ -36,12 +36,15 @@ has:
   ``-inf`` and ``info["certificate"]`` "none" (``certificate_holds`` False: nothing certified).
 - ``__init__(scene)``: built from the ``Scene``.
 - ``evaluate(kins) -> ShieldOutput``: the evaluation at per-arm ``Kinematics`` (the
-  built-ins': the kernel's, ``kernel.shield_batch``).
+  built-ins': the kernel's, ``kernel.shield_batch``); a shield whose compiled family reads the
+  velocities (``kernel_data()["damping"]``) takes them too, ``evaluate(kins, dq)``.
 - ``n_pairs`` (int), ``pair_name(k) -> str``, ``pair_bodies`` ((n_pairs, 2) global body
   indices): the guarded terms, in the order of ``ShieldOutput.gap`` (``Shield``'s: the scene
   pairs, ``Scene.pairs()``).
 - ``kernel_data() -> dict``: what the compiled family needs, plain arrays and floats
-  (keys ``KERNEL_DATA[family]``): ``rho``, the avoidance range [m], for both families;
+  (keys ``KERNEL_DATA[family]``): ``rho``, the avoidance range [m], for both families
+  (``"apf"`` may add ``damping``, the gap-rate damper's c_0 [N s/m], a term that reads the
+  velocities: ``DampedAPFShield``);
   for ``"spheres"`` also ``sphere_link`` (S,) int, ``sphere_offset`` (S,) [m] along the
   link axis from its centre, ``sphere_radius`` (S,) [m], ``sphere_pairs`` (P_ss, 2) int
   sphere indices and ``sphere_obstacle_pairs`` (P_so, 2) int (sphere, obstacle index).
@@ -58,7 +61,8 @@ The registry
 ------------
 ``register_shield(name, cls)`` adds a shield class; ``SHIELDS`` is a read-only, live view
 of the registry (name -> class), ``shield_names()`` its names; ``make_shield(scene, name)``
-builds one. The built-ins ``"apf"`` and ``"spheres"`` are registered at import. The
+builds one. The built-ins ``"apf"`` and ``"spheres"`` (``BUILTIN_SHIELDS``, one per family) and
+``"apf_damped"`` (``VARIANTS``) are registered at import. The
 registry is per process: register a shield before making envs (in every worker process
 of an async vector env).
 """
@@ -79,9 +83,10 @@ from .safe_distance import safe_distance
 from .safety import certified_floor
 from .scene import Scene
 
-__all__ = ["APFShield", "BUILTIN_SHIELDS", "FAMILIES", "FILTER", "KERNEL_DATA", "REQUIRED_ATTRIBUTES",
-           "REQUIRED_METHODS", "SHIELDS", "Shield", "ShieldOutput", "SphereShield", "avoidance_potential",
-           "make_shield", "register_shield", "shield_names", "sphere_cover", "unregister_shield"]
+__all__ = ["APFShield", "BUILTIN_SHIELDS", "DampedAPFShield", "FAMILIES", "FILTER", "KERNEL_DATA",
+           "REQUIRED_ATTRIBUTES", "REQUIRED_METHODS", "SHIELDS", "Shield", "ShieldOutput", "SphereShield", "VARIANTS",
+           "avoidance_potential", "make_shield", "register_shield", "shield_names", "sphere_cover",
+           "unregister_shield"]
 
 # The compiled evaluations apf_envs.kernel has, and the kernel_data() keys each one reads.
 FAMILIES = ("apf", "spheres")
@@ -155,11 +160,13 @@ class Shield:
         (``dynamics.body_poses``)."""
         return body_poses(self.scene, kins)
 
-    def _compiled(self, kins: Sequence[Kinematics]) -> ShieldOutput:
+    def _compiled(self, kins: Sequence[Kinematics], dq=None) -> ShieldOutput:
         """``evaluate`` by the kernel (``kernel.shield_batch``, this shield's family and
         ``kernel_data()``), over the leading batch axes of kins. The kernel model is packed on
         the first call; q is recovered from the link angles (q_1 = phi_1, q_j = phi_j - phi_{j-1}),
-        from which the kernel's kinematics gives back the same angles, bit for bit."""
+        from which the kernel's kinematics gives back the same angles, bit for bit. dq: (..., nq)
+        joint velocities [rad/s] for a shield with velocity terms (``DampedAPFShield``), broadcast
+        against the batch; None: at rest."""
         packed = self.__dict__.get("_packed")
         if packed is None:
             scene = self.scene
@@ -179,14 +186,19 @@ class Shield:
         Q = np.array(phi.reshape(-1, nq))
         Q[:, inner] -= phi.reshape(-1, nq)[:, inner - 1]
         N = Q.shape[0]
+        DQ = np.zeros((N, nq)) if dq is None else np.array(np.broadcast_to(
+            np.asarray(dq, dtype=float), batch + (nq,)).reshape(N, nq))
         out = kernel.ShieldOut(np.empty(N), np.empty((N, nq)), np.empty((N, n_gap)), np.empty((N, n_gap)),
-                               np.empty(N, dtype=np.int64))
-        kernel.shield_batch(model, world, Q, np.empty(size), out)
+                               np.empty(N, dtype=np.int64), np.empty(N))
+        kernel.shield_batch(model, world, Q, DQ, np.empty(size), out)
         return ShieldOutput(out.W.reshape(batch)[()], out.TAU.reshape(batch + (nq,)), out.GAP.reshape(batch + (n_gap,)),
                             out.RR.reshape(batch + (n_gap,)), out.ACTIVE.reshape(batch)[()])
 
-    def __call__(self, q) -> ShieldOutput:
-        return self.evaluate(self.kinematics(np.asarray(q, dtype=float)))
+    def __call__(self, q, dq=None) -> ShieldOutput:
+        """``evaluate`` at configurations q (..., nq) [rad] (and joint velocities dq, for a shield
+        that reads them: ``evaluate(kins, dq)``)."""
+        kins = self.kinematics(np.asarray(q, dtype=float))
+        return self.evaluate(kins) if dq is None else self.evaluate(kins, dq)
 
     def evaluate(self, kins: Sequence[Kinematics]) -> ShieldOutput:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -245,10 +257,48 @@ class APFShield(Shield):
                           eps=self.scene.eps, delta=self.scene.delta, radius_a=self._rad_a, radius_b=self._rad_b)
         return np.linalg.norm(pb - pa, axis=-1) - r, r
 
-    def evaluate(self, kins: Sequence[Kinematics]) -> ShieldOutput:
+    def evaluate(self, kins: Sequence[Kinematics], dq=None) -> ShieldOutput:
         """Eq. (6b) over the guarded pairs at kins (per-arm ``Kinematics``, any leading batch
-        axes), by the kernel (``kernel.shield_batch``; every pair evaluated, none culled)."""
-        return self._compiled(kins)
+        axes), by the kernel (``kernel.shield_batch``; every pair evaluated, none culled); dq
+        (..., nq) [rad/s]: the joint velocities, read by a subclass with velocity terms
+        (``DampedAPFShield``; the paper's shield has none)."""
+        return self._compiled(kins, dq)
+
+
+class DampedAPFShield(APFShield):
+    """The paper's shield plus a gap-rate damper on every pair in range (not in the paper): with
+    g = D - r a pair's gap (eq. (10)'s r), the generalized force -c(g) min(dg/dt, 0) dg/dx on
+    both bodies, c(g) = c_0 (1 - g / rho)^2 for g < rho (0 beyond, C^1 at the range's edge), so
+    an approach is braked where the barrier rises, before eq. (7)'s torque has to grow large, and
+    a separation is left alone (a symmetric damper fought the barrier's push, measured). The
+    shield reads the state, not the configuration alone: dg/dt needs the link velocities
+    (``kernel.dynamics._velocities``; obstacles are at rest).
+
+    Why the certificate is unchanged: the damper's power is -sum c(g) min(dg/dt, 0)^2 <= 0
+    exactly (its force is a non-negative multiple of the gradient of g where g falls, applied at
+    the points whose velocities give dg/dt), so it only removes energy; L = KE + W (+ PE) still rises only
+    by the work the policy supplies, W <= L stays bounded by the same energy bound, and
+    ``certified_floor`` is eq. (7)'s with this rho. The kernel adds the damper's power to the
+    supplied energy (``_accel``), so its energy balance stays exact. This holds at the shield's
+    estimated q too (its torque is J(q_hat)^T F, its rate J(q_hat) dq: the power is the same
+    square), but needs dq as the plant moves.
+
+    ``damping`` c_0 [N s/m] (a class attribute; a subclass may set its own): finite and > 0."""
+
+    name = "apf_damped"
+    description = "eq. (10) with a gap-rate damper"
+    damping = 640.0
+
+    def __init__(self, scene: Scene):
+        super().__init__(scene)
+        c0 = self.damping
+        if not (isinstance(c0, (int, float, np.floating)) and math.isfinite(c0) and c0 > 0):
+            raise ValueError(f"{type(self).__name__}.damping must be a finite number > 0 [N s/m], got {c0!r}")
+        self.damping = float(c0)
+
+    def kernel_data(self) -> dict:
+        """``rho`` [m] and ``damping`` c_0 [N s/m]."""
+        return {"rho": self.rho, "damping": self.damping}
 
 
 def sphere_cover(length: float, width: float, count: int) -> tuple[np.ndarray, float]:
@@ -346,7 +396,8 @@ class SphereShield(Shield):
         return self._compiled(kins)
 
 
-BUILTIN_SHIELDS = {"apf": APFShield, "spheres": SphereShield}
+BUILTIN_SHIELDS = {"apf": APFShield, "spheres": SphereShield}  # one per compiled family, named for it
+VARIANTS = {"apf_damped": DampedAPFShield}  # built-in shields of those families with terms of their own
 
 
 def _missing(cls) -> list[str]:
@@ -446,5 +497,5 @@ def make_shield(scene: Scene, shield) -> Shield | None:
     return _checked(_SHIELDS[shield](scene))
 
 
-for _name, _cls in BUILTIN_SHIELDS.items():
+for _name, _cls in {**BUILTIN_SHIELDS, **VARIANTS}.items():
     _SHIELDS.register(_name, _cls, builtin=True)

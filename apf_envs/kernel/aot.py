@@ -67,7 +67,7 @@ def entry_types() -> dict:
     from .observation import ObsData, ObsIndex
 
     mask = types.Array(types.boolean, 1, "C")
-    model = _tuple(Model, "i1 f1 f1 f1 i2 i1 f1 f1 i2 i1 f1 i2 i2 i f f f f2 f b b f f b b b")
+    model = _tuple(Model, "i1 f1 f1 f1 i2 i1 f1 f1 i2 i1 f1 i2 i2 i f f f f2 f b b f f b b b f")
     world = _tuple(World, "f3 f3 f3 f2 f2 f2 f2 f2 f2 f3 f3 f2 f2 f2")
     cfg = _tuple(Config, "i i i f i f i i i b f b f i")
     state = _tuple(State, "f2 f2 f1 f2 i2 f2 f2 i1 f2 f2 f2 f2 f2 f2 f2 f2")

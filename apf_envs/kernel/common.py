@@ -119,6 +119,8 @@ class Model(NamedTuple):
     plant: bool = False  # the plant differs from the controller's model (World.com, nominal, friction)
     disturbed: bool = False  # an external joint torque acts (World.ext)
     estimated: bool = False  # the shield sees q + World.est (a state-estimation error)
+    damping: float = 0.0  # the apf family's gap-rate damper c_0 [N s/m] (``shields._apf``; 0: none, the paper's
+    # shield): a term of the shield that reads the velocities, so ``_avoidance`` fills Work.vel
 
 
 class World(NamedTuple):
@@ -236,6 +238,10 @@ class Work(NamedTuple):
     # plant's residual) without tau_avoid (nq), each arm's clearance c_A (n_arms)
     ca: np.ndarray  # (4, 2) rectangle corners (``rect_distance``)
     cb: np.ndarray
+    vel: np.ndarray  # (3, nq) every link centre's velocity (x, y) and angular velocity at the state the shield sees
+    # (``dynamics._velocities``; filled only for a shield that reads them, Model.damping > 0)
+    diss: np.ndarray  # (1,) the power of the shield's velocity terms, dq^T tau_damp <= 0 [W] (0 without them):
+    # ``_accel`` adds it to the supplied power, so the energy balance stays exact
 
 
 @_jit(inline="always")

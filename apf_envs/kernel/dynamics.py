@@ -31,6 +31,25 @@ def _kinematics(q, arm_start, lengths, bases, kin):
             phi[j], ux[j], uy[j] = ang, c, s
 
 
+@_jit(borrow=True)
+def _velocities(dq, arm_start, lengths, kin, vel):
+    """The time derivative of eq. (1)'s poses at joint velocities dq: Omega_j = dq_1 + ... + dq_j
+    (the link's angular velocity) and the link centre's velocity v_j = sum_{k<j} l_k Omega_k
+    u_k^perp + l_j Omega_j u_j^perp / 2, u^perp = (-sin phi, cos phi), into vel (3, nq): rows
+    v_x, v_y, Omega, from the unit vectors of kin (a ``Kin`` filled by ``_kinematics``)."""
+    ux, uy = kin.ux, kin.uy
+    for i in range(arm_start.shape[0] - 1):
+        om, vx, vy = 0.0, 0.0, 0.0
+        for j in range(arm_start[i], arm_start[i + 1]):
+            om += dq[j]
+            h = 0.5 * lengths[j] * om
+            vel[0, j] = vx - h * uy[j]
+            vel[1, j] = vy + h * ux[j]
+            vel[2, j] = om
+            vx -= 2.0 * h * uy[j]
+            vy += 2.0 * h * ux[j]
+
+
 @_jit
 def _new_kin(nq):
     return Kin(np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq))

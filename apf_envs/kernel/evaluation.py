@@ -39,7 +39,7 @@ def _state_terms(y, model, w, cull, hdamp, work):
         for j in range(nq):
             work.qe[j] = y[j] + w.est[j]
         q = work.qe
-    W, gmin, active = _avoidance(q, model, w, cull, work)
+    W, gmin, active = _avoidance(q, y[nq:2 * nq], model, w, cull, work)
     if model.estimated:  # the kinematics of the true q for the dynamics
         _kinematics(y[:nq], arm_start, lengths, w.bases, kin)
     n_arms = arm_start.shape[0] - 1
@@ -124,7 +124,9 @@ def _accel(y, act, model, mode, work):
     """work.dd = ddq = (M + hdamp B)^-1 (rhs_state + tau_policy) with the factor
     ``_state_terms`` left in work.Lf; tau_policy = -A (q - act) - B dq (impedance) or act
     (torque). Returns (power, PE, excess): power = d(supplied)/dt = dq^T (tau_policy + A e)
-    (impedance; = -dq^T B dq) or dq^T tau_policy (torque); PE = 1/2 e^T A e (impedance) or 0.
+    (impedance; = -dq^T B dq) or dq^T tau_policy (torque), plus work.diss[0], the power of the
+    shield's velocity terms (``_apf``'s damper: tau_avoid is then -dW/dq + tau_damp, and
+    dL/dt = power exactly); PE = 1/2 e^T A e (impedance) or 0.
 
     With torque limits (model.limited) the motors receive the total torque the controller
     demands, g + tau_avoid + tau_policy, clipped to +-tau_lim per joint; the clipped part
@@ -145,7 +147,7 @@ def _accel(y, act, model, mode, work):
     arm_start, A, B = model.arm_start, model.A, model.B
     nq = arm_start[-1]
     rhs, Lf, ddq = work.rhs, work.Lf, work.dd
-    power, pe, excess = 0.0, 0.0, 0.0
+    power, pe, excess = work.diss[0], 0.0, 0.0
     kb = 0.0
     if mode == BRAKE:  # work.fx (free once _state_terms is done) <- M dq = L (L^T dq), arm by arm
         mdq = work.fx

@@ -33,7 +33,7 @@ def scratch_size(nq: int, max_dof: int, n_gap: int) -> int:
     """Length of one env's float scratch row: the header and ``_carve``'s views, which tile the rest
     (``tests/test_kernel.py`` holds the two to each other)."""
     ny = 2 * nq + 1
-    return _HEAD + 23 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny + GV_BRAKE + 16
+    return _HEAD + 26 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny + GV_BRAKE + 17
 
 
 @_jit(inline="always")
@@ -79,9 +79,11 @@ def _carve(buf, nq, max_dof, n_gap):
     gv, o = _take(buf, o, GV_BRAKE + 3 * nq)
     ca, o = _take(buf, o, 8)
     cb, o = _take(buf, o, 8)
+    vel, o = _take(buf, o, 3 * nq)
+    diss, o = _take(buf, o, 1)
     return Work(buf[:_HEAD], Kin(ox, oy, cx, cy, phi, ux, uy), fx, fy, mz, rhs, Lf.reshape((nq, max_dof)), gap, rr,
                 tau, dd, lim.reshape((3, nq)), k1, k2, k3, k4, ys, yn, cur, res, px, py, qe, gv, ca.reshape((4, 2)),
-                cb.reshape((4, 2)))
+                cb.reshape((4, 2)), vel.reshape((3, nq)), diss)
 
 
 @_jit(borrow=True)
@@ -434,18 +436,21 @@ def eval_batch(model, world, cfg, Y, ACT, BUF, ev):
 
 class ShieldOut(NamedTuple):
     """What ``shield_batch`` writes, N leading: W (N,) [J]; TAU (N, nq) tau_avoid [N m]; GAP, RR
-    (N, n_gap) every term's D - r and r [m]; ACTIVE (N,) int64, the terms with V > 0."""
+    (N, n_gap) every term's D - r and r [m]; ACTIVE (N,) int64, the terms with V > 0; DISS (N,)
+    the power of the shield's velocity terms, dq^T tau_damp <= 0 [W] (``Work.diss``)."""
 
     W: np.ndarray
     TAU: np.ndarray
     GAP: np.ndarray
     RR: np.ndarray
     ACTIVE: np.ndarray
+    DISS: np.ndarray
 
 
 @_jit(borrow=True)
-def shield_batch(model, world, Q, BUF, out):
-    """The shield alone, W = sum of eq. (7) over its terms and tau_avoid = -dW/dq of eq. (6b),
+def shield_batch(model, world, Q, DQ, BUF, out):
+    """The shield alone, W = sum of eq. (7) over its terms and tau_avoid = -dW/dq of eq. (6b)
+    (plus the velocity terms of a shield that has them, at joint velocities DQ (N, nq)),
     at every configuration of Q (N, nq) (``_avoidance`` with culling off: every term evaluated,
     so GAP and RR hold no NaN); configuration b in world row b, or all of them in row 0 of a
     one-row world. BUF: one scratch row (``scratch_size``); into out (a ``ShieldOut``). The
@@ -459,9 +464,10 @@ def shield_batch(model, world, Q, BUF, out):
     work = _carve(BUF, nq, max_dof, n_gap)
     one = world.bases.shape[0] == 1
     for b in range(Q.shape[0]):
-        W, _, active = _avoidance(Q[b], model, _world_row(world, 0 if one else b), False, work)
+        W, _, active = _avoidance(Q[b], DQ[b], model, _world_row(world, 0 if one else b), False, work)
         out.W[b] = W
         _copy(out.TAU[b], work.tau)
         _copy(out.GAP[b], work.gap[:n_gap])
         _copy(out.RR[b], work.rr[:n_gap])
         out.ACTIVE[b] = active
+        out.DISS[b] = work.diss[0]

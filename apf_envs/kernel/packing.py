@@ -52,11 +52,20 @@ def pack(scene: Scene, shield, A, B, margin: float = 0.0) -> tuple[Model, int, i
     # the avoidance range is the shield's own (its rho), the scene's without a shield
     q_lo, q_hi = scene.joint_limit_vectors()
     tau_lim = scene.torque_limit_vector()
-    model = Model(arm_start, lengths, np.asarray(A, f8), np.asarray(B, f8), pairs, s_link, s_off, s_rad, lp, lp_start,
-                  lp_reach, ss, so, kind, float(data.get("rho", scene.rho)), float(scene.eps), float(scene.delta),
-                  np.ascontiguousarray(np.stack([q_lo, q_hi, tau_lim]), dtype=f8), float(scene.rho_joint),
-                  bool(np.isfinite(q_lo).any() or np.isfinite(q_hi).any()), bool(np.isfinite(tau_lim).any()),
-                  float(scene.gravity), float(margin))
+    damping = float(data.get("damping", 0.0))
+    if not (math.isfinite(damping) and damping >= 0.0):
+        raise ValueError(f"{type(shield).__name__}.kernel_data()['damping'] must be a finite number >= 0 [N s/m], "
+                         f"got {data['damping']!r}")
+    if damping and kind != APF:
+        raise ValueError(f"{type(shield).__name__}: the gap-rate damper ('damping' in kernel_data) is compiled for "
+                         f"the 'apf' family only, not {family!r}")
+    model = Model(arm_start=arm_start, lengths=lengths, A=np.asarray(A, f8), B=np.asarray(B, f8), pairs=pairs,
+                  s_link=s_link, s_off=s_off, s_rad=s_rad, lp=lp, lp_start=lp_start, lp_reach=lp_reach, ss=ss, so=so,
+                  kind=kind, rho=float(data.get("rho", scene.rho)), eps=float(scene.eps), delta=float(scene.delta),
+                  limits=np.ascontiguousarray(np.stack([q_lo, q_hi, tau_lim]), dtype=f8),
+                  rho_joint=float(scene.rho_joint), jointed=bool(np.isfinite(q_lo).any() or np.isfinite(q_hi).any()),
+                  limited=bool(np.isfinite(tau_lim).any()), g0=float(scene.gravity), margin=float(margin),
+                  damping=damping)
     return model, n_gap, len(pairs)
 
 

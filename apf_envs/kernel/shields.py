@@ -9,7 +9,7 @@ import math
 
 from .common import APF, _jit, NO_SHIELD, O_X, O_Y, SPHERES
 from .geometry import _body, _envelope, _envelope_grad, _potential, _sphere_obstacle
-from .dynamics import _kinematics, _wrench
+from .dynamics import _kinematics, _velocities, _wrench
 
 
 @_jit(borrow=True)
@@ -25,13 +25,23 @@ def _apf(model, w, work, cull):
     """Eq. (6b) summed over eq. (10) pairs: accumulates link forces and moments (work.fx, fy,
     mz) and returns (W, min D - r over evaluated pairs, number of active pairs). work.gap, rr:
     filled for evaluated pairs (NaN for culled ones). w: this env's ``World`` row. Every pair takes
-    the envelope of its two rounded bodies (``_envelope``: two rectangles, eq. (10) itself)."""
+    the envelope of its two rounded bodies (``_envelope``: two rectangles, eq. (10) itself).
+
+    With ``model.damping`` c_0 > 0, every active pair also gets the gap-rate damper (not in the
+    paper; ``shield.DampedAPFShield``): with g = D - r its gap and
+    dg/dt = (n - dr/dp_b) . (v_b - v_a) - dr/dphi_a Omega_a - dr/dphi_b Omega_b (work.vel, the
+    link centres' velocities; an obstacle is at rest), the generalized force
+    -c(g) min(dg/dt, 0) dg/dx on each body's centre and angle, c(g) = c_0 (1 - g / rho)^2 (C^1,
+    0 at the range's edge): it brakes an approach and leaves a separation alone. Its power,
+    -c(g) min(dg/dt, 0)^2 <= 0 summed, goes to work.diss[0]: the damper only dissipates, so
+    L = KE + W (+ PE) still rises only by the work the policy supplies and the certificate's
+    bound on W is unchanged, whatever c_0."""
     cx, cy, ux, uy = work.kin.cx, work.kin.cy, work.kin.ux, work.kin.uy
     fx, fy, mz, gap, rr = work.fx, work.fy, work.mz, work.gap, work.rr
     pairs, sizes, rad, obs, bound = model.pairs, w.sizes, w.rad, w.obs, w.bound
-    rho, eps, delta, margin = model.rho, model.eps, model.delta, model.margin
+    rho, eps, delta, margin, c0, vel = model.rho, model.eps, model.delta, model.margin, model.damping, work.vel
     nq = model.lengths.shape[0]
-    W, gmin, active = 0.0, math.inf, 0
+    W, gmin, active, diss = 0.0, math.inf, 0, 0.0
     for p in range(pairs.shape[0]):
         a, b = pairs[p, 0], pairs[p, 1]
         pax, pay, cA, sA = cx[a], cy[a], ux[a], uy[a]
@@ -65,13 +75,27 @@ def _apf(model, w, work, cull):
         # force = -dV/dp: dV/dp_b = dV/dD n + dV/dr dr/dp_b, dV/dp_a = -dV/dD n - dV/dr dr/dp_b
         Fbx = -(dV_dD * nx + dV_dr * gbx)
         Fby = -(dV_dD * ny + dV_dr * gby)
+        Ma, Mb = -dV_dr * dphia, -dV_dr * dphib
+        if c0 > 0.0:  # the damper: dg/dx = (-(n - gb), -dphia) on a's centre and angle, (n - gb, -dphib) on b's
+            kx, ky = nx - gbx, ny - gby
+            rate = -kx * vel[0, a] - ky * vel[1, a] - dphia * vel[2, a]
+            if b < nq:
+                rate += kx * vel[0, b] + ky * vel[1, b] - dphib * vel[2, b]
+            s = 1.0 - (D - r) / rho
+            k = c0 * s * s * min(rate, 0.0)  # an approach only: a separation is never slowed
+            diss -= k * rate
+            Fbx -= k * kx
+            Fby -= k * ky
+            Ma += k * dphia
+            Mb += k * dphib
         fx[a] -= Fbx
         fy[a] -= Fby
-        mz[a] -= dV_dr * dphia
+        mz[a] += Ma
         if b < nq:
             fx[b] += Fbx
             fy[b] += Fby
-            mz[b] -= dV_dr * dphib
+            mz[b] += Mb
+    work.diss[0] = diss
     return W, gmin, active
 
 
@@ -180,17 +204,21 @@ def _joint_limits(q, model, tau, W, gmin, active):
 
 
 @_jit(inline="always")  # as a call, it cost the RK4 step about 6 % (measured)
-def _avoidance(q, model, w, cull, work):
-    """The shield at configuration q in env world w: the kinematics (work.kin), the acting
+def _avoidance(q, dq, model, w, cull, work):
+    """The shield at the state (q, dq) in env world w: the kinematics (work.kin; with a shield
+    that reads velocities, ``Model.damping``, also work.vel from dq), the acting
     family's link-centre forces and moments (work.fx, fy, mz: ``_apf`` or ``_spheres``; zero
     without a shield) and tau_avoid = -dW/dq = J^T F + G^T T of eq. (6b), arm by arm
     (``_wrench``), into work.tau, plus the joint limits' terms (``_joint_limits``);
     work.gap, rr: the terms' D - r and r (NaN where culled). Returns (W, min gap over evaluated
-    terms, active terms)."""
+    terms, active terms). work.diss[0]: the velocity terms' power (0 without them)."""
     arm_start, lengths = model.arm_start, model.lengths
     kin = work.kin
     fx, fy, mz = work.fx, work.fy, work.mz
     _kinematics(q, arm_start, lengths, w.bases, kin)
+    work.diss[0] = 0.0
+    if model.damping > 0.0 and model.kind == APF:
+        _velocities(dq, arm_start, lengths, kin, work.vel)
     fx[:] = 0.0
     fy[:] = 0.0
     mz[:] = 0.0

@@ -12,11 +12,11 @@ import numpy as np
 
 from apf_envs.shield import ShieldOutput
 
-from tests.oracle.dynamics import forward_kinematics, wrench_to_torque
+from tests.oracle.dynamics import forward_kinematics, link_jacobians, wrench_to_torque
 from tests.oracle.safe_distance import circle_safe_distance_and_grad, safe_distance_and_grad
 from tests.oracle.safety import point_rectangle_distance
 
-__all__ = ["apf_evaluate", "avoidance_potential", "evaluate", "kinematics", "spheres_evaluate"]
+__all__ = ["apf_evaluate", "avoidance_potential", "evaluate", "kinematics", "link_velocities", "spheres_evaluate"]
 
 
 def avoidance_potential(D, r, rho):
@@ -45,9 +45,23 @@ def kinematics(scene, q):
     return [forward_kinematics(arm, qi) for arm, qi in zip(scene.arms, scene.split(np.asarray(q, dtype=float)))]
 
 
-def evaluate(shield, kins):
-    """The oracle of ``shield.evaluate(kins)`` for a shield of family "apf" or "spheres"."""
-    return {"apf": apf_evaluate, "spheres": spheres_evaluate}[shield.family](shield, kins)
+def evaluate(shield, kins, dq=None):
+    """The oracle of ``shield.evaluate(kins)`` (``evaluate(kins, dq)``: with joint velocities) for a
+    shield of family "apf" or "spheres"."""
+    if shield.family == "apf":
+        return apf_evaluate(shield, kins, dq)
+    return spheres_evaluate(shield, kins)
+
+
+def link_velocities(scene, kins, dq):
+    """(v (..., n_links, 2), Omega (..., n_links)): every link centre's velocity J_j dq and angular
+    velocity G_j dq, from the link Jacobians (``tests/oracle/dynamics.link_jacobians``)."""
+    v, om = [], []
+    for arm, kin, dqi in zip(scene.arms, kins, scene.split(np.asarray(dq, dtype=float))):
+        J, G = link_jacobians(arm, None, kin)
+        v.append(np.einsum("...jcm,...m->...jc", J, dqi))
+        om.append(np.einsum("jm,...m->...j", G, dqi))
+    return np.concatenate(v, axis=-2), np.concatenate(om, axis=-1)
 
 
 def _joint_terms(scene, kins):
@@ -103,9 +117,13 @@ def _torques(scene, kins, forces, moments):
                            for arm, kin, s in zip(scene.arms, kins, scene.arm_slices)], axis=-1)
 
 
-def apf_evaluate(shield, kins) -> ShieldOutput:
+def apf_evaluate(shield, kins, dq=None) -> ShieldOutput:
     """``APFShield.evaluate``: eq. (6b) over the eq. (10) pairs of ``shield.body_pairs`` (a pair
-    whose body b is a circular obstacle: the circle envelope), with ``shield.rho``."""
+    whose body b is a circular obstacle: the circle envelope), with ``shield.rho``; with
+    ``kernel_data()["damping"]`` c_0 (``DampedAPFShield``) and joint velocities dq, plus the
+    gap-rate damper: g = D - r, dg/dt = sum over both bodies of dg/dp . v + dg/dphi Omega
+    (``link_velocities``; obstacles at rest), generalized forces -c_0 (1 - g / rho)^2
+    min(dg/dt, 0) dg/dx on the pairs in range (V > 0)."""
     scene = shield.scene
     sizes = scene.body_sizes()
     a, b = np.asarray(shield.body_pairs).T
@@ -131,8 +149,22 @@ def apf_evaluate(shield, kins) -> ShieldOutput:
     # dV/dp_a = dV/dD dD/dp_a + dV/dr dr/dp_a (and the same for b); force = -dV/dp.
     Fa = -(-dV_dD[..., None] * unit + dV_dr[..., None] * dr_dpa)
     Fb = -(dV_dD[..., None] * unit + dV_dr[..., None] * dr_dpb)
+    Ma, Mb = -dV_dr * dr_dphia, -dV_dr * dr_dphib
+    c0 = shield.kernel_data().get("damping", 0.0)
+    if c0 and dq is not None:
+        v, om = link_velocities(scene, kins, dq)
+        n_obs = scene.n_bodies - n_links
+        v = np.concatenate([v, np.zeros(v.shape[:-2] + (n_obs, 2))], axis=-2)
+        om = np.concatenate([om, np.zeros(om.shape[:-1] + (n_obs,))], axis=-1)
+        # g = D - r: dg/dp_a = -unit - dr/dp_a, dg/dp_b = unit - dr/dp_b, dg/dphi = -dr/dphi
+        ga, gb = -unit - dr_dpa, unit - dr_dpb
+        rate = (np.einsum("...pc,...pc->...p", ga, v[..., a, :]) + np.einsum("...pc,...pc->...p", gb, v[..., b, :])
+                - dr_dphia * om[..., a] - dr_dphib * om[..., b])
+        k = np.where(V > 0, c0 * (1.0 - (D - r) / shield.rho) ** 2 * np.minimum(rate, 0.0), 0.0)
+        Fa, Fb = Fa - k[..., None] * ga, Fb - k[..., None] * gb
+        Ma, Mb = Ma + k * dr_dphia, Mb + k * dr_dphib
     forces = Sa @ Fa + Sb @ Fb
-    moments = -(np.einsum("lp,...p->...l", Sa, dV_dr * dr_dphia) + np.einsum("lp,...p->...l", Sb, dV_dr * dr_dphib))
+    moments = np.einsum("lp,...p->...l", Sa, Ma) + np.einsum("lp,...p->...l", Sb, Mb)
     tau = _torques(scene, kins, forces, moments)
     active = np.count_nonzero(D < r + shield.rho, axis=-1)
     Vj, tauj, activej = _joint_terms(scene, kins)
