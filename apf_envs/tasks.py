@@ -92,8 +92,10 @@ class Task:
             # paid once, on the step the success ends the arm's episode
             "reward_success": np.where(terminated & success, c.success_bonus, 0.0),
             # paid on the step a collision ends the episode: with negative step rewards, ending
-            # early would otherwise pay (an unshielded learner would learn to crash)
-            "reward_collision": np.where(terminated & collided, -c.collision_penalty, 0.0),
+            # early would otherwise pay (an unshielded learner would learn to crash); with
+            # on_contact="stop" (no contact ends anything) on every step with a contact
+            "reward_collision": np.where((terminated | (c.on_contact == "stop")) & collided, -c.collision_penalty,
+                                         0.0),
         }
 
 

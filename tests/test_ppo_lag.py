@@ -186,3 +186,18 @@ def test_cli_refuses_a_negative_budget(tmp_path):
                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "cost_budget must be a finite number >= 0, got -2.0" in bad.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_on_contact_stop_gives_the_lagrangian_every_contact_of_an_episode(tmp_path):
+    """Safety-Gymnasium's convention (``--on-contact stop``, no penalty): a contact ends nothing, so
+    an episode's cost is its number of contact steps, and the multiplier's J_c sees more than the
+    0-or-1 of the default; the run records the mode in its env kwargs."""
+    run_dir = tmp_path / "stop"
+    args = ppo_lag.Args(**{**TINY, "on_contact": "stop", "collision_penalty": 0.0, "max_cycles": 120,
+                           "cost_budget": 25.0, "total_timesteps": ROLLOUT, "run_dir": str(run_dir)})
+    summary = ppo_lag.main(args)
+    rows = _rows(run_dir)
+    assert summary["episodes"] >= 4 and float(rows[0]["lagrange/ep_cost_mean"]) > 1.0, (summary, rows[0])
+    record = json.loads((run_dir / "args.json").read_text())
+    assert record["env_kwargs"]["on_contact"] == "stop" and record["env_kwargs"]["collision_penalty"] == 0.0
+    assert record["args"]["cost_budget"] == 25.0

@@ -89,6 +89,10 @@ class TaskArgs:
     """give the arms the preset's torque and joint limits (docs/limits.md)"""
     governor: str | None = None
     """"braking": the braking governor over the limited arm (apf_envs.braking; needs --limits)"""
+    on_contact: str = "terminate"
+    """what a contact does: "terminate" ends the episode (with collision_penalty); "stop" is Safety-Gymnasium's
+    convention, the arms in contact stop, the cost reports it and the episode goes on (train.ppo_lag wants it, with
+    --collision-penalty 0)"""
     domain_randomization: bool = False
     """draw a new world and a mismatched plant every episode (train.common.DOMAIN_RANDOMIZATION: bases, the
     wall, masses; the plant's masses, centres of mass, inertias and friction, which the controller does not know)"""
@@ -97,13 +101,15 @@ class TaskArgs:
         """Keyword arguments of ``apf_envs/PlanarArms-v0`` and ``planar_arms_v0.parallel_env``.
 
         The arms end their episodes together (both at their goals at once, or at the first
-        collision), so the centralized and the parameter-sharing forms play the same episodes."""
+        collision, unless ``on_contact="stop"``), so the centralized and the parameter-sharing forms
+        play the same episodes."""
         shield = shield_kwarg(self.shield)
         return dict(scene="paper", task="crossing", base_separation=self.base_separation,
                     goal_spread=self.goal_spread, ctrl_dt=self.ctrl_dt, max_cycles=self.max_cycles,
                     target_range=self.target_range, collision_penalty=self.collision_penalty,
                     shield=shield, arm_termination="together", limits=self.limits,
                     **({"governor": self.governor} if self.governor is not None else {}),
+                    **({"on_contact": self.on_contact} if self.on_contact != "terminate" else {}),
                     **(DOMAIN_RANDOMIZATION if self.domain_randomization else {}))
 
 

@@ -50,7 +50,8 @@ class Args(ppo.Args):
     shield: str = "none"
     """the safety shield under the policy: "none" (the constrained-RL peer is unshielded) or a registered shield"""
     cost_budget: float = 0.0
-    """allowed expected cost per episode [episode cost units: colliding steps; an episode ends at its first]"""
+    """allowed expected cost per episode [colliding steps; an episode ends at its first, or with --on-contact stop
+    goes on and sums every one: Safety-Gymnasium's budgets, e.g. 0 and 25]"""
     lambda_lr: float = 0.035
     """Adam step size of the Lagrange multiplier (OmniSafe PPOLag.yaml)"""
     lambda_init: float = 0.001

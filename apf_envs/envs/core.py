@@ -43,6 +43,8 @@ SCENES = {"paper": paper_scene, "arms8x6": arms8x6_scene}
 # SHIELDS (imported from ..shield): the read-only registry of shield names -> shield classes
 OUT_OF_RANGE = ("clip", "error")
 ARM_TERMINATION = ("each", "together")
+# what a contact does (``EnvConfig.on_contact``): end the arm's episode, or stop the arms in contact and go on
+ON_CONTACT = ("terminate", "stop")
 _SAMPLE_BATCH = 256
 _SAMPLE_PREFIX = 8  # draws of a batch checked before the rest
 _SAMPLE_TRIES = 40  # batches
@@ -54,7 +56,8 @@ INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mo
                 "certificate_premises": "or", "shield_torque": "max", "shield_active": "any",
                 "applied_torque": "max", "torque_excess": "max", "torque_saturated": "any",
                 "joint_limit_clearance": "min", "braking_margin": "min", "joint_braking_margin": "min",
-                "success": "all", "action_clipped": "any", "reward_error": "sum", "reward_effort": "sum",
+                "success": "all", "action_clipped": "any", "contact_stop": "any", "reward_error": "sum",
+                "reward_effort": "sum",
                 "reward_success": "sum",
                 "reward_collision": "sum"}
 # The braking governor (apf_envs.braking): near the edge of the set from which the brake stops the arms in
@@ -129,6 +132,7 @@ class EnvConfig:
     success_tol: float = 0.1
     success_vel_tol: float = 0.1
     arm_termination: str = "each"
+    on_contact: str = "terminate"
     start_margin: float = 0.05
     goal_spread: float = 0.3
     exact_audit: bool = True
@@ -181,6 +185,7 @@ class EnvConfig:
                              f"(apf_envs.shield.register_shield adds one), got {self.shield!r}")
         choice("out_of_range", OUT_OF_RANGE)
         choice("arm_termination", ARM_TERMINATION)
+        choice("on_contact", ON_CONTACT)
         choice("render_mode", RENDER_MODES + (None,))
         choice("integrator", SCHEMES)
         number("sim_dt", allow_none=True)
@@ -795,6 +800,7 @@ class ArmsCore:
             self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim._energy_bound(cmd, residual)), self.V_bar)
             if split:  # the period's first steps hold the command before
                 self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim._energy_bound(first, residual)), self.V_bar)
+        before = self.sim.state_array if self.config.on_contact == "stop" else None
         if self.governor is not None:
             step, report = self._govern(cmd, mask, first, split)
         else:
@@ -805,6 +811,10 @@ class ArmsCore:
             self._noisy(mask)
         info = self._info(mask, clipped, step, filtered, report)
         success, collided = info["success"], info["cost"] > 0
+        if before is not None:  # the Safety-Gymnasium convention: the episode goes on, the cost reports the contact
+            info["contact_stop"] = self._stop_at_contact(before, collided & live)
+            success = info["success"] = success & ~info["contact_stop"]
+            collided = np.zeros_like(collided)
         if self.config.arm_termination == "together":  # one team episode: all succeed, or any collision ends it
             terminated = np.repeat((success.all(axis=1) | collided.any(axis=1))[:, None], self.n_arms, axis=1)
         else:
@@ -820,6 +830,40 @@ class ArmsCore:
             info[key] = np.asarray(terms[key], dtype=float)
         rewards = info["reward_error"] + info["reward_effort"] + info["reward_success"] + info["reward_collision"]
         return np.where(live, rewards, 0.0), terminated, truncated, info
+
+    def _stop_at_contact(self, before, hit) -> np.ndarray:
+        """``on_contact="stop"``: the arms ``hit`` (N, n_arms) whose period ended in contact (cost 1)
+        are put back where they were at the period's start, at rest: the physics has no contact
+        model, so an arm in contact stops at its last state known free of contact (an inelastic
+        stop; the energy it had is lost). Putting an arm back can bring it into contact with an
+        arm that moved, so the rule is applied again to the result until no arm is in contact:
+        at most n_arms rounds, since with every arm put back the state is the period's start,
+        which was free. ``before``: ``sim.state_array`` before the step. Returns the arms
+        stopped, (N, n_arms) bool."""
+        sim, nq = self.sim, self.scene.nq
+        stopped = np.zeros_like(hit)
+        while (new := hit & ~stopped).any():
+            stopped |= new
+            joints = np.repeat(stopped, self.scene.dofs, axis=1)
+            Y = sim.state_array
+            Y[:, :nq] = np.where(joints, before[:, :nq], Y[:, :nq])
+            Y[:, nq:2 * nq] = np.where(joints, 0.0, Y[:, nq:2 * nq])
+            envs = new.any(axis=1)
+            sim.restore(Y, envs)
+            out, _ = self._report(envs)
+            hit = envs[:, None] & self._contact(out, self._limits(None))
+        self._feat = None
+        return stopped
+
+    def _contact(self, out, lims) -> np.ndarray:
+        """(N, n_arms) bool: some declared margin (``constraint.margin_keys``) <= 0, from the audit
+        ``out`` of the current states (``_report``) and their ``_limits``: what ``cost`` reports."""
+        contact = out[..., kernel.CLEARANCE] <= 0
+        if self.config.exact_audit:
+            contact |= out[..., kernel.EXACT] <= 0
+        if "joint_limit_clearance" in lims:
+            contact |= lims["joint_limit_clearance"] <= 0
+        return contact
 
     def _perturb(self, cmd, mask):
         """The options of ``apf_envs.robust`` for one control period of the masked envs: the delayed
@@ -926,16 +970,14 @@ class ArmsCore:
         error, speed = out[..., K.ERROR], out[..., K.SPEED]
         info = {"error": error, "success": np.asarray(self.task.success(self, error, speed), bool),
                 "clearance": out[..., K.CLEARANCE], "closest_pair_index": closest}
-        cost = out[..., K.CLEARANCE] <= 0
         if c.exact_audit:
             info["exact_clearance"] = out[..., K.EXACT]
             info["mount_clearance"] = out[..., K.MOUNT]
-            cost = cost | (out[..., K.EXACT] <= 0)
         lims = self._limits(step)
         info.update(lims)
-        if "joint_limit_clearance" in lims:
-            cost = cost | (lims["joint_limit_clearance"] <= 0)
-        info["cost"] = cost.astype(float)
+        info["cost"] = self._contact(out, lims).astype(float)
+        if c.on_contact == "stop":  # (``step`` fills it)
+            info["contact_stop"] = np.zeros((N, self.n_arms), dtype=bool)
         # no shield, one that certifies nothing, or no terms: nothing is certified, -inf (not NaN:
         # infos are compared with ==)
         floor = out[..., K.FLOOR]

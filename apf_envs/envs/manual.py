@@ -100,7 +100,8 @@ COMMON = r"""
     ``reward_success = success_bonus`` on the step its success ends the arm's episode,
     and ``reward_collision``, ``-collision_penalty`` on the step its collision ends it (possible
     only without a shield; set it when training unshielded, since with negative step rewards
-    an early end would otherwise pay). The reward is their sum; 0 for an arm whose episode has ended.
+    an early end would otherwise pay), or with ``on_contact="stop"`` on every step with a contact.
+    The reward is their sum; 0 for an arm whose episode has ended.
 
     Costs and info
     --------------
@@ -175,6 +176,8 @@ COMMON = r"""
       index into ``apf_envs.cbf.STATUS_CODES`` (0 ok, 1 slack: the limits made the barrier
       conditions infeasible, 2 infeasible, 3 fallback), and ``filter_change`` [N m],
       ``|u - u_ref|``, how far the filter moved the policy's motor torque.
+    - With ``on_contact="stop"``: ``contact_stop``, whether the arm was stopped at contact this
+      step (Episode End).
     - ``fallback``: whether the step ran under the braking fallback (the env's whole action
       replaced by joint damping, ``apf_envs.integrate.VecSimulator.step``) because no
       integrator step down to the smallest could keep every guarded pair apart. With torque
@@ -197,7 +200,9 @@ COMMON = r"""
       the default budget ``d`` on an episode's summed cost (per agent in the PettingZoo env),
       0.0 for every env, shielded or not: the constraint is "no contact", the one the shield
       enforces. A cost ends the arm's episode, so an arm's episode cost is 0 or 1 and ``J_C``
-      is the probability that it collides; a budget in (0, 1) is a chance constraint. (In the
+      is the probability that it collides; a budget in (0, 1) is a chance constraint. With
+      ``on_contact="stop"`` the episode goes on, and its cost counts its contact steps
+      (Safety-Gymnasium's budgets, such as 25, apply). (In the
       Gymnasium envs the sum counts every step on which some arm is in contact, a collided arm
       included while the others run on, so it can exceed 1; a budget of 0 means the same.)
     - ``constraint.margin_keys``: the signed constraint margins, ``clearance`` [m] (``D - r``
@@ -223,6 +228,17 @@ COMMON = r"""
     every arm succeeds at the same step, or when any arm collides (no agent leaves early,
     which vectorizing wrappers such as SuperSuit's ``pettingzoo_env_to_vec_env_v1`` need).
     Every live arm is truncated, never terminated, after ``max_cycles`` control periods.
+
+    ``on_contact="stop"`` is Safety-Gymnasium's convention instead: a contact ends nothing, the
+    step's ``cost`` reports it and the episode goes on. The simulator has no contact model, so
+    an arm whose period ended in contact is put back where it was at the period's start, at
+    rest (an inelastic stop at its last state known free of contact; putting it back is
+    repeated until no arm is in contact, which at worst restores the period's start), and
+    ``contact_stop`` is True for it. The step's other info (``cost``, the clearances) describes
+    the state the period reached, in contact; the observation is of the stopped state. An arm
+    stopped at contact does not succeed on that step. ``collision_penalty`` is still charged on
+    every step with a contact (0 by default; a Lagrangian method wants 0, the cost is its
+    signal). The default, ``"terminate"``, is the behaviour described above.
 
     Arguments
     ---------
@@ -257,6 +273,8 @@ COMMON = r"""
     ``success_tol``        ``0.1``          success: ``||q_i - goal_i||`` below this [rad]
     ``success_vel_tol``    ``0.1``          success: ``||dq_i||`` below this [rad/s]
     ``arm_termination``    ``"each"``       ``"each"`` arm on its own, or all ``"together"``
+    ``on_contact``         ``"terminate"``  a contact ends the arm's episode, or ``"stop"``: the arm
+                                            stops at contact and the episode goes on (Episode End)
     ``start_margin``       ``0.05``         random task: least ``D - r`` of a sampled start/goal [m]
     ``goal_spread``        ``0.3``          crossing task: half-width of the goal and start draws [rad]
     ``exact_audit``        ``True``         compute ``exact_clearance`` on every step
