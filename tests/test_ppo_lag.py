@@ -201,3 +201,66 @@ def test_on_contact_stop_gives_the_lagrangian_every_contact_of_an_episode(tmp_pa
     record = json.loads((run_dir / "args.json").read_text())
     assert record["env_kwargs"]["on_contact"] == "stop" and record["env_kwargs"]["collision_penalty"] == 0.0
     assert record["args"]["cost_budget"] == 25.0
+
+
+def _pid_reference(costs, budget, init=0.001, kp=0.1, ki=0.01, kd=0.01, d_delay=10, a_p=0.95, a_d=0.95):
+    """Stooke et al. 2020, Algorithm 2, written out with a deque: lambda after each J_c in costs."""
+    from collections import deque
+
+    i_term, p_term, c_avg, past, out = init, 0.0, 0.0, deque([0.0], maxlen=d_delay), []
+    for j in costs:
+        e = j - budget
+        i_term = max(0.0, i_term + ki * e)
+        p_term = a_p * p_term + (1 - a_p) * e
+        c_avg = a_d * c_avg + (1 - a_d) * j
+        out.append(max(0.0, kp * p_term + i_term + kd * max(0.0, c_avg - past[0])))
+        past.append(c_avg)
+    return out
+
+
+def test_pid_multiplier_is_stooke_algorithm_2():
+    """Over 40 rollouts of a cost that rises, falls and rises again (past the derivative's 3-rollout
+    delay), the multiplier equals the written-out algorithm, with its clamp at 0 and its derivative
+    term both exercised."""
+    costs = [30.0 * np.sin(k / 6.0) ** 2 + k / 4.0 for k in range(40)]
+    gains = ppo_lag.PIDGains(kp=0.3, ki=0.05, kd=0.2, d_delay=3)
+    pid = ppo_lag.PIDMultiplier(0.001, gains)
+    got = []
+    for j in costs:
+        pid.update(j, 10.0)
+        got.append(float(pid.value))
+    ref = _pid_reference(costs, 10.0, kp=0.3, ki=0.05, kd=0.2, d_delay=3)
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-15)
+    assert got[0] == 0.0 and max(got) > 20.0  # the clamp at 0 under budget, then the rise over it
+    no_d = _pid_reference(costs, 10.0, kp=0.3, ki=0.05, kd=0.0, d_delay=3)
+    assert np.max(np.abs(np.asarray(got) - no_d)) > 0.5  # the derivative term took part
+
+
+def test_a_pid_run_logs_saves_and_reloads_its_multiplier(tmp_path):
+    """``--multiplier pid``: two rollouts at budget 0 on the colliding untrained policy; each logged
+    multiplier is the algorithm's on the logged episode costs; the run records algo ppo_pid_lag; the
+    saved model keeps the controller's state (its next update equals the unsaved one's)."""
+    run_dir = tmp_path / "pid"
+    summary = ppo_lag.main(ppo_lag.Args(**{**TINY, "multiplier": "pid", "total_timesteps": 2 * ROLLOUT,
+                                           "run_dir": str(run_dir)}))
+    rows = _rows(run_dir)
+    assert len(rows) == 2 and summary["collisions"] > 0
+    costs = [float(r["lagrange/ep_cost_mean"]) for r in rows]
+    np.testing.assert_allclose([float(r["lagrange/multiplier"]) for r in rows], _pid_reference(costs, 0.0),
+                               rtol=1e-6)
+    assert json.loads((run_dir / "args.json").read_text())["algo"] == "ppo_pid_lag"
+    model = ppo_lag.PPOLag.load(run_dir / "model.zip")
+    assert model.pid == ppo_lag.PIDGains() and isinstance(model.lagrange, ppo_lag.PIDMultiplier)
+    assert math.isclose(model.lagrangian_multiplier, float(rows[-1]["lagrange/multiplier"]), rel_tol=1e-6)
+    model.lagrange.update(3.0, 0.0)
+    np.testing.assert_allclose(model.lagrangian_multiplier, _pid_reference(costs + [3.0], 0.0)[-1], rtol=1e-6)
+
+
+@pytest.mark.parametrize("setting, value, match", [
+    ("multiplier", "adam", "multiplier must be one of"), ("pid_kp", -0.1, "pid_kp must be a finite number >= 0"),
+    ("pid_ki", math.nan, "pid_ki must be"), ("pid_d_delay", 0, "pid_d_delay must be an integer >= 1"),
+    ("pid_alpha_p", 1.0, r"pid_alpha_p must be a number in \[0, 1\)")])
+def test_bad_pid_settings_are_refused(setting, value, match, tmp_path):
+    over = {"multiplier": "pid", setting: value} if setting != "multiplier" else {setting: value}
+    with pytest.raises(ValueError, match=match):
+        ppo_lag.main(ppo_lag.Args(**{**TINY, **over, "run_dir": str(tmp_path / "never")}))

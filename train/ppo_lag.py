@@ -22,6 +22,11 @@ at commit 15603dd):
   (``omnisafe/common/buffer/onpolicy_buffer.py``, ``get``), in place of SB3's per-minibatch
   normalization.
 
+``--multiplier pid`` is the PID-Lagrangian peer instead (Stooke, Achiam and Abbeel 2020,
+"Responsive Safety in Reinforcement Learning by PID Lagrangian Methods", Algorithm 2; OmniSafe's
+CPPOPID, ``omnisafe/common/pid_lagrange.py``, with ``configs/on-policy/CPPOPID.yaml``'s gains):
+``PIDMultiplier``. Its runs are recorded as algo ``ppo_pid_lag``.
+
 Everything else (the reward, collision_penalty included; the network, rollout and PPO
 hyperparameters) is ``train/ppo.py``'s, so only the constraint differs from the ``ppo_none`` row.
 """
@@ -43,6 +48,32 @@ from train import ppo
 from train.common import train
 
 ALGO = "ppo_lag"
+MULTIPLIERS = {"gradient": ALGO, "pid": "ppo_pid_lag"}  # --multiplier -> the algo name a run records
+
+
+@dataclass(frozen=True)
+class PIDGains:
+    """The PID-Lagrangian's settings (OmniSafe CPPOPID.yaml): gains on the error J_c - budget, the
+    derivative's delay [rollouts] and the moving averages of the proportional and derivative terms."""
+
+    kp: float = 0.1
+    ki: float = 0.01
+    kd: float = 0.01
+    d_delay: int = 10
+    alpha_p: float = 0.95
+    alpha_d: float = 0.95
+
+    def check(self) -> None:
+        for name in ("kp", "ki", "kd"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"pid_{name} must be a finite number >= 0, got {v!r}")
+        for name in ("alpha_p", "alpha_d"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v < 1):
+                raise ValueError(f"pid_{name} must be a number in [0, 1), got {v!r}")
+        if isinstance(self.d_delay, bool) or not isinstance(self.d_delay, int) or self.d_delay < 1:
+            raise ValueError(f"pid_d_delay must be an integer >= 1 [rollouts], got {self.d_delay!r}")
 
 
 @dataclass
@@ -61,6 +92,24 @@ class Args(ppo.Args):
     snapshot_every: int = 0
     """rollouts between snapshots of the model to run_dir/snapshot.zip, so a run stopped early keeps a policy
     (0: none; learning is unchanged)"""
+    multiplier: str = "gradient"
+    """how the Lagrange multiplier follows the episode cost: "gradient" (PPO-Lagrangian, Adam on -lambda (J_c - d))
+    or "pid" (PID-Lagrangian, Stooke et al. 2020)"""
+    pid_kp: float = 0.1
+    """--multiplier pid: proportional gain (OmniSafe CPPOPID.yaml)"""
+    pid_ki: float = 0.01
+    """--multiplier pid: integral gain"""
+    pid_kd: float = 0.01
+    """--multiplier pid: derivative gain"""
+    pid_d_delay: int = 10
+    """--multiplier pid: rollouts back that the derivative compares the cost's average with"""
+    pid_alpha_p: float = 0.95
+    """--multiplier pid: moving-average factor of the proportional term"""
+    pid_alpha_d: float = 0.95
+    """--multiplier pid: moving-average factor of the cost the derivative reads"""
+
+    def pid_gains(self) -> PIDGains:
+        return PIDGains(self.pid_kp, self.pid_ki, self.pid_kd, self.pid_d_delay, self.pid_alpha_p, self.pid_alpha_d)
 
 
 def check_lagrange(cost_budget: float, lambda_lr: float, lambda_init: float, cost_window: int,
@@ -113,6 +162,38 @@ class LagrangeMultiplier(nn.Module):
         self.value.data.clamp_(min=0.0)
 
 
+class PIDMultiplier(nn.Module):
+    """The PID-Lagrangian's ``lambda >= 0`` (Stooke et al. 2020, Algorithm 2, as OmniSafe's
+    ``PIDLagrangian.pid_update`` computes it): with e = J_c - budget at each rollout,
+    I <- max(0, I + k_i e) (starting at ``init``), P <- alpha_p P + (1 - alpha_p) e,
+    C <- alpha_d C + (1 - alpha_d) J_c, D = max(0, C - C_{d_delay rollouts ago}) (0 before any),
+    lambda = max(0, k_p P + I + k_d D). No upper clamp: the combined advantage divides by
+    1 + lambda (OmniSafe's ``sum_norm``). Its state is buffers, saved with the model."""
+
+    def __init__(self, init: float, gains: PIDGains):
+        super().__init__()
+        gains.check()
+        self.gains = gains
+        for name, value in (("value", 0.0), ("pid_i", float(max(init, 0.0))), ("delta_p", 0.0), ("cost_d", 0.0)):
+            self.register_buffer(name, th.tensor(value, dtype=th.float64))
+        self.register_buffer("history", th.zeros(gains.d_delay, dtype=th.float64))  # C of past rollouts, oldest first
+        self.register_buffer("filled", th.tensor(1))
+
+    def update(self, mean_ep_cost: float, budget: float) -> None:
+        g, delta = self.gains, float(mean_ep_cost) - float(budget)
+        self.pid_i.fill_(max(0.0, float(self.pid_i) + g.ki * delta))
+        self.delta_p.mul_(g.alpha_p).add_((1.0 - g.alpha_p) * delta)
+        self.cost_d.mul_(g.alpha_d).add_((1.0 - g.alpha_d) * float(mean_ep_cost))
+        pid_d = max(0.0, float(self.cost_d) - float(self.history[0]))
+        self.value.fill_(max(0.0, g.kp * float(self.delta_p) + float(self.pid_i) + g.kd * pid_d))
+        n = int(self.filled)
+        if n < g.d_delay:
+            self.history[n] = self.cost_d
+            self.filled += 1
+        else:
+            self.history.copy_(th.cat([self.history[1:], self.cost_d.reshape(1)]))
+
+
 class CostCritic(nn.Module):
     """``V_c(s)``: an MLP with the policy's hidden layers and activation, and its own Adam."""
 
@@ -142,8 +223,11 @@ class PPOLag(PPO):
     """
 
     def __init__(self, *args, cost_budget: float = 0.0, lambda_lr: float = 0.035, lambda_init: float = 0.001,
-                 cost_window: int = 100, snapshot_every: int = 0, **kwargs):
+                 cost_window: int = 100, snapshot_every: int = 0, pid: PIDGains | None = None, **kwargs):
         check_lagrange(cost_budget, lambda_lr, lambda_init, cost_window, snapshot_every)
+        if pid is not None:
+            pid.check()
+        self.pid = pid  # None: the gradient multiplier (PPO-Lagrangian); PIDGains: the PID-Lagrangian
         self.cost_budget, self.lambda_lr, self.lambda_init = float(cost_budget), float(lambda_lr), float(lambda_init)
         self.cost_window, self.snapshot_every, self.rollouts = cost_window, snapshot_every, 0
         self.ep_cost_buffer: deque = deque(maxlen=cost_window)
@@ -156,7 +240,8 @@ class PPOLag(PPO):
         lr = self.lr_schedule(1.0)
         self.cost_critic = CostCritic(obs_dim, self.policy.net_arch["vf"] if isinstance(self.policy.net_arch, dict)
                                       else self.policy.net_arch, self.policy.activation_fn, lr).to(self.device)
-        self.lagrange = LagrangeMultiplier(self.lambda_init, self.lambda_lr).to(self.device)
+        self.lagrange = (LagrangeMultiplier(self.lambda_init, self.lambda_lr) if self.pid is None
+                         else PIDMultiplier(self.lambda_init, self.pid)).to(self.device)
         self._step_costs = np.zeros((self.n_steps, self.n_envs), np.float32)
         self._running_cost = np.zeros(self.n_envs)
         if not isinstance(self.ep_cost_buffer, deque):  # loaded: the window as saved
@@ -227,7 +312,8 @@ class PPOLag(PPO):
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, other = super()._get_torch_save_params()
-        return state_dicts + ["cost_critic", "cost_critic.optimizer", "lagrange", "lagrange.optimizer"], other
+        optimizer = ["lagrange.optimizer"] if self.pid is None else []  # the PID multiplier has none
+        return state_dicts + ["cost_critic", "cost_critic.optimizer", "lagrange"] + optimizer, other
 
     def _excluded_save_params(self) -> list[str]:
         return super()._excluded_save_params() + ["cost_critic", "lagrange", "_step_costs", "_cost_returns",
@@ -249,7 +335,8 @@ def build_model(env, args: Args) -> PPOLag:
                   clip_range=args.clip_range, ent_coef=args.ent_coef, seed=args.seed, device="cpu",
                   policy_kwargs=dict(log_std_init=args.log_std_init, net_arch=list(args.net_arch)), verbose=1,
                   cost_budget=args.cost_budget, lambda_lr=args.lambda_lr, lambda_init=args.lambda_init,
-                  cost_window=args.cost_window, snapshot_every=args.snapshot_every)
+                  cost_window=args.cost_window, snapshot_every=args.snapshot_every,
+                  pid=args.pid_gains() if args.multiplier == "pid" else None)
 
 
 def main(args: Args) -> dict:
@@ -257,7 +344,11 @@ def main(args: Args) -> dict:
     logs (``progress.csv``: ``lagrange/multiplier`` per rollout) in the run dir; returns the
     safety summary."""
     check_lagrange(args.cost_budget, args.lambda_lr, args.lambda_init, args.cost_window, args.snapshot_every)
-    return train(ALGO, args, ppo.make_env, lambda env: build_model(env, args))
+    if args.multiplier not in MULTIPLIERS:
+        raise ValueError(f"multiplier must be one of {tuple(MULTIPLIERS)}, got {args.multiplier!r}")
+    if args.multiplier == "pid":
+        args.pid_gains().check()
+    return train(MULTIPLIERS[args.multiplier], args, ppo.make_env, lambda env: build_model(env, args))
 
 
 if __name__ == "__main__":
