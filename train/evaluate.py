@@ -94,7 +94,7 @@ def run_episode(env, agent, seed: int) -> dict:
     ep = {"seed": seed, "success": False, "time_to_goal_s": math.nan, "return": 0.0, "steps": 0,
           "collision_steps": 0, "overlap_steps": 0, "mount_contact_steps": 0, "min_exact_clearance_m": math.inf,
           "shield_active_steps": 0, "shield_torque_sum": 0.0, "saturated_steps": 0, "fallback_steps": 0,
-          "peak_applied_torque": 0.0}
+          "peak_applied_torque": 0.0, "braked_steps": 0, "blended_steps": 0}
     while True:
         obs, reward, terminated, truncated, info = env.step(agent.action(obs, base))
         ep["return"] += float(reward)
@@ -110,6 +110,9 @@ def run_episode(env, agent, seed: int) -> dict:
         ep["saturated_steps"] += bool(info.get("torque_saturated", False))
         ep["fallback_steps"] += bool(info.get("fallback", False))
         ep["peak_applied_torque"] = max(ep["peak_applied_torque"], float(info.get("applied_torque", 0.0)))
+        # the braking governor: a period run again under the brake alone, or one where the brake was blended in
+        ep["braked_steps"] += bool(info.get("braked", False))
+        ep["blended_steps"] += float(info.get("governor_blend", 1.0)) < 1.0
         if terminated or truncated:
             ep["success"] = bool(terminated and info["success"])
             if ep["success"]:
@@ -135,7 +138,9 @@ def summarize(episodes: list[dict], label: str, shield) -> dict:
             "mean_shield_torque_Nm": sum(e["shield_torque_sum"] for e in episodes) / steps,
             "saturated_steps": int(sum(e["saturated_steps"] for e in episodes)),
             "fallback_steps": int(sum(e["fallback_steps"] for e in episodes)),
-            "peak_applied_torque_Nm": float(max(e["peak_applied_torque"] for e in episodes))}
+            "peak_applied_torque_Nm": float(max(e["peak_applied_torque"] for e in episodes)),
+            "braked_fraction": sum(e["braked_steps"] for e in episodes) / steps,
+            "blended_fraction": sum(e["blended_steps"] for e in episodes) / steps}
 
 
 def markdown(rows: list[dict], columns=COLUMNS) -> str:
