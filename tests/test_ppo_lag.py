@@ -264,3 +264,28 @@ def test_bad_pid_settings_are_refused(setting, value, match, tmp_path):
     over = {"multiplier": "pid", setting: value} if setting != "multiplier" else {setting: value}
     with pytest.raises(ValueError, match=match):
         ppo_lag.main(ppo_lag.Args(**{**TINY, **over, "run_dir": str(tmp_path / "never")}))
+
+
+def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
+    """A run checkpointed every rollout, killed in its third (its last checkpoint: the start of the
+    third; what only a finished run writes removed), then the same command with --resume and a
+    larger target: it goes on from the checkpoint (the third rollout done again, logged once), the
+    multiplier's climb continues where it was (0.001 + 0.035 k, k = 1..4), the safety counter and the
+    log carry over (``read_progress`` joins the parts), and a resume with other arguments is refused."""
+    from train.common import read_progress
+
+    run_dir = tmp_path / "resume"
+    base = {**TINY, "run_dir": str(run_dir), "checkpoint_every": ROLLOUT, "cost_budget": 0.0}
+    ppo_lag.main(ppo_lag.Args(**base, total_timesteps=3 * ROLLOUT))
+    assert json.loads((run_dir / "checkpoint" / "state.json").read_text())["num_timesteps"] == 2 * ROLLOUT
+    for name in ("model.zip", "safety.json", "args.json"):
+        (run_dir / name).unlink()
+    with pytest.raises(ValueError, match=r"learning_rate: 0\.0003, now 0\.001"):
+        ppo_lag.main(ppo_lag.Args(**base, total_timesteps=4 * ROLLOUT, resume=True, learning_rate=1e-3))
+    summary = ppo_lag.main(ppo_lag.Args(**base, total_timesteps=4 * ROLLOUT, resume=True))
+    rows = read_progress(run_dir)
+    assert (run_dir / "progress.part0.csv").is_file() and len(rows) == 4
+    for k, row in enumerate(rows, start=1):
+        assert math.isclose(float(row["lagrange/multiplier"]), 0.001 + 0.035 * k, rel_tol=1e-5), (k, row)
+    assert summary["total_timesteps"] == summary["steps"] == 4 * ROLLOUT
+    assert ppo_lag.PPOLag.load(run_dir / "model.zip").num_timesteps == 4 * ROLLOUT

@@ -129,6 +129,12 @@ class RunArgs:
     """log to TensorBoard (events file in run_dir) besides stdout and progress.csv"""
     torch_threads: int = 1
     """torch CPU threads (1: the env and the learner share 2 cores best this way)"""
+    checkpoint_every: int = 0
+    """env steps between checkpoints to run_dir/checkpoint/ (the model, the reward normalizer, the safety counter,
+    the wall time), from which --resume continues (0: none; learning is unchanged)"""
+    resume: bool = False
+    """continue the run in run_dir from its last checkpoint, if it has one (else start it): the same command again
+    with --resume; a resumed run's episodes are seeded afresh, so it is not bit-identical to an uninterrupted one"""
 
 
 def resolve_run_dir(algo: str, args) -> Path:
@@ -263,19 +269,150 @@ def centralized_env(args, num_envs: int, normalize_reward: bool = False, gamma: 
     return VecNormalize(env, norm_obs=False, norm_reward=True, gamma=gamma) if normalize_reward else env
 
 
+# what may differ between a run's first start and its --resume (everything else must match)
+RESUME_FREE = ("total_timesteps", "resume", "progress_bar", "tensorboard", "torch_threads")
+
+
+def _check_resumable(algo: str, args, saved: dict) -> None:
+    """``ValueError`` naming the arguments in which ``args`` differs from the run's saved ones."""
+    now, then = json.loads(json.dumps(dataclasses.asdict(args))), saved["args"]  # as saved: tuples as lists
+    diff = sorted(k for k in set(now) | set(then) if k not in RESUME_FREE and now.get(k) != then.get(k))
+    if saved["algo"] != algo or diff:
+        changes = ", ".join(f"{k}: {then.get(k)!r}, now {now.get(k)!r}" for k in diff)
+        raise ValueError(f"--resume: the run in {args.run_dir} was started by {saved['algo']} (now {algo}) with other "
+                         f"arguments ({changes}); resume it with the same command, or start a new run dir")
+
+
+def checkpoint_callback(run_dir: Path, counter: SafetyCounter, every: int, clock):
+    """An SB3 callback saving ``run_dir/checkpoint/`` at the first rollout start past each multiple of
+    ``every`` env steps (after the last rollout's updates, so a resume collects the next one):
+    ``model.zip``, ``vecnormalize.pkl`` (a reward-normalizing env's statistics)
+    and ``state.json`` (the counter's tallies and recent outcomes, the wall time ``clock()``).
+    Written to a fresh directory, then renamed over the old one: a kill mid-write leaves the last
+    complete checkpoint."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    class CheckpointCallback(BaseCallback):
+        saved = 0  # the multiple of ``every`` last saved at (a resumed run: the one it resumed from)
+
+        def _on_training_start(self) -> None:
+            self.saved = self.num_timesteps // every
+
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_start(self) -> None:  # the previous rollout's updates (the model's, a multiplier's) done
+            if self.num_timesteps // every <= self.saved:
+                return
+            tmp, final = run_dir / "checkpoint.tmp", run_dir / "checkpoint"
+            tmp.mkdir(exist_ok=True)
+            self.model.save(tmp / "model.zip")
+            env = self.model.get_env()
+            if isinstance(env, VecNormalize):
+                env.save(str(tmp / "vecnormalize.pkl"))
+            state = {"counts": counter.counts(), "recent": list(counter.recent), "wall_s": clock(),
+                     "num_timesteps": int(self.num_timesteps)}
+            (tmp / "state.json").write_text(json.dumps(state) + "\n")
+            if final.exists():
+                import shutil
+
+                shutil.rmtree(final)
+            tmp.rename(final)
+            self.saved = self.num_timesteps // every
+
+    return CheckpointCallback()
+
+
+def _restore(model_cls, env, run_dir: Path, counter: SafetyCounter):
+    """The checkpointed model on ``env`` (its normalizer's statistics restored), the counter's state
+    merged into ``counter``; returns (model, the wall time so far [s])."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    ckpt = run_dir / "checkpoint"
+    if isinstance(env, VecNormalize) and (ckpt / "vecnormalize.pkl").is_file():
+        saved = VecNormalize.load(str(ckpt / "vecnormalize.pkl"), env.venv)
+        for name in ("obs_rms", "ret_rms"):  # (obs_rms only where observations are normalized)
+            if name in vars(saved):
+                setattr(env, name, vars(saved)[name])
+    model = model_cls.load(ckpt / "model.zip", env=env, device="cpu")
+    state = json.loads((ckpt / "state.json").read_text())
+    counter.merge(state["counts"])
+    counter.recent.extend(state["recent"])
+    return model, float(state["wall_s"])
+
+
+def _keep_log_to(run_dir: Path, steps: int) -> None:
+    """Rename ``progress.csv`` to the next ``progress.part<k>.csv``, without its rows past ``steps``
+    (``time/total_timesteps``): the work after the checkpoint a run resumes from is done again."""
+    import csv
+
+    log = run_dir / "progress.csv"
+    if not log.is_file():
+        return
+    with open(log) as f:
+        reader = csv.DictReader(f)
+        fields, rows = reader.fieldnames, [r for r in reader if int(float(r["time/total_timesteps"])) <= steps]
+    with open(run_dir / f"progress.part{len(list(run_dir.glob('progress.part*.csv')))}.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields or [])
+        writer.writeheader()
+        writer.writerows(rows)
+    log.unlink()
+
+
+def read_progress(run_dir) -> list[dict]:
+    """Every row of a run's ``progress.csv``, a resumed run's earlier parts (``progress.part<k>.csv``,
+    renamed at each --resume) first."""
+    import csv
+
+    run_dir = Path(run_dir)
+    parts = sorted(run_dir.glob("progress.part*.csv"), key=lambda p: int(p.stem.split("part")[1]))
+    rows = []
+    for path in parts + [run_dir / "progress.csv"]:
+        if path.is_file():
+            with open(path) as f:
+                rows.extend(csv.DictReader(f))
+    return rows
+
+
 def train(algo: str, args, make_env, build_model) -> dict:
     """Build the env (``make_env(args)``) and the model (``build_model(env)``), ``learn`` for
-    ``args.total_timesteps`` with the safety counter, then ``save_run``; returns the summary."""
+    ``args.total_timesteps`` with the safety counter, then ``save_run``; returns the summary.
+
+    ``args.checkpoint_every`` saves a checkpoint every that many env steps; ``args.resume``
+    continues from the run dir's checkpoint (its arguments, in ``run.json`` from the first start,
+    must match but for ``RESUME_FREE``): the model, the reward normalizer, the counter and the wall
+    time carry on, the log goes on in a new ``progress.csv`` (the earlier one renamed
+    ``progress.part<k>.csv``; ``read_progress`` joins them)."""
     set_threads(args.torch_threads)
+    if isinstance(args.checkpoint_every, bool) or not isinstance(args.checkpoint_every, int) or \
+            args.checkpoint_every < 0:
+        raise ValueError(f"checkpoint_every must be an integer >= 0 [env steps] (0: none), got "
+                         f"{args.checkpoint_every!r}")
     run_dir = resolve_run_dir(algo, args)
+    resuming = args.resume and (run_dir / "checkpoint" / "state.json").is_file()
+    if resuming:
+        _check_resumable(algo, args, json.loads((run_dir / "run.json").read_text()))
+        _keep_log_to(run_dir, json.loads((run_dir / "checkpoint" / "state.json").read_text())["num_timesteps"])
+    else:
+        (run_dir / "run.json").write_text(json.dumps({"algo": algo, "args": dataclasses.asdict(args)}, indent=2)
+                                          + "\n")
     env = make_env(args)
     try:
         model = build_model(env)
-        counter = SafetyCounter()
+        counter, before = SafetyCounter(), 0.0
+        if resuming:
+            model, before = _restore(type(model), env, run_dir, counter)
+            print(f"[{algo}] resuming {run_dir} at {model.num_timesteps} steps")
         model.set_logger(make_logger(run_dir, args.tensorboard))
         start = time.perf_counter()
-        model.learn(args.total_timesteps, callback=safety_callback(counter), progress_bar=args.progress_bar)
-        summary = save_run(model, algo, args, run_dir, counter, time.perf_counter() - start)
+        callbacks = [safety_callback(counter)]
+        if args.checkpoint_every:
+            callbacks.append(checkpoint_callback(run_dir, counter, args.checkpoint_every,
+                                                 lambda: before + time.perf_counter() - start))
+        remaining = max(args.total_timesteps - model.num_timesteps, 0) if resuming else args.total_timesteps
+        model.learn(remaining, callback=callbacks, progress_bar=args.progress_bar, reset_num_timesteps=not resuming)
+        summary = save_run(model, algo, args, run_dir, counter, before + time.perf_counter() - start)
     finally:
         env.close()
     print(f"[{algo}] {run_dir}: {json.dumps(summary)}")
