@@ -29,8 +29,11 @@ clipped (the energy identity above is exact) and a model error below the headroo
 Speeds. Link l's kinetic energy is at most KE: ``1/2 m_l |v_l|^2 + 1/2 I_l w_l^2 <= KE``, so every
 point of it (at most rho_l, its half diagonal, from its centre) moves at most
 ``|v_l| + rho_l |w_l| <= alpha_l sqrt(2 KE)``, ``alpha_l = sqrt(1 / m_l + rho_l^2 / I_l)``; and joint
-j turns at ``|w_j - w_{j-1}| <= sigma_j sqrt(2 KE)``, sigma_j = sqrt(1 / I_j + 1 / I_{j-1})
-(sigma_0 = sqrt(1 / I_0)).
+j turns at ``|w_j - w_{j-1}| <= sigma_j sqrt(2 KE)``, sigma_j = sqrt(1 / I_j + 1 / I_{j-1}); joint 0
+turns link 0 about the arm's fixed base, so that link's centre moves at ``l_0 |w_0| / 2`` and its
+kinetic energy alone is ``(I_0 + m_0 l_0^2 / 4) w_0^2 / 2 <= KE``: sigma_0 = 1 / sqrt(I_0 + m_0 l_0^2 / 4)
+(half of sqrt(1 / I_0) for a uniform link; the first joints are the ones whose limits the governor
+meets most, measured).
 
 The certificate
 ---------------
@@ -210,7 +213,11 @@ class BrakingGovernor:
             gmax.extend(worst)
             alpha.append(float(np.max(np.sqrt(1.0 / m + (0.25 * (length ** 2 + width ** 2)) / inertia))))
             inv = 1.0 / inertia
-            sigma.extend(np.sqrt(inv + np.concatenate([[0.0], inv[:-1]])))
+            rates = np.sqrt(inv + np.concatenate([[0.0], inv[:-1]]))
+            # joint 0 turns link 0 about a fixed base: its centre moves at l_0 |w_0| / 2, so that link's kinetic
+            # energy alone is (I_0 + m_0 l_0^2 / 4) w_0^2 / 2 <= KE (module docstring, "Speeds")
+            rates[0] = 1.0 / math.sqrt(inertia[0] + m[0] * (0.5 * length[0]) ** 2)
+            sigma.extend(rates)
             jl = arm.joint_limits
             lo.extend([-math.inf] * n if jl is None else [a for a, _ in jl])
             hi.extend([math.inf] * n if jl is None else [b for _, b in jl])

@@ -267,14 +267,17 @@ def test_mount_guard_is_the_grid_minimum_less_the_lipschitz_slack():
 
 
 def test_sigma_is_its_closed_form_and_headroom_above_one_is_refused():
-    """sigma_j = sqrt(1 / I_j + 1 / I_{j-1}) (sigma_0 = sqrt(1 / I_0)); a headroom of 1 or more is
-    refused by name, not by the spare-torque check it would fail later."""
+    """sigma_j = sqrt(1 / I_j + 1 / I_{j-1}), and sigma_0 = 1 / sqrt(I_0 + m_0 l_0^2 / 4) (link 0 turns
+    about the fixed base; ``test_point_speed_and_joint_rate_bounds_hold`` holds it to Pinocchio's M);
+    a headroom of 1 or more is refused by name, not by the spare-torque check it would fail later."""
     scene = paper_scene(limits=True)
     gov = BrakingGovernor(scene, 0.01)
     expect = []
     for arm in scene.arms:
         inv = 1.0 / np.asarray(arm.inertias)
-        expect.extend(np.sqrt(inv + np.concatenate([[0.0], inv[:-1]])))
+        rates = np.sqrt(inv + np.concatenate([[0.0], inv[:-1]]))
+        rates[0] = 1.0 / np.sqrt(arm.inertias[0] + arm.masses[0] * arm.lengths[0] ** 2 / 4)
+        expect.extend(rates)
     np.testing.assert_allclose(gov.sigma, expect, rtol=1e-12)
     for h in (1.0, 1.5):
         with pytest.raises(ValueError, match="torque_headroom must be a fraction"):

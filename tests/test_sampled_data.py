@@ -109,8 +109,9 @@ def test_the_blend_mixes_the_two_laws_by_the_oracles_lambda():
     core, sim, gov, scene, nq, act = _governed(task="paper", tau_max=30.0, shield="apf")
     rng = np.random.default_rng(5)
     lams = []
-    for k in range(40):  # every fourth outside S (lambda 0), the others inside
-        y = boundary_state(core, gov, rng, speed=1.2 if k % 4 == 0 else float(rng.uniform(0.0, 1.0)))
+    for k in range(40):  # a fourth outside S (lambda 0), a fourth a hair inside (in the blend), the others inside
+        speed = 1.2 if k % 4 == 0 else 0.999 if k % 4 == 1 else float(rng.uniform(0.0, 1.0))
+        y = boundary_state(core, gov, rng, speed=speed)
         cmd = rng.uniform(-30.0, 30.0, nq)
         mixed = _rhs(sim, sim._model, kernel.TORQUE, cmd)(0.0, y)[nq:2 * nq]
         policy = _rhs(sim, sim._model, kernel.TORQUE, cmd, gov_row=())(0.0, y)[nq:2 * nq]
