@@ -107,6 +107,38 @@ proof) none did either, and with the semi-implicit step before that, 5 of 11,680
 outside S. Why no margin that ignores the period's own torque can do it at 10 ms: ``sampled_data.py
 --authority``.
 
+Per arm (``per_arm=True``, ``governor="braking_per_arm"``)
+--------------------------------------------------------
+The brake above stops every arm with one gain from the scene's total kinetic energy, and one
+lambda blends every arm, so an arm far from everything is braked because another nears a limit.
+Arms are dynamically decoupled (M is block-diagonal), so each arm A can brake on its own:
+tau_A = g_A - k_A M_A dq_A, k_A = min(kappa_A / sqrt(2 KE_A), k_max), kappa_A the smallest
+spare_j / gamma_j over A's joints (the torque premise per joint is unchanged: ``(M dq)_j`` of a
+joint of A involves A's links only, ``|(M dq)_j| <= gamma_j sqrt(2 KE_A)``). Everything above holds
+per arm with KE_A for KE: sqrt(2 KE_A) falls as before and S_A(KE_A) is arm A's stopping travel;
+every point of A moves at most alpha_A sqrt(2 KE_A) and joint j of A turns at most sigma_j
+sqrt(2 KE_A) (the bounds use A's own links). With a disturbance, G_A is G over A's joints and
+kappa_net_A = kappa_A - D G_A.
+
+The safe set is, for every arm A (``margins``; N[A, B] = 1 when some guarded pair has a link of A
+and one of B, A itself included when it has non-adjacent links, ``neighbours``):
+
+    h_A = c_A - margin - alpha_A S_A - sum_B N[A, B] alpha_B S_B >= 0,
+    m_j - joint_margin - sigma_j S_A >= 0 for every limited joint j of A.
+
+**Theorem.** Under every arm's brake, each constraint is non-decreasing. c_A is the minimum over
+A's guarded pairs; the pair that attains it is with an obstacle (at rest), with A itself, or with
+an arm B, N[A, B] = 1, and its distance falls at most (alpha_A sqrt(2 KE_A) + alpha_B sqrt(2 KE_B))
+(alpha_A twice for A with itself), while the subtracted sum falls at exactly alpha_A sqrt(2 KE_A) +
+sum_B N[A, B] alpha_B sqrt(2 KE_B), which contains that pair's terms (upper Dini derivatives, as
+above). Joints as before, with S_A. **The blend** is per arm: lambda_A = clip(min over every
+constraint whose rate A's torque enters, of its margin over its width, 0, 1): h_A, A's joints, and
+h_B of every arm B with N[B, A] = 1 (A's torque enters dh/dt only through dKE_A/dt). At the
+smallest constraint H, every arm whose torque enters it has lambda <= max(H, 0) / w, so
+D+H >= -(n_arms B / w) max(H, 0) and H stays >= 0, as in "The blend". An arm whose constraints
+and whose neighbours' constraints are all wider than the blend keeps its law exactly, whatever
+the others do. The envs' braked fallback brakes every arm of the env on its own.
+
 A declared disturbance (``disturbance_bound`` D [N m], every joint; the envs pass
 ``Disturbance.bound``)
 -------------------------------------------------------------------------------------------
@@ -154,12 +186,13 @@ class BrakingGovernor:
     margins of states against it.
 
     ``margin`` [m] and ``joint_margin`` [rad] are the separations kept at rest; ``sim_dt`` [s]
-    sets ``k_max = 0.5 / sim_dt``.
+    sets ``k_max = 0.5 / sim_dt``; ``per_arm``: every arm brakes on its own kinetic energy (module
+    docstring, "Per arm"; ``arm_kappa``, ``arm_kappa_net``, ``arm_ke_switch``, ``neighbours``).
     """
 
     def __init__(self, scene: Scene, sim_dt: float, margin: float = 0.005, joint_margin: float = 0.01,
                  torque_headroom: float = TORQUE_HEADROOM, disturbance_bound: float = 0.0, blend: float = BLEND,
-                 joint_blend: float = JOINT_BLEND):
+                 joint_blend: float = JOINT_BLEND, per_arm: bool = False):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
         for name, v in (("sim_dt", sim_dt), ("margin", margin), ("joint_margin", joint_margin), ("blend", blend),
@@ -188,7 +221,11 @@ class BrakingGovernor:
                 raise ValueError(f"the braking governor cannot certify arm {i}: its first link can reach its mount "
                                  f"(obstacle {arm.mount}) and {what}; give joint 0 limits that keep it clear "
                                  f"(scene.preset_joint_limits)")
+        if not isinstance(per_arm, bool):
+            raise ValueError(f"per_arm must be True or False, got {per_arm!r}")
+        self.per_arm = per_arm
         kappa, alpha, sigma, lo, hi, gammas, gmax = math.inf, [], [], [], [], [], []
+        arm_kappa, arm_sets = [], []  # per arm: its own joints' kappa, and the joint that sets it
         for i, arm in enumerate(scene.arms):
             if arm.torque_limits is None:
                 raise ValueError(f"the braking governor needs torque limits on every arm (limits=True, or "
@@ -200,6 +237,8 @@ class BrakingGovernor:
             spare = usable - worst
             n = len(m)
             reach = np.concatenate([[0.0], np.cumsum(length)])
+            arm_kappa.append(math.inf)
+            arm_sets.append((i, 0))
             for j in range(n):
                 if spare[j] <= 0:
                     raise ValueError(f"arm {i} joint {j}: torque limit {arm.torque_limits[j]:.6g} N m, less the "
@@ -210,6 +249,8 @@ class BrakingGovernor:
                 gammas.append(gamma)
                 if spare[j] / gamma < kappa:
                     kappa, sets = spare[j] / gamma, (i, j)
+                if spare[j] / gamma < arm_kappa[i]:
+                    arm_kappa[i], arm_sets[i] = spare[j] / gamma, (i, j)
             gmax.extend(worst)
             alpha.append(float(np.max(np.sqrt(1.0 / m + (0.25 * (length ** 2 + width ** 2)) / inertia))))
             inv = 1.0 / inertia
@@ -228,7 +269,7 @@ class BrakingGovernor:
         self.disturbance_gain = min(float(np.sum(sigma)), math.sqrt(scene.nq / lam))  # [kg^-1/2]
         self.disturbance_bound = float(disturbance_bound)  # [N m], on every joint
         self.disturbance_power = self.disturbance_bound * self.disturbance_gain  # [N m / (kg^1/2 m)]
-        if self.disturbance_power >= self.kappa:
+        if self.disturbance_power >= self.kappa and not per_arm:  # (per arm: each arm's own, _per_arm_constants)
             i, j = sets
             raise ValueError(
                 f"the braking governor cannot certify a disturbance of {self.disturbance_bound:.6g} N m per joint: "
@@ -237,7 +278,7 @@ class BrakingGovernor:
                 f"{scene.arms[i].torque_limits[j]:.6g} N m less headroom and gravity); the brake overcomes a "
                 f"disturbance below {self.kappa / self.disturbance_gain:.6g} N m per joint")
         # kappa less the disturbance's power: sqrt(2 KE) falls at least this fast under the brake (d/dt)
-        self.kappa_net = self.kappa - self.disturbance_power
+        self.kappa_net = max(self.kappa - self.disturbance_power, 0.0)  # (per arm: each arm's arm_kappa_net)
         if self.disturbance_bound > 0:  # no cap: a brake capped at k_max drifts at D gain / k_max forever
             self.k_max = math.inf
         self.gamma = np.asarray(gammas)  # (nq,) [kg^1/2 m]: |(M dq)_j| <= gamma_j sqrt(2 KE)
@@ -253,6 +294,33 @@ class BrakingGovernor:
         self.lower, self.upper = np.asarray(lo), np.asarray(hi)
         self.ke_switch = 0.5 * (self.kappa / self.k_max) ** 2  # [J]
         self._arm_starts = np.cumsum((0,) + scene.dofs[:-1])
+        self._arm_of_joint = np.repeat(np.arange(len(scene.arms)), scene.dofs)
+        self._per_arm_constants(np.asarray(arm_kappa), arm_sets, np.asarray(sigma))
+
+    def _per_arm_constants(self, arm_kappa, arm_sets, sigma) -> None:
+        """The per-arm brake's constants (module docstring, "Per arm"): each arm's own kappa, its
+        disturbance gain and kappa_net, KE_s, and which arms each arm's pairs meet (``neighbours``)."""
+        scene, n_arms = self.scene, len(self.scene.arms)
+        self.arm_kappa = arm_kappa  # (n_arms,): min over the arm's own joints of spare_j / gamma_j
+        gains = []
+        for i, arm in enumerate(scene.arms):
+            own = sigma[self._arm_of_joint == i]
+            gains.append(min(float(np.sum(own)), math.sqrt(arm.dof / mass_matrix_lower_bound(arm))))
+        self.arm_disturbance_gain = np.asarray(gains)
+        power = self.disturbance_bound * self.arm_disturbance_gain
+        if self.per_arm and np.any(power >= arm_kappa):
+            i, j = arm_sets[int(np.argmax(power - arm_kappa))]
+            raise ValueError(
+                f"the per-arm braking governor cannot certify a disturbance of {self.disturbance_bound:.6g} N m per "
+                f"joint: on arm {i} its power can reach {power[i]:.6g} sqrt(2 KE_{i}) W, and that arm's brake removes "
+                f"{arm_kappa[i]:.6g} sqrt(2 KE_{i}) W (set by its joint {j})")
+        self.arm_kappa_net = arm_kappa - power
+        self.arm_ke_switch = 0.5 * (arm_kappa / self.k_max) ** 2
+        link_arm = np.repeat(np.arange(n_arms), scene.dofs)
+        self.neighbours = np.zeros((n_arms, n_arms))  # [A, B] = 1: some guarded pair has a link of A and one of B
+        for a, b in scene.pairs():
+            if b < scene.n_links:
+                self.neighbours[link_arm[a], link_arm[b]] = self.neighbours[link_arm[b], link_arm[a]] = 1.0
 
     @classmethod
     def batch(cls, governors) -> BrakingGovernor:
@@ -261,7 +329,8 @@ class BrakingGovernor:
         leading env axis, so ``margins`` and ``brake_action`` take each env's own constants. The
         governors share a scene's arms, joint limits, margins and sim_dt."""
         out = copy.copy(governors[0])
-        for name in ("kappa", "kappa_net", "ke_switch", "alpha", "pair_alpha", "sigma"):
+        for name in ("kappa", "kappa_net", "ke_switch", "alpha", "pair_alpha", "sigma", "arm_kappa", "arm_kappa_net",
+                     "arm_ke_switch"):
             setattr(out, name, np.array([getattr(g, name) for g in governors]))
         return out
 
@@ -273,7 +342,13 @@ class BrakingGovernor:
         lead = scalars[0].shape
         per = [np.broadcast_to(a, lead + a.shape[-1:]) for a in (self.pair_alpha, self.sigma)]
         limits = [np.broadcast_to(a, lead + a.shape) for a in (self.lower, self.upper)]
-        return np.concatenate([np.stack(scalars, axis=-1)] + per + limits, axis=-1).astype(float)
+        # then the per-arm brake's (``kernel.governor_arm_columns``): the mode, each arm's kappa, KE_s, kappa_net and
+        # alpha, and the neighbours matrix, row by row
+        arms = [np.full(lead + (1,), float(self.per_arm))]
+        arms += [np.broadcast_to(a, lead + a.shape[-1:]) for a in (self.arm_kappa, self.arm_ke_switch,
+                                                                    self.arm_kappa_net, self.alpha)]
+        arms.append(np.broadcast_to(self.neighbours.reshape(-1), lead + (self.neighbours.size,)))
+        return np.concatenate([np.stack(scalars, axis=-1)] + per + limits + arms, axis=-1).astype(float)
 
     @property
     def brake_action(self) -> np.ndarray:
@@ -282,18 +357,31 @@ class BrakingGovernor:
 
     def stopping(self, ke) -> np.ndarray:
         """S(KE) = int sqrt(2 KE(t)) dt along the brake from kinetic energy ``ke`` [J] (any shape):
-        a link point's travel until rest is at most alpha times this."""
+        a link point's travel until rest is at most alpha times this. A per-arm governor: ``ke``
+        (N, n_arms), each arm's own KE, and each arm's S_A(KE_A) under its own brake."""
         ke = np.maximum(np.asarray(ke, float), 0.0)
-        ks, kappa, kmax = self.ke_switch, self.kappa_net, self.k_max
+        if self.per_arm:
+            ks, kappa = self.arm_ke_switch, self.arm_kappa_net
+        else:
+            ks, kappa = self.ke_switch, self.kappa_net
+        kmax = self.k_max
         return np.where(ke >= ks, (ke - ks) / kappa + np.sqrt(2 * ks) / kmax, np.sqrt(2 * ke) / kmax)
 
     def margins(self, guarded, q, ke) -> tuple[np.ndarray, np.ndarray]:
         """The certificate's slack at states: ``guarded`` (N, n_arms) exact clearances c_A [m],
-        ``q`` (N, nq), ``ke`` (N,) [J]. Returns (pair (N, n_arms) [m], joint (N, n_arms) [rad]):
-        c_A - margin - (alpha_A + alpha_max) S(KE), and per arm the smallest m_j - joint_margin -
-        sigma_j S(KE) over its limited joints (inf: none). The state is in S iff all are >= 0."""
+        ``q`` (N, nq), ``ke`` (N,) [J] (per arm: (N, n_arms), each arm's own). Returns (pair (N,
+        n_arms) [m], joint (N, n_arms) [rad]): c_A - margin - (alpha_A + alpha_max) S(KE) (per arm:
+        c_A - margin - alpha_A S_A - sum_B N[A, B] alpha_B S_B), and per arm the smallest m_j -
+        joint_margin - sigma_j S(KE) (per arm: S_A) over its limited joints (inf: none). The state
+        is in S iff all are >= 0."""
+        room = np.minimum(np.asarray(q) - self.lower, self.upper - np.asarray(q))
+        if self.per_arm:  # ke (N, n_arms): c_A - margin - alpha_A S_A - sum_B N[A, B] alpha_B S_B; joints sigma_j S_A
+            s = self.stopping(ke)
+            travel = self.alpha * s
+            pair = np.asarray(guarded) - self.margin - travel - travel @ self.neighbours.T
+            joint = room - self.joint_margin - self.sigma * s[:, self._arm_of_joint]
+            return pair, np.minimum.reduceat(joint, self._arm_starts, axis=1)
         s = self.stopping(ke)[:, None]
         pair = np.asarray(guarded) - self.margin - self.pair_alpha * s
-        room = np.minimum(np.asarray(q) - self.lower, self.upper - np.asarray(q))
         joint = room - self.joint_margin - self.sigma * s
         return pair, np.minimum.reduceat(joint, self._arm_starts, axis=1)

@@ -26,6 +26,7 @@ import tyro
 import apf_envs  # noqa: F401 - registers the env ids
 from train.common import DOMAIN_RANDOMIZATION, TaskArgs, shield_kwarg
 
+GOVERNOR_LABELS = {None: "", "braking": ", braking governor", "braking_per_arm": ", per-arm braking governor"}
 COLUMNS = ("agent", "shield", "episodes", "success_rate", "mean_time_to_goal_s", "mean_return",
            "collision_episodes", "collision_steps", "overlap_steps", "mount_contact_steps", "min_exact_clearance_m",
            "shield_active_fraction", "mean_shield_torque_Nm")
@@ -64,7 +65,7 @@ def make_env_and_agent(args: Args):
         kwargs, agent = args.env_kwargs(), None
         label = {"apf": "PD + APF", "none": "PD, no shield"}.get(args.shield, f"PD + {args.shield}")
         label += ", limits" if args.limits else ""
-        label += ", braking governor" if args.governor else ""
+        label += GOVERNOR_LABELS[args.governor]
         label += ", randomized worlds" if args.domain_randomization else ""
     else:
         agent = load_agent(args.model, deterministic=args.deterministic)
@@ -76,7 +77,7 @@ def make_env_and_agent(args: Args):
             kwargs.update(DOMAIN_RANDOMIZATION)
         label = f"{agent.algo} ({agent.args['shield']}-{trained}, seed {agent.args['seed']})"
         label += ", limits" if kwargs.get("limits") else ""
-        label += ", braking governor" if kwargs.get("governor") else ""
+        label += GOVERNOR_LABELS[kwargs.get("governor")]
         label += ", randomized worlds" if kwargs.get("mismatch") else ""
     env = gym.make("apf_envs/PlanarArms-v0", max_episode_steps=kwargs["max_cycles"], **kwargs)
     if agent is None:

@@ -144,6 +144,9 @@ def main(args: Args) -> str:
         rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield=shield, limits=True, governor="braking",
                                                         out=str(results / f"pd_{shield}_governor" / "eval"),
                                                         **common)))
+    # under the per-arm braking governor (each arm brakes on its own energy)
+    rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield="apf", limits=True, governor="braking_per_arm",
+                                                    out=str(results / "pd_apf_governor_per_arm" / "eval"), **common)))
     train_rows = []
     for record_path in sorted(results.glob("*/args.json")):
         eval_rows, train_row = run_rows(record_path.parent, common, args.reuse)

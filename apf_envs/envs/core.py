@@ -23,7 +23,7 @@ from gymnasium import spaces
 from .. import kernel, sampling
 from .. import certificate as cert
 from ..braking import BrakingGovernor
-from ..dynamics import gravity
+from ..dynamics import gravity, kinetic_energy
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator, default_sim_dt
 from ..render import RENDER_MODES  # one definition: the renderer's
 from ..robust import DELAY_UNITS, Plant, disturbance_of, mismatch_of, noise_of
@@ -62,7 +62,7 @@ INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mo
                 "reward_collision": "sum"}
 # The braking governor (apf_envs.braking): near the edge of the set from which the brake stops the arms in
 # the free space the brake is blended into the policy's law, wholly on the edge.
-GOVERNORS = ("braking",)
+GOVERNORS = ("braking", "braking_per_arm")  # one brake for every arm, or each arm its own (apf_envs.braking)
 # The largest tau_max accepted [N m]: two orders of magnitude above the largest joint torques of
 # industrial arms (~1e4 N m), far from where the policy torque's square (the shield's energy
 # bound) loses precision; a larger scale is no arm (1e300 overflowed to inf in the step).
@@ -310,7 +310,7 @@ class ArmsCore:
         self._arm_starts = np.asarray([sl.start for sl in self._slices])
         self._joint_limits = scene.joint_limit_vectors()
         self.governor = None
-        if config.governor == "braking":
+        if config.governor is not None:
             # the brake overcomes the disturbance's declared bound, or the governor refuses it (apf_envs.braking)
             self._brake_bound = 0.0 if config.disturbance is None else config.disturbance.bound
             try:
@@ -318,7 +318,7 @@ class ArmsCore:
             except ValueError as e:
                 if config.disturbance is None:
                     raise
-                raise ValueError(f"governor='braking' cannot certify a disturbance of bound "
+                raise ValueError(f"governor={config.governor!r} cannot certify a disturbance of bound "
                                  f"{config.disturbance.bound:.6g} N m: {e}") from None
             self._governors = [self.governor] * N
             self._regovern()
@@ -481,7 +481,8 @@ class ArmsCore:
         self.sim.govern(self._governing.kernel_row())
 
     def _make_governor(self, world: Scene) -> BrakingGovernor:
-        return BrakingGovernor(world, self.sim.sim_dt, disturbance_bound=self._brake_bound)
+        return BrakingGovernor(world, self.sim.sim_dt, disturbance_bound=self._brake_bound,
+                               per_arm=self.config.governor == "braking_per_arm")
 
     def _check_worlds(self) -> None:
         """Refuse ``randomize`` ranges that can draw a world in which no start and goal can be
@@ -1071,7 +1072,19 @@ class ArmsCore:
         """The braking certificate's slack (``BrakingGovernor.margins``, each env with its own
         world's constants) of the current states, from an audit ``out``: (pair [m], joint
         [rad]), (N, n_arms) each."""
-        return self._governing.margins(out[..., kernel.GUARDED], self.sim.q, self.sim.kinetic)
+        ke = self._arm_kinetic() if self._governing.per_arm else self.sim.kinetic
+        return self._governing.margins(out[..., kernel.GUARDED], self.sim.q, ke)
+
+    def _arm_kinetic(self) -> np.ndarray:
+        """(N, n_arms) each arm's kinetic energy 1/2 dq_A^T M_A dq_A [J] at the current states, in each env's
+        world (``dynamics.kinetic_energy``; the per-arm brake's margins)."""
+        q, dq, out = self.sim.q, self.sim.dq, np.empty((self.num_envs, self.n_arms))
+        worlds = {id(sc): sc for sc in self.sim.scenes}
+        for key, world in worlds.items():
+            envs = np.asarray([id(sc) == key for sc in self.sim.scenes])
+            for i, (arm, sl) in enumerate(zip(world.arms, self._slices)):
+                out[envs, i] = kinetic_energy(arm, q[envs, sl], dq[envs, sl])
+        return out
 
     def _govern(self, cmd, mask, first, split):
         """The braking governor's control period (``apf_envs.braking``) for the masked envs: the
@@ -1095,7 +1108,8 @@ class ArmsCore:
             sim.restore(start, braked)
             # under a disturbance, the brake's holding brake: the integrated brake chatters at rest, and a braked
             # arm crept (7 cm in 10 s under 0.3 N m) out of the safe set over long runs (issue 23)
-            hold = self._governing.kappa_net * sim.ctrl_dt if self.governor.disturbance_bound > 0 else None
+            net = self._governing.arm_kappa_net.min(axis=-1) if self._governing.per_arm else self._governing.kappa_net
+            hold = net * sim.ctrl_dt if self.governor.disturbance_bound > 0 else None
             sim.brake(braked, self._governing.brake_action, hold=hold)
             again, near = self._report(braked)
             out[braked], closest[braked] = again[braked], near[braked]

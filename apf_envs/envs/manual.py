@@ -253,7 +253,9 @@ COMMON = r"""
     ``governor``           ``None``         ``"braking"``: keep a period only if it ends where the
                                             brake can stop within the torque limits and the free
                                             space, else brake it (``apf_envs.braking``); needs
-                                            torque limits
+                                            torque limits; ``"braking_per_arm"``: each arm brakes
+                                            on its own energy, blended only where its own
+                                            constraints need it
     ``task``               ``"paper"``      @TASK_NAMES@ (Starting State)
     ``control``            ``"impedance"``  ``"impedance"`` (joint targets) or ``"torque"``
     ``shield``             ``"apf"``        @SHIELD_NAMES@

@@ -135,9 +135,9 @@ try:
         APF, AUDIT_SLACK, BRAKE, CAPSULE, CIRCLE, Config, _copy, COULOMB_SPEED, FLOOR_ROUNDING, IMPEDANCE, IMPLICIT,
         _jit, Kin, Model, NO_SHIELD, O_COS, O_LEN, O_SHAPE, O_SIN, O_WID, O_X, O_Y, OK, OUT_ACTIVE, OUT_KE, OUT_W,
         PARALLEL_MIN_BATCH, RECTANGLE, RK4, SPHERES, ST_ACCEPTED, ST_BLEND, ST_BRAKE_DEMAND, ST_EVALUATIONS,
-        ST_MIN_GAP, ST_REJECTED, State, _threads, TORQUE, UNSAFE, Work, World, _world_row, governor_columns, G_ALPHA,
-        G_BLEND, G_JOINT_BLEND, G_JOINT_MARGIN, G_KAPPA, G_KAPPA_NET, G_KE_SWITCH, G_KMAX, G_MARGIN, GV_BRAKE,
-        GV_DEMAND, GV_LAMBDA, GV_MIN, GV_ON
+        ST_MIN_GAP, ST_REJECTED, State, _threads, TORQUE, UNSAFE, Work, World, _world_row, governor_arm_columns,
+        governor_columns, G_ALPHA, G_BLEND, G_JOINT_BLEND, G_JOINT_MARGIN, G_KAPPA, G_KAPPA_NET, G_KE_SWITCH,
+        G_KMAX, G_MARGIN, GV_BRAKE, GV_DEMAND, GV_LAMBDA, GV_MIN, GV_ON
     )
     from .geometry import (  # noqa: F401
         _body, _circle_safe_distance, _circle_safe_distance_grad, _core, _corners, _direction, _envelope,

@@ -24,9 +24,16 @@ RK4, IMPLICIT = 0, 1
 G_KAPPA, G_KMAX, G_KE_SWITCH, G_KAPPA_NET, G_MARGIN, G_JOINT_MARGIN, G_BLEND, G_JOINT_BLEND, G_ALPHA = range(9)
 
 
+def governor_arm_columns(n_arms: int, nq: int) -> int:
+    """Where the per-arm brake's columns start in a ``World.gov`` row: its mode (1.0: per arm), each arm's
+    kappa, KE_s, kappa_net and alpha, then the neighbours matrix (n_arms^2, row-major;
+    ``BrakingGovernor.kernel_row``)."""
+    return G_ALPHA + n_arms + 3 * nq
+
+
 def governor_columns(n_arms: int, nq: int) -> int:
     """The width G of a governed ``World.gov`` row."""
-    return G_ALPHA + n_arms + 3 * nq
+    return governor_arm_columns(n_arms, nq) + 1 + 4 * n_arms + n_arms * n_arms
 
 # Status codes of one environment's control period.
 OK, UNSAFE = 0, 1
@@ -45,9 +52,10 @@ ST_ACCEPTED, ST_REJECTED, ST_MIN_GAP, ST_EVALUATIONS, ST_BLEND, ST_BRAKE_DEMAND 
 # the brake's largest |demanded torque| / limit over the evaluations where it took part, 0 where it took none)
 OUT_KE, OUT_W, OUT_ACTIVE = range(3)
 
-# The slots of ``Work.gv``: the blend factor lambda at the state, 1.0 where the world is governed, the
-# period's smallest lambda and the brake's largest demand / limit (``ST_BLEND``, ``ST_BRAKE_DEMAND``); the
-# brake's torque, the bias and the clearances follow from GV_BRAKE.
+# The slots of ``Work.gv``: the blend factor lambda at the state (per arm: the smallest arm's), 1.0 where the
+# world is governed (2.0: by the per-arm brake), the period's smallest lambda and the brake's largest demand /
+# limit (``ST_BLEND``, ``ST_BRAKE_DEMAND``); the brake's torque, the bias and the clearances follow from GV_BRAKE,
+# then each arm's kinetic energy, lambda and stopping distance (``Work.gv``).
 GV_LAMBDA, GV_ON, GV_MIN, GV_DEMAND, GV_BRAKE = range(5)
 
 # Batches with at least this many envs stepped run over threads (prange); smaller ones run serially.
@@ -233,9 +241,11 @@ class Work(NamedTuple):
     px: np.ndarray  # (nq,) the plant's link centres of mass (Model.plant)
     py: np.ndarray
     qe: np.ndarray  # (nq,) the configuration the shield sees (Model.estimated)
-    gv: np.ndarray  # (GV_BRAKE + 3 nq,) the governor's terms of the current state (``_state_terms``): slots
+    gv: np.ndarray  # (GV_BRAKE + 6 nq,) the governor's terms of the current state (``_state_terms``): slots
     # GV_LAMBDA .. GV_DEMAND, then from GV_BRAKE the brake's tau_policy = -k M dq (nq), the bias -C dq (+ the
-    # plant's residual) without tau_avoid (nq), each arm's clearance c_A (n_arms)
+    # plant's residual) without tau_avoid (nq), each arm's clearance c_A (n_arms, in nq slots; the per-arm brake
+    # leaves its pair constraint there), and (the per-arm brake) from GV_BRAKE + 3 nq each arm's kinetic energy
+    # KE_A, from GV_BRAKE + 4 nq each arm's lambda, from GV_BRAKE + 5 nq each arm's S_A(KE_A)
     ca: np.ndarray  # (4, 2) rectangle corners (``rect_distance``)
     cb: np.ndarray
     vel: np.ndarray  # (3, nq) every link centre's velocity (x, y) and angular velocity at the state the shield sees

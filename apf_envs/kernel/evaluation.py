@@ -89,10 +89,14 @@ def _state_terms(y, model, w, cull, hdamp, work):
                 rhs[j] += res[j]
         n = hi - lo
         _mass_block(lo, hi, ox, oy, px, py, masses, inertias, Lf)
+        ke_arm = 0.0
         for m in range(n):
             for k in range(n):
-                ke += 0.5 * y[nq + lo + m] * Lf[lo + m, k] * y[nq + lo + k]
-        if governed:  # M dq, for the governor's brake (``_govern_terms``)
+                t = 0.5 * y[nq + lo + m] * Lf[lo + m, k] * y[nq + lo + k]
+                ke += t
+                ke_arm += t
+        if governed:  # M dq and the arm's KE, for the governor's brake (``_govern_terms``)
+            work.gv[GV_BRAKE + 3 * nq + i] = ke_arm
             for m in range(n):
                 t = 0.0
                 for k in range(n):
@@ -168,19 +172,25 @@ def _accel(y, act, model, mode, work):
             ke += 0.5 * y[nq + j] * mdq[j]
         kb = 0.0 if ke <= 0.0 else min(act[0] / math.sqrt(2.0 * ke), act[1])  # at rest M dq = 0: no torque
     gv = work.gv
-    blend = gv[GV_ON] == 1.0 and mode != BRAKE
+    blend = gv[GV_ON] > 0.0 and mode != BRAKE
+    per_arm = gv[GV_ON] == 2.0  # the per-arm brake: each arm's own lambda and brake (``_govern_arms``)
     lam = gv[GV_LAMBDA]
     if blend:
         gv[GV_MIN] = min(gv[GV_MIN], lam)
+    arm = 0
     for j in range(nq):
         qj, dqj = y[j], y[nq + j]
+        if per_arm:
+            while arm_start[arm + 1] <= j:
+                arm += 1
+            lam = gv[GV_BRAKE + 4 * nq + arm]
         if mode == IMPEDANCE:
             e = qj - act[j]
             pol = -A[j] * e - B[j] * dqj
             power += dqj * (pol + A[j] * e)
             pe += 0.5 * A[j] * e * e
         elif mode == BRAKE:
-            pol = -kb * work.fx[j]
+            pol = gv[GV_BRAKE + j] if per_arm else -kb * work.fx[j]  # (per arm: -k_A (M dq)_j, ``_govern_arms``)
             power += dqj * pol
         else:
             pol = act[j]

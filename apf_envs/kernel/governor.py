@@ -74,6 +74,9 @@ def _govern_terms(y, ke, model, w, work):
     gov, gv = w.gov, work.gv
     nq = model.lengths.shape[0]
     n_arms = model.arm_start.shape[0] - 1
+    if gov[G_ALPHA + n_arms + 3 * nq] == 1.0:  # the per-arm brake (``governor_arm_columns``)
+        _govern_arms(y, model, w, work)
+        return
     k = 0.0 if ke <= 0.0 else min(gov[G_KAPPA] / math.sqrt(2.0 * ke), gov[G_KMAX])
     for j in range(nq):
         gv[GV_BRAKE + j] *= -k
@@ -93,3 +96,67 @@ def _govern_terms(y, ke, model, w, work):
         h = min(h, v)
     gv[GV_LAMBDA] = min(h, 1.0) if finite and h > 0.0 else 0.0
     gv[GV_ON] = 1.0
+
+
+@_jit(borrow=True)
+def _stopping_arm(ke, ks, kappa, kmax):
+    """S_A(KE_A) of one arm under its own brake (``_stopping`` with that arm's KE_s and kappa_net)."""
+    ke = max(ke, 0.0)
+    if ke >= ks:
+        return (ke - ks) / kappa + math.sqrt(2.0 * ks) / kmax
+    return math.sqrt(2.0 * ke) / kmax
+
+
+@_jit(borrow=True)
+def _govern_arms(y, model, w, work):
+    """The per-arm brake's terms (``apf_envs.braking``, "Per arm") of state y in the governed world w,
+    into work.gv (``_state_terms`` has left M dq from GV_BRAKE and each arm's KE_A from GV_BRAKE + 3 nq):
+    each arm's brake tau_A = -k_A (M dq)_A, k_A = min(kappa_A / sqrt(2 KE_A), k_max); its pair
+    constraint h_A = c_A - margin - alpha_A S_A - sum_B N[A, B] alpha_B S_B (into the clearance slots);
+    and its lambda_A = clip(min(h_A / blend, its joints' (room_j - joint_margin - sigma_j S_A) /
+    joint_blend, h_B / blend of every arm B whose pairs meet A's), 0, 1): every constraint whose
+    rate arm A's torque enters. NaN anywhere counts as outside (every lambda 0). GV_LAMBDA: the
+    smallest lambda_A; GV_ON = 2.0."""
+    gov, gv = w.gov, work.gv
+    arm_start = model.arm_start
+    nq = model.lengths.shape[0]
+    n_arms = arm_start.shape[0] - 1
+    x = G_ALPHA + n_arms + 3 * nq + 1  # the per-arm columns, after the mode (``governor_arm_columns``)
+    kap, ks, kn, al, nb = x, x + n_arms, x + 2 * n_arms, x + 3 * n_arms, x + 4 * n_arms
+    clr, kea, lam, sa = GV_BRAKE + 2 * nq, GV_BRAKE + 3 * nq, GV_BRAKE + 4 * nq, GV_BRAKE + 5 * nq
+    kmax = gov[G_KMAX]
+    for i in range(n_arms):
+        ke = gv[kea + i]
+        k = 0.0 if ke <= 0.0 else min(gov[kap + i] / math.sqrt(2.0 * ke), kmax)
+        for j in range(arm_start[i], arm_start[i + 1]):
+            gv[GV_BRAKE + j] *= -k
+        gv[sa + i] = _stopping_arm(ke, gov[ks + i], gov[kn + i], kmax)
+    _clearances(model, w, work, gv[clr:clr + n_arms])
+    finite = True
+    for i in range(n_arms):
+        t = gov[al + i] * gv[sa + i]
+        for b in range(n_arms):
+            t += gov[nb + i * n_arms + b] * gov[al + b] * gv[sa + b]
+        v = (gv[clr + i] - gov[G_MARGIN] - t) / gov[G_BLEND]
+        finite = finite and v == v
+        gv[clr + i] = v
+    sigma, lower, upper = G_ALPHA + n_arms, G_ALPHA + n_arms + nq, G_ALPHA + n_arms + 2 * nq
+    least = math.inf
+    for i in range(n_arms):
+        h = gv[clr + i]
+        for b in range(n_arms):
+            if gov[nb + b * n_arms + i] != 0.0:
+                h = min(h, gv[clr + b])
+        for j in range(arm_start[i], arm_start[i + 1]):
+            room = min(y[j] - gov[lower + j], gov[upper + j] - y[j])
+            v = (room - gov[G_JOINT_MARGIN] - gov[sigma + j] * gv[sa + i]) / gov[G_JOINT_BLEND]
+            finite = finite and v == v
+            h = min(h, v)
+        gv[lam + i] = min(h, 1.0) if h > 0.0 else 0.0
+        least = min(least, gv[lam + i])
+    if not finite:
+        for i in range(n_arms):
+            gv[lam + i] = 0.0
+        least = 0.0
+    gv[GV_LAMBDA] = least
+    gv[GV_ON] = 2.0

@@ -33,7 +33,7 @@ def scratch_size(nq: int, max_dof: int, n_gap: int) -> int:
     """Length of one env's float scratch row: the header and ``_carve``'s views, which tile the rest
     (``tests/test_kernel.py`` holds the two to each other)."""
     ny = 2 * nq + 1
-    return _HEAD + 26 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny + GV_BRAKE + 17
+    return _HEAD + 29 * nq + nq * max_dof + 2 * max(n_gap, 1) + 7 * ny + GV_BRAKE + 17
 
 
 @_jit(inline="always")
@@ -76,7 +76,7 @@ def _carve(buf, nq, max_dof, n_gap):
     ys, o = _take(buf, o, ny)
     yn, o = _take(buf, o, ny)
     cur, o = _take(buf, o, ny)
-    gv, o = _take(buf, o, GV_BRAKE + 3 * nq)
+    gv, o = _take(buf, o, GV_BRAKE + 6 * nq)
     ca, o = _take(buf, o, 8)
     cb, o = _take(buf, o, 8)
     vel, o = _take(buf, o, 3 * nq)
