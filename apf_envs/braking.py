@@ -137,7 +137,9 @@ h_B of every arm B with N[B, A] = 1 (A's torque enters dh/dt only through dKE_A/
 smallest constraint H, every arm whose torque enters it has lambda <= max(H, 0) / w, so
 D+H >= -(n_arms B / w) max(H, 0) and H stays >= 0, as in "The blend". An arm whose constraints
 and whose neighbours' constraints are all wider than the blend keeps its law exactly, whatever
-the others do. The envs' braked fallback brakes every arm of the env on its own.
+the others do. The envs' braked fallback brakes every arm of the env on its own. The envs refuse
+the per-arm governor with a disturbance for now: its holding brake and disturbed stopping are
+written per arm here but not tested.
 
 A declared disturbance (``disturbance_bound`` D [N m], every joint; the envs pass
 ``Disturbance.bound``)

@@ -178,6 +178,9 @@ class EnvConfig:
                              f"got {self.task!r}")
         choice("control", CONTROL_MODES)
         choice("governor", GOVERNORS + (None,))
+        if self.governor == "braking_per_arm" and self.disturbance is not None:
+            raise ValueError("governor='braking_per_arm' does not take a disturbance yet (its holding brake and "
+                             "disturbed stopping are not tested per arm); use governor='braking'")
         if self.governor is not None and not self.exact_audit:
             raise ValueError("governor='braking' reads the exact clearances: it needs exact_audit=True")
         if not (self.shield is None or (isinstance(self.shield, str) and self.shield in SHIELDS)):
