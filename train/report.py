@@ -91,6 +91,44 @@ def run_rows(run: Path, common: dict, reuse: bool = False) -> tuple[list[dict], 
 
 
 TRAIN_HEADING = "\nTraining (what the safety counter saw on every training step):\n"
+SEEDS_HEADING = ("\nAcross seeds (runs that differ only in their seed): the interquartile mean and the mean over "
+                 "seeds, each with its 95 % stratified bootstrap interval (rliable's method, ``train/stats.py``):\n")
+# what may differ between the seeds of one configuration
+NOT_CONFIG = ("seed", "run_dir", "resume", "progress_bar", "tensorboard", "torch_threads", "checkpoint_every",
+              "snapshot_every")
+SEED_COLUMNS = ("agent", "seeds", "success_iqm", "success_mean", "collision_episodes_mean",
+                "training_collision_steps_mean")
+
+
+def across_seeds(runs: list[tuple[dict, list[dict], dict]]) -> list[dict]:
+    """The rows of the seeds table: ``runs`` holds (the run's ``args.json`` record, its evaluation rows,
+    its training row) per run; runs whose algo and arguments agree but for ``NOT_CONFIG`` are one
+    configuration, and each of its evaluation rows (on its own env, deployed with APF, ...) becomes a
+    row over its seeds (only configurations with at least 2)."""
+    from train import stats
+
+    groups: dict[str, list] = {}
+    for record, eval_rows, train_row in runs:
+        config = {k: v for k, v in record["args"].items() if k not in NOT_CONFIG}
+        groups.setdefault(json.dumps([record["algo"], config], sort_keys=True), []).append((record, eval_rows,
+                                                                                           train_row))
+    out = []
+    for members in groups.values():
+        if len(members) < 2 or len({len(m[1]) for m in members}) != 1:
+            continue
+        seeds = [m[0]["args"]["seed"] for m in members]
+        training = stats.summary([m[2]["collision_steps"] for m in members])
+        for k in range(len(members[0][1])):
+            rows = [m[1][k] for m in members]
+            success = stats.summary([r["success_rate"] for r in rows])
+            contacts = stats.summary([r["collision_episodes"] for r in rows])
+            label = rows[0]["agent"].replace(f"seed {seeds[0]}", f"seeds {', '.join(map(str, sorted(seeds)))}")
+            out.append({"agent": label, "seeds": len(members),
+                        "success_iqm": stats.fmt(success["iqm"], success["iqm_ci"]),
+                        "success_mean": stats.fmt(success["mean"], success["mean_ci"]),
+                        "collision_episodes_mean": stats.fmt(contacts["mean"], contacts["mean_ci"], 1),
+                        "training_collision_steps_mean": stats.fmt(training["mean"], training["mean_ci"], 0)})
+    return out
 
 
 def append_runs(args: Args) -> str:
@@ -147,15 +185,19 @@ def main(args: Args) -> str:
     # under the per-arm braking governor (each arm brakes on its own energy)
     rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield="apf", limits=True, governor="braking_per_arm",
                                                     out=str(results / "pd_apf_governor_per_arm" / "eval"), **common)))
-    train_rows = []
+    train_rows, runs = [], []
     for record_path in sorted(results.glob("*/args.json")):
         eval_rows, train_row = run_rows(record_path.parent, common, args.reuse)
         rows += eval_rows
         train_rows.append(train_row)
+        runs.append((json.loads(record_path.read_text()), eval_rows, train_row))
     text = (f"Evaluation: {args.episodes} held-out episodes (seeds {args.seed}..{args.seed + args.episodes - 1}), "
             "deterministic policies.\n\nThe PD law alone across base separations:\n\n"
             + evaluate.markdown(sweep, SWEEP_COLUMNS) + f"\nOn the training task ({task_separation:g} m):\n\n"
             + evaluate.markdown(rows) + TRAIN_HEADING + "\n" + evaluate.markdown(train_rows, TRAIN_COLUMNS))
+    seed_rows = across_seeds(runs)
+    if seed_rows:
+        text += SEEDS_HEADING + "\n" + evaluate.markdown(seed_rows, SEED_COLUMNS)
     (results / "table.md").write_text(text)
     print(text)
     return text
