@@ -108,7 +108,7 @@ outside S. Why no margin that ignores the period's own torque can do it at 10 ms
 --authority``.
 
 Per arm (``per_arm=True``, ``governor="braking_per_arm"``)
---------------------------------------------------------
+----------------------------------------------------------
 The brake above stops every arm with one gain from the scene's total kinetic energy, and one
 lambda blends every arm, so an arm far from everything is braked because another nears a limit.
 Arms are dynamically decoupled (M is block-diagonal), so each arm A can brake on its own:
