@@ -289,3 +289,36 @@ def test_a_cluster_token_at_hand_turns_token_auth_on(tmp_path):
     assert not rllib.use_cluster_token(environ, home=tmp_path) and environ == {"RAY_AUTH_MODE": "disabled"}
     environ = {"RAY_AUTH_TOKEN": "t" * 32}
     assert rllib.use_cluster_token(environ, home=tmp_path / "nowhere") and environ["RAY_AUTH_MODE"] == "token"
+
+
+def test_return_scaling_is_sb3s_vecnormalize():
+    """``train.rllib.ReturnScaled`` on the PettingZoo env against SB3's ``RunningMeanStd`` fed the
+    same returns (both agents' discounted returns per step, reset at the episode's end): the same
+    scaled rewards over 150 steps of an episode that ends and restarts, and raw rewards scaled to
+    order 1 (the raw ones are order 1e0 to 1e2)."""
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+    from apf_envs import planar_arms_v0
+    from train.rllib import ReturnScaled
+
+    kwargs = dict(task="random", max_cycles=60, arm_termination="together")
+    raw, scaled = planar_arms_v0.parallel_env(**kwargs), ReturnScaled(planar_arms_v0.parallel_env(**kwargs), 0.99)
+    rms, returns = RunningMeanStd(shape=()), {}
+    rng = np.random.default_rng(0)
+    raw.reset(seed=4)
+    scaled.reset(seed=4)
+    for _ in range(150):
+        if not raw.agents:
+            raw.reset(seed=5)
+            scaled.reset(seed=5)
+        actions = {a: rng.uniform(-1, 1, raw.action_space(a).shape).astype(np.float32) for a in raw.agents}
+        _, r_raw, term, trunc, _ = raw.step(actions)
+        _, r_scaled, _, _, _ = scaled.step(actions)
+        agents = list(r_raw)
+        ret = np.array([0.99 * returns.get(a, 0.0) + r_raw[a] for a in agents])
+        rms.update(ret)
+        for a, R in zip(agents, ret):
+            expect = float(np.clip(r_raw[a] / np.sqrt(rms.var + 1e-8), -10.0, 10.0))
+            assert r_scaled[a] == pytest.approx(expect, rel=1e-9, abs=1e-12)
+            returns[a] = 0.0 if (term[a] or trunc[a]) else R
+    assert abs(r_raw[agents[0]]) > 2.0 * abs(r_scaled[agents[0]])

@@ -39,7 +39,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import tyro
+from pettingzoo.utils import BaseParallelWrapper
 
 from agents.rllib import COMPLETE_MARK, MODULE_DIR, SHARED_POLICY, complete_checkpoints, last_complete
 from apf_envs._optional import require
@@ -107,6 +109,9 @@ class Args(TaskArgs):
     """PPO clip range"""
     entropy_coeff: float = 0.0
     """entropy bonus"""
+    normalize_reward: bool = True
+    """scale rewards by a running estimate of the discounted return's std (``ReturnScaled``), as train/ppo.py's
+    VecNormalize; results/rllib_apf, trained without it, did not learn (its policy's entropy collapsed)"""
     vf_loss_coeff: float = 0.5
     """value loss weight (SB3's vf_coef)"""
     grad_clip: float = 0.5
@@ -228,13 +233,54 @@ def init_ray(args: Args):
     return ray
 
 
+REWARD_SCALE_KEY = "_reward_scale_gamma"  # in the env config: the discount of the reward scaling (absent: none)
+
+
+class ReturnScaled(BaseParallelWrapper):
+    """A PettingZoo parallel env whose rewards are divided by a running estimate of the standard
+    deviation of the discounted return, as SB3's ``VecNormalize(norm_reward=True)`` does for
+    ``train/ppo.py``: every step, each live agent's return ``R <- gamma R + r`` joins one running
+    mean and variance (Chan et al.'s parallel update, SB3's ``RunningMeanStd``, shared by the
+    agents as VecNormalize shares it by the sub-envs), the reward becomes ``r / sqrt(var + 1e-8)``
+    clipped to +-10, and an agent's ``R`` restarts when its episode ends. Observations and infos
+    are untouched (the safety counter reads the infos)."""
+
+    def __init__(self, env, gamma: float, clip: float = 10.0):
+        super().__init__(env)
+        self.gamma, self.clip = float(gamma), float(clip)
+        self.ret_mean, self.ret_var, self.ret_count = 0.0, 1.0, 1e-4
+        self.returns: dict = {}
+
+    def step(self, actions):
+        obs, rewards, terms, truncs, infos = self.env.step(actions)
+        agents = list(rewards)
+        ret = np.array([self.gamma * self.returns.get(a, 0.0) + rewards[a] for a in agents])
+        if len(ret):
+            batch_mean, batch_var, n = float(ret.mean()), float(ret.var()), len(ret)
+            delta, total = batch_mean - self.ret_mean, self.ret_count + n
+            self.ret_mean += delta * n / total
+            self.ret_var = (self.ret_var * self.ret_count + batch_var * n
+                            + delta ** 2 * self.ret_count * n / total) / total
+            self.ret_count = total
+        scale = math.sqrt(self.ret_var + 1e-8)
+        scaled = {}
+        for a, R in zip(agents, ret):
+            scaled[a] = float(np.clip(rewards[a] / scale, -self.clip, self.clip))
+            self.returns[a] = 0.0 if (terms.get(a, False) or truncs.get(a, False)) else float(R)
+        return obs, scaled, terms, truncs, infos
+
+
 def make_env(config: dict):
-    """RLlib's env creator: the PettingZoo parallel env with ``config``'s kwargs, wrapped by RLlib."""
+    """RLlib's env creator: the PettingZoo parallel env with ``config``'s kwargs (with
+    ``REWARD_SCALE_KEY``: its rewards scaled, ``ReturnScaled``), wrapped by RLlib."""
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
     from apf_envs import planar_arms_v0
 
-    return ParallelPettingZooEnv(planar_arms_v0.parallel_env(**config))
+    kwargs = dict(config)
+    gamma = kwargs.pop(REWARD_SCALE_KEY, None)
+    env = planar_arms_v0.parallel_env(**kwargs)
+    return ParallelPettingZooEnv(env if gamma is None else ReturnScaled(env, gamma))
 
 
 def policy_mapping(form: str):
@@ -263,7 +309,8 @@ def build_config(args: Args, agents: list[str]):
     return (PPOConfig()
             .api_stack(enable_rl_module_and_learner=True, enable_env_runner_and_connector_v2=True)
             .framework("torch")
-            .environment(ENV_NAME, env_config=args.env_kwargs())
+            .environment(ENV_NAME, env_config={**args.env_kwargs(),
+                                               **({REWARD_SCALE_KEY: args.gamma} if args.normalize_reward else {})})
             .multi_agent(policies=set(ids), policy_mapping_fn=policy_mapping(args.policy),
                          count_steps_by="env_steps")
             .rl_module(rl_module_spec=spec)
@@ -316,6 +363,7 @@ def load_resume(args: Args) -> tuple[Args, Path, Path, dict]:
         record = json.loads(record_path.read_text())
         saved = {f.name: record["args"][f.name] for f in dataclasses.fields(Args) if f.name in record["args"]}
         saved["hiddens"] = tuple(saved["hiddens"])
+        saved.setdefault("normalize_reward", False)  # a run from before the option trained on raw rewards
         resumed = dataclasses.replace(Args(**saved), resume=None, export=False, run_dir=str(run_dir),
                                       address=args.address, num_cpus=args.num_cpus,
                                       connect_timeout_s=args.connect_timeout_s)
