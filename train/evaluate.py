@@ -78,6 +78,7 @@ def make_env_and_agent(args: Args):
         label = f"{agent.algo} ({agent.args['shield']}-{trained}, seed {agent.args['seed']})"
         label += ", limits" if kwargs.get("limits") else ""
         label += GOVERNOR_LABELS[kwargs.get("governor")]
+        label += ", contacts stop the arms" if kwargs.get("on_contact") == "stop" else ""
         label += ", randomized worlds" if kwargs.get("mismatch") else ""
     env = gym.make("apf_envs/PlanarArms-v0", max_episode_steps=kwargs["max_cycles"], **kwargs)
     if agent is None:
