@@ -271,7 +271,8 @@ def centralized_env(args, num_envs: int, normalize_reward: bool = False, gamma: 
 
 
 # what may differ between a run's first start and its --resume (everything else must match)
-RESUME_FREE = ("total_timesteps", "resume", "progress_bar", "tensorboard", "torch_threads")
+RESUME_FREE = ("total_timesteps", "resume", "progress_bar", "tensorboard", "torch_threads", "checkpoint_every",
+               "snapshot_every")
 
 
 def _check_resumable(algo: str, args, saved: dict) -> None:
