@@ -171,7 +171,7 @@ def main(args: Args) -> str:
             sweep.append({**row, "base_separation_m": sep})
             if here:
                 rows.append(row)
-    for shield in ("apf", "spheres", "none"):  # the PD law on the arm with torque and joint limits
+    for shield in ("apf", "spheres", "none", "apf_damped"):  # the PD law on the arm with torque and joint limits
         rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield=shield, limits=True,
                                                         out=str(results / f"pd_{shield}_limits" / "eval"),
                                                         **common)))
