@@ -9,8 +9,13 @@ from train import stats
 rliable = pytest.importorskip("rliable")
 
 
-@pytest.mark.parametrize("shape", [(5, 1), (3, 1), (10, 4), (7, 3)])
+@pytest.mark.parametrize("shape", [(5, 1), (3, 1), (20, 1), (10, 4), (7, 3)])
 def test_iqm_and_intervals_are_rliables(shape):
+    """The IQM and the mean equal rliable's to rounding at every shape; each interval holds its
+    point and lies within the scores' range; with 7 runs or more (a bootstrap distribution of many
+    distinct values) both endpoints are within 0.35 standard errors of rliable's, seeded. With 3
+    or 5 runs the resampled IQM takes few values, and two seeded resamplings differ by a whole
+    order statistic."""
     from rliable import library as rly
     from rliable import metrics
 
@@ -19,14 +24,16 @@ def test_iqm_and_intervals_are_rliables(shape):
     assert stats.iqm(x) == pytest.approx(float(metrics.aggregate_iqm(x)), abs=1e-15)
     assert stats.mean(x) == pytest.approx(float(metrics.aggregate_mean(x)), abs=1e-15)
     point, ci = rly.get_interval_estimates({"m": x}, lambda s: np.array([metrics.aggregate_iqm(s),
-                                                                         metrics.aggregate_mean(s)]), reps=4000)
+                                                                         metrics.aggregate_mean(s)]), reps=4000,
+                                           random_state=np.random.RandomState(7))
     ours = stats.summary(x, reps=4000)
-    spread = float(np.std(x)) / np.sqrt(x.shape[0])  # the interval's scale: a bound far wider is a different method
+    spread = float(np.std(x)) / np.sqrt(x.shape[0])  # the interval's scale: a bound far off is a different method
     for k, (value, key) in enumerate(((ours["iqm"], "iqm_ci"), (ours["mean"], "mean_ci"))):
         assert value == pytest.approx(point["m"][k], abs=1e-15)
         low, high = ours[key]
-        assert low <= value <= high
-        assert abs(low - ci["m"][0, k]) < 0.35 * spread + 1e-3 and abs(high - ci["m"][1, k]) < 0.35 * spread + 1e-3
+        assert x.min() <= low <= value <= high <= x.max()
+        if shape[0] >= 7:
+            assert abs(low - ci["m"][0, k]) < 0.35 * spread and abs(high - ci["m"][1, k]) < 0.35 * spread
 
 
 def test_one_run_has_a_zero_width_interval_and_bad_scores_are_refused():
