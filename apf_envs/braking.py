@@ -117,8 +117,9 @@ spare_j / gamma_j over A's joints (the torque premise per joint is unchanged: ``
 joint of A involves A's links only, ``|(M dq)_j| <= gamma_j sqrt(2 KE_A)``). Everything above holds
 per arm with KE_A for KE: sqrt(2 KE_A) falls as before and S_A(KE_A) is arm A's stopping travel;
 every point of A moves at most alpha_A sqrt(2 KE_A) and joint j of A turns at most sigma_j
-sqrt(2 KE_A) (the bounds use A's own links). With a disturbance, G_A is G over A's joints and
-kappa_net_A = kappa_A - D G_A.
+sqrt(2 KE_A) (the bounds use A's own links). A declared disturbance is refused for now: the
+per-arm stopping under it (G over A's joints, kappa_A - D G_A) and its holding brake are not
+tested.
 
 The safe set is, for every arm A (``margins``; N[A, B] = 1 when some guarded pair has a link of A
 and one of B, A itself included when it has non-adjacent links, ``neighbours``):
@@ -137,9 +138,7 @@ h_B of every arm B with N[B, A] = 1 (A's torque enters dh/dt only through dKE_A/
 smallest constraint H, every arm whose torque enters it has lambda <= max(H, 0) / w, so
 D+H >= -(n_arms B / w) max(H, 0) and H stays >= 0, as in "The blend". An arm whose constraints
 and whose neighbours' constraints are all wider than the blend keeps its law exactly, whatever
-the others do. The envs' braked fallback brakes every arm of the env on its own. The envs refuse
-the per-arm governor with a disturbance for now: its holding brake and disturbed stopping are
-written per arm here but not tested.
+the others do. The envs' braked fallback brakes every arm of the env on its own.
 
 A declared disturbance (``disturbance_bound`` D [N m], every joint; the envs pass
 ``Disturbance.bound``)
@@ -225,9 +224,12 @@ class BrakingGovernor:
                                  f"(scene.preset_joint_limits)")
         if not isinstance(per_arm, bool):
             raise ValueError(f"per_arm must be True or False, got {per_arm!r}")
+        if per_arm and disturbance_bound:
+            raise ValueError("the per-arm brake does not take a disturbance yet (its disturbed stopping and holding "
+                             "brake are not tested per arm); use per_arm=False")
         self.per_arm = per_arm
         kappa, alpha, sigma, lo, hi, gammas, gmax = math.inf, [], [], [], [], [], []
-        arm_kappa, arm_sets = [], []  # per arm: its own joints' kappa, and the joint that sets it
+        arm_kappa = []  # per arm: its own joints' kappa
         for i, arm in enumerate(scene.arms):
             if arm.torque_limits is None:
                 raise ValueError(f"the braking governor needs torque limits on every arm (limits=True, or "
@@ -240,7 +242,6 @@ class BrakingGovernor:
             n = len(m)
             reach = np.concatenate([[0.0], np.cumsum(length)])
             arm_kappa.append(math.inf)
-            arm_sets.append((i, 0))
             for j in range(n):
                 if spare[j] <= 0:
                     raise ValueError(f"arm {i} joint {j}: torque limit {arm.torque_limits[j]:.6g} N m, less the "
@@ -251,8 +252,7 @@ class BrakingGovernor:
                 gammas.append(gamma)
                 if spare[j] / gamma < kappa:
                     kappa, sets = spare[j] / gamma, (i, j)
-                if spare[j] / gamma < arm_kappa[i]:
-                    arm_kappa[i], arm_sets[i] = spare[j] / gamma, (i, j)
+                arm_kappa[i] = min(arm_kappa[i], spare[j] / gamma)
             gmax.extend(worst)
             alpha.append(float(np.max(np.sqrt(1.0 / m + (0.25 * (length ** 2 + width ** 2)) / inertia))))
             inv = 1.0 / inertia
@@ -271,7 +271,7 @@ class BrakingGovernor:
         self.disturbance_gain = min(float(np.sum(sigma)), math.sqrt(scene.nq / lam))  # [kg^-1/2]
         self.disturbance_bound = float(disturbance_bound)  # [N m], on every joint
         self.disturbance_power = self.disturbance_bound * self.disturbance_gain  # [N m / (kg^1/2 m)]
-        if self.disturbance_power >= self.kappa and not per_arm:  # (per arm: each arm's own, _per_arm_constants)
+        if self.disturbance_power >= self.kappa:
             i, j = sets
             raise ValueError(
                 f"the braking governor cannot certify a disturbance of {self.disturbance_bound:.6g} N m per joint: "
@@ -280,7 +280,7 @@ class BrakingGovernor:
                 f"{scene.arms[i].torque_limits[j]:.6g} N m less headroom and gravity); the brake overcomes a "
                 f"disturbance below {self.kappa / self.disturbance_gain:.6g} N m per joint")
         # kappa less the disturbance's power: sqrt(2 KE) falls at least this fast under the brake (d/dt)
-        self.kappa_net = max(self.kappa - self.disturbance_power, 0.0)  # (per arm: each arm's arm_kappa_net)
+        self.kappa_net = self.kappa - self.disturbance_power
         if self.disturbance_bound > 0:  # no cap: a brake capped at k_max drifts at D gain / k_max forever
             self.k_max = math.inf
         self.gamma = np.asarray(gammas)  # (nq,) [kg^1/2 m]: |(M dq)_j| <= gamma_j sqrt(2 KE)
@@ -297,26 +297,15 @@ class BrakingGovernor:
         self.ke_switch = 0.5 * (self.kappa / self.k_max) ** 2  # [J]
         self._arm_starts = np.cumsum((0,) + scene.dofs[:-1])
         self._arm_of_joint = np.repeat(np.arange(len(scene.arms)), scene.dofs)
-        self._per_arm_constants(np.asarray(arm_kappa), arm_sets, np.asarray(sigma))
+        self._per_arm_constants(np.asarray(arm_kappa))
 
-    def _per_arm_constants(self, arm_kappa, arm_sets, sigma) -> None:
-        """The per-arm brake's constants (module docstring, "Per arm"): each arm's own kappa, its
-        disturbance gain and kappa_net, KE_s, and which arms each arm's pairs meet (``neighbours``)."""
+    def _per_arm_constants(self, arm_kappa) -> None:
+        """The per-arm brake's constants (module docstring, "Per arm"): each arm's own kappa (no
+        disturbance: it is also its kappa_net), KE_s, and which arms each arm's pairs meet
+        (``neighbours``)."""
         scene, n_arms = self.scene, len(self.scene.arms)
         self.arm_kappa = arm_kappa  # (n_arms,): min over the arm's own joints of spare_j / gamma_j
-        gains = []
-        for i, arm in enumerate(scene.arms):
-            own = sigma[self._arm_of_joint == i]
-            gains.append(min(float(np.sum(own)), math.sqrt(arm.dof / mass_matrix_lower_bound(arm))))
-        self.arm_disturbance_gain = np.asarray(gains)
-        power = self.disturbance_bound * self.arm_disturbance_gain
-        if self.per_arm and np.any(power >= arm_kappa):
-            i, j = arm_sets[int(np.argmax(power - arm_kappa))]
-            raise ValueError(
-                f"the per-arm braking governor cannot certify a disturbance of {self.disturbance_bound:.6g} N m per "
-                f"joint: on arm {i} its power can reach {power[i]:.6g} sqrt(2 KE_{i}) W, and that arm's brake removes "
-                f"{arm_kappa[i]:.6g} sqrt(2 KE_{i}) W (set by its joint {j})")
-        self.arm_kappa_net = arm_kappa - power
+        self.arm_kappa_net = arm_kappa
         self.arm_ke_switch = 0.5 * (arm_kappa / self.k_max) ** 2
         link_arm = np.repeat(np.arange(n_arms), scene.dofs)
         self.neighbours = np.zeros((n_arms, n_arms))  # [A, B] = 1: some guarded pair has a link of A and one of B

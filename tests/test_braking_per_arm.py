@@ -103,6 +103,8 @@ def test_the_per_arm_constants():
         assert math.isclose(joint[0, i], float(np.min(room - gov.joint_margin - gov.sigma[sl] * s[i])), rel_tol=1e-12)
     with pytest.raises(ValueError, match="per_arm must be True or False"):
         BrakingGovernor(scene, 0.01, per_arm=1)
+    with pytest.raises(ValueError, match="the per-arm brake does not take a disturbance yet"):
+        BrakingGovernor(scene, 0.01, per_arm=True, disturbance_bound=0.1)
     with pytest.raises(ValueError, match="governor='braking_per_arm' does not take a disturbance yet"):
         gym.make("apf_envs/PlanarArms-v0", limits=True, governor="braking_per_arm",
                  disturbance=dict(kind="step", magnitude=0.1))

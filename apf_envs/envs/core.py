@@ -1111,8 +1111,7 @@ class ArmsCore:
             sim.restore(start, braked)
             # under a disturbance, the brake's holding brake: the integrated brake chatters at rest, and a braked
             # arm crept (7 cm in 10 s under 0.3 N m) out of the safe set over long runs (issue 23)
-            net = self._governing.arm_kappa_net.min(axis=-1) if self._governing.per_arm else self._governing.kappa_net
-            hold = net * sim.ctrl_dt if self.governor.disturbance_bound > 0 else None
+            hold = self._governing.kappa_net * sim.ctrl_dt if self.governor.disturbance_bound > 0 else None
             sim.brake(braked, self._governing.brake_action, hold=hold)
             again, near = self._report(braked)
             out[braked], closest[braked] = again[braked], near[braked]
