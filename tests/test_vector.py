@@ -205,7 +205,8 @@ def _full_push(n, steps, dim, seed=0):
 LIMITED = dict(task="random", limits=True, control="torque", max_cycles=400)
 
 
-def test_threaded_and_serial_vector_envs_agree_in_failing_periods(monkeypatch):
+@pytest.mark.parametrize("shield", ["apf", "apf_damped"])  # the damper: the shield's velocity terms
+def test_threaded_and_serial_vector_envs_agree_in_failing_periods(monkeypatch, shield):
     """N = 16 runs the threaded kernel loop (``kernel.PARALLEL_MIN_BATCH``), N = 15 the serial one:
     under torque limits and full push, where periods fail, fall back and run unguarded, the first
     15 envs give the same results bit for bit (issue 23: the threaded loop returned every failed
@@ -214,7 +215,7 @@ def test_threaded_and_serial_vector_envs_agree_in_failing_periods(monkeypatch):
 
     assert kernel.PARALLEL_MIN_BATCH == 16
     monkeypatch.setenv("APF_ENVS_PRANGE", "now")  # numba's threaded loops at N = 16 (the serial one: the module's)
-    small, large = native(15, **LIMITED), native(16, **LIMITED)
+    small, large = native(15, **LIMITED, shield=shield), native(16, **LIMITED, shield=shield)
     small.reset(seed=3)
     large.reset(seed=3)
     events = 0
@@ -247,12 +248,13 @@ def test_threaded_vector_env_equals_sync_vector_env_in_failing_periods():
     assert events > 0, "the run must reach periods that fall back or run unguarded"
 
 
-def test_threaded_and_serial_governed_vector_envs_agree(monkeypatch):
+@pytest.mark.parametrize("governor", ["braking", "braking_per_arm"])
+def test_threaded_and_serial_governed_vector_envs_agree(monkeypatch, governor):
     """The braking governor's blended period (``ArmsCore._govern``: the brake mixed in at every
     evaluation) and its brake alone through the threaded loop (N = 16) and the serial one (N = 15):
     under full push, where the brake takes part in most periods, wholly in some and in part in
     others, the first 15 envs give the same results bit for bit, the blend factor included."""
-    governed = dict(LIMITED, governor="braking")
+    governed = dict(LIMITED, governor=governor)
     monkeypatch.setenv("APF_ENVS_PRANGE", "now")
     small, large = native(15, **governed), native(16, **governed)
     small.reset(seed=4)
