@@ -17,11 +17,7 @@ from .geometry import _exact, _half_extent
 @_jit(borrow=True)
 def _stopping(ke, gov):
     """S(KE) [sqrt(kg) m / s * s]: ``BrakingGovernor.stopping`` from a ``World.gov`` row."""
-    ks, kappa, kmax = gov[G_KE_SWITCH], gov[G_KAPPA_NET], gov[G_KMAX]
-    ke = max(ke, 0.0)
-    if ke >= ks:
-        return (ke - ks) / kappa + math.sqrt(2.0 * ks) / kmax
-    return math.sqrt(2.0 * ke) / kmax
+    return _stopping_arm(ke, gov[G_KE_SWITCH], gov[G_KAPPA_NET], gov[G_KMAX])
 
 
 @_jit(borrow=True)
@@ -100,7 +96,8 @@ def _govern_terms(y, ke, model, w, work):
 
 @_jit(borrow=True)
 def _stopping_arm(ke, ks, kappa, kmax):
-    """S_A(KE_A) of one arm under its own brake (``_stopping`` with that arm's KE_s and kappa_net)."""
+    """S(KE) under a brake of switch energy ks, net gain kappa and cap kmax (``_stopping``; the per-arm
+    brake: one arm's, from its own KE_s and kappa_net)."""
     ke = max(ke, 0.0)
     if ke >= ks:
         return (ke - ks) / kappa + math.sqrt(2.0 * ks) / kmax
