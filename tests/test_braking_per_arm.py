@@ -9,15 +9,14 @@ import math
 import gymnasium as gym
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
 
 import apf_envs  # noqa: F401  (registers the envs)
 from apf_envs import kernel
 from apf_envs.braking import BrakingGovernor
 from apf_envs.scene import paper_scene
-from benchmarks.certificate_audit import oracle_contacts
 from benchmarks.sampled_data import _rhs, boundary_state, guarded_clearances
 from tests.oracle import dynamics as odyn
+from tests.test_sampled_data import _run as sampled_run
 
 GOVERNED = dict(task="paper", control="torque", tau_max=30.0, limits=True, governor="braking_per_arm")
 PERIODS = 30
@@ -190,40 +189,11 @@ def test_the_per_arm_brake_stops_each_arm_on_its_own_energy():
 
 
 def _run(shield, policy, row=None, seed=3):
-    """Every period's smallest oracle margin over its instants and end (re-integrated by Radau
-    under the law it ran), overlaps, braked and blended periods; ``row``: the kept periods
-    integrated under a ``World.gov`` row of one's own instead (the mutant)."""
-    env, core = _env(shield=shield)
-    sim, gov, scene, nq = core.sim, core.governor, core.scene, core.scene.nq
-    rng = np.random.default_rng(seed)
-    one = np.ones(1, dtype=bool)
-    push = np.sign(rng.standard_normal(env.action_space.shape)).astype(np.float32)
-    worst, overlaps, braked, blended = [], 0, 0, 0
-    for _ in range(PERIODS):
-        y = sim.state_array
-        y[0] = per_arm_boundary_state(core, gov, rng, float(rng.uniform()))
-        sim.restore(y, one)
-        y0 = sim.state_array[0].copy()
-        a = push if policy == "push" else rng.uniform(-1.0, 1.0, env.action_space.shape).astype(np.float32)
-        cmd = core.command(core.check_actions(a[None], ~core.done)[0])[0]
-        _, _, term, trunc, info = env.step(a)
-        if info["braked"]:
-            braked += 1
-            f = _rhs(sim, sim._governor_model, kernel.BRAKE, np.zeros(nq))
-        else:
-            blended += info["governor_blend"] < 1.0
-            f = _rhs(sim, sim._model, kernel.TORQUE, cmd, gov_row=row)
-        sol = solve_ivp(f, (0.0, sim.ctrl_dt), y0, method="Radau", rtol=1e-10, atol=1e-10, dense_output=True)
-        assert sol.success
-        low = np.inf
-        for t in np.linspace(0.0, sim.ctrl_dt, INSTANTS + 2)[1:]:
-            yt = sol.sol(t)
-            low = min(low, min(min(m) for m in arm_margins(gov, scene, yt)))
-            overlaps += int(oracle_contacts(scene, yt[:nq])[0] <= 0)
-        worst.append(low)
-        if term or trunc:
-            env.reset(seed=int(rng.integers(1 << 30)))
-    return np.array(worst), overlaps, braked, blended
+    """``tests/test_sampled_data._run`` under the per-arm governor: starts on the per-arm set's
+    boundary, margins per arm."""
+    return sampled_run(shield, policy, row=row, seed=seed, governor="braking_per_arm", periods=PERIODS,
+                       start=lambda core, gov, rng: per_arm_boundary_state(core, gov, rng, float(rng.uniform())),
+                       margin=lambda gov, scene, y: min(min(m) for m in arm_margins(gov, scene, y)))
 
 
 @pytest.mark.parametrize("shield", [None, "apf"])

@@ -21,12 +21,22 @@ INSTANTS = 12  # inside each period, besides its end
 TOL = 1e-9  # Radau's own error in a margin at 1e-10 is about this
 
 
-def _run(shield, policy, row=None, seed=3):
+def _start(core, gov, rng):
+    return boundary_state(core, gov, rng, speed=float(rng.uniform()))
+
+
+def _margin(gov, scene, y):
+    return min(margins(gov, scene, y))
+
+
+def _run(shield, policy, row=None, seed=3, governor="braking", start=_start, margin=_margin, periods=PERIODS):
     """Every period's smallest oracle margin over its instants and end, and whether a pair
     overlapped, re-integrated under the law it ran; ``row``: integrate kept periods under a
-    ``World.gov`` row of one's own instead (the mutants; () for no blend)."""
+    ``World.gov`` row of one's own instead (the mutants; () for no blend). ``governor``, ``start``
+    (core, governor, rng) -> a start state and ``margin`` (governor, scene, y) -> its smallest
+    margin: the per-arm governor's (``tests/test_braking_per_arm.py``)."""
     env = gym.make("apf_envs/PlanarArms-v0", task="paper", control="torque", tau_max=30.0, limits=True,
-                   governor="braking", shield=shield)
+                   governor=governor, shield=shield)
     env.reset(seed=0)
     core = env.unwrapped._task
     sim, gov, scene = core.sim, core.governor, core.scene
@@ -35,9 +45,9 @@ def _run(shield, policy, row=None, seed=3):
     one = np.ones(1, dtype=bool)
     push = np.sign(rng.standard_normal(env.action_space.shape)).astype(np.float32)
     worst, overlaps, braked, blended = [], 0, 0, 0
-    for _ in range(PERIODS):
+    for _ in range(periods):
         y = sim.state_array
-        y[0] = boundary_state(core, gov, rng, speed=float(rng.uniform()))
+        y[0] = start(core, gov, rng)
         sim.restore(y, one)
         y0 = sim.state_array[0].copy()
         a = push if policy == "push" else rng.uniform(-1.0, 1.0, env.action_space.shape).astype(np.float32)
@@ -56,7 +66,7 @@ def _run(shield, policy, row=None, seed=3):
         low = np.inf
         for t in np.linspace(0.0, sim.ctrl_dt, INSTANTS + 2)[1:]:
             yt = sol.sol(t)
-            low = min(low, min(margins(gov, scene, yt)))
+            low = min(low, margin(gov, scene, yt))
             overlaps += int(oracle_contacts(scene, yt[:nq])[0] <= 0)
         worst.append(low)
         if term or trunc:
