@@ -140,6 +140,35 @@ D+H >= -(n_arms B / w) max(H, 0) and H stays >= 0, as in "The blend". An arm who
 and whose neighbours' constraints are all wider than the blend keeps its law exactly, whatever
 the others do. The envs' braked fallback brakes every arm of the env on its own.
 
+Split travel (``split=True``, ``governor="braking_split"``)
+-----------------------------------------------------------
+The one-gain brake above charges every arm's pair with (alpha_A + alpha_max) S(KE): both bodies as if
+each had all of the scene's kinetic energy. Under that brake it cannot: M is block-diagonal and the brake
+is -k M dq with one k, so dKE_A/dt = -2 k KE_A for every arm A (the Coriolis terms are skew within an
+arm, gravity is cancelled), and every share KE_A / KE is constant along the brake. So arm A's stopping
+travel is exactly S_A = sqrt(KE_A / KE) S(KE) (d S_A / dt = -sqrt(2 KE_A)), and an arm at rest travels
+nothing. The safe set keeps the brake and the blend and charges each arm its own share:
+
+    h_A = c_A - margin - alpha_A S_A - max(N[A, A] alpha_A S_A, max_{B != A} N[A, B] alpha_B S_B) >= 0,
+    m_j - joint_margin - sigma_j S_A >= 0 for every limited joint j of A
+
+(N: ``neighbours``; the max is 0 for an arm that meets only obstacles). In the paper scene (alpha_A =
+alpha_max = alpha) the one brake charges every arm 2 alpha S; with equal energies each arm is charged
+sqrt(2) alpha S, and an arm at rest only its partner's alpha S.
+**Theorem.** Under the brake each constraint is non-decreasing. c_A is attained by a pair with an
+obstacle (its distance falls at most alpha_A sqrt(2 KE_A)), with A itself (2 alpha_A sqrt(2 KE_A)) or
+with an arm B, N[A, B] = 1 (alpha_A sqrt(2 KE_A) + alpha_B sqrt(2 KE_B)). The subtracted travel falls at
+alpha_A sqrt(2 KE_A) plus the rate of the maximum's attaining term X*, alpha_X* sqrt(2 KE_X*); because
+the shares are constant, sqrt(2 KE_X) = S_X sqrt(2 KE) / S(KE) for every X, so the term that is largest
+in travel is largest in rate, alpha_X* sqrt(2 KE_X*) >= alpha_X sqrt(2 KE_X) for the pair's X. Joints
+likewise with S_A. **The blend** is unchanged (one lambda over every constraint): the torque enters
+dh/dt through each dKE_A/dt = dq_A^T (tau_A - g_A - ...), affine in it, and the coefficients stay bounded
+on S: d sqrt(KE_A) / dt is dKE_A/dt / (2 sqrt(KE_A)) with norm(dq_A) <= sqrt(2 KE_A / lambda_min), and
+S(KE) / sqrt(KE) is sqrt(2) / k_max below KE_s and smooth above. Where the argument needs the shares
+constant it needs the one-gain brake and no disturbance (a disturbance changes them): ``split`` is
+refused with a disturbance and with ``per_arm`` (whose arms brake at different rates, so its travel
+is the sum over the arms, above).
+
 A declared disturbance (``disturbance_bound`` D [N m], every joint; the envs pass
 ``Disturbance.bound``)
 -------------------------------------------------------------------------------------------
@@ -188,12 +217,14 @@ class BrakingGovernor:
 
     ``margin`` [m] and ``joint_margin`` [rad] are the separations kept at rest; ``sim_dt`` [s]
     sets ``k_max = 0.5 / sim_dt``; ``per_arm``: every arm brakes on its own kinetic energy (module
-    docstring, "Per arm"; ``arm_kappa``, ``arm_kappa_net``, ``arm_ke_switch``, ``neighbours``).
+    docstring, "Per arm"; ``arm_kappa``, ``arm_kappa_net``, ``arm_ke_switch``, ``neighbours``);
+    ``split``: the one-gain brake, each arm's pairs and joints charged with its own share of the
+    stopping travel (module docstring, "Split travel").
     """
 
     def __init__(self, scene: Scene, sim_dt: float, margin: float = 0.005, joint_margin: float = 0.01,
                  torque_headroom: float = TORQUE_HEADROOM, disturbance_bound: float = 0.0, blend: float = BLEND,
-                 joint_blend: float = JOINT_BLEND, per_arm: bool = False):
+                 joint_blend: float = JOINT_BLEND, per_arm: bool = False, split: bool = False):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
         for name, v in (("sim_dt", sim_dt), ("margin", margin), ("joint_margin", joint_margin), ("blend", blend),
@@ -222,12 +253,17 @@ class BrakingGovernor:
                 raise ValueError(f"the braking governor cannot certify arm {i}: its first link can reach its mount "
                                  f"(obstacle {arm.mount}) and {what}; give joint 0 limits that keep it clear "
                                  f"(scene.preset_joint_limits)")
-        if not isinstance(per_arm, bool):
-            raise ValueError(f"per_arm must be True or False, got {per_arm!r}")
+        for name, v in (("per_arm", per_arm), ("split", split)):
+            if not isinstance(v, bool):
+                raise ValueError(f"{name} must be True or False, got {v!r}")
         if per_arm and disturbance_bound:
             raise ValueError("the per-arm brake does not take a disturbance yet (its disturbed stopping and holding "
                              "brake are not tested per arm); use per_arm=False")
-        self.per_arm = per_arm
+        if split and (per_arm or disturbance_bound):
+            raise ValueError("split=True charges each arm its share of the one-gain brake's travel, which stays "
+                             "constant only without a disturbance and with one gain; it takes neither per_arm=True "
+                             f"nor a disturbance (got per_arm={per_arm}, disturbance_bound={disturbance_bound!r})")
+        self.per_arm, self.split = per_arm, split
         kappa, alpha, sigma, lo, hi, gammas, gmax = math.inf, [], [], [], [], [], []
         arm_kappa = []  # per arm: its own joints' kappa
         for i, arm in enumerate(scene.arms):
@@ -335,7 +371,7 @@ class BrakingGovernor:
         limits = [np.broadcast_to(a, lead + a.shape) for a in (self.lower, self.upper)]
         # then the per-arm brake's (``kernel.governor_arm_columns``): the mode, each arm's kappa, KE_s, kappa_net and
         # alpha, and the neighbours matrix, row by row
-        arms = [np.full(lead + (1,), float(self.per_arm))]
+        arms = [np.full(lead + (1,), 1.0 if self.per_arm else 2.0 if self.split else 0.0)]
         arms += [np.broadcast_to(a, lead + a.shape[-1:]) for a in (self.arm_kappa, self.arm_ke_switch,
                                                                     self.arm_kappa_net, self.alpha)]
         arms.append(np.broadcast_to(self.neighbours.reshape(-1), lead + (self.neighbours.size,)))
@@ -358,14 +394,34 @@ class BrakingGovernor:
         kmax = self.k_max
         return np.where(ke >= ks, (ke - ks) / kappa + np.sqrt(2 * ks) / kmax, np.sqrt(2 * ke) / kmax)
 
+    def split_stopping(self, ke) -> np.ndarray:
+        """S_A = sqrt(KE_A / KE) S(KE) (module docstring, "Split travel"): each arm's stopping travel
+        under the one-gain brake, ``ke`` (N, n_arms) each arm's KE [J], KE their sum; S(KE) / sqrt(KE)
+        is sqrt(2) / k_max below KE_s (so at rest too)."""
+        ke = np.maximum(np.asarray(ke, float), 0.0)
+        total = ke.sum(axis=-1)
+        ks, kappa, kmax = self.ke_switch, self.kappa_net, self.k_max
+        with np.errstate(divide="ignore", invalid="ignore"):
+            per = np.where(total >= ks, ((total - ks) / kappa + np.sqrt(2 * ks) / kmax) / np.sqrt(total),
+                           math.sqrt(2.0) / kmax)
+        return np.sqrt(ke) * per[..., None]
+
     def margins(self, guarded, q, ke) -> tuple[np.ndarray, np.ndarray]:
         """The certificate's slack at states: ``guarded`` (N, n_arms) exact clearances c_A [m],
-        ``q`` (N, nq), ``ke`` (N,) [J] (per arm: (N, n_arms), each arm's own). Returns (pair (N,
-        n_arms) [m], joint (N, n_arms) [rad]): c_A - margin - (alpha_A + alpha_max) S(KE) (per arm:
-        c_A - margin - alpha_A S_A - sum_B N[A, B] alpha_B S_B), and per arm the smallest m_j -
-        joint_margin - sigma_j S(KE) (per arm: S_A) over its limited joints (inf: none). The state
-        is in S iff all are >= 0."""
+        ``q`` (N, nq), ``ke`` (N,) [J] (per arm and split: (N, n_arms), each arm's own). Returns (pair
+        (N, n_arms) [m], joint (N, n_arms) [rad]): c_A - margin - (alpha_A + alpha_max) S(KE) (per arm:
+        c_A - margin - alpha_A S_A - sum_B N[A, B] alpha_B S_B; split: c_A - margin - alpha_A S_A -
+        max_B N[A, B] alpha_B S_B, S_A = sqrt(KE_A / KE) S(KE)), and per arm the smallest m_j -
+        joint_margin - sigma_j S(KE) (per arm and split: S_A) over its limited joints (inf: none). The
+        state is in S iff all are >= 0."""
         room = np.minimum(np.asarray(q) - self.lower, self.upper - np.asarray(q))
+        if self.split:  # ke (N, n_arms): each arm's share of the one brake's travel
+            s = self.split_stopping(ke)
+            travel = self.alpha * s
+            pair = (np.asarray(guarded) - self.margin - travel
+                    - np.max(travel[:, None, :] * self.neighbours, axis=-1, initial=0.0))
+            joint = room - self.joint_margin - self.sigma * s[:, self._arm_of_joint]
+            return pair, np.minimum.reduceat(joint, self._arm_starts, axis=1)
         if self.per_arm:  # ke (N, n_arms): c_A - margin - alpha_A S_A - sum_B N[A, B] alpha_B S_B; joints sigma_j S_A
             s = self.stopping(ke)
             travel = self.alpha * s

@@ -248,7 +248,7 @@ def test_threaded_vector_env_equals_sync_vector_env_in_failing_periods():
     assert events > 0, "the run must reach periods that fall back or run unguarded"
 
 
-@pytest.mark.parametrize("governor", ["braking", "braking_per_arm"])
+@pytest.mark.parametrize("governor", ["braking", "braking_per_arm", "braking_split"])
 def test_threaded_and_serial_governed_vector_envs_agree(monkeypatch, governor):
     """The braking governor's blended period (``ArmsCore._govern``: the brake mixed in at every
     evaluation) and its brake alone through the threaded loop (N = 16) and the serial one (N = 15):

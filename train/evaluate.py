@@ -26,7 +26,8 @@ import tyro
 import apf_envs  # noqa: F401 - registers the env ids
 from train.common import DOMAIN_RANDOMIZATION, TaskArgs, shield_kwarg
 
-GOVERNOR_LABELS = {None: "", "braking": ", braking governor", "braking_per_arm": ", per-arm braking governor"}
+GOVERNOR_LABELS = {None: "", "braking": ", braking governor", "braking_per_arm": ", per-arm braking governor",
+                   "braking_split": ", split-travel braking governor"}
 COLUMNS = ("agent", "shield", "episodes", "success_rate", "mean_time_to_goal_s", "mean_return",
            "collision_episodes", "collision_steps", "overlap_steps", "mount_contact_steps", "min_exact_clearance_m",
            "shield_active_fraction", "mean_shield_torque_Nm")

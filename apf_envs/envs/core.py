@@ -62,7 +62,9 @@ INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mo
                 "reward_collision": "sum"}
 # The braking governor (apf_envs.braking): near the edge of the set from which the brake stops the arms in
 # the free space the brake is blended into the policy's law, wholly on the edge.
-GOVERNORS = ("braking", "braking_per_arm")  # one brake for every arm, or each arm its own (apf_envs.braking)
+# one brake for every arm, each arm its own, or one brake with each arm charged its share of the travel
+# (apf_envs.braking)
+GOVERNORS = ("braking", "braking_per_arm", "braking_split")
 # The largest tau_max accepted [N m]: two orders of magnitude above the largest joint torques of
 # industrial arms (~1e4 N m), far from where the policy torque's square (the shield's energy
 # bound) loses precision; a larger scale is no arm (1e300 overflowed to inf in the step).
@@ -181,6 +183,10 @@ class EnvConfig:
         if self.governor == "braking_per_arm" and self.disturbance is not None:
             raise ValueError("governor='braking_per_arm' does not take a disturbance yet (its holding brake and "
                              "disturbed stopping are not tested per arm); use governor='braking'")
+        if self.governor == "braking_split" and self.disturbance is not None:
+            raise ValueError("governor='braking_split' does not take a disturbance: a disturbance changes each arm's "
+                             "share of the kinetic energy along the brake, which its travel bound needs constant "
+                             "(apf_envs.braking, 'Split travel'); use governor='braking'")
         if self.governor is not None and not self.exact_audit:
             raise ValueError("governor='braking' reads the exact clearances: it needs exact_audit=True")
         if not (self.shield is None or (isinstance(self.shield, str) and self.shield in SHIELDS)):
@@ -485,7 +491,8 @@ class ArmsCore:
 
     def _make_governor(self, world: Scene) -> BrakingGovernor:
         return BrakingGovernor(world, self.sim.sim_dt, disturbance_bound=self._brake_bound,
-                               per_arm=self.config.governor == "braking_per_arm")
+                               per_arm=self.config.governor == "braking_per_arm",
+                               split=self.config.governor == "braking_split")
 
     def _check_worlds(self) -> None:
         """Refuse ``randomize`` ranges that can draw a world in which no start and goal can be
@@ -1075,7 +1082,7 @@ class ArmsCore:
         """The braking certificate's slack (``BrakingGovernor.margins``, each env with its own
         world's constants) of the current states, from an audit ``out``: (pair [m], joint
         [rad]), (N, n_arms) each."""
-        ke = self._arm_kinetic() if self._governing.per_arm else self.sim.kinetic
+        ke = self._arm_kinetic() if self._governing.per_arm or self._governing.split else self.sim.kinetic
         return self._governing.margins(out[..., kernel.GUARDED], self.sim.q, ke)
 
     def _arm_kinetic(self) -> np.ndarray:

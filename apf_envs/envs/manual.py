@@ -255,7 +255,9 @@ COMMON = r"""
                                             space, else brake it (``apf_envs.braking``); needs
                                             torque limits; ``"braking_per_arm"``: each arm brakes
                                             on its own energy, blended only where its own
-                                            constraints need it
+                                            constraints need it; ``"braking_split"``: one
+                                            brake, each arm charged only its share of the
+                                            stopping travel
     ``task``               ``"paper"``      @TASK_NAMES@ (Starting State)
     ``control``            ``"impedance"``  ``"impedance"`` (joint targets) or ``"torque"``
     ``shield``             ``"apf"``        @SHIELD_NAMES@

@@ -66,11 +66,15 @@ def _govern_terms(y, ke, model, w, work):
     H_joint / joint_blend), 0, 1), H_pair = min_A c_A - margin - (alpha_A + alpha_max) S(KE) and
     H_joint = min_j room_j - joint_margin - sigma_j S(KE) over the limited joints: the state's
     braking margins (``BrakingGovernor.margins``), so lambda = 0 wherever the state is on the safe
-    set's boundary or outside it (NaN counts as outside)."""
+    set's boundary or outside it (NaN counts as outside). Split travel (mode 2, ``apf_envs.braking``,
+    "Split travel"): the same brake, with alpha_A S_A + max_B N[A, B] alpha_B S_B for the pair travel and
+    sigma_j S_A for the joints, S_A = sqrt(KE_A / KE) S(KE)."""
     gov, gv = w.gov, work.gv
     nq = model.lengths.shape[0]
-    n_arms = model.arm_start.shape[0] - 1
-    if gov[G_ALPHA + n_arms + 3 * nq] == 1.0:  # the per-arm brake (``governor_arm_columns``)
+    arm_start = model.arm_start
+    n_arms = arm_start.shape[0] - 1
+    mode = gov[G_ALPHA + n_arms + 3 * nq]  # ``governor_arm_columns``: 0 one brake, 1 per arm, 2 split travel
+    if mode == 1.0:
         _govern_arms(y, model, w, work)
         return
     k = 0.0 if ke <= 0.0 else min(gov[G_KAPPA] / math.sqrt(2.0 * ke), gov[G_KMAX])
@@ -79,17 +83,34 @@ def _govern_terms(y, ke, model, w, work):
     clear = gv[GV_BRAKE + 2 * nq:GV_BRAKE + 2 * nq + n_arms]
     _clearances(model, w, work, clear)
     s = _stopping(ke, gov)
+    sa = GV_BRAKE + 5 * nq  # split: each arm's S_A = sqrt(KE_A) S(KE) / sqrt(KE), its travel alpha_A S_A
+    if mode == 2.0:
+        x = G_ALPHA + n_arms + 3 * nq + 1
+        al, nb = x + 3 * n_arms, x + 4 * n_arms
+        per = (s / math.sqrt(ke) if ke >= gov[G_KE_SWITCH] and ke > 0.0 else math.sqrt(2.0) / gov[G_KMAX])
+        for i in range(n_arms):
+            gv[sa + i] = math.sqrt(max(gv[GV_BRAKE + 3 * nq + i], 0.0)) * per
     h, finite = math.inf, True
     for i in range(n_arms):
-        v = (clear[i] - gov[G_MARGIN] - gov[G_ALPHA + i] * s) / gov[G_BLEND]
+        if mode == 2.0:  # alpha_A S_A + max_B N[A, B] alpha_B S_B (``BrakingGovernor.margins``)
+            other = 0.0
+            for b in range(n_arms):
+                if gov[nb + i * n_arms + b] != 0.0:
+                    other = max(other, gov[al + b] * gv[sa + b])
+            t = gov[al + i] * gv[sa + i] + other
+        else:
+            t = gov[G_ALPHA + i] * s
+        v = (clear[i] - gov[G_MARGIN] - t) / gov[G_BLEND]
         finite = finite and v == v
         h = min(h, v)
     sigma, lower, upper = G_ALPHA + n_arms, G_ALPHA + n_arms + nq, G_ALPHA + n_arms + 2 * nq
-    for j in range(nq):
-        room = min(y[j] - gov[lower + j], gov[upper + j] - y[j])
-        v = (room - gov[G_JOINT_MARGIN] - gov[sigma + j] * s) / gov[G_JOINT_BLEND]
-        finite = finite and v == v
-        h = min(h, v)
+    for i in range(n_arms):
+        si = gv[sa + i] if mode == 2.0 else s
+        for j in range(arm_start[i], arm_start[i + 1]):
+            room = min(y[j] - gov[lower + j], gov[upper + j] - y[j])
+            v = (room - gov[G_JOINT_MARGIN] - gov[sigma + j] * si) / gov[G_JOINT_BLEND]
+            finite = finite and v == v
+            h = min(h, v)
     gv[GV_LAMBDA] = min(h, 1.0) if finite and h > 0.0 else 0.0
     gv[GV_ON] = 1.0
 
