@@ -78,7 +78,8 @@ def run(script: str, name: str, seeds, extra=(), runs: str = "runs", results: st
 
 
 def collect(run_dir: Path, results: Path, episodes: int) -> None:
-    """Copy a finished run's ``COLLECTED`` files to ``results/<run name>`` and append its rows to
+    """Copy a finished run's ``COLLECTED`` files (and a resumed run's earlier logs,
+    ``progress.part<k>.csv``) to ``results/<run name>`` and append its rows to
     ``results/table.md``; a run already there is left as it is."""
     from train import report
 
@@ -89,6 +90,8 @@ def collect(run_dir: Path, results: Path, episodes: int) -> None:
     dest.mkdir(parents=True, exist_ok=True)
     for f in COLLECTED:
         shutil.copy2(run_dir / f, dest / f)
+    for part in run_dir.glob("progress.part*.csv"):  # a resumed run's earlier log (``train.common.read_progress``)
+        shutil.copy2(part, dest / part.name)
     report.main(report.Args(results=str(results), append=(str(dest),), episodes=episodes))
 
 
