@@ -4,10 +4,11 @@ say "certified" where some pair of bodies is in contact?
 Every cell is one configuration driven by one adversarial policy in the native vector env,
 ``--steps`` env steps. Configurations (``CONFIGS``): ``apf`` (the default shield, unlimited torque,
 torque mode at ``tau_max`` = 200 N m), ``apf+limits+governor`` (torque and joint limits, the
-braking governor), ``cbf+limits`` (the CBF-QP filter under the limits), ``randomized`` (apf in
-randomized worlds), ``disturbance`` (apf with a 5 N m step disturbance within its declared bound)
-``arms8x6`` (the 8 x 6 scene, crossing task), ``governor+disturbance`` (the governor under a
-0.3 N m step disturbance, within the 0.359 N m its brake overcomes) and ``cbf+limits+governor``
+braking governor; ``apf+limits+split``: its split-travel form), ``cbf+limits`` (the CBF-QP filter
+under the limits), ``randomized`` (apf in randomized worlds), ``disturbance`` (apf with a 5 N m step
+disturbance within its declared bound), ``arms8x6`` (the 8 x 6 scene, crossing task),
+``governor+disturbance`` (the governor under a 0.3 N m step disturbance, within the 0.359 N m its
+brake overcomes) and ``cbf+limits+governor``
 (the CBF-QP filter with the governor's brake as its backup: the braking theorem certifies it).
 Policies: ``uniform`` in the action box, ``bang-bang`` (each entry -1 or +1 at random every step),
 ``push`` (one random corner of the box per env, held for a block of 200 steps) and ``chaser``
@@ -68,6 +69,7 @@ RANDOMIZE = dict(base_x=(-0.2, 0.2), obstacle_xy=(-0.05, 0.05), mass_scale=(0.8,
 CONFIGS = {
     "apf": dict(task="random", control="torque", tau_max=200.0),
     "apf+limits+governor": dict(task="random", control="torque", tau_max=200.0, limits=True, governor="braking"),
+    "apf+limits+split": dict(task="random", control="torque", tau_max=200.0, limits=True, governor="braking_split"),
     "cbf+limits": dict(task="random", control="torque", tau_max=200.0, limits=True, shield="cbf"),
     "randomized": dict(task="random", control="torque", tau_max=200.0, randomize=RANDOMIZE),
     "disturbance": dict(task="random", control="torque", tau_max=200.0,
@@ -136,7 +138,8 @@ def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, ora
     kwargs = dict(CONFIGS[config])
     # the governed periods the reference integrator can replay: the blend of the held command (no filter)
     # (not under a disturbance: the uncapped brake's discontinuity at rest stalls an implicit integrator)
-    replay = kwargs.get("governor") == "braking" and kwargs.get("shield") != "cbf" and "disturbance" not in kwargs
+    replay = (kwargs.get("governor") in ("braking", "braking_split") and kwargs.get("shield") != "cbf"
+              and "disturbance" not in kwargs)
     env = gym.make_vec("apf_envs/PlanarArms-v0", num_envs=num_envs, vectorization_mode="vector_entry_point",
                        **kwargs)
     core = env.unwrapped._task

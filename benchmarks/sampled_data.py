@@ -254,13 +254,18 @@ def _mass(scene, q):
 
 def margins(gov, scene, y) -> tuple[float, float]:
     """The smallest braking margins over the arms, (pair [m], joint [rad]), of state y, from the
-    oracle's exact clearances of each arm's guarded pairs and its kinetic energy."""
+    oracle's exact clearances of each arm's guarded pairs and the kinetic energy (each arm's, for
+    the per-arm and split-travel governors)."""
     from tests.oracle import dynamics as odyn
 
     nq = scene.nq
     q, dq = y[:nq], y[nq:2 * nq]
-    ke = 0.5 * odyn.scene_speed(scene, q, dq) ** 2
-    pair, joint = gov.margins(guarded_clearances(scene, q)[None], q[None], np.array([ke]))
+    if gov.per_arm or gov.split:  # each arm's own KE
+        ke = np.array([[float(odyn.kinetic_energy(arm, q[sl], dq[sl])) for arm, sl in zip(scene.arms,
+                                                                                           scene.arm_slices)]])
+    else:
+        ke = np.array([0.5 * odyn.scene_speed(scene, q, dq) ** 2])
+    pair, joint = gov.margins(guarded_clearances(scene, q)[None], q[None], ke)
     return float(pair.min()), float(joint.min())
 
 

@@ -150,6 +150,23 @@ def tiny_run(tmp_path_factory):
     return run_dir
 
 
+def test_a_governed_run_is_deployed_under_another_governor(tiny_run, tmp_path):
+    """``governor_override``: a run trained with limits under the one-brake governor, evaluated under
+    the split-travel one (its label says so, and its episodes run governed: the blend shows); a run
+    trained without limits is refused, naming the override."""
+    run_dir = tmp_path / "governed"
+    ppo.main(ppo.Args(total_timesteps=128, num_envs=2, n_steps=64, batch_size=64, n_epochs=1, limits=True,
+                      governor="braking", max_cycles=20, run_dir=str(run_dir), progress_bar=False,
+                      tensorboard=False))
+    row = evaluate.main(evaluate.Args(model=str(run_dir), episodes=1, out=str(tmp_path / "split"), video=False,
+                                      governor_override="braking_split"))
+    assert row["agent"].endswith("limits, split-travel braking governor, deployed under it"), row["agent"]
+    assert row["blended_fraction"] > 0
+    with pytest.raises(ValueError, match="governor_override='braking_split' needs a model trained with limits"):
+        evaluate.main(evaluate.Args(model=str(tiny_run), episodes=1, out=str(tmp_path / "no"), video=False,
+                                    governor_override="braking_split"))
+
+
 def test_evaluation_reproduces_its_numbers_for_a_fixed_seed(tiny_run, tmp_path):
     rows = []
     for k in range(2):

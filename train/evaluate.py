@@ -48,6 +48,9 @@ class Args(TaskArgs):
     shield_override: str | None = None
     """a saved model only: evaluate under this shield (a registered name or "none") instead of the one it
     trained with"""
+    governor_override: str | None = None
+    """a saved model trained with limits only: evaluate under this governor (train.common's --governor names)
+    instead of the one it trained with"""
     video: bool = True
     """write video.mp4 of one episode (needs the render extra)"""
     video_episode: int = 0
@@ -73,12 +76,18 @@ def make_env_and_agent(args: Args):
         kwargs = dict(agent.env_kwargs)
         if args.shield_override is not None:
             kwargs["shield"] = shield_kwarg(args.shield_override)
+        if args.governor_override is not None:
+            if not kwargs.get("limits"):
+                raise ValueError(f"governor_override={args.governor_override!r} needs a model trained with limits "
+                                 f"(the governor brakes within the torque limits); {args.model} trained without")
+            kwargs["governor"] = args.governor_override
         trained = "randomized-trained" if kwargs.get("mismatch") else "trained"
         if args.domain_randomization:  # a policy trained on the nominal world, evaluated on randomized ones
             kwargs.update(DOMAIN_RANDOMIZATION)
         label = f"{agent.algo} ({agent.args['shield']}-{trained}, seed {agent.args['seed']})"
         label += ", limits" if kwargs.get("limits") else ""
         label += GOVERNOR_LABELS[kwargs.get("governor")]
+        label += ", deployed under it" if args.governor_override is not None else ""
         label += ", contacts stop the arms" if kwargs.get("on_contact") == "stop" else ""
         label += ", randomized worlds" if kwargs.get("mismatch") else ""
     env = gym.make("apf_envs/PlanarArms-v0", max_episode_steps=kwargs["max_cycles"], **kwargs)

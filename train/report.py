@@ -65,7 +65,8 @@ def _evaluate(reuse: bool, eval_args: evaluate.Args) -> dict:
 
 def run_rows(run: Path, common: dict, reuse: bool = False) -> tuple[list[dict], dict]:
     """(evaluation rows, training row) of one run directory: the run on its own env (and, trained
-    without a shield, once more with the APF shield under it), and what its safety.json counted.
+    without a shield, once more with the APF shield under it; trained under the one-brake governor,
+    once more under the split-travel one), and what its safety.json counted.
     A BenchMARL run (``train/benchmarl.py``) has its training row only: ``train.evaluate`` cannot
     load its policy."""
     record, safety = json.loads((run / "args.json").read_text()), json.loads((run / "safety.json").read_text())
@@ -75,6 +76,9 @@ def run_rows(run: Path, common: dict, reuse: bool = False) -> tuple[list[dict], 
         row = _evaluate(reuse, evaluate.Args(model=str(run), out=str(run / "eval_apf"), shield_override="apf",
                                              **common))
         rows.append({**row, "agent": row["agent"] + ", deployed with APF"})
+    if evaluated and record["args"].get("governor") == "braking":  # and deployed under the split-travel governor
+        rows.append(_evaluate(reuse, evaluate.Args(model=str(run), out=str(run / "eval_split"),
+                                                   governor_override="braking_split", **common)))
     if evaluated and record["args"].get("domain_randomization"):  # a randomized-trained run: the nominal-trained
         # PPO of the same shield on the same held-out randomized worlds, its peer (results/ppo_<shield>)
         peer = run.parent / f"ppo_{record['args']['shield']}"
