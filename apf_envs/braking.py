@@ -143,31 +143,29 @@ the others do. The envs' braked fallback brakes every arm of the env on its own.
 Split travel (``split=True``, ``governor="braking_split"``)
 -----------------------------------------------------------
 The one-gain brake above charges every arm's pair with (alpha_A + alpha_max) S(KE): both bodies as if
-each had all of the scene's kinetic energy. Under that brake it cannot: M is block-diagonal and the brake
-is -k M dq with one k, so dKE_A/dt = -2 k KE_A for every arm A (the Coriolis terms are skew within an
-arm, gravity is cancelled), and every share KE_A / KE is constant along the brake. So arm A's stopping
-travel is exactly S_A = sqrt(KE_A / KE) S(KE) (d S_A / dt = -sqrt(2 KE_A)), and an arm at rest travels
-nothing. The safe set keeps the brake and the blend and charges each arm its own share:
+each were the lightest link of the scene and had all of its kinetic energy. Under that brake neither
+holds. M is block-diagonal and the brake is -k M dq with one k, so dKE_A/dt = -2 k KE_A for every arm A
+(the Coriolis terms are skew within an arm, gravity is cancelled), and every share KE_A / KE is constant
+along the brake. So arm A's stopping travel is exactly S_A = sqrt(KE_A / KE) S(KE) (d S_A / dt = -sqrt(2
+KE_A)), and an arm at rest travels nothing. And every point of link l moves at most alpha_l sqrt(2 KE_A),
+alpha_l = sqrt(1 / m_l + rho_l^2 / I_l) its own (its kinetic energy is at most its arm's). The safe set
+keeps the brake and the blend and charges every guarded pair p = (a, b) its own two bodies' travel:
 
-    h_A = c_A - margin - alpha_A S_A - max(N[A, A] alpha_A S_A, max_{B != A} N[A, B] alpha_B S_B) >= 0,
+    h_p = d_p - margin - alpha_a S_A - alpha_b S_B >= 0 for every guarded pair (an obstacle: alpha_b S_B = 0),
     m_j - joint_margin - sigma_j S_A >= 0 for every limited joint j of A
 
-(N: ``neighbours``; the max is 0 for an arm that meets only obstacles). In the paper scene (alpha_A =
-alpha_max = alpha) the one brake charges every arm 2 alpha S; with equal energies each arm is charged
-sqrt(2) alpha S, and an arm at rest only its partner's alpha S.
-**Theorem.** Under the brake each constraint is non-decreasing. c_A is attained by a pair with an
-obstacle (its distance falls at most alpha_A sqrt(2 KE_A)), with A itself (2 alpha_A sqrt(2 KE_A)) or
-with an arm B, N[A, B] = 1 (alpha_A sqrt(2 KE_A) + alpha_B sqrt(2 KE_B)). The subtracted travel falls at
-alpha_A sqrt(2 KE_A) plus the rate of the maximum's attaining term X*, alpha_X* sqrt(2 KE_X*); because
-the shares are constant, sqrt(2 KE_X) = S_X sqrt(2 KE) / S(KE) for every X, so the term that is largest
-in travel is largest in rate, alpha_X* sqrt(2 KE_X*) >= alpha_X sqrt(2 KE_X) for the pair's X. Joints
-likewise with S_A. **The blend** is unchanged (one lambda over every constraint): the torque enters
-dh/dt through each dKE_A/dt = dq_A^T (tau_A - g_A - ...), affine in it, and the coefficients stay bounded
-on S: d sqrt(KE_A) / dt is dKE_A/dt / (2 sqrt(KE_A)) with norm(dq_A) <= sqrt(2 KE_A / lambda_min), and
-S(KE) / sqrt(KE) is sqrt(2) / k_max below KE_s and smooth above. Where the argument needs the shares
-constant it needs the one-gain brake and no disturbance (a disturbance changes them): ``split`` is
-refused with a disturbance and with ``per_arm`` (whose arms brake at different rates, so its travel
-is the sum over the arms, above).
+(d_p the pair's exact distance, ``guarded_distances``; A and B the arms of a and b, the same for a pair
+within an arm). Each arm's pair margin is the smallest h_p over its pairs. In the paper scene the one brake
+charges every pair 4 S (alpha = 2 for every arm, its light links'); a heavy link (alpha_l = 1.41) against
+the wall is charged 1.41 S_A <= 1.41 S, and two heavy links of one arm 2.83 S_A. **Theorem.** Under the brake
+every constraint is non-decreasing: d_p falls no faster than its two bodies' points move, at most alpha_a
+sqrt(2 KE_A) + alpha_b sqrt(2 KE_B), and alpha_a S_A + alpha_b S_B falls at exactly that rate. Joints
+likewise with S_A. **The blend** is unchanged (one lambda over every constraint): the torque enters dh/dt
+through each dKE_A/dt = dq_A^T (tau_A - g_A - ...), affine in it, and the coefficients stay bounded on S:
+d sqrt(KE_A) / dt is dKE_A/dt / (2 sqrt(KE_A)) with norm(dq_A) <= sqrt(2 KE_A / lambda_min), and S(KE) /
+sqrt(KE) is sqrt(2) / k_max below KE_s and smooth above. The argument needs the shares constant, so the
+one-gain brake and no disturbance (a disturbance changes them): ``split`` is refused with a disturbance and
+with ``per_arm``.
 
 A declared disturbance (``disturbance_bound`` D [N m], every joint; the envs pass
 ``Disturbance.bound``)
@@ -209,6 +207,19 @@ TORQUE_HEADROOM = 0.05
 # JOINT_BLEND), 0, 1), so the brake takes part within BLEND [m] (JOINT_BLEND [rad]) of the safe set's boundary.
 BLEND = 0.02
 JOINT_BLEND = 0.02
+
+
+def guarded_distances(scene: Scene, q) -> np.ndarray:
+    """(..., P) the exact distance [m] of every guarded pair (``Scene.pairs()``, the mounts left to the
+    joint-0 limits) at configurations q (..., nq): the rounded bodies' (``safety.pair_distance``), what the
+    split set reads (``BrakingGovernor.margins``)."""
+    from .dynamics import body_poses, forward_kinematics
+    from .safety import pair_distance
+
+    q = np.asarray(q, float)
+    kins = [forward_kinematics(arm, q[..., sl]) for arm, sl in zip(scene.arms, scene.arm_slices)]
+    centers, angles = body_poses(scene, kins)
+    return pair_distance(centers, angles, scene.body_sizes(), scene.pairs(), shapes=scene.body_shapes())
 
 
 class BrakingGovernor:
@@ -264,7 +275,7 @@ class BrakingGovernor:
                              "constant only without a disturbance and with one gain; it takes neither per_arm=True "
                              f"nor a disturbance (got per_arm={per_arm}, disturbance_bound={disturbance_bound!r})")
         self.per_arm, self.split = per_arm, split
-        kappa, alpha, sigma, lo, hi, gammas, gmax = math.inf, [], [], [], [], [], []
+        kappa, alpha, sigma, lo, hi, gammas, gmax, link_alpha = math.inf, [], [], [], [], [], [], []
         arm_kappa = []  # per arm: its own joints' kappa
         for i, arm in enumerate(scene.arms):
             if arm.torque_limits is None:
@@ -290,7 +301,8 @@ class BrakingGovernor:
                     kappa, sets = spare[j] / gamma, (i, j)
                 arm_kappa[i] = min(arm_kappa[i], spare[j] / gamma)
             gmax.extend(worst)
-            alpha.append(float(np.max(np.sqrt(1.0 / m + (0.25 * (length ** 2 + width ** 2)) / inertia))))
+            link_alpha.extend(np.sqrt(1.0 / m + (0.25 * (length ** 2 + width ** 2)) / inertia))
+            alpha.append(float(np.max(link_alpha[-n:])))
             inv = 1.0 / inertia
             rates = np.sqrt(inv + np.concatenate([[0.0], inv[:-1]]))
             # joint 0 turns link 0 about a fixed base: its centre moves at l_0 |w_0| / 2, so that link's kinetic
@@ -327,6 +339,7 @@ class BrakingGovernor:
         usable = (1.0 - self.torque_headroom) * np.concatenate([np.asarray(a.torque_limits, float) for a in scene.arms])
         self.holding_margin = float(np.min(usable - self.gravity_bound - self.disturbance_bound))
         self.alpha = np.asarray(alpha)  # (n_arms,) [kg^-1/2]: a point's speed per sqrt(2 KE)
+        self.link_alpha = np.asarray(link_alpha)  # (nq,): each link's own (alpha is its arm's largest)
         self.pair_alpha = self.alpha + self.alpha.max()  # (n_arms,): the two bodies of an arm's pair
         self.sigma = np.asarray(sigma)  # (nq,) joint rate per sqrt(2 KE)
         self.lower, self.upper = np.asarray(lo), np.asarray(hi)
@@ -348,6 +361,10 @@ class BrakingGovernor:
         for a, b in scene.pairs():
             if b < scene.n_links:
                 self.neighbours[link_arm[a], link_arm[b]] = self.neighbours[link_arm[b], link_arm[a]] = 1.0
+        # the split set's pairs (Scene.pairs() order): each side's link and arm, -1 for an obstacle
+        pairs = scene.pairs()
+        self._pair_links = np.where(pairs < scene.n_links, pairs, -1)
+        self._pair_arms = np.where(pairs < scene.n_links, link_arm[np.minimum(pairs, scene.n_links - 1)], -1)
 
     @classmethod
     def batch(cls, governors) -> BrakingGovernor:
@@ -357,7 +374,7 @@ class BrakingGovernor:
         governors share a scene's arms, joint limits, margins and sim_dt."""
         out = copy.copy(governors[0])
         for name in ("kappa", "kappa_net", "ke_switch", "alpha", "pair_alpha", "sigma", "arm_kappa", "arm_kappa_net",
-                     "arm_ke_switch"):
+                     "arm_ke_switch", "link_alpha"):
             setattr(out, name, np.array([getattr(g, name) for g in governors]))
         return out
 
@@ -370,11 +387,12 @@ class BrakingGovernor:
         per = [np.broadcast_to(a, lead + a.shape[-1:]) for a in (self.pair_alpha, self.sigma)]
         limits = [np.broadcast_to(a, lead + a.shape) for a in (self.lower, self.upper)]
         # then the per-arm brake's (``kernel.governor_arm_columns``): the mode, each arm's kappa, KE_s, kappa_net and
-        # alpha, and the neighbours matrix, row by row
+        # alpha, the neighbours matrix, row by row, and every link's alpha
         arms = [np.full(lead + (1,), 1.0 if self.per_arm else 2.0 if self.split else 0.0)]
         arms += [np.broadcast_to(a, lead + a.shape[-1:]) for a in (self.arm_kappa, self.arm_ke_switch,
                                                                     self.arm_kappa_net, self.alpha)]
         arms.append(np.broadcast_to(self.neighbours.reshape(-1), lead + (self.neighbours.size,)))
+        arms.append(np.broadcast_to(self.link_alpha, lead + self.link_alpha.shape[-1:]))  # split travel's
         return np.concatenate([np.stack(scalars, axis=-1)] + per + limits + arms, axis=-1).astype(float)
 
     @property
@@ -410,16 +428,29 @@ class BrakingGovernor:
         """The certificate's slack at states: ``guarded`` (N, n_arms) exact clearances c_A [m],
         ``q`` (N, nq), ``ke`` (N,) [J] (per arm and split: (N, n_arms), each arm's own). Returns (pair
         (N, n_arms) [m], joint (N, n_arms) [rad]): c_A - margin - (alpha_A + alpha_max) S(KE) (per arm:
-        c_A - margin - alpha_A S_A - sum_B N[A, B] alpha_B S_B; split: c_A - margin - alpha_A S_A -
-        max_B N[A, B] alpha_B S_B, S_A = sqrt(KE_A / KE) S(KE)), and per arm the smallest m_j -
+        c_A - margin - alpha_A S_A - sum_B N[A, B] alpha_B S_B; split: ``guarded`` is (N, P) every guarded
+        pair's distance d_p, ``guarded_distances``, and the margin the smallest d_p - margin - alpha_a S_A -
+        alpha_b S_B over the arm's pairs, S_A = sqrt(KE_A / KE) S(KE)), and per arm the smallest m_j -
         joint_margin - sigma_j S(KE) (per arm and split: S_A) over its limited joints (inf: none). The
         state is in S iff all are >= 0."""
         room = np.minimum(np.asarray(q) - self.lower, self.upper - np.asarray(q))
-        if self.split:  # ke (N, n_arms): each arm's share of the one brake's travel
+        if self.split:  # guarded (N, P): every guarded pair's distance; ke (N, n_arms): each arm's share
             s = self.split_stopping(ke)
-            travel = self.alpha * s
-            pair = (np.asarray(guarded) - self.margin - travel
-                    - np.max(travel[:, None, :] * self.neighbours, axis=-1, initial=0.0))
+            d = np.asarray(guarded, float)
+            if d.shape[-1] != len(self._pair_arms):
+                raise ValueError(f"split=True takes every guarded pair's exact distance, (N, {len(self._pair_arms)}) "
+                                 f"in Scene.pairs() order, got shape {d.shape}")
+            a, b = self._pair_links.T
+            la = np.broadcast_to(self.link_alpha, s.shape[:-1] + self.link_alpha.shape[-1:])
+            arm_a, arm_b = self._pair_arms.T
+            travel = la[:, a] * s[:, arm_a] + np.where(b >= 0, la[:, np.maximum(b, 0)] * s[:, np.maximum(arm_b, 0)],
+                                                       0.0)
+            h = d - self.margin - travel
+            pair = np.full(s.shape, np.inf)
+            for i in range(s.shape[1]):
+                mine = (arm_a == i) | (arm_b == i)
+                if mine.any():
+                    pair[:, i] = h[:, mine].min(axis=1)
             joint = room - self.joint_margin - self.sigma * s[:, self._arm_of_joint]
             return pair, np.minimum.reduceat(joint, self._arm_starts, axis=1)
         if self.per_arm:  # ke (N, n_arms): c_A - margin - alpha_A S_A - sum_B N[A, B] alpha_B S_B; joints sigma_j S_A

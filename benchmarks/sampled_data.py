@@ -254,8 +254,8 @@ def _mass(scene, q):
 
 def margins(gov, scene, y) -> tuple[float, float]:
     """The smallest braking margins over the arms, (pair [m], joint [rad]), of state y, from the
-    oracle's exact clearances of each arm's guarded pairs and the kinetic energy (each arm's, for
-    the per-arm and split-travel governors)."""
+    oracle's exact clearances of each arm's guarded pairs (every pair's, for the split-travel governor) and
+    the kinetic energy (each arm's, for the per-arm and split-travel governors)."""
     from tests.oracle import dynamics as odyn
 
     nq = scene.nq
@@ -265,7 +265,9 @@ def margins(gov, scene, y) -> tuple[float, float]:
                                                                                            scene.arm_slices)]])
     else:
         ke = np.array([0.5 * odyn.scene_speed(scene, q, dq) ** 2])
-    pair, joint = gov.margins(guarded_clearances(scene, q)[None], q[None], ke)
+    # the split set reads every guarded pair's distance, the others each arm's smallest
+    guarded = oracle_distances(scene, q, scene.pairs()) if gov.split else guarded_clearances(scene, q)
+    pair, joint = gov.margins(guarded[None], q[None], ke)
     return float(pair.min()), float(joint.min())
 
 

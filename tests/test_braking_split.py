@@ -1,9 +1,9 @@
 """The split-travel braking governor (``governor="braking_split"``; ``apf_envs.braking``, "Split
-travel"): the one-gain brake, with each arm's pairs and joints charged only its own share
-S_A = sqrt(KE_A / KE) S(KE) of the stopping travel. Checked against the tests' oracle geometry and
-dynamics and the Radau reference: the shares stay constant along the brake, the compiled blend is
-the oracle's lambda, the continuous trajectory stays in the split set from its boundary, and a
-blend that leaves out the partner's travel leaves it."""
+travel"): the one-gain brake, with every guarded pair charged only its two bodies' own travel,
+alpha_a S_A + alpha_b S_B, S_A = sqrt(KE_A / KE) S(KE) its arm's share. Checked against the tests'
+oracle geometry and dynamics and the Radau reference: the shares stay constant along the brake, the
+compiled blend is the oracle's lambda, the continuous trajectory stays in the split set from its
+boundary, and a blend that charges half the travel leaves it."""
 
 import math
 
@@ -15,9 +15,9 @@ import apf_envs  # noqa: F401  (registers the envs)
 from apf_envs import kernel
 from apf_envs.braking import BrakingGovernor
 from apf_envs.scene import paper_scene
-from benchmarks.sampled_data import _rhs
+from benchmarks.certificate_audit import oracle_distances
+from benchmarks.sampled_data import _rhs, boundary_state
 from tests.oracle import dynamics as odyn
-from tests.test_braking_per_arm import arm_margins, per_arm_boundary_state
 from tests.test_sampled_data import _run as sampled_run
 
 GOVERNED = dict(task="paper", control="torque", tau_max=30.0, limits=True, governor="braking_split")
@@ -36,15 +36,24 @@ def _arm_ke(scene, y):
     return np.array([float(odyn.kinetic_energy(arm, q[sl], dq[sl])) for arm, sl in zip(scene.arms, scene.arm_slices)])
 
 
-def mixed_boundary_state(core, gov, rng, speed):
-    """A state on the split set's boundary with both arms moving: ``per_arm_boundary_state``'s
-    configuration and approach plus a random velocity of every joint as large on average, scaled
-    by bisection so that the smallest margin is 0, then times ``speed``."""
+def arm_margins(gov, scene, y):
+    """(pair (n_arms,), joint (n_arms,)): the split margins of state y from the oracle's exact distance
+    of every guarded pair and each arm's kinetic energy by the oracle's mass matrix."""
+    q = y[:scene.nq]
+    pair, joint = gov.margins(oracle_distances(scene, q, scene.pairs())[None], q[None], _arm_ke(scene, y)[None])
+    return pair[0], joint[0]
+
+
+def mixed_boundary_state(core, gov, rng, speed, mixed=True):
+    """A state on the split set's boundary: ``boundary_state``'s configuration and fastest approach
+    (with ``mixed``, plus a random velocity of every joint as large on average: both arms moving),
+    scaled by bisection so that the smallest split margin is 0, then times ``speed``."""
     scene = core.scene
     nq = scene.nq
-    y = per_arm_boundary_state(core, gov, rng, 1.0)
+    y = boundary_state(core, gov, rng)
     q, dq = y[:nq], y[nq:2 * nq]
-    dq = dq + rng.standard_normal(nq) * np.linalg.norm(dq) / math.sqrt(nq)
+    if mixed:
+        dq = dq + rng.standard_normal(nq) * np.linalg.norm(dq) / math.sqrt(nq)
 
     def low(f):
         return min(min(m) for m in arm_margins(gov, scene, np.concatenate([q, f * dq, [0.0]])))
@@ -59,14 +68,19 @@ def mixed_boundary_state(core, gov, rng, speed):
 
 
 def test_the_split_margins_by_hand_and_against_the_one_brake():
-    """S_A = sqrt(KE_A / KE) S(KE); the pair margin is c_A - margin - alpha_A S_A - max_B N[A, B]
-    alpha_B S_B (the paper scene: every N entry 1), the joint margin room_j - joint_margin - sigma_j
-    S_A; an arm at rest is charged only its partner's travel (the one brake: twice that); and
-    at every state the split margins are at least the one-brake governor's (each arm's share is at
-    most the whole)."""
+    """S_A = sqrt(KE_A / KE) S(KE); each arm's pair margin is the smallest d_p - margin - alpha_a S_A -
+    alpha_b S_B over its guarded pairs (alpha_l each link's own; an obstacle travels nothing), written
+    out pair by pair; the joint margin room_j - joint_margin - sigma_j S_A. At every state the split
+    margins are at least the one brake's (each pair's travel is at most (alpha_A + alpha_max) S); an arm
+    at rest pays nothing against an obstacle; a per-arm clearance is refused, naming the shape."""
     scene = paper_scene(limits=True)
     split, one = BrakingGovernor(scene, 0.005, split=True), BrakingGovernor(scene, 0.005)
-    np.testing.assert_array_equal(split.neighbours, np.ones((2, 2)))
+    link_alpha = np.concatenate([np.sqrt(1 / np.asarray(a.masses) + 0.25 * (np.asarray(a.lengths) ** 2
+                                                                            + np.asarray(a.widths) ** 2)
+                                         / np.asarray(a.inertias)) for a in scene.arms])
+    np.testing.assert_allclose(split.link_alpha, link_alpha, rtol=1e-12)
+    owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
+    pairs = scene.pairs()
     rng = np.random.default_rng(0)
     for ke in ([0.3, 1.2], [2.0, 0.0], [0.0, 0.0], [1e-7, 3e-7]):
         ke = np.array([ke])
@@ -78,22 +92,30 @@ def test_the_split_margins_by_hand_and_against_the_one_brake():
         else:  # below KE_s, S(KE) = sqrt(2 KE) / k_max: S_A = sqrt(2 KE_A) / k_max, 0 at rest
             np.testing.assert_allclose(s, np.sqrt(2 * ke[0]) / split.k_max, rtol=1e-12)
         q = rng.uniform(split.lower, split.upper)
-        clear = rng.uniform(0.1, 0.5, (1, 2))
-        pair, joint = split.margins(clear, q[None], ke)
-        travel = split.alpha * s
+        d = rng.uniform(0.1, 0.5, (1, len(pairs)))
+        pair, joint = split.margins(d, q[None], ke)
+        expect = np.full(2, np.inf)
+        for (a, b), dist in zip(pairs, d[0]):
+            travel = link_alpha[a] * s[owner[a]] + (link_alpha[b] * s[owner[b]] if owner[b] >= 0 else 0.0)
+            for i in {owner[a], owner[b]} - {-1}:
+                expect[i] = min(expect[i], dist - split.margin - travel)
+        np.testing.assert_allclose(pair[0], expect, rtol=1e-12)
         for a in range(2):
-            assert math.isclose(pair[0, a], clear[0, a] - split.margin - travel[a] - travel.max(), rel_tol=1e-12)
             sl = scene.arm_slices[a]
             room = np.minimum(q[sl] - split.lower[sl], split.upper[sl] - q[sl])
             assert math.isclose(joint[0, a], np.min(room - split.joint_margin - split.sigma[sl] * s[a]),
                                 rel_tol=1e-12)
+        clear = np.array([[d[0, [k for k, (a, b) in enumerate(pairs) if i in (owner[a], owner[b])]].min()
+                           for i in range(2)]])
         pair1, joint1 = one.margins(clear, q[None], ke.sum(axis=1))
         assert np.all(pair >= pair1 - 1e-15) and np.all(joint >= joint1 - 1e-15)
-        if ke[0, 1] == 0 and ke[0, 0] > 0:  # arm 1 at rest: charged arm 0's travel alone, the one brake's twice
-            assert math.isclose(pair[0, 1], clear[0, 1] - split.margin - split.alpha[0] * s_total, rel_tol=1e-12)
-            assert math.isclose(clear[0, 1] - pair1[0, 1], 2 * split.alpha[0] * s_total + split.margin, rel_tol=1e-12)
-        if ke[0, 0] == 0.3:  # unequal energies, both moving: each arm's pair travel below the one brake's
-            assert np.all(clear - pair < 0.95 * (clear - pair1))
+        if ke[0, 1] == 0 and ke[0, 0] > 0:  # arm 1 at rest: its pairs with obstacles cost it nothing
+            far = np.full((1, len(pairs)), 1.0)
+            wall = [k for k, (a, b) in enumerate(pairs) if owner[a] == 1 and owner[b] == -1][0]
+            far[0, wall] = 0.2
+            assert math.isclose(split.margins(far, q[None], ke)[0][0, 1], 0.2 - split.margin, rel_tol=1e-12)
+    with pytest.raises(ValueError, match=r"every guarded pair's exact distance, \(N, 44\)"):
+        split.margins(np.ones((1, 2)), np.zeros((1, scene.nq)), np.ones((1, 2)))
 
 
 def test_the_shares_stay_constant_along_the_brake():
@@ -132,7 +154,7 @@ def test_the_blend_is_the_oracles_lambda():
     lams = []
     for k in range(24):
         speed = 1.2 if k % 4 == 0 else 0.999 if k % 4 == 1 else float(rng.uniform(0.0, 1.0))
-        y = (mixed_boundary_state if k % 2 else per_arm_boundary_state)(core, gov, rng, speed)
+        y = mixed_boundary_state(core, gov, rng, speed, mixed=bool(k % 2))
         cmd = rng.uniform(-30.0, 30.0, nq)
         mixed = _rhs(sim, sim._model, kernel.TORQUE, cmd)(0.0, y)[nq:2 * nq]
         policy = _rhs(sim, sim._model, kernel.TORQUE, cmd, gov_row=())(0.0, y)[nq:2 * nq]
@@ -162,16 +184,16 @@ def test_the_continuous_trajectory_stays_in_the_split_set(shield, policy):
     assert worst.min() >= -TOL, (worst.min(), int(np.sum(worst < -TOL)))
 
 
-def test_a_blend_without_the_partners_travel_leaves_the_set():
-    """The mutant: the compiled blend charges each arm only its own travel alpha_A S_A (the
-    neighbours zeroed in its row), while the set is the split one; started on that set's boundary
-    and pushed, Radau finds it outside."""
+def test_a_blend_with_half_the_travel_leaves_the_set():
+    """The mutant: the compiled blend charges every link half its speed bound (the row's link alphas
+    halved), while the set is the split one; started on that set's boundary and pushed, Radau finds it
+    outside."""
     env, core = _env(shield=None)
     row = core._governing.kernel_row().copy()[0]
     n_arms, nq = len(core.scene.arms), core.scene.nq
-    nb = kernel.governor_arm_columns(n_arms, nq) + 1 + 4 * n_arms
-    assert np.all(row[nb:nb + n_arms * n_arms] == 1.0)
-    row[nb:nb + n_arms * n_arms] = 0.0
+    la = kernel.governor_arm_columns(n_arms, nq) + 1 + 4 * n_arms + n_arms * n_arms
+    np.testing.assert_array_equal(row[la:la + nq], core._governing.link_alpha.ravel())
+    row[la:la + nq] *= 0.5
     worst, _, _, _ = _run(None, "push", row=row)
     assert np.sum(worst < -1e-6) > 0
 

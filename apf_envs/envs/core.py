@@ -22,7 +22,7 @@ from gymnasium import spaces
 
 from .. import kernel, sampling
 from .. import certificate as cert
-from ..braking import BrakingGovernor
+from ..braking import BrakingGovernor, guarded_distances
 from ..dynamics import gravity, kinetic_energy
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator, default_sim_dt
 from ..render import RENDER_MODES  # one definition: the renderer's
@@ -1083,7 +1083,18 @@ class ArmsCore:
         world's constants) of the current states, from an audit ``out``: (pair [m], joint
         [rad]), (N, n_arms) each."""
         ke = self._arm_kinetic() if self._governing.per_arm or self._governing.split else self.sim.kinetic
-        return self._governing.margins(out[..., kernel.GUARDED], self.sim.q, ke)
+        guarded = self._pair_distances() if self._governing.split else out[..., kernel.GUARDED]
+        return self._governing.margins(guarded, self.sim.q, ke)
+
+    def _pair_distances(self) -> np.ndarray:
+        """(N, P) every guarded pair's exact distance [m] at the current states, in each env's world
+        (``braking.guarded_distances``; the split-travel governor's margins)."""
+        q, out = self.sim.q, np.empty((self.num_envs, len(self.scene.pairs())))
+        worlds = {id(sc): sc for sc in self.sim.scenes}
+        for key, world in worlds.items():
+            envs = np.asarray([id(sc) == key for sc in self.sim.scenes])
+            out[envs] = guarded_distances(world, q[envs])
+        return out
 
     def _arm_kinetic(self) -> np.ndarray:
         """(N, n_arms) each arm's kinetic energy 1/2 dq_A^T M_A dq_A [J] at the current states, in each env's

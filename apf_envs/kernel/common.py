@@ -25,15 +25,15 @@ G_KAPPA, G_KMAX, G_KE_SWITCH, G_KAPPA_NET, G_MARGIN, G_JOINT_MARGIN, G_BLEND, G_
 
 
 def governor_arm_columns(n_arms: int, nq: int) -> int:
-    """Where the per-arm brake's columns start in a ``World.gov`` row: its mode (1.0: per arm), each arm's
-    kappa, KE_s, kappa_net and alpha, then the neighbours matrix (n_arms^2, row-major;
-    ``BrakingGovernor.kernel_row``)."""
+    """Where the per-arm brake's columns start in a ``World.gov`` row: its mode (0.0: one brake, 1.0: per arm,
+    2.0: split travel), each arm's kappa, KE_s, kappa_net and alpha, the neighbours matrix (n_arms^2,
+    row-major), then every link's alpha (nq; ``BrakingGovernor.kernel_row``)."""
     return G_ALPHA + n_arms + 3 * nq
 
 
 def governor_columns(n_arms: int, nq: int) -> int:
     """The width G of a governed ``World.gov`` row."""
-    return governor_arm_columns(n_arms, nq) + 1 + 4 * n_arms + n_arms * n_arms
+    return governor_arm_columns(n_arms, nq) + 1 + 4 * n_arms + n_arms * n_arms + nq
 
 # Status codes of one environment's control period.
 OK, UNSAFE = 0, 1

@@ -67,8 +67,9 @@ def _govern_terms(y, ke, model, w, work):
     H_joint = min_j room_j - joint_margin - sigma_j S(KE) over the limited joints: the state's
     braking margins (``BrakingGovernor.margins``), so lambda = 0 wherever the state is on the safe
     set's boundary or outside it (NaN counts as outside). Split travel (mode 2, ``apf_envs.braking``,
-    "Split travel"): the same brake, with alpha_A S_A + max_B N[A, B] alpha_B S_B for the pair travel and
-    sigma_j S_A for the joints, S_A = sqrt(KE_A / KE) S(KE)."""
+    "Split travel"): the same brake; each arm's pair margin is the smallest over its guarded pairs of
+    d_p - margin - (alpha_a S_A + alpha_b S_B) (``_pair_margins``), its joints' room_j - joint_margin -
+    sigma_j S_A, S_A = sqrt(KE_A / KE) S(KE)."""
     gov, gv = w.gov, work.gv
     nq = model.lengths.shape[0]
     arm_start = model.arm_start
@@ -81,26 +82,18 @@ def _govern_terms(y, ke, model, w, work):
     for j in range(nq):
         gv[GV_BRAKE + j] *= -k
     clear = gv[GV_BRAKE + 2 * nq:GV_BRAKE + 2 * nq + n_arms]
-    _clearances(model, w, work, clear)
+    if mode != 2.0:
+        _clearances(model, w, work, clear)
     s = _stopping(ke, gov)
-    sa = GV_BRAKE + 5 * nq  # split: each arm's S_A = sqrt(KE_A) S(KE) / sqrt(KE), its travel alpha_A S_A
+    sa = GV_BRAKE + 5 * nq  # split: each arm's S_A = sqrt(KE_A) S(KE) / sqrt(KE)
     if mode == 2.0:
-        x = G_ALPHA + n_arms + 3 * nq + 1
-        al, nb = x + 3 * n_arms, x + 4 * n_arms
         per = (s / math.sqrt(ke) if ke >= gov[G_KE_SWITCH] and ke > 0.0 else math.sqrt(2.0) / gov[G_KMAX])
         for i in range(n_arms):
             gv[sa + i] = math.sqrt(max(gv[GV_BRAKE + 3 * nq + i], 0.0)) * per
+        _pair_margins(model, w, work, gv[sa:sa + n_arms], clear)
     h, finite = math.inf, True
     for i in range(n_arms):
-        if mode == 2.0:  # alpha_A S_A + max_B N[A, B] alpha_B S_B (``BrakingGovernor.margins``)
-            other = 0.0
-            for b in range(n_arms):
-                if gov[nb + i * n_arms + b] != 0.0:
-                    other = max(other, gov[al + b] * gv[sa + b])
-            t = gov[al + i] * gv[sa + i] + other
-        else:
-            t = gov[G_ALPHA + i] * s
-        v = (clear[i] - gov[G_MARGIN] - t) / gov[G_BLEND]
+        v = (clear[i] - gov[G_MARGIN] - (0.0 if mode == 2.0 else gov[G_ALPHA + i] * s)) / gov[G_BLEND]
         finite = finite and v == v
         h = min(h, v)
     sigma, lower, upper = G_ALPHA + n_arms, G_ALPHA + n_arms + nq, G_ALPHA + n_arms + 2 * nq
@@ -113,6 +106,48 @@ def _govern_terms(y, ke, model, w, work):
             h = min(h, v)
     gv[GV_LAMBDA] = min(h, 1.0) if finite and h > 0.0 else 0.0
     gv[GV_ON] = 1.0
+
+
+@_jit(borrow=True)
+def _pair_margins(model, w, work, s_arm, out):
+    """out[i] = the smallest d_p - (alpha_a S_A + alpha_b S_B) over arm i's guarded pairs (``model.pairs``;
+    d_p the exact distance, ``_exact``; alpha_l: link l's own speed bound, from the row's link columns; S_A:
+    ``s_arm``, the arm's share of the brake's travel; an obstacle travels nothing): the split set's pair
+    constraints before the margin (``BrakingGovernor.margins``). A pair is skipped when its lower bound (centre
+    distance less both half extents) less its travel is at least the minimum found so far on each of its
+    arms: it cannot be that minimum."""
+    arm_start, pairs, sizes, rad, obs, gov = model.arm_start, model.pairs, w.sizes, w.rad, w.obs, w.gov
+    kin = work.kin
+    cx, cy, ux, uy = kin.cx, kin.cy, kin.ux, kin.uy
+    nq = cx.shape[0]
+    n_arms = arm_start.shape[0] - 1
+    la_col = G_ALPHA + n_arms + 3 * nq + 1 + 4 * n_arms + n_arms * n_arms  # every link's alpha
+    for i in range(n_arms):
+        out[i] = math.inf
+    for p in range(pairs.shape[0]):
+        a, o = pairs[p, 0], pairs[p, 1]
+        ia, io = 0, -1
+        while arm_start[ia + 1] <= a:
+            ia += 1
+        travel = gov[la_col + a] * s_arm[ia]
+        if o < nq:
+            io = 0
+            while arm_start[io + 1] <= o:
+                io += 1
+            travel += gov[la_col + o] * s_arm[io]
+            bx, by, bc, bs = cx[o], cy[o], ux[o], uy[o]
+        else:
+            bx, by, bc, bs = obs[o - nq, O_X], obs[o - nq, O_Y], obs[o - nq, O_COS], obs[o - nq, O_SIN]
+        la, wa, lb, wb = sizes[a, 0], sizes[a, 1], sizes[o, 0], sizes[o, 1]
+        low = (math.sqrt((bx - cx[a]) ** 2 + (by - cy[a]) ** 2) - _half_extent(la, wa, rad[a])
+               - _half_extent(lb, wb, rad[o]) - AUDIT_SLACK - travel)
+        if low >= out[ia] and (io < 0 or low >= out[io]):
+            continue
+        v = _exact((cx[a], cy[a], ux[a], uy[a], la, wa), rad[a], (bx, by, bc, bs, lb, wb), rad[o], work.ca,
+                   work.cb) - travel
+        out[ia] = min(out[ia], v)
+        if io >= 0:
+            out[io] = min(out[io], v)
 
 
 @_jit(borrow=True)
