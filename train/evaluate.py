@@ -89,6 +89,7 @@ def make_env_and_agent(args: Args):
         label += GOVERNOR_LABELS[kwargs.get("governor")]
         label += ", deployed under it" if args.governor_override is not None else ""
         label += ", contacts stop the arms" if kwargs.get("on_contact") == "stop" else ""
+        label += f", cost budget {agent.args['cost_budget']:g}" if "cost_budget" in agent.args else ""
         label += ", randomized worlds" if kwargs.get("mismatch") else ""
     env = gym.make("apf_envs/PlanarArms-v0", max_episode_steps=kwargs["max_cycles"], **kwargs)
     if agent is None:
