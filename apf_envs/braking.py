@@ -229,7 +229,7 @@ class BrakingGovernor:
     ``margin`` [m] and ``joint_margin`` [rad] are the separations kept at rest; ``sim_dt`` [s]
     sets ``k_max = 0.5 / sim_dt``; ``per_arm``: every arm brakes on its own kinetic energy (module
     docstring, "Per arm"; ``arm_kappa``, ``arm_kappa_net``, ``arm_ke_switch``, ``neighbours``);
-    ``split``: the one-gain brake, each arm's pairs and joints charged with its own share of the
+    ``split``: the one-gain brake, every guarded pair charged only its own two bodies' share of the
     stopping travel (module docstring, "Split travel").
     """
 

@@ -90,7 +90,7 @@ class TaskArgs:
     governor: str | None = None
     """"braking": the braking governor over the limited arms (apf_envs.braking; needs --limits); "braking_per_arm":
     each arm brakes on its own kinetic energy, blended only where its own constraints need it; "braking_split": one
-    brake, each arm's pairs and joints charged only its share of the stopping travel"""
+    brake, each pair charged only its own bodies' stopping travel"""
     on_contact: str = "terminate"
     """what a contact does: "terminate" ends the episode (with collision_penalty); "stop" is Safety-Gymnasium's
     convention, the arms in contact stop, the cost reports it and the episode goes on (train.ppo_lag wants it, with

@@ -62,7 +62,7 @@ INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mo
                 "reward_collision": "sum"}
 # The braking governor (apf_envs.braking): near the edge of the set from which the brake stops the arms in
 # the free space the brake is blended into the policy's law, wholly on the edge.
-# one brake for every arm, each arm its own, or one brake with each arm charged its share of the travel
+# one brake for every arm, each arm its own, or one brake with each pair charged only its own bodies' travel
 # (apf_envs.braking)
 GOVERNORS = ("braking", "braking_per_arm", "braking_split")
 # The largest tau_max accepted [N m]: two orders of magnitude above the largest joint torques of

@@ -256,7 +256,7 @@ COMMON = r"""
                                             torque limits; ``"braking_per_arm"``: each arm brakes
                                             on its own energy, blended only where its own
                                             constraints need it; ``"braking_split"``: one
-                                            brake, each arm charged only its share of the
+                                            brake, each pair charged only its own bodies'
                                             stopping travel
     ``task``               ``"paper"``      @TASK_NAMES@ (Starting State)
     ``control``            ``"impedance"``  ``"impedance"`` (joint targets) or ``"torque"``
