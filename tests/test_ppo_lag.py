@@ -72,7 +72,7 @@ def test_report_reuses_the_rows_it_has(lag_run, monkeypatch):
     out = lag_run[0] / "eval_apf"
     eval_args = evaluate.Args(model=str(lag_run[0]), out=str(out), episodes=1, shield_override="apf", video=False)
     row = report._evaluate(False, eval_args)
-    assert row["agent"] == "ppo_lag (none-trained, seed 0)" and row["shield"] == "apf"
+    assert row["agent"] == "ppo_lag (none-trained, seed 0), cost budget 0" and row["shield"] == "apf"
     ran = []
     monkeypatch.setattr(evaluate, "main", lambda a: ran.append(a.episodes) or row)
     reused = report._evaluate(True, eval_args)
