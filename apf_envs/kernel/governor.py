@@ -25,37 +25,8 @@ def _clearances(model, w, work, clear):
     """clear[i] = c_A of arm i: the smallest exact distance of the guarded pairs (``model.pairs``,
     ``Scene.pairs``: every pair that can meet but the mounts, which the joint-0 limits hold) with a
     body of arm i, at the kinematics in work.kin (``_arm_report``'s GUARDED column; the same
-    ``_exact``, the rounded bodies' distance). A pair is skipped when its centre distance less
-    both half extents (a lower bound on its distance) is at least the minimum found so far on
-    each of its arms: it cannot be that minimum."""
-    arm_start, pairs, sizes, rad, obs = model.arm_start, model.pairs, w.sizes, w.rad, w.obs
-    kin = work.kin
-    cx, cy, ux, uy = kin.cx, kin.cy, kin.ux, kin.uy
-    nq = cx.shape[0]
-    n_arms = arm_start.shape[0] - 1
-    for i in range(n_arms):
-        clear[i] = math.inf
-    for p in range(pairs.shape[0]):
-        a, o = pairs[p, 0], pairs[p, 1]
-        ia, io = 0, -1
-        while arm_start[ia + 1] <= a:
-            ia += 1
-        if o < nq:
-            io = 0
-            while arm_start[io + 1] <= o:
-                io += 1
-            bx, by, bc, bs = cx[o], cy[o], ux[o], uy[o]
-        else:
-            bx, by, bc, bs = obs[o - nq, O_X], obs[o - nq, O_Y], obs[o - nq, O_COS], obs[o - nq, O_SIN]
-        la, wa, lb, wb = sizes[a, 0], sizes[a, 1], sizes[o, 0], sizes[o, 1]
-        low = (math.sqrt((bx - cx[a]) ** 2 + (by - cy[a]) ** 2) - _half_extent(la, wa, rad[a])
-               - _half_extent(lb, wb, rad[o]) - AUDIT_SLACK)
-        if low >= clear[ia] and (io < 0 or low >= clear[io]):
-            continue
-        d = _exact((cx[a], cy[a], ux[a], uy[a], la, wa), rad[a], (bx, by, bc, bs, lb, wb), rad[o], work.ca, work.cb)
-        clear[ia] = min(clear[ia], d)
-        if io >= 0:
-            clear[io] = min(clear[io], d)
+    ``_exact``, the rounded bodies' distance): ``_pair_margins`` with no travel charged."""
+    _pair_margins(model, w, work, clear, clear, False)
 
 
 @_jit(borrow=True)
@@ -90,7 +61,7 @@ def _govern_terms(y, ke, model, w, work):
         per = (s / math.sqrt(ke) if ke >= gov[G_KE_SWITCH] and ke > 0.0 else math.sqrt(2.0) / gov[G_KMAX])
         for i in range(n_arms):
             gv[sa + i] = math.sqrt(max(gv[GV_BRAKE + 3 * nq + i], 0.0)) * per
-        _pair_margins(model, w, work, gv[sa:sa + n_arms], clear)
+        _pair_margins(model, w, work, gv[sa:sa + n_arms], clear, True)
     h, finite = math.inf, True
     for i in range(n_arms):
         v = (clear[i] - gov[G_MARGIN] - (0.0 if mode == 2.0 else gov[G_ALPHA + i] * s)) / gov[G_BLEND]
@@ -109,11 +80,12 @@ def _govern_terms(y, ke, model, w, work):
 
 
 @_jit(borrow=True)
-def _pair_margins(model, w, work, s_arm, out):
+def _pair_margins(model, w, work, s_arm, out, charged):
     """out[i] = the smallest d_p - (alpha_a S_A + alpha_b S_B) over arm i's guarded pairs (``model.pairs``;
     d_p the exact distance, ``_exact``; alpha_l: link l's own speed bound, from the row's link columns; S_A:
     ``s_arm``, the arm's share of the brake's travel; an obstacle travels nothing): the split set's pair
-    constraints before the margin (``BrakingGovernor.margins``). A pair is skipped when its lower bound (centre
+    constraints before the margin (``BrakingGovernor.margins``). ``charged`` False: no travel (``s_arm`` is
+    not read), each arm's smallest distance (``_clearances``). A pair is skipped when its lower bound (centre
     distance less both half extents) less its travel is at least the minimum found so far on each of its
     arms: it cannot be that minimum."""
     arm_start, pairs, sizes, rad, obs, gov = model.arm_start, model.pairs, w.sizes, w.rad, w.obs, w.gov
@@ -129,12 +101,13 @@ def _pair_margins(model, w, work, s_arm, out):
         ia, io = 0, -1
         while arm_start[ia + 1] <= a:
             ia += 1
-        travel = gov[la_col + a] * s_arm[ia]
+        travel = gov[la_col + a] * s_arm[ia] if charged else 0.0
         if o < nq:
             io = 0
             while arm_start[io + 1] <= o:
                 io += 1
-            travel += gov[la_col + o] * s_arm[io]
+            if charged:
+                travel += gov[la_col + o] * s_arm[io]
             bx, by, bc, bs = cx[o], cy[o], ux[o], uy[o]
         else:
             bx, by, bc, bs = obs[o - nq, O_X], obs[o - nq, O_Y], obs[o - nq, O_COS], obs[o - nq, O_SIN]
