@@ -365,6 +365,7 @@ class BrakingGovernor:
         pairs = scene.pairs()
         self._pair_links = np.where(pairs < scene.n_links, pairs, -1)
         self._pair_arms = np.where(pairs < scene.n_links, link_arm[np.minimum(pairs, scene.n_links - 1)], -1)
+        self._arm_pairs = [np.any(self._pair_arms == i, axis=1) for i in range(n_arms)]  # each arm's pairs
 
     @classmethod
     def batch(cls, governors) -> BrakingGovernor:
@@ -447,8 +448,7 @@ class BrakingGovernor:
                                                        0.0)
             h = d - self.margin - travel
             pair = np.full(s.shape, np.inf)
-            for i in range(s.shape[1]):
-                mine = (arm_a == i) | (arm_b == i)
+            for i, mine in enumerate(self._arm_pairs):
                 if mine.any():
                     pair[:, i] = h[:, mine].min(axis=1)
             joint = room - self.joint_margin - self.sigma * s[:, self._arm_of_joint]

@@ -154,20 +154,17 @@ def append_runs(args: Args) -> str:
         new_eval = "".join(line + "\n" for line in evaluate.markdown(eval_rows).splitlines()[2:])
         new_train = "".join(line + "\n" for line in evaluate.markdown([train_row], TRAIN_COLUMNS).splitlines()[2:])
         text = head + new_eval + TRAIN_HEADING + tail + new_train
-    text = text.split(SEEDS_HEADING)[0] + _seeds_table(Path(args.results), common)
+    runs = [(json.loads(p.read_text()), *run_rows(p.parent, common, reuse=True))  # their saved rows
+            for p in sorted(Path(args.results).glob("*/args.json"))]
+    text = text.split(SEEDS_HEADING)[0] + _seeds_table(runs)
     table.write_text(text)
     print(text)
     return text
 
 
-def _seeds_table(results: Path, common: dict, reuse: bool = True) -> str:
+def _seeds_table(runs: list[tuple[dict, list[dict], dict]]) -> str:
     """The across-seeds section of ``table.md`` (``SEEDS_HEADING`` and its table; "" when no
-    configuration has 2 seeds) over every run in ``results``, its rows from the runs' saved
-    evaluations (``reuse``) or evaluated afresh."""
-    runs = []
-    for record_path in sorted(results.glob("*/args.json")):
-        eval_rows, train_row = run_rows(record_path.parent, common, reuse)
-        runs.append((json.loads(record_path.read_text()), eval_rows, train_row))
+    configuration has 2 seeds) over ``runs`` (``across_seeds``'s)."""
     seed_rows = across_seeds(runs)
     return SEEDS_HEADING + "\n" + evaluate.markdown(seed_rows, SEED_COLUMNS) if seed_rows else ""
 
@@ -205,16 +202,17 @@ def main(args: Args) -> str:
         rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield="apf", limits=True, governor=governor,
                                                         out=str(results / f"pd_apf_governor_{name}" / "eval"),
                                                         **common)))
-    train_rows = []
+    train_rows, runs = [], []
     for record_path in sorted(results.glob("*/args.json")):
         eval_rows, train_row = run_rows(record_path.parent, common, args.reuse)
         rows += eval_rows
         train_rows.append(train_row)
+        runs.append((json.loads(record_path.read_text()), eval_rows, train_row))
     text = (f"Evaluation: {args.episodes} held-out episodes (seeds {args.seed}..{args.seed + args.episodes - 1}), "
             "deterministic policies.\n\nThe PD law alone across base separations:\n\n"
             + evaluate.markdown(sweep, SWEEP_COLUMNS) + f"\nOn the training task ({task_separation:g} m):\n\n"
             + evaluate.markdown(rows) + TRAIN_HEADING + "\n" + evaluate.markdown(train_rows, TRAIN_COLUMNS)
-            + _seeds_table(results, common))  # every run's rows were just evaluated (or reused): read them back
+            + _seeds_table(runs))
     (results / "table.md").write_text(text)
     print(text)
     return text
