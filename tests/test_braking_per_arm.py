@@ -58,10 +58,14 @@ def per_arm_boundary_state(core, gov, rng, speed):
     scene = core.scene
     nq = scene.nq
     y = boundary_state(core, gov, rng)
-    q, dq = y[:nq], y[nq:2 * nq]
+    return onto_boundary(arm_margins, gov, scene, y[:nq], y[nq:2 * nq], speed)
 
+
+def onto_boundary(margins, gov, scene, q, dq, speed):
+    """(q, f dq) with f found by bisection so that the smallest of ``margins(gov, scene, y)`` (pair
+    and joint, per arm) is 0, its velocity then times ``speed``, as a state y."""
     def low(f):
-        return min(min(m) for m in arm_margins(gov, scene, np.concatenate([q, f * dq, [0.0]])))
+        return min(min(m) for m in margins(gov, scene, np.concatenate([q, f * dq, [0.0]])))
 
     lo, hi = 0.0, 1.0
     while low(hi) > 0:

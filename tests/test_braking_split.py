@@ -18,6 +18,7 @@ from apf_envs.scene import paper_scene
 from benchmarks.certificate_audit import oracle_distances
 from benchmarks.sampled_data import _rhs, boundary_state
 from tests.oracle import dynamics as odyn
+from tests.test_braking_per_arm import onto_boundary
 from tests.test_sampled_data import _run as sampled_run
 
 GOVERNED = dict(task="paper", control="torque", tau_max=30.0, limits=True, governor="braking_split")
@@ -54,17 +55,7 @@ def mixed_boundary_state(core, gov, rng, speed, mixed=True):
     q, dq = y[:nq], y[nq:2 * nq]
     if mixed:
         dq = dq + rng.standard_normal(nq) * np.linalg.norm(dq) / math.sqrt(nq)
-
-    def low(f):
-        return min(min(m) for m in arm_margins(gov, scene, np.concatenate([q, f * dq, [0.0]])))
-
-    lo, hi = 0.0, 1.0
-    while low(hi) > 0:
-        hi *= 2.0
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if low(mid) > 0 else (lo, mid)
-    return np.concatenate([q, speed * lo * dq, [0.0]])
+    return onto_boundary(arm_margins, gov, scene, q, dq, speed)
 
 
 def test_the_split_margins_by_hand_and_against_the_one_brake():
