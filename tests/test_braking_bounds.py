@@ -110,12 +110,14 @@ def test_the_brake_demands_at_most_the_usable_torque_and_reaches_it(name):
 
 @pytest.mark.parametrize("name", sorted(SCENES))
 def test_point_speed_and_joint_rate_bounds_hold(name):
-    """Every corner of every link moves at most alpha_A sqrt(2 KE), every joint turns at most
-    sigma_j sqrt(2 KE): max over dq of |v| / sqrt(dq^T M dq) from Pinocchio's M, at sampled q."""
+    """Every corner of every link moves at most alpha_A sqrt(2 KE), and at most its own link's
+    alpha_l sqrt(2 KE) (the split set's), every joint turns at most sigma_j sqrt(2 KE): max over dq
+    of |v| / sqrt(dq^T M dq) from Pinocchio's M, at sampled q. Every link's alpha_l is reached to
+    more than half at some sampled state, so half of it would be exceeded."""
     scene = SCENES[name]()
     gov = BrakingGovernor(scene, 0.01)
     rng = np.random.default_rng(2)
-    start, ratio = 0, []
+    start, ratio, link_ratio = 0, [], {}
     for i, arm in enumerate(scene.arms[:2]):
         n = arm.dof
         sigma = gov.sigma[start:start + n]
@@ -128,8 +130,12 @@ def test_point_speed_and_joint_rate_bounds_hold(name):
                     gain = _point_speed_gain(arm, q, M, origins, link, p)
                     assert gain <= gov.alpha[i] * (1 + 1e-12), "alpha must bound a point's speed / sqrt(2 KE)"
                     ratio.append(gain / gov.alpha[i])
+                    own = gov.link_alpha[start + link]
+                    assert gain <= own * (1 + 1e-12), "alpha_l must bound its link's points' speed / sqrt(2 KE)"
+                    link_ratio[start + link] = max(link_ratio.get(start + link, 0.0), gain / own)
         start += n
     assert max(ratio) > 0.3  # how tight the bound is: a quarter of it would be exceeded
+    assert min(link_ratio.values()) > 0.5, link_ratio
 
 
 def test_the_mutated_constants_fail_these_checks():
