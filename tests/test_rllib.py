@@ -240,7 +240,8 @@ def test_args_round_trip_through_args_json(tiny_run):
 
 
 def test_report_appends_an_rllib_run_to_the_table(tiny_run, tmp_path):
-    """``train.report --append``: the run's rows at the end of both tables, every other row kept in order."""
+    """``train.report --append``: the run's rows at the end of both tables (before the across-seeds
+    section, rebuilt last), every other row kept in order."""
     import shutil
 
     from train import report
@@ -251,6 +252,9 @@ def test_report_appends_an_rllib_run_to_the_table(tiny_run, tmp_path):
     text = report.main(report.Args(results=str(tmp_path), episodes=1, video=False,
                                    append=(str(tmp_path / "rllib_tiny"),)))
     assert (tmp_path / "table.md").read_text() == text
+    # the across-seeds section is rebuilt from the runs in --results: here one run, so no section
+    assert report.SEEDS_HEADING in before and report.SEEDS_HEADING not in text
+    before = before.split(report.SEEDS_HEADING)[0]
     head, tail = text.split(report.TRAIN_HEADING)
     old_head, old_tail = before.split(report.TRAIN_HEADING)
     assert head.startswith(old_head)

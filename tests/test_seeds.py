@@ -54,3 +54,26 @@ def test_two_seeds_train_collect_and_skip_when_run_again(tmp_path):
 def test_bad_arguments_are_refused_naming_them(argv, match, tmp_path):
     with pytest.raises(ValueError, match=match):
         seeds.main(argv[:2] + ["--runs", str(tmp_path)] + argv[2:])
+
+
+def test_a_randomized_runs_nominal_peer_is_its_configuration_and_seed_without_randomization(tmp_path):
+    """``report.nominal_peer``: the run trained like a randomized-trained one in the nominal world
+    (a governed DR run's peer is the governed run, not the first PPO of its shield)."""
+    def run(name, seed=0, **args):
+        (tmp_path / name).mkdir()
+        record = {"algo": "ppo", "args": {"shield": "apf", "seed": seed, "run_dir": f"runs/{name}",
+                                          "domain_randomization": False, "governor": None, **args}}
+        (tmp_path / name / "args.json").write_text(json.dumps(record))
+        return record
+
+    run("ppo_apf")
+    run("ppo_apf_governor", governor="braking", checkpoint_every=100_000)  # NOT_CONFIG differences are allowed
+    run("ppo_apf_governor_s1", seed=1, governor="braking")
+    cases = {"ppo_apf_dr": ({}, "ppo_apf"), "ppo_apf_governor_dr": ({"governor": "braking"}, "ppo_apf_governor"),
+             "ppo_apf_governor_dr_s1": ({"governor": "braking", "seed": 1}, "ppo_apf_governor_s1"),
+             "ppo_apf_governor_dr_s2": ({"governor": "braking", "seed": 2}, None),  # no nominal seed 2
+             "ppo_apf_dr_lr": ({"learning_rate": 1e-4}, None)}  # no nominal run with that learning rate
+    for name, (args, peer) in cases.items():
+        record = run(name, domain_randomization=True, **args)
+        found = report.nominal_peer(tmp_path / name, record)
+        assert (found.name if found else None) == peer, name

@@ -79,10 +79,10 @@ def run_rows(run: Path, common: dict, reuse: bool = False) -> tuple[list[dict], 
     if evaluated and record["args"].get("governor") == "braking":  # and deployed under the split-travel governor
         rows.append(_evaluate(reuse, evaluate.Args(model=str(run), out=str(run / "eval_split"),
                                                    governor_override="braking_split", **common)))
-    if evaluated and record["args"].get("domain_randomization"):  # a randomized-trained run: the nominal-trained
-        # PPO of the same shield on the same held-out randomized worlds, its peer (results/ppo_<shield>)
-        peer = run.parent / f"ppo_{record['args']['shield']}"
-        if (peer / "args.json").is_file():
+    if evaluated and record["args"].get("domain_randomization"):  # a randomized-trained run: its nominal-trained
+        # peer on the same held-out randomized worlds
+        peer = nominal_peer(run, record)
+        if peer is not None:
             rows.append(_evaluate(reuse, evaluate.Args(model=str(peer), out=str(peer / "eval_randomized"),
                                                        domain_randomization=True, **common)))
     train_row = {"run": run.name, "algo": record["algo"], "shield": record["args"]["shield"],
@@ -104,6 +104,25 @@ SEED_COLUMNS = ("agent", "seeds", "success_iqm", "success_mean", "collision_epis
                 "training_collision_steps_mean")
 
 
+def config(record: dict, ignore: tuple[str, ...] = ()) -> str:
+    """What makes two runs one configuration: the algo and every argument but ``NOT_CONFIG``'s and
+    ``ignore``'s (a canonical JSON string)."""
+    args = {k: v for k, v in record["args"].items() if k not in NOT_CONFIG + ignore}
+    return json.dumps([record["algo"], args], sort_keys=True)
+
+
+def nominal_peer(run: Path, record: dict) -> Path | None:
+    """The run beside ``run`` (a randomized-trained one) trained like it in the nominal world: the
+    same configuration but for ``domain_randomization``, and the same seed; None when there is none."""
+    key = config(record, ("domain_randomization",))
+    for path in sorted(run.parent.glob("*/args.json")):
+        other = json.loads(path.read_text())
+        if (not other["args"].get("domain_randomization") and other["args"]["seed"] == record["args"]["seed"]
+                and config(other, ("domain_randomization",)) == key):
+            return path.parent
+    return None
+
+
 def across_seeds(runs: list[tuple[dict, list[dict], dict]]) -> list[dict]:
     """The rows of the seeds table: ``runs`` holds (the run's ``args.json`` record, its evaluation rows,
     its training row) per run; runs whose algo and arguments agree but for ``NOT_CONFIG`` are one
@@ -113,9 +132,7 @@ def across_seeds(runs: list[tuple[dict, list[dict], dict]]) -> list[dict]:
 
     groups: dict[str, list] = {}
     for record, eval_rows, train_row in runs:
-        config = {k: v for k, v in record["args"].items() if k not in NOT_CONFIG}
-        groups.setdefault(json.dumps([record["algo"], config], sort_keys=True), []).append((record, eval_rows,
-                                                                                           train_row))
+        groups.setdefault(config(record), []).append((record, eval_rows, train_row))
     out = []
     for members in groups.values():
         if len(members) < 2 or len({len(m[1]) for m in members}) != 1:
@@ -142,7 +159,7 @@ def append_runs(args: Args) -> str:
     table = Path(args.results) / "table.md"
     if not table.is_file():
         raise ValueError(f"--append needs an existing {table}; run the full report first")
-    text = table.read_text()
+    text = table.read_text().split(SEEDS_HEADING)[0]  # the across-seeds section is rebuilt below
     if TRAIN_HEADING not in text:
         raise ValueError(f"{table} has no training table ({TRAIN_HEADING.strip()!r}); rerun the full report")
     common = dict(episodes=args.episodes, seed=args.seed, video=args.video)
@@ -156,7 +173,7 @@ def append_runs(args: Args) -> str:
         text = head + new_eval + TRAIN_HEADING + tail + new_train
     runs = [(json.loads(p.read_text()), *run_rows(p.parent, common, reuse=True))  # their saved rows
             for p in sorted(Path(args.results).glob("*/args.json"))]
-    text = text.split(SEEDS_HEADING)[0] + _seeds_table(runs)
+    text += _seeds_table(runs)
     table.write_text(text)
     print(text)
     return text
