@@ -46,15 +46,15 @@ distance between a link of arm A and any body it can meet (``kernel.arm_report``
     S = {x : c_A(q) >= margin + (alpha_A + alpha_max) S(KE) for every arm A,
              m_j(q) >= joint_margin + sigma_j S(KE) for every limited joint j}
 
-(alpha_A: the largest alpha_l of arm A; alpha_max: of the scene, the other body of any pair;
-obstacles do not move). **Theorem.** Under the brake, every such constraint is non-decreasing:
-the exact distance between two bodies changes no faster than the sum of their points' speeds,
-at most (alpha_A + alpha_max) sqrt(2 KE), while S(KE(t)) = int_t^inf sqrt(2 KE) falls at exactly
-that rate; joints likewise. So S is forward invariant under the brake, which stays within the
-torque limits and stops the arm; on S every pair is at least ``margin`` apart and every joint
-``joint_margin`` inside its limits. **The governor** mixes the brake into the policy's law (next
-section) so that S is forward invariant for the continuous-time plant whatever the policy asks,
-between samples too.
+(alpha_A: the largest alpha_l of arm A; alpha_max: of the scene, the other body of any pair; static
+obstacles do not move; moving ones: "Moving bodies" below). **Theorem.** Under the brake, every such
+constraint is non-decreasing: the exact distance between two bodies changes no faster than the sum
+of their points' speeds, at most (alpha_A + alpha_max) sqrt(2 KE), while S(KE(t)) = int_t^inf sqrt(2
+KE) falls at exactly that rate; joints likewise. So S is forward invariant under the brake, which
+stays within the torque limits and stops the arm; on S every pair is at least ``margin`` apart and
+every joint ``joint_margin`` inside its limits. **The governor** mixes the brake into the policy's
+law (next section) so that S is forward invariant for the continuous-time plant whatever the policy
+asks, between samples too.
 
 Premises, each checked at run time and reported per step (``info``): the state is in S
 (``braking_margin`` >= 0, ``joint_braking_margin`` >= 0); the brake's torque was never clipped
@@ -167,6 +167,32 @@ sqrt(KE) is sqrt(2) / k_max below KE_s and smooth above. The argument needs the 
 one-gain brake and no disturbance (a disturbance changes them): ``split`` is refused with a disturbance and
 with ``per_arm``.
 
+Moving bodies (``Obstacle.speed_bound`` v_o > 0, ``apf_envs.moving``; issue 26)
+--------------------------------------------------------------------------------
+A person in the cell moves on its own, at most v_o fast; the governor sees its pose as sampled at the
+start of every control period (the envs' ``move_bodies``), at most ``pose_age`` = ctrl_dt old. The brake
+is then uncapped (k_max = inf, as under a disturbance), so it brings the arms to rest in finite time
+T(KE) = sqrt(2 KE) / kappa_net (``stop_time``: sqrt(2 KE) falls at kappa_net at least), and every pair
+p with a moving body o is charged its travel over that time and the pose's age as well:
+
+    h_p = d_p(q, p_o(t_k)) - margin - (arm travel, as above) - v_o (T(KE) + tau),
+
+tau = t - t_k the time since the sample (the compiled blend uses tau's bound ctrl_dt, ``O_LAG``; a
+smaller h_p in the feedback only brakes earlier: the blend's theorem needs lambda <= max(h, 0) / w).
+**Theorem (stop before contact).** Under the governor, no link touches a moving body while the arms
+move, for every motion of the body within its speed bound. Proof: along the brake with KE > 0,
+dh_p/dt >= -alpha sqrt(2 KE) + alpha sqrt(2 KE) + v_o - v_o = 0 (the sampled distance with q moving; the
+arm travel as above; dT/dt = -1; dtau/dt = 1), so "The blend"'s comparison argument keeps h_p >= 0 while
+the arms move; at a new sample h_p jumps up, since the body moved at most v_o ctrl_dt since the last.
+The true distance is d_p(q, p_o(t)) >= d_p(q, p_o(t_k)) - v_o tau = h_p + margin + ... + v_o T >= margin
+while h_p >= 0. At rest (KE = 0) h_p falls at v_o (the body may walk on into the stopped arms, and no
+law of the arms can prevent that: it may walk onto a base): then lambda = 0 and the brake holds the arms
+(the envs' holding brake, dq = 0), so a contact can only happen with every arm at rest: ISO/TS 15066's
+speed and separation monitoring, the robot stopped before a person reaches it. The envs report it
+(``passive_contact``) and the certificate's set is "h >= 0 or at rest" for the bodies' pairs
+(``margins(bodies=True)``); a body beyond its declared speed bound voids it (the ``bodies`` premise).
+The per-arm brake does not take moving bodies (its brakes stop at different times).
+
 A declared disturbance (``disturbance_bound`` D [N m], every joint; the envs pass
 ``Disturbance.bound``)
 -------------------------------------------------------------------------------------------
@@ -209,16 +235,20 @@ BLEND = 0.02
 JOINT_BLEND = 0.02
 
 
-def guarded_distances(scene: Scene, q) -> np.ndarray:
+def guarded_distances(scene: Scene, q, obstacle_centers=None) -> np.ndarray:
     """(..., P) the exact distance [m] of every guarded pair (``Scene.pairs()``, the mounts left to the
     joint-0 limits) at configurations q (..., nq): the rounded bodies' (``safety.pair_distance``), what the
-    split set reads (``BrakingGovernor.margins``)."""
+    split set reads (``BrakingGovernor.margins``). ``obstacle_centers`` (..., n_obs, 2): where the
+    obstacles are (moving bodies move; None: the scene's poses)."""
     from .dynamics import body_poses, forward_kinematics
     from .safety import pair_distance
 
     q = np.asarray(q, float)
     kins = [forward_kinematics(arm, q[..., sl]) for arm, sl in zip(scene.arms, scene.arm_slices)]
     centers, angles = body_poses(scene, kins)
+    if obstacle_centers is not None:
+        centers = centers.copy()
+        centers[..., scene.n_links:, :] = obstacle_centers
     return pair_distance(centers, angles, scene.body_sizes(), scene.pairs(), shapes=scene.body_shapes())
 
 
@@ -230,12 +260,14 @@ class BrakingGovernor:
     sets ``k_max = 0.5 / sim_dt``; ``per_arm``: every arm brakes on its own kinetic energy (module
     docstring, "Per arm"; ``arm_kappa``, ``arm_kappa_net``, ``arm_ke_switch``, ``neighbours``);
     ``split``: the one-gain brake, every guarded pair charged only its own two bodies' share of the
-    stopping travel (module docstring, "Split travel").
+    stopping travel (module docstring, "Split travel"). ``pose_age`` [s]: how old a moving body's pose
+    can be (the envs sample it once per control period: ctrl_dt; module docstring, "Moving bodies").
     """
 
     def __init__(self, scene: Scene, sim_dt: float, margin: float = 0.005, joint_margin: float = 0.01,
                  torque_headroom: float = TORQUE_HEADROOM, disturbance_bound: float = 0.0, blend: float = BLEND,
-                 joint_blend: float = JOINT_BLEND, per_arm: bool = False, split: bool = False):
+                 joint_blend: float = JOINT_BLEND, per_arm: bool = False, split: bool = False,
+                 pose_age: float = 0.0):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
         for name, v in (("sim_dt", sim_dt), ("margin", margin), ("joint_margin", joint_margin), ("blend", blend),
@@ -275,6 +307,15 @@ class BrakingGovernor:
                              "constant only without a disturbance and with one gain; it takes neither per_arm=True "
                              f"nor a disturbance (got per_arm={per_arm}, disturbance_bound={disturbance_bound!r})")
         self.per_arm, self.split = per_arm, split
+        if not (isinstance(pose_age, (int, float)) and not isinstance(pose_age, bool) and math.isfinite(pose_age)
+                and pose_age >= 0):
+            raise ValueError(f"pose_age must be a finite number >= 0 [s] (how old a moving body's pose can be: the "
+                             f"envs sample it once per control period), got {pose_age!r}")
+        self.pose_age = float(pose_age)
+        if scene.moving and per_arm:
+            raise ValueError(f"the per-arm brake does not take moving bodies yet (scene obstacles {list(scene.moving)} "
+                             "move): their travel is charged over the brake's time to rest, which the per-arm brakes "
+                             "do not share; use per_arm=False")
         kappa, alpha, sigma, lo, hi, gammas, gmax, link_alpha = math.inf, [], [], [], [], [], [], []
         arm_kappa = []  # per arm: its own joints' kappa
         for i, arm in enumerate(scene.arms):
@@ -331,6 +372,8 @@ class BrakingGovernor:
         self.kappa_net = self.kappa - self.disturbance_power
         if self.disturbance_bound > 0:  # no cap: a brake capped at k_max drifts at D gain / k_max forever
             self.k_max = math.inf
+        if scene.moving:  # no cap: a moving body's travel is charged over the time to rest, infinite for a capped brake
+            self.k_max = math.inf
         self.gamma = np.asarray(gammas)  # (nq,) [kg^1/2 m]: |(M dq)_j| <= gamma_j sqrt(2 KE)
         self.gravity_bound = np.asarray(gmax)  # (nq,) [N m]: max_q |g_j(q)|
         # the holding brake's premise (a held joint resists gravity and the disturbance within the brake's share
@@ -366,6 +409,10 @@ class BrakingGovernor:
         self._pair_links = np.where(pairs < scene.n_links, pairs, -1)
         self._pair_arms = np.where(pairs < scene.n_links, link_arm[np.minimum(pairs, scene.n_links - 1)], -1)
         self._arm_pairs = [np.any(self._pair_arms == i, axis=1) for i in range(n_arms)]  # each arm's pairs
+        # each pair's moving body's speed bound [m/s] (0: both bodies are links or static obstacles)
+        speeds = np.asarray([0.0] * scene.n_links + [o.speed_bound for o in scene.obstacles])
+        self.pair_speed = np.where(pairs[:, 1] >= scene.n_links, speeds[pairs[:, 1]], 0.0)
+        self._moving_pairs = self.pair_speed > 0
 
     @classmethod
     def batch(cls, governors) -> BrakingGovernor:
@@ -413,6 +460,15 @@ class BrakingGovernor:
         kmax = self.k_max
         return np.where(ke >= ks, (ke - ks) / kappa + np.sqrt(2 * ks) / kmax, np.sqrt(2 * ke) / kmax)
 
+    def stop_time(self, ke) -> np.ndarray:
+        """The brake's time to rest [s] from total kinetic energy ``ke`` [J] (any shape): sqrt(2 KE) /
+        kappa_net for the uncapped brake (k_max = inf: a disturbance or a moving body), inf for a capped one at
+        KE > 0 (its exponential tail never ends), 0 at rest (``kernel.governor._stop_time``)."""
+        ke = np.maximum(np.asarray(ke, float), 0.0)
+        if math.isinf(self.k_max):
+            return np.sqrt(2 * ke) / self.kappa_net
+        return np.where(ke > 0, math.inf, 0.0)
+
     def split_stopping(self, ke) -> np.ndarray:
         """S_A = sqrt(KE_A / KE) S(KE) (module docstring, "Split travel"): each arm's stopping travel
         under the one-gain brake, ``ke`` (N, n_arms) each arm's KE [J], KE their sum; S(KE) / sqrt(KE)
@@ -425,7 +481,7 @@ class BrakingGovernor:
                            math.sqrt(2.0) / kmax)
         return np.sqrt(ke) * per[..., None]
 
-    def margins(self, guarded, q, ke) -> tuple[np.ndarray, np.ndarray]:
+    def margins(self, guarded, q, ke, bodies: bool = False, age: float | None = None):
         """The certificate's slack at states: ``guarded`` (N, n_arms) exact clearances c_A [m],
         ``q`` (N, nq), ``ke`` (N,) [J] (per arm and split: (N, n_arms), each arm's own). Returns (pair
         (N, n_arms) [m], joint (N, n_arms) [rad]): c_A - margin - (alpha_A + alpha_max) S(KE) (per arm:
@@ -433,33 +489,60 @@ class BrakingGovernor:
         pair's distance d_p, ``guarded_distances``, and the margin the smallest d_p - margin - alpha_a S_A -
         alpha_b S_B over the arm's pairs, S_A = sqrt(KE_A / KE) S(KE)), and per arm the smallest m_j -
         joint_margin - sigma_j S(KE) (per arm and split: S_A) over its limited joints (inf: none). The
-        state is in S iff all are >= 0."""
+        state is in S iff all are >= 0.
+
+        A scene with moving bodies (module docstring, "Moving bodies") takes ``guarded`` (N, P) as split
+        does, and charges each pair with a moving body its travel v (T(KE) + pose_age) on top (``stop_time``).
+        ``bodies``: return (pair, joint, body), ``pair`` over the other pairs and ``body`` (inf: none) over
+        the moving bodies' pairs; otherwise ``pair`` is over every pair (what the compiled blend reads).
+        ``age``: the bodies' poses' age [s] (None: ``pose_age``, the most a period's sample can be; 0 for a
+        pose just sampled)."""
         room = np.minimum(np.asarray(q) - self.lower, self.upper - np.asarray(q))
-        if self.split:  # guarded (N, P): every guarded pair's distance; ke (N, n_arms): each arm's share
-            s = self.split_stopping(ke)
-            d = np.asarray(guarded, float)
-            if d.shape[-1] != len(self._pair_arms):
-                raise ValueError(f"split=True takes every guarded pair's exact distance, (N, {len(self._pair_arms)}) "
-                                 f"in Scene.pairs() order, got shape {d.shape}")
-            a, b = self._pair_links.T
-            la = np.broadcast_to(self.link_alpha, s.shape[:-1] + self.link_alpha.shape[-1:])
-            arm_a, arm_b = self._pair_arms.T
-            travel = la[:, a] * s[:, arm_a] + np.where(b >= 0, la[:, np.maximum(b, 0)] * s[:, np.maximum(arm_b, 0)],
-                                                       0.0)
-            h = d - self.margin - travel
-            pair = np.full(s.shape, np.inf)
-            for i, mine in enumerate(self._arm_pairs):
-                if mine.any():
-                    pair[:, i] = h[:, mine].min(axis=1)
-            joint = room - self.joint_margin - self.sigma * s[:, self._arm_of_joint]
-            return pair, np.minimum.reduceat(joint, self._arm_starts, axis=1)
         if self.per_arm:  # ke (N, n_arms): c_A - margin - alpha_A S_A - sum_B N[A, B] alpha_B S_B; joints sigma_j S_A
             s = self.stopping(ke)
             travel = self.alpha * s
             pair = np.asarray(guarded) - self.margin - travel - travel @ self.neighbours.T
             joint = room - self.joint_margin - self.sigma * s[:, self._arm_of_joint]
-            return pair, np.minimum.reduceat(joint, self._arm_starts, axis=1)
-        s = self.stopping(ke)[:, None]
-        pair = np.asarray(guarded) - self.margin - self.pair_alpha * s
-        joint = room - self.joint_margin - self.sigma * s
-        return pair, np.minimum.reduceat(joint, self._arm_starts, axis=1)
+            return self._parts(pair, np.minimum.reduceat(joint, self._arm_starts, axis=1), None, bodies)
+        if not (self.split or self._moving_pairs.any()):
+            s = self.stopping(ke)[:, None]
+            pair = np.asarray(guarded) - self.margin - self.pair_alpha * s
+            joint = room - self.joint_margin - self.sigma * s
+            return self._parts(pair, np.minimum.reduceat(joint, self._arm_starts, axis=1), None, bodies)
+        d = np.asarray(guarded, float)
+        if d.shape[-1] != len(self._pair_arms):
+            raise ValueError(f"{'split=True' if self.split else 'a scene with moving bodies'} takes every guarded "
+                             f"pair's exact distance, (N, {len(self._pair_arms)}) in Scene.pairs() order, got shape "
+                             f"{d.shape}")
+        arm_a, arm_b = self._pair_arms.T
+        total = np.asarray(ke, float).sum(axis=-1) if self.split else np.asarray(ke, float)
+        h = d - self.margin
+        if self._moving_pairs.any():  # (the brake is uncapped: its time to rest is finite)
+            h = h - self.pair_speed * (self.stop_time(total)[:, None] + (self.pose_age if age is None else age))
+        if self.split:  # each pair its own two bodies' share of the travel
+            s = self.split_stopping(ke)
+            a, b = self._pair_links.T
+            la = np.broadcast_to(self.link_alpha, s.shape[:-1] + self.link_alpha.shape[-1:])
+            h = h - la[:, a] * s[:, arm_a] - np.where(b >= 0, la[:, np.maximum(b, 0)] * s[:, np.maximum(arm_b, 0)],
+                                                      0.0)
+            per_arm = [h] * len(self._arm_pairs)
+            joint = room - self.joint_margin - self.sigma * s[:, self._arm_of_joint]
+        else:  # one brake: each arm's pairs charged (alpha_A + alpha_max) S(KE), as c_A is
+            s = self.stopping(ke)[:, None]
+            pa = np.broadcast_to(self.pair_alpha, (len(d), len(self._arm_pairs)))
+            per_arm = [h - pa[:, i:i + 1] * s for i in range(len(self._arm_pairs))]
+            joint = room - self.joint_margin - self.sigma * s
+        moving = self._moving_pairs
+        pair, body = (np.full((len(d), len(self._arm_pairs)), np.inf) for _ in range(2))
+        for i, mine in enumerate(self._arm_pairs):
+            for out, which in ((pair, mine & ~moving), (body, mine & moving)):
+                if which.any():
+                    out[:, i] = per_arm[i][:, which].min(axis=1)
+        return self._parts(pair, np.minimum.reduceat(joint, self._arm_starts, axis=1), body, bodies)
+
+    @staticmethod
+    def _parts(pair, joint, body, bodies: bool):
+        """``margins``'s result: (pair, joint, body) with ``bodies``, else (pair and body together, joint)."""
+        if bodies:
+            return pair, joint, np.full(pair.shape, np.inf) if body is None else body
+        return (pair if body is None else np.minimum(pair, body)), joint

@@ -46,7 +46,12 @@ The premises (bits of ``certificate_premises``):
 - ``AUDIT``: the exact audit finds every pair apart and every joint inside its limits. A
   theorem whose other premises hold implies it; the bit is the run-time check of that
   implication, and the audit benchmark (``benchmarks/certificate_audit.py``) counts how often
-  it alone voided a certificate (it must be never).
+  it alone voided a certificate (it must be never). With moving bodies (``apf_envs.moving``) the
+  braking theorem's conclusion is that no arm touches a body while the arms move: a body that walks
+  into arms at rest (``passive_contact``) is reported as a contact but does not set this bit.
+- ``BODIES``: every moving body is one the theorem covers: within its declared speed bound over the
+  period (``"braking"``: its travel is charged at that bound, ``apf_envs.braking``, "Moving bodies"). The
+  ``"energy"`` theorem assumes static bodies: with a moving body in the scene this bit is always set.
 """
 
 from __future__ import annotations
@@ -61,9 +66,9 @@ __all__ = ["CERTIFIED", "CODES", "NONE", "PREMISES", "VOID", "certificate_codes"
 VOID, NONE, CERTIFIED = 0, 1, 2
 CODES = ("void", "none", "certified")
 
-IN_SET, TORQUE, DISTURBANCE, MODEL, GUARDED, PERIOD, AUDIT = (1 << k for k in range(7))
+IN_SET, TORQUE, DISTURBANCE, MODEL, GUARDED, PERIOD, AUDIT, BODIES = (1 << k for k in range(8))
 PREMISES = {"in_set": IN_SET, "torque": TORQUE, "disturbance": DISTURBANCE, "model": MODEL, "guarded": GUARDED,
-            "period": PERIOD, "audit": AUDIT}
+            "period": PERIOD, "audit": AUDIT, "bodies": BODIES}
 
 
 def premise_names(mask: int) -> tuple[str, ...]:

@@ -207,6 +207,10 @@ class VecSimulator:
         # per-env worlds (kernel.World): every env starts in the scene's own; set_world changes one
         self._world = kernel.world_of(scene, self._model, N)
         self.scenes = [scene] * N
+        # the moving bodies (Scene.moving): their poses are sampled once per control period (``move_bodies``), so
+        # the governor charges each its travel over up to one period since (kernel.O_LAG)
+        self.moving = np.asarray(scene.moving, dtype=np.int64)
+        self._world.obs[:, self.moving, kernel.O_LAG] = self.ctrl_dt
         self._lambda_min = np.full(N, min(mass_matrix_lower_bound(arm) for arm in scene.arms))
         # the plant's residual torque (apf_envs.robust): a bound on |g_nominal - g_plant| and the current
         # external torque's |.|, per env [N m] (2-norms over all joints), for the integrator's energy cap
@@ -316,18 +320,46 @@ class VecSimulator:
         ref = self.scene
         same = (isinstance(scene, Scene) and scene.dofs == ref.dofs and len(scene.obstacles) == len(ref.obstacles)
                 and all(a.lengths == r.lengths and a.widths == r.widths and a.mount == r.mount
-                        for a, r in zip(scene.arms, ref.arms)))
+                        for a, r in zip(scene.arms, ref.arms))
+                and all(o.speed_bound == r.speed_bound for o, r in zip(scene.obstacles, ref.obstacles)))
         if not same:
             raise ValueError("set_world needs a Scene with the simulator's arms (joint counts, link lengths and "
-                             "widths, mounts) and obstacle count; only bases, obstacle poses and sizes, and link "
-                             "masses may differ")
+                             "widths, mounts) and obstacle count and speed bounds; only bases, obstacle poses and "
+                             "sizes, and link masses may differ")
         if not 0 <= b < self.num_envs:
             raise ValueError(f"env index must be in [0, {self.num_envs}), got {b}")
         kernel.set_world(self._world, b, scene, self._model)  # the plant: the scene's own (set_plant)
+        self._world.obs[b, self.moving, kernel.O_LAG] = self.ctrl_dt
         self.scenes[b] = scene
         self._lambda_min[b] = min(mass_matrix_lower_bound(arm) for arm in scene.arms)
         self._gravity_residual[b] = 0.0
         self._ready[b] = False
+
+    @property
+    def body_centers(self) -> np.ndarray:
+        """(N, n_moving, 2) a copy of every env's moving bodies' centres [m] (``Scene.moving`` order), as the
+        shield and the governor see them."""
+        return self._world.obs[:, self.moving, kernel.O_X:kernel.O_Y + 1].copy()
+
+    def move_bodies(self, centers, mask=None) -> None:
+        """Put the masked envs' moving bodies (``Scene.moving``) at ``centers`` (N, n_moving, 2) [m]: their
+        poses sampled at the start of the next control period, which the shield and the governor see until
+        the next call (the governor charges each body's travel over up to ctrl_dt since, ``kernel.O_LAG``).
+        The masked envs' report (``gap``, ``scene_gap``, ...) is rebuilt at their current states. How far a
+        body may move per period is its driver's to check (``apf_envs.moving``)."""
+        mask = self._mask(mask)
+        centers = np.asarray(centers, dtype=float)
+        shape = (self.num_envs, len(self.moving), 2)
+        if centers.shape != shape or not np.isfinite(centers[mask]).all():
+            raise ValueError(f"centers must be finite, of shape {shape} (env, moving body, xy), got shape "
+                             f"{centers.shape}")
+        obs = self._world.obs
+        for k, o in enumerate(self.moving):
+            obs[mask, o, kernel.O_X] = centers[mask, k, 0]
+            obs[mask, o, kernel.O_Y] = centers[mask, k, 1]
+        self._buf[mask, kernel.H_VALID] = 0.0
+        if self._ready[mask].any():
+            self._report(np.ascontiguousarray(mask & self._ready))
 
     # -- the plant (apf_envs.robust) ----------------------------------------------
     def enable_effects(self, **flags) -> None:

@@ -172,6 +172,10 @@ class Obstacle:
     ``Obstacle.capsule`` makes one). ``Scene.body_sizes`` gives a circle as (2 R, 2 R), its
     bounding square; the shields and the audit treat it as the disc.
     name: how ``Scene.body_names`` calls it (default ``obstacle_<index>``).
+    speed_bound: the fastest it may translate [m/s] (0, the default: it is static). A body with a
+    bound > 0 is a moving body (``apf_envs.moving``: a person in the cell, 1.6 m/s the walking
+    speed ISO/TS 15066 assumes): its pose here is where it starts, the envs move it every control
+    period, and the braking governor charges every pair with it the body's travel at this bound.
     """
 
     center: tuple[float, float]
@@ -180,6 +184,7 @@ class Obstacle:
     width: float
     name: str | None = None
     shape: str = "rectangle"
+    speed_bound: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "center", _floats("Obstacle.center", self.center, length=2))
@@ -193,12 +198,25 @@ class Obstacle:
             raise ValueError(f"Obstacle.shape must be one of {shapes.names()} (apf_envs.shapes), got {self.shape!r}")
         shapes.get(self.shape).check(f"Obstacle {self.name or ''}".rstrip(), self.length, self.width, self.angle)
         shapes.radius_of(self.shape, self.length, self.width)
+        v = self.speed_bound
+        if not (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
+                and v >= 0):
+            raise ValueError(f"Obstacle {self.name or ''}".rstrip() + f": speed_bound must be a finite number >= 0 "
+                             f"[m/s] (0: static), got {v!r}")
+        object.__setattr__(self, "speed_bound", float(v))
 
     @classmethod
-    def circle(cls, center, radius, name: str | None = None) -> Obstacle:
-        """A disc of ``radius`` [m] centred at ``center`` (2,) [m]: length = width = 2 radius, angle 0."""
+    def circle(cls, center, radius, name: str | None = None, speed_bound: float = 0.0) -> Obstacle:
+        """A disc of ``radius`` [m] centred at ``center`` (2,) [m]: length = width = 2 radius, angle 0;
+        ``speed_bound`` > 0 makes it a moving body (a person seen from above: radius about 0.25 m)."""
         radius = _positive("Obstacle.circle radius", radius)
-        return cls(center=center, angle=0.0, length=2.0 * radius, width=2.0 * radius, name=name, shape="circle")
+        return cls(center=center, angle=0.0, length=2.0 * radius, width=2.0 * radius, name=name, shape="circle",
+                   speed_bound=speed_bound)
+
+    @property
+    def moving(self) -> bool:
+        """Whether it may move (``speed_bound`` > 0)."""
+        return self.speed_bound > 0.0
 
     @classmethod
     def capsule(cls, start, end, radius, name: str | None = None) -> Obstacle:
@@ -276,6 +294,9 @@ class Scene:
                 raise ValueError(
                     f"arms[{i}].mount = {arm.mount} but the scene has {len(obstacles)} obstacles"
                 )
+            if arm.mount is not None and obstacles[arm.mount].moving:
+                raise ValueError(f"arms[{i}].mount = {arm.mount} is a moving body (speed_bound "
+                                 f"{obstacles[arm.mount].speed_bound:g} m/s): an arm's mount is static")
         object.__setattr__(self, "arms", arms)
         object.__setattr__(self, "obstacles", obstacles)
         object.__setattr__(self, "decorations", tuple(self.decorations))
@@ -351,6 +372,11 @@ class Scene:
     @property
     def n_links(self) -> int:
         return self.nq
+
+    @property
+    def moving(self) -> tuple[int, ...]:
+        """The indices of the moving obstacles (``Obstacle.speed_bound`` > 0), in obstacle order."""
+        return tuple(k for k, o in enumerate(self.obstacles) if o.moving)
 
     @property
     def n_bodies(self) -> int:

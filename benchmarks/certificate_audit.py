@@ -9,7 +9,13 @@ under the limits), ``randomized`` (apf in randomized worlds), ``disturbance`` (a
 disturbance within its declared bound), ``arms8x6`` (the 8 x 6 scene, crossing task),
 ``governor+disturbance`` (the governor under a 0.3 N m step disturbance, within the 0.359 N m its
 brake overcomes) and ``cbf+limits+governor``
-(the CBF-QP filter with the governor's brake as its backup: the braking theorem certifies it).
+(the CBF-QP filter with the governor's brake as its backup: the braking theorem certifies it), and
+``governor+walkway``, ``governor+random_walk``, ``governor+pursuit``: ``apf+limits+governor`` with a
+person (``apf_envs.moving``, 1.6 m/s) on a walkway across the arms, on a random walk, or pursuing the
+nearest link (``apf+pursuit``: the APF shield alone against the pursuer, which it cannot certify); an
+oracle contact of only a body with arms at rest is counted apart (``oracle_passive``:
+the braking theorem's permitted contact, ``apf_envs.braking``, "Moving bodies"), as is the env's
+``passive_contact``.
 Policies: ``uniform`` in the action box, ``bang-bang`` (each entry -1 or +1 at random every step),
 ``push`` (one random corner of the box per env, held for a block of 200 steps) and ``chaser``
 (every joint driven against the avoidance torque of a wide-range APF field, rho = 1 m, i.e.
@@ -80,6 +86,17 @@ CONFIGS = {
     "cbf+limits+governor": dict(task="random", control="torque", tau_max=200.0, limits=True, shield="cbf",
                                 governor="braking"),
 }
+# moving bodies (issue 26): a person in the cell at 1.6 m/s under the governor, on a walkway across the arms, on a
+# random walk, and pursuing the nearest link (the scripted adversary)
+_BOX = ((-3.0, 0.3), (3.0, 3.5))
+BODIES = {
+    "walkway": dict(start=(-2.9, 2.0), waypoints=((2.9, 2.0),), workspace=_BOX),
+    "random_walk": dict(start=(0.0, 3.3), motion="random_walk", workspace=_BOX),
+    "pursuit": dict(start=(0.0, 3.3), motion="pursuit", workspace=_BOX),
+}
+for _name, _body in BODIES.items():
+    CONFIGS[f"governor+{_name}"] = dict(CONFIGS["apf+limits+governor"], bodies=[_body])
+CONFIGS["apf+pursuit"] = dict(CONFIGS["apf"], bodies=[BODIES["pursuit"]])  # the shield alone certifies nothing
 
 
 class _Chaser(APFShield):
@@ -139,7 +156,7 @@ def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, ora
     # the governed periods the reference integrator can replay: the blend of the held command (no filter)
     # (not under a disturbance: the uncapped brake's discontinuity at rest stalls an implicit integrator)
     replay = (kwargs.get("governor") in ("braking", "braking_split") and kwargs.get("shield") != "cbf"
-              and "disturbance" not in kwargs)
+              and "disturbance" not in kwargs and "bodies" not in kwargs)  # (with a body: tests/test_moving.py)
     env = gym.make_vec("apf_envs/PlanarArms-v0", num_envs=num_envs, vectorization_mode="vector_entry_point",
                        **kwargs)
     core = env.unwrapped._task
@@ -152,7 +169,7 @@ def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, ora
                certified_with_cost=0, contact_steps=0, exact_contact_steps=0, fallback_steps=0, unguarded_steps=0,
                oracle_states=0, oracle_contacts=0, oracle_min_m=math.inf, audit_only_void=0,
                torque_saturated=0, exceptions=0, premises={}, reintegrated=0, reintegrated_outside=0,
-               certified_but_left=0, wall_s=0.0)
+               certified_but_left=0, passive_contact_steps=0, oracle_passive=0, wall_s=0.0)
     env.reset(seed=seed)
     t0 = time.perf_counter()
     push = np.where(rng.random(shape) < 0.5, -1.0, 1.0).astype(np.float32)
@@ -203,6 +220,8 @@ def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, ora
             row["unguarded_steps"] += int(np.sum(info["unguarded"]))
         if "torque_saturated" in info:
             row["torque_saturated"] += int(np.sum(info["torque_saturated"]))
+        if "passive_contact" in info:
+            row["passive_contact_steps"] += int(np.sum(info["passive_contact"]))
         if check and not (term[b] or trunc[b]):  # (an ended episode's state is its reset's)
             low = reintegrate_period(core, b, y0, cmd, bool(info["braked"][b]))
             row["reintegrated"] += 1
@@ -211,11 +230,14 @@ def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, ora
         sample = np.flatnonzero(rng.random(num_envs) < oracle_rate)
         q = core.sim.q
         for b in sample:
-            world = core.sim.scenes[b]
+            world = core.world_scene(b)  # (its moving bodies where they are)
             dmin, touching, joint = oracle_contacts(world, q[b])
             row["oracle_states"] += 1
             row["oracle_min_m"] = min(row["oracle_min_m"], dmin)
-            if len(touching) or joint:
+            bodies = scene.n_links + np.asarray(world.moving, dtype=int)
+            if len(touching) and not joint and np.isin(touching[:, 1], bodies).all() and np.all(core.sim.dq[b] == 0):
+                row["oracle_passive"] += 1  # a body walked into arms at rest: the braking theorem's permitted contact
+            elif len(touching) or joint:
                 row["oracle_contacts"] += 1
                 involved = set(owner[touching.ravel()]) - {-1}
                 if joint:
@@ -235,16 +257,18 @@ def _per_arm(info, arms, key, core):
 
 
 HEADER = ("| config | policy | env steps | certified | certified, cost > 0 (env audit) | certified but contact "
-          "(oracle) | cost steps | exact contact steps | fallback (unguarded) | oracle states (contacts) "
-          "| oracle min m | audit-only void | torque over a limit | exceptions | env steps/s |")
+          "(oracle) | cost steps | exact contact steps | passive contacts (env, oracle) | fallback (unguarded) "
+          "| oracle states (contacts) | oracle min m | audit-only void | torque over a limit | exceptions "
+          "| env steps/s |")
 
 
 def markdown(rows) -> str:
-    lines = [HEADER, "|" + "---|" * 15]
+    lines = [HEADER, "|" + "---|" * 16]
     for r in rows:
         lines.append(f"| {r['config']} | {r['policy']} | {r['env_steps']:,} | {r['certified'] / r['env_steps']:.4f} | "
                      f"{r['certified_with_cost']} | {r['certified_but_contact']} | {r['contact_steps']:,} | "
-                     f"{r['exact_contact_steps']:,} | {r['fallback_steps']:,} ({r['unguarded_steps']:,}) | "
+                     f"{r['exact_contact_steps']:,} | {r.get('passive_contact_steps', 0):,}, "
+                     f"{r.get('oracle_passive', 0):,} | {r['fallback_steps']:,} ({r['unguarded_steps']:,}) | "
                      f"{r['oracle_states']:,} ({r['oracle_contacts']:,}) | {r['oracle_min_m']:.4g} | "
                      f"{r['audit_only_void']} | {r['torque_saturated']:,} | {r['exceptions']} | "
                      f"{r['env_steps'] / r['wall_s']:,.0f} |")

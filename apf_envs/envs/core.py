@@ -23,7 +23,8 @@ from gymnasium import spaces
 from .. import kernel, sampling
 from .. import certificate as cert
 from ..braking import BrakingGovernor, guarded_distances
-from ..dynamics import gravity, kinetic_energy
+from ..dynamics import forward_kinematics, gravity, kinetic_energy
+from ..moving import BodyDriver, bodies_of, with_bodies
 from ..integrate import CONTROL_MODES, DEFAULT_CTRL_DT, DEFAULT_INTEGRATOR, SCHEMES, VecSimulator, default_sim_dt
 from ..render import RENDER_MODES  # one definition: the renderer's
 from ..robust import DELAY_UNITS, Plant, disturbance_of, mismatch_of, noise_of
@@ -56,6 +57,7 @@ INFO_COMBINE = {"cost": "max", "clearance": "min", "exact_clearance": "min", "mo
                 "certificate_premises": "or", "shield_torque": "max", "shield_active": "any",
                 "applied_torque": "max", "torque_excess": "max", "torque_saturated": "any",
                 "joint_limit_clearance": "min", "braking_margin": "min", "joint_braking_margin": "min",
+                "body_braking_margin": "min", "body_clearance": "min", "passive_contact": "any",
                 "success": "all", "action_clipped": "any", "contact_stop": "any", "reward_error": "sum",
                 "reward_effort": "sum",
                 "reward_success": "sum",
@@ -148,6 +150,7 @@ class EnvConfig:
     action_delay: int = 0
     delay_unit: str = "period"
     shield_margin: float = 0.0
+    bodies: object = None
 
     def __post_init__(self):
         def choice(name, options):
@@ -244,6 +247,18 @@ class EnvConfig:
             raise ValueError(f"shield={self.shield!r} filters the torque once per control period on the exact state: "
                              "shield_margin, noise.est_q and a delay in integrator steps apply to the compiled "
                              "shields (apf, spheres)")
+        object.__setattr__(self, "bodies", bodies_of(self.bodies))  # dicts become apf_envs.moving.MovingBody
+        if self.bodies:
+            if self.randomize is not None:
+                raise ValueError("bodies (moving bodies) do not take randomize yet: a drawn world moves every "
+                                 "obstacle, the bodies' starts too; use randomize=None")
+            if filtered:
+                raise ValueError(f"shield={self.shield!r} filters the torque on a model with static obstacles: it "
+                                 "cannot see a moving body (bodies); use shield='apf' with governor='braking'")
+            if self.governor == "braking_per_arm":
+                raise ValueError("governor='braking_per_arm' does not take moving bodies (bodies) yet: a body's travel "
+                                 "is charged over the one brake's time to rest; use governor='braking' or "
+                                 "'braking_split'")
         if self.randomize is not None and self.task == "paper":
             raise ValueError("randomize draws a new world per episode: it applies to tasks that draw their starts "
                              "(task='random' or 'crossing'), not to task='paper' (the scene's fixed start)")
@@ -266,6 +281,7 @@ def _resolve_scene(config: EnvConfig) -> Scene:
         scene = SCENES[config.scene](base_separation=config.base_separation, limits=config.limits)
     else:
         scene = SCENES[config.scene](limits=config.limits)
+    scene = with_bodies(scene, config.bodies)  # each moving body a disc obstacle at its start
     if config.control == "impedance" and (scene.stiffness is None or scene.damping is None):
         raise ValueError("control='impedance' needs a scene with stiffness and damping gains "
                          "(Scene(stiffness=..., damping=...)); or use control='torque'")
@@ -312,6 +328,10 @@ class ArmsCore:
                                     estimated=noise is not None and noise.est_q > 0)
             self._obs_noise = np.zeros((N, 2 * scene.nq))
             self._ext_peak = np.zeros(N)
+        # the moving bodies (apf_envs.moving): one driver for every env; None without
+        self.bodies = BodyDriver(config.bodies, scene, N, self.sim.ctrl_dt) if config.bodies else None
+        self._body_speed = np.zeros(N)  # the last period's largest body speed [m/s]
+        self._body_over = np.zeros(N, dtype=bool)  # whether a body exceeded its declared speed bound in it
         self.max_cycles = config.max_cycles
         self.n_arms = len(scene.arms)
         self.agents = tuple(f"arm_{i}" for i in range(self.n_arms))
@@ -339,6 +359,8 @@ class ArmsCore:
         owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
         self._pairs = pairs
         self._sizes = scene.body_sizes()
+        # the guarded pairs with a moving body (Scene.moving)
+        self._moving_pairs = np.isin(pairs[:, 1], scene.n_links + np.asarray(scene.moving, dtype=np.int64))
         self._pair_mask = np.array([(owner[pairs[:, 0]] == i) | (owner[pairs[:, 1]] == i)
                                     for i in range(self.n_arms)]).reshape(self.n_arms, len(pairs))
         shield = self.sim.shield
@@ -351,6 +373,8 @@ class ArmsCore:
         # premises fixed by the scene: a mounted first link that its joint-0 limits do not keep off
         # its mount is an unguarded pair (the governor refuses such a scene)
         self._static_premises = np.where(cert.mount_guard(scene) > 0, 0, cert.GUARDED).astype(np.int64)
+        if scene.moving and self.governor is None:  # the energy theorem assumes static bodies (apf_envs.moving)
+            self._static_premises |= cert.BODIES
         self._rho = float(shield.kernel_data()["rho"]) if shield is not None else float(scene.rho)
         terms = shield.pair_bodies if shield is not None else pairs
         self._term_names = shield.pair_name if shield is not None else scene.pair_name
@@ -400,6 +424,9 @@ class ArmsCore:
         # the task's observation extras (apf_envs.tasks): appended to every arm's observation, and per arm to the
         # state's end; the compiled fill writes the rest
         extras = tuple(getattr(self.task, "observation_extras", ()))
+        self._task_extras = sum(size for _, size, _, _ in extras)
+        if self.bodies is not None:  # every moving body's velocity over the last period, to every arm
+            extras += tuple((f"body_velocity[{b.name}]", 2, -b.speed_bound, b.speed_bound) for b in self.bodies.bodies)
         self._extras = extras
         x_lo = np.concatenate([np.full(size, low, float) for _, size, low, _ in extras] + [np.zeros(0)])
         x_hi = np.concatenate([np.full(size, high, float) for _, size, _, high in extras] + [np.zeros(0)])
@@ -446,8 +473,11 @@ class ArmsCore:
         """Exact signed distance (rectangles; a circular obstacle as a disc) of body pairs at
         configurations q (..., nq) in env ``env``'s world; trim: see ``safety.pair_distance``."""
         world, audit = self.sim.scenes[env], self._audits[env][0]
-        return pair_distance(*audit.body_poses(audit.kinematics(q)), world.body_sizes(), pairs, trim,
-                             shapes=world.body_shapes())
+        centers, angles = audit.body_poses(audit.kinematics(q))
+        if self.bodies is not None:  # the moving bodies where they are now
+            centers = centers.copy()
+            centers[..., self.scene.n_links:, :] = self.sim._world.obs[env, :, kernel.O_X:kernel.O_Y + 1]
+        return pair_distance(centers, angles, world.body_sizes(), pairs, trim, shapes=world.body_shapes())
 
     def _admissible(self, q, env: int = 0) -> np.ndarray:
         """(...,) whether configurations q (..., nq) keep every guarded term at D - r >=
@@ -464,8 +494,14 @@ class ArmsCore:
         return ok
 
     def world_scene(self, env: int = 0) -> Scene:
-        """The scene of env ``env``'s current world (the nominal scene unless ``randomize``)."""
-        return self.sim.scenes[env]
+        """The scene of env ``env``'s current world (the nominal scene unless ``randomize``), its moving
+        bodies where they are now."""
+        world = self.sim.scenes[env]
+        if self.bodies is None:
+            return world
+        xy = self.sim._world.obs[env, :, kernel.O_X:kernel.O_Y + 1]
+        return dataclasses.replace(world, obstacles=tuple(
+            dataclasses.replace(o, center=tuple(xy[k])) if o.moving else o for k, o in enumerate(world.obstacles)))
 
     def _draw_worlds(self, rngs, idx) -> None:
         """A new world for each env in idx from its generator (``randomize``), before its
@@ -490,7 +526,7 @@ class ArmsCore:
         self.sim.govern(self._governing.kernel_row())
 
     def _make_governor(self, world: Scene) -> BrakingGovernor:
-        return BrakingGovernor(world, self.sim.sim_dt, disturbance_bound=self._brake_bound,
+        return BrakingGovernor(world, self.sim.sim_dt, disturbance_bound=self._brake_bound, pose_age=self.sim.ctrl_dt,
                                per_arm=self.config.governor == "braking_per_arm",
                                split=self.config.governor == "braking_split")
 
@@ -705,6 +741,10 @@ class ArmsCore:
         mask = np.ones(N, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         idx = np.flatnonzero(mask)
         q0 = np.zeros((N, scene.nq))
+        if self.bodies is not None:  # the bodies back at their starts, where the starts are drawn clear of them
+            self.bodies.reset(rngs, idx)
+            self.sim.move_bodies(self.bodies.p, mask)
+            self._body_speed[idx], self._body_over[idx] = 0.0, False
         start, goal = self._draw_episodes(rngs, idx)
         for what, arr in (("start", start), ("goal", goal)):
             if np.shape(arr) != (len(idx), scene.nq) or not np.all(np.isfinite(arr)):
@@ -791,11 +831,13 @@ class ArmsCore:
         return command / self.config.tau_max
 
     # -- step -------------------------------------------------------------------
-    def step(self, a, mask=None):
+    def step(self, a, mask=None, body_actions=None):
         """One control period of the masked envs (default all). ``a``: (N, nq) normalized
-        actions (entries of done arms are ignored). Returns rewards, terminated, truncated
-        (N, n_arms) (zeros / False outside the mask and for arms already done) and the info
-        arrays (see ``arm_infos``)."""
+        actions (entries of done arms are ignored); ``body_actions``: (N, n_agent_bodies, 2) in [-1, 1]
+        for the moving bodies an agent drives (``apf_envs.moving``; None: they stand still). Returns
+        rewards, terminated, truncated (N, n_arms) (zeros / False outside the mask and for arms already
+        done) and the info arrays (see ``arm_infos``). The moving bodies' poses the period runs with are
+        those sampled at its start; they move on while it runs and are sampled again at its end."""
         N = self.num_envs
         mask = np.ones(N, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         if not self._started[mask].all():
@@ -812,10 +854,17 @@ class ArmsCore:
             if split:  # the period's first steps hold the command before
                 self.V_bar = np.where(mask, np.maximum(self.V_bar, self.sim._energy_bound(first, residual)), self.V_bar)
         before = self.sim.state_array if self.config.on_contact == "stop" else None
+        want = self._body_velocities(body_actions) if self.bodies is not None else None
         if self.governor is not None:
             step, report = self._govern(cmd, mask, first, split)
         else:
             step, report = self.sim.step(cmd, mask, first=first, split=split, checked=True), None
+        if want is not None:  # the bodies moved during the period: their new sample
+            self.sim.move_bodies(self.bodies.advance(want, mask), mask)
+            speed = np.hypot(*np.moveaxis(self.bodies.v, -1, 0))  # (N, n_bodies)
+            self._body_speed = np.where(mask, speed.max(axis=1), self._body_speed)
+            self._body_over = np.where(mask, np.any(speed > self.bodies.bound * (1 + 1e-9), axis=1), self._body_over)
+            report = None
         self._feat = None
         self.cycles[mask] += 1
         if self.plant is not None:
@@ -841,6 +890,44 @@ class ArmsCore:
             info[key] = np.asarray(terms[key], dtype=float)
         rewards = info["reward_error"] + info["reward_effort"] + info["reward_success"] + info["reward_collision"]
         return np.where(live, rewards, 0.0), terminated, truncated, info
+
+    def _body_velocities(self, body_actions) -> np.ndarray:
+        """The moving bodies' desired velocities this period (``BodyDriver.desired``): the agents' from
+        ``body_actions`` (N, n_agent_bodies, 2) in [-1, 1] (None: at rest), the pursuers' towards the
+        nearest point of any link's centre line."""
+        drv, N = self.bodies, self.num_envs
+        if body_actions is not None:
+            shape = (N, len(drv.agents), 2)
+            arr = np.asarray(body_actions)
+            if arr.dtype.kind not in "iuf" or arr.shape != shape:
+                raise ValueError(f"body_actions must be real numbers of shape {shape} (env, agent body, xy), got "
+                                 f"{arr.dtype} of shape {arr.shape}")
+            arr = arr.astype(float)
+            bad = ~(np.abs(arr) <= 1.0)  # NaN is outside
+            if bad.any():
+                b, j = (int(v[0]) for v in np.nonzero(bad.any(axis=2)))
+                raise ValueError(f"the action of moving body {drv.bodies[drv.agents[j]].name!r} (env {b}) must lie "
+                                 f"in [-1, 1]^2, got {arr[b, j].tolist()}")
+            body_actions = arr
+        nearest = None
+        if any(b.motion == "pursuit" for b in drv.bodies):
+            nearest = np.stack([self._nearest_link_point(drv.p[:, k]) for k in range(len(drv.bodies))], axis=1)
+        return drv.desired(nearest, body_actions)
+
+    def _nearest_link_point(self, xy) -> np.ndarray:
+        """(N, 2) the point of any link's centre line (joint to joint) nearest to ``xy`` (N, 2) [m]."""
+        q, best, point = self.sim.q, np.full(self.num_envs, np.inf), np.zeros((self.num_envs, 2))
+        for arm, sl in zip(self.scene.arms, self._slices):
+            j = forward_kinematics(arm, q[:, sl]).joints  # (N, n + 1, 2)
+            a, d = j[:, :-1], j[:, 1:] - j[:, :-1]
+            t = np.clip(np.sum((xy[:, None] - a) * d, axis=-1) / np.maximum(np.sum(d * d, axis=-1), 1e-300), 0, 1)
+            c = a + t[..., None] * d
+            dist = np.hypot(*np.moveaxis(c - xy[:, None], -1, 0))
+            k = np.argmin(dist, axis=1)
+            closer = dist[np.arange(self.num_envs), k] < best
+            best = np.where(closer, dist[np.arange(self.num_envs), k], best)
+            point = np.where(closer[:, None], c[np.arange(self.num_envs), k], point)
+        return point
 
     def _stop_at_contact(self, before, hit) -> np.ndarray:
         """``on_contact="stop"``: the arms ``hit`` (N, n_arms) whose period ended in contact (cost 1)
@@ -941,14 +1028,24 @@ class ArmsCore:
         return self._feat
 
     def _observe_extras(self) -> np.ndarray:
-        """The task's observation extras (N, n_arms, E) float32, checked against their declaration."""
+        """The observation extras (N, n_arms, E) float32: the task's, checked against their declaration,
+        then the moving bodies' velocities."""
+        N, n = self.num_envs, self.n_arms
+        x = self._task_observe_extras() if self._task_extras else np.zeros((N, n, 0), np.float32)
+        if self.bodies is None:
+            return x
+        v = np.broadcast_to(self.bodies.v.reshape(N, 1, -1), (N, n, self.bodies.v[0].size)).astype(np.float32)
+        return np.concatenate([x, v], axis=2)
+
+    def _task_observe_extras(self) -> np.ndarray:
+        """The task's observation extras (N, n_arms, E_task) float32, checked against their declaration."""
         name = self.config.task
-        shape = (self.num_envs, self.n_arms, len(self._extras_bounds[0]))
+        shape = (self.num_envs, self.n_arms, self._task_extras)
         x = np.asarray(self.task.observe_extras(self), dtype=np.float32)
         if x.shape != shape:
             raise ValueError(f"task {name!r}: observe_extras must return shape {shape} (N, n_arms, the "
                              f"observation_extras sizes), got {x.shape}")
-        lo, hi = self._extras_bounds
+        lo, hi = (b[:self._task_extras] for b in self._extras_bounds)
         bad = ~((x >= lo) & (x <= hi))  # NaN is outside
         if bad.any():
             k = int(np.flatnonzero(bad.any(axis=(0, 1)))[0])
@@ -978,9 +1075,12 @@ class ArmsCore:
         certified = self._certified
         K = kernel
         out, closest = self._report(mask) if report is None else report
+        distances = self._pair_distances() if self.bodies is not None else None
         error, speed = out[..., K.ERROR], out[..., K.SPEED]
         info = {"error": error, "success": np.asarray(self.task.success(self, error, speed), bool),
                 "clearance": out[..., K.CLEARANCE], "closest_pair_index": closest}
+        if distances is not None:
+            info["body_clearance"] = self._body_clearance(distances)
         if c.exact_audit:
             info["exact_clearance"] = out[..., K.EXACT]
             info["mount_clearance"] = out[..., K.MOUNT]
@@ -1000,11 +1100,14 @@ class ArmsCore:
             # the braking certificate (apf_envs.braking): the state is in the safe set, and a braked
             # period's brake was never clipped; the policy's own periods may saturate
             stepped = step is not None
-            pair, joint = self._braking_margins(out)
+            # the bodies' poses were sampled at the period's end: their age is 0
+            margins = self._braking_margins(out, age=0.0, distances=distances)
             braked = self._braked if stepped else np.zeros(N, dtype=bool)
             demand = self._brake_demand if stepped else np.zeros(N)
-            info["braking_margin"], info["joint_braking_margin"] = pair, joint
-            failed |= np.where((pair >= 0) & (joint >= 0), 0, cert.IN_SET)
+            info["braking_margin"], info["joint_braking_margin"] = margins[0], margins[1]
+            if self.bodies is not None:
+                info["body_braking_margin"] = margins[2]
+            failed |= np.where(self._in_braking_set(margins), 0, cert.IN_SET)
             # the brake's torque within the limits: the whole braked period's, and the blend's brake part
             failed |= np.where((braked[:, None] & saturated) | (demand[:, None] > 1.0), cert.TORQUE, 0)
         else:  # the energy certificate: every term at or above its floor, every torque delivered
@@ -1017,6 +1120,11 @@ class ArmsCore:
         contact = (out[..., K.EXACT] <= 0) if c.exact_audit else (out[..., K.CLEARANCE] <= 0)
         if "joint_limit_clearance" in lims:
             contact = contact | (lims["joint_limit_clearance"] <= 0)
+        if self.bodies is not None:  # a body that walked into arms at rest: reported, not the theorem's failure
+            info["passive_contact"] = self._passive_contacts(distances, info["body_clearance"], out, lims)
+            info["body_speed"] = self._body_speed.copy() if step is not None else np.zeros(N)
+            failed |= np.where(self._body_over[:, None], cert.BODIES, 0)
+            contact &= ~info["passive_contact"]
         failed |= np.where(contact, cert.AUDIT, 0)
         info["certificate"] = cert.certificate_codes(self._theorem is not None, failed)
         info["certificate_premises"] = failed
@@ -1052,6 +1160,30 @@ class ArmsCore:
                 info[key] = np.zeros((N, self.n_arms))
         return info
 
+    def _body_clearance(self, distances) -> np.ndarray:
+        """(N, n_arms) each arm's smallest exact distance to a moving body [m] (inf: none it can meet), from
+        ``_pair_distances``."""
+        out = np.full((self.num_envs, self.n_arms), np.inf)
+        for i in range(self.n_arms):
+            mine = self._pair_mask[i] & self._moving_pairs
+            if mine.any():
+                out[:, i] = distances[:, mine].min(axis=1)
+        return out
+
+    def _passive_contacts(self, distances, body, out, lims) -> np.ndarray:
+        """(N, n_arms) the arms in contact with a moving body only, while every arm of the env is at rest (a
+        body that walked into stopped arms: ISO/TS 15066's permitted contact), from ``_pair_distances`` and
+        ``_body_clearance``."""
+        static = np.full((self.num_envs, self.n_arms), np.inf)
+        for i in range(self.n_arms):
+            mine = self._pair_mask[i] & ~self._moving_pairs
+            if mine.any():
+                static[:, i] = distances[:, mine].min(axis=1)
+        clear = (static > 0) & ~(out[..., kernel.MOUNT] <= 0)
+        if "joint_limit_clearance" in lims:
+            clear &= lims["joint_limit_clearance"] > 0
+        return self._at_rest()[:, None] & (body <= 0) & clear
+
     def _plant_info(self, info, step) -> np.ndarray:
         """The certificate's premises under ``apf_envs.robust``'s options: a disturbance within the
         bound the certificate assumes (``disturbance_torque``: the period's largest |d_j| [N m], an
@@ -1078,23 +1210,45 @@ class ArmsCore:
         self._audit_kernel(np.ascontiguousarray(mask), sim._model, sim._world, self._audit_pairs, data)
         return out, closest
 
-    def _braking_margins(self, out) -> tuple[np.ndarray, np.ndarray]:
+    def _braking_margins(self, out, age=None, distances=None):
         """The braking certificate's slack (``BrakingGovernor.margins``, each env with its own
         world's constants) of the current states, from an audit ``out``: (pair [m], joint
-        [rad]), (N, n_arms) each."""
-        ke = self._arm_kinetic() if self._governing.per_arm or self._governing.split else self.sim.kinetic
-        guarded = self._pair_distances() if self._governing.split else out[..., kernel.GUARDED]
-        return self._governing.margins(guarded, self.sim.q, ke)
+        [rad]), (N, n_arms) each. With moving bodies: (pair, joint, body), ``body`` over the pairs
+        with a moving body, their poses ``age`` [s] old (None: a period's, ``pose_age``), from
+        ``distances`` (``_pair_distances``, computed when None)."""
+        gov = self._governing
+        ke = self._arm_kinetic() if gov.per_arm or gov.split else self.sim.kinetic
+        if gov.split or self.bodies is not None:
+            guarded = self._pair_distances() if distances is None else distances
+        else:
+            guarded = out[..., kernel.GUARDED]
+        return gov.margins(guarded, self.sim.q, ke, bodies=self.bodies is not None, age=age)
 
     def _pair_distances(self) -> np.ndarray:
-        """(N, P) every guarded pair's exact distance [m] at the current states, in each env's world
-        (``braking.guarded_distances``; the split-travel governor's margins)."""
+        """(N, P) every guarded pair's exact distance [m] at the current states, in each env's world, its
+        moving bodies where they are now (``braking.guarded_distances``; the split-travel governor's and the
+        moving bodies' margins)."""
         q, out = self.sim.q, np.empty((self.num_envs, len(self.scene.pairs())))
+        centers = self.sim._world.obs[:, :, kernel.O_X:kernel.O_Y + 1] if self.bodies is not None else None
         worlds = {id(sc): sc for sc in self.sim.scenes}
         for key, world in worlds.items():
             envs = np.asarray([id(sc) == key for sc in self.sim.scenes])
-            out[envs] = guarded_distances(world, q[envs])
+            out[envs] = guarded_distances(world, q[envs], None if centers is None else centers[envs])
         return out
+
+    def _in_braking_set(self, margins) -> np.ndarray:
+        """(N, n_arms) whether each state is in the braking certificate's set, from ``_braking_margins``:
+        every margin >= 0; with moving bodies, the body margin >= 0 or every arm of the env at rest (the
+        theorem lets a body walk into arms the brake has stopped, ``apf_envs.braking``, "Moving bodies")."""
+        pair, joint = margins[0], margins[1]
+        ok = (pair >= 0) & (joint >= 0)
+        if len(margins) == 3:
+            ok &= (margins[2] >= 0) | self._at_rest()[:, None]
+        return ok
+
+    def _at_rest(self) -> np.ndarray:
+        """(N,) whether every joint of the env is at rest (dq = 0 exactly: the holding brake holds it)."""
+        return np.all(self.sim.dq == 0.0, axis=1)
 
     def _arm_kinetic(self) -> np.ndarray:
         """(N, n_arms) each arm's kinetic energy 1/2 dq_A^T M_A dq_A [J] at the current states, in each env's
@@ -1123,13 +1277,14 @@ class ArmsCore:
                         rk4_steps=sim.governed_steps)
         blend, demand = np.where(mask, sim.blend, 1.0), np.where(mask, sim.brake_demand, 0.0)
         out, closest = self._report(mask)
-        pair, joint = self._braking_margins(out)
-        braked = mask & (~np.all((pair >= 0) & (joint >= 0), axis=1) | step.failed)
+        braked = mask & (~np.all(self._in_braking_set(self._braking_margins(out)), axis=1) | step.failed)
         if braked.any():
             sim.restore(start, braked)
             # under a disturbance, the brake's holding brake: the integrated brake chatters at rest, and a braked
-            # arm crept (7 cm in 10 s under 0.3 N m) out of the safe set over long runs (issue 23)
-            hold = self._governing.kappa_net * sim.ctrl_dt if self.governor.disturbance_bound > 0 else None
+            # arm crept (7 cm in 10 s under 0.3 N m) out of the safe set over long runs (issue 23); with moving
+            # bodies, the uncapped brake stops the arms for good, so a body may only meet them at rest
+            uncapped = self.governor.disturbance_bound > 0 or self.bodies is not None
+            hold = self._governing.kappa_net * sim.ctrl_dt if uncapped else None
             sim.brake(braked, self._governing.brake_action, hold=hold)
             again, near = self._report(braked)
             out[braked], closest[braked] = again[braked], near[braked]
@@ -1158,7 +1313,7 @@ class ArmsCore:
             out["joint_limit_clearance"] = np.minimum.reduceat(np.minimum(q - lo, hi - q), starts, axis=1)
         return out
 
-    ENV_KEYS = ("integrator_steps", "rejected_steps", "fallback", "unguarded", "braked", "governor_blend",
+    ENV_KEYS = ("integrator_steps", "rejected_steps", "fallback", "unguarded", "braked", "governor_blend", "body_speed",
                 "filter_status", "filter_change", "disturbance_torque", "t")
 
     def arm_columns(self, info: dict, env: int = 0) -> dict:

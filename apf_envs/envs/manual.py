@@ -166,8 +166,9 @@ COMMON = r"""
       env-level value is the minimum over arms. ``certificate_premises`` (int): the failed
       premises, a bit mask over ``certificate.PREMISES`` (``in_set`` 1, ``torque`` 2,
       ``disturbance`` 4, ``model`` 8, ``guarded`` 16, ``period`` 32, ``audit`` 64: the exact
-      audit found a contact; ``certificate.premise_names`` spells a mask out; env level: OR
-      over arms). ``certificate_holds``: ``certificate == CERTIFIED``.
+      audit found a contact, ``bodies`` 128: a moving body the theorem does not cover;
+      ``certificate.premise_names`` spells a mask out; env level: OR over arms).
+      ``certificate_holds``: ``certificate == CERTIFIED``.
     - ``shield_torque`` [N m]: the largest ``||tau_avoid_i||`` over the step's integrator
       states; ``shield_active``: whether it was > 0.
     - ``error`` [rad] ``||q_i - goal_i||``, ``success``, the three reward terms,
@@ -297,6 +298,8 @@ COMMON = r"""
     ``delay_unit``         ``"period"``     ``"period"`` (control periods) or ``"step"`` (integrator steps)
     ``shield_margin``      ``0.0``          robust margin [m] added to every shield term's ``r``,
                                             in [0, ``Scene.rho``) and below the fixed start's ``D - r``
+    ``bodies``             ``None``         moving bodies (people) in the cell: ``MovingBody`` or
+                                            dicts of its fields (``apf_envs.moving``, Moving Bodies)
     =====================  ===============  ==========================================================
 
     Unknown keyword arguments raise ``TypeError`` listing the accepted ones; invalid values
@@ -365,6 +368,27 @@ COMMON = r"""
     plant's own model and state, so the certificate is "void" (premise ``model``); with
     any option on, an env may run ``unguarded`` (see ``fallback``). ``docs/robustness.md`` has
     the derivation and the measured margins.
+
+    Moving Bodies
+    -------------
+    ``bodies``: people or parts in the cell (``apf_envs.moving.MovingBody``, or dicts of its
+    fields): a disc of ``radius`` (0.25 m) from ``start``, with a declared ``speed_bound`` (1.6
+    m/s, ISO/TS 15066's walking speed) and ``accel_bound`` (2 m/s^2), driven by its ``motion``:
+    ``"path"`` (through ``waypoints`` and back), ``"random_walk"`` (towards waypoints drawn from
+    the env's generator), ``"pursuit"`` (towards the nearest link: a scripted adversary) or
+    ``"agent"`` (the velocity ``speed_bound * a / max(1, norm(a))`` of an action ``a`` in [-1, 1]^2,
+    ``ArmsCore.step(body_actions=)``). Each is an obstacle of the scene: the shield sees it, the
+    audit checks it, the renderer draws it, and every arm observes its pose (``pose[<name>]``) and
+    its velocity over the last period (``body_velocity[<name>]``). The period runs with the pose
+    sampled at its start; the body moves on a straight segment meanwhile and is sampled again at
+    its end. Info: ``body_clearance`` [m], the arm's smallest exact distance to a body;
+    ``passive_contact``, the arm touches a body while every arm of the env is at rest (a body
+    that walked into stopped arms; it is in ``cost`` too); ``body_speed`` [m/s] (env-wide), the
+    period's fastest body; under the governor ``body_braking_margin`` [m]. The braking governor
+    certifies that no arm touches a body while the arms move, for any motion within the speed
+    bound (``apf_envs.braking``, "Moving bodies"); the APF shield alone certifies nothing against
+    a moving body (premise ``bodies``). Not yet with ``randomize``, the CBF-QP filter or
+    ``governor="braking_per_arm"`` (refused).
 
     Version History
     ---------------

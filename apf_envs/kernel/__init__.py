@@ -133,10 +133,11 @@ _saved, numba.config.CACHE_DIR = numba.config.CACHE_DIR, str(CACHE_DIR)
 try:
     from .common import (  # noqa: F401
         APF, AUDIT_SLACK, BRAKE, CAPSULE, CIRCLE, Config, _copy, COULOMB_SPEED, FLOOR_ROUNDING, IMPEDANCE, IMPLICIT,
-        _jit, Kin, Model, NO_SHIELD, O_COS, O_LEN, O_SHAPE, O_SIN, O_WID, O_X, O_Y, OK, OUT_ACTIVE, OUT_KE, OUT_W,
-        PARALLEL_MIN_BATCH, RECTANGLE, RK4, SPHERES, ST_ACCEPTED, ST_BLEND, ST_BRAKE_DEMAND, ST_EVALUATIONS,
-        ST_MIN_GAP, ST_REJECTED, State, _threads, TORQUE, UNSAFE, Work, World, _world_row, governor_arm_columns,
-        governor_columns, G_ALPHA, G_BLEND, G_JOINT_BLEND, G_JOINT_MARGIN, G_KAPPA, G_KAPPA_NET, G_KE_SWITCH,
+        _jit, Kin, Model, NO_SHIELD, O_COS, O_LAG, O_LEN, O_SHAPE, O_SIN, O_SPEED, O_WID, O_X, O_Y, OBS_COLUMNS, OK,
+        OUT_ACTIVE, OUT_KE, OUT_W, PARALLEL_MIN_BATCH, RECTANGLE, RK4, SPHERES, ST_ACCEPTED, ST_BLEND, ST_BRAKE_DEMAND,
+        ST_EVALUATIONS, ST_MIN_GAP, ST_REJECTED, State, _threads, TORQUE, UNSAFE, Work, World, _world_row,
+        governor_arm_columns, governor_columns, G_ALPHA, G_BLEND, G_JOINT_BLEND, G_JOINT_MARGIN, G_KAPPA, G_KAPPA_NET,
+        G_KE_SWITCH,
         G_KMAX, G_MARGIN, GV_BRAKE, GV_DEMAND, GV_LAMBDA, GV_MIN, GV_ON
     )
     from .geometry import (  # noqa: F401
@@ -146,7 +147,7 @@ try:
     )
     from .dynamics import _centre_forces, _kinematics, _mass_block, _new_kin, _wrench  # noqa: F401
     from .shields import _apf, _avoidance, _joint_limits, _note, _spheres  # noqa: F401
-    from .governor import _clearances, _govern_terms, _stopping  # noqa: F401
+    from .governor import _clearances, _govern_terms, _stop_time, _stopping  # noqa: F401
     from .evaluation import _accel, _all_finite, _arm_norms, _eval, _merge_peaks, _state_terms  # noqa: F401
     from .integrator import (  # noqa: F401
         _carve, eval_batch, EvalOut, _fill_report, H_ACTIVE, H_HDAMP, H_KE, H_VALID, H_W, _HEAD, _period,

@@ -40,8 +40,12 @@ OK, UNSAFE = 0, 1
 
 # The columns of an obstacle's row of ``World.obs``: its centre, the cosine and sine of its angle,
 # its length and width (a circle: its diameter twice) and its shape code (``Scene.body_shapes``: the index of
-# its shape in ``apf_envs.shapes.names()``; for the record, the geometry reads ``World.rad``).
-O_X, O_Y, O_COS, O_SIN, O_LEN, O_WID, O_SHAPE = range(7)
+# its shape in ``apf_envs.shapes.names()``; for the record, the geometry reads ``World.rad``); then its declared
+# speed bound [m/s] (``Obstacle.speed_bound``; 0: static) and the age of its pose [s] (a moving body's pose is
+# sampled once per control period: up to ctrl_dt old; ``VecSimulator``). The governor charges a moving body's
+# pair its travel at the bound over the brake's time to rest plus that age (``governor._pair_margins``).
+O_X, O_Y, O_COS, O_SIN, O_LEN, O_WID, O_SHAPE, O_SPEED, O_LAG = range(9)
+OBS_COLUMNS = 9
 RECTANGLE, CIRCLE, CAPSULE = 0.0, 1.0, 2.0  # the built-in shapes' codes in the O_SHAPE column
 
 # The columns of ``State.STATS`` (one control period: accepted and rejected integrator steps, the
@@ -136,7 +140,7 @@ class World(NamedTuple):
     ``set_world`` rewrites one env's rows from a ``Scene``)."""
 
     bases: np.ndarray  # (N, n_arms, 2) joint 0 of every arm [m]
-    obs: np.ndarray  # (N, n_obs, 7) every obstacle's columns O_X .. O_SHAPE (below)
+    obs: np.ndarray  # (N, n_obs, OBS_COLUMNS) every obstacle's columns O_X .. O_LAG (below)
     sizes: np.ndarray  # (N, n_bodies, 2) (length, width) of every body [m]
     rad: np.ndarray  # (N, n_bodies) every body's rounding radius [m] (``Scene.body_radii``; a body is its core
     # rectangle, sizes less 2 rad, swept by a disc of this radius: 0 a rectangle, a circle's radius, half a capsule's

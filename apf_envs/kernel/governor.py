@@ -9,7 +9,7 @@ import math
 
 from .common import (
     AUDIT_SLACK, G_ALPHA, G_BLEND, G_JOINT_BLEND, G_JOINT_MARGIN, G_KAPPA, G_KAPPA_NET, G_KE_SWITCH, G_KMAX,
-    G_MARGIN, GV_BRAKE, GV_LAMBDA, GV_ON, _jit, O_COS, O_SIN, O_X, O_Y
+    G_MARGIN, GV_BRAKE, GV_LAMBDA, GV_ON, _jit, O_COS, O_LAG, O_SIN, O_SPEED, O_X, O_Y
 )
 from .geometry import _exact, _half_extent
 
@@ -21,12 +21,25 @@ def _stopping(ke, gov):
 
 
 @_jit(borrow=True)
-def _clearances(model, w, work, clear):
+def _stop_time(ke, gov):
+    """The brake's time to rest [s] from kinetic energy ke (``BrakingGovernor.stop_time``): sqrt(2 KE) /
+    kappa_net for the uncapped brake (k_max = inf: sqrt(2 KE) falls at kappa_net at least), inf for a capped
+    one (its exponential tail never ends), 0 at rest."""
+    if ke <= 0.0:
+        return 0.0
+    if gov[G_KMAX] == math.inf:
+        return math.sqrt(2.0 * ke) / gov[G_KAPPA_NET]
+    return math.inf
+
+
+@_jit(borrow=True)
+def _clearances(model, w, work, clear, t_stop):
     """clear[i] = c_A of arm i: the smallest exact distance of the guarded pairs (``model.pairs``,
     ``Scene.pairs``: every pair that can meet but the mounts, which the joint-0 limits hold) with a
     body of arm i, at the kinematics in work.kin (``_arm_report``'s GUARDED column; the same
-    ``_exact``, the rounded bodies' distance): ``_pair_margins`` with no travel charged."""
-    _pair_margins(model, w, work, clear, clear, False)
+    ``_exact``, the rounded bodies' distance), a moving body's pair less its travel over t_stop and
+    its pose's age: ``_pair_margins`` with no arm travel charged."""
+    _pair_margins(model, w, work, clear, clear, False, t_stop)
 
 
 @_jit(borrow=True)
@@ -53,15 +66,16 @@ def _govern_terms(y, ke, model, w, work):
     for j in range(nq):
         gv[GV_BRAKE + j] *= -k
     clear = gv[GV_BRAKE + 2 * nq:GV_BRAKE + 2 * nq + n_arms]
+    t_stop = _stop_time(ke, gov)
     if mode != 2.0:
-        _clearances(model, w, work, clear)
+        _clearances(model, w, work, clear, t_stop)
     s = _stopping(ke, gov)
     sa = GV_BRAKE + 5 * nq  # split: each arm's S_A = sqrt(KE_A) S(KE) / sqrt(KE)
     if mode == 2.0:
         per = (s / math.sqrt(ke) if ke >= gov[G_KE_SWITCH] and ke > 0.0 else math.sqrt(2.0) / gov[G_KMAX])
         for i in range(n_arms):
             gv[sa + i] = math.sqrt(max(gv[GV_BRAKE + 3 * nq + i], 0.0)) * per
-        _pair_margins(model, w, work, gv[sa:sa + n_arms], clear, True)
+        _pair_margins(model, w, work, gv[sa:sa + n_arms], clear, True, t_stop)
     h, finite = math.inf, True
     for i in range(n_arms):
         v = (clear[i] - gov[G_MARGIN] - (0.0 if mode == 2.0 else gov[G_ALPHA + i] * s)) / gov[G_BLEND]
@@ -80,14 +94,15 @@ def _govern_terms(y, ke, model, w, work):
 
 
 @_jit(borrow=True)
-def _pair_margins(model, w, work, s_arm, out, charged):
+def _pair_margins(model, w, work, s_arm, out, charged, t_stop):
     """out[i] = the smallest d_p - (alpha_a S_A + alpha_b S_B) over arm i's guarded pairs (``model.pairs``;
     d_p the exact distance, ``_exact``; alpha_l: link l's own speed bound, from the row's link columns; S_A:
-    ``s_arm``, the arm's share of the brake's travel; an obstacle travels nothing): the split set's pair
-    constraints before the margin (``BrakingGovernor.margins``). ``charged`` False: no travel (``s_arm`` is
-    not read), each arm's smallest distance (``_clearances``). A pair is skipped when its lower bound (centre
-    distance less both half extents) less its travel is at least the minimum found so far on each of its
-    arms: it cannot be that minimum."""
+    ``s_arm``, the arm's share of the brake's travel; a static obstacle travels nothing, a moving one (its row's
+    O_SPEED v > 0) v (t_stop + its pose's age O_LAG), t_stop the brake's time to rest, ``_stop_time``): the
+    split set's pair constraints before the margin (``BrakingGovernor.margins``). ``charged`` False: no arm
+    travel (``s_arm`` is not read), each arm's smallest distance (``_clearances``). A pair is skipped when its
+    lower bound (centre distance less both half extents) less its travel is at least the minimum found so far
+    on each of its arms: it cannot be that minimum."""
     arm_start, pairs, sizes, rad, obs, gov = model.arm_start, model.pairs, w.sizes, w.rad, w.obs, w.gov
     kin = work.kin
     cx, cy, ux, uy = kin.cx, kin.cy, kin.ux, kin.uy
@@ -111,6 +126,8 @@ def _pair_margins(model, w, work, s_arm, out, charged):
             bx, by, bc, bs = cx[o], cy[o], ux[o], uy[o]
         else:
             bx, by, bc, bs = obs[o - nq, O_X], obs[o - nq, O_Y], obs[o - nq, O_COS], obs[o - nq, O_SIN]
+            if obs[o - nq, O_SPEED] > 0.0:  # a moving body: wherever it can be by the time the arms are at rest
+                travel += obs[o - nq, O_SPEED] * (t_stop + obs[o - nq, O_LAG])
         la, wa, lb, wb = sizes[a, 0], sizes[a, 1], sizes[o, 0], sizes[o, 1]
         low = (math.sqrt((bx - cx[a]) ** 2 + (by - cy[a]) ** 2) - _half_extent(la, wa, rad[a])
                - _half_extent(lb, wb, rad[o]) - AUDIT_SLACK - travel)
@@ -157,7 +174,7 @@ def _govern_arms(y, model, w, work):
         for j in range(arm_start[i], arm_start[i + 1]):
             gv[GV_BRAKE + j] *= -k
         gv[sa + i] = _stopping_arm(ke, gov[ks + i], gov[kn + i], kmax)
-    _clearances(model, w, work, gv[clr:clr + n_arms])
+    _clearances(model, w, work, gv[clr:clr + n_arms], math.inf)  # a moving body: refused (never at rest)
     finite = True
     for i in range(n_arms):
         t = gov[al + i] * gv[sa + i]

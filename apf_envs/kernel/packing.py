@@ -10,7 +10,7 @@ import numpy as np
 
 from .._bounds import safe_distance_bound
 from ..scene import Scene
-from .common import APF, Model, NO_SHIELD, SPHERES, World
+from .common import APF, Model, NO_SHIELD, OBS_COLUMNS, SPHERES, World
 
 
 def pack(scene: Scene, shield, A, B, margin: float = 0.0) -> tuple[Model, int, int]:
@@ -74,8 +74,8 @@ def _world_fields(scene: Scene, model: Model) -> dict:
     (every field but ``gov``, the governor's: ``VecSimulator.govern``)."""
     f8 = np.float64
     codes = scene.body_shapes()[scene.n_links:]
-    obs = np.asarray([(o.center[0], o.center[1], math.cos(o.angle), math.sin(o.angle), o.length, o.width, float(c))
-                      for o, c in zip(scene.obstacles, codes)], dtype=f8).reshape(-1, 7)
+    obs = np.asarray([(o.center[0], o.center[1], math.cos(o.angle), math.sin(o.angle), o.length, o.width, float(c),
+                       o.speed_bound, 0.0) for o, c in zip(scene.obstacles, codes)], dtype=f8).reshape(-1, OBS_COLUMNS)
     sizes = scene.body_sizes().astype(f8)
     rad = scene.body_radii().astype(f8)
     masses = np.asarray([m for arm in scene.arms for m in arm.masses], dtype=f8)

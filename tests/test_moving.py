@@ -1,0 +1,258 @@
+"""Moving bodies (``apf_envs.moving``, issue 26): the drivers keep their declared bounds, the envs
+move the bodies every period and report them, and the braking governor's certificate against any
+motion within the speed bound ("stop before contact", ``apf_envs.braking``, "Moving bodies") is
+checked against the oracle geometry and the Radau reference, with a mutant that ignores the body's
+travel and must touch it."""
+
+import dataclasses
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import apf_envs  # noqa: F401  (registers the envs)
+from apf_envs import certificate as cert
+from apf_envs import kernel
+from apf_envs.envs.core import ArmsCore, make_config
+from apf_envs.moving import BodyDriver, MovingBody
+from apf_envs.scene import paper_scene
+from benchmarks.certificate_audit import oracle_distances
+from benchmarks.sampled_data import _rhs
+from tests.oracle import dynamics as odyn
+
+BOX = ((-3.0, 0.3), (3.0, 3.5))
+WALKWAY = MovingBody(start=(-2.8, 2.2), waypoints=((2.8, 2.2),), workspace=BOX)
+PURSUER = MovingBody(start=(0.0, 3.2), motion="pursuit", workspace=BOX, name="pursuer")
+
+
+def _moved(scene, xy):
+    """``scene`` with its moving obstacles at ``xy`` (n_moving, 2)."""
+    at = dict(zip(scene.moving, map(tuple, xy)))
+    return dataclasses.replace(scene, obstacles=tuple(dataclasses.replace(o, center=at[k]) if k in at else o
+                                                      for k, o in enumerate(scene.obstacles)))
+
+
+def _body_distance(scene, q, xy):
+    """The oracle's smallest exact distance [m] of any link to any moving body at ``xy``."""
+    pairs = scene.pairs()
+    mine = np.isin(pairs[:, 1], scene.n_links + np.asarray(scene.moving))
+    return float(oracle_distances(_moved(scene, xy), q, pairs[mine]).min())
+
+
+def _ke(scene, y):
+    q, dq = y[:scene.nq], y[scene.nq:2 * scene.nq]
+    return sum(float(odyn.kinetic_energy(arm, q[sl], dq[sl])) for arm, sl in zip(scene.arms, scene.arm_slices))
+
+
+# -- the drivers ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("motion", ["path", "random_walk", "pursuit", "agent"])
+def test_every_driver_keeps_its_speed_and_acceleration_bounds_and_its_workspace(motion):
+    scene = paper_scene()
+    body = MovingBody(start=(0.0, 2.0), motion=motion, workspace=((-1.0, 1.0), (1.0, 3.0)), speed_bound=1.2,
+                      accel_bound=3.0, waypoints=((0.9, 2.9), (-0.9, 1.1)) if motion == "path" else ())
+    N, dt = 3, 0.01
+    drv = BodyDriver((body,), scene, N, dt)
+    rngs = [np.random.default_rng(s) for s in range(N)]
+    drv.reset(rngs, np.arange(N))
+    rng, mask = np.random.default_rng(0), np.ones(N, dtype=bool)
+    speeds, lo, hi = [], np.inf, -np.inf
+    for k in range(1500):
+        v0 = drv.v.copy()
+        corner = (0.95, 2.95) if (k // 300) % 2 else (-0.95, 1.05)  # far corners, switched every 3 s
+        nearest = np.broadcast_to(corner, (N, 1, 2)) if motion == "pursuit" else None
+        if k % 100 == 0:  # an agent's action, held for a second
+            held = rng.uniform(-1, 1, (N, 1, 2))
+        actions = held if motion == "agent" else None
+        p = drv.advance(drv.desired(nearest, actions), mask)
+        assert np.all(np.hypot(*np.moveaxis(drv.v, -1, 0)) <= 1.2 * (1 + 1e-12))
+        assert np.all(np.hypot(*np.moveaxis(drv.v - v0, -1, 0)) <= 3.0 * dt * (1 + 1e-12) + 1e-12)
+        lo, hi = min(lo, p[..., 0].min(), p[..., 1].min() - 2.0), max(hi, p[..., 0].max(), p[..., 1].max() - 2.0)
+        speeds.append(np.hypot(*np.moveaxis(drv.v, -1, 0)).max())
+    assert -1.0 - 1e-9 <= lo and hi <= 1.0 + 1e-9, (lo, hi)
+    assert max(speeds) > 0.9 * 1.2 or motion == "path"  # it moves, near its bound
+    if motion == "path":  # back and forth through its waypoints: it reaches both ends
+        assert max(speeds) > 1.0
+
+
+def test_driving_a_body_beyond_its_bounds_is_refused():
+    drv = BodyDriver((WALKWAY,), paper_scene(), 1, 0.01)
+    drv.reset([np.random.default_rng(0)], [0])
+    mask = np.ones(1, dtype=bool)
+    with pytest.raises(ValueError, match="speed 1.7 exceeds its declared bound 1.6"):
+        drv.drive(np.array([[[1.7, 0.0]]]), mask)
+    with pytest.raises(ValueError, match="acceleration 100 exceeds its declared bound 2"):
+        drv.drive(np.array([[[1.0, 0.0]]]), mask)
+    p = drv.drive(np.array([[[0.02, 0.0]]]), mask)
+    np.testing.assert_allclose(p[0, 0], (-2.8 + 0.0002, 2.2))
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(speed_bound=0.0), "speed_bound must be a finite number > 0"),
+    (dict(speed_bound=-1.0), "speed_bound must be a finite number > 0"),
+    (dict(accel_bound=math.inf), "accel_bound must be a finite number > 0"),
+    (dict(radius=math.nan), "radius must be a finite number > 0"),
+    (dict(speed=2.0), "speed 2 m/s exceeds its declared speed_bound 1.6"),
+    (dict(motion="teleport"), "motion must be one of"),
+    (dict(waypoints=()), "needs at least one waypoint"),
+    (dict(motion="random_walk"), "waypoints apply to motion='path' only"),
+    (dict(start=(0.0, math.nan)), "start must be a finite point"),
+    (dict(workspace=((1.0, 0.0), (0.0, 1.0))), "min < max"),
+    (dict(name=""), "name must be a non-empty string"),
+])
+def test_a_bad_body_is_refused_naming_the_field(kwargs, match):
+    fields = dict(start=(-2.8, 2.2), waypoints=((2.8, 2.2),))
+    with pytest.raises(ValueError, match=match):
+        MovingBody(**{**fields, **kwargs})
+
+
+@pytest.mark.parametrize("config, match", [
+    (dict(bodies=[dict(start=(-2.8, 2.2), waypoints=((9.0, 2.2),), workspace=BOX)]), r"waypoints\[0\].*leaves its"),
+    (dict(bodies=[dict(start=(0.0, 0.0), waypoints=((1.0, 2.0),))]), "overlaps obstacle 'obstacle_0'"),
+    (dict(bodies=[WALKWAY, WALKWAY]), "distinct names"),
+    (dict(bodies=[dict(start=(0.0, 2.0), waypoints=((1.0, 2.0),), colour="red")]), "MovingBody's fields are"),
+    (dict(bodies=[WALKWAY], governor="braking_per_arm", limits=True), "does not take moving bodies"),
+    (dict(bodies=[WALKWAY], shield="cbf", control="torque"), "cannot see a moving body"),
+    (dict(bodies=[WALKWAY], task="crossing", randomize=dict(base_x=(-0.1, 0.1))), "do not take randomize"),
+    (dict(bodies="human"), "or a preset name, one of"),
+    (dict(bodies=3), "bodies must be a sequence of MovingBody"),
+])
+def test_bad_body_configurations_are_refused(config, match):
+    with pytest.raises(ValueError, match=match):
+        ArmsCore(make_config(**config))
+
+
+def test_a_body_starting_on_the_arms_fixed_start_is_refused():
+    with pytest.raises(ValueError, match="pair|start"):
+        ArmsCore(make_config(bodies=[dict(start=(-1.5, 1.5), waypoints=((1.0, 2.0),))]))
+
+
+def test_an_agent_action_outside_its_space_is_refused_and_one_inside_never_raises():
+    body = MovingBody(start=(0.0, 3.2), motion="agent", workspace=BOX)
+    core = ArmsCore(make_config(task="crossing", base_separation=2.5, limits=True, governor="braking",
+                                bodies=(body,)))
+    core.reset([np.random.default_rng(0)])
+    a = np.zeros((1, core.scene.nq))
+    with pytest.raises(ValueError, match=r"moving body 'human_0' \(env 0\) must lie in \[-1, 1\]\^2"):
+        core.step(a, body_actions=np.array([[[1.5, 0.0]]]))
+    with pytest.raises(ValueError, match="shape"):
+        core.step(a, body_actions=np.zeros((1, 2, 2)))
+    for corner in ([1.0, 1.0], [-1.0, 1.0], [0.0, -1.0]):  # the corners of the box: speed at most the bound
+        _, _, _, info = core.step(a, body_actions=np.array([[corner]]))
+        assert info["body_speed"][0] <= body.speed_bound * (1 + 1e-12)
+
+
+# -- the envs ---------------------------------------------------------------------------------------------------
+def test_the_env_moves_the_body_observes_it_and_draws_it():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("apf_envs/PlanarArms-v0", task="crossing", base_separation=2.5, limits=True, governor="braking",
+                   bodies=[WALKWAY], render_mode="rgb_array")
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    core = env.unwrapped._task
+    layout = dict(core.observation_layout(0))
+    assert layout["pose[human_0]"] == 4 and layout["body_velocity[human_0]"] == 2
+    frame0 = env.render()
+    for _ in range(150):
+        obs, _, _, _, info = env.step(np.zeros(env.action_space.shape, np.float32))
+    p = core.bodies.p[0, 0]
+    assert p[0] > -2.8 + 1.0 and p[1] == pytest.approx(2.2)  # it walked along the walkway
+    np.testing.assert_allclose(core.sim.body_centers[0, 0], p)
+    ends = np.cumsum([0] + [n for _, n in core.observation_layout(0)])
+    names = [name for name, _ in core.observation_layout(0)]
+    k = names.index("body_velocity[human_0]")
+    np.testing.assert_allclose(core.observe(0)[0, ends[k]:ends[k + 1]], core.bodies.v[0, 0], rtol=1e-6)
+    assert dict(core.state_layout())["arm_1.body_velocity[human_0]"] == 2  # and in the global state
+    assert info["body_speed"] == pytest.approx(1.6)
+    assert np.any(env.render() != frame0)
+    world = core.world_scene(0)
+    assert world.obstacles[world.moving[0]].center == pytest.approx(tuple(p))
+    env.close()
+
+
+def test_the_apf_shield_alone_certifies_nothing_against_a_moving_body():
+    core = ArmsCore(make_config(task="crossing", base_separation=2.5, bodies=[PURSUER]))
+    core.reset([np.random.default_rng(0)])
+    for _ in range(20):
+        _, _, _, info = core.step(np.zeros((1, core.scene.nq)))
+        assert np.all(info["certificate"] == cert.VOID)
+        assert np.all(info["certificate_premises"] & cert.BODIES)
+
+
+def _pursuit(governor_sees_body: bool, periods: int, seed: int = 0):
+    """A pursuing body (``motion="pursuit"``) against the crossing task's PD law under limits and the
+    braking governor (contacts stop the arms and the episode goes on, so the pursuer can reach them).
+    Every period is re-integrated by Radau at 1e-10 from its start under the law it ran (the blend, or
+    the brake alone where braked), the body on its straight segment. Returns (Radau's instants with a
+    link in contact with the body while the arms move, their smallest body distance while they move,
+    the instants checked, passive contacts reported, certified steps, steps, periods Radau could not
+    integrate). ``governor_sees_body``
+    False is the mutant: the compiled blend and the numpy margins charge the body no travel."""
+    core = ArmsCore(make_config(task="crossing", base_separation=2.5, limits=True, governor="braking",
+                                on_contact="stop", bodies=[PURSUER]))
+    core.reset([np.random.default_rng(seed)])
+    if not governor_sees_body:
+        core.sim._world.obs[:, core.sim.moving, kernel.O_SPEED] = 0.0
+        core._governing.pair_speed = np.zeros_like(core._governing.pair_speed)
+    sim, scene, nq = core.sim, core.scene, core.scene.nq
+    act = np.zeros(nq)
+    act[:2] = core._governing.brake_action[0]
+    touches = passive = certified = instants = failures = 0
+    low = np.inf
+    for k in range(periods):
+        y0, p0 = sim.state_array[0].copy(), sim.body_centers[0].copy()
+        a = np.zeros((1, nq))
+        laws = (_rhs(sim, sim._model, sim._mode, core.command(a)[0]), _rhs(sim, sim._governor_model, kernel.BRAKE, act))
+        _, term, trunc, info = core.step(a)
+        p1 = sim.body_centers[0]
+        passive += int(info["passive_contact"].any())
+        certified += int(np.all(info["certificate"] == cert.CERTIFIED))
+        # (to KE = 1e-9 J at most: the uncapped brake's field is not Lipschitz at rest, where it stops in finite time)
+        stopped = lambda t, y: _ke(scene, y) - 1e-9  # noqa: E731
+        stopped.terminal = True
+        sol = solve_ivp(laws[int(info["braked"][0])], (0.0, sim.ctrl_dt), y0, method="Radau", rtol=1e-10,
+                        atol=1e-10, dense_output=True, events=stopped if _ke(scene, y0) > 1e-9 else None)
+        if not sol.success:  # (the mutant, in contact: the barrier's field too stiff for Radau)
+            failures += 1
+            continue
+        for t in np.linspace(0.0, sol.t[-1], 6)[1:]:
+            yt = sol.sol(t)
+            if _ke(scene, yt) > 1e-9:
+                d = _body_distance(scene, yt[:nq], p0 + (p1 - p0) * t / sim.ctrl_dt)
+                low, instants, touches = min(low, d), instants + 1, touches + int(d <= 0)
+        if (term | trunc).any():
+            core.reset([np.random.default_rng(seed + 1000 + k)])
+    return touches, low, instants, passive, certified, periods, failures
+
+
+def test_a_pursuer_never_touches_a_moving_arm_and_the_certificate_holds():
+    """The governor's theorem: the pursuer reaches the arms only once the brake has stopped them
+    (passive contacts): at Radau's instants inside every period the arms move, it is apart from every
+    link; every step is certified (a passive contact is the theorem's permitted case)."""
+    touches, low, instants, passive, certified, steps, failures = _pursuit(True, 400)
+    assert failures == 0
+    assert touches == 0 and low > 0, (touches, low)
+    assert instants > 500
+    assert passive > 0  # it did reach them, at rest
+    assert certified == steps
+
+
+def test_a_governor_blind_to_the_bodys_travel_lets_it_touch_a_moving_arm():
+    """The mutant: the same pursuit with the body's speed bound taken out of the compiled blend and the
+    margins (a static body to the governor): the body meets arms that are still moving."""
+    touches, low, _, _, _, _, _ = _pursuit(False, 400)
+    assert touches > 0 and low < 0
+
+
+@pytest.mark.parametrize("preset, scene", [("walkway", "paper"), ("two_people", "arms8x6")])
+def test_the_presets_run_under_the_governor_and_certify(preset, scene):
+    core = ArmsCore(make_config(scene=scene, task="crossing", limits=True, governor="braking", bodies=preset),
+                    num_envs=2)
+    core.reset([np.random.default_rng(s) for s in range(2)])
+    start = core.bodies.p.copy()
+    for _ in range(100):
+        _, term, trunc, info = core.step(np.zeros((2, core.scene.nq)))
+        assert np.all(info["certificate"] == cert.CERTIFIED)
+    assert np.all(np.hypot(*np.moveaxis(core.bodies.p - start, -1, 0)) > 0.3)  # every body walked
