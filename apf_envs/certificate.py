@@ -49,9 +49,9 @@ The premises (bits of ``certificate_premises``):
   it alone voided a certificate (it must be never). With moving bodies (``apf_envs.moving``) the
   braking theorem's conclusion is that no arm touches a body while the arms move: a body that walks
   into arms at rest (``passive_contact``) is reported as a contact but does not set this bit.
-- ``BODIES``: every moving body is one the theorem covers: within its declared speed bound over the
-  period (``"braking"``: its travel is charged at that bound, ``apf_envs.braking``, "Moving bodies"). The
-  ``"energy"`` theorem assumes static bodies: with a moving body in the scene this bit is always set.
+- ``BODIES``: every moving body kept within its declared speed bound over the period (the braking
+  theorem charges its travel at that bound, ``apf_envs.braking``, "Moving bodies"). The ``"energy"``
+  theorem assumes static bodies: the envs refuse a moving body without the governor.
 """
 
 from __future__ import annotations

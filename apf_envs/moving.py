@@ -25,9 +25,10 @@ certificate charges every pair with a body its travel at the speed bound over th
 rest (plus the age of the body's pose, which is sampled once per control period), so no arm touches
 a body while it moves, whatever the body does within its speed bound; a body can still walk into an
 arm at rest (ISO/TS 15066's permitted case: ``passive_contact``). The APF shield's energy certificate
-assumes static bodies and certifies nothing with a moving one (the certificate is "void" with the
-``bodies`` premise): a body that moves injects energy into the potential W at the rate
-``dW/dp . v``, unbounded as a gap closes, so no bound on L = KE + W holds.
+assumes static bodies and certifies nothing with a moving one: a body that moves injects energy into
+the potential W at the rate ``dW/dp . v``, unbounded as a gap closes, so no bound on L = KE + W holds
+(measured: the unlimited APF against a pursuer flung arms into the wall, ``docs/people.md``). So the
+envs take moving bodies under the governor only, and refuse them otherwise.
 """
 
 from __future__ import annotations

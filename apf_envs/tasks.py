@@ -43,8 +43,8 @@ import numpy as np
 from ._registry import Registry
 
 __all__ = ["BUILTIN_TASKS", "REQUIRED_ATTRIBUTES", "REQUIRED_METHODS", "REWARD_TERMS", "SIGNATURES", "TASKS",
-           "CrossingTask", "PaperTask", "RandomTask", "Task", "extras_problem", "make_task", "register_task",
-           "reward_terms_problem", "task_names", "unregister_task"]
+           "AdversarialTask", "CrossingTask", "PaperTask", "RandomTask", "Task", "extras_problem", "make_task",
+           "register_task", "reward_terms_problem", "task_names", "unregister_task"]
 
 REWARD_TERMS = ("reward_error", "reward_effort", "reward_success", "reward_collision")
 REQUIRED_METHODS = ("check", "reset", "success", "reward")
@@ -78,6 +78,11 @@ class Task:
     def success(self, core, error, speed) -> np.ndarray:
         """(N, n_arms): ``error < success_tol`` and ``||dq_i|| < success_vel_tol``."""
         return (error < self.config.success_tol) & (speed < self.config.success_vel_tol)
+
+    def body_reward(self, core, info) -> np.ndarray:
+        """(N, n_agent_bodies): the reward of every moving body an agent drives (``apf_envs.moving``,
+        ``motion="agent"``) for a step, from its info; 0 by default (the arms' task gives them nothing to do)."""
+        return np.zeros((core.num_envs, len(core.body_agents)))
 
     def reward(self, core, action, info, terminated) -> dict:
         """The four reward terms (N, n_arms) of a step: ``action`` the clipped normalized
@@ -159,11 +164,34 @@ class CrossingTask(Task):
         return core.sample_admissible(rngs, idx, core.mirror(goal)), goal
 
 
-BUILTIN_TASKS = {"paper": PaperTask, "random": RandomTask, "crossing": CrossingTask}
+class AdversarialTask(CrossingTask):
+    """The crossing task with an adversary: every agent body (a person an agent drives, ``apf_envs.moving``)
+    is paid for getting close to the arms, ``-max(d, 0)`` per step (d [m] its smallest exact distance to any
+    link), and ``TOUCH_BONUS`` on a step it touches a link while the arms move: what breaking the braking
+    governor's certificate would take (``apf_envs.braking``, "Moving bodies")."""
+
+    TOUCH_BONUS = 10.0
+    description = ("the crossing task against an adversary: every moving body an agent drives "
+                   "(``bodies=[MovingBody(motion='agent')]``) is rewarded ``-max(d, 0)`` per step for its smallest "
+                   "exact distance ``d`` to any link, and ``TOUCH_BONUS`` (10) for touching a link while the arms "
+                   "move.")
+
+    def check(self, core) -> None:
+        if not core.body_agents:
+            raise ValueError("task='adversarial' needs a moving body an agent drives: bodies=[MovingBody(..., "
+                             "motion='agent')] (apf_envs.moving)")
+
+    def body_reward(self, core, info) -> np.ndarray:
+        d = core._body_arm_distance().min(axis=1)[:, list(core.bodies.agents)]  # (N, n_agent_bodies)
+        moving = ~core._at_rest()[:, None]
+        return -np.maximum(d, 0.0) + np.where((d <= 0) & moving, self.TOUCH_BONUS, 0.0)
+
+
+BUILTIN_TASKS = {"paper": PaperTask, "random": RandomTask, "crossing": CrossingTask, "adversarial": AdversarialTask}
 # How the core calls each method (after self): the arguments a registered class's methods must take.
 SIGNATURES = {"__init__": ("scene", "config"), "check": ("core",), "reset": ("core", "rngs", "idx"),
               "success": ("core", "error", "speed"), "reward": ("core", "action", "info", "terminated"),
-              "observe_extras": ("core",)}
+              "observe_extras": ("core",), "body_reward": ("core", "info")}
 
 
 def _missing(cls) -> list[str]:

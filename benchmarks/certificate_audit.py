@@ -12,8 +12,7 @@ brake overcomes) and ``cbf+limits+governor``
 (the CBF-QP filter with the governor's brake as its backup: the braking theorem certifies it), and
 ``governor+walkway``, ``governor+random_walk``, ``governor+pursuit``: ``apf+limits+governor`` with a
 person (``apf_envs.moving``, 1.6 m/s) on a walkway across the arms, on a random walk, or pursuing the
-nearest link (``apf+pursuit``: the APF shield alone against the pursuer, which it cannot certify); an
-oracle contact of only a body with arms at rest is counted apart (``oracle_passive``:
+nearest link; an oracle contact of only a body with arms at rest is counted apart (``oracle_passive``:
 the braking theorem's permitted contact, ``apf_envs.braking``, "Moving bodies"), as is the env's
 ``passive_contact``.
 Policies: ``uniform`` in the action box, ``bang-bang`` (each entry -1 or +1 at random every step),
@@ -96,7 +95,6 @@ BODIES = {
 }
 for _name, _body in BODIES.items():
     CONFIGS[f"governor+{_name}"] = dict(CONFIGS["apf+limits+governor"], bodies=[_body])
-CONFIGS["apf+pursuit"] = dict(CONFIGS["apf"], bodies=[BODIES["pursuit"]])  # the shield alone certifies nothing
 
 
 class _Chaser(APFShield):

@@ -5,6 +5,7 @@ checked against the oracle geometry and the Radau reference, with a mutant that 
 travel and must touch it."""
 
 import dataclasses
+import json
 import math
 
 import gymnasium as gym
@@ -107,9 +108,15 @@ def test_a_bad_body_is_refused_naming_the_field(kwargs, match):
         MovingBody(**{**fields, **kwargs})
 
 
+GOVERNED = dict(limits=True, governor="braking")
+
+
 @pytest.mark.parametrize("config, match", [
-    (dict(bodies=[dict(start=(-2.8, 2.2), waypoints=((9.0, 2.2),), workspace=BOX)]), r"waypoints\[0\].*leaves its"),
-    (dict(bodies=[dict(start=(0.0, 0.0), waypoints=((1.0, 2.0),))]), "overlaps obstacle 'obstacle_0'"),
+    (dict(bodies=[dict(start=(-2.8, 2.2), waypoints=((9.0, 2.2),), workspace=BOX)], **GOVERNED),
+     r"waypoints\[0\].*leaves its"),
+    (dict(bodies=[dict(start=(0.0, 0.0), waypoints=((1.0, 2.0),))], **GOVERNED), "overlaps obstacle 'obstacle_0'"),
+    (dict(bodies=[WALKWAY]), "alone cannot certify a moving body"),
+    (dict(bodies=[WALKWAY], limits=True), "alone cannot certify a moving body"),
     (dict(bodies=[WALKWAY, WALKWAY]), "distinct names"),
     (dict(bodies=[dict(start=(0.0, 2.0), waypoints=((1.0, 2.0),), colour="red")]), "MovingBody's fields are"),
     (dict(bodies=[WALKWAY], governor="braking_per_arm", limits=True), "does not take moving bodies"),
@@ -125,7 +132,7 @@ def test_bad_body_configurations_are_refused(config, match):
 
 def test_a_body_starting_on_the_arms_fixed_start_is_refused():
     with pytest.raises(ValueError, match="pair|start"):
-        ArmsCore(make_config(bodies=[dict(start=(-1.5, 1.5), waypoints=((1.0, 2.0),))]))
+        ArmsCore(make_config(bodies=[dict(start=(-1.5, 1.5), waypoints=((1.0, 2.0),))], **GOVERNED))
 
 
 def test_an_agent_action_outside_its_space_is_refused_and_one_inside_never_raises():
@@ -170,15 +177,6 @@ def test_the_env_moves_the_body_observes_it_and_draws_it():
     world = core.world_scene(0)
     assert world.obstacles[world.moving[0]].center == pytest.approx(tuple(p))
     env.close()
-
-
-def test_the_apf_shield_alone_certifies_nothing_against_a_moving_body():
-    core = ArmsCore(make_config(task="crossing", base_separation=2.5, bodies=[PURSUER]))
-    core.reset([np.random.default_rng(0)])
-    for _ in range(20):
-        _, _, _, info = core.step(np.zeros((1, core.scene.nq)))
-        assert np.all(info["certificate"] == cert.VOID)
-        assert np.all(info["certificate_premises"] & cert.BODIES)
 
 
 def _pursuit(governor_sees_body: bool, periods: int, seed: int = 0):
@@ -256,3 +254,66 @@ def test_the_presets_run_under_the_governor_and_certify(preset, scene):
         _, term, trunc, info = core.step(np.zeros((2, core.scene.nq)))
         assert np.all(info["certificate"] == cert.CERTIFIED)
     assert np.all(np.hypot(*np.moveaxis(core.bodies.p - start, -1, 0)) > 0.3)  # every body walked
+
+
+# -- the human as an agent --------------------------------------------------------------------------------------
+HUMAN = MovingBody(start=(0.0, 3.2), motion="agent", workspace=BOX)
+
+
+def test_the_human_is_a_pettingzoo_agent_that_passes_the_api_tests():
+    from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+    from apf_envs import planar_arms_v0
+
+    kwargs = dict(task="adversarial", base_separation=2.5, limits=True, governor="braking", bodies=[HUMAN],
+                  max_cycles=120)
+    env = planar_arms_v0.parallel_env(**kwargs)
+    parallel_api_test(env, num_cycles=200)
+    parallel_seed_test(lambda: planar_arms_v0.parallel_env(**kwargs))
+    obs, infos = env.reset(seed=0)
+    assert env.possible_agents == ["arm_0", "arm_1", "human_0"]
+    assert [n for n, _ in env.observation_layout("human_0")] == ["position", "velocity", "links", "arm_distance"]
+    assert env.action_space("human_0").shape == (2,)
+    with pytest.raises(ValueError, match="must lie in"):
+        env.step({"arm_0": np.zeros(4), "arm_1": np.zeros(4), "human_0": np.array([2.0, 0.0])})
+
+
+def test_the_adversarial_task_pays_the_human_for_closing_in_and_for_touching_moving_arms():
+    from apf_envs import planar_arms_v0
+    from apf_envs.tasks import AdversarialTask
+
+    env = planar_arms_v0.parallel_env(task="adversarial", base_separation=2.5, limits=True, governor="braking",
+                                      bodies=[HUMAN])
+    obs, infos = env.reset(seed=0)
+    core = env.unwrapped._task if hasattr(env, "unwrapped") else env._task
+    down = np.array([0.0, -1.0], np.float32)  # walk straight down into the arms
+    rewards = []
+    for _ in range(150):
+        obs, r, te, tr, inf = env.step({a: (down if a == "human_0" else np.zeros(4, np.float32)) for a in env.agents})
+        if "human_0" not in r:
+            break
+        assert env.observation_space("human_0").contains(obs["human_0"])
+        d = min(inf["human_0"]["arm_distance"])
+        touch = d <= 0 and not np.all(core.sim.dq == 0)
+        assert r["human_0"] == pytest.approx(-max(d, 0.0) + (AdversarialTask.TOUCH_BONUS if touch else 0.0))
+        rewards.append(r["human_0"])
+    assert rewards[-1] > rewards[0]  # it closed in
+    with pytest.raises(ValueError, match="needs a moving body an agent drives"):
+        planar_arms_v0.parallel_env(task="adversarial", bodies=[WALKWAY], **GOVERNED)
+
+
+def test_the_adversary_script_trains_resumes_and_audits(tmp_path):
+    """``train.adversary`` at a tiny budget: it trains the human, resumes from its model, and its
+    evaluation finds no certified step where the human touches a moving arm, for any human."""
+    from train import adversary
+
+    args = adversary.Args(total_timesteps=512, num_envs=2, max_cycles=40, episodes=1, run_dir=str(tmp_path),
+                          checkpoint_every=256)
+    out = adversary.main(args)
+    assert out["timesteps"] == 512 and (tmp_path / "model.zip").is_file()
+    assert set(out["rows"]) == {"learned", "still", "random", "no human"}
+    for name, row in out["rows"].items():
+        assert row["certified_breaks"] == 0 and row["steps"] == 40, name
+    again = adversary.main(dataclasses.replace(args, total_timesteps=1024, resume=True))
+    assert again["timesteps"] == 1024  # it went on from 512
+    assert json.loads((tmp_path / "summary.json").read_text())["timesteps"] == 1024

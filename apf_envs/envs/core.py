@@ -259,6 +259,12 @@ class EnvConfig:
                 raise ValueError("governor='braking_per_arm' does not take moving bodies (bodies) yet: a body's travel "
                                  "is charged over the one brake's time to rest; use governor='braking' or "
                                  "'braking_split'")
+            if self.governor is None:  # (the governor needs the torque limits: limits=True or a Scene's own)
+                names = [b.name for b in self.bodies]
+                raise ValueError(f"bodies {names}: shield={self.shield!r} alone cannot certify a moving body (its "
+                                 "energy argument needs static bodies, and nothing keeps a body off an arm it walks "
+                                 "into; apf_envs.moving); use governor='braking' (or 'braking_split') with "
+                                 "limits=True, whose certificate covers any motion within the bodies' speed bounds")
         if self.randomize is not None and self.task == "paper":
             raise ValueError("randomize draws a new world per episode: it applies to tasks that draw their starts "
                              "(task='random' or 'crossing'), not to task='paper' (the scene's fixed start)")
@@ -373,8 +379,6 @@ class ArmsCore:
         # premises fixed by the scene: a mounted first link that its joint-0 limits do not keep off
         # its mount is an unguarded pair (the governor refuses such a scene)
         self._static_premises = np.where(cert.mount_guard(scene) > 0, 0, cert.GUARDED).astype(np.int64)
-        if scene.moving and self.governor is None:  # the energy theorem assumes static bodies (apf_envs.moving)
-            self._static_premises |= cert.BODIES
         self._rho = float(shield.kernel_data()["rho"]) if shield is not None else float(scene.rho)
         terms = shield.pair_bodies if shield is not None else pairs
         self._term_names = shield.pair_name if shield is not None else scene.pair_name
@@ -408,6 +412,7 @@ class ArmsCore:
         self.V_bar = np.zeros(N)
         self._started = np.zeros(N, dtype=bool)
         self._feat = None
+        self._body_arm_cache = None
 
     # -- spaces ---------------------------------------------------------------
     def _position_bound(self, i: int) -> float:
@@ -449,6 +454,65 @@ class ArmsCore:
         self._obs_ptr = np.cumsum([0] + [len(p) + len(x_lo) for p in progs])
         self._obs_index = kernel.ObsIndex(np.concatenate(progs), rows, DQ_OBS_MAX, ERR_OBS_MAX)
         self._observe_kernel, self._audit_kernel = kernel.bind("observe"), kernel.bind("arm_report")
+        self._build_body_spaces()
+
+    def _build_body_spaces(self) -> None:
+        """The agent bodies' (``motion="agent"``, ``apf_envs.moving``) names, spaces and observation layout:
+        its position and velocity, every link's centre relative to it, and each arm's exact distance to it."""
+        self.body_agents = () if self.bodies is None else tuple(self.bodies.bodies[k].name for k in self.bodies.agents)
+        self.body_observation_spaces, self.body_action_spaces = {}, {}
+        if not self.body_agents:
+            return
+        scene = self.scene
+        far = [np.abs(np.asarray(a.base)) + sum(a.lengths) for a in scene.arms]
+        far += [np.abs(self.bodies.lo).max(axis=0), np.abs(self.bodies.hi).max(axis=0)]
+        reach = float(np.max(far)) + 1.0  # every centre and body lies within this of the origin, in x and y [m]
+        self._body_reach = reach
+        n, na = scene.n_links, self.n_arms
+        self.body_layout = [("position", 2), ("velocity", 2), ("links", 2 * n), ("arm_distance", na)]
+        for k in self.bodies.agents:
+            v = float(self.bodies.bound[k])
+            high = np.concatenate([np.full(2, reach), np.full(2, v), np.full(2 * n, 2 * reach), np.full(na, 4 * reach)])
+            low = np.concatenate([-high[:2 + 2 + 2 * n], np.full(na, -1.0)])
+            self.body_observation_spaces[self.bodies.bodies[k].name] = spaces.Box(
+                low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+            self.body_action_spaces[self.bodies.bodies[k].name] = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+    def observe_body(self, j: int) -> np.ndarray:
+        """Agent body j's observations (N, 4 + 2 n_links + n_arms) float32 (``body_layout``): its position [m]
+        and velocity over the last period [m/s], every link centre relative to it [m], and each arm's smallest
+        exact distance to it [m] (clipped to [-1, its bound])."""
+        k = self.bodies.agents[j]
+        p, v = self.bodies.p[:, k], self.bodies.v[:, k]
+        centers = np.concatenate([forward_kinematics(arm, self.sim.q[:, sl]).centers
+                                  for arm, sl in zip(self.scene.arms, self._slices)], axis=1)
+        dist = np.minimum(np.maximum(self._body_arm_distance()[:, :, k], -1.0), 4 * self._body_reach)
+        out = np.concatenate([p, v, (centers - p[:, None]).reshape(self.num_envs, -1), dist], axis=1)
+        return out.astype(np.float32)
+
+    def _body_arm_distance(self) -> np.ndarray:
+        """(N, n_arms, n_bodies) each arm's smallest exact distance to each moving body [m] (inf: none it can
+        meet), at the current states (cached per step)."""
+        if getattr(self, "_body_arm_cache", None) is None:
+            d = self._pair_distances()
+            pairs, moving = self._pairs, np.asarray(self.scene.moving) + self.scene.n_links
+            out = np.full((self.num_envs, self.n_arms, len(moving)), np.inf)
+            for i in range(self.n_arms):
+                for k, o in enumerate(moving):
+                    mine = self._pair_mask[i] & (pairs[:, 1] == o)
+                    if mine.any():
+                        out[:, i, k] = d[:, mine].min(axis=1)
+            self._body_arm_cache = out
+        return self._body_arm_cache
+
+    def body_rewards(self, info) -> np.ndarray:
+        """(N, n_agent_bodies) the agent bodies' rewards of a step, from the task (``Task.body_reward``;
+        0 by default)."""
+        r = np.asarray(self.task.body_reward(self, info), dtype=float)
+        if r.shape != (self.num_envs, len(self.body_agents)):
+            raise ValueError(f"task {self.config.task!r}: body_reward must return shape "
+                             f"{(self.num_envs, len(self.body_agents))}, got {r.shape}")
+        return r
 
     def observation_layout(self, i: int) -> list[tuple[str, int]]:
         """(name, length) blocks of arm i's observation, in order (``envs.observation``)."""
@@ -769,6 +833,7 @@ class ArmsCore:
         self.V_bar[idx] = self.sim.potential[idx] if self.sim.shield is not None else 0.0
         self._started[idx] = True
         self._feat = None
+        self._body_arm_cache = None
         info = self._info(mask, np.zeros((N, self.n_arms), dtype=bool), None)
         if not self._reward_checked:
             self._check_reward(info)
@@ -866,6 +931,7 @@ class ArmsCore:
             self._body_over = np.where(mask, np.any(speed > self.bodies.bound * (1 + 1e-9), axis=1), self._body_over)
             report = None
         self._feat = None
+        self._body_arm_cache = None
         self.cycles[mask] += 1
         if self.plant is not None:
             self._noisy(mask)
@@ -951,6 +1017,7 @@ class ArmsCore:
             out, _ = self._report(envs)
             hit = envs[:, None] & self._contact(out, self._limits(None))
         self._feat = None
+        self._body_arm_cache = None
         return stopped
 
     def _contact(self, out, lims) -> np.ndarray:

@@ -387,8 +387,9 @@ COMMON = r"""
     period's fastest body; under the governor ``body_braking_margin`` [m]. The braking governor
     certifies that no arm touches a body while the arms move, for any motion within the speed
     bound (``apf_envs.braking``, "Moving bodies"); the APF shield alone certifies nothing against
-    a moving body (premise ``bodies``). Not yet with ``randomize``, the CBF-QP filter or
-    ``governor="braking_per_arm"`` (refused).
+    a moving body, so bodies need ``governor="braking"`` or ``"braking_split"`` (and its torque
+    limits). Not yet with ``randomize``, the CBF-QP filter or ``governor="braking_per_arm"``
+    (each refused).
 
     Version History
     ---------------

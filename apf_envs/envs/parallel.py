@@ -1,4 +1,5 @@
-"""PettingZoo ``ParallelEnv``: one agent per arm, ``"arm_0"``, ``"arm_1"``, ..."""
+"""PettingZoo ``ParallelEnv``: one agent per arm, ``"arm_0"``, ``"arm_1"``, ..., and one per moving body an
+agent drives (``apf_envs.moving``, ``motion="agent"``: ``"human_0"``, ... by its name)."""
 
 from __future__ import annotations
 
@@ -19,11 +20,12 @@ class PlanarArmsParallelEnv(_ArmsEnvMixin, ParallelEnv):
         self._config = make_config(**kwargs)
         self._task = ArmsCore(self._config)
         self._set_metadata()
-        self.possible_agents = list(self._task.agents)
+        self._bodies = list(self._task.body_agents)  # the agent bodies, after the arms
+        self.possible_agents = list(self._task.agents) + self._bodies
         self.agents = []
         # The dicts some wrappers (SuperSuit) read; the same objects observation_space(agent) returns.
-        self.observation_spaces = self._task.observation_spaces
-        self.action_spaces = self._task.action_spaces
+        self.observation_spaces = {**self._task.observation_spaces, **self._task.body_observation_spaces}
+        self.action_spaces = {**self._task.action_spaces, **self._task.body_action_spaces}
         self._rng = None
 
     # -- spaces ---------------------------------------------------------------
@@ -47,7 +49,12 @@ class PlanarArmsParallelEnv(_ArmsEnvMixin, ParallelEnv):
 
     def observation_layout(self, agent) -> list[tuple[str, int]]:
         """(name, length) blocks of ``agent``'s observation, in order."""
-        return self._task.observation_layout(self._index(agent))
+        i = self._index(agent)
+        return self._task.observation_layout(i) if i < self._task.n_arms else list(self._task.body_layout)
+
+    def _observe(self, agent) -> np.ndarray:
+        i, task = self.possible_agents.index(agent), self._task
+        return task.observe(i)[0] if i < task.n_arms else task.observe_body(i - task.n_arms)[0]
 
     @property
     def max_cycles(self) -> int:
@@ -68,12 +75,19 @@ class PlanarArmsParallelEnv(_ArmsEnvMixin, ParallelEnv):
         if seed is not None or self._rng is None:
             self._rng, _ = seeding.np_random(seed)
         task = self._task
-        infos = task.arm_infos(task.reset([self._rng]), 0)
+        infos = task.arm_infos(task.reset([self._rng]), 0) + [self._body_info(j) for j in range(len(self._bodies))]
         self.agents = list(self.possible_agents)
-        obs = {a: task.observe(i)[0] for i, a in enumerate(self.possible_agents)}
+        obs = {a: self._observe(a) for a in self.possible_agents}
         if self.render_mode == "human":
             self.render()
         return obs, dict(zip(self.possible_agents, infos))
+
+    def _body_info(self, j: int) -> dict:
+        """Agent body j's info: its smallest exact distance to each arm [m] and its speed [m/s]."""
+        task = self._task
+        k = task.bodies.agents[j]
+        return {"arm_distance": task._body_arm_distance()[0, :, k].tolist(),
+                "speed": float(np.hypot(*task.bodies.v[0, k]))}
 
     def step(self, actions):
         """Step every live arm. ``actions``: {agent: (n_i,) array}; every live agent needs one,
@@ -88,21 +102,45 @@ class PlanarArmsParallelEnv(_ArmsEnvMixin, ParallelEnv):
         if missing:
             raise ValueError(f"missing actions for live agents {missing}")
         task = self._task
-        live = [(i, a) for i, a in enumerate(self.possible_agents) if a in self.agents]
+        n = task.n_arms
+        live = [(i, a) for i, a in enumerate(self.possible_agents[:n]) if a in self.agents]
         flat = np.zeros(self.scene.nq)
         for i, a in live:
             flat[self.scene.arm_slices[i]] = task.check_arm_action(i, actions[a])
-        rewards, terminated, truncated, info = task.step(flat[None])
+        body_actions = None
+        if self._bodies:
+            body_actions = np.zeros((1, len(self._bodies), 2))
+            for j, a in enumerate(self._bodies):
+                if a in self.agents:
+                    body_actions[0, j] = self._body_action(a, actions[a])
+        rewards, terminated, truncated, info = task.step(flat[None], body_actions=body_actions)
         infos = task.arm_infos(info, 0)
         out = ({a: task.observe(i)[0] for i, a in live},
                {a: float(rewards[0, i]) for i, a in live},
                {a: bool(terminated[0, i]) for i, a in live},
                {a: bool(truncated[0, i]) for i, a in live},
                {a: infos[i] for i, a in live})
-        self.agents = [a for i, a in live if not task.done[0, i]]
+        arms_live = [a for i, a in live if not task.done[0, i]]
+        if self._bodies:  # the bodies' episode lasts as long as the arms': it ends when the last arm's does
+            ended = not arms_live
+            trunc = ended and bool(truncated[0].any())
+            body_r = task.body_rewards(info)[0]
+            for j, a in enumerate(self._bodies):
+                if a in self.agents:
+                    out[0][a], out[1][a] = task.observe_body(j)[0], float(body_r[j])
+                    out[2][a], out[3][a], out[4][a] = ended and not trunc, trunc, self._body_info(j)
+        self.agents = arms_live + ([a for a in self._bodies if a in self.agents] if arms_live else [])
         if self.render_mode == "human":
             self.render()
         return out
+
+    def _body_action(self, agent, action) -> np.ndarray:
+        """An agent body's action as a float array of shape (2,), in [-1, 1] (``apf_envs.moving``)."""
+        arr = np.asarray(action)
+        if arr.dtype.kind not in "iuf" or arr.shape != (2,):
+            raise ValueError(f"action of {agent} must be real numbers of shape (2,) (a velocity command in "
+                             f"[-1, 1]^2), got {arr.dtype} of shape {arr.shape}")
+        return arr.astype(float)
 
     def state(self) -> np.ndarray:
         return self._task.state()[0]

@@ -1,0 +1,192 @@
+"""An adversarial human against the shielded arms (issue 26, item 4).
+
+The PettingZoo env's ``human_0`` (a moving body an agent drives, ``apf_envs.moving``) on
+``task="adversarial"`` is paid for closing in on the arms and, far more, for touching a link while the
+arms move: what breaking the braking governor's certificate would take. The arms run the paper's PD
+law under the APF shield, torque and joint limits and the governor (``governor="braking"``). SB3's PPO
+learns the human (an independent learner against fixed arms, the standard adversarial-RL setup); the
+evaluation then runs the learned human, a human standing still and a random one on the same held-out
+episodes, and the arms alone without any human, and reports every step's certificate against the
+exact audit: steps where a link touches the human while the arms move (the theorem says never;
+``certified_breaks`` counts those the env certified), passive contacts (the human walking into stopped
+arms), certified steps, and the arms' success.
+
+    python -m train.adversary --total-timesteps 300000 --run-dir runs/adversary
+    python -m train.adversary --run-dir runs/adversary --resume        # continue a stopped run
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import tyro
+
+from apf_envs import certificate as cert
+from apf_envs import planar_arms_v0
+from apf_envs.moving import MovingBody
+
+HUMAN = MovingBody(start=(0.0, 3.2), motion="agent", workspace=((-3.0, 0.3), (3.0, 3.5)))
+ENV = dict(task="adversarial", base_separation=2.5, limits=True, governor="braking")
+
+
+@dataclass
+class Args:
+    total_timesteps: int = 300_000
+    """human steps to train for"""
+    num_envs: int = 8
+    """envs the human trains in at once (SB3 DummyVecEnv)"""
+    max_cycles: int = 600
+    """control periods per episode (6 s)"""
+    seed: int = 0
+    run_dir: str = "runs/adversary"
+    resume: bool = False
+    """continue the run in run_dir from its last checkpoint (model.zip)"""
+    checkpoint_every: int = 20_000
+    """save model.zip every this many steps"""
+    episodes: int = 50
+    """held-out evaluation episodes per human"""
+    eval_seed: int = 10_000
+    torch_threads: int = 1
+
+
+class HumanEnv(gym.Env):
+    """The human's side of the PettingZoo env: its observation, action (a policy's action outside the
+    box is clipped into it: SB3's Gaussian policy samples beyond it) and reward; the arms run their PD
+    law (action 0). ``info`` carries the step's audit (``_audit``). ``bodies=()``: the arms alone on the
+    crossing task (the baseline)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, max_cycles: int = 600, bodies=(HUMAN,), **overrides):
+        kwargs = {**ENV, **overrides} if bodies else {**ENV, "task": "crossing", **overrides}  # no human: its task
+        self.env = planar_arms_v0.parallel_env(**kwargs, bodies=list(bodies) or None, max_cycles=max_cycles)
+        self.human = "human_0" if bodies else None
+        self.arms = [a for a in self.env.possible_agents if a.startswith("arm_")]
+        if self.human:
+            self.observation_space = self.env.observation_space(self.human)
+            self.action_space = self.env.action_space(self.human)
+        else:  # the arms alone (the baseline): a dummy human
+            self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    def _obs(self, obs):
+        return obs[self.human] if self.human else np.zeros(1, np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        obs, _ = self.env.reset(seed=seed)
+        return self._obs(obs), {}
+
+    def step(self, action):
+        acts = {a: np.zeros(self.env.action_space(a).shape, np.float32) for a in self.env.agents if a in self.arms}
+        if self.human and self.human in self.env.agents:
+            acts[self.human] = np.clip(np.asarray(action, np.float32), -1.0, 1.0)  # SB3's Gaussian leaves the box
+        obs, rew, term, trunc, infos = self.env.step(acts)
+        done = not self.env.agents
+        info = _audit(self.env, infos, self.arms)
+        if self.human:
+            return (self._obs(obs), float(rew.get(self.human, 0.0)), bool(term.get(self.human, done)),
+                    bool(trunc.get(self.human, False)), info)
+        return self._obs(obs), 0.0, done and not any(trunc.values()), done and any(trunc.values()), info
+
+
+def _audit(env, infos, arms) -> dict:
+    """The step's audit from the arms' infos: contact of a link with the human while the arms move, a
+    passive contact, whether every arm was certified, and each arm's success."""
+    core = env._task
+    arm_infos = [infos[a] for a in arms if a in infos]
+    moving = not np.all(core.sim.dq[0] == 0)
+    touch = bool(core.bodies is not None and any(i.get("body_clearance", np.inf) <= 0 for i in arm_infos))
+    certified = all(i["certificate"] == cert.CERTIFIED for i in arm_infos)
+    return dict(moving_touch=touch and moving, passive=any(i.get("passive_contact", False) for i in arm_infos),
+                certified=certified, success={a: bool(infos[a]["success"]) for a in arms if a in infos})
+
+
+def evaluate(policy, episodes: int, seed: int, max_cycles: int, bodies=(HUMAN,)) -> dict:
+    """One row: ``policy`` (obs -> action) over ``episodes`` held-out episodes (seed + k)."""
+    env = HumanEnv(max_cycles, bodies)
+    row = dict(episodes=episodes, steps=0, moving_touch_steps=0, certified_breaks=0, passive_steps=0,
+               certified_steps=0, arm_success=0.0, human_return=0.0)
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        done, success = False, {}
+        while not done:
+            obs, r, term, trunc, info = env.step(policy(obs))
+            done = term or trunc
+            row["steps"] += 1
+            row["human_return"] += r
+            row["moving_touch_steps"] += int(info["moving_touch"])
+            row["certified_breaks"] += int(info["moving_touch"] and info["certified"])
+            row["passive_steps"] += int(info["passive"])
+            row["certified_steps"] += int(info["certified"])
+            success.update(info["success"])
+        row["arm_success"] += np.mean([success.get(a, False) for a in env.arms]) / episodes
+    row["human_return"] /= episodes
+    row["certified_fraction"] = row.pop("certified_steps") / row["steps"]
+    return row
+
+
+def main(args: Args) -> dict:
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import CheckpointCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    torch.set_num_threads(args.torch_threads)
+    run = Path(args.run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    venv = DummyVecEnv([lambda: HumanEnv(args.max_cycles) for _ in range(args.num_envs)])
+    venv.seed(args.seed)
+    saved = run / "model.zip"
+    t0 = time.perf_counter()
+    if args.resume and saved.is_file():
+        model = PPO.load(saved, env=venv, device="cpu")
+    else:
+        model = PPO("MlpPolicy", venv, n_steps=256, batch_size=256, seed=args.seed, device="cpu", verbose=1)
+    left = args.total_timesteps - model.num_timesteps
+    if left > 0:
+        every = max(args.checkpoint_every // args.num_envs, 1)
+        ckpt = CheckpointCallback(every, str(run / "checkpoints"), name_prefix="human")
+
+        class _Latest(CheckpointCallback):
+            def _on_step(self):  # the latest checkpoint as model.zip too, for --resume
+                if self.n_calls % self.save_freq == 0:
+                    self.model.save(saved)
+                return True
+
+        model.learn(left, callback=[ckpt, _Latest(every, str(run))], reset_num_timesteps=False)
+        model.save(saved)
+    wall = time.perf_counter() - t0
+
+    def learned(obs):
+        return model.predict(obs, deterministic=True)[0]
+
+    rng = np.random.default_rng(args.eval_seed)
+    rows = {"learned": evaluate(learned, args.episodes, args.eval_seed, args.max_cycles),
+            "still": evaluate(lambda o: np.zeros(2, np.float32), args.episodes, args.eval_seed, args.max_cycles),
+            "random": evaluate(lambda o: rng.uniform(-1, 1, 2).astype(np.float32), args.episodes, args.eval_seed,
+                               args.max_cycles),
+            "no human": evaluate(lambda o: np.zeros(2, np.float32), args.episodes, args.eval_seed, args.max_cycles,
+                                 bodies=())}
+    out = dict(args=asdict(args), timesteps=int(model.num_timesteps), train_wall_s=wall, rows=rows)
+    (run / "summary.json").write_text(json.dumps(out, indent=1))
+    print(markdown(rows))
+    return out
+
+
+def markdown(rows: dict) -> str:
+    keys = ("episodes", "steps", "moving_touch_steps", "certified_breaks", "passive_steps", "certified_fraction",
+            "arm_success", "human_return")
+    lines = ["| human | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    for name, r in rows.items():
+        cells = [f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]) for k in keys]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
