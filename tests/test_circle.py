@@ -233,7 +233,9 @@ def test_kernel_equals_numpy_with_a_column(shield_name, control):
         else 20 * rng.standard_normal(Y[:, : scene.nq].shape)
     N, nq, g = len(Y), scene.nq, vec.n_terms
     world = kernel.world_of(scene, vec._model, N)
-    assert world.obs.shape == (N, 4, 7) and world.obs[0, :, 6].tolist() == [0.0, 0.0, 0.0, 1.0]
+    # the shape code column, then (issue 26) the speed bound and pose age, 0 for static obstacles
+    assert world.obs.shape == (N, 4, kernel.OBS_COLUMNS) and world.obs[0, :, kernel.O_SHAPE].tolist() == [0, 0, 0, 1]
+    assert not world.obs[..., kernel.O_SPEED:].any()
     col_terms = (vec.shield.pair_bodies[:, 1] == scene.n_links + 3)
     for cull in (False, True):
         buf = np.zeros((N, kernel.scratch_size(nq, vec._max_dof, g)))
