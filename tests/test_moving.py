@@ -317,3 +317,21 @@ def test_the_adversary_script_trains_resumes_and_audits(tmp_path):
     again = adversary.main(dataclasses.replace(args, total_timesteps=1024, resume=True))
     assert again["timesteps"] == 1024  # it went on from 512
     assert json.loads((tmp_path / "summary.json").read_text())["timesteps"] == 1024
+
+
+def test_a_body_walking_into_stopped_arms_ends_no_episode():
+    """A passive contact is in ``cost`` (contacts are reported exactly) but terminates nothing, nor does
+    the walker inside an arm's APF envelope: the arms brake, stay stopped until it has passed, then go on."""
+    core = ArmsCore(make_config(task="crossing", base_separation=2.5, limits=True, governor="braking",
+                                bodies="walkway", arm_termination="together"))
+    core.reset([np.random.default_rng(0)])
+    passive = 0
+    for _ in range(500):
+        _, term, trunc, info = core.step(np.zeros((1, core.scene.nq)))
+        p = info["passive_contact"][0]
+        passive += int(p.any())
+        assert not (p & term[0] & ~info["success"][0]).any()
+        assert np.all(info["cost"][0][p] > 0)
+        if (term | trunc).all():
+            break
+    assert passive > 0

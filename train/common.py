@@ -98,6 +98,9 @@ class TaskArgs:
     domain_randomization: bool = False
     """draw a new world and a mismatched plant every episode (train.common.DOMAIN_RANDOMIZATION: bases, the
     wall, masses; the plant's masses, centres of mass, inertias and friction, which the controller does not know)"""
+    bodies: str | None = None
+    """people in the cell: a moving-body preset (apf_envs.moving.PRESETS, "walkway": a person crossing the paper
+    scene at 1.6 m/s, back and forth; needs --limits and a --governor)"""
 
     def env_kwargs(self) -> dict:
         """Keyword arguments of ``apf_envs/PlanarArms-v0`` and ``planar_arms_v0.parallel_env``.
@@ -112,7 +115,8 @@ class TaskArgs:
                     shield=shield, arm_termination="together", limits=self.limits,
                     **({"governor": self.governor} if self.governor is not None else {}),
                     **({"on_contact": self.on_contact} if self.on_contact != "terminate" else {}),
-                    **(DOMAIN_RANDOMIZATION if self.domain_randomization else {}))
+                    **(DOMAIN_RANDOMIZATION if self.domain_randomization else {}),
+                    **({"bodies": self.bodies} if self.bodies is not None else {}))
 
 
 @dataclass

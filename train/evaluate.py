@@ -71,6 +71,7 @@ def make_env_and_agent(args: Args):
         label += ", limits" if args.limits else ""
         label += GOVERNOR_LABELS[args.governor]
         label += ", randomized worlds" if args.domain_randomization else ""
+        label += f", bodies {args.bodies}" if args.bodies is not None else ""
     else:
         agent = load_agent(args.model, deterministic=args.deterministic)
         kwargs = dict(agent.env_kwargs)
@@ -91,6 +92,7 @@ def make_env_and_agent(args: Args):
         label += ", contacts stop the arms" if kwargs.get("on_contact") == "stop" else ""
         label += f", cost budget {agent.args['cost_budget']:g}" if "cost_budget" in agent.args else ""
         label += ", randomized worlds" if kwargs.get("mismatch") else ""
+        label += f", bodies {kwargs['bodies']}" if kwargs.get("bodies") is not None else ""
     env = gym.make("apf_envs/PlanarArms-v0", max_episode_steps=kwargs["max_cycles"], **kwargs)
     if agent is None:
         agent = PDAgent(env.unwrapped.scene, mode=env.unwrapped.config.control)

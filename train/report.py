@@ -106,8 +106,8 @@ SEED_COLUMNS = ("agent", "seeds", "success_iqm", "success_mean", "collision_epis
 
 def config(record: dict, ignore: tuple[str, ...] = ()) -> str:
     """What makes two runs one configuration: the algo and every argument but ``NOT_CONFIG``'s and
-    ``ignore``'s (a canonical JSON string)."""
-    args = {k: v for k, v in record["args"].items() if k not in NOT_CONFIG + ignore}
+    ``ignore``'s (a canonical JSON string); an argument at None is as one a run recorded before it existed."""
+    args = {k: v for k, v in record["args"].items() if k not in NOT_CONFIG + ignore and v is not None}
     return json.dumps([record["algo"], args], sort_keys=True)
 
 

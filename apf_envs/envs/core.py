@@ -937,6 +937,8 @@ class ArmsCore:
             self._noisy(mask)
         info = self._info(mask, clipped, step, filtered, report)
         success, collided = info["success"], info["cost"] > 0
+        if self.bodies is not None:  # a body walking into stopped arms, or into an APF envelope, ends nothing: the
+            collided &= ~self._benign  # arms brake, and stay stopped until it has passed (``_passive_contacts``)
         if before is not None:  # the Safety-Gymnasium convention: the episode goes on, the cost reports the contact
             info["contact_stop"] = self._stop_at_contact(before, collided & live)
             success = info["success"] = success & ~info["contact_stop"]
@@ -1238,18 +1240,25 @@ class ArmsCore:
         return out
 
     def _passive_contacts(self, distances, body, out, lims) -> np.ndarray:
-        """(N, n_arms) the arms in contact with a moving body only, while every arm of the env is at rest (a
-        body that walked into stopped arms: ISO/TS 15066's permitted contact), from ``_pair_distances`` and
-        ``_body_clearance``."""
-        static = np.full((self.num_envs, self.n_arms), np.inf)
+        """(N, n_arms) the arms whose every contact is with a moving body (an exact distance, from
+        ``_body_clearance``, or eq. (10)'s D - r at or below 0), while every arm of the env is at rest: a body
+        that walked into stopped arms, ISO/TS 15066's permitted contact. ``distances``: ``_pair_distances``."""
+        gap = self.sim.scene_gap  # eq. (10)'s D - r of every scene pair
+        static, near = (np.full((self.num_envs, self.n_arms), np.inf) for _ in range(2))
         for i in range(self.n_arms):
-            mine = self._pair_mask[i] & ~self._moving_pairs
+            mine, theirs = self._pair_mask[i] & ~self._moving_pairs, self._pair_mask[i] & self._moving_pairs
             if mine.any():
-                static[:, i] = distances[:, mine].min(axis=1)
+                static[:, i] = np.minimum(distances[:, mine].min(axis=1), gap[:, mine].min(axis=1))
+            if theirs.any():
+                near[:, i] = gap[:, theirs].min(axis=1)
         clear = (static > 0) & ~(out[..., kernel.MOUNT] <= 0)
         if "joint_limit_clearance" in lims:
             clear &= lims["joint_limit_clearance"] > 0
-        return self._at_rest()[:, None] & (body <= 0) & clear
+        only = ((body <= 0) | (near <= 0)) & clear  # every contact or envelope entry of the arm is a body's
+        # what ends no episode (``step``): a body at the arms at rest, or only inside an APF envelope (exact > 0:
+        # the braking theorem keeps the true distance while the arms move, the envelope is the shield's buffer)
+        self._benign = only & (self._at_rest()[:, None] | (body > 0))
+        return self._at_rest()[:, None] & only
 
     def _plant_info(self, info, step) -> np.ndarray:
         """The certificate's premises under ``apf_envs.robust``'s options: a disturbance within the

@@ -383,7 +383,8 @@ COMMON = r"""
     sampled at its start; the body moves on a straight segment meanwhile and is sampled again at
     its end. Info: ``body_clearance`` [m], the arm's smallest exact distance to a body;
     ``passive_contact``, the arm touches a body while every arm of the env is at rest (a body
-    that walked into stopped arms; it is in ``cost`` too); ``body_speed`` [m/s] (env-wide), the
+    that walked into stopped arms; it is in ``cost`` too, and it ends no episode, nor does a body
+    inside an arm's APF envelope: the arms brake and wait); ``body_speed`` [m/s] (env-wide), the
     period's fastest body; under the governor ``body_braking_margin`` [m]. The braking governor
     certifies that no arm touches a body while the arms move, for any motion within the speed
     bound (``apf_envs.braking``, "Moving bodies"); the APF shield alone certifies nothing against
