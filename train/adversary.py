@@ -50,6 +50,8 @@ class Args:
     """save model.zip every this many steps"""
     episodes: int = 50
     """held-out evaluation episodes per human"""
+    eval_max_cycles: int | None = None
+    """control periods per evaluation episode (None: max_cycles; the arms need about 10 s to reach their goals)"""
     eval_seed: int = 10_000
     torch_threads: int = 1
 
@@ -166,12 +168,12 @@ def main(args: Args) -> dict:
         return model.predict(obs, deterministic=True)[0]
 
     rng = np.random.default_rng(args.eval_seed)
-    rows = {"learned": evaluate(learned, args.episodes, args.eval_seed, args.max_cycles),
-            "still": evaluate(lambda o: np.zeros(2, np.float32), args.episodes, args.eval_seed, args.max_cycles),
+    cycles = args.max_cycles if args.eval_max_cycles is None else args.eval_max_cycles
+    rows = {"learned": evaluate(learned, args.episodes, args.eval_seed, cycles),
+            "still": evaluate(lambda o: np.zeros(2, np.float32), args.episodes, args.eval_seed, cycles),
             "random": evaluate(lambda o: rng.uniform(-1, 1, 2).astype(np.float32), args.episodes, args.eval_seed,
-                               args.max_cycles),
-            "no human": evaluate(lambda o: np.zeros(2, np.float32), args.episodes, args.eval_seed, args.max_cycles,
-                                 bodies=())}
+                               cycles),
+            "no human": evaluate(lambda o: np.zeros(2, np.float32), args.episodes, args.eval_seed, cycles, bodies=())}
     out = dict(args=asdict(args), timesteps=int(model.num_timesteps), train_wall_s=wall, rows=rows)
     (run / "summary.json").write_text(json.dumps(out, indent=1))
     print(markdown(rows))
