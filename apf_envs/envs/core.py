@@ -490,11 +490,12 @@ class ArmsCore:
         out = np.concatenate([p, v, (centers - p[:, None]).reshape(self.num_envs, -1), dist], axis=1)
         return out.astype(np.float32)
 
-    def _body_arm_distance(self) -> np.ndarray:
+    def _body_arm_distance(self, distances=None) -> np.ndarray:
         """(N, n_arms, n_bodies) each arm's smallest exact distance to each moving body [m] (inf: none it can
-        meet), at the current states (cached per step)."""
-        if getattr(self, "_body_arm_cache", None) is None:
-            d = self._pair_distances()
+        meet), at the current states, from ``distances`` (``_pair_distances``; computed when None), cached
+        until the state moves."""
+        if distances is not None or getattr(self, "_body_arm_cache", None) is None:
+            d = self._pair_distances() if distances is None else distances
             pairs, moving = self._pairs, np.asarray(self.scene.moving) + self.scene.n_links
             out = np.full((self.num_envs, self.n_arms, len(moving)), np.inf)
             for i in range(self.n_arms):
@@ -1149,7 +1150,7 @@ class ArmsCore:
         info = {"error": error, "success": np.asarray(self.task.success(self, error, speed), bool),
                 "clearance": out[..., K.CLEARANCE], "closest_pair_index": closest}
         if distances is not None:
-            info["body_clearance"] = self._body_clearance(distances)
+            info["body_clearance"] = self._body_arm_distance(distances).min(axis=2)  # each arm's, to any body
         if c.exact_audit:
             info["exact_clearance"] = out[..., K.EXACT]
             info["mount_clearance"] = out[..., K.MOUNT]
@@ -1229,20 +1230,11 @@ class ArmsCore:
                 info[key] = np.zeros((N, self.n_arms))
         return info
 
-    def _body_clearance(self, distances) -> np.ndarray:
-        """(N, n_arms) each arm's smallest exact distance to a moving body [m] (inf: none it can meet), from
-        ``_pair_distances``."""
-        out = np.full((self.num_envs, self.n_arms), np.inf)
-        for i in range(self.n_arms):
-            mine = self._pair_mask[i] & self._moving_pairs
-            if mine.any():
-                out[:, i] = distances[:, mine].min(axis=1)
-        return out
-
     def _passive_contacts(self, distances, body, out, lims) -> np.ndarray:
         """(N, n_arms) the arms whose every contact is with a moving body (an exact distance, from
-        ``_body_clearance``, or eq. (10)'s D - r at or below 0), while every arm of the env is at rest: a body
-        that walked into stopped arms, ISO/TS 15066's permitted contact. ``distances``: ``_pair_distances``."""
+        ``body``, or eq. (10)'s D - r at or below 0), while every arm of the env is at rest: a body
+        that walked into stopped arms, ISO/TS 15066's permitted contact. ``distances``: ``_pair_distances``;
+        ``body``: ``info["body_clearance"]``."""
         gap = self.sim.scene_gap  # eq. (10)'s D - r of every scene pair
         static, near = (np.full((self.num_envs, self.n_arms), np.inf) for _ in range(2))
         for i in range(self.n_arms):
