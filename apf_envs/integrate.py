@@ -652,15 +652,20 @@ class VecSimulator:
         advance again); ``applied_torque`` and ``torque_excess`` are the brake's.
 
         hold: the holding brake's engaging speed (scalar or (N,), on ``sqrt(2 KE)`` [sqrt(J)]; None: no
-        holding brake). An env at rest is held (not integrated: the integrated brake chatters at rest,
-        and a disturbance makes it creep), and an env the brake leaves with ``sqrt(2 KE) <= hold`` is
-        stopped where it is (dq = 0), as a joint brake engaging at rest holds a real arm. Both only
-        remove kinetic energy."""
+        holding brake). An env at rest or no faster than ``hold`` is stopped where it is (dq = 0) and held
+        (not integrated: the integrated uncapped brake chatters near rest, a disturbance makes it creep,
+        and from 3e-6 J it overshot a joint margin by 8e-6 rad, stop 37), and an env the brake leaves with
+        ``sqrt(2 KE) <= hold`` is stopped where it is, as a joint brake engaging at rest holds a real arm.
+        Both only remove kinetic energy, at an unchanged configuration: every braking margin can only
+        grow (the stopping travel S(KE) goes to 0)."""
         envs = np.ascontiguousarray(self._mask(envs))
         if not envs.any():
             return
         nq = self.scene.nq
-        held = envs & np.all(self._y[:, nq:2 * nq] == 0.0, axis=1) if hold is not None else np.zeros_like(envs)
+        held = np.zeros_like(envs)
+        if hold is not None:
+            held = envs & (np.sqrt(2.0 * np.maximum(self.kinetic, 0.0)) <= hold)
+            self._y[held, nq:2 * nq] = 0.0
         run = np.ascontiguousarray(envs & ~held)  # the envs the brake is integrated for
         act = np.zeros((self.num_envs, self.scene.nq))
         act[:, :2] = brake_action

@@ -1231,26 +1231,26 @@ class ArmsCore:
         return info
 
     def _passive_contacts(self, distances, body, out, lims) -> np.ndarray:
-        """(N, n_arms) the arms whose every contact is with a moving body (an exact distance, from
-        ``body``, or eq. (10)'s D - r at or below 0), while every arm of the env is at rest: a body
-        that walked into stopped arms, ISO/TS 15066's permitted contact. ``distances``: ``_pair_distances``;
-        ``body``: ``info["body_clearance"]``."""
+        """(N, n_arms) the arms in contact (an exact distance <= 0) with a moving body only, while every arm
+        of the env is at rest: a body that walked into stopped arms, ISO/TS 15066's permitted contact.
+        ``distances``: ``_pair_distances``; ``body``: ``info["body_clearance"]``. Also sets ``_benign``, the
+        arms whose ``cost`` ends no episode (``step``): every contact or APF envelope entry of the arm (eq.
+        (10)'s D - r <= 0) is a body's, and the arms are at rest or the body is only in the envelope (the
+        braking theorem keeps the true distance while the arms move; the envelope is the shield's buffer)."""
         gap = self.sim.scene_gap  # eq. (10)'s D - r of every scene pair
-        static, near = (np.full((self.num_envs, self.n_arms), np.inf) for _ in range(2))
+        static, static_gap, near = (np.full((self.num_envs, self.n_arms), np.inf) for _ in range(3))
         for i in range(self.n_arms):
             mine, theirs = self._pair_mask[i] & ~self._moving_pairs, self._pair_mask[i] & self._moving_pairs
             if mine.any():
-                static[:, i] = np.minimum(distances[:, mine].min(axis=1), gap[:, mine].min(axis=1))
+                static[:, i], static_gap[:, i] = distances[:, mine].min(axis=1), gap[:, mine].min(axis=1)
             if theirs.any():
                 near[:, i] = gap[:, theirs].min(axis=1)
         clear = (static > 0) & ~(out[..., kernel.MOUNT] <= 0)
         if "joint_limit_clearance" in lims:
             clear &= lims["joint_limit_clearance"] > 0
-        only = ((body <= 0) | (near <= 0)) & clear  # every contact or envelope entry of the arm is a body's
-        # what ends no episode (``step``): a body at the arms at rest, or only inside an APF envelope (exact > 0:
-        # the braking theorem keeps the true distance while the arms move, the envelope is the shield's buffer)
-        self._benign = only & (self._at_rest()[:, None] | (body > 0))
-        return self._at_rest()[:, None] & only
+        rest = self._at_rest()[:, None]
+        self._benign = clear & (static_gap > 0) & ((body <= 0) | (near <= 0)) & (rest | (body > 0))
+        return rest & (body <= 0) & clear
 
     def _plant_info(self, info, step) -> np.ndarray:
         """The certificate's premises under ``apf_envs.robust``'s options: a disturbance within the
