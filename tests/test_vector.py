@@ -248,13 +248,18 @@ def test_threaded_vector_env_equals_sync_vector_env_in_failing_periods():
     assert events > 0, "the run must reach periods that fall back or run unguarded"
 
 
-@pytest.mark.parametrize("governor", ["braking", "braking_per_arm", "braking_split"])
+PURSUER = dict(start=(0.0, 3.3), motion="pursuit", workspace=((-3.0, 0.3), (3.0, 3.5)))
+
+
+@pytest.mark.parametrize("governor", ["braking", "braking_per_arm", "braking_split", "braking+pursuer"])
 def test_threaded_and_serial_governed_vector_envs_agree(monkeypatch, governor):
     """The braking governor's blended period (``ArmsCore._govern``: the brake mixed in at every
     evaluation) and its brake alone through the threaded loop (N = 16) and the serial one (N = 15):
     under full push, where the brake takes part in most periods, wholly in some and in part in
-    others, the first 15 envs give the same results bit for bit, the blend factor included."""
-    governed = dict(LIMITED, governor=governor)
+    others, the first 15 envs give the same results bit for bit, the blend factor included
+    (``"braking+pursuer"``: with a moving body pursuing the arms, its travel charged in the blend)."""
+    name, _, body = governor.partition("+")
+    governed = dict(LIMITED, governor=name, **({"bodies": [PURSUER]} if body else {}))
     monkeypatch.setenv("APF_ENVS_PRANGE", "now")
     small, large = native(15, **governed), native(16, **governed)
     small.reset(seed=4)
