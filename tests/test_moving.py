@@ -179,7 +179,7 @@ def test_the_env_moves_the_body_observes_it_and_draws_it():
     env.close()
 
 
-def _pursuit(governor_sees_body: bool, periods: int, seed: int = 0):
+def _pursuit(governor_sees_body: bool, periods: int, seed: int = 0, blind: str = "speed"):
     """A pursuing body (``motion="pursuit"``) against the crossing task's PD law under limits and the
     braking governor (contacts stop the arms and the episode goes on, so the pursuer can reach them).
     Every period is re-integrated by Radau at 1e-10 from its start under the law it ran (the blend, or
@@ -191,9 +191,12 @@ def _pursuit(governor_sees_body: bool, periods: int, seed: int = 0):
     core = ArmsCore(make_config(task="crossing", base_separation=2.5, limits=True, governor="braking",
                                 on_contact="stop", bodies=[PURSUER]))
     core.reset([np.random.default_rng(seed)])
-    if not governor_sees_body:
+    if not governor_sees_body and blind == "speed":
         core.sim._world.obs[:, core.sim.moving, kernel.O_SPEED] = 0.0
         core._governing.pair_speed = np.zeros_like(core._governing.pair_speed)
+    elif not governor_sees_body:  # blind to the pose's age: the body's travel since its sample not charged
+        core.sim._world.obs[:, core.sim.moving, kernel.O_LAG] = 0.0
+        core._governing.pose_age = 0.0
     sim, scene, nq = core.sim, core.scene, core.scene.nq
     act = np.zeros(nq)
     act[:2] = core._governing.brake_action[0]
@@ -237,10 +240,13 @@ def test_a_pursuer_never_touches_a_moving_arm_and_the_certificate_holds():
     assert certified == steps
 
 
-def test_a_governor_blind_to_the_bodys_travel_lets_it_touch_a_moving_arm():
-    """The mutant: the same pursuit with the body's speed bound taken out of the compiled blend and the
-    margins (a static body to the governor): the body meets arms that are still moving."""
-    touches, low, _, _, _, _, _ = _pursuit(False, 400)
+@pytest.mark.parametrize("blind", ["speed", "age"])
+def test_a_governor_blind_to_the_bodys_travel_lets_it_touch_a_moving_arm(blind):
+    """The mutants: the same pursuit with the body's speed bound taken out of the compiled blend and the
+    margins (a static body to the governor), or only the age of its pose (its travel since the period's
+    sample, v ctrl_dt): the body meets arms that are still moving (measured: 4 instants each, -7.8 mm
+    and -2.5 mm)."""
+    touches, low, _, _, _, _, _ = _pursuit(False, 400, blind=blind)
     assert touches > 0 and low < 0
 
 
