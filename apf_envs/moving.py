@@ -259,9 +259,9 @@ class BodyDriver:
         want = np.zeros_like(self.v)
         for k, body in enumerate(self.bodies):
             if body.motion in ("path", "random_walk"):
-                for b in range(self.num_envs):  # a new target once this one is reached
-                    if np.hypot(*(self.target[b, k] - self.p[b, k])) < 1e-3:
-                        self.target[b, k] = self._next_target(b, k)
+                reached = np.hypot(*np.moveaxis(self.target[:, k] - self.p[:, k], -1, 0)) < 1e-3
+                for b in np.flatnonzero(reached):  # a new target once this one is reached
+                    self.target[b, k] = self._next_target(int(b), k)
                 goal, speed = self.target[:, k], self.cruise[k]
             elif body.motion == "pursuit":
                 goal, speed = (self.p[:, k] if nearest is None else nearest[:, k]), self.bound[k]
