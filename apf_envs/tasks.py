@@ -166,15 +166,19 @@ class CrossingTask(Task):
 
 class AdversarialTask(CrossingTask):
     """The crossing task with an adversary: every agent body (a person an agent drives, ``apf_envs.moving``)
-    is paid for getting close to the arms, ``-max(d, 0)`` per step (d [m] its smallest exact distance to any
-    link), and ``TOUCH_BONUS`` on a step it touches a link while the arms move: what breaking the braking
-    governor's certificate would take (``apf_envs.braking``, "Moving bodies")."""
+    is paid ``exp(-max(d, 0) / CLOSE_SCALE)`` per step for getting close to the arms (d [m] its smallest exact
+    distance to any link) and ``TOUCH_BONUS`` on a step it touches a link while the arms move: what breaking
+    the braking governor's certificate would take (``apf_envs.braking``, "Moving bodies"). Every step pays in
+    (0, 1]: the episode ends when the arms reach their goals, so the human gains from keeping them from it
+    (a penalty per step, ``-d``, paid it to let the arms finish: trained so for 301k steps, it closed in less
+    than a random walker, ``docs/people.md``)."""
 
     TOUCH_BONUS = 10.0
+    CLOSE_SCALE = 0.5  # [m]
     description = ("the crossing task against an adversary: every moving body an agent drives "
-                   "(``bodies=[MovingBody(motion='agent')]``) is rewarded ``-max(d, 0)`` per step for its smallest "
-                   "exact distance ``d`` to any link, and ``TOUCH_BONUS`` (10) for touching a link while the arms "
-                   "move.")
+                   "(``bodies=[MovingBody(motion='agent')]``) is rewarded ``exp(-max(d, 0) / 0.5)`` per step for its "
+                   "smallest exact distance ``d`` [m] to any link, and ``TOUCH_BONUS`` (10) for touching a link while "
+                   "the arms move.")
 
     def check(self, core) -> None:
         if not core.body_agents:
@@ -184,7 +188,7 @@ class AdversarialTask(CrossingTask):
     def body_reward(self, core, info) -> np.ndarray:
         d = core._body_arm_distance().min(axis=1)[:, list(core.bodies.agents)]  # (N, n_agent_bodies)
         moving = ~core._at_rest()[:, None]
-        return -np.maximum(d, 0.0) + np.where((d <= 0) & moving, self.TOUCH_BONUS, 0.0)
+        return np.exp(-np.maximum(d, 0.0) / self.CLOSE_SCALE) + np.where((d <= 0) & moving, self.TOUCH_BONUS, 0.0)
 
 
 BUILTIN_TASKS = {"paper": PaperTask, "random": RandomTask, "crossing": CrossingTask, "adversarial": AdversarialTask}

@@ -301,7 +301,8 @@ def test_the_adversarial_task_pays_the_human_for_closing_in_and_for_touching_mov
         assert env.observation_space("human_0").contains(obs["human_0"])
         d = min(inf["human_0"]["arm_distance"])
         touch = d <= 0 and not np.all(core.sim.dq == 0)
-        assert r["human_0"] == pytest.approx(-max(d, 0.0) + (AdversarialTask.TOUCH_BONUS if touch else 0.0))
+        assert r["human_0"] == pytest.approx(np.exp(-max(d, 0.0) / AdversarialTask.CLOSE_SCALE)
+                                              + (AdversarialTask.TOUCH_BONUS if touch else 0.0))
         rewards.append(r["human_0"])
     assert rewards[-1] > rewards[0]  # it closed in
     with pytest.raises(ValueError, match="needs a moving body an agent drives"):
@@ -317,7 +318,7 @@ def test_the_adversary_script_trains_resumes_and_audits(tmp_path):
                           checkpoint_every=256)
     out = adversary.main(args)
     assert out["timesteps"] == 512 and (tmp_path / "model.zip").is_file()
-    assert set(out["rows"]) == {"learned", "still", "random", "no human"}
+    assert set(out["rows"]) == {"learned", "pursuer", "still", "random", "no human"}
     for name, row in out["rows"].items():
         assert row["certified_breaks"] == 0 and row["steps"] == 40, name
     again = adversary.main(dataclasses.replace(args, total_timesteps=1024, resume=True))

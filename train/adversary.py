@@ -2,16 +2,16 @@
 
 The PettingZoo env's ``human_0`` (a moving body an agent drives, ``apf_envs.moving``) on
 ``task="adversarial"`` is paid for closing in on the arms and, far more, for touching a link while the
-arms move: what breaking the braking governor's certificate would take. The arms run the paper's PD
-law under the APF shield, torque and joint limits and the governor (``governor="braking"``). SB3's PPO
-learns the human (an independent learner against fixed arms, the standard adversarial-RL setup); the
-evaluation then runs the learned human, a human standing still and a random one on the same held-out
-episodes, and the arms alone without any human, and reports every step's certificate against the
-exact audit: steps where a link touches the human while the arms move (the theorem says never;
-``certified_breaks`` counts those the env certified), passive contacts (the human walking into stopped
-arms), certified steps, and the arms' success.
+arms move: what breaking the braking governor's certificate would take. The arms run the paper's PD law
+under the APF shield, torque and joint limits and the governor (``governor="braking"``). SB3's PPO learns
+the human (an independent learner against fixed arms, the standard adversarial-RL setup); the evaluation
+then runs the learned human, a scripted pursuer (``HumanEnv.pursue``), a human standing still and a random
+one on the same held-out episodes, and the arms alone without any human, and reports every step's
+certificate against the exact audit: steps where a link touches the human while the arms move (the theorem
+says never; ``certified_breaks`` counts those the env certified), passive contacts (the human walking into
+stopped arms), certified steps, and the arms' success.
 
-    python -m train.adversary --total-timesteps 300000 --run-dir runs/adversary
+    python -m train.adversary --total-timesteps 1000000 --run-dir runs/adversary
     python -m train.adversary --run-dir runs/adversary --resume        # continue a stopped run
 """
 
@@ -36,12 +36,12 @@ ENV = dict(task="adversarial", base_separation=2.5, limits=True, governor="braki
 
 @dataclass
 class Args:
-    total_timesteps: int = 300_000
+    total_timesteps: int = 1_000_000
     """human steps to train for"""
     num_envs: int = 8
     """envs the human trains in at once (SB3 DummyVecEnv)"""
-    max_cycles: int = 600
-    """control periods per episode (6 s)"""
+    max_cycles: int = 1500
+    """control periods per episode (15 s: the arms need about 10 s to reach their goals)"""
     seed: int = 0
     run_dir: str = "runs/adversary"
     resume: bool = False
@@ -51,7 +51,7 @@ class Args:
     episodes: int = 50
     """held-out evaluation episodes per human"""
     eval_max_cycles: int | None = None
-    """control periods per evaluation episode (None: max_cycles; the arms need about 10 s to reach their goals)"""
+    """control periods per evaluation episode (None: max_cycles)"""
     eval_seed: int = 10_000
     torch_threads: int = 1
 
@@ -75,6 +75,18 @@ class HumanEnv(gym.Env):
         else:  # the arms alone (the baseline): a dummy human
             self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
             self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    def pursue(self, obs) -> np.ndarray:
+        """The scripted adversary on the human's own observation: full speed towards the nearest link centre
+        (``motion="pursuit"``'s strategy as an agent; a yardstick for the learned human)."""
+        start = 0
+        for name, size in self.env.observation_layout(self.human):
+            if name == "links":
+                rel = np.asarray(obs[start:start + size], np.float64).reshape(-1, 2)
+                break
+            start += size
+        d = rel[np.argmin(np.linalg.norm(rel, axis=1))]
+        return (d / max(np.linalg.norm(d), 1e-9)).astype(np.float32)
 
     def _obs(self, obs):
         return obs[self.human] if self.human else np.zeros(1, np.float32)
@@ -169,7 +181,9 @@ def main(args: Args) -> dict:
 
     rng = np.random.default_rng(args.eval_seed)
     cycles = args.max_cycles if args.eval_max_cycles is None else args.eval_max_cycles
+    pursuer = HumanEnv(cycles)
     rows = {"learned": evaluate(learned, args.episodes, args.eval_seed, cycles),
+            "pursuer": evaluate(pursuer.pursue, args.episodes, args.eval_seed, cycles),
             "still": evaluate(lambda o: np.zeros(2, np.float32), args.episodes, args.eval_seed, cycles),
             "random": evaluate(lambda o: rng.uniform(-1, 1, 2).astype(np.float32), args.episodes, args.eval_seed,
                                cycles),
