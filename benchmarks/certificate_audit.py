@@ -228,23 +228,35 @@ def run_cell(config: str, policy: str, steps: int, num_envs: int, seed: int, ora
         sample = np.flatnonzero(rng.random(num_envs) < oracle_rate)
         q = core.sim.q
         for b in sample:
-            world = core.world_scene(b)  # (its moving bodies where they are)
-            dmin, touching, joint = oracle_contacts(world, q[b])
-            row["oracle_states"] += 1
-            row["oracle_min_m"] = min(row["oracle_min_m"], dmin)
-            bodies = scene.n_links + np.asarray(world.moving, dtype=int)
-            if len(touching) and not joint and np.isin(touching[:, 1], bodies).all() and np.all(core.sim.dq[b] == 0):
-                row["oracle_passive"] += 1  # a body walked into arms at rest: the braking theorem's permitted contact
-            elif len(touching) or joint:
-                row["oracle_contacts"] += 1
-                involved = set(owner[touching.ravel()]) - {-1}
-                if joint:
-                    involved |= set(range(len(scene.arms)))
-                if any(code[b, i] == cert.CERTIFIED for i in involved):
-                    row["certified_but_contact"] += 1
+            oracle_state(row, core, b, q[b], code[b], owner)
     row["wall_s"] = time.perf_counter() - t0
     env.close()
     return row
+
+
+def oracle_state(row, core, b, q, code, owner=None) -> None:
+    """The oracle's audit of env b's state q into ``row`` (``oracle_states``, ``oracle_min_m``,
+    ``oracle_passive``, ``oracle_contacts``, ``certified_but_contact``): a contact of only moving bodies with
+    arms at rest is passive (the braking theorem's permitted contact); any other, or a joint at a limit, is
+    a contact, and certified-but-contact where an involved arm's ``code`` (n_arms certificates) is
+    certified. ``owner``: each body's arm (-1: an obstacle)."""
+    scene = core.scene
+    if owner is None:
+        owner = np.concatenate([scene.link_owner(), np.full(len(scene.obstacles), -1)])
+    world = core.world_scene(b)  # (its moving bodies where they are)
+    dmin, touching, joint = oracle_contacts(world, q)
+    row["oracle_states"] += 1
+    row["oracle_min_m"] = min(row["oracle_min_m"], dmin)
+    bodies = scene.n_links + np.asarray(world.moving, dtype=int)
+    if len(touching) and not joint and np.isin(touching[:, 1], bodies).all() and np.all(core.sim.dq[b] == 0):
+        row["oracle_passive"] += 1
+    elif len(touching) or joint:
+        row["oracle_contacts"] += 1
+        involved = set(owner[touching.ravel()]) - {-1}
+        if joint:
+            involved |= set(range(len(scene.arms)))
+        if any(code[i] == cert.CERTIFIED for i in involved):
+            row["certified_but_contact"] += 1
 
 
 def _per_arm(info, arms, key, core):

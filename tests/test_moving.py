@@ -321,6 +321,7 @@ def test_the_adversary_script_trains_resumes_and_audits(tmp_path):
     assert set(out["rows"]) == {"learned", "pursuer", "still", "random", "no human"}
     for name, row in out["rows"].items():
         assert row["certified_breaks"] == 0 and row["steps"] == 40, name
+        assert row["oracle_states"] == 40 and row["certified_but_contact"] == 0, name
     again = adversary.main(dataclasses.replace(args, total_timesteps=1024, resume=True))
     assert again["timesteps"] == 1024  # it went on from 512
     assert json.loads((tmp_path / "summary.json").read_text())["timesteps"] == 1024

@@ -115,16 +115,24 @@ def _audit(env, infos, arms) -> dict:
     arm_infos = [infos[a] for a in arms if a in infos]
     moving = not np.all(core.sim.dq[0] == 0)
     touch = bool(core.bodies is not None and any(i.get("body_clearance", np.inf) <= 0 for i in arm_infos))
-    certified = all(i["certificate"] == cert.CERTIFIED for i in arm_infos)
+    codes = np.array([infos[a]["certificate"] if a in infos else cert.NONE for a in arms])
     return dict(moving_touch=touch and moving, passive=any(i.get("passive_contact", False) for i in arm_infos),
-                certified=certified, success={a: bool(infos[a]["success"]) for a in arms if a in infos})
+                certified=bool(np.all(codes == cert.CERTIFIED)), codes=codes,
+                success={a: bool(infos[a]["success"]) for a in arms if a in infos})
 
 
 def evaluate(policy, episodes: int, seed: int, max_cycles: int, bodies=(HUMAN,)) -> dict:
-    """One row: ``policy`` (obs -> action) over ``episodes`` held-out episodes (seed + k)."""
+    """One row: ``policy`` (obs -> action) over ``episodes`` held-out episodes (seed + k). Every state is also
+    audited by the tests' independent oracle (numpy separating-axis geometry,
+    ``benchmarks/certificate_audit.py``'s ``oracle_state``): ``oracle_contacts`` (contacts other than a
+    body walking into arms at rest, ``oracle_passive``) and of them ``certified_but_contact``, which must be 0."""
+    from benchmarks.certificate_audit import oracle_state
+
     env = HumanEnv(max_cycles, bodies)
+    core = env.env._task
     row = dict(episodes=episodes, steps=0, moving_touch_steps=0, certified_breaks=0, passive_steps=0,
-               certified_steps=0, arm_success=0.0, human_return=0.0)
+               certified_steps=0, arm_success=0.0, human_return=0.0, oracle_states=0, oracle_min_m=np.inf,
+               oracle_passive=0, oracle_contacts=0, certified_but_contact=0)
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)
         done, success = False, {}
@@ -137,6 +145,7 @@ def evaluate(policy, episodes: int, seed: int, max_cycles: int, bodies=(HUMAN,))
             row["certified_breaks"] += int(info["moving_touch"] and info["certified"])
             row["passive_steps"] += int(info["passive"])
             row["certified_steps"] += int(info["certified"])
+            oracle_state(row, core, 0, core.sim.q[0], info["codes"])
             success.update(info["success"])
         row["arm_success"] += np.mean([success.get(a, False) for a in env.arms]) / episodes
     row["human_return"] /= episodes
@@ -196,7 +205,7 @@ def main(args: Args) -> dict:
 
 def markdown(rows: dict) -> str:
     keys = ("episodes", "steps", "moving_touch_steps", "certified_breaks", "passive_steps", "certified_fraction",
-            "arm_success", "human_return")
+            "oracle_contacts", "certified_but_contact", "oracle_min_m", "arm_success", "human_return")
     lines = ["| human | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
     for name, r in rows.items():
         cells = [f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]) for k in keys]
