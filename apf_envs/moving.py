@@ -12,10 +12,17 @@ straight segment p_{k+1} = p_k + v_k ctrl_dt. Every driver keeps ``|v_k| <= spee
 inside (``BodyDriver.advance``). The drivers (``MovingBody.motion``):
 
 - ``"path"``: through ``waypoints`` in order at ``speed`` (the bound by default), then back through
-  them in reverse (a walkway); the accel bound rounds the corners.
+  them in reverse (a walkway), waiting ``dwell`` seconds at each end; the accel bound rounds the corners.
 - ``"random_walk"``: towards waypoints drawn uniformly in the workspace from the env's generator
   (seeded by ``reset(seed=)``), a new one when the last is reached.
 - ``"pursuit"``: towards the nearest point of any arm's link at full speed: a scripted adversary.
+
+A scripted body with ``keep_clear`` (a distance [m]) yields as a person does: its velocity towards the
+nearest point of any link's centre line is capped so that it could still stop at ``keep_clear`` from
+the links at its accel bound (the workspace edge's envelope v*, ``BodyDriver.advance``, on the exact
+clearance); it goes on when the arm has moved, and a random walker blocked so draws a new waypoint.
+Without it a scripted person walks through stopped arms (there is no contact model). Yielding is the
+scene's behaviour, not a premise: the certificate covers every motion within the bounds either way.
 - ``"agent"``: the velocity an agent commands (PettingZoo: ``human_<k>``; its action in [-1, 1]^2
   is ``speed_bound * a / max(1, norm(a))``, the desired velocity, which the accel bound and the workspace
   then limit as for every driver: an action inside the space never raises).
@@ -71,7 +78,9 @@ class MovingBody:
     ``radius`` [m]; ``speed_bound`` [m/s] and ``accel_bound`` [m/s^2], declared; ``motion``: one of
     ``MOTIONS``; ``waypoints``: the path's points after the start (``"path"``); ``speed``: the path's
     and the random walk's cruise speed (None: the bound); ``workspace``: ((x_min, y_min), (x_max,
-    y_max)) the box its centre stays in (None: the scene's extent, ``default_workspace``); ``name``."""
+    y_max)) the box its centre stays in (None: the scene's extent, ``default_workspace``); ``name``;
+    ``keep_clear`` [m]: a path or random walk yields to the arms at this clearance (module docstring;
+    None: it walks through them); ``dwell`` [s]: a path waits this long at each end (0: it turns at once)."""
 
     start: tuple[float, float]
     radius: float = 0.25
@@ -82,6 +91,8 @@ class MovingBody:
     speed: float | None = None
     workspace: tuple[tuple[float, float], tuple[float, float]] | None = None
     name: str = "human_0"
+    keep_clear: float | None = None
+    dwell: float = 0.0
 
     def __post_init__(self):
         if not (isinstance(self.name, str) and self.name):
@@ -110,6 +121,14 @@ class MovingBody:
                 raise ValueError(f"{owner}: workspace must be ((x_min, y_min), (x_max, y_max)) with min < max, "
                                  f"got {self.workspace!r}")
             object.__setattr__(self, "workspace", (lo, hi))
+        object.__setattr__(self, "dwell", _number(owner, "dwell", self.dwell, positive=False))
+        if self.dwell > 0 and self.motion != "path":
+            raise ValueError(f"{owner}: dwell applies to motion='path' only, got motion={self.motion!r}")
+        if self.keep_clear is not None:
+            object.__setattr__(self, "keep_clear", _number(owner, "keep_clear", self.keep_clear, positive=False))
+            if self.motion not in ("path", "random_walk"):
+                raise ValueError(f"{owner}: keep_clear applies to motion='path' or 'random_walk' (a scripted person), "
+                                 f"got motion={self.motion!r}")
 
     @property
     def cruise(self) -> float:
@@ -122,11 +141,14 @@ class MovingBody:
 
 
 # The presets (``EnvConfig.bodies`` by name): a person on a walkway across the paper scene, back and forth, and two
-# people walking at random in the 8 x 6 cell (scene="arms8x6"), each starting above the arms' reach
+# people walking at random in the 8 x 6 cell (scene="arms8x6"), each starting above the arms' reach; every one of
+# them yields to the arms 5 cm off (``keep_clear``)
+KEEP_CLEAR = 0.05
 PRESETS = {
-    "walkway": (MovingBody(start=(-2.9, 2.0), waypoints=((2.9, 2.0),), workspace=((-3.0, 0.3), (3.0, 3.5))),),
+    "walkway": (MovingBody(start=(-4.4, 2.0), waypoints=((4.4, 2.0),), workspace=((-4.5, 0.3), (4.5, 3.5)),
+                           keep_clear=KEEP_CLEAR, dwell=3.0),),
     "two_people": tuple(MovingBody(start=(x, 2.1), motion="random_walk", workspace=((-5.3, 0.3), (5.3, 2.3)),
-                                   name=f"human_{k}") for k, x in enumerate((-5.0, 5.0))),
+                                   name=f"human_{k}", keep_clear=KEEP_CLEAR) for k, x in enumerate((-5.0, 5.0))),
 }
 
 
@@ -221,10 +243,12 @@ class BodyDriver:
         self.lo = np.array([bx[0] for bx in boxes]).reshape(M, 2)
         self.hi = np.array([bx[1] for bx in boxes]).reshape(M, 2)
         self.agents = [k for k, b in enumerate(bodies) if b.motion == "agent"]
+        self.yielding = [k for k, b in enumerate(bodies) if b.keep_clear is not None]
         self.p = np.broadcast_to(self.start, (num_envs, M, 2)).copy()
         self.v = np.zeros((num_envs, M, 2))
         self.target = self.p.copy()
         self.leg = np.zeros((num_envs, M), dtype=np.int64)  # a path: index into its ping-pong sequence
+        self.wait = np.zeros((num_envs, M))  # a path: the dwell left at the end it reached [s]
         self._paths = [np.array((b.start,) + b.waypoints) for b in bodies]
         self.rngs = [None] * num_envs
 
@@ -234,6 +258,7 @@ class BodyDriver:
         self.p[idx] = self.start
         self.v[idx] = 0.0
         self.leg[idx] = 0
+        self.wait[idx] = 0.0
         for b in idx:
             self.rngs[b] = rngs[b]
             for k in range(len(self.bodies)):
@@ -251,18 +276,32 @@ class BodyDriver:
             return self.rngs[b].uniform(self.lo[k], self.hi[k])
         return self.p[b, k].copy()
 
-    def desired(self, nearest=None, actions=None) -> np.ndarray:
+    def _at_end(self, b: int, k: int) -> bool:
+        """Whether env b's path k has just reached one end of its ping-pong (its last waypoint or its start)."""
+        n = len(self._paths[k])
+        cycle = list(range(1, n)) + list(range(n - 2, -1, -1))  # as _next_target walks it
+        return cycle[self.leg[b, k] - 1] in (0, n - 1)
+
+    def desired(self, nearest=None, actions=None, surfaces=None) -> np.ndarray:
         """(N, n_bodies, 2) each body's desired velocity this period before its accel bound and workspace:
         towards its target at its cruise speed, slowing to arrive (``"path"``, ``"random_walk"``); towards
         ``nearest`` (N, n_bodies, 2), the closest arm point, at its bound (``"pursuit"``); the agent's
-        ``actions`` (N, n_agents, 2) in [-1, 1] (``"agent"``; zero without)."""
+        ``actions`` (N, n_agents, 2) in [-1, 1] (``"agent"``; zero without). A body k with ``keep_clear``
+        yields (``_yield``) to the links ``surfaces[k]``: (directions (N, n_links, 2) from its centre towards
+        each link's nearest surface point, distances (N, n_links) [m] from its centre to it)."""
         want = np.zeros_like(self.v)
         for k, body in enumerate(self.bodies):
             if body.motion in ("path", "random_walk"):
                 reached = np.hypot(*np.moveaxis(self.target[:, k] - self.p[:, k], -1, 0)) < 1e-3
-                for b in np.flatnonzero(reached):  # a new target once this one is reached
+                waiting = self.wait[:, k] > 1e-9
+                self.wait[:, k] = np.maximum(self.wait[:, k] - self.dt, 0.0)
+                for b in np.flatnonzero(reached & ~waiting):  # a new target once this one is reached
+                    end = body.dwell > 0 and self._at_end(int(b), k)
                     self.target[b, k] = self._next_target(int(b), k)
-                goal, speed = self.target[:, k], self.cruise[k]
+                    if end:
+                        self.wait[b, k] = body.dwell
+                goal = np.where((self.wait[:, k] > 1e-9)[:, None], self.p[:, k], self.target[:, k])
+                speed = self.cruise[k]
             elif body.motion == "pursuit":
                 goal, speed = (self.p[:, k] if nearest is None else nearest[:, k]), self.bound[k]
             else:
@@ -273,11 +312,38 @@ class BodyDriver:
                 continue
             d = goal - self.p[:, k]
             dist = np.hypot(d[:, 0], d[:, 1])
-            # arrive at rest: no faster than the accel bound stops in the distance left, nor than reaches it
-            s = np.minimum(np.minimum(speed, np.sqrt(2 * self.accel[k] * dist)), dist / self.dt)
+            # arrive at rest: no faster than the per-axis accel bound a' stops in the distance left (``advance``'s
+            # envelope v*), nor than reaches it this period
+            ap = self.accel[k] / math.sqrt(2.0)
+            s = np.minimum(np.minimum(speed, np.sqrt((ap * self.dt) ** 2 + 2 * ap * dist) - ap * self.dt),
+                           dist / self.dt)
             with np.errstate(invalid="ignore", divide="ignore"):
                 want[:, k] = np.where(dist[:, None] > 0, d / dist[:, None], 0.0) * s[:, None]
+            if body.keep_clear is not None:
+                want[:, k], blocked = self._yield(k, want[:, k], *surfaces[k])
+                if body.motion == "random_walk":
+                    for b in np.flatnonzero(blocked):  # a new waypoint: this one lies behind an arm
+                        self.target[b, k] = self._next_target(int(b), k)
         return want
+
+    def _yield(self, k, want, towards, distance):
+        """Body k's desired velocities ``want`` (N, 2) with their part towards each link (``towards`` (N, n_links,
+        2) unit vectors, ``distance`` (N, n_links) from its centre [m]) capped at v*(gap), gap its clearance less
+        keep_clear (``advance``'s envelope at a' = accel_bound / sqrt(2)): fast enough to stop at keep_clear
+        at the accel bound, no faster; the links nearest first. Returns them and where the caps left the body
+        less than 1 cm/s of its wish (N,) bool: blocked."""
+        body = self.bodies[k]
+        ap, dt = self.accel[k] / math.sqrt(2.0), self.dt
+        gap = np.maximum(distance - body.radius - body.keep_clear, 0.0)
+        cap = np.sqrt((ap * dt) ** 2 + 2 * ap * gap) - ap * dt
+        out = want.copy()
+        rows = np.arange(len(want))
+        for j in np.argsort(distance, axis=1).T:  # the nearest link of every env first
+            u = towards[rows, j]
+            cut = np.maximum(np.sum(out * u, axis=1) - cap[rows, j], 0.0)
+            out -= cut[:, None] * u
+        wish = np.hypot(want[:, 0], want[:, 1])
+        return out, np.hypot(out[:, 0], out[:, 1]) < wish - 0.01
 
     def advance(self, want, mask) -> np.ndarray:
         """Move the masked envs' bodies one period towards the desired velocities ``want`` (N, n_bodies, 2).

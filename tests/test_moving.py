@@ -17,7 +17,7 @@ import apf_envs  # noqa: F401  (registers the envs)
 from apf_envs import certificate as cert
 from apf_envs import kernel
 from apf_envs.envs.core import ArmsCore, make_config
-from apf_envs.moving import BodyDriver, MovingBody
+from apf_envs.moving import PRESETS, BodyDriver, MovingBody
 from apf_envs.scene import paper_scene
 from benchmarks.certificate_audit import oracle_distances
 from benchmarks.sampled_data import _rhs
@@ -101,11 +101,70 @@ def test_driving_a_body_beyond_its_bounds_is_refused():
     (dict(start=(0.0, math.nan)), "start must be a finite point"),
     (dict(workspace=((1.0, 0.0), (0.0, 1.0))), "min < max"),
     (dict(name=""), "name must be a non-empty string"),
+    (dict(keep_clear=-0.1), "keep_clear must be a finite number >= 0"),
+    (dict(keep_clear=0.05, motion="pursuit", waypoints=()), "keep_clear applies to motion='path' or 'random_walk'"),
+    (dict(dwell=math.inf), "dwell must be a finite number >= 0"),
+    (dict(dwell=1.0, motion="random_walk", waypoints=()), "dwell applies to motion='path' only"),
 ])
 def test_a_bad_body_is_refused_naming_the_field(kwargs, match):
     fields = dict(start=(-2.8, 2.2), waypoints=((2.8, 2.2),))
     with pytest.raises(ValueError, match=match):
         MovingBody(**{**fields, **kwargs})
+
+
+def test_a_yielding_body_stops_at_its_clearance_and_waits_at_each_end_of_its_path():
+    """A straight approach to a link across the path (a plane at x = 1.2, unit direction +x): the body, at
+    its accel bound, stops at keep_clear and no nearer, waits there (blocked), goes on once the link has
+    gone, and then waits ``dwell`` at the path's far end before it turns."""
+    body = MovingBody(start=(0.0, 2.0), waypoints=((2.5, 2.0),), workspace=((-1.0, 1.0), (3.0, 3.0)),
+                      keep_clear=0.1, dwell=0.5, radius=0.25)
+    dt = 0.05
+    drv = BodyDriver((body,), paper_scene(), 1, dt)
+    drv.reset([np.random.default_rng(0)], [0])
+    mask = np.ones(1, dtype=bool)
+    towards = np.array([[[1.0, 0.0]]])
+    gaps = []
+    for _ in range(100):  # the link stands for 5 s
+        surfaces = {0: (towards, np.array([[1.2 - drv.p[0, 0, 0]]]))}
+        drv.advance(drv.desired(surfaces=surfaces), mask)
+        gaps.append(1.2 - drv.p[0, 0, 0] - 0.25)
+    assert min(gaps) >= 0.1 - 1e-9 and gaps[-1] < 0.1 + 0.01  # it stopped at keep_clear, no nearer
+    assert np.all(drv.v == 0) or np.hypot(*drv.v[0, 0]) < 1e-9
+    ends, far = 0, {0: (towards, np.array([[np.inf]]))}  # the link has gone
+    for _ in range(100):  # 5 s: to the far end (about 2 s), its dwell, and most of the way back
+        drv.advance(drv.desired(surfaces=far), mask)
+        ends += bool(abs(drv.p[0, 0, 0] - 2.5) < 1e-3 and np.hypot(*drv.v[0, 0]) < 1e-9)
+    assert round(0.5 / dt) - 1 <= ends <= round(0.5 / dt) + 2  # it waited its dwell at the far end
+    assert drv.p[0, 0, 0] < 2.4  # and then turned back
+
+
+def test_the_link_surfaces_are_the_exact_distances_and_a_preset_walker_yields():
+    """``ArmsCore._link_surfaces`` less the body's radius, over each arm's links, is the env's exact
+    clearance to the body (the kernel's geometry); and the walkway preset's person, who yields 5 cm off,
+    touches a link by at most a centimetre where the same person not yielding walks 15 cm into stopped arms."""
+    core = ArmsCore(make_config(task="crossing", base_separation=2.5, limits=True, governor="braking",
+                                bodies="walkway", ctrl_dt=0.05))
+    core.reset([np.random.default_rng(3)])
+    owner = core.scene.link_owner()
+    for _ in range(40):
+        core.step(np.zeros((1, core.scene.nq)))
+        _, dist = core._link_surfaces(core.bodies.p[:, 0])
+        mine = [dist[0, owner == i].min() - 0.25 for i in range(core.n_arms)]
+        np.testing.assert_allclose(mine, core._body_arm_distance()[0, :, 0], atol=1e-9)
+    from apf_envs.pd import PDAgent
+
+    low = {}
+    for keep in (PRESETS["walkway"][0].keep_clear, None):
+        body = dataclasses.replace(PRESETS["walkway"][0], keep_clear=keep)
+        env = gym.make("apf_envs/PlanarArms-v0", task="crossing", base_separation=2.5, limits=True,
+                       governor="braking", bodies=[body], ctrl_dt=0.05, max_cycles=300)
+        agent = PDAgent(env.unwrapped.scene, mode=env.unwrapped.config.control)
+        obs, _ = env.reset(seed=10000)
+        low[keep], done = np.inf, False
+        while not done:
+            obs, _, te, tr, info = env.step(agent.action(obs, env.unwrapped))
+            low[keep], done = min(low[keep], info["body_clearance"]), te or tr
+    assert low[0.05] > -0.01 and low[None] < -0.1, low
 
 
 GOVERNED = dict(limits=True, governor="braking")
@@ -330,8 +389,9 @@ def test_the_adversary_script_trains_resumes_and_audits(tmp_path):
 def test_a_body_walking_into_stopped_arms_ends_no_episode():
     """A passive contact is in ``cost`` (contacts are reported exactly) but terminates nothing, nor does
     the walker inside an arm's APF envelope: the arms brake, stay stopped until it has passed, then go on."""
+    walker = dataclasses.replace(PRESETS["walkway"][0], keep_clear=None)  # it walks into stopped arms
     core = ArmsCore(make_config(task="crossing", base_separation=2.5, limits=True, governor="braking",
-                                bodies="walkway", arm_termination="together"))
+                                bodies=[walker], arm_termination="together"))
     core.reset([np.random.default_rng(0)])
     passive = 0
     for _ in range(500):

@@ -963,7 +963,8 @@ class ArmsCore:
     def _body_velocities(self, body_actions) -> np.ndarray:
         """The moving bodies' desired velocities this period (``BodyDriver.desired``): the agents' from
         ``body_actions`` (N, n_agent_bodies, 2) in [-1, 1] (None: at rest), the pursuers' towards the
-        nearest point of any link's centre line."""
+        nearest point of any link's centre line, a yielding body's (``keep_clear``) capped towards every link
+        (``_link_surfaces``)."""
         drv, N = self.bodies, self.num_envs
         if body_actions is not None:
             shape = (N, len(drv.agents), 2)
@@ -978,10 +979,35 @@ class ArmsCore:
                 raise ValueError(f"the action of moving body {drv.bodies[drv.agents[j]].name!r} (env {b}) must lie "
                                  f"in [-1, 1]^2, got {arr[b, j].tolist()}")
             body_actions = arr
-        nearest = None
+        nearest = surfaces = None
         if any(b.motion == "pursuit" for b in drv.bodies):
             nearest = np.stack([self._nearest_link_point(drv.p[:, k]) for k in range(len(drv.bodies))], axis=1)
-        return drv.desired(nearest, body_actions)
+        if drv.yielding:
+            surfaces = {k: self._link_surfaces(drv.p[:, k]) for k in drv.yielding}
+        return drv.desired(nearest, body_actions, surfaces)
+
+    def _link_surfaces(self, xy) -> tuple[np.ndarray, np.ndarray]:
+        """Every link's nearest surface point to ``xy`` (N, 2) [m], exactly (a link is its core rectangle swept
+        by a disc of its rounding radius, ``Scene.body_radii``): (N, n_links, 2) the unit directions from
+        ``xy`` towards it and (N, n_links) the distances to it [m] (negative inside)."""
+        n = self.scene.n_links
+        kin = [forward_kinematics(arm, self.sim.q[:, sl]) for arm, sl in zip(self.scene.arms, self._slices)]
+        c = np.concatenate([k.centers for k in kin], axis=1)  # (N, n_links, 2)
+        ang = np.concatenate([k.angles for k in kin], axis=1)
+        rad = self.scene.body_radii()[:n]
+        half = self.scene.body_sizes()[:n] / 2 - rad[:, None]  # the core rectangle's half extents
+        cos, sin = np.cos(ang), np.sin(ang)
+        d = xy[:, None] - c
+        local = np.stack([cos * d[..., 0] + sin * d[..., 1], -sin * d[..., 0] + cos * d[..., 1]], axis=-1)
+        off = local - np.clip(local, -half, half)  # from the core's nearest point to xy, in the link's frame
+        out = np.hypot(off[..., 0], off[..., 1])
+        inside = out == 0  # xy inside the core: out through the nearer long side
+        off[..., 1] = np.where(inside, np.where(local[..., 1] >= 0, 1.0, -1.0), off[..., 1])
+        norm = np.maximum(np.hypot(off[..., 0], off[..., 1]), 1e-300)
+        ux, uy = off[..., 0] / norm, off[..., 1] / norm
+        towards = -np.stack([cos * ux - sin * uy, sin * ux + cos * uy], axis=-1)  # back into the world frame
+        dist = np.where(inside, -(half[:, 1] - np.abs(local[..., 1])), out) - rad
+        return towards, dist
 
     def _nearest_link_point(self, xy) -> np.ndarray:
         """(N, 2) the point of any link's centre line (joint to joint) nearest to ``xy`` (N, 2) [m]."""
