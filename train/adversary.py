@@ -115,9 +115,9 @@ def _audit(env, infos, arms) -> dict:
     arm_infos = [infos[a] for a in arms if a in infos]
     moving = not np.all(core.sim.dq[0] == 0)
     touch = bool(core.bodies is not None and any(i.get("body_clearance", np.inf) <= 0 for i in arm_infos))
-    codes = np.array([infos[a]["certificate"] if a in infos else cert.NONE for a in arms])
+    codes = np.array([infos[a]["certificate"] if a in infos else cert.NONE for a in arms])  # done: no claim
     return dict(moving_touch=touch and moving, passive=any(i.get("passive_contact", False) for i in arm_infos),
-                certified=bool(np.all(codes == cert.CERTIFIED)), codes=codes,
+                certified=all(i["certificate"] == cert.CERTIFIED for i in arm_infos), codes=codes,
                 success={a: bool(infos[a]["success"]) for a in arms if a in infos})
 
 
