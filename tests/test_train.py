@@ -93,6 +93,21 @@ def test_safety_counter_counts_each_kind():
     assert (c.summary()["mount_contacts"], c.summary()["collisions"]) == (1, 3)
 
 
+def test_task_args_take_the_8x6_cell_with_two_people_and_evaluate_counts_passive_contacts(tmp_path):
+    """``--scene arms8x6`` drops --base-separation (the cell's bases are its own); the evaluation labels the
+    row with the scene and counts the steps of a body walking into stopped arms apart."""
+    from train import evaluate
+
+    kw = TaskArgs(scene="arms8x6", bodies="two_people", limits=True, governor="braking").env_kwargs()
+    assert kw["scene"] == "arms8x6" and "base_separation" not in kw and kw["bodies"] == "two_people"
+    assert TaskArgs().env_kwargs()["base_separation"] == 2.5
+    args = evaluate.Args(model="pd", scene="arms8x6", bodies="two_people", limits=True, governor="braking",
+                         episodes=1, max_cycles=20, out=str(tmp_path), video=False)
+    row = evaluate.main(args)
+    assert row["agent"].endswith("bodies two_people, scene arms8x6") and row["passive_contact_steps"] >= 0
+    assert json.loads((tmp_path / "summary.json").read_text())["env_kwargs"]["scene"] == "arms8x6"
+
+
 def test_task_args_refuse_an_unknown_shield():
     with pytest.raises(ValueError, match="shield must be one of"):
         TaskArgs(shield="walls").env_kwargs()

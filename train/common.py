@@ -100,7 +100,11 @@ class TaskArgs:
     wall, masses; the plant's masses, centres of mass, inertias and friction, which the controller does not know)"""
     bodies: str | None = None
     """people in the cell: a moving-body preset (apf_envs.moving.PRESETS, "walkway": a person crossing the paper
-    scene at 1.6 m/s, back and forth; needs --limits and a --governor)"""
+    scene at 1.6 m/s, back and forth; "two_people": two people walking at random in --scene arms8x6; needs
+    --limits and a --governor)"""
+    scene: str | None = None
+    """the scene (None: "paper", the two arms --base-separation apart; "arms8x6": the 8 x 6 cell, whose bases are
+    its own: --base-separation does not apply)"""
 
     def env_kwargs(self) -> dict:
         """Keyword arguments of ``apf_envs/PlanarArms-v0`` and ``planar_arms_v0.parallel_env``.
@@ -109,9 +113,11 @@ class TaskArgs:
         collision, unless ``on_contact="stop"``), so the centralized and the parameter-sharing forms
         play the same episodes."""
         shield = shield_kwarg(self.shield)
-        return dict(scene="paper", task="crossing", base_separation=self.base_separation,
-                    goal_spread=self.goal_spread, ctrl_dt=self.ctrl_dt, max_cycles=self.max_cycles,
-                    target_range=self.target_range, collision_penalty=self.collision_penalty,
+        scene = dict(scene="paper", base_separation=self.base_separation) if self.scene in (None, "paper") else \
+            dict(scene=self.scene)
+        return dict(**scene, task="crossing", goal_spread=self.goal_spread, ctrl_dt=self.ctrl_dt,
+                    max_cycles=self.max_cycles, target_range=self.target_range,
+                    collision_penalty=self.collision_penalty,
                     shield=shield, arm_termination="together", limits=self.limits,
                     **({"governor": self.governor} if self.governor is not None else {}),
                     **({"on_contact": self.on_contact} if self.on_contact != "terminate" else {}),

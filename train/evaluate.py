@@ -93,6 +93,7 @@ def make_env_and_agent(args: Args):
         label += f", cost budget {agent.args['cost_budget']:g}" if "cost_budget" in agent.args else ""
         label += ", randomized worlds" if kwargs.get("mismatch") else ""
         label += f", bodies {kwargs['bodies']}" if kwargs.get("bodies") is not None else ""
+    label += f", scene {kwargs['scene']}" if kwargs.get("scene", "paper") != "paper" else ""
     env = gym.make("apf_envs/PlanarArms-v0", max_episode_steps=kwargs["max_cycles"], **kwargs)
     if agent is None:
         agent = PDAgent(env.unwrapped.scene, mode=env.unwrapped.config.control)
@@ -109,7 +110,7 @@ def run_episode(env, agent, seed: int) -> dict:
     ep = {"seed": seed, "success": False, "time_to_goal_s": math.nan, "return": 0.0, "steps": 0,
           "collision_steps": 0, "overlap_steps": 0, "mount_contact_steps": 0, "min_exact_clearance_m": math.inf,
           "shield_active_steps": 0, "shield_torque_sum": 0.0, "saturated_steps": 0, "fallback_steps": 0,
-          "peak_applied_torque": 0.0, "braked_steps": 0, "blended_steps": 0}
+          "peak_applied_torque": 0.0, "braked_steps": 0, "blended_steps": 0, "passive_contact_steps": 0}
     while True:
         obs, reward, terminated, truncated, info = env.step(agent.action(obs, base))
         ep["return"] += float(reward)
@@ -128,6 +129,8 @@ def run_episode(env, agent, seed: int) -> dict:
         # the braking governor: a period run again under the brake alone, or one where the brake was blended in
         ep["braked_steps"] += bool(info.get("braked", False))
         ep["blended_steps"] += float(info.get("governor_blend", 1.0)) < 1.0
+        # a moving body that walked into arms at rest (ISO/TS 15066's permitted contact; in collision_steps too)
+        ep["passive_contact_steps"] += bool(np.any(info.get("passive_contact", False)))
         if terminated or truncated:
             ep["success"] = bool(terminated and info["success"])
             if ep["success"]:
@@ -155,7 +158,8 @@ def summarize(episodes: list[dict], label: str, shield) -> dict:
             "fallback_steps": int(sum(e["fallback_steps"] for e in episodes)),
             "peak_applied_torque_Nm": float(max(e["peak_applied_torque"] for e in episodes)),
             "braked_fraction": sum(e["braked_steps"] for e in episodes) / steps,
-            "blended_fraction": sum(e["blended_steps"] for e in episodes) / steps}
+            "blended_fraction": sum(e["blended_steps"] for e in episodes) / steps,
+            "passive_contact_steps": int(sum(e["passive_contact_steps"] for e in episodes))}
 
 
 def markdown(rows: list[dict], columns=COLUMNS) -> str:
