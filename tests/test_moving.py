@@ -377,6 +377,8 @@ def test_the_adversary_script_trains_resumes_and_audits(tmp_path):
                           checkpoint_every=256)
     out = adversary.main(args)
     assert out["timesteps"] == 512 and (tmp_path / "model.zip").is_file()
+    assert out["video"]["frames"] == 41 and (tmp_path / "video.mp4").stat().st_size > 0  # the start and 40 steps
+    assert (tmp_path / "closest.png").is_file() and out["video"]["closest_clearance_m"] < np.inf
     assert set(out["rows"]) == {"learned", "pursuer", "still", "random", "no human"}
     for name, row in out["rows"].items():
         assert row["certified_breaks"] == 0 and row["steps"] == 40, name

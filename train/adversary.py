@@ -54,6 +54,9 @@ class Args:
     """control periods per evaluation episode (None: max_cycles)"""
     eval_seed: int = 10_000
     torch_threads: int = 1
+    video: bool = True
+    """write video.mp4 (the learned human's first held-out episode) and closest.png (its frame of closest
+    approach); needs the render extra"""
 
 
 class HumanEnv(gym.Env):
@@ -153,6 +156,36 @@ def evaluate(policy, episodes: int, seed: int, max_cycles: int, bodies=(HUMAN,))
     return row
 
 
+def record(policy, out: Path, seed: int, max_cycles: int) -> dict:
+    """One held-out episode of ``policy`` (the human) against the arms, to ``out / "video.mp4"``, and its
+    frame of the human's closest approach to a link to ``out / "closest.png"``. Returns the frame count and
+    that approach (time [s], clearance [m])."""
+    from PIL import Image
+
+    from apf_envs.render import write_video
+
+    env = HumanEnv(max_cycles, render_mode="rgb_array")
+    best = dict(clearance=np.inf, t=0.0, frame=None)
+
+    def frames():
+        obs, _ = env.reset(seed=seed)
+        yield env.env.render()
+        done, k = False, 0
+        while not done:
+            obs, _, term, trunc, _ = env.step(policy(obs))
+            done, k = term or trunc, k + 1
+            frame = env.env.render()
+            d = float(env.env._task._body_arm_distance()[0].min())
+            if d < best["clearance"]:
+                best.update(clearance=d, t=k * env.env._task.config.ctrl_dt, frame=frame)
+            yield frame
+
+    count = write_video(frames(), out / "video.mp4", env.env.metadata["render_fps"])
+    Image.fromarray(best.pop("frame")).save(out / "closest.png")
+    env.env.close()
+    return dict(frames=count, closest_t_s=best["t"], closest_clearance_m=best["clearance"])
+
+
 def main(args: Args) -> dict:
     import torch
     from stable_baselines3 import PPO
@@ -198,6 +231,8 @@ def main(args: Args) -> dict:
                                cycles),
             "no human": evaluate(lambda o: np.zeros(2, np.float32), args.episodes, args.eval_seed, cycles, bodies=())}
     out = dict(args=asdict(args), timesteps=int(model.num_timesteps), train_wall_s=wall, rows=rows)
+    if args.video:
+        out["video"] = record(learned, run, args.eval_seed, cycles)
     (run / "summary.json").write_text(json.dumps(out, indent=1))
     print(markdown(rows))
     return out
