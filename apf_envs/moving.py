@@ -17,15 +17,16 @@ inside (``BodyDriver.advance``). The drivers (``MovingBody.motion``):
   (seeded by ``reset(seed=)``), a new one when the last is reached.
 - ``"pursuit"``: towards the nearest point of any arm's link at full speed: a scripted adversary.
 
-A scripted body with ``keep_clear`` (a distance [m]) yields as a person does: its velocity towards the
-nearest point of any link's centre line is capped so that it could still stop at ``keep_clear`` from
-the links at its accel bound (the workspace edge's envelope v*, ``BodyDriver.advance``, on the exact
-clearance); it goes on when the arm has moved, and a random walker blocked so draws a new waypoint.
-Without it a scripted person walks through stopped arms (there is no contact model). Yielding is the
-scene's behaviour, not a premise: the certificate covers every motion within the bounds either way.
 - ``"agent"``: the velocity an agent commands (PettingZoo: ``human_<k>``; its action in [-1, 1]^2
   is ``speed_bound * a / max(1, norm(a))``, the desired velocity, which the accel bound and the workspace
   then limit as for every driver: an action inside the space never raises).
+
+A scripted body (path, random walk) with ``keep_clear`` (a distance [m]) yields as a person does: its
+velocity towards each link's nearest surface point is capped so that it could still stop ``keep_clear``
+from that link at its accel bound (the workspace edge's envelope v*, ``stop_speed``, on the exact
+clearance); it goes on when the arm has moved, and a random walker blocked so draws a new waypoint.
+Without it a scripted person walks through stopped arms (there is no contact model). Yielding is the
+scene's behaviour, not a premise: the certificate covers every motion within the bounds either way.
 
 What the shields can certify (``apf_envs.braking``, "Moving bodies"): the braking governor's
 certificate charges every pair with a body its travel at the speed bound over the brake's time to
@@ -48,14 +49,21 @@ import numpy as np
 from .scene import Obstacle, Scene
 from .shapes import names as shape_names
 
-__all__ = ["ACCEL_BOUND", "MOTIONS", "MovingBody", "BodyDriver", "PRESETS", "SPEED_BOUND", "bodies_of",
-           "default_workspace", "with_bodies"]
+__all__ = ["ACCEL_BOUND", "KEEP_CLEAR", "MOTIONS", "MovingBody", "BodyDriver", "PRESETS", "SPEED_BOUND", "bodies_of",
+           "default_workspace", "stop_speed", "with_bodies"]
 
 SPEED_BOUND = 1.6  # [m/s] ISO/TS 15066's walking speed (ISO 13855's K = 1.6 m/s)
 ACCEL_BOUND = 2.0  # [m/s^2] our default for a walking person (the certificate uses the speed bound only)
 MOTIONS = ("path", "random_walk", "pursuit", "agent")
 # a tolerance on the measured speed against the bound (rounding in p_{k+1} - p_k) [m/s]
 SPEED_ROUNDING = 1e-9
+
+
+def stop_speed(gap, ap: float, dt: float):
+    """v*(e) = sqrt(a'^2 dt^2 + 2 a' e) - a' dt [m/s]: the fastest a body may go towards something e >= 0 away
+    [m] (clipped at 0) and still stop short of it at deceleration a' [m/s^2] with one velocity per period
+    dt: it moves at most e this period (v* dt + v*^2 / (2 a') = e) and can brake by a' dt per period after."""
+    return np.sqrt((ap * dt) ** 2 + 2 * ap * np.maximum(gap, 0.0)) - ap * dt
 
 
 def _number(owner: str, name: str, v, positive: bool = True) -> float:
@@ -312,10 +320,9 @@ class BodyDriver:
                 continue
             d = goal - self.p[:, k]
             dist = np.hypot(d[:, 0], d[:, 1])
-            # arrive at rest: no faster than the per-axis accel bound a' stops in the distance left (``advance``'s
-            # envelope v*), nor than reaches it this period
-            ap = self.accel[k] / math.sqrt(2.0)
-            s = np.minimum(np.minimum(speed, np.sqrt((ap * self.dt) ** 2 + 2 * ap * dist) - ap * self.dt),
+            # arrive at rest: no faster than the per-axis accel bound a' stops in the distance left (``stop_speed``),
+            # nor than reaches it this period
+            s = np.minimum(np.minimum(speed, stop_speed(dist, self.accel[k] / math.sqrt(2.0), self.dt)),
                            dist / self.dt)
             with np.errstate(invalid="ignore", divide="ignore"):
                 want[:, k] = np.where(dist[:, None] > 0, d / dist[:, None], 0.0) * s[:, None]
@@ -329,13 +336,11 @@ class BodyDriver:
     def _yield(self, k, want, towards, distance):
         """Body k's desired velocities ``want`` (N, 2) with their part towards each link (``towards`` (N, n_links,
         2) unit vectors, ``distance`` (N, n_links) from its centre [m]) capped at v*(gap), gap its clearance less
-        keep_clear (``advance``'s envelope at a' = accel_bound / sqrt(2)): fast enough to stop at keep_clear
+        keep_clear (``stop_speed`` at a' = accel_bound / sqrt(2)): fast enough to stop at keep_clear
         at the accel bound, no faster; the links nearest first. Returns them and where the caps left the body
         less than 1 cm/s of its wish (N,) bool: blocked."""
         body = self.bodies[k]
-        ap, dt = self.accel[k] / math.sqrt(2.0), self.dt
-        gap = np.maximum(distance - body.radius - body.keep_clear, 0.0)
-        cap = np.sqrt((ap * dt) ** 2 + 2 * ap * gap) - ap * dt
+        cap = stop_speed(distance - body.radius - body.keep_clear, self.accel[k] / math.sqrt(2.0), self.dt)
         out = want.copy()
         rows = np.arange(len(want))
         for j in np.argsort(distance, axis=1).T:  # the nearest link of every env first
@@ -356,9 +361,9 @@ class BodyDriver:
         n_bodies, 2) (also ``p``); ``v`` holds the period's velocities."""
         dt = self.dt
         ap = (self.accel / math.sqrt(2.0))[None, :, None]
-        far = lambda e: np.sqrt((ap * dt) ** 2 + 2 * ap * np.maximum(e, 0.0)) - ap * dt  # noqa: E731
-        low = np.maximum(self.v - ap * dt, -far(self.p - self.lo))
-        high = np.maximum(np.minimum(self.v + ap * dt, far(self.hi - self.p)), low)  # (low <= high: rounding)
+        low = np.maximum(self.v - ap * dt, -stop_speed(self.p - self.lo, ap, dt))
+        high = np.minimum(self.v + ap * dt, stop_speed(self.hi - self.p, ap, dt))
+        high = np.maximum(high, low)  # (low <= high: rounding)
         v = np.minimum(np.maximum(want, low), high)
         speed = np.hypot(v[..., 0], v[..., 1])
         v *= np.where(speed > self.bound, self.bound / np.maximum(speed, 1e-300), 1.0)[..., None]

@@ -377,7 +377,10 @@ COMMON = r"""
     ``"path"`` (through ``waypoints`` and back), ``"random_walk"`` (towards waypoints drawn from
     the env's generator), ``"pursuit"`` (towards the nearest link: a scripted adversary) or
     ``"agent"`` (the velocity ``speed_bound * a / max(1, norm(a))`` of an action ``a`` in [-1, 1]^2,
-    ``ArmsCore.step(body_actions=)``). Each is an obstacle of the scene: the shield sees it, the
+    ``ArmsCore.step(body_actions=)``). A path may wait ``dwell`` [s] at each end, and a path or
+    random walk with ``keep_clear`` [m] yields to the arms: it slows so that it could stop that far
+    from every link at its accel bound (without it, it walks through stopped arms: there is no
+    contact model). Each is an obstacle of the scene: the shield sees it, the
     audit checks it, the renderer draws it, and every arm observes its pose (``pose[<name>]``) and
     its velocity over the last period (``body_velocity[<name>]``). The period runs with the pose
     sampled at its start; the body moves on a straight segment meanwhile and is sampled again at
