@@ -150,8 +150,10 @@ class MovingBody:
 
 # The presets (``EnvConfig.bodies`` by name): a person on a walkway across the paper scene, back and forth, and two
 # people walking at random in the 8 x 6 cell (scene="arms8x6"), each starting above the arms' reach; every one of
-# them yields to the arms 5 cm off (``keep_clear``)
-KEEP_CLEAR = 0.05
+# them yields to the arms 30 cm off (``keep_clear``): more than the governor charges a body's pose at rest (its
+# speed bound times one period, 8 cm at 1.6 m/s and 50 ms), so arms stopped beside a waiting person may move off
+# (at 5 cm both waited: the arms at rest, the person 6.6 cm from them, on most steps of an episode)
+KEEP_CLEAR = 0.3
 PRESETS = {
     "walkway": (MovingBody(start=(-4.4, 2.0), waypoints=((4.4, 2.0),), workspace=((-4.5, 0.3), (4.5, 3.5)),
                            keep_clear=KEEP_CLEAR, dwell=3.0),),

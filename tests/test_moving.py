@@ -140,8 +140,8 @@ def test_a_yielding_body_stops_at_its_clearance_and_waits_at_each_end_of_its_pat
 
 def test_the_link_surfaces_are_the_exact_distances_and_a_preset_walker_yields():
     """``ArmsCore._link_surfaces`` less the body's radius, over each arm's links, is the env's exact
-    clearance to the body (the kernel's geometry); and the walkway preset's person, who yields 5 cm off,
-    touches a link by at most a centimetre where the same person not yielding walks 15 cm into stopped arms."""
+    clearance to the body (the kernel's geometry); and the walkway preset's person, who yields 30 cm off,
+    touches no link where the same person not yielding walks 15 cm into stopped arms."""
     core = ArmsCore(make_config(task="crossing", base_separation=2.5, limits=True, governor="braking",
                                 bodies="walkway", ctrl_dt=0.05))
     core.reset([np.random.default_rng(3)])
@@ -164,7 +164,7 @@ def test_the_link_surfaces_are_the_exact_distances_and_a_preset_walker_yields():
         while not done:
             obs, _, te, tr, info = env.step(agent.action(obs, env.unwrapped))
             low[keep], done = min(low[keep], info["body_clearance"]), te or tr
-    assert low[0.05] > -0.01 and low[None] < -0.1, low
+    assert low[PRESETS["walkway"][0].keep_clear] > 0 and low[None] < -0.1, low
 
 
 GOVERNED = dict(limits=True, governor="braking")
