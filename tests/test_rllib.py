@@ -94,7 +94,7 @@ def test_rllib_agent_evaluates_through_train_evaluate(tiny_run, tmp_path, monkey
     agent = load_agent(run_dir.name)  # a relative path, as on the command line
     assert isinstance(agent, RLlibAgent) and agent.form == "shared" and list(agent.modules) == ["shared"]
     row = evaluate.main(evaluate.Args(model=str(run_dir), episodes=1, out=str(tmp_path), video=False))
-    assert row["agent"] == "rllib_ppo (apf-trained, seed 0)" and row["collision_steps"] == 0
+    assert row["agent"] == "rllib_ppo (apf-trained, seed 0), return-scaled rewards" and row["collision_steps"] == 0
     again = evaluate.main(evaluate.Args(model=str(run_dir / "checkpoints" / "checkpoint_000002"), episodes=1,
                                         out=str(tmp_path / "ckpt"), video=False))
     assert again["mean_return"] == row["mean_return"]  # deterministic; the export is the last checkpoint's modules
@@ -258,7 +258,7 @@ def test_report_appends_an_rllib_run_to_the_table(tiny_run, tmp_path):
     head, tail = text.split(report.TRAIN_HEADING)
     old_head, old_tail = before.split(report.TRAIN_HEADING)
     assert head.startswith(old_head)
-    assert head[len(old_head):].startswith("| rllib_ppo (apf-trained, seed 0) | apf | 1 |")
+    assert head[len(old_head):].startswith("| rllib_ppo (apf-trained, seed 0), return-scaled rewards | apf | 1 |")
     assert tail.startswith(old_tail) and tail[len(old_tail):].startswith("| rllib_tiny | rllib_ppo | apf | ")
     with pytest.raises(ValueError, match="already in"):
         report.main(report.Args(results=str(tmp_path), episodes=1, video=False, append=(str(tmp_path / "rllib_tiny"),)))
