@@ -260,6 +260,8 @@ class BodyDriver:
         self.leg = np.zeros((num_envs, M), dtype=np.int64)  # a path: index into its ping-pong sequence
         self.wait = np.zeros((num_envs, M))  # a path: the dwell left at the end it reached [s]
         self._paths = [np.array((b.start,) + b.waypoints) for b in bodies]
+        # a path's waypoint indices in the order walked: forth, then back to the start
+        self._cycles = [list(range(1, len(p))) + list(range(len(p) - 2, -1, -1)) for p in self._paths]
         self.rngs = [None] * num_envs
 
     def reset(self, rngs, idx) -> None:
@@ -277,20 +279,16 @@ class BodyDriver:
     def _next_target(self, b: int, k: int) -> np.ndarray:
         body = self.bodies[k]
         if body.motion == "path":
-            path = self._paths[k]
-            n = len(path)
-            cycle = list(range(1, n)) + list(range(n - 2, -1, -1))  # forth, then back to the start
+            cycle = self._cycles[k]
             self.leg[b, k] = (self.leg[b, k] + 1) % len(cycle)
-            return path[cycle[self.leg[b, k] - 1]]
+            return self._paths[k][cycle[self.leg[b, k] - 1]]
         if body.motion == "random_walk":
             return self.rngs[b].uniform(self.lo[k], self.hi[k])
         return self.p[b, k].copy()
 
     def _at_end(self, b: int, k: int) -> bool:
         """Whether env b's path k has just reached one end of its ping-pong (its last waypoint or its start)."""
-        n = len(self._paths[k])
-        cycle = list(range(1, n)) + list(range(n - 2, -1, -1))  # as _next_target walks it
-        return cycle[self.leg[b, k] - 1] in (0, n - 1)
+        return self._cycles[k][self.leg[b, k] - 1] in (0, len(self._paths[k]) - 1)
 
     def desired(self, nearest=None, actions=None, surfaces=None) -> np.ndarray:
         """(N, n_bodies, 2) each body's desired velocity this period before its accel bound and workspace:

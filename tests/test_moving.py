@@ -148,8 +148,8 @@ def test_the_link_surfaces_are_the_exact_distances_and_a_preset_walker_yields():
     owner = core.scene.link_owner()
     for _ in range(40):
         core.step(np.zeros((1, core.scene.nq)))
-        _, dist = core._link_surfaces(core.bodies.p[:, 0])
-        mine = [dist[0, owner == i].min() - 0.25 for i in range(core.n_arms)]
+        _, dist = core._link_surfaces(core.bodies.p[:, :1])
+        mine = [dist[0, 0, owner == i].min() - 0.25 for i in range(core.n_arms)]
         np.testing.assert_allclose(mine, core._body_arm_distance()[0, :, 0], atol=1e-9)
     from apf_envs.pd import PDAgent
 

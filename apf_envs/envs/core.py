@@ -983,21 +983,23 @@ class ArmsCore:
         if any(b.motion == "pursuit" for b in drv.bodies):
             nearest = np.stack([self._nearest_link_point(drv.p[:, k]) for k in range(len(drv.bodies))], axis=1)
         if drv.yielding:
-            surfaces = {k: self._link_surfaces(drv.p[:, k]) for k in drv.yielding}
+            towards, dist = self._link_surfaces(drv.p[:, drv.yielding])  # every yielding body at once
+            surfaces = {k: (towards[:, j], dist[:, j]) for j, k in enumerate(drv.yielding)}
         return drv.desired(nearest, body_actions, surfaces)
 
     def _link_surfaces(self, xy) -> tuple[np.ndarray, np.ndarray]:
-        """Every link's nearest surface point to ``xy`` (N, 2) [m], exactly (a link is its core rectangle swept
-        by a disc of its rounding radius, ``Scene.body_radii``): (N, n_links, 2) the unit directions from
-        ``xy`` towards it and (N, n_links) the distances to it [m] (negative inside)."""
+        """Every link's nearest surface point to each of the points ``xy`` (N, K, 2) [m], exactly (a link is its
+        core rectangle swept by a disc of its rounding radius, ``Scene.body_radii``): (N, K, n_links, 2) the
+        unit directions from each point towards it and (N, K, n_links) the distances to it [m] (negative
+        inside)."""
         n = self.scene.n_links
         kin = [forward_kinematics(arm, self.sim.q[:, sl]) for arm, sl in zip(self.scene.arms, self._slices)]
-        c = np.concatenate([k.centers for k in kin], axis=1)  # (N, n_links, 2)
-        ang = np.concatenate([k.angles for k in kin], axis=1)
+        c = np.concatenate([k.centers for k in kin], axis=1)[:, None]  # (N, 1, n_links, 2)
+        ang = np.concatenate([k.angles for k in kin], axis=1)[:, None]
         rad = self.scene.body_radii()[:n]
         half = self.scene.body_sizes()[:n] / 2 - rad[:, None]  # the core rectangle's half extents
         cos, sin = np.cos(ang), np.sin(ang)
-        d = xy[:, None] - c
+        d = xy[:, :, None] - c
         local = np.stack([cos * d[..., 0] + sin * d[..., 1], -sin * d[..., 0] + cos * d[..., 1]], axis=-1)
         off = local - np.clip(local, -half, half)  # from the core's nearest point to xy, in the link's frame
         out = np.hypot(off[..., 0], off[..., 1])
