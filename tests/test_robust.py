@@ -273,6 +273,7 @@ def test_the_robust_margin_keeps_the_shield_that_much_farther_off():
     (dict(delay_unit="seconds"), "delay_unit must be one of"),
     (dict(shield_margin=-0.01), "shield_margin must be a finite number >= 0"),
     (dict(shield="cbf", control="torque", shield_margin=0.01), "apply to the compiled shields"),
+    (dict(observe_action=1), "observe_action must be True or False, got 1"),
 ])
 def test_bad_options_get_a_clear_error(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -295,7 +296,7 @@ def test_with_every_option_on_the_vector_env_equals_sync_vector_env():
     kw = dict(task="crossing", control="torque", max_cycles=6, ctrl_dt=0.05, action_delay=7, delay_unit="step",
               disturbance=dict(kind="white_noise", magnitude=4.0), noise=dict(obs_q=0.01, obs_dq=0.05, est_q=0.003),
               mismatch=dict(mass_scale=(0.9, 1.1), com=(0.45, 0.55), viscous=(0.0, 0.5), coulomb=(0.0, 0.2)),
-              randomize=dict(base_x=(-0.05, 0.05)), shield_margin=0.01)
+              randomize=dict(base_x=(-0.05, 0.05)), shield_margin=0.01, observe_action=True)
     mode = AutoresetMode.NEXT_STEP
     vec = gym.make_vec(GYM_ID, num_envs=3, vectorization_mode="vector_entry_point", autoreset_mode=mode, **kw)
     ref = gym.make_vec(GYM_ID, num_envs=3, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode}, **kw)
@@ -346,3 +347,44 @@ def test_a_disturbance_above_the_certificates_bound_voids_it():
         assert info["certificate_holds"] == (info["disturbance_torque"] <= 4.0)
         seen.add(bool(info["certificate_holds"]))
     assert seen == {True, False}
+
+
+def _blocks(layout):
+    ends = np.cumsum([size for _, size in layout])
+    return {name: slice(end - size, end) for (name, size), end in zip(layout, ends)}
+
+
+def test_observe_action_shows_every_arm_its_last_applied_action():
+    """``observe_action=True``: every arm's observation (and the state, per arm) ends with every arm's
+    action of the last period as applied: clipped to [-1, 1], 0 after a reset and for an arm that is
+    done. Off (the default), the spaces are the core's."""
+    from apf_envs import planar_arms_v0
+
+    assert planar_arms_v0.parallel_env().observation_space("arm_0").shape == (82,)
+    env = planar_arms_v0.parallel_env(task="crossing", observe_action=True, out_of_range="clip", max_cycles=50)
+    obs, _ = env.reset(seed=4)
+    assert env.observation_space("arm_0").shape == (90,)
+    assert env.observation_layout("arm_0")[-1] == ("last_action", 8)
+    for agent in env.agents:
+        np.testing.assert_array_equal(obs[agent][-8:], 0.0)
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        actions = {a: rng.uniform(-1.5, 1.5, 4).astype(np.float32) for a in env.agents}
+        obs, *_ = env.step(actions)
+        applied = np.clip(np.concatenate([actions["arm_0"], actions["arm_1"]]), -1, 1)
+        for agent in env.agents:
+            np.testing.assert_array_equal(obs[agent][-8:], applied.astype(np.float32))
+            assert env.observation_space(agent).contains(obs[agent])
+        np.testing.assert_array_equal(env.state()[-16:], np.tile(applied, 2).astype(np.float32))
+    obs, _ = env.reset(seed=6)
+    np.testing.assert_array_equal(obs["arm_1"][-8:], 0.0)
+
+    # the Gymnasium env's observation (the state) holds the block once per arm; an arm that is done: its
+    # entries are 0
+    each = gym.make(GYM_ID, observe_action=True, arm_termination="each")
+    each.reset(seed=0)
+    core = each.unwrapped._task
+    core.done[0, 0] = True
+    out = each.step(np.full(8, 0.5, np.float32))[0]
+    last = out[_blocks(each.unwrapped.observation_layout())["arm_1.last_action"]]
+    np.testing.assert_array_equal(last, np.r_[np.zeros(4), np.full(4, 0.5)].astype(np.float32))

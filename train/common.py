@@ -102,6 +102,9 @@ class TaskArgs:
     """people in the cell: a moving-body preset (apf_envs.moving.PRESETS, "walkway": a person crossing the paper
     scene at 1.6 m/s, back and forth; "two_people": two people walking at random in --scene arms8x6; needs
     --limits and a --governor)"""
+    observe_action: bool = False
+    """append every arm's last action to the observations (the memory a policy needs for integral action against
+    the plant --domain-randomization mismatches)"""
     scene: str | None = None
     """the scene (None: "paper", the two arms --base-separation apart; "arms8x6": the 8 x 6 cell, whose bases are
     its own: --base-separation does not apply)"""
@@ -122,7 +125,8 @@ class TaskArgs:
                     **({"governor": self.governor} if self.governor is not None else {}),
                     **({"on_contact": self.on_contact} if self.on_contact != "terminate" else {}),
                     **(DOMAIN_RANDOMIZATION if self.domain_randomization else {}),
-                    **({"bodies": self.bodies} if self.bodies is not None else {}))
+                    **({"bodies": self.bodies} if self.bodies is not None else {}),
+                    **({"observe_action": True} if self.observe_action else {}))
 
 
 @dataclass

@@ -151,6 +151,7 @@ class EnvConfig:
     delay_unit: str = "period"
     shield_margin: float = 0.0
     bodies: object = None
+    observe_action: bool = False
 
     def __post_init__(self):
         def choice(name, options):
@@ -173,8 +174,9 @@ class EnvConfig:
         if self.base_separation is not None and self.scene != "paper":
             raise ValueError("base_separation applies to scene='paper' only (it sets the preset's base distance)")
         number("base_separation", allow_none=True)
-        if not isinstance(self.limits, bool):
-            raise ValueError(f"limits must be True or False, got {self.limits!r}")
+        for name in ("limits", "observe_action"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.limits and isinstance(self.scene, Scene):
             raise ValueError("limits=True gives a preset scene its torque and joint limits; a Scene object carries "
                              "its own (Arm.torque_limits, Arm.joint_limits)")
@@ -338,6 +340,7 @@ class ArmsCore:
         self.bodies = BodyDriver(config.bodies, scene, N, self.sim.ctrl_dt) if config.bodies else None
         self._body_speed = np.zeros(N)  # the last period's largest body speed [m/s]
         self._body_over = np.zeros(N, dtype=bool)  # whether a body exceeded its declared speed bound in it
+        self._last_action = np.zeros((N, scene.nq))  # every arm's last normalized action (observe_action)
         self.max_cycles = config.max_cycles
         self.n_arms = len(scene.arms)
         self.agents = tuple(f"arm_{i}" for i in range(self.n_arms))
@@ -432,6 +435,8 @@ class ArmsCore:
         self._task_extras = sum(size for _, size, _, _ in extras)
         if self.bodies is not None:  # every moving body's velocity over the last period, to every arm
             extras += tuple((f"body_velocity[{b.name}]", 2, -b.speed_bound, b.speed_bound) for b in self.bodies.bodies)
+        if self.config.observe_action:  # every arm's last action, to every arm (memory for integral action)
+            extras += (("last_action", self.scene.nq, -1.0, 1.0),)
         self._extras = extras
         x_lo = np.concatenate([np.full(size, low, float) for _, size, low, _ in extras] + [np.zeros(0)])
         x_hi = np.concatenate([np.full(size, high, float) for _, size, _, high in extras] + [np.zeros(0)])
@@ -816,6 +821,7 @@ class ArmsCore:
                 raise ValueError(f"task {self.config.task!r}: reset must return finite (start, goal) arrays of "
                                  f"shape {(len(idx), scene.nq)}; the {what} has shape {np.shape(arr)}")
         q0[idx], self.goal[idx] = start, goal
+        self._last_action[idx] = 0.0
         if self.plant is not None:
             self.plant.reset(rngs, idx, self.command(np.zeros((N, scene.nq)))[idx])
             if self.config.mismatch is not None:
@@ -910,6 +916,7 @@ class ArmsCore:
             raise RuntimeError("call reset() before step()")
         live = ~self.done & mask[:, None]
         a, clipped = self.check_actions(a, live)
+        self._last_action[mask] = a[mask]
         cmd = self.command(a)
         first, split, residual = cmd, 0, None
         if self.plant is not None:
@@ -1127,13 +1134,14 @@ class ArmsCore:
 
     def _observe_extras(self) -> np.ndarray:
         """The observation extras (N, n_arms, E) float32: the task's, checked against their declaration,
-        then the moving bodies' velocities."""
+        then the moving bodies' velocities, then (``observe_action``) every arm's last action."""
         N, n = self.num_envs, self.n_arms
-        x = self._task_observe_extras() if self._task_extras else np.zeros((N, n, 0), np.float32)
-        if self.bodies is None:
-            return x
-        v = np.broadcast_to(self.bodies.v.reshape(N, 1, -1), (N, n, self.bodies.v[0].size)).astype(np.float32)
-        return np.concatenate([x, v], axis=2)
+        parts = [self._task_observe_extras() if self._task_extras else np.zeros((N, n, 0), np.float32)]
+        if self.bodies is not None:
+            parts.append(np.broadcast_to(self.bodies.v.reshape(N, 1, -1), (N, n, self.bodies.v[0].size)))
+        if self.config.observe_action:
+            parts.append(np.broadcast_to(self._last_action[:, None], (N, n, self.scene.nq)))
+        return np.concatenate(parts, axis=2).astype(np.float32)
 
     def _task_observe_extras(self) -> np.ndarray:
         """The task's observation extras (N, n_arms, E_task) float32, checked against their declaration."""

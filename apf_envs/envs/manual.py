@@ -91,7 +91,12 @@ COMMON = r"""
     The global state (``state()``, ``state_space``; the Gymnasium env's observation) is every
     arm's first six blocks in arm order, then ``clearance`` of every scene pair
     (``Scene.pairs()`` order): 92 numbers for the paper scene. Velocities and errors are
-    clipped in the observation only, never in the simulated state.
+    clipped in the observation only, never in the simulated state. Blocks appended to every
+    arm's observation (and, per arm, to the state's end): a task's extras, each moving body's
+    velocity (``bodies``), and with ``observe_action=True`` ``last_action``: every arm's action
+    of the last period as applied (clipped to [-1, 1]; 0 after a reset and for an arm done),
+    the memory a policy needs for integral action against a plant it does not know
+    (``mismatch``).
 
     Rewards
     -------
@@ -300,6 +305,8 @@ COMMON = r"""
                                             in [0, ``Scene.rho``) and below the fixed start's ``D - r``
     ``bodies``             ``None``         moving bodies (people) in the cell: ``MovingBody`` or
                                             dicts of its fields (``apf_envs.moving``, Moving Bodies)
+    ``observe_action``     ``False``        append every arm's last action to each observation
+                                            (Observation Space)
     =====================  ===============  ==========================================================
 
     Unknown keyword arguments raise ``TypeError`` listing the accepted ones; invalid values
