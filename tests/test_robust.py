@@ -388,3 +388,21 @@ def test_observe_action_shows_every_arm_its_last_applied_action():
     out = each.step(np.full(8, 0.5, np.float32))[0]
     last = out[_blocks(each.unwrapped.observation_layout())["arm_1.last_action"]]
     np.testing.assert_array_equal(last, np.r_[np.zeros(4), np.full(4, 0.5)].astype(np.float32))
+
+
+def test_the_droop_benchmark_is_pinocchio_agreeing_with_the_model_and_runs():
+    """benchmarks/dr_droop.py: its Pinocchio chain with the model's own masses at the link centres is the
+    model's gravity (so a nonzero offset is the plant's mismatch alone); a smoke run gives offsets within
+    the target range and the PD rows' figures."""
+    from benchmarks import dr_droop
+
+    arm = _one_arm().arms[0]
+    q = np.random.default_rng(2).uniform(-np.pi, np.pi, (5, 3))
+    for qk in q:
+        np.testing.assert_allclose(dr_droop.pin_gravity(arm, arm.masses, np.full(3, 0.5), qk, G0),
+                                   gravity(arm, qk, G0), atol=1e-9)
+    out = dr_droop.main(["--episodes", "3", "--pd-episodes", "1"])
+    o = out["offsets"]
+    assert len(o["per_episode_max_joint_offset_rad"]) == 3
+    assert 0.0 < o["max_joint_offset_rad"]["max"] <= o["target_range_rad"]
+    assert [r["randomized"] for r in out["pd"]][:2] == ["nominal", "world"] and len(out["pd"]) == 8
