@@ -98,7 +98,8 @@ def pd_rows(episodes: int) -> list[dict]:
         t0 = time.perf_counter()
         eps = [run_episode(env, agent, SEED0 + k) for k in range(episodes)]
         final = np.array([e["final_error_rad"] for e in eps])
-        rows.append({"randomized": name, "episodes": episodes, "success_rate": float(np.mean([e["success"] for e in eps])),
+        rows.append({"randomized": name, "episodes": episodes,
+                     "success_rate": float(np.mean([e["success"] for e in eps])),
                      "median_final_error_rad": float(np.median(final)),
                      "contact_episodes": int(sum(e["collision_steps"] > 0 for e in eps)),
                      "wall_s": round(time.perf_counter() - t0, 1)})
