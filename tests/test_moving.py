@@ -369,8 +369,9 @@ def test_the_adversarial_task_pays_the_human_for_closing_in_and_for_touching_mov
 
 
 def test_the_adversary_script_trains_resumes_and_audits(tmp_path):
-    """``train.adversary`` at a tiny budget: it trains the human, resumes from its model, and its
-    evaluation finds no certified step where the human touches a moving arm, for any human."""
+    """``train.adversary`` at a tiny budget: it trains the human, resumes from its model (its training time
+    summed over both sessions), and its evaluation finds no certified step where the human touches a
+    moving arm, for any human."""
     from train import adversary
 
     args = adversary.Args(total_timesteps=512, num_envs=2, max_cycles=40, episodes=1, run_dir=str(tmp_path),
@@ -383,8 +384,11 @@ def test_the_adversary_script_trains_resumes_and_audits(tmp_path):
     for name, row in out["rows"].items():
         assert row["certified_breaks"] == 0 and row["steps"] == 40, name
         assert row["oracle_states"] == 40 and row["certified_but_contact"] == 0, name
+    first_wall = out["train_wall_s"]
+    assert first_wall > 0 and float((tmp_path / "train_wall_s.txt").read_text()) == first_wall
     again = adversary.main(dataclasses.replace(args, total_timesteps=1024, resume=True))
     assert again["timesteps"] == 1024  # it went on from 512
+    assert again["train_wall_s"] > first_wall  # the training's time, summed over both sessions
     assert json.loads((tmp_path / "summary.json").read_text())["timesteps"] == 1024
 
 

@@ -198,7 +198,14 @@ def main(args: Args) -> dict:
     venv = DummyVecEnv([lambda: HumanEnv(args.max_cycles) for _ in range(args.num_envs)])
     venv.seed(args.seed)
     saved = run / "model.zip"
+    # the training's own wall time, summed over the run's sessions (a resumed run adds to it; evaluating is not in it)
+    clock = run / "train_wall_s.txt"
+    before = float(clock.read_text()) if args.resume and saved.is_file() and clock.is_file() else 0.0
     t0 = time.perf_counter()
+
+    def trained_s() -> float:
+        return before + time.perf_counter() - t0
+
     if args.resume and saved.is_file():
         model = PPO.load(saved, env=venv, device="cpu")
     else:
@@ -212,11 +219,13 @@ def main(args: Args) -> dict:
             def _on_step(self):  # the latest checkpoint as model.zip too, for --resume
                 if self.n_calls % self.save_freq == 0:
                     self.model.save(saved)
+                    clock.write_text(repr(trained_s()))
                 return True
 
         model.learn(left, callback=[ckpt, _Latest(every, str(run))], reset_num_timesteps=False)
         model.save(saved)
-    wall = time.perf_counter() - t0
+        clock.write_text(repr(trained_s()))
+    wall = float(clock.read_text()) if clock.is_file() else 0.0
 
     def learned(obs):
         return model.predict(obs, deterministic=True)[0]
