@@ -95,6 +95,7 @@ def make_env_and_agent(args: Args):
         label += f", bodies {kwargs['bodies']}" if kwargs.get("bodies") is not None else ""
         label += ", last action observed" if kwargs.get("observe_action") else ""
         label += ", return-scaled rewards" if agent.algo == "rllib_ppo" and agent.args.get("normalize_reward") else ""
+        label += f", entropy bonus {agent.args['entropy_coeff']:g}" if agent.args.get("entropy_coeff") else ""
     label += f", scene {kwargs['scene']}" if kwargs.get("scene", "paper") != "paper" else ""
     env = gym.make("apf_envs/PlanarArms-v0", max_episode_steps=kwargs["max_cycles"], **kwargs)
     if agent is None:
