@@ -114,10 +114,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--pd-episodes", type=int, default=30, help="episodes per PD row (0: no PD rows)")
     parser.add_argument("--json", default=None, help="write the figures here")
     args = parser.parse_args(argv)
-    for name in ("episodes", "pd_episodes"):
-        if getattr(args, name) < (1 if name == "episodes" else 0):
-            parser.error(f"--{name.replace('_', '-')} must be >= {1 if name == 'episodes' else 0}, "
-                         f"got {getattr(args, name)}")
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.pd_episodes < 0:
+        parser.error(f"--pd-episodes must be >= 0, got {args.pd_episodes}")
     out = {"offsets": offsets(args.episodes)}
     o = out["offsets"]
     print(f"static offset that holds the plant at its goal, largest joint, {o['episodes']} episodes: median "
