@@ -64,3 +64,16 @@ def test_the_report_aggregates_the_seeds_of_one_configuration():
     assert rows[0]["success_mean"].startswith("0.80 [")
     assert rows[0]["collision_episodes_mean"].startswith("1.0 [")
     assert rows[0]["training_collision_steps_mean"].startswith("10 [")
+
+
+def test_an_env_option_at_its_default_is_one_configuration_with_a_run_recorded_before_it():
+    """A run recorded before an env option existed ran at that option's default: it and a run that
+    records the default are one configuration (stop 39's walkway seed 1, with ``observe_action``
+    False, and seed 0, recorded before it); a run at another value is not."""
+    from train import report
+
+    old = {"algo": "ppo", "args": {"seed": 0, "bodies": "walkway", "limits": True}}
+    new = {"algo": "ppo", "args": {"seed": 1, "bodies": "walkway", "limits": True, "observe_action": False}}
+    other = {"algo": "ppo", "args": {"seed": 2, "bodies": "walkway", "limits": True, "observe_action": True}}
+    assert report.config(old) == report.config(new) != report.config(other)
+    assert report.config(old) != report.config({"algo": "ppo", "args": {"seed": 0, "bodies": "walkway"}})

@@ -16,7 +16,7 @@ columns) and the training table (steps, wall time, what the safety counter saw i
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import tyro
@@ -104,10 +104,16 @@ SEED_COLUMNS = ("agent", "seeds", "success_iqm", "success_mean", "collision_epis
                 "training_collision_steps_mean")
 
 
+# the env's options (TaskArgs) at their defaults: a run recorded before an option existed ran at its default
+TASK_DEFAULTS = {f.name: f.default for f in fields(TaskArgs)}
+
+
 def config(record: dict, ignore: tuple[str, ...] = ()) -> str:
     """What makes two runs one configuration: the algo and every argument but ``NOT_CONFIG``'s and
-    ``ignore``'s (a canonical JSON string); an argument at None is as one a run recorded before it existed."""
-    args = {k: v for k, v in record["args"].items() if k not in NOT_CONFIG + ignore and v is not None}
+    ``ignore``'s (a canonical JSON string); an argument at None, or an env option (``TaskArgs``) at its
+    default, is as one a run recorded before it existed."""
+    args = {k: v for k, v in record["args"].items() if k not in NOT_CONFIG + ignore and v is not None
+            and not (k in TASK_DEFAULTS and v == TASK_DEFAULTS[k])}
     return json.dumps([record["algo"], args], sort_keys=True)
 
 
