@@ -122,6 +122,8 @@ def rows(results: Path) -> list[dict]:
             continue
         row = json.loads(path.read_text())
         label = row["agent"] + (", deployed with APF" if path.parts[-2] == "eval_apf" else "")  # as report.py names it
+        if path.parts[-2].startswith("eval_checkpoint_"):  # an earlier checkpoint of the run
+            label += f", checkpoint {path.parts[-2].removeprefix('eval_checkpoint_')}"
         out.append({"agent": label, "success": row["success_rate"],
                     "contacts": row["collision_episodes"] / row["episodes"], "shielded": row["shield"] != "none"})
     return sorted(out, key=lambda r: r["agent"])
@@ -136,7 +138,7 @@ def main(args: Args) -> Path:
     data = rows(Path(args.results))
     if not data:
         raise ValueError(f"no summary.json under {args.results}/*/eval*/; run train/report.py first")
-    fig, (ax, key) = plt.subplots(1, 2, figsize=(11.0, 5.4), dpi=120, gridspec_kw={"width_ratios": (1.25, 1.0)})
+    fig, (ax, key) = plt.subplots(1, 2, figsize=(14.0, 6.0), dpi=120, gridspec_kw={"width_ratios": (1.0, 1.3)})
     for k, r in enumerate(data, start=1):  # numbered points, named in the key beside the axes
         style = dict(marker="o", color="tab:blue") if r["shielded"] else dict(marker="X", color="tab:orange")
         ax.scatter([r["contacts"]], [r["success"]], s=150, alpha=0.85, **style)
@@ -151,7 +153,7 @@ def main(args: Args) -> Path:
     ax.set_xlim(-0.06, 1.06)
     ax.set_ylim(-0.06, 1.06)
     ax.grid(alpha=0.3)
-    ax.set_title("Success against contacts: crossing task (2.5 m), one seed each", fontsize=10)
+    ax.set_title("Success against contacts: crossing task (2.5 m), one point per run", fontsize=10)
     fig.tight_layout()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
