@@ -36,9 +36,9 @@ from train.common import DOMAIN_RANDOMIZATION, TaskArgs
 SEED0 = 10_000  # train.evaluate's held-out seeds
 
 
-def pin_gravity(arm, masses, com, q, g0: float) -> np.ndarray:
-    """Pinocchio's g(q) of a planar chain with ``arm``'s geometry and the given link masses at ``com``
-    (fractions of each link's length)."""
+def pin_plant(arm, masses, com, inertias, g0: float = 9.81):
+    """Pinocchio's planar chain with ``arm``'s geometry, the given link masses at ``com`` (fractions of
+    each link's length) and inertias about them, gravity along -y (the tests' plant oracle too)."""
     import pinocchio as pin
 
     model = pin.Model()
@@ -46,9 +46,18 @@ def pin_gravity(arm, masses, com, q, g0: float) -> np.ndarray:
     for j, length in enumerate(arm.lengths):
         at = np.array([arm.base[0], arm.base[1], 0.0]) if j == 0 else np.array([arm.lengths[j - 1], 0.0, 0.0])
         parent = model.addJoint(parent, pin.JointModelRZ(), pin.SE3(np.eye(3), at), f"joint_{j}")
+        inertia = float(inertias[j])
         model.appendBodyToJoint(parent, pin.Inertia(float(masses[j]), np.array([com[j] * length, 0.0, 0.0]),
-                                                    np.eye(3)), pin.SE3.Identity())
+                                                    np.diag([inertia] * 3)), pin.SE3.Identity())
     model.gravity = pin.Motion(np.array([0.0, -g0, 0.0]), np.zeros(3))
+    return model
+
+
+def pin_gravity(arm, masses, com, q, g0: float) -> np.ndarray:
+    """Pinocchio's g(q) of ``pin_plant`` (the inertias do not enter it)."""
+    import pinocchio as pin
+
+    model = pin_plant(arm, masses, com, np.ones(len(arm.lengths)), g0)
     return np.asarray(pin.computeGeneralizedGravity(model, model.createData(), np.asarray(q, dtype=float)))
 
 

@@ -19,16 +19,9 @@ G0 = 9.81
 
 def _pin_plant(arm, masses, com, inertias):
     """Pinocchio's planar chain with the plant's masses, centres of mass (fractions) and inertias."""
-    model = pin.Model()
-    parent = 0
-    for j, l in enumerate(arm.lengths):
-        at = np.array([arm.base[0], arm.base[1], 0.0]) if j == 0 else np.array([arm.lengths[j - 1], 0.0, 0.0])
-        parent = model.addJoint(parent, pin.JointModelRZ(), pin.SE3(np.eye(3), at), f"joint_{j}")
-        I = inertias[j]
-        model.appendBodyToJoint(parent, pin.Inertia(masses[j], np.array([com[j] * l, 0.0, 0.0]), np.diag([I, I, I])),
-                                pin.SE3.Identity())
-    model.gravity = pin.Motion(np.array([0.0, -G0, 0.0]), np.zeros(3))
-    return model
+    from benchmarks.dr_droop import pin_plant
+
+    return pin_plant(arm, masses, com, inertias, G0)
 
 
 def _one_arm(n=3):
