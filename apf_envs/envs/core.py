@@ -916,7 +916,8 @@ class ArmsCore:
             raise RuntimeError("call reset() before step()")
         live = ~self.done & mask[:, None]
         a, clipped = self.check_actions(a, live)
-        self._last_action[mask] = a[mask]
+        if self.config.observe_action:
+            self._last_action[mask] = a[mask]
         cmd = self.command(a)
         first, split, residual = cmd, 0, None
         if self.plant is not None:
