@@ -267,6 +267,10 @@ def test_the_robust_margin_keeps_the_shield_that_much_farther_off():
     (dict(shield_margin=-0.01), "shield_margin must be a finite number >= 0"),
     (dict(shield="cbf", control="torque", shield_margin=0.01), "apply to the compiled shields"),
     (dict(observe_action=1), "observe_action must be True or False, got 1"),
+    (dict(integral_gain=-1.0), "integral_gain must be a finite number >= 0"),
+    (dict(integral_gain=math.nan), "integral_gain must be a finite number >= 0"),
+    (dict(integral_limit=0.0), "integral_limit must be a finite number > 0"),
+    (dict(control="torque", integral_gain=1.0), "integral_gain .* needs control='impedance'"),
 ])
 def test_bad_options_get_a_clear_error(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -399,3 +403,108 @@ def test_the_droop_benchmark_is_pinocchio_agreeing_with_the_model_and_runs():
     assert len(o["per_episode_max_joint_offset_rad"]) == 3
     assert 0.0 < o["max_joint_offset_rad"]["max"] <= o["target_range_rad"]
     assert [r["randomized"] for r in out["pd"]][:2] == ["nominal", "world"] and len(out["pd"]) == 8
+
+
+def test_integral_action_holds_a_heavier_plant_at_its_goal_with_the_pinocchio_offset():
+    """``integral_gain``: an arm whose plant is 30 % heavier than the model starts at rest at its goal and
+    droops; the integral offset it settles on is the static offset ``benchmarks/dr_droop.py`` computes,
+    ``(g_plant(goal) - g_model(goal)) / A`` with g_plant from Pinocchio, and the arm is back at its goal.
+    Without integral action it stays off by that offset."""
+    from benchmarks.dr_droop import pin_gravity
+
+    arm = _one_arm().arms[0]
+    goal = (0.2, -0.3, 0.4)
+    scene = Scene(arms=(arm,), goals=(goal,), initial=(goal,), stiffness=((100.0, 60.0, 30.0),),
+                  damping=((20.0, 12.0, 6.0),), gravity=G0)
+    delta = (pin_gravity(arm, 1.3 * np.asarray(arm.masses), np.full(3, 0.5), goal, G0)
+             - gravity(arm, np.asarray(goal), G0)) / np.array([100.0, 60.0, 30.0])
+    assert np.abs(delta).max() > 0.05  # a droop the test can see
+    finals = {}
+    for k_i in (0.0, 1.0):
+        env = gym.make(GYM_ID, scene=scene, task="paper", mismatch=dict(mass_scale=(1.3, 1.3)), integral_gain=k_i,
+                       max_cycles=3000, ctrl_dt=0.05)
+        env.reset(seed=0)
+        core = env.unwrapped._task
+        for _ in range(2000):  # the core steps on past the success that ends the env's episode: 100 s
+            core.step(np.zeros((1, 3)))
+        finals[k_i] = core.sim.q[0] - np.asarray(goal), core._integral[0].copy()
+    err0, z0 = finals[0.0]
+    np.testing.assert_array_equal(z0, 0.0)
+    np.testing.assert_allclose(-err0, delta, atol=0.02 * np.abs(delta).max() + 1e-3)  # the droop is the offset
+    err1, z1 = finals[1.0]
+    assert np.abs(err1).max() < 1e-6
+    np.testing.assert_allclose(z1, delta, rtol=1e-5)
+
+
+def test_integral_action_integrates_only_at_rest_unshielded_and_unbraked_and_is_observed():
+    """Every period, each joint's offset is ``clip(z + k_i ctrl_dt (goal - q), +-integral_limit)`` where its
+    arm is at rest (``||dq_i|| < success_vel_tol``), no avoidance torque acted on it and the governor
+    neither blended nor braked; elsewhere it stays. The ``integral`` block of every arm's observation is
+    z / integral_limit; a reset sets it to 0. (Randomized crossing episodes with limits and the governor,
+    so every freeze and the clamp occur.)"""
+    from apf_envs import planar_arms_v0
+    from train.common import DOMAIN_RANDOMIZATION
+
+    k_i, lim = 2.0, 0.05
+    env = planar_arms_v0.parallel_env(task="crossing", limits=True, governor="braking", integral_gain=k_i,
+                                      integral_limit=lim, ctrl_dt=0.05, target_range=1.0, max_cycles=300,
+                                      arm_termination="together", **DOMAIN_RANDOMIZATION)
+    core = env.unwrapped._task
+    assert env.observation_layout("arm_0")[-1] == ("integral", 8)
+    rng = np.random.default_rng(3)
+    seen = {"integrated": 0, "moving": 0, "shielded": 0, "governed": 0, "clamped": 0}
+    for episode in range(3):
+        obs, _ = env.reset(seed=20 + episode)
+        np.testing.assert_array_equal(obs["arm_1"][-8:], 0.0)
+        for period in range(300):  # full actions for a second (the governor brakes), then the PD law (a = 0)
+            if not env.agents:
+                break
+            z = core._integral[0].copy()
+            scale = 1.0 if period < 20 else 0.0
+            obs, _, _, _, infos = env.step({a: (scale * rng.uniform(-1, 1, 4)).astype(np.float32) for a in env.agents})
+            q, dq, goal = core.sim.q[0], core.sim.dq[0], core.goal[0]
+            governed = bool(infos["arm_0"]["governor_blend"] < 1.0)  # blended or braked
+            for i, sl in enumerate(core._slices):
+                rest = np.linalg.norm(dq[sl]) < core.config.success_vel_tol
+                shielded = bool(infos[f"arm_{i}"]["shield_active"])
+                run = rest and not shielded and not governed
+                want = np.clip(z[sl] + k_i * 0.05 * (goal[sl] - q[sl]), -lim, lim) if run else z[sl]
+                np.testing.assert_allclose(core._integral[0, sl], want, rtol=0, atol=1e-12)
+                seen["integrated"] += run
+                seen["moving"] += not rest
+                seen["shielded"] += shielded
+                seen["governed"] += governed
+                seen["clamped"] += bool(run and np.any(np.abs(want) == lim))
+            for agent in obs:
+                np.testing.assert_allclose(obs[agent][-8:], core._integral[0] / lim, rtol=1e-6)
+    assert all(v > 0 for v in seen.values()), seen
+
+
+def test_with_integral_action_the_vector_env_equals_sync_vector_env():
+    """The integral offsets are per env: reset with it, integrated on its own plant (drawn from its
+    seed), bit for bit the same in the native vector env and SyncVectorEnv across autoresets."""
+    from gymnasium.vector import AutoresetMode
+
+    from tests.test_vector import assert_info_equal
+
+    goal = (0.2, -0.3, 0.4)
+    scene = Scene(arms=_one_arm().arms, goals=(goal,), initial=(goal,), stiffness=((100.0, 60.0, 30.0),),
+                  damping=((20.0, 12.0, 6.0),), gravity=G0)
+    kw = dict(scene=scene, task="paper", mismatch=dict(mass_scale=(1.1, 1.4)), integral_gain=2.0, max_cycles=25,
+              ctrl_dt=0.05)
+    mode = AutoresetMode.NEXT_STEP
+    vec = gym.make_vec(GYM_ID, num_envs=3, vectorization_mode="vector_entry_point", autoreset_mode=mode, **kw)
+    ref = gym.make_vec(GYM_ID, num_envs=3, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode}, **kw)
+    obs, _ = vec.reset(seed=3)
+    np.testing.assert_array_equal(obs, ref.reset(seed=3)[0])
+    integral = _blocks(gym.make(GYM_ID, **kw).unwrapped.observation_layout())["arm_0.integral"]
+    largest, zeroed = 0.0, 0
+    for _ in range(60):
+        a = np.zeros((3, 3), np.float32)
+        out, out_ref = vec.step(a), ref.step(a)
+        for x, y in zip(out[:4], out_ref[:4]):
+            np.testing.assert_array_equal(x, y)
+        assert_info_equal(out[4], out_ref[4])
+        largest = max(largest, float(np.abs(out[0][:, integral]).max()))
+        zeroed += int(np.sum(np.all(out[0][:, integral] == 0.0, axis=1)))
+    assert largest > 0.05 and zeroed >= 3  # it integrated, and the autoresets set it back to 0

@@ -105,6 +105,10 @@ class TaskArgs:
     observe_action: bool = False
     """append every arm's last action to the observations (the memory a policy needs for integral action against
     the plant --domain-randomization mismatches)"""
+    integral_gain: float = 0.0
+    """integral action [1/s]: the controller adds to every joint target k_i times its error's integral, at rest
+    and unshielded, clamped to +-1 rad (EnvConfig.integral_gain; 0: off). It removes the droop of a plant whose
+    masses --domain-randomization mismatches; the offsets are in the observations"""
     scene: str | None = None
     """the scene (None: "paper", the two arms --base-separation apart; "arms8x6": the 8 x 6 cell, whose bases are
     its own: --base-separation does not apply)"""
@@ -126,7 +130,8 @@ class TaskArgs:
                     **({"on_contact": self.on_contact} if self.on_contact != "terminate" else {}),
                     **(DOMAIN_RANDOMIZATION if self.domain_randomization else {}),
                     **({"bodies": self.bodies} if self.bodies is not None else {}),
-                    **({"observe_action": True} if self.observe_action else {}))
+                    **({"observe_action": True} if self.observe_action else {}),
+                    **({"integral_gain": self.integral_gain} if self.integral_gain else {}))
 
 
 @dataclass

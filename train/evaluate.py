@@ -72,6 +72,7 @@ def make_env_and_agent(args: Args):
         label += GOVERNOR_LABELS[args.governor]
         label += ", randomized worlds" if args.domain_randomization else ""
         label += f", bodies {args.bodies}" if args.bodies is not None else ""
+        label += f", integral action {args.integral_gain:g}/s" if args.integral_gain else ""
     else:
         agent = load_agent(args.model, deterministic=args.deterministic)
         kwargs = dict(agent.env_kwargs)
@@ -94,6 +95,7 @@ def make_env_and_agent(args: Args):
         label += ", randomized worlds" if kwargs.get("mismatch") else ""
         label += f", bodies {kwargs['bodies']}" if kwargs.get("bodies") is not None else ""
         label += ", last action observed" if kwargs.get("observe_action") else ""
+        label += f", integral action {kwargs['integral_gain']:g}/s" if kwargs.get("integral_gain") else ""
         label += ", return-scaled rewards" if agent.algo == "rllib_ppo" and agent.args.get("normalize_reward") else ""
         label += f", entropy bonus {agent.args['entropy_coeff']:g}" if agent.args.get("entropy_coeff") else ""
     label += f", scene {kwargs['scene']}" if kwargs.get("scene", "paper") != "paper" else ""

@@ -152,6 +152,8 @@ class EnvConfig:
     shield_margin: float = 0.0
     bodies: object = None
     observe_action: bool = False
+    integral_gain: float = 0.0
+    integral_limit: float = 1.0
 
     def __post_init__(self):
         def choice(name, options):
@@ -209,8 +211,12 @@ class EnvConfig:
             raise ValueError(f"tau_max must be a finite number in (0, {TAU_MAX_LIMIT:g}] N m (TAU_MAX_LIMIT: no arm's "
                              f"joint torque is larger), got {self.tau_max!r}")
         for name in ("error_weight", "effort_weight", "success_bonus", "collision_penalty", "start_margin",
-                     "goal_spread"):
+                     "goal_spread", "integral_gain"):
             number(name, strict=False)
+        number("integral_limit")
+        if self.integral_gain > 0 and self.control != "impedance":
+            raise ValueError(f"integral_gain integrates the joint-angle error into the joint target: it needs "
+                             f"control='impedance', got control={self.control!r} (a torque policy integrates itself)")
         for name in ("max_cycles", "render_width", "render_height"):
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
@@ -341,6 +347,8 @@ class ArmsCore:
         self._body_speed = np.zeros(N)  # the last period's largest body speed [m/s]
         self._body_over = np.zeros(N, dtype=bool)  # whether a body exceeded its declared speed bound in it
         self._last_action = np.zeros((N, scene.nq))  # every arm's last normalized action (observe_action)
+        self._integral = np.zeros((N, scene.nq))  # integral action's joint-target offset [rad] (integral_gain)
+        self._blend = np.ones(N)  # the braking governor's last blend factor per env (1: the policy's period)
         self.max_cycles = config.max_cycles
         self.n_arms = len(scene.arms)
         self.agents = tuple(f"arm_{i}" for i in range(self.n_arms))
@@ -437,6 +445,8 @@ class ArmsCore:
             extras += tuple((f"body_velocity[{b.name}]", 2, -b.speed_bound, b.speed_bound) for b in self.bodies.bodies)
         if self.config.observe_action:  # every arm's last action, to every arm (memory for integral action)
             extras += (("last_action", self.scene.nq, -1.0, 1.0),)
+        if self.config.integral_gain > 0:  # the controller's integral offsets / integral_limit, to every arm
+            extras += (("integral", self.scene.nq, -1.0, 1.0),)
         self._extras = extras
         x_lo = np.concatenate([np.full(size, low, float) for _, size, low, _ in extras] + [np.zeros(0)])
         x_hi = np.concatenate([np.full(size, high, float) for _, size, _, high in extras] + [np.zeros(0)])
@@ -822,6 +832,7 @@ class ArmsCore:
                                  f"shape {(len(idx), scene.nq)}; the {what} has shape {np.shape(arr)}")
         q0[idx], self.goal[idx] = start, goal
         self._last_action[idx] = 0.0
+        self._integral[idx] = 0.0
         if self.plant is not None:
             self.plant.reset(rngs, idx, self.command(np.zeros((N, scene.nq)))[idx])
             if self.config.mismatch is not None:
@@ -889,14 +900,15 @@ class ArmsCore:
         return a, outside
 
     def command(self, a: np.ndarray) -> np.ndarray:
-        """The simulator actions of flat normalized actions (N, nq): joint targets [rad] or torques [N m]."""
+        """The simulator actions of flat normalized actions (N, nq): joint targets [rad] or torques [N m].
+        With integral action (``integral_gain``) the controller's offset ``_integral`` is added to the target."""
         if self.config.control == "impedance":
-            return self.goal + self.config.target_range * a
+            return self.goal + self.config.target_range * a + self._integral
         return self.config.tau_max * a
 
     def to_action(self, command, env: int = 0) -> np.ndarray:
-        """The flat normalized action (nq,) that commands ``command`` in env ``env`` (the
-        inverse of ``command``)."""
+        """The flat normalized action (nq,) that commands ``command`` in env ``env`` (the inverse of
+        ``command`` without the integral offset: that is the controller's, added to every policy's target)."""
         command = np.asarray(command, dtype=float)
         if self.config.control == "impedance":
             return (command - self.goal[env]) / self.config.target_range
@@ -945,6 +957,8 @@ class ArmsCore:
         if self.plant is not None:
             self._noisy(mask)
         info = self._info(mask, clipped, step, filtered, report)
+        if self.config.integral_gain > 0:
+            self._integrate(mask, info["shield_active"])
         success, collided = info["success"], info["cost"] > 0
         if self.bodies is not None:  # a body walking into stopped arms, or into an APF envelope, ends nothing: the
             collided &= ~self._benign  # arms brake, and stay stopped until it has passed (``_passive_contacts``)
@@ -967,6 +981,26 @@ class ArmsCore:
             info[key] = np.asarray(terms[key], dtype=float)
         rewards = info["reward_error"] + info["reward_effort"] + info["reward_success"] + info["reward_collision"]
         return np.where(live, rewards, 0.0), terminated, truncated, info
+
+    def _integrate(self, mask, shielded) -> None:
+        """Integral action (``integral_gain`` k_i [1/s]) against a plant whose gravity the controller's
+        compensation misses (``mismatch``): after each period, every joint's target offset
+        z <- clip(z + k_i ctrl_dt (goal - q), -integral_limit, integral_limit), q as the policy observes it
+        (with ``noise``, measured). Anti-windup: the clamp, and an arm integrates only at rest
+        (``||dq_i|| < success_vel_tol``) in a period no avoidance torque acted on it (``shielded``, (N, n_arms))
+        and the braking governor left to the policy (blend 1: neither blended nor braked); otherwise its
+        offsets stay. At rest and
+        unshielded, what keeps an arm off its goal is the plant, not the approach or a neighbour. The offset
+        is part of the joint target the simulator receives: every shield and governor sees it as the command."""
+        nq, dofs = self.scene.nq, self.scene.dofs
+        q = self.sim.q + (self._obs_noise[:, :nq] if self.plant is not None and self.config.noise is not None else 0.0)
+        dq = self.sim.dq
+        speed = np.stack([np.linalg.norm(dq[:, sl], axis=1) for sl in self._slices], axis=1)
+        rest = speed < self.config.success_vel_tol
+        run = np.repeat(mask[:, None] & (self._blend[:, None] >= 1.0) & ~shielded & rest, dofs, axis=1)
+        lim, k = self.config.integral_limit, self.config.integral_gain * self.sim.ctrl_dt
+        z = np.minimum(np.maximum(self._integral + k * (self.goal - q), -lim), lim)
+        self._integral = np.where(run, z, self._integral)
 
     def _body_velocities(self, body_actions) -> np.ndarray:
         """The moving bodies' desired velocities this period (``BodyDriver.desired``): the agents' from
@@ -1135,13 +1169,16 @@ class ArmsCore:
 
     def _observe_extras(self) -> np.ndarray:
         """The observation extras (N, n_arms, E) float32: the task's, checked against their declaration,
-        then the moving bodies' velocities, then (``observe_action``) every arm's last action."""
+        then the moving bodies' velocities, then (``observe_action``) every arm's last action, then
+        (``integral_gain``) every arm's integral offsets over ``integral_limit``."""
         N, n = self.num_envs, self.n_arms
         parts = [self._task_observe_extras() if self._task_extras else np.zeros((N, n, 0), np.float32)]
         if self.bodies is not None:
             parts.append(np.broadcast_to(self.bodies.v.reshape(N, 1, -1), (N, n, self.bodies.v[0].size)))
         if self.config.observe_action:
             parts.append(np.broadcast_to(self._last_action[:, None], (N, n, self.scene.nq)))
+        if self.config.integral_gain > 0:
+            parts.append(np.broadcast_to(self._integral[:, None] / self.config.integral_limit, (N, n, self.scene.nq)))
         return np.concatenate(parts, axis=2).astype(np.float32)
 
     def _task_observe_extras(self) -> np.ndarray:

@@ -68,7 +68,12 @@ COMMON = r"""
     - ``control="impedance"`` (default): joint target
       ``q_target = goal + target_range * a`` [rad]; the env applies
       ``-A (q - q_target) - B dq`` at the integrator rate (A, B: the scene's gains). ``a = 0``
-      is the paper's PD law (eq. (6a)).
+      is the paper's PD law (eq. (6a)). With ``integral_gain`` k_i > 0 the controller adds its
+      integral offset z to every target: after each period
+      ``z <- clip(z + k_i ctrl_dt (goal - q), +-integral_limit)`` for the joints of an arm at rest
+      (``||dq_i|| < success_vel_tol``) that no avoidance torque acted on and the governor left
+      alone (anti-windup); 0 at a reset. It removes the droop of a plant heavier or lighter than
+      the gravity compensation's model (``mismatch``).
     - ``control="torque"``: policy torque ``tau = tau_max * a`` [N m], held over ``ctrl_dt``.
 
     Gravity compensation and the shield torque come on top. Without limits (the default) they
@@ -96,7 +101,8 @@ COMMON = r"""
     velocity (``bodies``), and with ``observe_action=True`` ``last_action``: every arm's action
     of the last period as applied (clipped to [-1, 1]; 0 after a reset and for an arm done),
     the memory a policy needs for integral action against a plant it does not know
-    (``mismatch``).
+    (``mismatch``), and with ``integral_gain > 0`` ``integral``: every arm's integral offsets
+    over ``integral_limit`` (in [-1, 1]).
 
     Rewards
     -------
@@ -307,6 +313,9 @@ COMMON = r"""
                                             dicts of its fields (``apf_envs.moving``, Moving Bodies)
     ``observe_action``     ``False``        append every arm's last action to each observation
                                             (Observation Space)
+    ``integral_gain``      ``0.0``          integral action k_i [1/s] >= 0 on every joint target
+                                            (impedance control; Action Space); 0: off
+    ``integral_limit``     ``1.0``          the integral offset's clamp [rad] per joint, > 0
     =====================  ===============  ==========================================================
 
     Unknown keyword arguments raise ``TypeError`` listing the accepted ones; invalid values
