@@ -225,6 +225,13 @@ def main(args: Args) -> str:
         rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield="apf", limits=True, governor=governor,
                                                         out=str(results / f"pd_apf_governor_{name}" / "eval"),
                                                         **common)))
+    # in randomized worlds with limits and the governor, without and with integral action (EnvConfig.integral_gain:
+    # the plant's droop, benchmarks/dr_droop.py), and with it but no limits
+    for extra, name in (({}, "governor_randomized"), ({"integral_gain": 1.0}, "governor_randomized_integral"),
+                        ({"integral_gain": 1.0, "limits": False, "governor": None}, "randomized_integral")):
+        kw = {"limits": True, "governor": "braking", **extra}
+        rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield="apf", domain_randomization=True, **kw,
+                                                        out=str(results / f"pd_apf_{name}" / "eval"), **common)))
     train_rows, runs = [], []
     for record_path in sorted(results.glob("*/args.json")):
         eval_rows, train_row = run_rows(record_path.parent, common, args.reuse)
