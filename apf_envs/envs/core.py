@@ -989,9 +989,9 @@ class ArmsCore:
         (with ``noise``, measured). Anti-windup: the clamp, and an arm integrates only at rest
         (``||dq_i|| < success_vel_tol``) in a period no avoidance torque acted on it (``shielded``, (N, n_arms))
         and the braking governor left to the policy (blend 1: neither blended nor braked); otherwise its
-        offsets stay. At rest and
-        unshielded, what keeps an arm off its goal is the plant, not the approach or a neighbour. The offset
-        is part of the joint target the simulator receives: every shield and governor sees it as the command."""
+        offsets stay. At rest and unshielded, what keeps an arm off its goal is the plant, not the approach
+        or a neighbour. The offset is part of the joint target the simulator receives: every shield and
+        governor sees it as the command."""
         nq, dofs = self.scene.nq, self.scene.dofs
         q = self.sim.q + (self._obs_noise[:, :nq] if self.plant is not None and self.config.noise is not None else 0.0)
         dq = self.sim.dq
