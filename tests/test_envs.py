@@ -50,7 +50,8 @@ def test_gymnasium_check_env(env_id, render_mode):
 
 
 def test_gymnasium_check_env_other_settings():
-    for kwargs in ({"task": "random", "shield": "spheres"}, {"control": "torque", "shield": None}):
+    for kwargs in ({"task": "random", "shield": "spheres"}, {"control": "torque", "shield": None},
+                   {"task": "crossing", "integral_gain": 1.0, "mismatch": {"mass_scale": (0.8, 1.2)}}):
         _no_warnings(check_env, gym.make("apf_envs/PlanarArms-v0", **kwargs).unwrapped)
 
 
@@ -63,6 +64,8 @@ def test_sb3_check_env():
 def test_pettingzoo_parallel_api():
     _no_warnings(parallel_api_test, planar_arms_v0.parallel_env(), num_cycles=300)
     _no_warnings(parallel_api_test, planar_arms_v0.parallel_env(task="random", control="torque"), num_cycles=200)
+    _no_warnings(parallel_api_test, planar_arms_v0.parallel_env(task="crossing", integral_gain=1.0, max_cycles=60,
+                                                                mismatch={"mass_scale": (0.8, 1.2)}), num_cycles=100)
 
 
 def test_pettingzoo_seed_max_cycles_render_state():
