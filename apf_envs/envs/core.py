@@ -992,12 +992,10 @@ class ArmsCore:
         offsets stay. At rest and unshielded, what keeps an arm off its goal is the plant, not the approach
         or a neighbour. The offset is part of the joint target the simulator receives: every shield and
         governor sees it as the command."""
-        nq, dofs = self.scene.nq, self.scene.dofs
+        nq = self.scene.nq
         q = self.sim.q + (self._obs_noise[:, :nq] if self.plant is not None and self.config.noise is not None else 0.0)
-        dq = self.sim.dq
-        speed = np.stack([np.linalg.norm(dq[:, sl], axis=1) for sl in self._slices], axis=1)
-        rest = speed < self.config.success_vel_tol
-        run = np.repeat(mask[:, None] & (self._blend[:, None] >= 1.0) & ~shielded & rest, dofs, axis=1)
+        rest = self._arm_speed < self.config.success_vel_tol  # the audit's ||dq_i|| of this period's end (``_info``)
+        run = np.repeat(mask[:, None] & (self._blend[:, None] >= 1.0) & ~shielded & rest, self.scene.dofs, axis=1)
         lim, k = self.config.integral_limit, self.config.integral_gain * self.sim.ctrl_dt
         z = np.minimum(np.maximum(self._integral + k * (self.goal - q), -lim), lim)
         self._integral = np.where(run, z, self._integral)
@@ -1221,6 +1219,7 @@ class ArmsCore:
         out, closest = self._report(mask) if report is None else report
         distances = self._pair_distances() if self.bodies is not None else None
         error, speed = out[..., K.ERROR], out[..., K.SPEED]
+        self._arm_speed = speed  # (N, n_arms) ||dq_i||: the task's success test, and integral action's rest test
         info = {"error": error, "success": np.asarray(self.task.success(self, error, speed), bool),
                 "clearance": out[..., K.CLEARANCE], "closest_pair_index": closest}
         if distances is not None:
