@@ -227,9 +227,10 @@ def main(args: Args) -> str:
                                                         **common)))
     # in randomized worlds with limits and the governor, without and with integral action (EnvConfig.integral_gain:
     # the plant's droop, benchmarks/dr_droop.py), and with it but no limits
-    for extra, name in (({}, "governor_randomized"), ({"integral_gain": 1.0}, "governor_randomized_integral"),
-                        ({"integral_gain": 1.0, "limits": False, "governor": None}, "randomized_integral")):
-        kw = {"limits": True, "governor": "braking", **extra}
+    governed = {"limits": True, "governor": "braking"}
+    for kw, name in ((governed, "governor_randomized"),
+                     ({**governed, "integral_gain": 1.0}, "governor_randomized_integral"),
+                     ({"integral_gain": 1.0}, "randomized_integral")):
         rows.append(_evaluate(args.reuse, evaluate.Args(model="pd", shield="apf", domain_randomization=True, **kw,
                                                         out=str(results / f"pd_apf_{name}" / "eval"), **common)))
     train_rows, runs = [], []
